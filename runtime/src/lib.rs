@@ -1,0 +1,17 @@
+//! hdvpd-runtime: the HD-VPD world model for robot control loops.
+//!
+//! Pipeline: observations → particles (encoder) → dynamics (Interlacer) → images
+//! (renderer). Weights are memory-mapped and validated up front, every buffer is
+//! sized at construction for a fixed particle capacity, and a step makes no heap
+//! allocation after warm-up.
+
+pub mod config;
+pub mod error;
+pub mod rng;
+pub mod schema;
+pub mod tensor_file;
+pub mod weights;
+
+pub use config::{ModelConfig, Preset, Variant};
+pub use error::{Error, InputError, Result, WeightsError};
+pub use weights::{StorageDtype, Weights};
