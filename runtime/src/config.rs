@@ -172,7 +172,14 @@ impl std::str::FromStr for Preset {
 impl ModelConfig {
     pub fn preset(preset: Preset, variant: Variant) -> Self {
         let (width, value_dim, channels, particles, mlp_width, latent) = match preset {
-            Preset::Paper => (64, 64, [32, 64, 128, 256, 256, 128, 64, 32], 131_072, 64, 128),
+            Preset::Paper => (
+                64,
+                64,
+                [32, 64, 128, 256, 256, 128, 64, 32],
+                131_072,
+                64,
+                128,
+            ),
             Preset::Small => (32, 32, [8, 16, 32, 64, 64, 32, 16, 8], 4096, 32, 64),
         };
         ModelConfig {

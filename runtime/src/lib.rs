@@ -7,6 +7,8 @@
 
 pub mod config;
 pub mod error;
+pub mod neighbors;
+pub mod parallel;
 pub mod rng;
 pub mod schema;
 pub mod tensor_file;

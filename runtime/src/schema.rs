@@ -13,7 +13,9 @@ use crate::config::{
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Init {
     /// U(−1/√fan_in, 1/√fan_in) — PyTorch's default for Linear/Conv weight and bias.
-    Uniform { fan_in: usize },
+    Uniform {
+        fan_in: usize,
+    },
     Zeros,
     Ones,
 }
@@ -213,8 +215,9 @@ mod tests {
             assert!(s.iter().all(|t| t.numel() > 0));
         }
         let i = schema(&ModelConfig::preset(Preset::Paper, Variant::Interlacer));
-        assert!(i.iter().any(|t| t.name == "dynamics.trunk.na.edge_mlp.0.weight"
-            && t.shape == vec![64, 74]));
+        assert!(i
+            .iter()
+            .any(|t| t.name == "dynamics.trunk.na.edge_mlp.0.weight" && t.shape == vec![64, 74]));
         let p = schema(&ModelConfig::preset(Preset::Paper, Variant::PerformerPct));
         assert!(p.iter().all(|t| !t.name.contains(".na.")));
     }

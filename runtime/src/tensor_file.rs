@@ -55,12 +55,18 @@ impl TensorData<'_> {
     }
     fn append_bytes(&self, out: &mut Vec<u8>) {
         match self {
-            TensorData::F32(d) => d.iter().for_each(|v| out.extend_from_slice(&v.to_le_bytes())),
+            TensorData::F32(d) => d
+                .iter()
+                .for_each(|v| out.extend_from_slice(&v.to_le_bytes())),
             TensorData::F16(d) => d
                 .iter()
                 .for_each(|v| out.extend_from_slice(&f16::from_f32(*v).to_le_bytes())),
-            TensorData::U32(d) => d.iter().for_each(|v| out.extend_from_slice(&v.to_le_bytes())),
-            TensorData::I64(d) => d.iter().for_each(|v| out.extend_from_slice(&v.to_le_bytes())),
+            TensorData::U32(d) => d
+                .iter()
+                .for_each(|v| out.extend_from_slice(&v.to_le_bytes())),
+            TensorData::I64(d) => d
+                .iter()
+                .for_each(|v| out.extend_from_slice(&v.to_le_bytes())),
             TensorData::U8(d) => out.extend_from_slice(d),
         }
     }
@@ -100,7 +106,10 @@ pub fn serialize_tensors(
             serde_json::json!({"dtype": t.data.dtype(), "shape": t.shape, "data_offsets": [begin, data.len()]}),
         );
     }
-    header.insert("__metadata__".into(), serde_json::to_value(metadata).unwrap());
+    header.insert(
+        "__metadata__".into(),
+        serde_json::to_value(metadata).unwrap(),
+    );
     let mut json = serde_json::to_vec(&serde_json::Value::Object(header)).unwrap();
     // Data starts at 8 + header length: pad the header with spaces to alignment.
     while (8 + json.len()) % FILE_ALIGNMENT != 0 {
@@ -236,12 +245,18 @@ pub fn read_indices(
             .chunks_exact(8)
             .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
             .collect(),
-        other => return Err(format!("tensor `{name}` has dtype {other:?}, expected U32 or I64")),
+        other => {
+            return Err(format!(
+                "tensor `{name}` has dtype {other:?}, expected U32 or I64"
+            ))
+        }
     };
     let mut out = Vec::with_capacity(vals.len());
     for v in vals {
         if !(0..=u32::MAX as i64).contains(&v) {
-            return Err(format!("tensor `{name}` holds index {v}, not a valid point index"));
+            return Err(format!(
+                "tensor `{name}` holds index {v}, not a valid point index"
+            ));
         }
         out.push(v as u32);
     }

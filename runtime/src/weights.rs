@@ -52,12 +52,13 @@ impl Weights {
     /// As [`Weights::load`], from bytes already in memory (`origin` names them in errors).
     pub fn from_bytes(origin: &str, bytes: &[u8]) -> Result<Self, WeightsError> {
         let (st, metadata) = tensor_file::parse_bytes(origin, bytes)?;
-        let json = metadata
-            .get(METADATA_CONFIG_KEY)
-            .ok_or_else(|| WeightsError::MissingConfig {
-                path: origin.to_string(),
-                key: METADATA_CONFIG_KEY,
-            })?;
+        let json =
+            metadata
+                .get(METADATA_CONFIG_KEY)
+                .ok_or_else(|| WeightsError::MissingConfig {
+                    path: origin.to_string(),
+                    key: METADATA_CONFIG_KEY,
+                })?;
         let config = ModelConfig::from_json(json).map_err(|source| WeightsError::Config {
             path: origin.to_string(),
             source,
@@ -65,7 +66,10 @@ impl Weights {
         let mut tensors = HashMap::new();
         for spec in schema(&config) {
             let (shape, values) = read_f32(&st, &spec.name)?;
-            tensors.insert(spec.name.clone(), check(&spec.name, &spec.shape, shape, values)?);
+            tensors.insert(
+                spec.name.clone(),
+                check(&spec.name, &spec.shape, shape, values)?,
+            );
         }
         for name in st.names() {
             let name: &str = name;
@@ -101,7 +105,10 @@ impl Weights {
                     .ok_or_else(|| WeightsError::MissingTensor {
                         name: spec.name.clone(),
                     })?;
-            tensors.insert(spec.name.clone(), check(&spec.name, &spec.shape, shape, values)?);
+            tensors.insert(
+                spec.name.clone(),
+                check(&spec.name, &spec.shape, shape, values)?,
+            );
         }
         if let Some(name) = named.keys().find(|n| !n.starts_with(PAD_PREFIX)) {
             return Err(WeightsError::UnexpectedTensor {

@@ -1,0 +1,337 @@
+//! Exact k-nearest-neighbour search on a uniform grid (cell list), on buffers sized
+//! once for a maximum point count.
+//!
+//! Build: a counting sort of the points by cell (O(n), no allocation). The cell size
+//! is the smallest that keeps the cell count within budget (8 cells per point of
+//! capacity), then grown until occupied cells hold ≥ 2 points on average, so
+//! volumetric clouds are not searched through empty cells while surface clouds (what
+//! depth cameras produce) keep a few points per cell.
+//!
+//! Query: Chebyshev rings of cells around the query's cell; after each ring, stop
+//! once the k-th best distance is below the distance from the query to the nearest
+//! unvisited cell. Exact, ties broken by index; degenerate clouds (all points equal,
+//! far outliers) stay correct and only get slower.
+
+use crate::error::InputError;
+
+/// Neighbours are ordered by (squared distance, index).
+#[inline]
+fn before(d2a: f32, ia: u32, d2b: f32, ib: u32) -> bool {
+    d2a < d2b || (d2a == d2b && ia < ib)
+}
+
+pub struct KnnGrid {
+    max_points: usize,
+    max_cells: usize,
+    n: usize,
+    origin: [f32; 3],
+    cell: f32,
+    inv_cell: f32,
+    dims: [usize; 3],
+    /// Prefix sums of cell counts: points of cell c are `sorted[start[c]..start[c+1]]`.
+    start: Vec<u32>,
+    sorted: Vec<[f32; 3]>,
+    sorted_index: Vec<u32>,
+    point_cell: Vec<u32>,
+}
+
+impl KnnGrid {
+    /// Reserves every buffer for up to `max_points` points.
+    pub fn with_capacity(max_points: usize) -> Self {
+        let max_cells = (8 * max_points).max(8);
+        KnnGrid {
+            max_points,
+            max_cells,
+            n: 0,
+            origin: [0.0; 3],
+            cell: 1.0,
+            inv_cell: 1.0,
+            dims: [1; 3],
+            start: vec![0; max_cells + 1],
+            sorted: vec![[0.0; 3]; max_points],
+            sorted_index: vec![0; max_points],
+            point_cell: vec![0; max_points],
+        }
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.max_points
+    }
+
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// Indexes `points`. Non-finite coordinates and counts above capacity are errors.
+    pub fn build(&mut self, points: &[[f32; 3]]) -> Result<(), InputError> {
+        let n = points.len();
+        if n > self.max_points {
+            return Err(InputError::OverCapacity {
+                what: "neighbour search",
+                count: n,
+                capacity: self.max_points,
+            });
+        }
+        let mut lo = [f32::INFINITY; 3];
+        let mut hi = [f32::NEG_INFINITY; 3];
+        for (i, p) in points.iter().enumerate() {
+            if !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite()) {
+                return Err(InputError::NonFinite {
+                    what: "neighbour search positions",
+                    index: i,
+                });
+            }
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        self.n = n;
+        if n == 0 {
+            self.dims = [1; 3];
+            self.start[0] = 0;
+            self.start[1] = 0;
+            return Ok(());
+        }
+        let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+        self.origin = lo;
+        let budget = (8 * n).min(self.max_cells);
+        let mut cell = smallest_cell(extent, budget);
+        self.set_cell(cell, extent);
+        let occupied = self.count_cells(points);
+        let mean = n as f32 / occupied.max(1) as f32;
+        if mean < 2.0 {
+            // Volumetric cloud: grow cells to ~3 points each (cell count ∝ h⁻³).
+            cell *= (3.0 / mean).cbrt();
+            self.set_cell(cell, extent);
+            self.count_cells(points);
+        }
+        // Prefix sums, then scatter (counting sort, stable in point index).
+        let cells = self.cells();
+        let mut sum = 0u32;
+        for c in 0..cells {
+            let k = self.start[c];
+            self.start[c] = sum;
+            sum += k;
+        }
+        self.start[cells] = sum;
+        for (i, p) in points.iter().enumerate() {
+            let c = self.point_cell[i] as usize;
+            let slot = self.start[c] as usize;
+            self.sorted[slot] = *p;
+            self.sorted_index[slot] = i as u32;
+            self.start[c] += 1;
+        }
+        // `start[c]` now holds the end of cell c: shift back by one cell.
+        for c in (1..=cells).rev() {
+            self.start[c] = self.start[c - 1];
+        }
+        self.start[0] = 0;
+        Ok(())
+    }
+
+    fn cells(&self) -> usize {
+        self.dims[0] * self.dims[1] * self.dims[2]
+    }
+
+    fn set_cell(&mut self, cell: f32, extent: [f32; 3]) {
+        self.cell = cell;
+        self.inv_cell = 1.0 / cell;
+        for a in 0..3 {
+            self.dims[a] = ((extent[a] * self.inv_cell) as usize + 1).max(1);
+        }
+    }
+
+    /// Assigns cells and counts points per cell into `start`; returns occupied cells.
+    fn count_cells(&mut self, points: &[[f32; 3]]) -> usize {
+        let cells = self.cells();
+        self.start[..=cells].fill(0);
+        let mut occupied = 0;
+        for (i, p) in points.iter().enumerate() {
+            let c = self.cell_of(p);
+            self.point_cell[i] = c as u32;
+            occupied += (self.start[c] == 0) as usize;
+            self.start[c] += 1;
+        }
+        occupied
+    }
+
+    #[inline]
+    fn coord(&self, p: &[f32; 3], a: usize) -> usize {
+        let v = ((p[a] - self.origin[a]) * self.inv_cell).max(0.0) as usize;
+        v.min(self.dims[a] - 1)
+    }
+
+    #[inline]
+    fn cell_of(&self, p: &[f32; 3]) -> usize {
+        let (x, y, z) = (self.coord(p, 0), self.coord(p, 1), self.coord(p, 2));
+        (z * self.dims[1] + y) * self.dims[0] + x
+    }
+
+    /// The `k` nearest indexed points to `q` (exact; sorted by distance², then index),
+    /// written to `index[..m]`, `dist2[..m]` with m = min(k, len()), returned.
+    pub fn knn(&self, q: [f32; 3], k: usize, index: &mut [u32], dist2: &mut [f32]) -> usize {
+        let k = k.min(self.n).min(index.len()).min(dist2.len());
+        if k == 0 {
+            return 0;
+        }
+        let mut found = 0usize;
+        let c = [self.coord(&q, 0), self.coord(&q, 1), self.coord(&q, 2)];
+        let [nx, ny, nz] = self.dims.map(|d| d as isize);
+        let (cx, cy, cz) = (c[0] as isize, c[1] as isize, c[2] as isize);
+        let max_ring = nx.max(ny).max(nz);
+        for r in 0..=max_ring {
+            for z in (cz - r).max(0)..=(cz + r).min(nz - 1) {
+                for y in (cy - r).max(0)..=(cy + r).min(ny - 1) {
+                    let (x0, x1) = ((cx - r).max(0), (cx + r).min(nx - 1));
+                    if (z - cz).abs() == r || (y - cy).abs() == r {
+                        self.scan(self.run(x0, x1, y, z), q, k, index, dist2, &mut found);
+                    } else {
+                        if cx - r >= 0 {
+                            self.scan(
+                                self.run(cx - r, cx - r, y, z),
+                                q,
+                                k,
+                                index,
+                                dist2,
+                                &mut found,
+                            );
+                        }
+                        if cx + r < nx && r > 0 {
+                            self.scan(
+                                self.run(cx + r, cx + r, y, z),
+                                q,
+                                k,
+                                index,
+                                dist2,
+                                &mut found,
+                            );
+                        }
+                    }
+                }
+            }
+            if found == k {
+                match self.unvisited_bound(q, c, r as usize) {
+                    None => break,
+                    Some(b) if dist2[k - 1] < b * b => break,
+                    Some(_) => {}
+                }
+            }
+        }
+        found
+    }
+
+    /// The sorted-array range of the cells x0..=x1 of row (y, z): contiguous.
+    #[inline]
+    fn run(&self, x0: isize, x1: isize, y: isize, z: isize) -> (usize, usize) {
+        let row = (z as usize * self.dims[1] + y as usize) * self.dims[0];
+        (
+            self.start[row + x0 as usize] as usize,
+            self.start[row + x1 as usize + 1] as usize,
+        )
+    }
+
+    /// Offers the points of `range` to the sorted top-k `index`/`dist2[..found]`.
+    #[inline]
+    fn scan(
+        &self,
+        (a, b): (usize, usize),
+        q: [f32; 3],
+        k: usize,
+        index: &mut [u32],
+        dist2: &mut [f32],
+        found: &mut usize,
+    ) {
+        for s in a..b {
+            let p = self.sorted[s];
+            let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
+            let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+            let id = self.sorted_index[s];
+            if *found == k && !before(d2, id, dist2[k - 1], index[k - 1]) {
+                continue;
+            }
+            let mut j = if *found < k {
+                *found += 1;
+                *found - 1
+            } else {
+                k - 1
+            };
+            while j > 0 && before(d2, id, dist2[j - 1], index[j - 1]) {
+                dist2[j] = dist2[j - 1];
+                index[j] = index[j - 1];
+                j -= 1;
+            }
+            dist2[j] = d2;
+            index[j] = id;
+        }
+    }
+
+    /// Lower bound on the distance from `q` to any cell outside ring `r` around `c`,
+    /// or `None` when no such cell exists. Slack absorbs rounding in cell assignment.
+    fn unvisited_bound(&self, q: [f32; 3], c: [usize; 3], r: usize) -> Option<f32> {
+        let mut bound = f32::INFINITY;
+        let mut any = false;
+        for a in 0..3 {
+            if c[a] > r {
+                any = true;
+                let face = self.origin[a] + (c[a] - r) as f32 * self.cell;
+                bound = bound.min((q[a] - face).max(0.0));
+            }
+            if c[a] + r + 1 < self.dims[a] {
+                any = true;
+                let face = self.origin[a] + (c[a] + r + 1) as f32 * self.cell;
+                bound = bound.min((face - q[a]).max(0.0));
+            }
+        }
+        any.then(|| (bound - 1e-4 * self.cell).max(0.0))
+    }
+
+    /// The nearest indexed point (smallest index among equals) and its distance².
+    pub fn nearest(&self, q: [f32; 3]) -> Option<(u32, f32)> {
+        let (mut i, mut d) = ([0u32], [0f32]);
+        (self.knn(q, 1, &mut i, &mut d) == 1).then_some((i[0], d[0]))
+    }
+}
+
+/// Smallest cell edge h (by bisection) with Π_a (⌊e_a/h⌋ + 1) ≤ budget.
+fn smallest_cell(extent: [f32; 3], budget: usize) -> f32 {
+    let max_e = extent[0].max(extent[1]).max(extent[2]);
+    if max_e <= 0.0 {
+        return 1.0;
+    }
+    let count = |h: f32| -> f64 {
+        extent
+            .iter()
+            .map(|e| ((e / h) as f64).floor() + 1.0)
+            .product()
+    };
+    let (mut lo, mut hi) = (max_e / budget as f32 / 2.0, max_e * 1.001);
+    for _ in 0..40 {
+        let mid = (lo * hi).sqrt();
+        if count(mid) <= budget as f64 {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    hi
+}
+
+/// Brute-force exact kNN in f64 (test oracle): indices sorted by (distance, index).
+pub fn brute_force_knn(points: &[[f32; 3]], q: [f32; 3], k: usize) -> Vec<u32> {
+    let mut all: Vec<(f64, u32)> = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let d: f64 = (0..3).map(|a| (p[a] as f64 - q[a] as f64).powi(2)).sum();
+            (d, i as u32)
+        })
+        .collect();
+    all.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    all.truncate(k);
+    all.into_iter().map(|(_, i)| i).collect()
+}

@@ -1,0 +1,120 @@
+//! The grid kNN against brute force on random, clustered and degenerate clouds.
+
+use hdvpd_runtime::neighbors::{brute_force_knn, KnnGrid};
+use hdvpd_runtime::rng::SplitMix64;
+
+fn dist2_f64(a: [f32; 3], b: [f32; 3]) -> f64 {
+    (0..3).map(|i| (a[i] as f64 - b[i] as f64).powi(2)).sum()
+}
+
+/// Checks the grid's answer against brute force. Exact ties are broken by index in
+/// both; near-ties may order differently by f32 rounding, so the test compares the
+/// distance sequence (relative 1e-5) and requires identical indices where distances
+/// are separated.
+fn check(points: &[[f32; 3]], queries: &[[f32; 3]], k: usize) {
+    let mut grid = KnnGrid::with_capacity(points.len() + 10);
+    grid.build(points).unwrap();
+    let mut idx = vec![0u32; k];
+    let mut d2 = vec![0f32; k];
+    for q in queries {
+        let m = grid.knn(*q, k, &mut idx, &mut d2);
+        let want = brute_force_knn(points, *q, k);
+        assert_eq!(m, want.len());
+        for j in 0..m {
+            let got = dist2_f64(points[idx[j] as usize], *q);
+            let exp = dist2_f64(points[want[j] as usize], *q);
+            assert!(
+                (got - exp).abs() <= 1e-5 * exp.max(1e-12) + 1e-12,
+                "query {q:?} rank {j}: grid {} (d²={got}) vs brute {} (d²={exp})",
+                idx[j],
+                want[j]
+            );
+        }
+        let mut a: Vec<u32> = idx[..m].to_vec();
+        let mut b = want.clone();
+        a.sort();
+        b.sort();
+        if a != b {
+            // Allowed only when the k-th distances tie.
+            let kth = dist2_f64(points[want[m - 1] as usize], *q);
+            for i in a.iter().filter(|i| !b.contains(i)) {
+                let d = dist2_f64(points[*i as usize], *q);
+                assert!((d - kth).abs() <= 1e-5 * kth.max(1e-12) + 1e-12);
+            }
+        }
+    }
+}
+
+fn uniform(rng: &mut SplitMix64, n: usize, lo: f32, hi: f32) -> Vec<[f32; 3]> {
+    (0..n)
+        .map(|_| [0; 3].map(|_: i32| lo + (hi - lo) * rng.next_f64() as f32))
+        .collect()
+}
+
+#[test]
+fn random_cloud_matches_brute_force() {
+    let mut rng = SplitMix64::new(1);
+    let pts = uniform(&mut rng, 5000, -1.0, 1.0);
+    let queries: Vec<_> = pts.iter().step_by(7).copied().collect();
+    check(&pts, &queries, 16);
+    // Queries not in the set, some far outside the cloud.
+    let outside = uniform(&mut rng, 200, -3.0, 3.0);
+    check(&pts, &outside, 16);
+    check(&pts, &outside, 1);
+}
+
+#[test]
+fn clustered_surface_cloud_matches_brute_force() {
+    // A table-like sheet plus dense blobs, as depth cameras produce.
+    let mut rng = SplitMix64::new(2);
+    let mut pts: Vec<[f32; 3]> = (0..6000)
+        .map(|_| [rng.next_f64() as f32, rng.next_f64() as f32, 0.0])
+        .collect();
+    for c in 0..5 {
+        let centre = [0.2 * c as f32, 0.5, 0.1];
+        for _ in 0..500 {
+            pts.push([0, 1, 2].map(|a| centre[a] + 0.01 * (rng.next_f64() as f32 - 0.5)));
+        }
+    }
+    let queries: Vec<_> = pts.iter().step_by(13).copied().collect();
+    check(&pts, &queries, 16);
+}
+
+#[test]
+fn degenerate_clouds_are_exact() {
+    // All points equal: ties broken by index → 0..k.
+    let pts = vec![[0.3f32, -0.2, 1.0]; 300];
+    let mut g = KnnGrid::with_capacity(300);
+    g.build(&pts).unwrap();
+    let (mut idx, mut d2) = (vec![0u32; 16], vec![0f32; 16]);
+    assert_eq!(g.knn(pts[5], 16, &mut idx, &mut d2), 16);
+    assert_eq!(idx, (0..16).collect::<Vec<u32>>());
+    assert_eq!(g.nearest([5.0, 5.0, 5.0]).unwrap().0, 0);
+
+    // Huge count in one cell: a dense cluster next to far outliers.
+    let mut rng = SplitMix64::new(3);
+    let mut pts = uniform(&mut rng, 3000, 0.0, 1e-3);
+    pts.push([1000.0, 1000.0, 1000.0]);
+    pts.push([-500.0, 0.0, 20.0]);
+    let queries: Vec<_> = pts
+        .iter()
+        .step_by(37)
+        .copied()
+        .chain([[999.0, 999.0, 999.0]])
+        .collect();
+    check(&pts, &queries, 16);
+
+    // Collinear points (zero extent in two axes), fewer points than k.
+    let line: Vec<[f32; 3]> = (0..10).map(|i| [i as f32 * 0.1, 2.0, 2.0]).collect();
+    check(&line, &[[0.55, 2.0, 2.0], [-1.0, 0.0, 0.0]], 16);
+}
+
+#[test]
+fn bad_input_is_an_error() {
+    let mut g = KnnGrid::with_capacity(4);
+    assert!(g.build(&[[0.0, f32::NAN, 0.0]]).is_err());
+    assert!(g.build(&[[f32::INFINITY, 0.0, 0.0]]).is_err());
+    assert!(g.build(&[[0.0; 3]; 5]).is_err());
+    g.build(&[]).unwrap();
+    assert!(g.nearest([0.0; 3]).is_none());
+}
