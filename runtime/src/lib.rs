@@ -7,6 +7,7 @@
 
 pub mod config;
 pub mod error;
+pub mod kernels;
 pub mod neighbors;
 pub mod parallel;
 pub mod rng;
