@@ -6,15 +6,19 @@
 //! allocation after warm-up.
 
 pub mod config;
+pub mod dynamics;
 pub mod error;
 pub mod kernels;
 pub mod neighbors;
 pub mod parallel;
+pub mod reference;
 pub mod rng;
 pub mod schema;
+pub mod scratch;
 pub mod tensor_file;
 pub mod weights;
 
 pub use config::{ModelConfig, Preset, Variant};
 pub use error::{Error, InputError, Result, WeightsError};
 pub use weights::{StorageDtype, Weights};
+pub use dynamics::{AnchorChoice, Runtime, Skeleton, StepInput};

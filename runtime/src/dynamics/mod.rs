@@ -1,0 +1,12 @@
+//! Dynamics: two particle states + robot skeletons → the next particle state
+//! (SPEC.md §2–3). `network` packs the layers, `runtime` owns the buffers and runs
+//! steps and rollouts.
+
+pub mod attention;
+pub mod kinematic;
+pub mod neighbor_attender;
+pub mod network;
+pub mod runtime;
+
+pub use kinematic::Skeleton;
+pub use runtime::{anchor_count, AnchorChoice, Runtime, StepInput, UsedAnchors};

@@ -1,0 +1,298 @@
+//! The Neighbor-Attender layer (paper §3.1, SPEC.md §3).
+//!
+//! The first linear layer of each MLP acts on a concatenation, so it is split by
+//! input block and each block is evaluated where it is cheapest (an exact rewrite):
+//! - edge MLP: `W·e_ij = x_i(A+C) + x_j(B−C) + ‖x_i−x_j‖·w_n + h_j·E + b`; the
+//!   `h_j·E + x_j(B−C)` term is computed once per point (P rows) instead of once per
+//!   edge (4P edges), the `x_i(A+C) + b` term once per anchor;
+//! - update MLP: `h_p·U_h + f'_a·U_f + (x_p−x_a)·U_r + b`; the `f'_a·U_f` term once
+//!   per anchor.
+//! The kNN of an anchor tile, its edge logits, softmax, aggregation and the anchor
+//! term are fused in one task; the update of a point tile in another.
+
+use crate::config::EDGE_GEOMETRY;
+use crate::error::InputError;
+use crate::kernels::activation::{bias_activation, gelu};
+use crate::kernels::linear::gemm;
+use crate::kernels::{Activation, Linear, TILE};
+use crate::neighbors::KnnGrid;
+use crate::parallel::{SharedMut, ThreadPool};
+use crate::scratch::{PerThread, Scratch};
+use crate::weights::Weights;
+use faer::Accum;
+
+/// Anchors handled per task in the edge stage.
+const ANCHOR_TILE: usize = 64;
+
+pub struct NeighborAttender {
+    pub din: usize,
+    pub dout: usize,
+    pub width: usize,
+    pub neighbors: usize,
+    /// `[Din, D]` rows of the edge MLP's first layer acting on h_j (E).
+    edge_h: Linear,
+    /// x_j coefficient (B − C), `[3, D]`.
+    edge_xj: Vec<f32>,
+    /// x_i coefficient (A + C), `[3, D]`.
+    edge_xi: Vec<f32>,
+    /// ‖x_i − x_j‖ coefficient w_n, `[D]`.
+    edge_norm: Vec<f32>,
+    edge_bias: Vec<f32>,
+    /// Second edge layer `D → 1`.
+    edge_out: Vec<f32>,
+    edge_out_bias: f32,
+    /// Update MLP first layer, h_p block (with the layer's bias).
+    update_h: Linear,
+    /// Update MLP first layer, f'_a block `[10 + Din, D]` (no bias).
+    update_f: Linear,
+    /// Update MLP first layer, (x_p − x_a) block `[3, D]`.
+    update_offset: Vec<f32>,
+    update_out: Linear,
+}
+
+/// Buffers of one NA layer for up to `capacity` points.
+pub struct NaBuffers {
+    pub grid: KnnGrid,
+    pub anchor_grid: KnnGrid,
+    anchor_pos: Vec<[f32; 3]>,
+    /// Per point: h_j·E + x_j(B−C), `[P, D]`.
+    point_term: Vec<f32>,
+    /// Per anchor: f'_a·U_f, `[r, D]`.
+    anchor_term: Vec<f32>,
+    /// Nearest anchor (position in the sorted anchor list) of every point.
+    pub nearest: Vec<u32>,
+}
+
+impl NaBuffers {
+    pub fn new(capacity: usize, max_anchors: usize, width: usize) -> Self {
+        NaBuffers {
+            grid: KnnGrid::with_capacity(capacity),
+            anchor_grid: KnnGrid::with_capacity(max_anchors),
+            anchor_pos: vec![[0.0; 3]; max_anchors],
+            point_term: vec![0.0; capacity * width],
+            anchor_term: vec![0.0; max_anchors * width],
+            nearest: vec![0; capacity],
+        }
+    }
+}
+
+/// Rows `r` of a `[rows, cols]` file-layout weight, transposed to `[len, out]`.
+fn block(weight: &[f32], out: usize, inp: usize, cols: std::ops::Range<usize>) -> Vec<f32> {
+    let mut w = Vec::with_capacity(cols.len() * out);
+    for i in cols {
+        for o in 0..out {
+            w.push(weight[o * inp + i]);
+        }
+    }
+    w
+}
+
+impl NeighborAttender {
+    pub fn load(w: &Weights, prefix: &str, din: usize, dout: usize) -> Self {
+        let c = &w.config().dynamics;
+        let d = c.width;
+        let g = EDGE_GEOMETRY;
+        let e0 = w.get(&format!("{prefix}.edge_mlp.0.weight"));
+        let (ein, uin) = (g + din, 2 * din + g + 3);
+        let a = block(e0, d, ein, 0..3);
+        let b = block(e0, d, ein, 3..6);
+        let cc = block(e0, d, ein, 6..9);
+        let edge_xi = a.iter().zip(&cc).map(|(x, y)| x + y).collect();
+        let edge_xj = b.iter().zip(&cc).map(|(x, y)| x - y).collect();
+        let zeros_d = vec![0.0; d];
+        let u0 = w.get(&format!("{prefix}.update_mlp.0.weight"));
+        let as_linear = |wt: Vec<f32>, bias: &[f32], rows: usize| Linear {
+            input: rows,
+            output: d,
+            w: wt,
+            b: bias.to_vec(),
+        };
+        NeighborAttender {
+            din,
+            dout,
+            width: d,
+            neighbors: c.neighbors,
+            edge_h: as_linear(block(e0, d, ein, g..ein), &zeros_d, din),
+            edge_xj,
+            edge_xi,
+            edge_norm: block(e0, d, ein, 9..10),
+            edge_bias: w.get(&format!("{prefix}.edge_mlp.0.bias")).to_vec(),
+            edge_out: w.get(&format!("{prefix}.edge_mlp.1.weight")).to_vec(),
+            edge_out_bias: w.get(&format!("{prefix}.edge_mlp.1.bias"))[0],
+            update_h: as_linear(
+                block(u0, d, uin, 0..din),
+                w.get(&format!("{prefix}.update_mlp.0.bias")),
+                din,
+            ),
+            update_f: as_linear(block(u0, d, uin, din..din + g + din), &zeros_d, g + din),
+            update_offset: block(u0, d, uin, din + g + din..uin),
+            update_out: Linear::from_weights(
+                w.get(&format!("{prefix}.update_mlp.1.weight")),
+                w.get(&format!("{prefix}.update_mlp.1.bias")),
+                dout,
+                d,
+            ),
+        }
+    }
+
+    pub fn scratch_floats(&self) -> usize {
+        let edge = ANCHOR_TILE * (EDGE_GEOMETRY + self.din) + self.neighbors * self.width;
+        edge.max(TILE * self.width.max(self.dout))
+    }
+
+    /// `out = NA(x, h)`: `x` `[P]`, `h` `[P, Din]`, `out` `[P, Dout]`; `anchors` sorted,
+    /// distinct point indices.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        pool: &ThreadPool,
+        x: &[[f32; 3]],
+        h: &[f32],
+        anchors: &[u32],
+        out: &mut [f32],
+        bufs: &mut NaBuffers,
+        scratch: &PerThread<Scratch>,
+    ) -> Result<(), InputError> {
+        let (p, d, din) = (x.len(), self.width, self.din);
+        let r = anchors.len();
+        bufs.grid.build(x)?;
+        for (slot, &a) in bufs.anchor_pos[..r].iter_mut().zip(anchors) {
+            *slot = x[a as usize];
+        }
+        bufs.anchor_grid.build(&bufs.anchor_pos[..r])?;
+
+        // Stage 1: per-point edge term h_j·E + x_j(B−C).
+        {
+            let pt = SharedMut::new(&mut bufs.point_term[..p * d]);
+            pool.run(p.div_ceil(TILE), &|t, _| {
+                let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(p));
+                let o = unsafe { pt.range(r0 * d, r1 * d) };
+                gemm(&h[r0 * din..r1 * din], din, self.edge_h.weight(), o, Accum::Replace);
+                for (row, xp) in o.chunks_exact_mut(d).zip(&x[r0..r1]) {
+                    add_xw(row, xp, &self.edge_xj);
+                }
+            });
+        }
+
+        // Stage 2: per anchor tile — kNN, logits, softmax, f'_i, then f'_i·U_f.
+        let s_nb = self.neighbors.min(p);
+        let ew = EDGE_GEOMETRY + din;
+        {
+            let at = SharedMut::new(&mut bufs.anchor_term[..r * d]);
+            let (grid, point_term) = (&bufs.grid, &bufs.point_term);
+            pool.run(r.div_ceil(ANCHOR_TILE), &|t, thread| {
+                let (a0, a1) = (t * ANCHOR_TILE, ((t + 1) * ANCHOR_TILE).min(r));
+                let s = unsafe { scratch.get(thread) };
+                let fagg = &mut s.a[..(a1 - a0) * ew];
+                let z = &mut s.b[..s_nb * d];
+                let mut logits = [0f32; 64];
+                for (ai, frow) in (a0..a1).zip(fagg.chunks_exact_mut(ew)) {
+                    let xi = x[anchors[ai] as usize];
+                    let m = grid.knn(xi, s_nb, &mut s.idx, &mut s.d2);
+                    for e in 0..m {
+                        let j = s.idx[e] as usize;
+                        let zr = &mut z[e * d..(e + 1) * d];
+                        zr.copy_from_slice(&point_term[j * d..(j + 1) * d]);
+                        let norm = s.d2[e].sqrt();
+                        edge_hidden(zr, &xi, &self.edge_xi, norm, &self.edge_norm, &self.edge_bias);
+                        logits[e] = dot(zr, &self.edge_out) + self.edge_out_bias;
+                    }
+                    let max = logits[..m].iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+                    let mut sum = 0.0;
+                    for l in &mut logits[..m] {
+                        *l = (*l - max).exp();
+                        sum += *l;
+                    }
+                    frow.fill(0.0);
+                    for e in 0..m {
+                        let w = logits[e] / sum;
+                        let j = s.idx[e] as usize;
+                        let xj = x[j];
+                        let diff = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
+                        let geo = [
+                            xi[0], xi[1], xi[2], xj[0], xj[1], xj[2], diff[0], diff[1], diff[2],
+                            s.d2[e].sqrt(),
+                        ];
+                        for (f, g) in frow[..EDGE_GEOMETRY].iter_mut().zip(geo) {
+                            *f += w * g;
+                        }
+                        axpy(&mut frow[EDGE_GEOMETRY..], w, &h[j * din..(j + 1) * din]);
+                    }
+                }
+                let o = unsafe { at.range(a0 * d, a1 * d) };
+                gemm(fagg, ew, self.update_f.weight(), o, Accum::Replace);
+            });
+        }
+
+        // Stage 3: per point tile — nearest anchor, update MLP (+ residual).
+        let residual = self.din == self.dout;
+        let dout = self.dout;
+        {
+            let outs = SharedMut::new(&mut out[..p * dout]);
+            let near = SharedMut::new(&mut bufs.nearest[..p]);
+            let (agrid, aterm) = (&bufs.anchor_grid, &bufs.anchor_term);
+            pool.run(p.div_ceil(TILE), &|t, thread| {
+                let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(p));
+                let s = unsafe { scratch.get(thread) };
+                let hid = &mut s.a[..(r1 - r0) * d];
+                gemm(&h[r0 * din..r1 * din], din, self.update_h.weight(), hid, Accum::Replace);
+                let nr = unsafe { near.range(r0, r1) };
+                for ((row, xp), n) in hid.chunks_exact_mut(d).zip(&x[r0..r1]).zip(nr.iter_mut()) {
+                    let (a, _) = agrid.nearest(*xp).expect("anchors are non-empty");
+                    *n = a;
+                    let xa = x[anchors[a as usize] as usize];
+                    let off = [xp[0] - xa[0], xp[1] - xa[1], xp[2] - xa[2]];
+                    let term = &aterm[a as usize * d..(a as usize + 1) * d];
+                    row.iter_mut().zip(term).for_each(|(o, t)| *o += t);
+                    add_xw(row, &off, &self.update_offset);
+                }
+                bias_activation(hid, &self.update_h.b, Activation::Gelu);
+                let o = unsafe { outs.range(r0 * dout, r1 * dout) };
+                if residual {
+                    o.copy_from_slice(&h[r0 * din..r1 * din]);
+                    self.update_out.forward_add(hid, o);
+                } else {
+                    self.update_out.forward(hid, o, Activation::None);
+                }
+            });
+        }
+        Ok(())
+    }
+}
+
+/// `row += v·W` for a 3-vector v and `W` `[3, D]`.
+#[inline]
+fn add_xw(row: &mut [f32], v: &[f32; 3], w: &[f32]) {
+    let d = row.len();
+    let (w0, rest) = w.split_at(d);
+    let (w1, w2) = rest.split_at(d);
+    for i in 0..d {
+        row[i] += v[0] * w0[i] + v[1] * w1[i] + v[2] * w2[i];
+    }
+}
+
+/// Edge hidden layer in place: `z = GELU(z + x_i(A+C) + ‖·‖w_n + b)`.
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+fn edge_hidden(z: &mut [f32], xi: &[f32; 3], wxi: &[f32], norm: f32, wn: &[f32], b: &[f32]) {
+    let d = z.len();
+    for i in 0..d {
+        let pre = z[i] + xi[0] * wxi[i] + xi[1] * wxi[d + i] + xi[2] * wxi[2 * d + i]
+            + norm * wn[i]
+            + b[i];
+        z[i] = gelu(pre);
+    }
+}
+
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+#[inline]
+fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
+    y.iter_mut().zip(x).for_each(|(y, x)| *y += a * x);
+}

@@ -1,0 +1,107 @@
+//! The attention-based dynamics networks (`interlacer`, `performer-pct`): their
+//! layers, packed once from validated weights.
+
+use crate::config::{ModelConfig, Variant, KINEMATIC_INPUT};
+use crate::kernels::{LayerNorm, Linear};
+use crate::schema::{step_prefix, trunk_block_prefix};
+use crate::weights::Weights;
+
+use super::attention::AttentionBlock;
+use super::neighbor_attender::NeighborAttender;
+
+/// How the scene tokens of one input timestep become D-wide.
+pub enum StepEncoder {
+    /// `interlacer`: a Neighbor-Attender `F+3 → D`.
+    NeighborAttender(NeighborAttender),
+    /// `performer-pct`: a linear embedding `F+3 → D`.
+    Embed(Linear),
+}
+
+pub struct StepStage {
+    pub encoder: StepEncoder,
+    pub block: AttentionBlock,
+}
+
+/// LN → Linear(D → 3+F); Δx = bound·tanh(y[0:3]), Δf = y[3:].
+pub struct Head {
+    pub ln: LayerNorm,
+    pub linear: Linear,
+    pub max_displacement: f32,
+}
+
+pub struct AttentionNetwork {
+    pub kinematic_embed: Linear,
+    pub kinematic_block: AttentionBlock,
+    pub steps: [StepStage; 2],
+    pub trunk_na: Option<NeighborAttender>,
+    pub trunk: Vec<AttentionBlock>,
+}
+
+pub(crate) fn linear(w: &Weights, prefix: &str, out: usize, inp: usize) -> Linear {
+    Linear::from_weights(
+        w.get(&format!("{prefix}.weight")),
+        w.get(&format!("{prefix}.bias")),
+        out,
+        inp,
+    )
+}
+
+impl Head {
+    pub fn load(w: &Weights) -> Self {
+        let c = w.config();
+        let width = c.head_width();
+        Head {
+            ln: LayerNorm::new(w.get("dynamics.head.ln.weight"), w.get("dynamics.head.ln.bias")),
+            linear: linear(w, "dynamics.head.linear", 3 + c.feature_dim, width),
+            max_displacement: c.dynamics.max_displacement,
+        }
+    }
+}
+
+impl AttentionNetwork {
+    pub fn load(w: &Weights) -> Self {
+        let c: &ModelConfig = w.config();
+        let d = c.dynamics.width;
+        let token = c.scene_token_dim();
+        let interlacer = c.dynamics.variant == Variant::Interlacer;
+        let step = |t: usize| {
+            let p = step_prefix(t);
+            StepStage {
+                encoder: if interlacer {
+                    StepEncoder::NeighborAttender(NeighborAttender::load(
+                        w,
+                        &format!("{p}.na"),
+                        token,
+                        d,
+                    ))
+                } else {
+                    StepEncoder::Embed(linear(w, &format!("{p}.embed"), d, token))
+                },
+                block: AttentionBlock::load(w, &format!("{p}.block")),
+            }
+        };
+        AttentionNetwork {
+            kinematic_embed: linear(w, "dynamics.kinematic_embed", d, KINEMATIC_INPUT),
+            kinematic_block: AttentionBlock::load(w, "dynamics.kinematic_block"),
+            steps: [step(0), step(1)],
+            trunk_na: interlacer.then(|| NeighborAttender::load(w, "dynamics.trunk.na", d, d, )),
+            trunk: (0..c.dynamics.trunk_blocks)
+                .map(|i| AttentionBlock::load(w, &trunk_block_prefix(i)))
+                .collect(),
+        }
+    }
+
+    pub fn scratch_floats(&self) -> usize {
+        let mut m = self.kinematic_block.scratch_floats();
+        for s in &self.steps {
+            m = m.max(s.block.scratch_floats());
+            if let StepEncoder::NeighborAttender(na) = &s.encoder {
+                m = m.max(na.scratch_floats());
+            }
+        }
+        if let Some(na) = &self.trunk_na {
+            m = m.max(na.scratch_floats());
+        }
+        m
+    }
+}

@@ -1,0 +1,454 @@
+//! The dynamics runtime: buffers planned for a particle capacity at construction, one
+//! step or an H-step rollout per call, no heap allocation after construction.
+
+use crate::config::{ModelConfig, KINEMATIC_INPUT, KINEMATIC_PARTICLES, SKELETON_STEPS};
+use crate::error::{Error, InputError};
+use crate::kernels::activation::fast_tanh;
+use crate::kernels::{Activation, TILE};
+use crate::parallel::{SharedMut, ThreadPool};
+use crate::rng::{sample_without_replacement, SplitMix64};
+use crate::scratch::{PerThread, Scratch};
+use crate::weights::Weights;
+
+use super::attention::PerformerBuffers;
+use super::kinematic::{kinematic_particles, Skeleton};
+use super::neighbor_attender::NaBuffers;
+use super::network::{AttentionNetwork, Head, StepEncoder};
+
+/// Two particle states and the three skeletons (T−2, T−1, T) of one step.
+pub struct StepInput<'a> {
+    pub x_prev: &'a [[f32; 3]],
+    pub f_prev: &'a [f32],
+    pub x_last: &'a [[f32; 3]],
+    pub f_last: &'a [f32],
+    pub skeletons: &'a [Skeleton; SKELETON_STEPS],
+}
+
+/// Where the Neighbor-Attender anchors come from.
+#[derive(Clone, Copy, Debug)]
+pub enum AnchorChoice<'a> {
+    /// Sampled uniformly without replacement from this seed.
+    Seeded(u64),
+    /// Given by the caller: point indices for the T−2 set, the T−1 set and the merged
+    /// trunk set (`[x_prev | x_last | 78 kinematic]`). Order does not matter.
+    Given {
+        prev: &'a [u32],
+        last: &'a [u32],
+        trunk: &'a [u32],
+    },
+}
+
+/// The anchors a step used (sorted ascending), readable after the call.
+pub struct UsedAnchors<'a> {
+    pub prev: &'a [u32],
+    pub last: &'a [u32],
+    pub trunk: &'a [u32],
+}
+
+pub struct Runtime {
+    config: ModelConfig,
+    network: AttentionNetwork,
+    head: Head,
+    pool: ThreadPool,
+    capacity: usize,
+    scratch: PerThread<Scratch>,
+    token_in: Vec<f32>,
+    tokens: Vec<f32>,
+    tokens_alt: Vec<f32>,
+    positions: Vec<[f32; 3]>,
+    kin_in: Vec<f32>,
+    na: NaBuffers,
+    performer: PerformerBuffers,
+    anchors: [Vec<u32>; 3],
+    anchor_counts: [usize; 3],
+    sample_scratch: Vec<u32>,
+}
+
+/// Number of anchors of a set of `p` points.
+pub fn anchor_count(p: usize, divisor: usize) -> usize {
+    p.div_ceil(divisor)
+}
+
+impl Runtime {
+    /// Packs the weights and allocates every buffer for up to `capacity` particles
+    /// per state, with a pool of `threads` threads (the caller's thread included).
+    pub fn new(weights: &Weights, capacity: usize, threads: usize) -> Result<Self, Error> {
+        let config = weights.config().clone();
+        config.validate()?;
+        if config.dynamics.variant == crate::config::Variant::Gnn {
+            return Err(InputError::Other(
+                "the gnn variant is not implemented by this runtime yet".into(),
+            )
+            .into());
+        }
+        let network = AttentionNetwork::load(weights);
+        let head = Head::load(weights);
+        let d = config.dynamics.width;
+        let f = config.feature_dim;
+        let m = 2 * capacity + KINEMATIC_PARTICLES;
+        let div = config.dynamics.anchor_divisor;
+        let floats = network
+            .scratch_floats()
+            .max(TILE * (3 + f).max(d))
+            .max(KINEMATIC_PARTICLES * (KINEMATIC_PARTICLES + 256));
+        let k = config.dynamics.neighbors;
+        Ok(Runtime {
+            network,
+            head,
+            pool: ThreadPool::new(threads),
+            capacity,
+            scratch: PerThread::new(threads.max(1), || Scratch::new(floats, k)),
+            token_in: vec![0.0; capacity * (f + 3)],
+            tokens: vec![0.0; m * d],
+            tokens_alt: vec![0.0; m * d],
+            positions: vec![[0.0; 3]; m],
+            kin_in: vec![0.0; KINEMATIC_PARTICLES * KINEMATIC_INPUT],
+            na: NaBuffers::new(m, anchor_count(m, div), d),
+            performer: PerformerBuffers::new(m, config.dynamics.key_dim, config.dynamics.value_dim),
+            anchors: [
+                vec![0; anchor_count(capacity, div)],
+                vec![0; anchor_count(capacity, div)],
+                vec![0; anchor_count(m, div)],
+            ],
+            anchor_counts: [0; 3],
+            sample_scratch: vec![0; m],
+            config,
+        })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    pub fn threads(&self) -> usize {
+        self.pool.threads()
+    }
+
+    /// The anchors of the last step.
+    pub fn used_anchors(&self) -> UsedAnchors<'_> {
+        UsedAnchors {
+            prev: &self.anchors[0][..self.anchor_counts[0]],
+            last: &self.anchors[1][..self.anchor_counts[1]],
+            trunk: &self.anchors[2][..self.anchor_counts[2]],
+        }
+    }
+
+    /// One dynamics step: predicts `(x_T, f_T)` into `x_next` (`[N]`) and `f_next`
+    /// (`[N, F]`).
+    pub fn step(
+        &mut self,
+        input: &StepInput<'_>,
+        anchors: AnchorChoice<'_>,
+        x_next: &mut [[f32; 3]],
+        f_next: &mut [f32],
+    ) -> Result<(), Error> {
+        let n = self.validate(input)?;
+        check_len("x_next", x_next.len(), n)?;
+        check_len("f_next", f_next.len(), n * self.config.feature_dim)?;
+        self.choose_anchors(n, anchors)?;
+        self.forward(input, n, x_next, f_next)
+    }
+
+    /// Rolls out `H = skeletons.len() − 2` steps from two states; step h predicts
+    /// state h into `x_out[h·N..]`, `f_out[h·N·F..]`, using skeletons h, h+1, h+2.
+    /// Anchors of step h are seeded from `(seed, h)`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn rollout(
+        &mut self,
+        x_prev: &[[f32; 3]],
+        f_prev: &[f32],
+        x_last: &[[f32; 3]],
+        f_last: &[f32],
+        skeletons: &[Skeleton],
+        seed: u64,
+        x_out: &mut [[f32; 3]],
+        f_out: &mut [f32],
+    ) -> Result<(), Error> {
+        let n = x_last.len();
+        let f = self.config.feature_dim;
+        let horizon = skeletons.len().saturating_sub(2);
+        if horizon == 0 {
+            return Err(InputError::Other("rollout needs at least 3 skeletons".into()).into());
+        }
+        check_len("x_out", x_out.len(), horizon * n)?;
+        check_len("f_out", f_out.len(), horizon * n * f)?;
+        for h in 0..horizon {
+            let (x_done, x_rest) = x_out.split_at_mut(h * n);
+            let (f_done, f_rest) = f_out.split_at_mut(h * n * f);
+            let state = |back: usize| -> (&[[f32; 3]], &[f32]) {
+                // State at output index h − back (−1 = x_last, −2 = x_prev).
+                match h as isize - back as isize {
+                    -2 => (x_prev, f_prev),
+                    -1 => (x_last, f_last),
+                    i => {
+                        let i = i as usize;
+                        (&x_done[i * n..(i + 1) * n], &f_done[i * n * f..(i + 1) * n * f])
+                    }
+                }
+            };
+            let (xp, fp) = state(2);
+            let (xl, fl) = state(1);
+            let skel: &[Skeleton; 3] = skeletons[h..h + 3].try_into().expect("3 skeletons");
+            let input = StepInput {
+                x_prev: xp,
+                f_prev: fp,
+                x_last: xl,
+                f_last: fl,
+                skeletons: skel,
+            };
+            let step_seed = SplitMix64::derived(seed, "rollout").next_u64() ^ (h as u64);
+            self.step(
+                &input,
+                AnchorChoice::Seeded(step_seed),
+                &mut x_rest[..n],
+                &mut f_rest[..n * f],
+            )?;
+        }
+        Ok(())
+    }
+
+    fn validate(&self, input: &StepInput<'_>) -> Result<usize, InputError> {
+        let n = input.x_last.len();
+        let f = self.config.feature_dim;
+        if n > self.capacity {
+            return Err(InputError::OverCapacity {
+                what: "particle state",
+                count: n,
+                capacity: self.capacity,
+            });
+        }
+        let min = self.config.dynamics.neighbors.max(1);
+        if n < min {
+            return Err(InputError::TooFew {
+                what: "particle state",
+                count: n,
+                min,
+            });
+        }
+        check_len("x_prev", input.x_prev.len(), n)?;
+        check_len("f_prev", input.f_prev.len(), n * f)?;
+        check_len("f_last", input.f_last.len(), n * f)?;
+        check_finite_points("x_prev", input.x_prev)?;
+        check_finite_points("x_last", input.x_last)?;
+        check_finite("f_prev", input.f_prev, f)?;
+        check_finite("f_last", input.f_last, f)?;
+        for s in input.skeletons {
+            check_finite_points("skeleton", s)?;
+        }
+        Ok(n)
+    }
+
+    fn choose_anchors(&mut self, n: usize, choice: AnchorChoice<'_>) -> Result<(), InputError> {
+        let div = self.config.dynamics.anchor_divisor;
+        let m = 2 * n + KINEMATIC_PARTICLES;
+        let sizes = [n, n, m];
+        let names = ["anchors_prev", "anchors_last", "anchors_trunk"];
+        for i in 0..3 {
+            let r = anchor_count(sizes[i], div);
+            let out = &mut self.anchors[i][..r];
+            match choice {
+                AnchorChoice::Seeded(seed) => {
+                    let s = SplitMix64::derived(seed, names[i]).next_u64();
+                    sample_without_replacement(s, sizes[i], &mut self.sample_scratch, out);
+                }
+                AnchorChoice::Given { prev, last, trunk } => {
+                    let given = [prev, last, trunk][i];
+                    check_len(names[i], given.len(), r)?;
+                    // Distinctness via a marker pass over the sample scratch.
+                    let mark = &mut self.sample_scratch[..sizes[i]];
+                    mark.fill(0);
+                    for (slot, &a) in out.iter_mut().zip(given) {
+                        if a as usize >= sizes[i] {
+                            return Err(InputError::IndexOutOfRange {
+                                what: names[i],
+                                index: a as usize,
+                                count: sizes[i],
+                            });
+                        }
+                        if mark[a as usize] != 0 {
+                            return Err(InputError::DuplicateIndex {
+                                what: names[i],
+                                index: a as usize,
+                            });
+                        }
+                        mark[a as usize] = 1;
+                        *slot = a;
+                    }
+                }
+            }
+            out.sort_unstable();
+            self.anchor_counts[i] = r;
+        }
+        Ok(())
+    }
+
+    fn forward(
+        &mut self,
+        input: &StepInput<'_>,
+        n: usize,
+        x_next: &mut [[f32; 3]],
+        f_next: &mut [f32],
+    ) -> Result<(), Error> {
+        let f = self.config.feature_dim;
+        let d = self.config.dynamics.width;
+        let m = 2 * n + KINEMATIC_PARTICLES;
+        let tf = f + 3;
+        self.positions[..n].copy_from_slice(input.x_prev);
+        self.positions[n..2 * n].copy_from_slice(input.x_last);
+        let states = [(input.x_prev, input.f_prev), (input.x_last, input.f_last)];
+        for (t, (x, feats)) in states.into_iter().enumerate() {
+            // Scene tokens h⁰ = f ⊕ x.
+            for (i, row) in self.token_in[..n * tf].chunks_exact_mut(tf).enumerate() {
+                row[..f].copy_from_slice(&feats[i * f..(i + 1) * f]);
+                row[f..].copy_from_slice(&x[i]);
+            }
+            let stage = &self.network.steps[t];
+            let out = &mut self.tokens[t * n * d..(t + 1) * n * d];
+            match &stage.encoder {
+                StepEncoder::NeighborAttender(na) => na.forward(
+                    &self.pool,
+                    x,
+                    &self.token_in[..n * tf],
+                    &self.anchors[t][..self.anchor_counts[t]],
+                    out,
+                    &mut self.na,
+                    &self.scratch,
+                )?,
+                StepEncoder::Embed(lin) => {
+                    let tokens_in = &self.token_in[..n * tf];
+                    crate::parallel::for_each_chunk(&self.pool, out, TILE * d, &|c, o, _| {
+                        let r0 = c * TILE;
+                        let rows = o.len() / d;
+                        lin.forward(&tokens_in[r0 * tf..(r0 + rows) * tf], o, Activation::None);
+                    });
+                }
+            }
+            stage
+                .block
+                .performer(&self.pool, out, 0..n, &mut self.performer, &self.scratch);
+        }
+        // Kinematic particles → embedding → softmax block.
+        kinematic_particles(input.skeletons, &mut self.positions[2 * n..m], &mut self.kin_in);
+        {
+            let kin = &mut self.tokens[2 * n * d..m * d];
+            self.network
+                .kinematic_embed
+                .forward(&self.kin_in, kin, Activation::None);
+            // SAFETY: sequential use of thread 0's scratch outside any pool task.
+            let s = unsafe { self.scratch.get(0) };
+            self.network.kinematic_block.softmax(kin, s);
+        }
+        // Trunk: NA over the merged set (ping-pong into tokens_alt), then blocks.
+        let cur = if let Some(na) = &self.network.trunk_na {
+            na.forward(
+                &self.pool,
+                &self.positions[..m],
+                &self.tokens[..m * d],
+                &self.anchors[2][..self.anchor_counts[2]],
+                &mut self.tokens_alt[..m * d],
+                &mut self.na,
+                &self.scratch,
+            )?;
+            &mut self.tokens_alt[..m * d]
+        } else {
+            &mut self.tokens[..m * d]
+        };
+        let blocks = self.network.trunk.len();
+        for (i, block) in self.network.trunk.iter().enumerate() {
+            // The last block's outputs are needed only for the T−1 tokens.
+            let update = if i + 1 == blocks { n..2 * n } else { 0..m };
+            block.performer(&self.pool, cur, update, &mut self.performer, &self.scratch);
+        }
+        let ctx = HeadContext {
+            head: &self.head,
+            pool: &self.pool,
+            scratch: &self.scratch,
+            width: d,
+            features: f,
+        };
+        ctx.apply(&cur[n * d..2 * n * d], input, x_next, f_next);
+        Ok(())
+    }
+
+}
+
+/// What the head needs, borrowed apart from the token buffers.
+struct HeadContext<'a> {
+    head: &'a Head,
+    pool: &'a ThreadPool,
+    scratch: &'a PerThread<Scratch>,
+    width: usize,
+    features: usize,
+}
+
+impl HeadContext<'_> {
+    /// Head on the T−1 tokens: x_T = x_{T−1} + bound·tanh(y₀..₂), f_T = f_{T−1} + y₃...
+    fn apply(
+        &self,
+        tokens: &[f32],
+        input: &StepInput<'_>,
+        x_next: &mut [[f32; 3]],
+        f_next: &mut [f32],
+    ) {
+        let (d, f) = (self.width, self.features);
+        let n = x_next.len();
+        let head = self.head;
+        let xs = SharedMut::new(x_next);
+        let fs = SharedMut::new(f_next);
+        self.pool.run(n.div_ceil(TILE), &|t, thread| {
+            let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(n));
+            let rows = r1 - r0;
+            let s = unsafe { self.scratch.get(thread) };
+            let u = &mut s.a[..rows * d];
+            head.ln.forward(&tokens[r0 * d..r1 * d], u);
+            let y = &mut s.b[..rows * (3 + f)];
+            head.linear.forward(u, y, Activation::None);
+            // SAFETY: rows r0..r1 belong to this task.
+            let xo = unsafe { xs.range(r0, r1) };
+            let fo = unsafe { fs.range(r0 * f, r1 * f) };
+            for r in 0..rows {
+                let yr = &y[r * (3 + f)..(r + 1) * (3 + f)];
+                let xl = input.x_last[r0 + r];
+                for a in 0..3 {
+                    xo[r][a] = xl[a] + head.max_displacement * fast_tanh(yr[a]);
+                }
+                let fl = &input.f_last[(r0 + r) * f..(r0 + r + 1) * f];
+                for c in 0..f {
+                    fo[r * f + c] = fl[c] + yr[3 + c];
+                }
+            }
+        });
+    }
+}
+
+fn check_len(what: &'static str, found: usize, expected: usize) -> Result<(), InputError> {
+    if found != expected {
+        return Err(InputError::Length {
+            what,
+            expected,
+            found,
+        });
+    }
+    Ok(())
+}
+
+fn check_finite_points(what: &'static str, pts: &[[f32; 3]]) -> Result<(), InputError> {
+    match pts.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+        Some(index) => Err(InputError::NonFinite { what, index }),
+        None => Ok(()),
+    }
+}
+
+fn check_finite(what: &'static str, v: &[f32], width: usize) -> Result<(), InputError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(i) => Err(InputError::NonFinite {
+            what,
+            index: i / width,
+        }),
+        None => Ok(()),
+    }
+}

@@ -1,0 +1,289 @@
+//! Naive f64 reference of the dynamics step, written straight from SPEC.md §2–3 with
+//! no algebraic rewrites: the test oracle for every optimized kernel and for the
+//! trainer. Slow (quadratic kNN); use on small inputs.
+
+use crate::config::{
+    Variant, EDGE_GEOMETRY, KINEMATIC_INPUT, KINEMATIC_PARTICLES, SKELETON_POINTS, SKELETON_STEPS,
+};
+use crate::dynamics::Skeleton;
+use crate::schema::{step_prefix, trunk_block_prefix};
+use crate::weights::Weights;
+
+/// A row-major f64 matrix.
+#[derive(Clone, Debug)]
+pub struct Mat {
+    pub rows: usize,
+    pub cols: usize,
+    pub data: Vec<f64>,
+}
+
+impl Mat {
+    pub fn zeros(rows: usize, cols: usize) -> Self {
+        Mat {
+            rows,
+            cols,
+            data: vec![0.0; rows * cols],
+        }
+    }
+    pub fn row(&self, r: usize) -> &[f64] {
+        &self.data[r * self.cols..(r + 1) * self.cols]
+    }
+    pub fn row_mut(&mut self, r: usize) -> &mut [f64] {
+        &mut self.data[r * self.cols..(r + 1) * self.cols]
+    }
+}
+
+pub fn gelu(x: f64) -> f64 {
+    0.5 * x * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x.powi(3))).tanh())
+}
+
+/// `y = x Wᵀ + b` with the file's `weight [out, in]`.
+pub fn linear(w: &Weights, prefix: &str, x: &Mat) -> Mat {
+    let wt = w.get(&format!("{prefix}.weight"));
+    let b = w.get(&format!("{prefix}.bias"));
+    let out = b.len();
+    assert_eq!(wt.len(), out * x.cols, "{prefix}");
+    let mut y = Mat::zeros(x.rows, out);
+    for r in 0..x.rows {
+        for o in 0..out {
+            let mut s = b[o] as f64;
+            for i in 0..x.cols {
+                s += x.data[r * x.cols + i] * wt[o * x.cols + i] as f64;
+            }
+            y.data[r * out + o] = s;
+        }
+    }
+    y
+}
+
+pub fn layer_norm(w: &Weights, prefix: &str, x: &Mat) -> Mat {
+    let g = w.get(&format!("{prefix}.weight"));
+    let b = w.get(&format!("{prefix}.bias"));
+    let mut y = x.clone();
+    for r in 0..x.rows {
+        let row = x.row(r);
+        let mean = row.iter().sum::<f64>() / x.cols as f64;
+        let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / x.cols as f64;
+        let inv = 1.0 / (var + 1e-5).sqrt();
+        for (c, v) in y.row_mut(r).iter_mut().enumerate() {
+            *v = (row[c] - mean) * inv * g[c] as f64 + b[c] as f64;
+        }
+    }
+    y
+}
+
+/// Two-layer MLP with GELU.
+pub fn mlp(w: &Weights, prefix: &str, x: &Mat) -> Mat {
+    let mut h = linear(w, &format!("{prefix}.0"), x);
+    h.data.iter_mut().for_each(|v| *v = gelu(*v));
+    linear(w, &format!("{prefix}.1"), &h)
+}
+
+fn add(a: &mut Mat, b: &Mat) {
+    a.data.iter_mut().zip(&b.data).for_each(|(x, y)| *x += y);
+}
+
+fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// Indices of the k nearest points to `q`, by (distance, index).
+pub fn knn(x: &[[f64; 3]], q: [f64; 3], k: usize) -> Vec<usize> {
+    let mut all: Vec<(f64, usize)> = x.iter().enumerate().map(|(i, p)| (dist(*p, q), i)).collect();
+    all.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    all.into_iter().take(k).map(|(_, i)| i).collect()
+}
+
+/// Pre-LN attention block; `softmax` selects quadratic attention, else Performer.
+pub fn attention_block(w: &Weights, prefix: &str, h: &Mat, softmax: bool) -> Mat {
+    let u = layer_norm(w, &format!("{prefix}.ln_attn"), h);
+    let q = linear(w, &format!("{prefix}.attn.q"), &u);
+    let k = linear(w, &format!("{prefix}.attn.k"), &u);
+    let v = linear(w, &format!("{prefix}.attn.v"), &u);
+    let (n, kd, vd) = (h.rows, q.cols, v.cols);
+    let mut a = Mat::zeros(n, vd);
+    if softmax {
+        for i in 0..n {
+            let logits: Vec<f64> = (0..n)
+                .map(|j| {
+                    (0..kd).map(|c| q.row(i)[c] * k.row(j)[c]).sum::<f64>() / (kd as f64).sqrt()
+                })
+                .collect();
+            let max = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let e: Vec<f64> = logits.iter().map(|l| (l - max).exp()).collect();
+            let s: f64 = e.iter().sum();
+            for j in 0..n {
+                for c in 0..vd {
+                    a.row_mut(i)[c] += e[j] / s * v.row(j)[c];
+                }
+            }
+        }
+    } else {
+        let phi = |z: f64| z.max(0.0) + 1e-3;
+        let mut kv = vec![0.0; kd * vd];
+        let mut ksum = vec![0.0; kd];
+        for j in 0..n {
+            for c in 0..kd {
+                let pk = phi(k.row(j)[c]);
+                ksum[c] += pk;
+                for e in 0..vd {
+                    kv[c * vd + e] += pk * v.row(j)[e];
+                }
+            }
+        }
+        for i in 0..n {
+            let pq: Vec<f64> = q.row(i).iter().map(|z| phi(*z)).collect();
+            let den: f64 = (0..kd).map(|c| pq[c] * ksum[c]).sum();
+            for e in 0..vd {
+                a.row_mut(i)[e] = (0..kd).map(|c| pq[c] * kv[c * vd + e]).sum::<f64>() / den;
+            }
+        }
+    }
+    let mut out = h.clone();
+    add(&mut out, &linear(w, &format!("{prefix}.attn.o"), &a));
+    let u2 = layer_norm(w, &format!("{prefix}.ln_ffn"), &out);
+    add(&mut out, &mlp(w, &format!("{prefix}.ffn"), &u2));
+    out
+}
+
+/// Neighbor-Attender exactly as SPEC.md §3 lists it; `anchors` sorted ascending.
+pub fn neighbor_attender(
+    w: &Weights,
+    prefix: &str,
+    x: &[[f64; 3]],
+    h: &Mat,
+    anchors: &[usize],
+    s: usize,
+) -> Mat {
+    let din = h.cols;
+    let mut fprime = Mat::zeros(anchors.len(), EDGE_GEOMETRY + din);
+    for (ai, &i) in anchors.iter().enumerate() {
+        let nb = knn(x, x[i], s);
+        let mut edges = Mat::zeros(nb.len(), EDGE_GEOMETRY + din);
+        for (e, &j) in nb.iter().enumerate() {
+            let (xi, xj) = (x[i], x[j]);
+            let row = edges.row_mut(e);
+            row[..3].copy_from_slice(&xi);
+            row[3..6].copy_from_slice(&xj);
+            for a in 0..3 {
+                row[6 + a] = xi[a] - xj[a];
+            }
+            row[9] = dist(xi, xj);
+            row[10..].copy_from_slice(h.row(j));
+        }
+        let l = mlp(w, &format!("{prefix}.edge_mlp"), &edges);
+        let max = l.data.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let ex: Vec<f64> = l.data.iter().map(|v| (v - max).exp()).collect();
+        let sum: f64 = ex.iter().sum();
+        for e in 0..nb.len() {
+            for c in 0..edges.cols {
+                fprime.row_mut(ai)[c] += ex[e] / sum * edges.row(e)[c];
+            }
+        }
+    }
+    let ax: Vec<[f64; 3]> = anchors.iter().map(|&a| x[a]).collect();
+    let mut u = Mat::zeros(x.len(), 2 * din + EDGE_GEOMETRY + 3);
+    for p in 0..x.len() {
+        let a = knn(&ax, x[p], 1)[0];
+        let row = u.row_mut(p);
+        row[..din].copy_from_slice(h.row(p));
+        row[din..2 * din + EDGE_GEOMETRY].copy_from_slice(fprime.row(a));
+        for c in 0..3 {
+            row[2 * din + EDGE_GEOMETRY + c] = x[p][c] - ax[a][c];
+        }
+    }
+    let mut out = mlp(w, &format!("{prefix}.update_mlp"), &u);
+    if out.cols == din {
+        add(&mut out, h);
+    }
+    out
+}
+
+/// Inputs of one reference step (f32 as the runtime receives them).
+pub struct RefInput<'a> {
+    pub x_prev: &'a [[f32; 3]],
+    pub f_prev: &'a [f32],
+    pub x_last: &'a [[f32; 3]],
+    pub f_last: &'a [f32],
+    pub skeletons: &'a [Skeleton; SKELETON_STEPS],
+    /// Sorted anchor indices for the T−2 set, the T−1 set and the trunk set.
+    pub anchors: [&'a [u32]; 3],
+}
+
+/// One dynamics step (interlacer or performer-pct) in f64: returns (x_T, f_T).
+pub fn dynamics_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
+    let c = w.config();
+    let f = c.feature_dim;
+    let n = inp.x_last.len();
+    let s = c.dynamics.neighbors;
+    let interlacer = c.dynamics.variant == Variant::Interlacer;
+    assert!(c.dynamics.variant != Variant::Gnn, "reference covers attention variants");
+    let to64 = |x: &[[f32; 3]]| -> Vec<[f64; 3]> {
+        x.iter().map(|p| p.map(|v| v as f64)).collect()
+    };
+    let states = [(to64(inp.x_prev), inp.f_prev), (to64(inp.x_last), inp.f_last)];
+    let mut parts = Vec::new();
+    let mut positions = Vec::new();
+    for (t, (x, feats)) in states.iter().enumerate() {
+        let mut tok = Mat::zeros(n, f + 3);
+        for i in 0..n {
+            for j in 0..f {
+                tok.row_mut(i)[j] = feats[i * f + j] as f64;
+            }
+            tok.row_mut(i)[f..].copy_from_slice(&x[i]);
+        }
+        let p = step_prefix(t);
+        let anchors: Vec<usize> = inp.anchors[t].iter().map(|&a| a as usize).collect();
+        let h = if interlacer {
+            neighbor_attender(w, &format!("{p}.na"), x, &tok, &anchors, s)
+        } else {
+            linear(w, &format!("{p}.embed"), &tok)
+        };
+        parts.push(attention_block(w, &format!("{p}.block"), &h, false));
+        positions.extend_from_slice(x);
+    }
+    let mut kin = Mat::zeros(KINEMATIC_PARTICLES, KINEMATIC_INPUT);
+    for (st, skel) in inp.skeletons.iter().enumerate() {
+        for (j, pt) in skel.iter().enumerate() {
+            let i = st * SKELETON_POINTS + j;
+            let row = kin.row_mut(i);
+            row[j] = 1.0;
+            row[SKELETON_POINTS + st] = 1.0;
+            for a in 0..3 {
+                row[SKELETON_POINTS + SKELETON_STEPS + a] = pt[a] as f64;
+            }
+            positions.push(pt.map(|v| v as f64));
+        }
+    }
+    let kin_h = linear(w, "dynamics.kinematic_embed", &kin);
+    parts.push(attention_block(w, "dynamics.kinematic_block", &kin_h, true));
+    let d = parts[0].cols;
+    let mut h = Mat::zeros(positions.len(), d);
+    let mut r = 0;
+    for part in &parts {
+        h.data[r * d..(r + part.rows) * d].copy_from_slice(&part.data);
+        r += part.rows;
+    }
+    if interlacer {
+        let anchors: Vec<usize> = inp.anchors[2].iter().map(|&a| a as usize).collect();
+        h = neighbor_attender(w, "dynamics.trunk.na", &positions, &h, &anchors, s);
+    }
+    for i in 0..c.dynamics.trunk_blocks {
+        h = attention_block(w, &trunk_block_prefix(i), &h, false);
+    }
+    let mut last = Mat::zeros(n, d);
+    last.data.copy_from_slice(&h.data[n * d..2 * n * d]);
+    let y = linear(w, "dynamics.head.linear", &layer_norm(w, "dynamics.head.ln", &last));
+    let bound = c.dynamics.max_displacement as f64;
+    let x_last = &states[1].0;
+    let x_next = (0..n)
+        .map(|i| [0, 1, 2].map(|a| x_last[i][a] + bound * y.row(i)[a].tanh()))
+        .collect();
+    let mut f_next = Mat::zeros(n, f);
+    for i in 0..n {
+        for j in 0..f {
+            f_next.row_mut(i)[j] = inp.f_last[i * f + j] as f64 + y.row(i)[3 + j];
+        }
+    }
+    (x_next, f_next)
+}

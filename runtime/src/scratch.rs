@@ -1,0 +1,49 @@
+//! Per-thread scratch, sized once. A pool task gets its thread index, unique among
+//! concurrently running tasks, and uses that slot.
+
+use std::cell::UnsafeCell;
+
+pub struct PerThread<T> {
+    slots: Vec<UnsafeCell<T>>,
+}
+
+// SAFETY: a slot is only accessed by the one task that runs on that thread index at a
+// time (the `ThreadPool::run` contract).
+unsafe impl<T: Send> Sync for PerThread<T> {}
+
+impl<T> PerThread<T> {
+    pub fn new(threads: usize, mut make: impl FnMut() -> T) -> Self {
+        PerThread {
+            slots: (0..threads).map(|_| UnsafeCell::new(make())).collect(),
+        }
+    }
+
+    /// # Safety
+    /// `thread` must be the index the pool passed to the running task, and the
+    /// reference must not outlive that task.
+    #[allow(clippy::mut_from_ref)]
+    pub unsafe fn get(&self, thread: usize) -> &mut T {
+        &mut *self.slots[thread].get()
+    }
+}
+
+/// Float scratch vectors of one thread.
+pub struct Scratch {
+    pub a: Vec<f32>,
+    pub b: Vec<f32>,
+    pub c: Vec<f32>,
+    pub idx: Vec<u32>,
+    pub d2: Vec<f32>,
+}
+
+impl Scratch {
+    pub fn new(floats: usize, neighbors: usize) -> Self {
+        Scratch {
+            a: vec![0.0; floats],
+            b: vec![0.0; floats],
+            c: vec![0.0; floats],
+            idx: vec![0; neighbors],
+            d2: vec![0.0; neighbors],
+        }
+    }
+}
