@@ -1,1 +1,81 @@
-fn main() {}
+//! `hdvpd`: run the HD-VPD runtime from the command line.
+
+mod alloc_counter;
+mod bench;
+mod dynamics_cmd;
+
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand};
+
+#[global_allocator]
+static ALLOCATOR: alloc_counter::CountingAllocator = alloc_counter::CountingAllocator;
+
+#[derive(Parser)]
+#[command(name = "hdvpd", version, about = "HD-VPD world model runtime")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// One dynamics step from a safetensors state file (see README "dynamics I/O").
+    Dynamics {
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+        /// Seed for anchor sampling when the input holds no anchors.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
+    /// Latency of the dynamics step on synthetic scenes (variant from the weights).
+    Bench {
+        #[arg(long)]
+        weights: PathBuf,
+        /// Particle counts, comma-separated.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "4096,16384,32768,65536,131072"
+        )]
+        particles: Vec<usize>,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Timed steps per particle count (after 2 warm-up steps).
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        /// One JSON object per line instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Dynamics {
+            weights,
+            input,
+            output,
+            seed,
+            threads,
+        } => dynamics_cmd::run(&weights, &input, &output, seed, threads),
+        Command::Bench {
+            weights,
+            particles,
+            threads,
+            steps,
+            json,
+        } => bench::run(&weights, &particles, threads, steps, json),
+    };
+    if let Err(e) = result {
+        eprintln!("hdvpd: error: {e}");
+        std::process::exit(1);
+    }
+}

@@ -15,10 +15,11 @@ pub mod reference;
 pub mod rng;
 pub mod schema;
 pub mod scratch;
+pub mod synthetic;
 pub mod tensor_file;
 pub mod weights;
 
 pub use config::{ModelConfig, Preset, Variant};
+pub use dynamics::{AnchorChoice, Runtime, Skeleton, StepInput};
 pub use error::{Error, InputError, Result, WeightsError};
 pub use weights::{StorageDtype, Weights};
-pub use dynamics::{AnchorChoice, Runtime, Skeleton, StepInput};

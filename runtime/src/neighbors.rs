@@ -172,6 +172,12 @@ impl KnnGrid {
         (z * self.dims[1] + y) * self.dims[0] + x
     }
 
+    /// Indices of the indexed points in cell order (spatially coherent): iterating
+    /// them visits neighbouring points close together in time.
+    pub fn cell_order(&self) -> &[u32] {
+        &self.sorted_index[..self.n]
+    }
+
     /// The `k` nearest indexed points to `q` (exact; sorted by distance², then index),
     /// written to `index[..m]`, `dist2[..m]` with m = min(k, len()), returned.
     pub fn knn(&self, q: [f32; 3], k: usize, index: &mut [u32], dist2: &mut [f32]) -> usize {

@@ -89,7 +89,11 @@ fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
 
 /// Indices of the k nearest points to `q`, by (distance, index).
 pub fn knn(x: &[[f64; 3]], q: [f64; 3], k: usize) -> Vec<usize> {
-    let mut all: Vec<(f64, usize)> = x.iter().enumerate().map(|(i, p)| (dist(*p, q), i)).collect();
+    let mut all: Vec<(f64, usize)> = x
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (dist(*p, q), i))
+        .collect();
     all.sort_by(|a, b| a.partial_cmp(b).unwrap());
     all.into_iter().take(k).map(|(_, i)| i).collect()
 }
@@ -217,11 +221,16 @@ pub fn dynamics_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
     let n = inp.x_last.len();
     let s = c.dynamics.neighbors;
     let interlacer = c.dynamics.variant == Variant::Interlacer;
-    assert!(c.dynamics.variant != Variant::Gnn, "reference covers attention variants");
-    let to64 = |x: &[[f32; 3]]| -> Vec<[f64; 3]> {
-        x.iter().map(|p| p.map(|v| v as f64)).collect()
-    };
-    let states = [(to64(inp.x_prev), inp.f_prev), (to64(inp.x_last), inp.f_last)];
+    assert!(
+        c.dynamics.variant != Variant::Gnn,
+        "reference covers attention variants"
+    );
+    let to64 =
+        |x: &[[f32; 3]]| -> Vec<[f64; 3]> { x.iter().map(|p| p.map(|v| v as f64)).collect() };
+    let states = [
+        (to64(inp.x_prev), inp.f_prev),
+        (to64(inp.x_last), inp.f_last),
+    ];
     let mut parts = Vec::new();
     let mut positions = Vec::new();
     for (t, (x, feats)) in states.iter().enumerate() {
@@ -273,7 +282,11 @@ pub fn dynamics_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
     }
     let mut last = Mat::zeros(n, d);
     last.data.copy_from_slice(&h.data[n * d..2 * n * d]);
-    let y = linear(w, "dynamics.head.linear", &layer_norm(w, "dynamics.head.ln", &last));
+    let y = linear(
+        w,
+        "dynamics.head.linear",
+        &layer_norm(w, "dynamics.head.ln", &last),
+    );
     let bound = c.dynamics.max_displacement as f64;
     let x_last = &states[1].0;
     let x_next = (0..n)

@@ -2,51 +2,14 @@
 //! random inputs, for both attention variants and two widths.
 //!
 //! Tolerance: normalized error ‖got − ref‖ / ‖ref‖ of the predicted deltas (Δx, Δf)
-//! ≤ 2e-4. The weights are rounded to f16 first (what an f16 file holds), so the
+//! ≤ 1e-5 (observed ~3e-7). The weights are rounded to f16 first (what an f16 file holds), so the
 //! only differences are f32 arithmetic and the fast exp/tanh (rel. err < 5e-7).
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::dynamics::{anchor_count, AnchorChoice, Runtime, Skeleton, StepInput};
+use hdvpd_runtime::dynamics::{anchor_count, AnchorChoice, Runtime, StepInput};
 use hdvpd_runtime::reference::{dynamics_step, RefInput};
-use hdvpd_runtime::rng::SplitMix64;
+use hdvpd_runtime::synthetic::table_scene as scene;
 use hdvpd_runtime::Weights;
-
-pub struct Scene {
-    pub x_prev: Vec<[f32; 3]>,
-    pub f_prev: Vec<f32>,
-    pub x_last: Vec<[f32; 3]>,
-    pub f_last: Vec<f32>,
-    pub skeletons: [Skeleton; 3],
-}
-
-/// A table-top-like scene: a sheet of points plus a box-shaped cluster, moving a bit.
-pub fn scene(n: usize, f: usize, seed: u64) -> Scene {
-    let mut rng = SplitMix64::new(seed);
-    let mut u = || rng.next_f64() as f32;
-    let x_prev: Vec<[f32; 3]> = (0..n)
-        .map(|i| {
-            if i % 3 == 0 {
-                [0.4 + 0.1 * u(), 0.5 + 0.1 * u(), 0.02 + 0.1 * u()]
-            } else {
-                [u(), u(), 0.01 * u()]
-            }
-        })
-        .collect();
-    let x_last = x_prev
-        .iter()
-        .map(|p| [p[0] + 0.01 * u(), p[1] - 0.01 * u(), p[2]])
-        .collect();
-    let f_prev = (0..n * f).map(|_| u() * 2.0 - 1.0).collect();
-    let f_last = (0..n * f).map(|_| u() * 2.0 - 1.0).collect();
-    let skeletons = [0, 1, 2].map(|_| [[0f32; 3]; 26].map(|_| [u(), u(), 0.3 * u()]));
-    Scene {
-        x_prev,
-        f_prev,
-        x_last,
-        f_last,
-        skeletons,
-    }
-}
 
 fn normalized_error(got: &[f64], want: &[f64]) -> f64 {
     let num: f64 = got.iter().zip(want).map(|(a, b)| (a - b).powi(2)).sum();
@@ -94,28 +57,53 @@ fn check_against_reference(config: ModelConfig, n: usize, seed: u64) {
         .flat_map(|i| (0..3).map(move |a| (i, a)))
         .map(|(i, a)| rx[i][a] - s.x_last[i][a] as f64)
         .collect();
-    let df_got: Vec<f64> = (0..n * f).map(|i| f_next[i] as f64 - s.f_last[i] as f64).collect();
-    let df_ref: Vec<f64> = (0..n * f).map(|i| rf.data[i] - s.f_last[i] as f64).collect();
+    let df_got: Vec<f64> = (0..n * f)
+        .map(|i| f_next[i] as f64 - s.f_last[i] as f64)
+        .collect();
+    let df_ref: Vec<f64> = (0..n * f)
+        .map(|i| rf.data[i] - s.f_last[i] as f64)
+        .collect();
     let ex = normalized_error(&dx_got, &dx_ref);
     let ef = normalized_error(&df_got, &df_ref);
     let name = config.dynamics.variant.name();
-    eprintln!("{name} D={} n={n}: Δx err {ex:.2e}, Δf err {ef:.2e}", config.dynamics.width);
-    assert!(dx_ref.iter().any(|v| v.abs() > 1e-3), "reference predicts no motion");
-    assert!(ex < 2e-4 && ef < 2e-4, "{name}: Δx err {ex:e}, Δf err {ef:e}");
+    eprintln!(
+        "{name} D={} n={n}: Δx err {ex:.2e}, Δf err {ef:.2e}",
+        config.dynamics.width
+    );
+    assert!(
+        dx_ref.iter().any(|v| v.abs() > 1e-3),
+        "reference predicts no motion"
+    );
+    assert!(
+        ex < 1e-5 && ef < 1e-5,
+        "{name}: Δx err {ex:e}, Δf err {ef:e}"
+    );
 }
 
 #[test]
 fn interlacer_small_matches_reference() {
-    check_against_reference(ModelConfig::preset(Preset::Small, Variant::Interlacer), 600, 11);
+    check_against_reference(
+        ModelConfig::preset(Preset::Small, Variant::Interlacer),
+        600,
+        11,
+    );
 }
 
 #[test]
 fn interlacer_paper_width_matches_reference() {
     // Several Performer tiles (256 rows) and anchor tiles (64 anchors).
-    check_against_reference(ModelConfig::preset(Preset::Paper, Variant::Interlacer), 700, 12);
+    check_against_reference(
+        ModelConfig::preset(Preset::Paper, Variant::Interlacer),
+        700,
+        12,
+    );
 }
 
 #[test]
 fn performer_pct_matches_reference() {
-    check_against_reference(ModelConfig::preset(Preset::Paper, Variant::PerformerPct), 500, 13);
+    check_against_reference(
+        ModelConfig::preset(Preset::Paper, Variant::PerformerPct),
+        500,
+        13,
+    );
 }

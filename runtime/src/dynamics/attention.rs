@@ -89,7 +89,10 @@ impl AttentionBlock {
 
     /// Scratch floats per thread this block needs for a tile.
     pub fn scratch_floats(&self) -> usize {
-        TILE * (self.width.max(2 * self.key_dim + self.value_dim).max(self.ffn_dim))
+        TILE * (self
+            .width
+            .max(2 * self.key_dim + self.value_dim)
+            .max(self.ffn_dim))
     }
 
     /// Performer block over all tokens `h` (`[P, D]`, updated in place). Every token
@@ -145,7 +148,10 @@ impl AttentionBlock {
                 matmul(dst, Accum::Replace, phi_k, vals, 1.0, Par::Seq);
                 z_part.fill(0.0);
                 for r in 0..rows {
-                    for (z, &x) in z_part.iter_mut().zip(&qkv[r * qkv_w + k..r * qkv_w + 2 * k]) {
+                    for (z, &x) in z_part
+                        .iter_mut()
+                        .zip(&qkv[r * qkv_w + k..r * qkv_w + 2 * k])
+                    {
                         *z += x;
                     }
                 }
@@ -167,7 +173,10 @@ impl AttentionBlock {
         let hs = SharedMut::new(h);
         pool.run(last - first, &|i, thread| {
             let t = first + i;
-            let (r0, r1) = ((t * TILE).max(update.start), ((t + 1) * TILE).min(update.end));
+            let (r0, r1) = (
+                (t * TILE).max(update.start),
+                ((t + 1) * TILE).min(update.end),
+            );
             let rows = r1 - r0;
             let s = unsafe { scratch.get(thread) };
             // SAFETY: tile rows are disjoint across tasks.
@@ -176,7 +185,11 @@ impl AttentionBlock {
             let q = &phi_q[r0 * k..r1 * k];
             gemm(q, k, s_mat, num, Accum::Replace);
             for r in 0..rows {
-                let den: f32 = q[r * k..(r + 1) * k].iter().zip(z).map(|(a, b)| a * b).sum();
+                let den: f32 = q[r * k..(r + 1) * k]
+                    .iter()
+                    .zip(z)
+                    .map(|(a, b)| a * b)
+                    .sum();
                 let inv = 1.0 / den;
                 num[r * v..(r + 1) * v].iter_mut().for_each(|x| *x *= inv);
             }

@@ -3,10 +3,11 @@
 //! steps and rollouts.
 
 pub mod attention;
+pub mod flops;
 pub mod kinematic;
 pub mod neighbor_attender;
 pub mod network;
 pub mod runtime;
 
 pub use kinematic::Skeleton;
-pub use runtime::{anchor_count, AnchorChoice, Runtime, StepInput, UsedAnchors};
+pub use runtime::{anchor_count, AnchorChoice, Runtime, StepInput, UsedAnchors, STAGES};

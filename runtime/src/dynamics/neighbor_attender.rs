@@ -61,6 +61,11 @@ pub struct NaBuffers {
     anchor_term: Vec<f32>,
     /// Nearest anchor (position in the sorted anchor list) of every point.
     pub nearest: Vec<u32>,
+    /// Anchor-list position of each point, or `u32::MAX` (marker for `order`).
+    anchor_slot: Vec<u32>,
+    /// Anchor-list positions in grid cell order: the edge stage walks anchors in
+    /// space, so the rows its neighbours gather are still in cache.
+    order: Vec<u32>,
 }
 
 impl NaBuffers {
@@ -72,6 +77,8 @@ impl NaBuffers {
             point_term: vec![0.0; capacity * width],
             anchor_term: vec![0.0; max_anchors * width],
             nearest: vec![0; capacity],
+            anchor_slot: vec![u32::MAX; capacity],
+            order: vec![0; max_anchors],
         }
     }
 }
@@ -136,7 +143,7 @@ impl NeighborAttender {
     }
 
     pub fn scratch_floats(&self) -> usize {
-        let edge = ANCHOR_TILE * (EDGE_GEOMETRY + self.din) + self.neighbors * self.width;
+        let edge = ANCHOR_TILE * (EDGE_GEOMETRY + self.din) + self.width;
         edge.max(TILE * self.width.max(self.dout))
     }
 
@@ -160,6 +167,18 @@ impl NeighborAttender {
             *slot = x[a as usize];
         }
         bufs.anchor_grid.build(&bufs.anchor_pos[..r])?;
+        for (slot, &a) in anchors.iter().enumerate() {
+            bufs.anchor_slot[a as usize] = slot as u32;
+        }
+        let mut next = 0;
+        for &pt in bufs.grid.cell_order() {
+            let slot = std::mem::replace(&mut bufs.anchor_slot[pt as usize], u32::MAX);
+            if slot != u32::MAX {
+                bufs.order[next] = slot;
+                next += 1;
+            }
+        }
+        debug_assert_eq!(next, r);
 
         // Stage 1: per-point edge term h_j·E + x_j(B−C).
         {
@@ -167,35 +186,48 @@ impl NeighborAttender {
             pool.run(p.div_ceil(TILE), &|t, _| {
                 let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(p));
                 let o = unsafe { pt.range(r0 * d, r1 * d) };
-                gemm(&h[r0 * din..r1 * din], din, self.edge_h.weight(), o, Accum::Replace);
+                gemm(
+                    &h[r0 * din..r1 * din],
+                    din,
+                    self.edge_h.weight(),
+                    o,
+                    Accum::Replace,
+                );
                 for (row, xp) in o.chunks_exact_mut(d).zip(&x[r0..r1]) {
                     add_xw(row, xp, &self.edge_xj);
                 }
             });
         }
 
-        // Stage 2: per anchor tile — kNN, logits, softmax, f'_i, then f'_i·U_f.
+        // Stage 2: per tile of anchors (in cell order) — kNN, logits, softmax, f'_i,
+        // then f'_i·U_f, scattered to the anchors' rows.
         let s_nb = self.neighbors.min(p);
         let ew = EDGE_GEOMETRY + din;
         {
             let at = SharedMut::new(&mut bufs.anchor_term[..r * d]);
-            let (grid, point_term) = (&bufs.grid, &bufs.point_term);
+            let (grid, point_term, order) = (&bufs.grid, &bufs.point_term, &bufs.order);
             pool.run(r.div_ceil(ANCHOR_TILE), &|t, thread| {
                 let (a0, a1) = (t * ANCHOR_TILE, ((t + 1) * ANCHOR_TILE).min(r));
                 let s = unsafe { scratch.get(thread) };
-                let fagg = &mut s.a[..(a1 - a0) * ew];
-                let z = &mut s.b[..s_nb * d];
+                let (fagg, rest) = s.a.split_at_mut((a1 - a0) * ew);
+                let pre = &mut rest[..d];
+                let z = &mut s.b[..d];
                 let mut logits = [0f32; 64];
-                for (ai, frow) in (a0..a1).zip(fagg.chunks_exact_mut(ew)) {
-                    let xi = x[anchors[ai] as usize];
+                for (&ai, frow) in order[a0..a1].iter().zip(fagg.chunks_exact_mut(ew)) {
+                    let xi = x[anchors[ai as usize] as usize];
                     let m = grid.knn(xi, s_nb, &mut s.idx, &mut s.d2);
+                    anchor_pre(pre, &xi, &self.edge_xi, &self.edge_bias);
                     for e in 0..m {
                         let j = s.idx[e] as usize;
-                        let zr = &mut z[e * d..(e + 1) * d];
-                        zr.copy_from_slice(&point_term[j * d..(j + 1) * d]);
                         let norm = s.d2[e].sqrt();
-                        edge_hidden(zr, &xi, &self.edge_xi, norm, &self.edge_norm, &self.edge_bias);
-                        logits[e] = dot(zr, &self.edge_out) + self.edge_out_bias;
+                        edge_hidden(
+                            z,
+                            &point_term[j * d..(j + 1) * d],
+                            pre,
+                            norm,
+                            &self.edge_norm,
+                        );
+                        logits[e] = dot(z, &self.edge_out) + self.edge_out_bias;
                     }
                     let max = logits[..m].iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
                     let mut sum = 0.0;
@@ -210,7 +242,15 @@ impl NeighborAttender {
                         let xj = x[j];
                         let diff = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
                         let geo = [
-                            xi[0], xi[1], xi[2], xj[0], xj[1], xj[2], diff[0], diff[1], diff[2],
+                            xi[0],
+                            xi[1],
+                            xi[2],
+                            xj[0],
+                            xj[1],
+                            xj[2],
+                            diff[0],
+                            diff[1],
+                            diff[2],
                             s.d2[e].sqrt(),
                         ];
                         for (f, g) in frow[..EDGE_GEOMETRY].iter_mut().zip(geo) {
@@ -219,8 +259,13 @@ impl NeighborAttender {
                         axpy(&mut frow[EDGE_GEOMETRY..], w, &h[j * din..(j + 1) * din]);
                     }
                 }
-                let o = unsafe { at.range(a0 * d, a1 * d) };
-                gemm(fagg, ew, self.update_f.weight(), o, Accum::Replace);
+                let terms = &mut s.c[..(a1 - a0) * d];
+                gemm(fagg, ew, self.update_f.weight(), terms, Accum::Replace);
+                for (&ai, row) in order[a0..a1].iter().zip(terms.chunks_exact(d)) {
+                    let ai = ai as usize;
+                    // SAFETY: each anchor appears once in `order`.
+                    unsafe { at.range(ai * d, (ai + 1) * d) }.copy_from_slice(row);
+                }
             });
         }
 
@@ -235,7 +280,13 @@ impl NeighborAttender {
                 let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(p));
                 let s = unsafe { scratch.get(thread) };
                 let hid = &mut s.a[..(r1 - r0) * d];
-                gemm(&h[r0 * din..r1 * din], din, self.update_h.weight(), hid, Accum::Replace);
+                gemm(
+                    &h[r0 * din..r1 * din],
+                    din,
+                    self.update_h.weight(),
+                    hid,
+                    Accum::Replace,
+                );
                 let nr = unsafe { near.range(r0, r1) };
                 for ((row, xp), n) in hid.chunks_exact_mut(d).zip(&x[r0..r1]).zip(nr.iter_mut()) {
                     let (a, _) = agrid.nearest(*xp).expect("anchors are non-empty");
@@ -271,19 +322,21 @@ fn add_xw(row: &mut [f32], v: &[f32; 3], w: &[f32]) {
     }
 }
 
-/// Edge hidden layer in place: `z = GELU(z + x_i(A+C) + ‖·‖w_n + b)`.
+/// The anchor's share of the edge pre-activation: `x_i(A+C) + b`.
+fn anchor_pre(pre: &mut [f32], xi: &[f32; 3], wxi: &[f32], b: &[f32]) {
+    pre.copy_from_slice(b);
+    add_xw(pre, xi, wxi);
+}
+
+/// Edge hidden layer: `z = GELU(point_j + anchor_i + ‖x_i − x_j‖·w_n)`.
 #[multiversion::multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512vl+fma",
     "x86_64+avx2+fma",
     "aarch64+neon"
 ))]
-fn edge_hidden(z: &mut [f32], xi: &[f32; 3], wxi: &[f32], norm: f32, wn: &[f32], b: &[f32]) {
-    let d = z.len();
-    for i in 0..d {
-        let pre = z[i] + xi[0] * wxi[i] + xi[1] * wxi[d + i] + xi[2] * wxi[2 * d + i]
-            + norm * wn[i]
-            + b[i];
-        z[i] = gelu(pre);
+fn edge_hidden(z: &mut [f32], point: &[f32], anchor: &[f32], norm: f32, wn: &[f32]) {
+    for i in 0..z.len() {
+        z[i] = gelu(point[i] + anchor[i] + norm * wn[i]);
     }
 }
 

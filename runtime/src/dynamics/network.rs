@@ -51,7 +51,10 @@ impl Head {
         let c = w.config();
         let width = c.head_width();
         Head {
-            ln: LayerNorm::new(w.get("dynamics.head.ln.weight"), w.get("dynamics.head.ln.bias")),
+            ln: LayerNorm::new(
+                w.get("dynamics.head.ln.weight"),
+                w.get("dynamics.head.ln.bias"),
+            ),
             linear: linear(w, "dynamics.head.linear", 3 + c.feature_dim, width),
             max_displacement: c.dynamics.max_displacement,
         }
@@ -84,7 +87,7 @@ impl AttentionNetwork {
             kinematic_embed: linear(w, "dynamics.kinematic_embed", d, KINEMATIC_INPUT),
             kinematic_block: AttentionBlock::load(w, "dynamics.kinematic_block"),
             steps: [step(0), step(1)],
-            trunk_na: interlacer.then(|| NeighborAttender::load(w, "dynamics.trunk.na", d, d, )),
+            trunk_na: interlacer.then(|| NeighborAttender::load(w, "dynamics.trunk.na", d, d)),
             trunk: (0..c.dynamics.trunk_blocks)
                 .map(|i| AttentionBlock::load(w, &trunk_block_prefix(i)))
                 .collect(),

@@ -38,6 +38,17 @@ pub enum AnchorChoice<'a> {
     },
 }
 
+/// Stages of a step, for the per-stage timing breakdown.
+pub const STAGES: [&str; 7] = [
+    "validate+anchors",
+    "step NA/embed",
+    "step Performer",
+    "kinematic",
+    "trunk NA",
+    "trunk Performer",
+    "head",
+];
+
 /// The anchors a step used (sorted ascending), readable after the call.
 pub struct UsedAnchors<'a> {
     pub prev: &'a [u32],
@@ -62,6 +73,8 @@ pub struct Runtime {
     anchors: [Vec<u32>; 3],
     anchor_counts: [usize; 3],
     sample_scratch: Vec<u32>,
+    /// Seconds spent per stage in the last step (see [`STAGES`]).
+    stage_seconds: [f64; 7],
 }
 
 /// Number of anchors of a set of `p` points.
@@ -112,6 +125,7 @@ impl Runtime {
             ],
             anchor_counts: [0; 3],
             sample_scratch: vec![0; m],
+            stage_seconds: [0.0; 7],
             config,
         })
     }
@@ -126,6 +140,11 @@ impl Runtime {
 
     pub fn threads(&self) -> usize {
         self.pool.threads()
+    }
+
+    /// Seconds per stage of the last step, in [`STAGES`] order.
+    pub fn stage_seconds(&self) -> &[f64; 7] {
+        &self.stage_seconds
     }
 
     /// The anchors of the last step.
@@ -146,10 +165,13 @@ impl Runtime {
         x_next: &mut [[f32; 3]],
         f_next: &mut [f32],
     ) -> Result<(), Error> {
+        let start = std::time::Instant::now();
+        self.stage_seconds = [0.0; 7];
         let n = self.validate(input)?;
         check_len("x_next", x_next.len(), n)?;
         check_len("f_next", f_next.len(), n * self.config.feature_dim)?;
         self.choose_anchors(n, anchors)?;
+        self.stage_seconds[0] = start.elapsed().as_secs_f64();
         self.forward(input, n, x_next, f_next)
     }
 
@@ -186,7 +208,10 @@ impl Runtime {
                     -1 => (x_last, f_last),
                     i => {
                         let i = i as usize;
-                        (&x_done[i * n..(i + 1) * n], &f_done[i * n * f..(i + 1) * n * f])
+                        (
+                            &x_done[i * n..(i + 1) * n],
+                            &f_done[i * n * f..(i + 1) * n * f],
+                        )
                     }
                 }
             };
@@ -306,6 +331,7 @@ impl Runtime {
                 row[..f].copy_from_slice(&feats[i * f..(i + 1) * f]);
                 row[f..].copy_from_slice(&x[i]);
             }
+            let t0 = std::time::Instant::now();
             let stage = &self.network.steps[t];
             let out = &mut self.tokens[t * n * d..(t + 1) * n * d];
             match &stage.encoder {
@@ -327,12 +353,20 @@ impl Runtime {
                     });
                 }
             }
+            let t1 = std::time::Instant::now();
             stage
                 .block
                 .performer(&self.pool, out, 0..n, &mut self.performer, &self.scratch);
+            self.stage_seconds[1] += (t1 - t0).as_secs_f64();
+            self.stage_seconds[2] += t1.elapsed().as_secs_f64();
         }
+        let t2 = std::time::Instant::now();
         // Kinematic particles → embedding → softmax block.
-        kinematic_particles(input.skeletons, &mut self.positions[2 * n..m], &mut self.kin_in);
+        kinematic_particles(
+            input.skeletons,
+            &mut self.positions[2 * n..m],
+            &mut self.kin_in,
+        );
         {
             let kin = &mut self.tokens[2 * n * d..m * d];
             self.network
@@ -342,6 +376,8 @@ impl Runtime {
             let s = unsafe { self.scratch.get(0) };
             self.network.kinematic_block.softmax(kin, s);
         }
+        let t3 = std::time::Instant::now();
+        self.stage_seconds[3] = (t3 - t2).as_secs_f64();
         // Trunk: NA over the merged set (ping-pong into tokens_alt), then blocks.
         let cur = if let Some(na) = &self.network.trunk_na {
             na.forward(
@@ -357,12 +393,16 @@ impl Runtime {
         } else {
             &mut self.tokens[..m * d]
         };
+        let t4 = std::time::Instant::now();
+        self.stage_seconds[4] = (t4 - t3).as_secs_f64();
         let blocks = self.network.trunk.len();
         for (i, block) in self.network.trunk.iter().enumerate() {
             // The last block's outputs are needed only for the T−1 tokens.
             let update = if i + 1 == blocks { n..2 * n } else { 0..m };
             block.performer(&self.pool, cur, update, &mut self.performer, &self.scratch);
         }
+        let t5 = std::time::Instant::now();
+        self.stage_seconds[5] = (t5 - t4).as_secs_f64();
         let ctx = HeadContext {
             head: &self.head,
             pool: &self.pool,
@@ -371,9 +411,9 @@ impl Runtime {
             features: f,
         };
         ctx.apply(&cur[n * d..2 * n * d], input, x_next, f_next);
+        self.stage_seconds[6] = t5.elapsed().as_secs_f64();
         Ok(())
     }
-
 }
 
 /// What the head needs, borrowed apart from the token buffers.

@@ -34,11 +34,12 @@ pub fn fast_tanh(x: f32) -> f32 {
     1.0 - 2.0 / (fast_exp(2.0 * x) + 1.0)
 }
 
-/// GELU, tanh approximation: ½x(1 + tanh(√(2/π)(x + 0.044715x³))).
+/// GELU, tanh approximation: ½x(1 + tanh(y)), y = √(2/π)(x + 0.044715x³),
+/// evaluated as x·σ(2y) = x / (1 + e^{−2y}) (the same function, one exp, one divide).
 #[inline(always)]
 pub fn gelu(x: f32) -> f32 {
-    const C: f32 = 0.797_884_6; // √(2/π)
-    0.5 * x * (1.0 + fast_tanh(C * (x + 0.044_715 * x * x * x)))
+    const C2: f32 = 2.0 * 0.797_884_6; // 2·√(2/π)
+    x / (1.0 + fast_exp(-C2 * (x + 0.044_715 * x * x * x)))
 }
 
 /// `out[i] = act(out[i] + bias[i % bias.len()])` over rows of `bias.len()` values.

@@ -8,6 +8,7 @@
 pub mod activation;
 pub mod linear;
 pub mod norm;
+pub mod peak;
 
 pub use activation::{fast_exp, gelu, Activation};
 pub use linear::Linear;

@@ -1,0 +1,36 @@
+//! Measured f32 matmul peak on this machine: the yardstick for achieved GFLOP/s.
+
+use faer::Accum;
+
+use super::linear::gemm;
+use crate::parallel::ThreadPool;
+
+/// GFLOP/s of `[4096 × 64]·[64 × 64]` tiles (the dynamics' dominant shape), run on
+/// every thread of `pool` for about `seconds`.
+pub fn matmul_peak_gflops(pool: &ThreadPool, seconds: f64) -> f64 {
+    const ROWS: usize = 4096;
+    const K: usize = 64;
+    let threads = pool.threads();
+    let x: Vec<f32> = (0..ROWS * K).map(|i| (i % 7) as f32 * 0.1).collect();
+    let w: Vec<f32> = (0..K * K).map(|i| (i % 5) as f32 * 0.1).collect();
+    let wm = faer::MatRef::from_row_major_slice(&w, K, K);
+    let mut outs: Vec<Vec<f32>> = (0..threads).map(|_| vec![0f32; ROWS * K]).collect();
+    let flops_per_call = 2.0 * (ROWS * K * K) as f64;
+    let mut reps = 4usize;
+    loop {
+        let shared = crate::parallel::SharedMut::new(&mut outs[..]);
+        let t = std::time::Instant::now();
+        pool.run(threads, &|task, _| {
+            // SAFETY: one output buffer per task.
+            let out = unsafe { &mut shared.range(task, task + 1)[0] };
+            for _ in 0..reps {
+                gemm(&x, K, wm, out, Accum::Replace);
+            }
+        });
+        let dt = t.elapsed().as_secs_f64();
+        if dt > seconds || reps > 1 << 20 {
+            return flops_per_call * (reps * threads) as f64 / dt / 1e9;
+        }
+        reps *= 2;
+    }
+}

@@ -1,0 +1,42 @@
+//! Synthetic particle states for tests and benchmarks: a table-top sheet of points
+//! with a box-shaped cluster (what unprojected depth looks like), moving slightly
+//! between the two states, and random skeletons above the table.
+
+use crate::dynamics::Skeleton;
+use crate::rng::SplitMix64;
+
+pub struct Scene {
+    pub x_prev: Vec<[f32; 3]>,
+    pub f_prev: Vec<f32>,
+    pub x_last: Vec<[f32; 3]>,
+    pub f_last: Vec<f32>,
+    pub skeletons: [Skeleton; 3],
+}
+
+pub fn table_scene(n: usize, f: usize, seed: u64) -> Scene {
+    let mut rng = SplitMix64::new(seed);
+    let mut u = || rng.next_f64() as f32;
+    let x_prev: Vec<[f32; 3]> = (0..n)
+        .map(|i| {
+            if i % 3 == 0 {
+                [0.4 + 0.1 * u(), 0.5 + 0.1 * u(), 0.02 + 0.1 * u()]
+            } else {
+                [u(), u(), 0.01 * u()]
+            }
+        })
+        .collect();
+    let x_last = x_prev
+        .iter()
+        .map(|p| [p[0] + 0.01 * u(), p[1] - 0.01 * u(), p[2]])
+        .collect();
+    let f_prev = (0..n * f).map(|_| u() * 2.0 - 1.0).collect();
+    let f_last = (0..n * f).map(|_| u() * 2.0 - 1.0).collect();
+    let skeletons = [0, 1, 2].map(|_| [[0f32; 3]; 26].map(|_| [u(), u(), 0.3 * u()]));
+    Scene {
+        x_prev,
+        f_prev,
+        x_last,
+        f_last,
+        skeletons,
+    }
+}

@@ -1,0 +1,118 @@
+//! `hdvpd bench`: dynamics step latency on synthetic table-top scenes, with
+//! allocations per step, peak RSS, FLOPs and achieved GFLOP/s against the measured
+//! matmul peak.
+
+use std::path::Path;
+use std::time::Instant;
+
+use hdvpd_runtime::dynamics::flops::step_flops;
+use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput, STAGES};
+use hdvpd_runtime::kernels::peak::matmul_peak_gflops;
+use hdvpd_runtime::parallel::ThreadPool;
+use hdvpd_runtime::synthetic::table_scene;
+use hdvpd_runtime::Weights;
+
+use crate::alloc_counter::allocations;
+
+fn peak_rss_mb() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|kb| kb.parse::<f64>().ok())
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
+    sorted[i]
+}
+
+pub fn run(
+    weights: &Path,
+    particles: &[usize],
+    threads: usize,
+    steps: usize,
+    json: bool,
+) -> Result<(), Box<dyn std::error::Error>> {
+    let w = Weights::load(weights)?;
+    let c = w.config().clone();
+    let peak = matmul_peak_gflops(&ThreadPool::new(threads), 0.5);
+    let variant = c.dynamics.variant.name();
+    if !json {
+        println!(
+            "variant {variant}, D {}, threads {threads}, matmul peak {peak:.0} GFLOP/s",
+            c.dynamics.width
+        );
+        println!(
+            "{:>8} {:>8} {:>8} {:>8} {:>7} {:>8} {:>7} {:>6}",
+            "N", "p50 ms", "p99 ms", "max ms", "allocs", "RSS MB", "GFLOP", "% peak"
+        );
+    }
+    for &n in particles {
+        let s = table_scene(n, c.feature_dim, 7);
+        let mut rt = Runtime::new(&w, n, threads)?;
+        let input = StepInput {
+            x_prev: &s.x_prev,
+            f_prev: &s.f_prev,
+            x_last: &s.x_last,
+            f_last: &s.f_last,
+            skeletons: &s.skeletons,
+        };
+        let mut x_next = vec![[0f32; 3]; n];
+        let mut f_next = vec![0f32; n * c.feature_dim];
+        for i in 0..2 {
+            rt.step(&input, AnchorChoice::Seeded(i), &mut x_next, &mut f_next)?;
+        }
+        let mut times = Vec::with_capacity(steps);
+        let mut stage_sum = [0f64; 7];
+        let a0 = allocations();
+        for i in 0..steps {
+            let t = Instant::now();
+            rt.step(
+                &input,
+                AnchorChoice::Seeded(100 + i as u64),
+                &mut x_next,
+                &mut f_next,
+            )?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+            for (acc, s) in stage_sum.iter_mut().zip(rt.stage_seconds()) {
+                *acc += s;
+            }
+        }
+        let allocs = (allocations() - a0) as f64 / steps as f64;
+        times.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        let (p50, p99, max) = (
+            percentile(&times, 0.5),
+            percentile(&times, 0.99),
+            times[times.len() - 1],
+        );
+        let flops: u64 = step_flops(&c, n).iter().sum();
+        let gflops = flops as f64 / (p50 * 1e-3) / 1e9;
+        let stage_ms: Vec<String> = STAGES
+            .iter()
+            .zip(stage_sum)
+            .map(|(name, s)| format!("\"{name}\": {:.2}", s * 1e3 / steps as f64))
+            .collect();
+        if json {
+            println!(
+                "{{\"variant\": \"{variant}\", \"particles\": {n}, \"threads\": {threads}, \"p50_ms\": {p50:.2}, \"p99_ms\": {p99:.2}, \"max_ms\": {max:.2}, \"allocs_per_step\": {allocs}, \"peak_rss_mb\": {:.1}, \"flops_per_step\": {flops}, \"gflops\": {gflops:.1}, \"matmul_peak_gflops\": {peak:.1}, \"stage_ms\": {{{}}}}}",
+                peak_rss_mb(),
+                stage_ms.join(", ")
+            );
+        } else {
+            println!(
+                "{n:>8} {p50:>8.1} {p99:>8.1} {max:>8.1} {allocs:>7} {:>8.0} {:>7.1} {:>5.0}%",
+                peak_rss_mb(),
+                flops as f64 / 1e9,
+                100.0 * gflops / peak
+            );
+            println!(
+                "         stages (mean ms): {}",
+                stage_ms.join(", ").replace('"', "")
+            );
+        }
+    }
+    Ok(())
+}
