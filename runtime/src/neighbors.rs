@@ -14,6 +14,9 @@
 
 use crate::error::InputError;
 
+/// Largest k a query supports.
+pub const MAX_K: usize = 64;
+
 /// Neighbours are ordered by (squared distance, index).
 #[inline]
 fn before(d2a: f32, ia: u32, d2b: f32, ib: u32) -> bool {
@@ -32,6 +35,8 @@ pub struct KnnGrid {
     start: Vec<u32>,
     sorted: Vec<[f32; 3]>,
     sorted_index: Vec<u32>,
+    /// Tie-break key per sorted slot: the point's index, or the caller's id for it.
+    sorted_tie: Vec<u32>,
     point_cell: Vec<u32>,
 }
 
@@ -50,6 +55,7 @@ impl KnnGrid {
             start: vec![0; max_cells + 1],
             sorted: vec![[0.0; 3]; max_points],
             sorted_index: vec![0; max_points],
+            sorted_tie: vec![0; max_points],
             point_cell: vec![0; max_points],
         }
     }
@@ -68,7 +74,21 @@ impl KnnGrid {
 
     /// Indexes `points`. Non-finite coordinates and counts above capacity are errors.
     pub fn build(&mut self, points: &[[f32; 3]]) -> Result<(), InputError> {
+        self.build_with_ids(points, None)
+    }
+
+    /// As [`KnnGrid::build`]; equal distances are broken by `ids[i]` instead of `i`
+    /// (for points stored in a permuted order that must keep the original tie rule).
+    /// Results are still indices into `points`.
+    pub fn build_with_ids(
+        &mut self,
+        points: &[[f32; 3]],
+        ids: Option<&[u32]>,
+    ) -> Result<(), InputError> {
         let n = points.len();
+        if let Some(ids) = ids {
+            assert!(ids.len() >= n, "one id per point");
+        }
         if n > self.max_points {
             return Err(InputError::OverCapacity {
                 what: "neighbour search",
@@ -124,6 +144,7 @@ impl KnnGrid {
             let slot = self.start[c] as usize;
             self.sorted[slot] = *p;
             self.sorted_index[slot] = i as u32;
+            self.sorted_tie[slot] = ids.map_or(i as u32, |ids| ids[i]);
             self.start[c] += 1;
         }
         // `start[c]` now holds the end of cell c: shift back by one cell.
@@ -181,11 +202,12 @@ impl KnnGrid {
     /// The `k` nearest indexed points to `q` (exact; sorted by distance², then index),
     /// written to `index[..m]`, `dist2[..m]` with m = min(k, len()), returned.
     pub fn knn(&self, q: [f32; 3], k: usize, index: &mut [u32], dist2: &mut [f32]) -> usize {
-        let k = k.min(self.n).min(index.len()).min(dist2.len());
+        let k = k.min(self.n).min(index.len()).min(dist2.len()).min(MAX_K);
         if k == 0 {
             return 0;
         }
         let mut found = 0usize;
+        let mut keys = [0u32; MAX_K];
         let c = [self.coord(&q, 0), self.coord(&q, 1), self.coord(&q, 2)];
         let [nx, ny, nz] = self.dims.map(|d| d as isize);
         let (cx, cy, cz) = (c[0] as isize, c[1] as isize, c[2] as isize);
@@ -195,7 +217,15 @@ impl KnnGrid {
                 for y in (cy - r).max(0)..=(cy + r).min(ny - 1) {
                     let (x0, x1) = ((cx - r).max(0), (cx + r).min(nx - 1));
                     if (z - cz).abs() == r || (y - cy).abs() == r {
-                        self.scan(self.run(x0, x1, y, z), q, k, index, dist2, &mut found);
+                        self.scan(
+                            self.run(x0, x1, y, z),
+                            q,
+                            k,
+                            index,
+                            dist2,
+                            &mut keys,
+                            &mut found,
+                        );
                     } else {
                         if cx - r >= 0 {
                             self.scan(
@@ -204,6 +234,7 @@ impl KnnGrid {
                                 k,
                                 index,
                                 dist2,
+                                &mut keys,
                                 &mut found,
                             );
                         }
@@ -214,6 +245,7 @@ impl KnnGrid {
                                 k,
                                 index,
                                 dist2,
+                                &mut keys,
                                 &mut found,
                             );
                         }
@@ -241,8 +273,9 @@ impl KnnGrid {
         )
     }
 
-    /// Offers the points of `range` to the sorted top-k `index`/`dist2[..found]`.
+    /// Offers the points of `range` to the sorted top-k `index`/`dist2`/`keys`.
     #[inline]
+    #[allow(clippy::too_many_arguments)]
     fn scan(
         &self,
         (a, b): (usize, usize),
@@ -250,14 +283,15 @@ impl KnnGrid {
         k: usize,
         index: &mut [u32],
         dist2: &mut [f32],
+        keys: &mut [u32; MAX_K],
         found: &mut usize,
     ) {
         for s in a..b {
             let p = self.sorted[s];
             let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
             let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
-            let id = self.sorted_index[s];
-            if *found == k && !before(d2, id, dist2[k - 1], index[k - 1]) {
+            let key = self.sorted_tie[s];
+            if *found == k && !before(d2, key, dist2[k - 1], keys[k - 1]) {
                 continue;
             }
             let mut j = if *found < k {
@@ -266,13 +300,15 @@ impl KnnGrid {
             } else {
                 k - 1
             };
-            while j > 0 && before(d2, id, dist2[j - 1], index[j - 1]) {
+            while j > 0 && before(d2, key, dist2[j - 1], keys[j - 1]) {
                 dist2[j] = dist2[j - 1];
                 index[j] = index[j - 1];
+                keys[j] = keys[j - 1];
                 j -= 1;
             }
             dist2[j] = d2;
-            index[j] = id;
+            index[j] = self.sorted_index[s];
+            keys[j] = key;
         }
     }
 

@@ -7,6 +7,7 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
 use crate::kernels::linear::gemm;
+use crate::kernels::norm::dot;
 use crate::kernels::{Activation, LayerNorm, Linear, TILE};
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::scratch::{PerThread, Scratch};
@@ -21,9 +22,15 @@ pub struct AttentionBlock {
     pub value_dim: usize,
     pub ffn_dim: usize,
     ln_attn: LayerNorm,
-    /// q, k, v projections fused into one `[D, 2K+V]` matmul.
+    /// q, k, v projections fused into one `[D, 2K+V]` matmul (softmax block).
     qkv: Linear,
     o: Linear,
+    /// q, k projections `[D, 2K]` (Performer block).
+    qk: Linear,
+    /// Wv·Wo `[D, D]` and bv·Wo `[D]`: the Performer's value and output projections
+    /// folded (see `performer`).
+    wvo: Vec<f32>,
+    bvo: Vec<f32>,
     ln_ffn: LayerNorm,
     ffn0: Linear,
     ffn1: Linear,
@@ -33,18 +40,21 @@ pub struct AttentionBlock {
 pub struct PerformerBuffers {
     /// φ(q) per token, `[capacity, K]`.
     phi_q: Vec<f32>,
-    /// Per-tile partial Σφ(k)vᵀ (K×V) and Σφ(k) (K), reduced in tile order.
+    /// Per-tile partial Σφ(k)ᵀu (K×D) and Σφ(k) (K), reduced in tile order.
     partials: Vec<f32>,
-    kv: Vec<f32>,
+    ku: Vec<f32>,
+    /// (Σφ(k)ᵀu)·Wvo + (Σφ(k))ᵀ·bvo, `[K, D]`.
+    kvo: Vec<f32>,
 }
 
 impl PerformerBuffers {
-    pub fn new(capacity: usize, key_dim: usize, value_dim: usize) -> Self {
+    pub fn new(capacity: usize, key_dim: usize, width: usize) -> Self {
         let tiles = capacity.div_ceil(TILE).max(1);
         PerformerBuffers {
             phi_q: vec![0.0; capacity * key_dim],
-            partials: vec![0.0; tiles * (key_dim * value_dim + key_dim)],
-            kv: vec![0.0; key_dim * value_dim + key_dim],
+            partials: vec![0.0; tiles * (key_dim * width + key_dim)],
+            ku: vec![0.0; key_dim * width + key_dim],
+            kvo: vec![0.0; key_dim * width],
         }
     }
 }
@@ -73,14 +83,37 @@ impl AttentionBlock {
             wqkv.extend_from_slice(w.get(&format!("{prefix}.attn.{name}.weight")));
             bqkv.extend_from_slice(w.get(&format!("{prefix}.attn.{name}.bias")));
         }
+        let qkv = Linear::from_weights(&wqkv, &bqkv, 2 * k + v, d);
+        let o = lin("attn.o", d, v);
+        let qk = Linear::from_weights(&wqkv[..2 * k * d], &bqkv[..2 * k], 2 * k, d);
+        // Wvo = Wv·Wo, bvo = bv·Wo in f64 (packed layouts: Wv [D,V], Wo [V,D]).
+        let mut wvo = vec![0f32; d * d];
+        let mut bvo = vec![0f32; d];
+        for j in 0..d {
+            for c in 0..d {
+                let acc: f64 = (0..v)
+                    .map(|e| qkv.w[j * (2 * k + v) + 2 * k + e] as f64 * o.w[e * d + c] as f64)
+                    .sum();
+                wvo[j * d + c] = acc as f32;
+            }
+        }
+        for c in 0..d {
+            let acc: f64 = (0..v)
+                .map(|e| qkv.b[2 * k + e] as f64 * o.w[e * d + c] as f64)
+                .sum();
+            bvo[c] = acc as f32;
+        }
         AttentionBlock {
+            qk,
+            wvo,
+            bvo,
+            qkv,
+            o,
             width: d,
             key_dim: k,
             value_dim: v,
             ffn_dim: h,
             ln_attn: ln("ln_attn"),
-            qkv: Linear::from_weights(&wqkv, &bqkv, 2 * k + v, d),
-            o: lin("attn.o", d, v),
             ln_ffn: ln("ln_ffn"),
             ffn0: lin("ffn.0", h, d),
             ffn1: lin("ffn.1", d, h),
@@ -98,6 +131,12 @@ impl AttentionBlock {
     /// Performer block over all tokens `h` (`[P, D]`, updated in place). Every token
     /// contributes keys and values; only rows in `update` are written (the rest of
     /// the output is not needed downstream).
+    ///
+    /// Exact rewrite of `a_i·Wo` with `a_i = φ(q_i)ᵀS / φ(q_i)·z`, `S = Σ φ(k_j)v_jᵀ`,
+    /// `v_j = u_j Wv + bv`: `S·Wo = (Σ φ(k_j)ᵀu_j)·(Wv Wo) + zᵀ(bv Wo)`, so values are
+    /// never materialized and the output projection runs once per block (K×D×D)
+    /// instead of once per token: 4K·D instead of 2K·D + 2D·V + 2K·V multiply-adds
+    /// per token.
     pub fn performer(
         &self,
         pool: &ThreadPool,
@@ -106,11 +145,10 @@ impl AttentionBlock {
         bufs: &mut PerformerBuffers,
         scratch: &PerThread<Scratch>,
     ) {
-        let (d, k, v) = (self.width, self.key_dim, self.value_dim);
-        let qkv_w = 2 * k + v;
+        let (d, k) = (self.width, self.key_dim);
         let p = h.len() / d;
         let tiles = p.div_ceil(TILE);
-        let part = k * v + k;
+        let part = k * d + k;
         {
             let phi_q = SharedMut::new(&mut bufs.phi_q[..p * k]);
             let partials = SharedMut::new(&mut bufs.partials[..tiles * part]);
@@ -120,53 +158,57 @@ impl AttentionBlock {
                 let rows = r1 - r0;
                 // SAFETY: per-thread slot; tile t owns rows r0..r1 and partial t.
                 let s = unsafe { scratch.get(thread) };
-                let (u, qkv) = (&mut s.a[..rows * d], &mut s.b[..rows * qkv_w]);
+                let (u, qk) = (&mut s.a[..rows * d], &mut s.b[..rows * 2 * k]);
                 self.ln_attn.forward(&h[r0 * d..r1 * d], u);
-                self.qkv.forward(u, qkv, Activation::None);
+                self.qk.forward(u, qk, Activation::None);
+                qk.iter_mut().for_each(|z| *z = z.max(0.0) + PHI_EPS);
                 let q_out = unsafe { phi_q.range(r0 * k, r1 * k) };
                 for r in 0..rows {
-                    let row = &mut qkv[r * qkv_w..r * qkv_w + 2 * k];
-                    row.iter_mut().for_each(|z| *z = z.max(0.0) + PHI_EPS);
-                    q_out[r * k..(r + 1) * k].copy_from_slice(&row[..k]);
+                    q_out[r * k..(r + 1) * k].copy_from_slice(&qk[r * 2 * k..r * 2 * k + k]);
                 }
                 let out = unsafe { partials.range(t * part, (t + 1) * part) };
-                let (kv_part, z_part) = out.split_at_mut(k * v);
-                // Σ_rows φ(k)ᵀ v: φ(k) seen as K × rows with column stride qkv_w.
+                let (ku_part, z_part) = out.split_at_mut(k * d);
+                // Σ_rows φ(k)ᵀ u: φ(k) seen as K × rows with column stride 2K.
                 let phi_k = MatRef::from_column_major_slice_with_stride(
-                    &qkv[k..(rows - 1) * qkv_w + 2 * k],
+                    &qk[k..(rows - 1) * 2 * k + 2 * k],
                     k,
                     rows,
-                    qkv_w,
+                    2 * k,
                 );
-                let vals = MatRef::from_row_major_slice_with_stride(
-                    &qkv[2 * k..(rows - 1) * qkv_w + qkv_w],
-                    rows,
-                    v,
-                    qkv_w,
-                );
-                let dst = MatMut::from_row_major_slice_mut(kv_part, k, v);
-                matmul(dst, Accum::Replace, phi_k, vals, 1.0, Par::Seq);
+                let us = MatRef::from_row_major_slice(&u[..], rows, d);
+                let dst = MatMut::from_row_major_slice_mut(ku_part, k, d);
+                matmul(dst, Accum::Replace, phi_k, us, 1.0, Par::Seq);
                 z_part.fill(0.0);
                 for r in 0..rows {
-                    for (z, &x) in z_part
-                        .iter_mut()
-                        .zip(&qkv[r * qkv_w + k..r * qkv_w + 2 * k])
-                    {
+                    for (z, &x) in z_part.iter_mut().zip(&qk[r * 2 * k + k..(r + 1) * 2 * k]) {
                         *z += x;
                     }
                 }
             });
         }
         // Reduce in tile order: deterministic for any thread count.
-        let kv = &mut bufs.kv;
-        kv.copy_from_slice(&bufs.partials[..part]);
+        let ku = &mut bufs.ku;
+        ku.copy_from_slice(&bufs.partials[..part]);
         for t in 1..tiles {
-            for (a, b) in kv.iter_mut().zip(&bufs.partials[t * part..(t + 1) * part]) {
+            for (a, b) in ku.iter_mut().zip(&bufs.partials[t * part..(t + 1) * part]) {
                 *a += b;
             }
         }
-        let (s_kv, z) = kv.split_at(k * v);
-        let s_mat = MatRef::from_row_major_slice(s_kv, k, v);
+        let (s_u, z) = ku.split_at(k * d);
+        // kvo = S_u·Wvo + zᵀ·bvo  (K×D).
+        gemm(
+            s_u,
+            d,
+            MatRef::from_row_major_slice(&self.wvo, d, d),
+            &mut bufs.kvo,
+            Accum::Replace,
+        );
+        for (c, row) in bufs.kvo.chunks_exact_mut(d).enumerate() {
+            row.iter_mut()
+                .zip(&self.bvo)
+                .for_each(|(o, b)| *o += z[c] * b);
+        }
+        let kvo = MatRef::from_row_major_slice(&bufs.kvo, k, d);
         let phi_q = &bufs.phi_q;
         let first = update.start / TILE;
         let last = update.end.div_ceil(TILE);
@@ -181,19 +223,17 @@ impl AttentionBlock {
             let s = unsafe { scratch.get(thread) };
             // SAFETY: tile rows are disjoint across tasks.
             let hr = unsafe { hs.range(r0 * d, r1 * d) };
-            let num = &mut s.a[..rows * v];
+            let num = &mut s.a[..rows * d];
             let q = &phi_q[r0 * k..r1 * k];
-            gemm(q, k, s_mat, num, Accum::Replace);
+            gemm(q, k, kvo, num, Accum::Replace);
             for r in 0..rows {
-                let den: f32 = q[r * k..(r + 1) * k]
-                    .iter()
-                    .zip(z)
-                    .map(|(a, b)| a * b)
-                    .sum();
-                let inv = 1.0 / den;
-                num[r * v..(r + 1) * v].iter_mut().for_each(|x| *x *= inv);
+                let inv = 1.0 / dot(&q[r * k..(r + 1) * k], z);
+                let hrow = &mut hr[r * d..(r + 1) * d];
+                let nrow = &num[r * d..(r + 1) * d];
+                for c in 0..d {
+                    hrow[c] += nrow[c] * inv + self.o.b[c];
+                }
             }
-            self.o.forward_add(num, hr);
             self.feed_forward(hr, s);
         });
     }

@@ -28,10 +28,12 @@ pub fn step_flops(c: &ModelConfig, n: usize) -> [u64; 7] {
         let update = 2 * p * din * w + 8 * p * w + 2 * p * w * dout;
         point + edges + anchor + update
     };
+    // Performer with values and output projection folded (attention.rs).
     let performer = |p: u64, update: u64| -> u64 {
-        let pass1 = 2 * p * w * (2 * k + v) + 2 * p * k * v;
-        let pass2 = update * (2 * k * v + 2 * k + 2 * v * w + 4 * w * h);
-        pass1 + pass2
+        let pass1 = 2 * p * w * 2 * k + 2 * p * k * w;
+        let fold = 2 * k * w * w;
+        let pass2 = update * (2 * k * w + 2 * k + 4 * w * h);
+        pass1 + fold + pass2
     };
     let step_encoder = match d.variant {
         Variant::Interlacer => 2 * na(n64, token, w),

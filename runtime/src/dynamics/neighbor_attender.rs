@@ -14,6 +14,7 @@ use crate::config::EDGE_GEOMETRY;
 use crate::error::InputError;
 use crate::kernels::activation::{bias_activation, gelu};
 use crate::kernels::linear::gemm;
+use crate::kernels::norm::dot;
 use crate::kernels::{Activation, Linear, TILE};
 use crate::neighbors::KnnGrid;
 use crate::parallel::{SharedMut, ThreadPool};
@@ -147,13 +148,16 @@ impl NeighborAttender {
         edge.max(TILE * self.width.max(self.dout))
     }
 
-    /// `out = NA(x, h)`: `x` `[P]`, `h` `[P, Din]`, `out` `[P, Dout]`; `anchors` sorted,
-    /// distinct point indices.
+    /// `out = NA(x, h)`: `x` `[P]`, `h` `[P, Din]`, `out` `[P, Dout]`; `anchors`
+    /// distinct point indices, listed in the order of their ids; `ids[i]` is point
+    /// i's index in the caller's numbering, which breaks distance ties (SPEC: "ties
+    /// broken by index") when points are stored permuted.
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         pool: &ThreadPool,
         x: &[[f32; 3]],
+        ids: &[u32],
         h: &[f32],
         anchors: &[u32],
         out: &mut [f32],
@@ -162,7 +166,7 @@ impl NeighborAttender {
     ) -> Result<(), InputError> {
         let (p, d, din) = (x.len(), self.width, self.din);
         let r = anchors.len();
-        bufs.grid.build(x)?;
+        bufs.grid.build_with_ids(x, Some(ids))?;
         for (slot, &a) in bufs.anchor_pos[..r].iter_mut().zip(anchors) {
             *slot = x[a as usize];
         }
@@ -335,14 +339,11 @@ fn anchor_pre(pre: &mut [f32], xi: &[f32; 3], wxi: &[f32], b: &[f32]) {
     "aarch64+neon"
 ))]
 fn edge_hidden(z: &mut [f32], point: &[f32], anchor: &[f32], norm: f32, wn: &[f32]) {
-    for i in 0..z.len() {
+    let d = z.len();
+    let (point, anchor, wn) = (&point[..d], &anchor[..d], &wn[..d]);
+    for i in 0..d {
         z[i] = gelu(point[i] + anchor[i] + norm * wn[i]);
     }
-}
-
-#[inline]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 #[inline]

@@ -70,8 +70,18 @@ pub struct Runtime {
     kin_in: Vec<f32>,
     na: NaBuffers,
     performer: PerformerBuffers,
+    /// Anchors in the caller's numbering (sorted) and in internal numbering.
     anchors: [Vec<u32>; 3],
+    internal_anchors: [Vec<u32>; 3],
     anchor_counts: [usize; 3],
+    /// Spatial order: `perm[t][i]` is the caller's index of internal particle i of
+    /// input set t; the step runs on particles sorted by grid cell so that
+    /// neighbour gathers hit cache (results do not depend on it: ties use `ids`).
+    perm: [Vec<u32>; 2],
+    inverse: Vec<u32>,
+    sorted_x: [Vec<[f32; 3]>; 2],
+    sorted_f: [Vec<f32>; 2],
+    trunk_ids: Vec<u32>,
     sample_scratch: Vec<u32>,
     /// Seconds spent per stage in the last step (see [`STAGES`]).
     stage_seconds: [f64; 7],
@@ -117,13 +127,23 @@ impl Runtime {
             positions: vec![[0.0; 3]; m],
             kin_in: vec![0.0; KINEMATIC_PARTICLES * KINEMATIC_INPUT],
             na: NaBuffers::new(m, anchor_count(m, div), d),
-            performer: PerformerBuffers::new(m, config.dynamics.key_dim, config.dynamics.value_dim),
+            performer: PerformerBuffers::new(m, config.dynamics.key_dim, d),
             anchors: [
                 vec![0; anchor_count(capacity, div)],
                 vec![0; anchor_count(capacity, div)],
                 vec![0; anchor_count(m, div)],
             ],
+            internal_anchors: [
+                vec![0; anchor_count(capacity, div)],
+                vec![0; anchor_count(capacity, div)],
+                vec![0; anchor_count(m, div)],
+            ],
             anchor_counts: [0; 3],
+            perm: [vec![0; capacity], vec![0; capacity]],
+            inverse: vec![0; 2 * capacity],
+            sorted_x: [vec![[0.0; 3]; capacity], vec![[0.0; 3]; capacity]],
+            sorted_f: [vec![0.0; capacity * f], vec![0.0; capacity * f]],
+            trunk_ids: vec![0; m],
             sample_scratch: vec![0; m],
             stage_seconds: [0.0; 7],
             config,
@@ -311,6 +331,55 @@ impl Runtime {
         Ok(())
     }
 
+    /// Sorts both input sets by grid cell (counting sort of the NA grid), gathers
+    /// their positions and features, maps the anchors and fills the trunk's
+    /// positions and tie-break ids.
+    fn sort_spatially(&mut self, input: &StepInput<'_>, n: usize) -> Result<(), InputError> {
+        let f = self.config.feature_dim;
+        let states = [(input.x_prev, input.f_prev), (input.x_last, input.f_last)];
+        for (t, (x, feats)) in states.into_iter().enumerate() {
+            self.na.grid.build(x)?;
+            self.perm[t][..n].copy_from_slice(self.na.grid.cell_order());
+            for (i, &o) in self.perm[t][..n].iter().enumerate() {
+                let o = o as usize;
+                self.inverse[t * n + o] = i as u32;
+                self.sorted_x[t][i] = x[o];
+                self.sorted_f[t][i * f..(i + 1) * f].copy_from_slice(&feats[o * f..(o + 1) * f]);
+            }
+            for (dst, &a) in self.internal_anchors[t]
+                .iter_mut()
+                .zip(&self.anchors[t][..self.anchor_counts[t]])
+            {
+                *dst = self.inverse[t * n + a as usize];
+            }
+        }
+        let m = 2 * n + KINEMATIC_PARTICLES;
+        for (dst, &a) in self.internal_anchors[2]
+            .iter_mut()
+            .zip(&self.anchors[2][..self.anchor_counts[2]])
+        {
+            let a = a as usize;
+            *dst = if a < 2 * n {
+                (a / n * n) as u32 + self.inverse[a]
+            } else {
+                a as u32
+            };
+        }
+        for t in 0..2 {
+            self.positions[t * n..(t + 1) * n].copy_from_slice(&self.sorted_x[t][..n]);
+            for (dst, &o) in self.trunk_ids[t * n..(t + 1) * n]
+                .iter_mut()
+                .zip(&self.perm[t][..n])
+            {
+                *dst = (t * n) as u32 + o;
+            }
+        }
+        for (i, id) in self.trunk_ids[2 * n..m].iter_mut().enumerate() {
+            *id = (2 * n + i) as u32;
+        }
+        Ok(())
+    }
+
     fn forward(
         &mut self,
         input: &StepInput<'_>,
@@ -322,10 +391,10 @@ impl Runtime {
         let d = self.config.dynamics.width;
         let m = 2 * n + KINEMATIC_PARTICLES;
         let tf = f + 3;
-        self.positions[..n].copy_from_slice(input.x_prev);
-        self.positions[n..2 * n].copy_from_slice(input.x_last);
-        let states = [(input.x_prev, input.f_prev), (input.x_last, input.f_last)];
-        for (t, (x, feats)) in states.into_iter().enumerate() {
+        self.sort_spatially(input, n)?;
+        for t in 0..2 {
+            let x = &self.sorted_x[t][..n];
+            let feats = &self.sorted_f[t][..n * f];
             // Scene tokens h⁰ = f ⊕ x.
             for (i, row) in self.token_in[..n * tf].chunks_exact_mut(tf).enumerate() {
                 row[..f].copy_from_slice(&feats[i * f..(i + 1) * f]);
@@ -338,8 +407,9 @@ impl Runtime {
                 StepEncoder::NeighborAttender(na) => na.forward(
                     &self.pool,
                     x,
+                    &self.perm[t][..n],
                     &self.token_in[..n * tf],
-                    &self.anchors[t][..self.anchor_counts[t]],
+                    &self.internal_anchors[t][..self.anchor_counts[t]],
                     out,
                     &mut self.na,
                     &self.scratch,
@@ -383,8 +453,9 @@ impl Runtime {
             na.forward(
                 &self.pool,
                 &self.positions[..m],
+                &self.trunk_ids[..m],
                 &self.tokens[..m * d],
-                &self.anchors[2][..self.anchor_counts[2]],
+                &self.internal_anchors[2][..self.anchor_counts[2]],
                 &mut self.tokens_alt[..m * d],
                 &mut self.na,
                 &self.scratch,
@@ -404,13 +475,16 @@ impl Runtime {
         let t5 = std::time::Instant::now();
         self.stage_seconds[5] = (t5 - t4).as_secs_f64();
         let ctx = HeadContext {
+            perm: &self.perm[1][..n],
+            x_last: &self.sorted_x[1][..n],
+            f_last: &self.sorted_f[1][..n * f],
             head: &self.head,
             pool: &self.pool,
             scratch: &self.scratch,
             width: d,
             features: f,
         };
-        ctx.apply(&cur[n * d..2 * n * d], input, x_next, f_next);
+        ctx.apply(&cur[n * d..2 * n * d], x_next, f_next);
         self.stage_seconds[6] = t5.elapsed().as_secs_f64();
         Ok(())
     }
@@ -418,6 +492,10 @@ impl Runtime {
 
 /// What the head needs, borrowed apart from the token buffers.
 struct HeadContext<'a> {
+    /// Internal → caller index of the T−1 particles, and their sorted inputs.
+    perm: &'a [u32],
+    x_last: &'a [[f32; 3]],
+    f_last: &'a [f32],
     head: &'a Head,
     pool: &'a ThreadPool,
     scratch: &'a PerThread<Scratch>,
@@ -427,13 +505,7 @@ struct HeadContext<'a> {
 
 impl HeadContext<'_> {
     /// Head on the T−1 tokens: x_T = x_{T−1} + bound·tanh(y₀..₂), f_T = f_{T−1} + y₃...
-    fn apply(
-        &self,
-        tokens: &[f32],
-        input: &StepInput<'_>,
-        x_next: &mut [[f32; 3]],
-        f_next: &mut [f32],
-    ) {
+    fn apply(&self, tokens: &[f32], x_next: &mut [[f32; 3]], f_next: &mut [f32]) {
         let (d, f) = (self.width, self.features);
         let n = x_next.len();
         let head = self.head;
@@ -447,18 +519,20 @@ impl HeadContext<'_> {
             head.ln.forward(&tokens[r0 * d..r1 * d], u);
             let y = &mut s.b[..rows * (3 + f)];
             head.linear.forward(u, y, Activation::None);
-            // SAFETY: rows r0..r1 belong to this task.
-            let xo = unsafe { xs.range(r0, r1) };
-            let fo = unsafe { fs.range(r0 * f, r1 * f) };
             for r in 0..rows {
+                let i = r0 + r;
+                let o = self.perm[i] as usize;
                 let yr = &y[r * (3 + f)..(r + 1) * (3 + f)];
-                let xl = input.x_last[r0 + r];
+                // SAFETY: `perm` is a permutation: each output row is written once.
+                let xo = unsafe { xs.range(o, o + 1) };
+                let fo = unsafe { fs.range(o * f, (o + 1) * f) };
+                let xl = self.x_last[i];
                 for a in 0..3 {
-                    xo[r][a] = xl[a] + head.max_displacement * fast_tanh(yr[a]);
+                    xo[0][a] = xl[a] + head.max_displacement * fast_tanh(yr[a]);
                 }
-                let fl = &input.f_last[(r0 + r) * f..(r0 + r + 1) * f];
+                let fl = &self.f_last[i * f..(i + 1) * f];
                 for c in 0..f {
-                    fo[r * f + c] = fl[c] + yr[3 + c];
+                    fo[c] = fl[c] + yr[3 + c];
                 }
             }
         });

@@ -10,13 +10,16 @@ pub enum Activation {
     Gelu,
 }
 
-/// e^x for f32, |rel err| < 2e-7 on [-87, 88]; clamps outside. Branch-free so that
-/// loops over it vectorize: x = n·ln2 + r, e^r by a degree-6 polynomial, 2^n by
-/// exponent bits.
+/// e^x for f32, |rel err| < 5e-7 on [-87, 88]; clamps outside. Branch-free and
+/// free of float→int casts and `round` (which lower to scalar code), so loops over
+/// it vectorize: x = n·ln2 + r with n rounded by the 1.5·2²³ trick, e^r by a
+/// degree-6 polynomial, 2^n by integer exponent bits.
 #[inline(always)]
 pub fn fast_exp(x: f32) -> f32 {
+    const SHIFT: f32 = 12_582_912.0; // 1.5·2²³: adding it rounds to an integer
     let x = x.clamp(-87.0, 88.0);
-    let n = (x * std::f32::consts::LOG2_E).round();
+    let t = x * std::f32::consts::LOG2_E + SHIFT;
+    let n = t - SHIFT;
     // Cody–Waite split of ln 2 keeps r accurate.
     let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
     let p = 1.0
@@ -24,7 +27,8 @@ pub fn fast_exp(x: f32) -> f32 {
             + r * (0.5
                 + r * (0.166_666_67
                     + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
-    let bits = ((n as i32 + 127) as u32) << 23;
+    // t's low mantissa bits hold n (two's complement): 2^n = (n + 127) << 23.
+    let bits = t.to_bits().wrapping_sub(0x4B40_0000).wrapping_add(127) << 23;
     p * f32::from_bits(bits)
 }
 

@@ -28,6 +28,43 @@ impl LayerNorm {
     }
 }
 
+/// Sum with 16 independent lanes, so that the reduction vectorizes (a plain float
+/// `sum()` is sequential: the compiler may not reassociate).
+#[inline(always)]
+pub fn lane_sum(x: &[f32], mut f: impl FnMut(f32) -> f32) -> f32 {
+    let mut acc = [0f32; 16];
+    let mut chunks = x.chunks_exact(16);
+    for c in &mut chunks {
+        for i in 0..16 {
+            acc[i] += f(c[i]);
+        }
+    }
+    let mut tail = 0.0;
+    for &v in chunks.remainder() {
+        tail += f(v);
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// Dot product with lane-parallel accumulation.
+#[inline(always)]
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0f32; 16];
+    let full = n / 16 * 16;
+    for i in (0..full).step_by(16) {
+        for l in 0..16 {
+            acc[l] += a[i + l] * b[i + l];
+        }
+    }
+    let mut tail = 0.0;
+    for i in full..n {
+        tail += a[i] * b[i];
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
 /// Two-pass (mean, then centred variance) per row: stable for large offsets.
 #[multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512vl+fma",
@@ -38,8 +75,8 @@ pub fn layer_norm_rows(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32]) 
     let d = gamma.len();
     let inv_d = 1.0 / d as f32;
     for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
-        let mean = xr.iter().sum::<f32>() * inv_d;
-        let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() * inv_d;
+        let mean = lane_sum(xr, |v| v) * inv_d;
+        let var = lane_sum(xr, |v| (v - mean) * (v - mean)) * inv_d;
         let inv = 1.0 / (var + LN_EPS).sqrt();
         for i in 0..d {
             or[i] = (xr[i] - mean) * inv * gamma[i] + beta[i];
