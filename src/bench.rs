@@ -24,6 +24,21 @@ fn peak_rss_mb() -> f64 {
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
+/// CPU time of all this process's threads, seconds (Linux schedstat, ns precision).
+/// On a shared machine wall time includes waiting for a core; CPU time per thread
+/// is the better estimate of the unloaded step time.
+fn process_cpu_seconds() -> f64 {
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return f64::NAN;
+    };
+    tasks
+        .filter_map(|t| t.ok())
+        .filter_map(|t| std::fs::read_to_string(t.path().join("schedstat")).ok())
+        .filter_map(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .sum::<f64>()
+        * 1e-9
+}
+
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
     sorted[i]
@@ -46,9 +61,9 @@ pub fn run(
             c.dynamics.width
         );
         println!(
-            "{:>8} {:>8} {:>8} {:>8} {:>7} {:>8} {:>7} {:>6}",
-            "N", "p50 ms", "p99 ms", "max ms", "allocs", "RSS MB", "GFLOP", "% peak"
-        );
+            "{:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>8} {:>7} {:>6}",
+            "N", "p50 ms", "p99 ms", "max ms", "cpu ms", "allocs", "RSS MB", "GFLOP", "% peak"
+        ));
     }
     for &n in particles {
         let s = table_scene(n, c.feature_dim, 7);
@@ -67,6 +82,7 @@ pub fn run(
         }
         let mut times = Vec::with_capacity(steps);
         let mut stage_sum = [0f64; 7];
+        let cpu0 = process_cpu_seconds();
         let a0 = allocations();
         for i in 0..steps {
             let t = Instant::now();
@@ -82,6 +98,8 @@ pub fn run(
             }
         }
         let allocs = (allocations() - a0) as f64 / steps as f64;
+        // (reading CPU time allocates: after the allocation count)
+        let cpu_ms = (process_cpu_seconds() - cpu0) * 1e3 / steps as f64;
         times.sort_by(|a, b| a.partial_cmp(b).unwrap());
         let (p50, p99, max) = (
             percentile(&times, 0.5),
@@ -97,13 +115,13 @@ pub fn run(
             .collect();
         if json {
             println!(
-                "{{\"variant\": \"{variant}\", \"particles\": {n}, \"threads\": {threads}, \"p50_ms\": {p50:.2}, \"p99_ms\": {p99:.2}, \"max_ms\": {max:.2}, \"allocs_per_step\": {allocs}, \"peak_rss_mb\": {:.1}, \"flops_per_step\": {flops}, \"gflops\": {gflops:.1}, \"matmul_peak_gflops\": {peak:.1}, \"stage_ms\": {{{}}}}}",
+                "{{\"variant\": \"{variant}\", \"particles\": {n}, \"threads\": {threads}, \"p50_ms\": {p50:.2}, \"p99_ms\": {p99:.2}, \"max_ms\": {max:.2}, \"allocs_per_step\": {allocs}, \"peak_rss_mb\": {:.1}, \"flops_per_step\": {flops}, \"gflops\": {gflops:.1}, \"matmul_peak_gflops\": {peak:.1}, \"cpu_ms_per_step\": {cpu_ms:.1}, \"stage_ms\": {{{}}}}}",
                 peak_rss_mb(),
                 stage_ms.join(", ")
             );
         } else {
             println!(
-                "{n:>8} {p50:>8.1} {p99:>8.1} {max:>8.1} {allocs:>7} {:>8.0} {:>7.1} {:>5.0}%",
+                "{n:>8} {p50:>8.1} {p99:>8.1} {max:>8.1} {cpu_ms:>8.1} {allocs:>7} {:>8.0} {:>7.1} {:>5.0}%",
                 peak_rss_mb(),
                 flops as f64 / 1e9,
                 100.0 * gflops / peak

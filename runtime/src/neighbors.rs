@@ -2,10 +2,9 @@
 //! once for a maximum point count.
 //!
 //! Build: a counting sort of the points by cell (O(n), no allocation). The cell size
-//! is the smallest that keeps the cell count within budget (8 cells per point of
-//! capacity), then grown until occupied cells hold ≥ 2 points on average, so
-//! volumetric clouds are not searched through empty cells while surface clouds (what
-//! depth cameras produce) keep a few points per cell.
+//! starts as the smallest that keeps the cell count within budget (8 cells per point
+//! of capacity) and grows until occupied cells hold a target number of points on average (≈ k/2), whether
+//! the cloud is volumetric or a surface (what depth cameras produce).
 //!
 //! Query: Chebyshev rings of cells around the query's cell; after each ring, stop
 //! once the k-th best distance is below the distance from the query to the nearest
@@ -13,6 +12,9 @@
 //! far outliers) stay correct and only get slower.
 
 use crate::error::InputError;
+
+/// Mean points per occupied cell the build aims for, by default: suits 16-NN.
+pub const DEFAULT_OCCUPANCY: f32 = 8.0;
 
 /// Largest k a query supports.
 pub const MAX_K: usize = 64;
@@ -25,6 +27,7 @@ fn before(d2a: f32, ia: u32, d2b: f32, ib: u32) -> bool {
 
 pub struct KnnGrid {
     max_points: usize,
+    occupancy: f32,
     max_cells: usize,
     n: usize,
     origin: [f32; 3],
@@ -43,9 +46,16 @@ pub struct KnnGrid {
 impl KnnGrid {
     /// Reserves every buffer for up to `max_points` points.
     pub fn with_capacity(max_points: usize) -> Self {
+        Self::with_occupancy(max_points, DEFAULT_OCCUPANCY)
+    }
+
+    /// As [`KnnGrid::with_capacity`], aiming at `occupancy` points per occupied cell
+    /// (≈ k/2 for k-NN queries; ~2 for nearest-point queries).
+    pub fn with_occupancy(max_points: usize, occupancy: f32) -> Self {
         let max_cells = (8 * max_points).max(8);
         KnnGrid {
             max_points,
+            occupancy: occupancy.max(1.0),
             max_cells,
             n: 0,
             origin: [0.0; 3],
@@ -122,14 +132,19 @@ impl KnnGrid {
         let budget = (8 * n).min(self.max_cells);
         let mut cell = smallest_cell(extent, budget);
         self.set_cell(cell, extent);
-        let occupied = self.count_cells(points);
-        let mean = n as f32 / occupied.max(1) as f32;
-        if mean < 2.0 {
-            // Volumetric cloud: grow cells to ~3 points each (cell count ∝ h⁻³).
-            cell *= (3.0 / mean).cbrt();
+        // Grow cells until occupied cells hold ~TARGET points: a 16-NN query then
+        // usually ends after the first ring (27 cells). Occupancy grows like h² on
+        // surfaces and h³ in volumes; the square root is the cautious step.
+        for _ in 0..4 {
+            let occupied = self.count_cells(points);
+            let mean = n as f32 / occupied.max(1) as f32;
+            if mean >= self.occupancy * 0.6 {
+                break;
+            }
+            cell *= (self.occupancy / mean).sqrt();
             self.set_cell(cell, extent);
-            self.count_cells(points);
         }
+        self.count_cells(points);
         // Prefix sums, then scatter (counting sort, stable in point index).
         let cells = self.cells();
         let mut sum = 0u32;

@@ -73,7 +73,7 @@ impl NaBuffers {
     pub fn new(capacity: usize, max_anchors: usize, width: usize) -> Self {
         NaBuffers {
             grid: KnnGrid::with_capacity(capacity),
-            anchor_grid: KnnGrid::with_capacity(max_anchors),
+            anchor_grid: KnnGrid::with_occupancy(max_anchors, 2.0),
             anchor_pos: vec![[0.0; 3]; max_anchors],
             point_term: vec![0.0; capacity * width],
             anchor_term: vec![0.0; max_anchors * width],

@@ -78,8 +78,9 @@ pub fn layer_norm_rows(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32]) 
         let mean = lane_sum(xr, |v| v) * inv_d;
         let var = lane_sum(xr, |v| (v - mean) * (v - mean)) * inv_d;
         let inv = 1.0 / (var + LN_EPS).sqrt();
-        for i in 0..d {
-            or[i] = (xr[i] - mean) * inv * gamma[i] + beta[i];
+        // Zipped iterators: no bounds checks, so the loop vectorizes.
+        for (((o, &x), &g), &b) in or.iter_mut().zip(xr).zip(gamma).zip(beta) {
+            *o = (x - mean) * inv * g + b;
         }
     }
 }
