@@ -63,7 +63,7 @@ pub fn run(
         println!(
             "{:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>8} {:>7} {:>6}",
             "N", "p50 ms", "p99 ms", "max ms", "cpu ms", "allocs", "RSS MB", "GFLOP", "% peak"
-        ));
+        );
     }
     for &n in particles {
         let s = table_scene(n, c.feature_dim, 7);
