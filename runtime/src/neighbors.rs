@@ -131,7 +131,7 @@ impl KnnGrid {
         self.origin = lo;
         let budget = (8 * n).min(self.max_cells);
         let mut cell = smallest_cell(extent, budget);
-        self.set_cell(cell, extent);
+        self.set_cell(cell, extent, budget);
         // Grow cells until occupied cells hold ~TARGET points: a 16-NN query then
         // usually ends after the first ring (27 cells). Occupancy grows like h² on
         // surfaces and h³ in volumes; the square root is the cautious step.
@@ -141,8 +141,8 @@ impl KnnGrid {
             if mean >= self.occupancy * 0.6 {
                 break;
             }
-            cell *= (self.occupancy / mean).sqrt();
-            self.set_cell(cell, extent);
+            cell = self.cell * (self.occupancy / mean).sqrt();
+            self.set_cell(cell, extent, budget);
         }
         self.count_cells(points);
         // Prefix sums, then scatter (counting sort, stable in point index).
@@ -174,11 +174,23 @@ impl KnnGrid {
         self.dims[0] * self.dims[1] * self.dims[2]
     }
 
-    fn set_cell(&mut self, cell: f32, extent: [f32; 3]) {
-        self.cell = cell;
-        self.inv_cell = 1.0 / cell;
-        for a in 0..3 {
-            self.dims[a] = ((extent[a] * self.inv_cell) as usize + 1).max(1);
+    /// Sets the cell edge, enlarged as needed so that the cell count fits the
+    /// budget with the exact rounding the cell assignment uses.
+    fn set_cell(&mut self, mut cell: f32, extent: [f32; 3], budget: usize) {
+        loop {
+            self.cell = cell;
+            self.inv_cell = 1.0 / cell;
+            for a in 0..3 {
+                self.dims[a] = ((extent[a] * self.inv_cell) as usize).saturating_add(1);
+            }
+            let cells = self
+                .dims
+                .iter()
+                .try_fold(1usize, |acc, &d| acc.checked_mul(d));
+            if cells.is_some_and(|c| c <= budget) {
+                return;
+            }
+            cell *= 1.01;
         }
     }
 

@@ -118,3 +118,19 @@ fn bad_input_is_an_error() {
     g.build(&[]).unwrap();
     assert!(g.nearest([0.0; 3]).is_none());
 }
+
+#[test]
+fn random_shapes_and_sizes_build_and_match() {
+    // Anisotropic boxes of random extent and count, including thin slabs whose cell
+    // counts sit at rounding boundaries.
+    let mut rng = SplitMix64::new(99);
+    for case in 0..60 {
+        let n = 1 + rng.below(700);
+        let ext = [0; 3].map(|_: i32| 10f32.powf(rng.next_f64() as f32 * 6.0 - 4.0));
+        let pts: Vec<[f32; 3]> = (0..n)
+            .map(|_| [0, 1, 2].map(|a| ext[a] * rng.next_f64() as f32 + case as f32))
+            .collect();
+        let queries: Vec<_> = pts.iter().step_by(17).copied().collect();
+        check(&pts, &queries, 1 + case % 20);
+    }
+}

@@ -1,0 +1,105 @@
+//! Zero heap allocations per dynamics step and per rollout step after warm-up,
+//! counted by a global allocator (this file holds one test, so no other test thread
+//! allocates meanwhile).
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
+use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
+use hdvpd_runtime::synthetic::table_scene;
+use hdvpd_runtime::Weights;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+struct Counting;
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        System.alloc(l)
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        System.dealloc(p, l)
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        System.realloc(p, l, n)
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn steps_and_rollouts_do_not_allocate_after_warm_up() {
+    for variant in [Variant::Interlacer, Variant::PerformerPct] {
+        let config = ModelConfig::preset(Preset::Small, variant);
+        let w = Weights::init(&config, 3, false);
+        let f = config.feature_dim;
+        let n = 1500;
+        let s = table_scene(n, f, 4);
+        let mut rt = Runtime::new(&w, 2000, 2).unwrap();
+        let input = StepInput {
+            x_prev: &s.x_prev,
+            f_prev: &s.f_prev,
+            x_last: &s.x_last,
+            f_last: &s.f_last,
+            skeletons: &s.skeletons,
+        };
+        let mut x = vec![[0f32; 3]; n];
+        let mut fe = vec![0f32; n * f];
+        let horizon = 4;
+        let skels: Vec<_> = (0..horizon + 2).map(|i| s.skeletons[i % 3]).collect();
+        let mut xr = vec![[0f32; 3]; horizon * n];
+        let mut fr = vec![0f32; horizon * n * f];
+        let given: Vec<Vec<u32>> = {
+            rt.step(&input, AnchorChoice::Seeded(1), &mut x, &mut fe)
+                .unwrap();
+            let u = rt.used_anchors();
+            vec![u.prev.to_vec(), u.last.to_vec(), u.trunk.to_vec()]
+        };
+        rt.rollout(
+            &s.x_prev, &s.f_prev, &s.x_last, &s.f_last, &skels, 9, &mut xr, &mut fr,
+        )
+        .unwrap();
+
+        let before = ALLOCATIONS.load(Ordering::SeqCst);
+        for i in 0..5 {
+            rt.step(&input, AnchorChoice::Seeded(i), &mut x, &mut fe)
+                .unwrap();
+        }
+        let choice = AnchorChoice::Given {
+            prev: &given[0],
+            last: &given[1],
+            trunk: &given[2],
+        };
+        rt.step(&input, choice, &mut x, &mut fe).unwrap();
+        rt.rollout(
+            &s.x_prev, &s.f_prev, &s.x_last, &s.f_last, &skels, 10, &mut xr, &mut fr,
+        )
+        .unwrap();
+        // Smaller inputs than the capacity are fine and allocation-free too.
+        let m = 700;
+        let small = StepInput {
+            x_prev: &s.x_prev[..m],
+            f_prev: &s.f_prev[..m * f],
+            x_last: &s.x_last[..m],
+            f_last: &s.f_last[..m * f],
+            skeletons: &s.skeletons,
+        };
+        rt.step(
+            &small,
+            AnchorChoice::Seeded(5),
+            &mut x[..m],
+            &mut fe[..m * f],
+        )
+        .unwrap();
+        let after = ALLOCATIONS.load(Ordering::SeqCst);
+        assert_eq!(
+            after - before,
+            0,
+            "{variant:?}: allocations in steady state"
+        );
+    }
+}
