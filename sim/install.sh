@@ -7,15 +7,18 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 start=$(date +%s)
 
 gl_pkgs="libegl1 libgl1-mesa-dri libegl-mesa0"
-if ! dpkg-query -W -f='${Status}\n' $gl_pkgs 2>/dev/null | grep -qv 'install ok installed' \
-   && [ "$(dpkg-query -W -f='${Status}\n' $gl_pkgs 2>/dev/null | wc -l)" = 3 ]; then
-  : # all three installed
-elif [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-  apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $gl_pkgs >/dev/null
-else
-  echo "install.sh: need $gl_pkgs (run as root with apt-get, or install them yourself)" >&2
-  exit 1
+missing=""
+for p in $gl_pkgs; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q 'install ok installed' || missing="$missing $p"
+done
+if [ -n "$missing" ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $missing >/dev/null
+  else
+    echo "install.sh: need$missing (run as root with apt-get, or install them yourself)" >&2
+    exit 1
+  fi
 fi
 
 py="${PYTHON:-python3}"

@@ -107,7 +107,11 @@ def main(argv=None) -> int:
     p.add_argument("--val-fraction", type=float, default=0.1)
     p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)))
     a = p.parse_args(argv)
-    if a.height % 8 or a.width % 8:
+    counts = (a.push, a.grasp, a.free, a.planning_push, a.planning_grasp)
+    if min(counts) < 0 or a.workers < 1 or not 0.0 <= a.val_fraction < 1.0:
+        print("generate: counts must be >= 0, --workers >= 1, 0 <= --val-fraction < 1", file=sys.stderr)
+        return 2
+    if a.height <= 0 or a.width <= 0 or a.height % 8 or a.width % 8:
         print("generate: height and width must be multiples of 8 (the U-Net pools 3 times)", file=sys.stderr)
         return 2
     os.environ.setdefault("MUJOCO_GL", "egl")

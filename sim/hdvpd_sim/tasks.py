@@ -29,7 +29,7 @@ class Target:
 
 def home_target(arm: str) -> Target:
     bx, by = scene.ARM_BASES[arm]
-    return Target(np.array([0.10, by + (0.08 if arm == "right" else -0.08), 0.35]), R_DOWN, OPEN / 2)
+    return Target(np.array([0.22, by + (0.08 if arm == "right" else -0.08), 0.35]), R_DOWN, OPEN / 2)
 
 
 def _hold(arm: str) -> dict:
@@ -91,11 +91,16 @@ def free_plan(rng: np.random.Generator) -> list[dict]:
     for _ in range(STEPS - 1):
         step = {}
         for arm in scene.ARM_NAMES:
-            _, by = scene.ARM_BASES[arm]
+            bx, by = scene.ARM_BASES[arm]
             p = current[arm] + rng.uniform(-0.08, 0.08, 3)
-            p[0] = np.clip(p[0], 0.0, 0.5)
-            p[1] = np.clip(p[1], max(0.02, by - 0.3), min(scene.MAT_Y - 0.02, by + 0.3))
-            p[2] = np.clip(p[2], 0.12, 0.45)
+            p[0] = np.clip(p[0], 0.12, 0.5)
+            p[1] = np.clip(p[1], max(0.02, by - 0.25), min(scene.MAT_Y - 0.02, by + 0.25))
+            p[2] = np.clip(p[2], 0.12, 0.4)
+            # Stay inside the arm's reach: horizontal 0.45-0.72 m from the base (nearer, the
+            # elbow would pass its 120 deg limit).
+            r = np.hypot(p[0] - bx, p[1] - by)
+            scale = np.clip(r, 0.45, 0.72) / r
+            p[0], p[1] = bx + (p[0] - bx) * scale, by + (p[1] - by) * scale
             yaw[arm] = float(np.clip(yaw[arm] + rng.uniform(-0.3, 0.3), -0.8, 0.8))
             current[arm] = p
             step[arm] = Target(p, yaw_rotation(yaw[arm]) @ R_DOWN, float(rng.uniform(0, OPEN)))

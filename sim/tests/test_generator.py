@@ -120,6 +120,7 @@ def test_same_request_gives_identical_tensors():
     a, ma, _ = episode.simulate(req)
     b, mb, _ = episode.simulate(req)
     assert ma == mb
+    assert ma["outcome"]["max_ik_residual"] < 1e-3  # free targets stay within reach
     for k in a:
         assert np.array_equal(a[k], b[k]), k
 
@@ -156,3 +157,28 @@ def test_episode_seeds_do_not_depend_on_other_counts():
     assert generate.episode_seed(0, "push", 3) == generate.episode_seed(0, "push", 3)
     assert generate.episode_seed(0, "push", 3) != generate.episode_seed(0, "grasp", 3)
     assert generate.episode_seed(0, "push", 3) != generate.episode_seed(1, "push", 3)
+
+
+def test_planning_candidates_share_the_initial_state():
+    args = generate.argparse.Namespace(
+        out="unused", push=0, grasp=0, free=0, planning_push=1, planning_grasp=0,
+        height=H, width=W, seed=3,
+    )
+    jobs, planning = generate.build_jobs(args)
+    assert len(jobs) == len(tasks.PUSH_DISTANCES) == len(planning[0]["candidates"])
+    firsts = []
+    for rel, _, req, spec_seed in (jobs[0], jobs[-1]):  # -12.5 cm and +12.5 cm
+        spec = generate.planning_scene(spec_seed)
+        t, meta, _ = episode.simulate(episode.EpisodeRequest(**req), spec)
+        firsts.append((t["rgb"][0], t["skeleton"][0], meta["outcome"]["box_displacement"][1]))
+    assert np.array_equal(firsts[0][0], firsts[1][0])
+    assert np.array_equal(firsts[0][1], firsts[1][1])
+    assert firsts[0][2] < -0.08 and firsts[1][2] > 0.08  # pushed opposite ways
+
+
+@pytest.mark.parametrize(
+    "args",
+    [["--push", "-1"], ["--push", "1", "--height", "100"], ["--push", "1", "--workers", "0"], []],
+)
+def test_generate_rejects_bad_arguments(tmp_path, args):
+    assert generate.main([str(tmp_path / "ds"), *args]) == 2
