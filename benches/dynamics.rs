@@ -11,7 +11,7 @@ use hdvpd_runtime::Weights;
 fn step(c: &mut Criterion) {
     let mut g = c.benchmark_group("dynamics_step");
     g.sample_size(10);
-    for variant in [Variant::Interlacer, Variant::PerformerPct] {
+    for variant in [Variant::Interlacer, Variant::PerformerPct, Variant::Gnn] {
         let config = ModelConfig::preset(Preset::Paper, variant);
         let w = Weights::init(&config, 0, true);
         for n in [4096usize, 16384] {
@@ -27,7 +27,10 @@ fn step(c: &mut Criterion) {
             let mut x = vec![[0f32; 3]; n];
             let mut f = vec![0f32; n * config.feature_dim];
             g.bench_with_input(BenchmarkId::new(variant.name(), n), &n, |b, _| {
-                b.iter(|| rt.step(&input, AnchorChoice::Seeded(1), &mut x, &mut f).unwrap())
+                b.iter(|| {
+                    rt.step(&input, AnchorChoice::Seeded(1), &mut x, &mut f)
+                        .unwrap()
+                })
             });
         }
     }
@@ -38,7 +41,9 @@ fn knn(c: &mut Criterion) {
     let n = 131_072;
     let s = table_scene(n, 1, 2);
     let mut grid = KnnGrid::with_capacity(n);
-    c.bench_function("grid_build_131072", |b| b.iter(|| grid.build(&s.x_last).unwrap()));
+    c.bench_function("grid_build_131072", |b| {
+        b.iter(|| grid.build(&s.x_last).unwrap())
+    });
     grid.build(&s.x_last).unwrap();
     let (mut idx, mut d2) = ([0u32; 16], [0f32; 16]);
     c.bench_function("knn16_8192_queries_of_131072", |b| {

@@ -7,8 +7,10 @@ use std::process::Command;
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::synthetic::table_scene;
+use hdvpd_runtime::tensor_file::{
+    read_f32, read_indices, write_tensors, MappedFile, TensorData, TensorOut,
+};
 use hdvpd_runtime::{StorageDtype, Weights};
-use hdvpd_runtime::tensor_file::{read_f32, read_indices, write_tensors, MappedFile, TensorData, TensorOut};
 
 fn hdvpd() -> Command {
     Command::new(env!("CARGO_BIN_EXE_hdvpd"))
@@ -26,11 +28,31 @@ fn write_state(path: &Path, n: usize, f: usize) {
     let (xp, xl) = (flat(&s.x_prev), flat(&s.x_last));
     let sk: Vec<f32> = s.skeletons.iter().flatten().flatten().copied().collect();
     let t = vec![
-        TensorOut { name: "x_prev".into(), shape: vec![n, 3], data: TensorData::F32(&xp) },
-        TensorOut { name: "f_prev".into(), shape: vec![n, f], data: TensorData::F32(&s.f_prev) },
-        TensorOut { name: "x_last".into(), shape: vec![n, 3], data: TensorData::F32(&xl) },
-        TensorOut { name: "f_last".into(), shape: vec![n, f], data: TensorData::F32(&s.f_last) },
-        TensorOut { name: "skeleton".into(), shape: vec![3, 26, 3], data: TensorData::F32(&sk) },
+        TensorOut {
+            name: "x_prev".into(),
+            shape: vec![n, 3],
+            data: TensorData::F32(&xp),
+        },
+        TensorOut {
+            name: "f_prev".into(),
+            shape: vec![n, f],
+            data: TensorData::F32(&s.f_prev),
+        },
+        TensorOut {
+            name: "x_last".into(),
+            shape: vec![n, 3],
+            data: TensorData::F32(&xl),
+        },
+        TensorOut {
+            name: "f_last".into(),
+            shape: vec![n, f],
+            data: TensorData::F32(&s.f_last),
+        },
+        TensorOut {
+            name: "skeleton".into(),
+            shape: vec![3, 26, 3],
+            data: TensorData::F32(&sk),
+        },
     ];
     write_tensors(path, &t, &HashMap::new()).unwrap();
 }

@@ -221,10 +221,9 @@ pub fn dynamics_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
     let n = inp.x_last.len();
     let s = c.dynamics.neighbors;
     let interlacer = c.dynamics.variant == Variant::Interlacer;
-    assert!(
-        c.dynamics.variant != Variant::Gnn,
-        "reference covers attention variants"
-    );
+    if c.dynamics.variant == Variant::Gnn {
+        return gnn_step(w, inp);
+    }
     let to64 =
         |x: &[[f32; 3]]| -> Vec<[f64; 3]> { x.iter().map(|p| p.map(|v| v as f64)).collect() };
     let states = [
@@ -291,6 +290,127 @@ pub fn dynamics_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
     let x_last = &states[1].0;
     let x_next = (0..n)
         .map(|i| [0, 1, 2].map(|a| x_last[i][a] + bound * y.row(i)[a].tanh()))
+        .collect();
+    let mut f_next = Mat::zeros(n, f);
+    for i in 0..n {
+        for j in 0..f {
+            f_next.row_mut(i)[j] = inp.f_last[i * f + j] as f64 + y.row(i)[3 + j];
+        }
+    }
+    (x_next, f_next)
+}
+
+/// The `gnn` baseline (docs/model.md §gnn) in f64; `anchors[2]` are the abstract nodes.
+fn gnn_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
+    let c = w.config();
+    let (f, n) = (c.feature_dim, inp.x_last.len());
+    let g = &c.dynamics.gnn;
+    let mut positions: Vec<[f64; 3]> = Vec::new();
+    let mut rows: Vec<Vec<f64>> = Vec::new();
+    for (t, (x, feats)) in [(inp.x_prev, inp.f_prev), (inp.x_last, inp.f_last)]
+        .iter()
+        .enumerate()
+    {
+        let mut tok = Mat::zeros(n, f + 3);
+        for i in 0..n {
+            for j in 0..f {
+                tok.row_mut(i)[j] = feats[i * f + j] as f64;
+            }
+            for a in 0..3 {
+                tok.row_mut(i)[f + a] = x[i][a] as f64;
+            }
+            positions.push(x[i].map(|v| v as f64));
+        }
+        let h = mlp(w, &format!("dynamics.gnn.encode_step{t}"), &tok);
+        rows.extend((0..n).map(|i| h.row(i).to_vec()));
+    }
+    let mut kin = Mat::zeros(KINEMATIC_PARTICLES, KINEMATIC_INPUT);
+    for (st, skel) in inp.skeletons.iter().enumerate() {
+        for (j, pt) in skel.iter().enumerate() {
+            let row = kin.row_mut(st * SKELETON_POINTS + j);
+            row[j] = 1.0;
+            row[SKELETON_POINTS + st] = 1.0;
+            for a in 0..3 {
+                row[SKELETON_POINTS + SKELETON_STEPS + a] = pt[a] as f64;
+            }
+            positions.push(pt.map(|v| v as f64));
+        }
+    }
+    let hk = mlp(w, "dynamics.gnn.encode_kinematic", &kin);
+    rows.extend((0..KINEMATIC_PARTICLES).map(|i| hk.row(i).to_vec()));
+    let l = g.latent;
+    let m = positions.len();
+    let abs: Vec<usize> = inp.anchors[2].iter().map(|&a| a as usize).collect();
+    let apos: Vec<[f64; 3]> = abs.iter().map(|&a| positions[a]).collect();
+    let a_count = abs.len();
+    let near: Vec<usize> = (0..m).map(|p| knn(&apos, positions[p], 1)[0]).collect();
+    let mut z = Mat::zeros(a_count, l);
+    for ai in 0..a_count {
+        let members: Vec<usize> = (0..m).filter(|&p| near[p] == ai).collect();
+        if members.is_empty() {
+            continue;
+        }
+        let mut inp_m = Mat::zeros(members.len(), l + 3);
+        for (r, &p) in members.iter().enumerate() {
+            inp_m.row_mut(r)[..l].copy_from_slice(&rows[p]);
+            for d in 0..3 {
+                inp_m.row_mut(r)[l + d] = positions[p][d] - apos[ai][d];
+            }
+        }
+        let msg = mlp(w, "dynamics.gnn.to_abstract", &inp_m);
+        for r in 0..members.len() {
+            for d in 0..l {
+                z.row_mut(ai)[d] += msg.row(r)[d] / members.len() as f64;
+            }
+        }
+    }
+    let k = g.abstract_neighbors.min(a_count);
+    let nbrs: Vec<Vec<usize>> = (0..a_count).map(|i| knn(&apos, apos[i], k)).collect();
+    for s in 0..g.message_steps {
+        let p = crate::schema::gnn_process_prefix(s);
+        let mut node_in = Mat::zeros(a_count, 2 * l);
+        for i in 0..a_count {
+            let mut e_in = Mat::zeros(k, 2 * l + 4);
+            for (e, &j) in nbrs[i].iter().enumerate() {
+                let row = e_in.row_mut(e);
+                row[..l].copy_from_slice(z.row(i));
+                row[l..2 * l].copy_from_slice(z.row(j));
+                for d in 0..3 {
+                    row[2 * l + d] = apos[i][d] - apos[j][d];
+                }
+                row[2 * l + 3] = dist(apos[i], apos[j]);
+            }
+            let e = mlp(w, &format!("{p}.edge"), &e_in);
+            node_in.row_mut(i)[..l].copy_from_slice(z.row(i));
+            for d in 0..l {
+                node_in.row_mut(i)[l + d] = (0..k).map(|r| e.row(r)[d]).sum::<f64>() / k as f64;
+            }
+        }
+        let upd = mlp(w, &format!("{p}.node"), &node_in);
+        add(&mut z, &upd);
+    }
+    let mut last = Mat::zeros(n, l);
+    let mut back = Mat::zeros(n, 2 * l + 3);
+    for i in 0..n {
+        let pidx = n + i;
+        let ai = near[pidx];
+        let row = back.row_mut(i);
+        row[..l].copy_from_slice(&rows[pidx]);
+        row[l..2 * l].copy_from_slice(z.row(ai));
+        for d in 0..3 {
+            row[2 * l + d] = positions[pidx][d] - apos[ai][d];
+        }
+        last.row_mut(i).copy_from_slice(&rows[pidx]);
+    }
+    add(&mut last, &mlp(w, "dynamics.gnn.from_abstract", &back));
+    let y = linear(
+        w,
+        "dynamics.head.linear",
+        &layer_norm(w, "dynamics.head.ln", &last),
+    );
+    let bound = c.dynamics.max_displacement as f64;
+    let x_next = (0..n)
+        .map(|i| [0, 1, 2].map(|a| inp.x_last[i][a] as f64 + bound * y.row(i)[a].tanh()))
         .collect();
     let mut f_next = Mat::zeros(n, f);
     for i in 0..n {

@@ -33,7 +33,7 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn steps_and_rollouts_do_not_allocate_after_warm_up() {
-    for variant in [Variant::Interlacer, Variant::PerformerPct] {
+    for variant in [Variant::Interlacer, Variant::PerformerPct, Variant::Gnn] {
         let config = ModelConfig::preset(Preset::Small, variant);
         let w = Weights::init(&config, 3, false);
         let f = config.feature_dim;

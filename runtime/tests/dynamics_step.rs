@@ -37,7 +37,11 @@ fn check_against_reference(config: ModelConfig, n: usize, seed: u64) {
     let used = rt.used_anchors();
     let div = config.dynamics.anchor_divisor;
     assert_eq!(used.prev.len(), anchor_count(n, div));
-    assert_eq!(used.trunk.len(), anchor_count(2 * n + 78, div));
+    let trunk_div = match config.dynamics.variant {
+        Variant::Gnn => config.dynamics.gnn.abstract_divisor,
+        _ => div,
+    };
+    assert_eq!(used.trunk.len(), anchor_count(2 * n + 78, trunk_div));
     let (rx, rf) = dynamics_step(
         &w,
         &RefInput {
@@ -106,4 +110,9 @@ fn performer_pct_matches_reference() {
         500,
         13,
     );
+}
+
+#[test]
+fn gnn_matches_reference() {
+    check_against_reference(ModelConfig::preset(Preset::Small, Variant::Gnn), 700, 14);
 }

@@ -8,6 +8,9 @@ use super::anchor_count;
 
 /// Per-stage FLOPs, in [`super::STAGES`] order.
 pub fn step_flops(c: &ModelConfig, n: usize) -> [u64; 7] {
+    if c.dynamics.variant == Variant::Gnn {
+        return gnn_flops(c, n);
+    }
     let d = &c.dynamics;
     let (w, k, v, h) = (
         d.width as u64,
@@ -61,4 +64,24 @@ pub fn step_flops(c: &ModelConfig, n: usize) -> [u64; 7] {
         trunk,
         head,
     ]
+}
+
+/// The `gnn` baseline as `dynamics/gnn.rs` executes it.
+fn gnn_flops(c: &ModelConfig, n: usize) -> [u64; 7] {
+    let g = &c.dynamics.gnn;
+    let l = g.latent as u64;
+    let n64 = n as u64;
+    let kin = KINEMATIC_PARTICLES as u64;
+    let m = 2 * n64 + kin;
+    let a = anchor_count(m as usize, g.abstract_divisor) as u64;
+    let k = (g.abstract_neighbors as u64).min(a);
+    let token = c.scene_token_dim() as u64;
+    let encode = 2 * 2 * n64 * (token * l + l * l) + 2 * kin * (KINEMATIC_INPUT as u64 * l + l * l);
+    let to_abstract = 2 * m * l * l + 6 * m * l + m * l + 2 * a * l * l;
+    let step =
+        2 * 2 * a * l * l + a * k * 12 * l + 2 * a * l * l + 2 * 2 * a * l * l + 2 * a * l * l;
+    let from_abstract = 2 * a * l * l + 2 * n64 * l * l + 8 * n64 * l + 2 * n64 * l * l;
+    let trunk = to_abstract + g.message_steps as u64 * step + from_abstract;
+    let head = 2 * n64 * l * (3 + c.feature_dim as u64);
+    [0, encode, 0, 0, trunk, 0, head]
 }

@@ -4,6 +4,7 @@
 
 pub mod attention;
 pub mod flops;
+pub mod gnn;
 pub mod kinematic;
 pub mod neighbor_attender;
 pub mod network;

@@ -1,7 +1,7 @@
 //! The dynamics runtime: buffers planned for a particle capacity at construction, one
 //! step or an H-step rollout per call, no heap allocation after construction.
 
-use crate::config::{ModelConfig, KINEMATIC_INPUT, KINEMATIC_PARTICLES, SKELETON_STEPS};
+use crate::config::{ModelConfig, Variant, KINEMATIC_INPUT, KINEMATIC_PARTICLES, SKELETON_STEPS};
 use crate::error::{Error, InputError};
 use crate::kernels::activation::fast_tanh;
 use crate::kernels::{Activation, TILE};
@@ -11,9 +11,16 @@ use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
 
 use super::attention::PerformerBuffers;
+use super::gnn::{GnnBuffers, GnnNetwork};
 use super::kinematic::{kinematic_particles, Skeleton};
 use super::neighbor_attender::NaBuffers;
 use super::network::{AttentionNetwork, Head, StepEncoder};
+
+/// The packed dynamics network of a weights file.
+enum Network {
+    Attention(Box<AttentionNetwork>),
+    Gnn(Box<GnnNetwork>, Box<GnnBuffers>),
+}
 
 /// Two particle states and the three skeletons (T−2, T−1, T) of one step.
 pub struct StepInput<'a> {
@@ -41,10 +48,10 @@ pub enum AnchorChoice<'a> {
 /// Stages of a step, for the per-stage timing breakdown.
 pub const STAGES: [&str; 7] = [
     "validate+anchors",
-    "step NA/embed",
+    "step encoders",
     "step Performer",
     "kinematic",
-    "trunk NA",
+    "trunk NA/GNN",
     "trunk Performer",
     "head",
 ];
@@ -58,7 +65,7 @@ pub struct UsedAnchors<'a> {
 
 pub struct Runtime {
     config: ModelConfig,
-    network: AttentionNetwork,
+    network: Network,
     head: Head,
     pool: ThreadPool,
     capacity: usize,
@@ -98,21 +105,33 @@ impl Runtime {
     pub fn new(weights: &Weights, capacity: usize, threads: usize) -> Result<Self, Error> {
         let config = weights.config().clone();
         config.validate()?;
-        if config.dynamics.variant == crate::config::Variant::Gnn {
-            return Err(InputError::Other(
-                "the gnn variant is not implemented by this runtime yet".into(),
-            )
-            .into());
-        }
-        let network = AttentionNetwork::load(weights);
         let head = Head::load(weights);
         let d = config.dynamics.width;
         let f = config.feature_dim;
         let m = 2 * capacity + KINEMATIC_PARTICLES;
         let div = config.dynamics.anchor_divisor;
-        let floats = network
-            .scratch_floats()
-            .max(TILE * (3 + f).max(d))
+        let g = &config.dynamics.gnn;
+        let trunk_anchors = anchor_count(m, trunk_divisor(&config));
+        let (network, net_floats) = if config.dynamics.variant == Variant::Gnn {
+            let net = GnnNetwork::load(weights);
+            let floats = net.scratch_floats();
+            let k = g.abstract_neighbors;
+            let bufs = GnnBuffers::new(m, trunk_anchors, g.latent, k);
+            (Network::Gnn(Box::new(net), Box::new(bufs)), floats)
+        } else {
+            let net = AttentionNetwork::load(weights);
+            let floats = net.scratch_floats();
+            (Network::Attention(Box::new(net)), floats)
+        };
+        let alt_len = if matches!(network, Network::Attention(_)) {
+            m * d
+        } else {
+            0
+        };
+        // Token rows are D wide (L for gnn).
+        let width = config.head_width();
+        let floats = net_floats
+            .max(TILE * (3 + f).max(width))
             .max(KINEMATIC_PARTICLES * (KINEMATIC_PARTICLES + 256));
         let k = config.dynamics.neighbors;
         Ok(Runtime {
@@ -122,8 +141,8 @@ impl Runtime {
             capacity,
             scratch: PerThread::new(threads.max(1), || Scratch::new(floats, k)),
             token_in: vec![0.0; capacity * (f + 3)],
-            tokens: vec![0.0; m * d],
-            tokens_alt: vec![0.0; m * d],
+            tokens: vec![0.0; m * width],
+            tokens_alt: vec![0.0; alt_len],
             positions: vec![[0.0; 3]; m],
             kin_in: vec![0.0; KINEMATIC_PARTICLES * KINEMATIC_INPUT],
             na: NaBuffers::new(m, anchor_count(m, div), d),
@@ -131,12 +150,12 @@ impl Runtime {
             anchors: [
                 vec![0; anchor_count(capacity, div)],
                 vec![0; anchor_count(capacity, div)],
-                vec![0; anchor_count(m, div)],
+                vec![0; trunk_anchors],
             ],
             internal_anchors: [
                 vec![0; anchor_count(capacity, div)],
                 vec![0; anchor_count(capacity, div)],
-                vec![0; anchor_count(m, div)],
+                vec![0; trunk_anchors],
             ],
             anchor_counts: [0; 3],
             perm: [vec![0; capacity], vec![0; capacity]],
@@ -291,9 +310,10 @@ impl Runtime {
         let div = self.config.dynamics.anchor_divisor;
         let m = 2 * n + KINEMATIC_PARTICLES;
         let sizes = [n, n, m];
+        let divisors = [div, div, trunk_divisor(&self.config)];
         let names = ["anchors_prev", "anchors_last", "anchors_trunk"];
         for i in 0..3 {
-            let r = anchor_count(sizes[i], div);
+            let r = anchor_count(sizes[i], divisors[i]);
             let out = &mut self.anchors[i][..r];
             match choice {
                 AnchorChoice::Seeded(seed) => {
@@ -392,16 +412,20 @@ impl Runtime {
         let m = 2 * n + KINEMATIC_PARTICLES;
         let tf = f + 3;
         self.sort_spatially(input, n)?;
+        let net = match &self.network {
+            Network::Attention(net) => net,
+            Network::Gnn(..) => return self.forward_gnn(input, n, x_next, f_next),
+        };
         for t in 0..2 {
+            fill_tokens(
+                &self.sorted_x[t][..n],
+                &self.sorted_f[t],
+                f,
+                &mut self.token_in[..n * tf],
+            );
             let x = &self.sorted_x[t][..n];
-            let feats = &self.sorted_f[t][..n * f];
-            // Scene tokens h⁰ = f ⊕ x.
-            for (i, row) in self.token_in[..n * tf].chunks_exact_mut(tf).enumerate() {
-                row[..f].copy_from_slice(&feats[i * f..(i + 1) * f]);
-                row[f..].copy_from_slice(&x[i]);
-            }
             let t0 = std::time::Instant::now();
-            let stage = &self.network.steps[t];
+            let stage = &net.steps[t];
             let out = &mut self.tokens[t * n * d..(t + 1) * n * d];
             match &stage.encoder {
                 StepEncoder::NeighborAttender(na) => na.forward(
@@ -439,17 +463,16 @@ impl Runtime {
         );
         {
             let kin = &mut self.tokens[2 * n * d..m * d];
-            self.network
-                .kinematic_embed
+            net.kinematic_embed
                 .forward(&self.kin_in, kin, Activation::None);
             // SAFETY: sequential use of thread 0's scratch outside any pool task.
             let s = unsafe { self.scratch.get(0) };
-            self.network.kinematic_block.softmax(kin, s);
+            net.kinematic_block.softmax(kin, s);
         }
         let t3 = std::time::Instant::now();
         self.stage_seconds[3] = (t3 - t2).as_secs_f64();
         // Trunk: NA over the merged set (ping-pong into tokens_alt), then blocks.
-        let cur = if let Some(na) = &self.network.trunk_na {
+        let cur = if let Some(na) = &net.trunk_na {
             na.forward(
                 &self.pool,
                 &self.positions[..m],
@@ -466,8 +489,8 @@ impl Runtime {
         };
         let t4 = std::time::Instant::now();
         self.stage_seconds[4] = (t4 - t3).as_secs_f64();
-        let blocks = self.network.trunk.len();
-        for (i, block) in self.network.trunk.iter().enumerate() {
+        let blocks = net.trunk.len();
+        for (i, block) in net.trunk.iter().enumerate() {
             // The last block's outputs are needed only for the T−1 tokens.
             let update = if i + 1 == blocks { n..2 * n } else { 0..m };
             block.performer(&self.pool, cur, update, &mut self.performer, &self.scratch);
@@ -487,6 +510,87 @@ impl Runtime {
         ctx.apply(&cur[n * d..2 * n * d], x_next, f_next);
         self.stage_seconds[6] = t5.elapsed().as_secs_f64();
         Ok(())
+    }
+
+    fn forward_gnn(
+        &mut self,
+        input: &StepInput<'_>,
+        n: usize,
+        x_next: &mut [[f32; 3]],
+        f_next: &mut [f32],
+    ) -> Result<(), Error> {
+        let f = self.config.feature_dim;
+        let m = 2 * n + KINEMATIC_PARTICLES;
+        let tf = f + 3;
+        let t0 = std::time::Instant::now();
+        for t in 0..2 {
+            fill_tokens(
+                &self.sorted_x[t][..n],
+                &self.sorted_f[t],
+                f,
+                &mut self.token_in[..n * tf],
+            );
+            let Network::Gnn(net, _) = &self.network else {
+                unreachable!()
+            };
+            let l = net.latent;
+            let out = &mut self.tokens[t * n * l..(t + 1) * n * l];
+            net.encode_step(&self.pool, t, &self.token_in[..n * tf], out, &self.scratch);
+        }
+        let Network::Gnn(net, bufs) = &mut self.network else {
+            unreachable!()
+        };
+        let l = net.latent;
+        kinematic_particles(
+            input.skeletons,
+            &mut self.positions[2 * n..m],
+            &mut self.kin_in,
+        );
+        // SAFETY: sequential use of thread 0's scratch outside any pool task.
+        let s = unsafe { self.scratch.get(0) };
+        net.encode_kinematic(&self.kin_in, &mut self.tokens[2 * n * l..m * l], s);
+        let t1 = std::time::Instant::now();
+        self.stage_seconds[1] = (t1 - t0).as_secs_f64();
+        net.forward(
+            &self.pool,
+            &self.positions[..m],
+            &mut self.tokens[..m * l],
+            &self.internal_anchors[2][..self.anchor_counts[2]],
+            n..2 * n,
+            bufs,
+            &self.scratch,
+        )?;
+        let t2 = std::time::Instant::now();
+        self.stage_seconds[4] = (t2 - t1).as_secs_f64();
+        let ctx = HeadContext {
+            perm: &self.perm[1][..n],
+            x_last: &self.sorted_x[1][..n],
+            f_last: &self.sorted_f[1][..n * f],
+            head: &self.head,
+            pool: &self.pool,
+            scratch: &self.scratch,
+            width: l,
+            features: f,
+        };
+        ctx.apply(&self.tokens[n * l..2 * n * l], x_next, f_next);
+        self.stage_seconds[6] = t2.elapsed().as_secs_f64();
+        Ok(())
+    }
+}
+
+/// Scene tokens h⁰ = f ⊕ x of `n` particles into `out` `[n, F+3]`.
+fn fill_tokens(x: &[[f32; 3]], feats: &[f32], f: usize, out: &mut [f32]) {
+    for (i, row) in out.chunks_exact_mut(f + 3).enumerate().take(x.len()) {
+        row[..f].copy_from_slice(&feats[i * f..(i + 1) * f]);
+        row[f..].copy_from_slice(&x[i]);
+    }
+}
+
+/// Anchor divisor of the trunk set: abstract nodes for `gnn`.
+fn trunk_divisor(c: &ModelConfig) -> usize {
+    match c.dynamics.variant {
+        Variant::Gnn => c.dynamics.gnn.abstract_divisor,
+        _ => c.dynamics.anchor_divisor,
     }
 }
 
