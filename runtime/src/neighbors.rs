@@ -13,8 +13,9 @@
 
 use crate::error::InputError;
 
-/// Mean points per occupied cell the build aims for, by default: suits 16-NN.
-pub const DEFAULT_OCCUPANCY: f32 = 8.0;
+/// Mean points per occupied cell the build aims for, by default (16-NN queries;
+/// measured on a table-top cloud: 4 beat 2.5, 5, 8 and 12).
+pub const DEFAULT_OCCUPANCY: f32 = 4.0;
 
 /// Largest k a query supports.
 pub const MAX_K: usize = 64;
@@ -36,7 +37,10 @@ pub struct KnnGrid {
     dims: [usize; 3],
     /// Prefix sums of cell counts: points of cell c are `sorted[start[c]..start[c+1]]`.
     start: Vec<u32>,
-    sorted: Vec<[f32; 3]>,
+    /// Sorted positions, structure of arrays (distance loops vectorize).
+    sx: Vec<f32>,
+    sy: Vec<f32>,
+    sz: Vec<f32>,
     sorted_index: Vec<u32>,
     /// Tie-break key per sorted slot: the point's index, or the caller's id for it.
     sorted_tie: Vec<u32>,
@@ -63,7 +67,9 @@ impl KnnGrid {
             inv_cell: 1.0,
             dims: [1; 3],
             start: vec![0; max_cells + 1],
-            sorted: vec![[0.0; 3]; max_points],
+            sx: vec![0.0; max_points],
+            sy: vec![0.0; max_points],
+            sz: vec![0.0; max_points],
             sorted_index: vec![0; max_points],
             sorted_tie: vec![0; max_points],
             point_cell: vec![0; max_points],
@@ -157,7 +163,7 @@ impl KnnGrid {
         for (i, p) in points.iter().enumerate() {
             let c = self.point_cell[i] as usize;
             let slot = self.start[c] as usize;
-            self.sorted[slot] = *p;
+            (self.sx[slot], self.sy[slot], self.sz[slot]) = (p[0], p[1], p[2]);
             self.sorted_index[slot] = i as u32;
             self.sorted_tie[slot] = ids.map_or(i as u32, |ids| ids[i]);
             self.start[c] += 1;
@@ -229,6 +235,11 @@ impl KnnGrid {
     /// The `k` nearest indexed points to `q` (exact; sorted by distance², then index),
     /// written to `index[..m]`, `dist2[..m]` with m = min(k, len()), returned.
     pub fn knn(&self, q: [f32; 3], k: usize, index: &mut [u32], dist2: &mut [f32]) -> usize {
+        knn_dispatch(self, q, k, index, dist2)
+    }
+
+    #[inline(always)]
+    fn knn_inline(&self, q: [f32; 3], k: usize, index: &mut [u32], dist2: &mut [f32]) -> usize {
         let k = k.min(self.n).min(index.len()).min(dist2.len()).min(MAX_K);
         if k == 0 {
             return 0;
@@ -291,7 +302,7 @@ impl KnnGrid {
     }
 
     /// The sorted-array range of the cells x0..=x1 of row (y, z): contiguous.
-    #[inline]
+    #[inline(always)]
     fn run(&self, x0: isize, x1: isize, y: isize, z: isize) -> (usize, usize) {
         let row = (z as usize * self.dims[1] + y as usize) * self.dims[0];
         (
@@ -301,7 +312,7 @@ impl KnnGrid {
     }
 
     /// Offers the points of `range` to the sorted top-k `index`/`dist2`/`keys`.
-    #[inline]
+    #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     fn scan(
         &self,
@@ -313,32 +324,50 @@ impl KnnGrid {
         keys: &mut [u32; MAX_K],
         found: &mut usize,
     ) {
-        for s in a..b {
-            let p = self.sorted[s];
-            let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
-            let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
-            let key = self.sorted_tie[s];
-            if *found == k && !before(d2, key, dist2[k - 1], keys[k - 1]) {
-                continue;
+        let mut s = a;
+        while s < b {
+            let e = (s + 16).min(b);
+            let len = e - s;
+            let mut d2 = [f32::INFINITY; 16];
+            let (xs, ys, zs) = (&self.sx[s..e], &self.sy[s..e], &self.sz[s..e]);
+            for i in 0..len {
+                let (dx, dy, dz) = (xs[i] - q[0], ys[i] - q[1], zs[i] - q[2]);
+                d2[i] = dx * dx + dy * dy + dz * dz;
             }
-            let mut j = if *found < k {
-                *found += 1;
-                *found - 1
+            let worst = if *found == k {
+                dist2[k - 1]
             } else {
-                k - 1
+                f32::INFINITY
             };
-            while j > 0 && before(d2, key, dist2[j - 1], keys[j - 1]) {
-                dist2[j] = dist2[j - 1];
-                index[j] = index[j - 1];
-                keys[j] = keys[j - 1];
-                j -= 1;
+            for (i, &d) in d2.iter().enumerate().take(len) {
+                if d > worst {
+                    continue;
+                }
+                let key = self.sorted_tie[s + i];
+                if *found == k && !before(d, key, dist2[k - 1], keys[k - 1]) {
+                    continue;
+                }
+                let mut j = if *found < k {
+                    *found += 1;
+                    *found - 1
+                } else {
+                    k - 1
+                };
+                while j > 0 && before(d, key, dist2[j - 1], keys[j - 1]) {
+                    dist2[j] = dist2[j - 1];
+                    index[j] = index[j - 1];
+                    keys[j] = keys[j - 1];
+                    j -= 1;
+                }
+                dist2[j] = d;
+                index[j] = self.sorted_index[s + i];
+                keys[j] = key;
             }
-            dist2[j] = d2;
-            index[j] = self.sorted_index[s];
-            keys[j] = key;
+            s = e;
         }
     }
 
+    #[inline(always)]
     /// Lower bound on the distance from `q` to any cell outside ring `r` around `c`,
     /// or `None` when no such cell exists. Slack absorbs rounding in cell assignment.
     fn unvisited_bound(&self, q: [f32; 3], c: [usize; 3], r: usize) -> Option<f32> {
@@ -364,6 +393,16 @@ impl KnnGrid {
         let (mut i, mut d) = ([0u32], [0f32]);
         (self.knn(q, 1, &mut i, &mut d) == 1).then_some((i[0], d[0]))
     }
+}
+
+/// The query compiled for several instruction sets, chosen at run time.
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+fn knn_dispatch(g: &KnnGrid, q: [f32; 3], k: usize, index: &mut [u32], dist2: &mut [f32]) -> usize {
+    g.knn_inline(q, k, index, dist2)
 }
 
 /// Smallest cell edge h (by bisection) with Π_a (⌊e_a/h⌋ + 1) ≤ budget.
