@@ -5,6 +5,9 @@
 //! sized at construction for a fixed particle capacity, and a step makes no heap
 //! allocation after warm-up.
 
+// Index loops mirror the SPEC formulas in kernels and the f64 reference.
+#![allow(clippy::needless_range_loop)]
+
 pub mod config;
 pub mod dynamics;
 pub mod error;

@@ -112,7 +112,7 @@ pub fn serialize_tensors(
     );
     let mut json = serde_json::to_vec(&serde_json::Value::Object(header)).unwrap();
     // Data starts at 8 + header length: pad the header with spaces to alignment.
-    while (8 + json.len()) % FILE_ALIGNMENT != 0 {
+    while !(8 + json.len()).is_multiple_of(FILE_ALIGNMENT) {
         json.push(b' ');
     }
     let mut out = Vec::with_capacity(8 + json.len() + data.len());
@@ -222,11 +222,11 @@ pub fn read_f32(st: &SafeTensors<'_>, name: &str) -> Result<(Vec<usize>, Vec<f32
     Ok((shape, values))
 }
 
+/// Shape and values of an index tensor.
+pub type IndexTensor = (Vec<usize>, Vec<u32>);
+
 /// Reads an index tensor (U32, I64 or I32) as u32, rejecting negative or huge values.
-pub fn read_indices(
-    st: &SafeTensors<'_>,
-    name: &str,
-) -> Result<Option<(Vec<usize>, Vec<u32>)>, String> {
+pub fn read_indices(st: &SafeTensors<'_>, name: &str) -> Result<Option<IndexTensor>, String> {
     let Ok(view) = st.tensor(name) else {
         return Ok(None);
     };

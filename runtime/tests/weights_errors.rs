@@ -105,7 +105,7 @@ fn each_defect_has_its_own_error() {
         |n, s, d| {
             if n == HEAD {
                 s[1] += 1;
-                d.extend(std::iter::repeat(0.0).take(s[0]));
+                d.extend(std::iter::repeat_n(0.0, s[0]));
             }
             true
         },

@@ -7,6 +7,7 @@
 //!   edge (4P edges), the `x_i(A+C) + b` term once per anchor;
 //! - update MLP: `h_p·U_h + f'_a·U_f + (x_p−x_a)·U_r + b`; the `f'_a·U_f` term once
 //!   per anchor.
+//!
 //! The kNN of an anchor tile, its edge logits, softmax, aggregation and the anchor
 //! term are fused in one task; the update of a point tile in another.
 

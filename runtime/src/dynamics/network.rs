@@ -12,7 +12,7 @@ use super::neighbor_attender::NeighborAttender;
 /// How the scene tokens of one input timestep become D-wide.
 pub enum StepEncoder {
     /// `interlacer`: a Neighbor-Attender `F+3 → D`.
-    NeighborAttender(NeighborAttender),
+    NeighborAttender(Box<NeighborAttender>),
     /// `performer-pct`: a linear embedding `F+3 → D`.
     Embed(Linear),
 }
@@ -71,12 +71,12 @@ impl AttentionNetwork {
             let p = step_prefix(t);
             StepStage {
                 encoder: if interlacer {
-                    StepEncoder::NeighborAttender(NeighborAttender::load(
+                    StepEncoder::NeighborAttender(Box::new(NeighborAttender::load(
                         w,
                         &format!("{p}.na"),
                         token,
                         d,
-                    ))
+                    )))
                 } else {
                     StepEncoder::Embed(linear(w, &format!("{p}.embed"), d, token))
                 },

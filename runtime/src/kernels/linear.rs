@@ -75,33 +75,3 @@ pub fn gemm(x: &[f32], k: usize, w: MatRef<'_, f32>, out: &mut [f32], accum: Acc
     let dst = MatMut::from_row_major_slice_mut(&mut out[..rows * n], rows, n);
     matmul(dst, accum, lhs, w, 1.0, Par::Seq);
 }
-
-/// As [`gemm`] with strided rows: `x` rows are `x_stride` apart, `out` rows `out_stride`.
-pub fn gemm_strided(
-    x: &[f32],
-    rows: usize,
-    k: usize,
-    x_stride: usize,
-    w: MatRef<'_, f32>,
-    out: &mut [f32],
-    out_stride: usize,
-    accum: Accum,
-) {
-    if rows == 0 {
-        return;
-    }
-    let n = w.ncols();
-    let lhs = MatRef::from_row_major_slice_with_stride(
-        &x[..(rows - 1) * x_stride + k],
-        rows,
-        k,
-        x_stride,
-    );
-    let dst = MatMut::from_row_major_slice_with_stride_mut(
-        &mut out[..(rows - 1) * out_stride + n],
-        rows,
-        n,
-        out_stride,
-    );
-    matmul(dst, accum, lhs, w, 1.0, Par::Seq);
-}
