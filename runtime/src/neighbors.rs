@@ -254,38 +254,15 @@ impl KnnGrid {
             for z in (cz - r).max(0)..=(cz + r).min(nz - 1) {
                 for y in (cy - r).max(0)..=(cy + r).min(ny - 1) {
                     let (x0, x1) = ((cx - r).max(0), (cx + r).min(nx - 1));
+                    let mut top = TopK { index: &mut *index, dist2: &mut *dist2, keys: &mut keys, found: &mut found, k };
                     if (z - cz).abs() == r || (y - cy).abs() == r {
-                        self.scan(
-                            self.run(x0, x1, y, z),
-                            q,
-                            k,
-                            index,
-                            dist2,
-                            &mut keys,
-                            &mut found,
-                        );
+                        self.scan_row(x0, x1, y, z, q, &mut top);
                     } else {
                         if cx - r >= 0 {
-                            self.scan(
-                                self.run(cx - r, cx - r, y, z),
-                                q,
-                                k,
-                                index,
-                                dist2,
-                                &mut keys,
-                                &mut found,
-                            );
+                            self.scan_row(cx - r, cx - r, y, z, q, &mut top);
                         }
                         if cx + r < nx && r > 0 {
-                            self.scan(
-                                self.run(cx + r, cx + r, y, z),
-                                q,
-                                k,
-                                index,
-                                dist2,
-                                &mut keys,
-                                &mut found,
-                            );
+                            self.scan_row(cx + r, cx + r, y, z, q, &mut top);
                         }
                     }
                 }
@@ -299,6 +276,40 @@ impl KnnGrid {
             }
         }
         found
+    }
+
+    /// Distance along axis `a` from `q` to cell slab `c` (minus rounding slack).
+    #[inline(always)]
+    fn gap(&self, a: usize, c: isize, q: f32) -> f32 {
+        let lo = self.origin[a] + c as f32 * self.cell;
+        let g = (lo - q).max(q - (lo + self.cell)).max(0.0);
+        (g - 1e-4 * self.cell).max(0.0)
+    }
+
+    /// Scans cells x0..=x1 of row (y, z), skipping what cannot beat the current
+    /// k-th distance: the whole row when its (y, z) gap is too far, else the x cells
+    /// outside the reachable interval. Exact: skipped points are strictly farther.
+    #[inline(always)]
+    fn scan_row(&self, x0: isize, x1: isize, y: isize, z: isize, q: [f32; 3], top: &mut TopK<'_>) {
+        let (mut x0, mut x1) = (x0, x1);
+        if *top.found == top.k {
+            let worst = top.dist2[top.k - 1];
+            let (gy, gz) = (self.gap(1, y, q[1]), self.gap(2, z, q[2]));
+            let g = gy * gy + gz * gz;
+            if g > worst {
+                return;
+            }
+            let reach = (worst - g).sqrt() * (1.0 + 1e-5) + 1e-4 * self.cell;
+            let lo = ((q[0] - reach - self.origin[0]) * self.inv_cell).floor();
+            let hi = ((q[0] + reach - self.origin[0]) * self.inv_cell).floor();
+            x0 = x0.max(lo.max(-1.0) as isize);
+            x1 = x1.min(hi.min(self.dims[0] as f32) as isize);
+            if x0 > x1 {
+                return;
+            }
+        }
+        let run = self.run(x0, x1, y, z);
+        self.scan(run, q, top.k, top.index, top.dist2, top.keys, top.found);
     }
 
     /// The sorted-array range of the cells x0..=x1 of row (y, z): contiguous.
@@ -403,6 +414,15 @@ impl KnnGrid {
 ))]
 fn knn_dispatch(g: &KnnGrid, q: [f32; 3], k: usize, index: &mut [u32], dist2: &mut [f32]) -> usize {
     g.knn_inline(q, k, index, dist2)
+}
+
+/// The running top-k of a query.
+struct TopK<'a> {
+    index: &'a mut [u32],
+    dist2: &'a mut [f32],
+    keys: &'a mut [u32; MAX_K],
+    found: &'a mut usize,
+    k: usize,
 }
 
 /// Smallest cell edge h (by bisection) with Π_a (⌊e_a/h⌋ + 1) ≤ budget.
