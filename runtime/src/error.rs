@@ -80,6 +80,51 @@ pub enum InputError {
     DuplicateIndex { what: &'static str, index: usize },
     #[error("{0}")]
     Other(String),
+    #[error("camera {camera}: {what} has {found} elements, expected {expected} for {height}×{width}")]
+    ImageSize {
+        camera: usize,
+        what: &'static str,
+        height: usize,
+        width: usize,
+        expected: usize,
+        found: usize,
+    },
+    #[error("camera {camera}: image {height}×{width} is not divisible by {multiple} (the U-Net pools three times)")]
+    ImageNotDivisible {
+        camera: usize,
+        height: usize,
+        width: usize,
+        multiple: usize,
+    },
+    #[error("camera {camera}: image {height}×{width} exceeds the capacity {max_height}×{max_width} set at construction")]
+    ImageTooLarge {
+        camera: usize,
+        height: usize,
+        width: usize,
+        max_height: usize,
+        max_width: usize,
+    },
+    #[error("camera {camera}: invalid intrinsics ({reason})")]
+    Intrinsics { camera: usize, reason: String },
+    #[error("camera {camera}: camera-to-world matrix is not a rigid transform ({reason})")]
+    NonRigidPose { camera: usize, reason: String },
+    #[error("camera {camera}: no valid depth (every pixel is 0, non-finite or beyond {max_depth} m)")]
+    NoValidDepth { camera: usize, max_depth: f32 },
+    #[error("no valid point inside the workspace box from any camera; cannot make particles")]
+    NoPointsInWorkspace,
+    #[error("{what}: {found} cameras, expected 1..={max}")]
+    CameraCount {
+        what: &'static str,
+        found: usize,
+        max: usize,
+    },
+    #[error("{what}: occupancy grid of {cells} cells over the particles' bounding box exceeds the capacity of {capacity} cells (particles spread over {extent_m:?} m)")]
+    GridTooLarge {
+        what: &'static str,
+        cells: usize,
+        capacity: usize,
+        extent_m: [f32; 3],
+    },
 }
 
 #[derive(Debug, Error)]

@@ -10,11 +10,13 @@
 
 pub mod config;
 pub mod dynamics;
+pub mod encode;
 pub mod error;
 pub mod kernels;
 pub mod neighbors;
 pub mod parallel;
 pub mod reference;
+pub mod render;
 pub mod rng;
 pub mod schema;
 pub mod scratch;

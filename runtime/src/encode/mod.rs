@@ -1,0 +1,12 @@
+//! Observations → particles (SPEC.md §1). Kinematic particles (§2) live in
+//! `crate::dynamics::kinematic`.
+
+pub mod camera;
+pub mod conv;
+pub mod encoder;
+pub mod observation;
+pub mod unet;
+
+pub use camera::{validate_pose, Camera, Intrinsics, Pose};
+pub use encoder::{EncodeStats, Encoder};
+pub use observation::{depth_is_valid, Depth, Observation, SIDE_MULTIPLE};

@@ -1,0 +1,13 @@
+//! Particles → images (SPEC.md §4): rays, sample placement on the particles'
+//! occupancy grid, 16-NN annular kernel features, the NeRF MLP, compositing against
+//! white; PNG and PLY output.
+
+pub mod composite;
+pub mod features;
+pub mod occupancy;
+pub mod renderer;
+
+pub use composite::{composite, RayResult};
+pub use features::sample_features;
+pub use occupancy::{SampleParams, SamplePlacement};
+pub use renderer::{RenderStats, Renderer, DEFAULT_GRID_CELLS, RAYS_PER_TASK};
