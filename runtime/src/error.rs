@@ -135,6 +135,8 @@ pub enum Error {
     Weights(#[from] WeightsError),
     #[error(transparent)]
     Input(#[from] InputError),
+    #[error("writing {path}: {reason}")]
+    Output { path: String, reason: String },
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -182,6 +182,10 @@ impl Conv3x3 {
             macro_rules! go {
                 ($v:literal) => {
                     match n {
+                        12 => kernel::<12, $v>(self.simd, inp, cs, pitch, cin, w, acc),
+                        11 => kernel::<11, $v>(self.simd, inp, cs, pitch, cin, w, acc),
+                        10 => kernel::<10, $v>(self.simd, inp, cs, pitch, cin, w, acc),
+                        9 => kernel::<9, $v>(self.simd, inp, cs, pitch, cin, w, acc),
                         8 => kernel::<8, $v>(self.simd, inp, cs, pitch, cin, w, acc),
                         7 => kernel::<7, $v>(self.simd, inp, cs, pitch, cin, w, acc),
                         6 => kernel::<6, $v>(self.simd, inp, cs, pitch, cin, w, acc),

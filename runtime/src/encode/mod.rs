@@ -1,12 +1,15 @@
 //! Observations → particles (SPEC.md §1). Kinematic particles (§2) live in
 //! `crate::dynamics::kinematic`.
 
+pub mod bench;
 pub mod camera;
 pub mod conv;
 pub mod encoder;
 pub mod observation;
+pub mod synthetic;
 pub mod unet;
 
 pub use camera::{validate_pose, Camera, Intrinsics, Pose};
 pub use encoder::{EncodeStats, Encoder};
 pub use observation::{depth_is_valid, Depth, Observation, SIDE_MULTIPLE};
+pub use synthetic::{look_at, render_view, rig_camera, SyntheticView};

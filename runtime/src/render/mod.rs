@@ -2,8 +2,10 @@
 //! occupancy grid, 16-NN annular kernel features, the NeRF MLP, compositing against
 //! white; PNG and PLY output.
 
+pub mod bench;
 pub mod composite;
 pub mod features;
+pub mod image;
 pub mod occupancy;
 pub mod renderer;
 
@@ -11,3 +13,4 @@ pub use composite::{composite, RayResult};
 pub use features::sample_features;
 pub use occupancy::{SampleParams, SamplePlacement};
 pub use renderer::{RenderStats, Renderer, DEFAULT_GRID_CELLS, RAYS_PER_TASK};
+pub use image::{psnr, write_ply, RgbImage};

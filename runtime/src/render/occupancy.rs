@@ -112,12 +112,13 @@ impl SamplePlacement {
         let cells = cells.unwrap_or(0);
         self.lo = std::array::from_fn(|a| lo[a] - 1);
         self.dims = dims;
+        let (cell, lo) = (self.cell, self.lo);
         let core = &mut self.tmp[..cells];
         core.fill(0);
         let [dx, dy, _] = dims;
         for p in points {
-            let c = self.cell_of(*p);
-            let i = [0, 1, 2].map(|a| (c[a] - self.lo[a]) as usize);
+            let c: [i64; 3] = std::array::from_fn(|a| (p[a] / cell).floor() as i64);
+            let i = [0, 1, 2].map(|a| (c[a] - lo[a]) as usize);
             core[(i[2] * dy + i[1]) * dx + i[0]] = 1;
         }
         // Separable dilation: x into `occupied`, y back into `tmp`, z into `occupied`.

@@ -62,6 +62,7 @@ pub struct Renderer {
     placement: SamplePlacement,
     knn: KnnGrid,
     tiles: PerThread<Tile>,
+    threads: usize,
     max_particles: usize,
 }
 
@@ -114,6 +115,7 @@ impl Renderer {
                 rays_with_samples: 0,
                 samples: 0,
             }),
+            threads: threads.max(1),
             max_particles,
         }
     }
@@ -224,7 +226,7 @@ impl Renderer {
     }
 
     fn tiles_len(&self) -> usize {
-        self.tiles.len()
+        self.threads
     }
 
     /// MLP multiply-adds ×2 plus ~6 FLOPs per neighbour, kernel and feature.

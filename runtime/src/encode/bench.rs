@@ -1,0 +1,105 @@
+//! Timing harness for `hdvpd bench --stage encode|render`: runs a stage on synthetic
+//! inputs and reports latency percentiles, allocations per call and GFLOP/s. The
+//! binary owns the counting allocator and passes its counter in.
+
+use std::time::Instant;
+
+use serde::Serialize;
+
+use super::encoder::Encoder;
+use super::observation::{Depth, Observation};
+use super::synthetic::{render_view, rig_camera, SyntheticView};
+use crate::error::InputError;
+use crate::parallel::ThreadPool;
+use crate::weights::Weights;
+
+/// One line of the benchmark table (`--json` prints it as an object).
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchRow {
+    pub stage: &'static str,
+    pub cameras: usize,
+    pub height: usize,
+    pub width: usize,
+    pub particles: usize,
+    pub threads: usize,
+    pub iterations: usize,
+    pub p50_ms: f64,
+    pub p99_ms: f64,
+    pub allocs_per_call: f64,
+    pub flops: u64,
+    pub gflops: f64,
+}
+
+impl BenchRow {
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("bench row serializes")
+    }
+}
+
+/// p50 and p99 of durations in ms.
+pub fn percentiles(times_ms: &mut [f64]) -> (f64, f64) {
+    times_ms.sort_by(f64::total_cmp);
+    let n = times_ms.len();
+    if n == 0 {
+        return (0.0, 0.0);
+    }
+    let p99 = ((0.99 * n as f64).ceil() as usize).clamp(1, n) - 1;
+    (times_ms[n / 2], times_ms[p99])
+}
+
+/// Synthetic views of the fixed rig.
+pub fn synthetic_views(cameras: usize, height: usize, width: usize) -> Vec<SyntheticView> {
+    (0..cameras)
+        .map(|c| render_view(&rig_camera(c, height, width)))
+        .collect()
+}
+
+/// Times `iterations` encodes (after one warm-up) of `cameras` synthetic views.
+pub fn bench_encode(
+    pool: &ThreadPool,
+    weights: &Weights,
+    cameras: usize,
+    height: usize,
+    width: usize,
+    particles: usize,
+    iterations: usize,
+    allocations: &dyn Fn() -> u64,
+) -> Result<BenchRow, InputError> {
+    let views = synthetic_views(cameras, height, width);
+    let obs: Vec<Observation<'_>> = views
+        .iter()
+        .map(|v| Observation {
+            camera: v.camera,
+            rgb: &v.rgb,
+            depth: Depth::Meters(&v.depth),
+        })
+        .collect();
+    let mut enc = Encoder::new(weights, height, width, cameras, particles);
+    let f = enc.feature_dim();
+    let mut x = vec![[0f32; 3]; particles];
+    let mut feat = vec![0f32; particles * f];
+    let stats = enc.encode(pool, &obs, 0, &mut x, &mut feat)?;
+    let mut times = Vec::with_capacity(iterations);
+    let a0 = allocations();
+    for i in 0..iterations {
+        let t = Instant::now();
+        enc.encode(pool, &obs, i as u64, &mut x, &mut feat)?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let allocs = (allocations() - a0) as f64 / iterations.max(1) as f64;
+    let (p50, p99) = percentiles(&mut times);
+    Ok(BenchRow {
+        stage: "encode",
+        cameras,
+        height,
+        width,
+        particles,
+        threads: pool.threads(),
+        iterations,
+        p50_ms: p50,
+        p99_ms: p99,
+        allocs_per_call: allocs,
+        flops: stats.flops,
+        gflops: stats.flops as f64 / (p50 * 1e6),
+    })
+}

@@ -1,0 +1,230 @@
+//! The encoder's 3×3 conv (fused ReLU, pooled and upsampled outputs) and the whole
+//! U-Net against naive f64 loops written from SPEC.md §1, on fresh random inputs.
+//! Tolerance: max |err| / max |ref| < 1e-5 (f32 accumulation over ≤ 9·C_in terms).
+
+use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
+use hdvpd_runtime::encode::conv::{Conv3x3, FeatureMap, Output};
+use hdvpd_runtime::encode::unet::UNet;
+use hdvpd_runtime::parallel::ThreadPool;
+use hdvpd_runtime::rng::SplitMix64;
+use hdvpd_runtime::Weights;
+
+/// Channels-first f64 image.
+struct Img {
+    c: usize,
+    h: usize,
+    w: usize,
+    v: Vec<f64>,
+}
+
+impl Img {
+    fn at(&self, c: usize, y: isize, x: isize) -> f64 {
+        if y < 0 || x < 0 || y >= self.h as isize || x >= self.w as isize {
+            0.0
+        } else {
+            self.v[(c * self.h + y as usize) * self.w + x as usize]
+        }
+    }
+}
+
+fn conv_ref(x: &Img, w: &[f32], b: &[f32], cout: usize) -> Img {
+    let mut v = vec![0.0; cout * x.h * x.w];
+    for o in 0..cout {
+        for y in 0..x.h {
+            for xx in 0..x.w {
+                let mut s = b[o] as f64;
+                for i in 0..x.c {
+                    for ky in 0..3 {
+                        for kx in 0..3 {
+                            s += w[((o * x.c + i) * 3 + ky) * 3 + kx] as f64
+                                * x.at(i, y as isize + ky as isize - 1, xx as isize + kx as isize - 1);
+                        }
+                    }
+                }
+                v[(o * x.h + y) * x.w + xx] = s.max(0.0);
+            }
+        }
+    }
+    Img { c: cout, h: x.h, w: x.w, v }
+}
+
+fn pool_ref(x: &Img) -> Img {
+    let (h, w) = (x.h / 2, x.w / 2);
+    let mut v = vec![0.0; x.c * h * w];
+    for c in 0..x.c {
+        for y in 0..h {
+            for xx in 0..w {
+                let mut m = f64::NEG_INFINITY;
+                for (dy, dx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+                    m = m.max(x.at(c, (2 * y + dy) as isize, (2 * xx + dx) as isize));
+                }
+                v[(c * h + y) * w + xx] = m;
+            }
+        }
+    }
+    Img { c: x.c, h, w, v }
+}
+
+fn up_ref(x: &Img) -> Img {
+    let (h, w) = (x.h * 2, x.w * 2);
+    let mut v = vec![0.0; x.c * h * w];
+    for c in 0..x.c {
+        for y in 0..h {
+            for xx in 0..w {
+                v[(c * h + y) * w + xx] = x.at(c, (y / 2) as isize, (xx / 2) as isize);
+            }
+        }
+    }
+    Img { c: x.c, h, w, v }
+}
+
+fn cat(a: &Img, b: &Img) -> Img {
+    let mut v = a.v.clone();
+    v.extend_from_slice(&b.v);
+    Img { c: a.c + b.c, h: a.h, w: a.w, v }
+}
+
+fn random(rng: &mut SplitMix64, n: usize, scale: f64) -> Vec<f32> {
+    (0..n).map(|_| ((rng.next_f64() * 2.0 - 1.0) * scale) as f32).collect()
+}
+
+fn load(map: &mut FeatureMap, x: &Img) {
+    map.set_size(x.h, x.w);
+    for y in 0..x.h {
+        for xx in 0..x.w {
+            for c in 0..x.c {
+                map.pixel_mut(y, xx)[c] = x.at(c, y as isize, xx as isize) as f32;
+            }
+        }
+    }
+}
+
+/// max |map[off..off+c] − ref| / max |ref|.
+fn rel_err(map: &FeatureMap, off: usize, r: &Img) -> f64 {
+    assert_eq!((map.height(), map.width()), (r.h, r.w));
+    let (mut e, mut m) = (0.0f64, 1e-12f64);
+    for c in 0..r.c {
+        for y in 0..r.h {
+            for x in 0..r.w {
+                let want = r.at(c, y as isize, x as isize);
+                let got = map.pixel(y, x)[off + c] as f64;
+                e = e.max((got - want).abs());
+                m = m.max(want.abs());
+            }
+        }
+    }
+    e / m
+}
+
+#[test]
+fn conv_pool_and_upsample_match_naive_f64() {
+    let mut rng = SplitMix64::new(11);
+    for threads in [1, 2] {
+        let pool = ThreadPool::new(threads);
+        // (cin, cout, h, w): 16- and 32-wide channel blocks, a mixed 32+16 split,
+        // widths that leave partial pixel tiles, C_in = 3 like the first layer.
+        for &(cin, cout, h, w) in &[(3, 8, 6, 10), (5, 32, 4, 12), (7, 40, 8, 6), (16, 64, 2, 18)] {
+            let x = Img { c: cin, h, w, v: random(&mut rng, cin * h * w, 1.0).iter().map(|&v| v as f64).collect() };
+            let wt = random(&mut rng, cout * cin * 9, 0.5);
+            let b = random(&mut rng, cout, 0.2);
+            let conv = Conv3x3::new(&wt, &b, cin, cout);
+            let mut input = FeatureMap::with_capacity(h, w, cin + 2); // stride > cin
+            load(&mut input, &x);
+            let want = conv_ref(&x, &wt, &b, cout);
+
+            let off = 3;
+            let mut out = FeatureMap::with_capacity(h, w, cout + off + 1);
+            let mut pooled = FeatureMap::with_capacity(h / 2, w / 2, cout);
+            conv.run(&pool, &input, Output::Pooled { map: &mut out, channel: off, pooled: &mut pooled });
+            let e = rel_err(&out, off, &want);
+            assert!(e < 1e-5, "conv {cin}->{cout} {h}x{w}: rel err {e}");
+            let e = rel_err(&pooled, 0, &pool_ref(&want));
+            assert!(e < 1e-5, "pool {cin}->{cout}: rel err {e}");
+
+            let mut up = FeatureMap::with_capacity(2 * h, 2 * w, cout + 1);
+            conv.run(&pool, &input, Output::Upsampled { map: &mut up, channel: 1 });
+            let e = rel_err(&up, 1, &up_ref(&want));
+            assert!(e < 1e-5, "upsampled {cin}->{cout}: rel err {e}");
+
+            // Plain output, and a relu'd negative bias really clips.
+            let mut plain = FeatureMap::with_capacity(h, w, cout);
+            conv.run(&pool, &input, Output::Plain { map: &mut plain, channel: 0 });
+            assert!(rel_err(&plain, 0, &want) < 1e-5);
+        }
+    }
+}
+
+/// The U-Net of SPEC.md §1 in f64, straight from the text.
+fn unet_ref(weights: &Weights, rgb: &[u8], h: usize, w: usize) -> Img {
+    let c = weights.config().encoder.channels;
+    let x = Img {
+        c: 3,
+        h,
+        w,
+        v: (0..3 * h * w).map(|i| {
+            let (ch, p) = (i / (h * w), i % (h * w));
+            rgb[p * 3 + ch] as f64 / 255.0
+        }).collect(),
+    };
+    let block = |name: &str, x: &Img, cout: usize| {
+        let a = conv_ref(x, weights.get(&format!("encoder.{name}.conv0.weight")), weights.get(&format!("encoder.{name}.conv0.bias")), cout);
+        conv_ref(&a, weights.get(&format!("encoder.{name}.conv1.weight")), weights.get(&format!("encoder.{name}.conv1.bias")), cout)
+    };
+    let b0 = block("down0", &x, c[0]);
+    let b1 = block("down1", &pool_ref(&b0), c[1]);
+    let b2 = block("down2", &pool_ref(&b1), c[2]);
+    let b3 = block("down3", &pool_ref(&b2), c[3]);
+    let u0 = block("up0", &b3, c[4]);
+    let u1 = block("up1", &cat(&up_ref(&u0), &b2), c[5]);
+    let u2 = block("up2", &cat(&up_ref(&u1), &b1), c[6]);
+    let u3 = block("up3", &cat(&up_ref(&u2), &b0), c[7]);
+    // 1×1 output conv, no activation.
+    let f = weights.config().feature_dim;
+    let (ow, ob) = (weights.get("encoder.out.weight"), weights.get("encoder.out.bias"));
+    let mut v = vec![0.0; f * h * w];
+    for o in 0..f {
+        for p in 0..h * w {
+            let mut s = ob[o] as f64;
+            for i in 0..c[7] {
+                s += ow[o * c[7] + i] as f64 * u3.v[i * h * w + p];
+            }
+            v[o * h * w + p] = s;
+        }
+    }
+    Img { c: f, h, w, v }
+}
+
+#[test]
+fn unet_matches_naive_f64_and_is_thread_count_independent() {
+    let mut cfg = ModelConfig::preset(Preset::Small, Variant::Interlacer);
+    cfg.encoder.channels = [8, 16, 24, 32, 40, 24, 16, 8];
+    let weights = Weights::init(&cfg, 5, true);
+    let (h, w) = (16, 24);
+    let mut rng = SplitMix64::new(3);
+    let rgb: Vec<u8> = (0..h * w * 3).map(|_| rng.below(256) as u8).collect();
+    let want = unet_ref(&weights, &rgb, h, w);
+    let f = cfg.feature_dim;
+    let mut results = Vec::new();
+    for threads in [1, 2] {
+        let pool = ThreadPool::new(threads);
+        // Capacity larger than the image: buffers are reused at a smaller size.
+        let mut net = UNet::new(&weights, 32, 40);
+        net.run(&pool, &vec![200u8; 32 * 40 * 3], 32, 40);
+        net.run(&pool, &rgb, h, w);
+        let (mut e, mut m) = (0.0f64, 1e-12f64);
+        let mut got = vec![0.0f32; f * h * w];
+        for y in 0..h {
+            for x in 0..w {
+                net.features_at(y, x, &mut got[(y * w + x) * f..(y * w + x + 1) * f]);
+                for o in 0..f {
+                    let r = want.v[o * h * w + y * w + x];
+                    e = e.max((got[(y * w + x) * f + o] as f64 - r).abs());
+                    m = m.max(r.abs());
+                }
+            }
+        }
+        assert!(e / m < 1e-5, "U-Net rel err {} ({threads} threads)", e / m);
+        results.push(got);
+    }
+    assert_eq!(results[0], results[1], "bits differ between 1 and 2 threads");
+}
