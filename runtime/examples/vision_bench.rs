@@ -27,7 +27,13 @@ static A: Counting = Counting;
 fn main() {
     let a: Vec<String> = std::env::args().collect();
     let num = |i: usize, d: usize| a.get(i).and_then(|s| s.parse().ok()).unwrap_or(d);
-    let (h, w, n, iters, threads) = (num(2, 240), num(3, 320), num(4, 65536), num(5, 5), num(6, 2));
+    let (h, w, n, iters, threads) = (
+        num(2, 240),
+        num(3, 320),
+        num(4, 65536),
+        num(5, 5),
+        num(6, 2),
+    );
     let cfg = ModelConfig::preset(Preset::Paper, Variant::Interlacer);
     let weights = Weights::init(&cfg, 1, true);
     let pool = ThreadPool::new(threads);

@@ -80,7 +80,9 @@ pub enum InputError {
     DuplicateIndex { what: &'static str, index: usize },
     #[error("{0}")]
     Other(String),
-    #[error("camera {camera}: {what} has {found} elements, expected {expected} for {height}×{width}")]
+    #[error(
+        "camera {camera}: {what} has {found} elements, expected {expected} for {height}×{width}"
+    )]
     ImageSize {
         camera: usize,
         what: &'static str,
@@ -108,7 +110,9 @@ pub enum InputError {
     Intrinsics { camera: usize, reason: String },
     #[error("camera {camera}: camera-to-world matrix is not a rigid transform ({reason})")]
     NonRigidPose { camera: usize, reason: String },
-    #[error("camera {camera}: no valid depth (every pixel is 0, non-finite or beyond {max_depth} m)")]
+    #[error(
+        "camera {camera}: no valid depth (every pixel is 0, non-finite or beyond {max_depth} m)"
+    )]
     NoValidDepth { camera: usize, max_depth: f32 },
     #[error("no valid point inside the workspace box from any camera; cannot make particles")]
     NoPointsInWorkspace,

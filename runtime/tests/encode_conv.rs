@@ -37,7 +37,11 @@ fn conv_ref(x: &Img, w: &[f32], b: &[f32], cout: usize) -> Img {
                     for ky in 0..3 {
                         for kx in 0..3 {
                             s += w[((o * x.c + i) * 3 + ky) * 3 + kx] as f64
-                                * x.at(i, y as isize + ky as isize - 1, xx as isize + kx as isize - 1);
+                                * x.at(
+                                    i,
+                                    y as isize + ky as isize - 1,
+                                    xx as isize + kx as isize - 1,
+                                );
                         }
                     }
                 }
@@ -45,7 +49,12 @@ fn conv_ref(x: &Img, w: &[f32], b: &[f32], cout: usize) -> Img {
             }
         }
     }
-    Img { c: cout, h: x.h, w: x.w, v }
+    Img {
+        c: cout,
+        h: x.h,
+        w: x.w,
+        v,
+    }
 }
 
 fn pool_ref(x: &Img) -> Img {
@@ -81,11 +90,18 @@ fn up_ref(x: &Img) -> Img {
 fn cat(a: &Img, b: &Img) -> Img {
     let mut v = a.v.clone();
     v.extend_from_slice(&b.v);
-    Img { c: a.c + b.c, h: a.h, w: a.w, v }
+    Img {
+        c: a.c + b.c,
+        h: a.h,
+        w: a.w,
+        v,
+    }
 }
 
 fn random(rng: &mut SplitMix64, n: usize, scale: f64) -> Vec<f32> {
-    (0..n).map(|_| ((rng.next_f64() * 2.0 - 1.0) * scale) as f32).collect()
+    (0..n)
+        .map(|_| ((rng.next_f64() * 2.0 - 1.0) * scale) as f32)
+        .collect()
 }
 
 fn load(map: &mut FeatureMap, x: &Img) {
@@ -123,33 +139,71 @@ fn conv_pool_and_upsample_match_naive_f64() {
         let pool = ThreadPool::new(threads);
         // (cin, cout, h, w): 16- and 32-wide channel blocks, a mixed 32+16 split,
         // widths that leave partial pixel tiles, C_in = 3 like the first layer.
-        for &(cin, cout, h, w) in &[(3, 8, 6, 10), (5, 32, 4, 12), (7, 40, 8, 6), (16, 64, 2, 18)] {
-            let x = Img { c: cin, h, w, v: random(&mut rng, cin * h * w, 1.0).iter().map(|&v| v as f64).collect() };
+        for &(cin, cout, h, w) in &[
+            (3, 8, 6, 10),
+            (5, 32, 4, 12),
+            (7, 40, 8, 6),
+            (16, 64, 2, 18),
+        ] {
+            let x = Img {
+                c: cin,
+                h,
+                w,
+                v: random(&mut rng, cin * h * w, 1.0)
+                    .iter()
+                    .map(|&v| v as f64)
+                    .collect(),
+            };
             let wt = random(&mut rng, cout * cin * 9, 0.5);
             let b = random(&mut rng, cout, 0.2);
-            let conv = Conv3x3::new(&wt, &b, cin, cout);
-            let mut input = FeatureMap::with_capacity(h, w, cin + 2); // stride > cin
-            load(&mut input, &x);
-            let want = conv_ref(&x, &wt, &b, cout);
+            for portable in [false, true] {
+                let conv = Conv3x3::new(&wt, &b, cin, cout);
+                let conv = if portable { conv.portable() } else { conv };
+                let mut input = FeatureMap::with_capacity(h, w, cin + 2); // stride > cin
+                load(&mut input, &x);
+                let want = conv_ref(&x, &wt, &b, cout);
 
-            let off = 3;
-            let mut out = FeatureMap::with_capacity(h, w, cout + off + 1);
-            let mut pooled = FeatureMap::with_capacity(h / 2, w / 2, cout);
-            conv.run(&pool, &input, Output::Pooled { map: &mut out, channel: off, pooled: &mut pooled });
-            let e = rel_err(&out, off, &want);
-            assert!(e < 1e-5, "conv {cin}->{cout} {h}x{w}: rel err {e}");
-            let e = rel_err(&pooled, 0, &pool_ref(&want));
-            assert!(e < 1e-5, "pool {cin}->{cout}: rel err {e}");
+                let off = 3;
+                let mut out = FeatureMap::with_capacity(h, w, cout + off + 1);
+                let mut pooled = FeatureMap::with_capacity(h / 2, w / 2, cout);
+                conv.run(
+                    &pool,
+                    &input,
+                    Output::Pooled {
+                        map: &mut out,
+                        channel: off,
+                        pooled: &mut pooled,
+                    },
+                );
+                let e = rel_err(&out, off, &want);
+                assert!(e < 1e-5, "conv {cin}->{cout} {h}x{w}: rel err {e}");
+                let e = rel_err(&pooled, 0, &pool_ref(&want));
+                assert!(e < 1e-5, "pool {cin}->{cout}: rel err {e}");
 
-            let mut up = FeatureMap::with_capacity(2 * h, 2 * w, cout + 1);
-            conv.run(&pool, &input, Output::Upsampled { map: &mut up, channel: 1 });
-            let e = rel_err(&up, 1, &up_ref(&want));
-            assert!(e < 1e-5, "upsampled {cin}->{cout}: rel err {e}");
+                let mut up = FeatureMap::with_capacity(2 * h, 2 * w, cout + 1);
+                conv.run(
+                    &pool,
+                    &input,
+                    Output::Upsampled {
+                        map: &mut up,
+                        channel: 1,
+                    },
+                );
+                let e = rel_err(&up, 1, &up_ref(&want));
+                assert!(e < 1e-5, "upsampled {cin}->{cout}: rel err {e}");
 
-            // Plain output, and a relu'd negative bias really clips.
-            let mut plain = FeatureMap::with_capacity(h, w, cout);
-            conv.run(&pool, &input, Output::Plain { map: &mut plain, channel: 0 });
-            assert!(rel_err(&plain, 0, &want) < 1e-5);
+                // Plain output, and a relu'd negative bias really clips.
+                let mut plain = FeatureMap::with_capacity(h, w, cout);
+                conv.run(
+                    &pool,
+                    &input,
+                    Output::Plain {
+                        map: &mut plain,
+                        channel: 0,
+                    },
+                );
+                assert!(rel_err(&plain, 0, &want) < 1e-5);
+            }
         }
     }
 }
@@ -161,14 +215,26 @@ fn unet_ref(weights: &Weights, rgb: &[u8], h: usize, w: usize) -> Img {
         c: 3,
         h,
         w,
-        v: (0..3 * h * w).map(|i| {
-            let (ch, p) = (i / (h * w), i % (h * w));
-            rgb[p * 3 + ch] as f64 / 255.0
-        }).collect(),
+        v: (0..3 * h * w)
+            .map(|i| {
+                let (ch, p) = (i / (h * w), i % (h * w));
+                rgb[p * 3 + ch] as f64 / 255.0
+            })
+            .collect(),
     };
     let block = |name: &str, x: &Img, cout: usize| {
-        let a = conv_ref(x, weights.get(&format!("encoder.{name}.conv0.weight")), weights.get(&format!("encoder.{name}.conv0.bias")), cout);
-        conv_ref(&a, weights.get(&format!("encoder.{name}.conv1.weight")), weights.get(&format!("encoder.{name}.conv1.bias")), cout)
+        let a = conv_ref(
+            x,
+            weights.get(&format!("encoder.{name}.conv0.weight")),
+            weights.get(&format!("encoder.{name}.conv0.bias")),
+            cout,
+        );
+        conv_ref(
+            &a,
+            weights.get(&format!("encoder.{name}.conv1.weight")),
+            weights.get(&format!("encoder.{name}.conv1.bias")),
+            cout,
+        )
     };
     let b0 = block("down0", &x, c[0]);
     let b1 = block("down1", &pool_ref(&b0), c[1]);
@@ -180,7 +246,10 @@ fn unet_ref(weights: &Weights, rgb: &[u8], h: usize, w: usize) -> Img {
     let u3 = block("up3", &cat(&up_ref(&u2), &b0), c[7]);
     // 1×1 output conv, no activation.
     let f = weights.config().feature_dim;
-    let (ow, ob) = (weights.get("encoder.out.weight"), weights.get("encoder.out.bias"));
+    let (ow, ob) = (
+        weights.get("encoder.out.weight"),
+        weights.get("encoder.out.bias"),
+    );
     let mut v = vec![0.0; f * h * w];
     for o in 0..f {
         for p in 0..h * w {
@@ -226,5 +295,8 @@ fn unet_matches_naive_f64_and_is_thread_count_independent() {
         assert!(e / m < 1e-5, "U-Net rel err {} ({threads} threads)", e / m);
         results.push(got);
     }
-    assert_eq!(results[0], results[1], "bits differ between 1 and 2 threads");
+    assert_eq!(
+        results[0], results[1],
+        "bits differ between 1 and 2 threads"
+    );
 }

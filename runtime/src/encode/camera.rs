@@ -43,7 +43,10 @@ impl Intrinsics {
         if !(self.fx > 0.0 && self.fy > 0.0) {
             return Err(InputError::Intrinsics {
                 camera,
-                reason: format!("focal lengths must be > 0, got fx {} fy {}", self.fx, self.fy),
+                reason: format!(
+                    "focal lengths must be > 0, got fx {} fy {}",
+                    self.fx, self.fy
+                ),
             });
         }
         Ok(())
@@ -155,8 +158,7 @@ impl Camera {
         let p = &self.camera_to_world;
         let d = [w[0] - p[0][3], w[1] - p[1][3], w[2] - p[2][3]];
         // Rᵀ·d
-        let c: [f32; 3] =
-            std::array::from_fn(|a| p[0][a] * d[0] + p[1][a] * d[1] + p[2][a] * d[2]);
+        let c: [f32; 3] = std::array::from_fn(|a| p[0][a] * d[0] + p[1][a] * d[1] + p[2][a] * d[2]);
         let k = &self.intrinsics;
         ([k.fx * c[0] / c[2] + k.cx, k.fy * c[1] / c[2] + k.cy], c[2])
     }

@@ -153,6 +153,12 @@ impl Conv3x3 {
         }
     }
 
+    /// Forces the portable kernel (to test it on machines with AVX-512).
+    pub fn portable(mut self) -> Self {
+        self.simd = false;
+        self
+    }
+
     pub fn cin(&self) -> usize {
         self.cin
     }
@@ -271,7 +277,10 @@ struct RawMap {
 impl RawMap {
     fn new(map: &mut FeatureMap, channel: usize, h: usize, w: usize, cout: usize) -> Self {
         map.set_size(h, w);
-        assert!(channel + cout <= map.cs, "output channels exceed the map's stride");
+        assert!(
+            channel + cout <= map.cs,
+            "output channels exceed the map's stride"
+        );
         RawMap {
             ptr: map.data.as_mut_ptr(),
             len: map.data.len(),

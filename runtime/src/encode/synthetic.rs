@@ -73,7 +73,11 @@ pub fn render_view(camera: &Camera) -> SyntheticView {
                 let p = [o[0] + t * d[0], o[1] + t * d[1]];
                 if (-0.1..=1.1).contains(&p[0]) && (-0.1..=1.1).contains(&p[1]) {
                     let check = ((p[0] / 0.1).floor() + (p[1] / 0.1).floor()) as i64 & 1;
-                    let c = if check == 0 { [200, 180, 150] } else { [120, 100, 80] };
+                    let c = if check == 0 {
+                        [200, 180, 150]
+                    } else {
+                        [120, 100, 80]
+                    };
                     best = (t, c);
                 }
             }

@@ -81,8 +81,19 @@ impl UNet {
     pub fn new(weights: &Weights, max_h: usize, max_w: usize) -> Self {
         let cfg = weights.config();
         let c = cfg.encoder.channels;
-        let ins = [3, c[0], c[1], c[2], c[3], c[4] + c[2], c[5] + c[1], c[6] + c[0]];
-        let names = ["down0", "down1", "down2", "down3", "up0", "up1", "up2", "up3"];
+        let ins = [
+            3,
+            c[0],
+            c[1],
+            c[2],
+            c[3],
+            c[4] + c[2],
+            c[5] + c[1],
+            c[6] + c[0],
+        ];
+        let names = [
+            "down0", "down1", "down2", "down3", "up0", "up1", "up2", "up3",
+        ];
         let mut convs = Vec::new();
         for (i, name) in names.iter().enumerate() {
             for (j, cin) in [(0, ins[i]), (1, c[i])] {
@@ -111,7 +122,11 @@ impl UNet {
                 map(2, c[2].max(c[5])),
                 map(3, c[3].max(c[4])),
             ],
-            cat: [map(0, c[6] + c[0]), map(1, c[5] + c[1]), map(2, c[4] + c[2])],
+            cat: [
+                map(0, c[6] + c[0]),
+                map(1, c[5] + c[1]),
+                map(2, c[4] + c[2]),
+            ],
             pooled: [map(1, c[0]), map(2, c[1]), map(3, c[2])],
             b3: map(3, c[3]),
             u3: map(0, c[7]),
@@ -152,24 +167,115 @@ impl UNet {
         let [cat0, cat1, cat2] = &mut self.cat;
         let [p1, p2, p3] = &mut self.pooled;
         // Down path; each block's second conv writes the skip into its cat slice.
-        cv[0].run(pool, &self.rgb, Output::Plain { map: m0, channel: 0 });
+        cv[0].run(
+            pool,
+            &self.rgb,
+            Output::Plain {
+                map: m0,
+                channel: 0,
+            },
+        );
         cv[1].run(pool, m0, pooled(cat0, c[6], p1));
-        cv[2].run(pool, p1, Output::Plain { map: m1, channel: 0 });
+        cv[2].run(
+            pool,
+            p1,
+            Output::Plain {
+                map: m1,
+                channel: 0,
+            },
+        );
         cv[3].run(pool, m1, pooled(cat1, c[5], p2));
-        cv[4].run(pool, p2, Output::Plain { map: m2, channel: 0 });
+        cv[4].run(
+            pool,
+            p2,
+            Output::Plain {
+                map: m2,
+                channel: 0,
+            },
+        );
         cv[5].run(pool, m2, pooled(cat2, c[4], p3));
-        cv[6].run(pool, p3, Output::Plain { map: m3, channel: 0 });
-        cv[7].run(pool, m3, Output::Plain { map: &mut self.b3, channel: 0 });
+        cv[6].run(
+            pool,
+            p3,
+            Output::Plain {
+                map: m3,
+                channel: 0,
+            },
+        );
+        cv[7].run(
+            pool,
+            m3,
+            Output::Plain {
+                map: &mut self.b3,
+                channel: 0,
+            },
+        );
         // Up path; each block's second conv writes its upsampled output into the next
         // level's cat buffer.
-        cv[8].run(pool, &self.b3, Output::Plain { map: m3, channel: 0 });
-        cv[9].run(pool, m3, Output::Upsampled { map: cat2, channel: 0 });
-        cv[10].run(pool, cat2, Output::Plain { map: m2, channel: 0 });
-        cv[11].run(pool, m2, Output::Upsampled { map: cat1, channel: 0 });
-        cv[12].run(pool, cat1, Output::Plain { map: m1, channel: 0 });
-        cv[13].run(pool, m1, Output::Upsampled { map: cat0, channel: 0 });
-        cv[14].run(pool, cat0, Output::Plain { map: m0, channel: 0 });
-        cv[15].run(pool, m0, Output::Plain { map: &mut self.u3, channel: 0 });
+        cv[8].run(
+            pool,
+            &self.b3,
+            Output::Plain {
+                map: m3,
+                channel: 0,
+            },
+        );
+        cv[9].run(
+            pool,
+            m3,
+            Output::Upsampled {
+                map: cat2,
+                channel: 0,
+            },
+        );
+        cv[10].run(
+            pool,
+            cat2,
+            Output::Plain {
+                map: m2,
+                channel: 0,
+            },
+        );
+        cv[11].run(
+            pool,
+            m2,
+            Output::Upsampled {
+                map: cat1,
+                channel: 0,
+            },
+        );
+        cv[12].run(
+            pool,
+            cat1,
+            Output::Plain {
+                map: m1,
+                channel: 0,
+            },
+        );
+        cv[13].run(
+            pool,
+            m1,
+            Output::Upsampled {
+                map: cat0,
+                channel: 0,
+            },
+        );
+        cv[14].run(
+            pool,
+            cat0,
+            Output::Plain {
+                map: m0,
+                channel: 0,
+            },
+        );
+        cv[15].run(
+            pool,
+            m0,
+            Output::Plain {
+                map: &mut self.u3,
+                channel: 0,
+            },
+        );
     }
 
     /// The last block's output (c7 channels) at pixel (y, x), after [`UNet::run`].

@@ -4,8 +4,8 @@ use std::time::Instant;
 
 use super::renderer::{Renderer, DEFAULT_GRID_CELLS};
 use crate::encode::bench::{percentiles, synthetic_views, BenchRow};
-use crate::encode::{Depth, Encoder, Observation};
 use crate::encode::rig_camera;
+use crate::encode::{Depth, Encoder, Observation};
 use crate::error::InputError;
 use crate::parallel::ThreadPool;
 use crate::weights::Weights;

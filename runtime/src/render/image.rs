@@ -76,12 +76,16 @@ impl RgbImage {
     /// Lays out `rows` of images side by side (each row e.g. [prediction, ground
     /// truth, depth]) with a 2-pixel white gutter; all images must share one size.
     pub fn grid(rows: &[Vec<&RgbImage>]) -> Result<Self, InputError> {
-        let first = rows.iter().flatten().next().ok_or(InputError::Other(
-            "image grid: no images".into(),
-        ))?;
+        let first = rows
+            .iter()
+            .flatten()
+            .next()
+            .ok_or(InputError::Other("image grid: no images".into()))?;
         let (w, h) = (first.width, first.height);
         if rows.iter().flatten().any(|i| i.width != w || i.height != h) {
-            return Err(InputError::Other("image grid: images differ in size".into()));
+            return Err(InputError::Other(
+                "image grid: images differ in size".into(),
+            ));
         }
         let cols = rows.iter().map(Vec::len).max().unwrap_or(0);
         let gap = 2;
@@ -104,7 +108,8 @@ impl RgbImage {
 
     pub fn write_png(&self, path: &Path) -> Result<(), Error> {
         let file = std::fs::File::create(path).map_err(|e| out_err(path, e))?;
-        let mut enc = png::Encoder::new(BufWriter::new(file), self.width as u32, self.height as u32);
+        let mut enc =
+            png::Encoder::new(BufWriter::new(file), self.width as u32, self.height as u32);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
         let mut writer = enc.write_header().map_err(|e| out_err(path, e))?;

@@ -155,7 +155,13 @@ impl SamplePlacement {
     }
 
     /// Brute force over all K candidates (the definition; for tests and the trainer).
-    pub fn place_reference(&self, o: [f32; 3], d: [f32; 3], s: &SampleParams, out: &mut [u32]) -> usize {
+    pub fn place_reference(
+        &self,
+        o: [f32; 3],
+        d: [f32; 3],
+        s: &SampleParams,
+        out: &mut [u32],
+    ) -> usize {
         let mut n = 0;
         for k in 0..s.candidates() {
             if n == s.max_samples.min(out.len()) {

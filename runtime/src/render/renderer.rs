@@ -98,7 +98,11 @@ impl Renderer {
             sigma_scale: r.sigma_scale,
             in_dim,
             width,
-            mlp: [lin(0, in_dim, width), lin(1, width, width), lin(2, width, 4)],
+            mlp: [
+                lin(0, in_dim, width),
+                lin(1, width, width),
+                lin(2, width, 4),
+            ],
             placement: SamplePlacement::with_capacity(r.cell, max_cells),
             knn: KnnGrid::with_capacity(max_particles),
             tiles: PerThread::new(threads.max(1), || Tile {
@@ -282,9 +286,21 @@ impl Renderer {
         }
         tile.samples += rows;
         let w = self.width;
-        self.mlp[0].forward(&tile.x[..rows * in_dim], &mut tile.h1[..rows * w], Activation::Relu);
-        self.mlp[1].forward(&tile.h1[..rows * w], &mut tile.h2[..rows * w], Activation::Relu);
-        self.mlp[2].forward(&tile.h2[..rows * w], &mut tile.raw[..rows * 4], Activation::None);
+        self.mlp[0].forward(
+            &tile.x[..rows * in_dim],
+            &mut tile.h1[..rows * w],
+            Activation::Relu,
+        );
+        self.mlp[1].forward(
+            &tile.h1[..rows * w],
+            &mut tile.h2[..rows * w],
+            Activation::Relu,
+        );
+        self.mlp[2].forward(
+            &tile.h2[..rows * w],
+            &mut tile.raw[..rows * 4],
+            Activation::None,
+        );
         let mut row = 0;
         for r in 0..end - start {
             let n = tile.counts[r];
