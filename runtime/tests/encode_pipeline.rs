@@ -148,7 +148,7 @@ fn validation_errors_are_typed() {
     // Every message is one readable line.
     let msg = run(&[]).to_string();
     assert!(!msg.contains('\n') && msg.contains("cameras"), "{msg}");
-    drop(run);
+    let _ = &mut run;
     // Wrong output buffer sizes.
     let o = obs(&v);
     let mut small_f = vec![0f32; 3];

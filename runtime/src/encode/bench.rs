@@ -55,6 +55,7 @@ pub fn synthetic_views(cameras: usize, height: usize, width: usize) -> Vec<Synth
 }
 
 /// Times `iterations` encodes (after one warm-up) of `cameras` synthetic views.
+#[allow(clippy::too_many_arguments)]
 pub fn bench_encode(
     pool: &ThreadPool,
     weights: &Weights,

@@ -330,7 +330,10 @@ impl Sink {
                 channel,
                 pooled,
             } => {
-                assert!(h % 2 == 0 && w % 2 == 0, "pooling needs even sides");
+                assert!(
+                    h.is_multiple_of(2) && w.is_multiple_of(2),
+                    "pooling needs even sides"
+                );
                 Sink {
                     main: RawMap::new(map, channel, h, w, cout),
                     pooled: Some(RawMap::new(pooled, 0, h / 2, w / 2, cout)),
@@ -358,7 +361,7 @@ impl Sink {
         self.main.write(y, x, c0, v, None);
         if let Some(p) = &self.pooled {
             // The first of the four pixels (even row, even column) assigns; the rest max.
-            let first = y % 2 == 0 && x % 2 == 0;
+            let first = y.is_multiple_of(2) && x.is_multiple_of(2);
             p.write(y / 2, x / 2, c0, v, Some(first));
         }
     }

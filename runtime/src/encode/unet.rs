@@ -150,7 +150,7 @@ impl UNet {
     /// Runs the 3×3 part of the network on an `h × w` RGB image (row-major u8 RGB);
     /// afterwards [`UNet::features_at`] gives F features of any pixel.
     pub fn run(&mut self, pool: &ThreadPool, rgb: &[u8], h: usize, w: usize) {
-        assert!(h % 8 == 0 && w % 8 == 0 && rgb.len() == h * w * 3);
+        assert!(h.is_multiple_of(8) && w.is_multiple_of(8) && rgb.len() == h * w * 3);
         self.rgb.set_size(h, w);
         for y in 0..h {
             for x in 0..w {

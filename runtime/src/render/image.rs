@@ -61,9 +61,8 @@ impl RgbImage {
             let s = ((d - lo) / (hi - lo).max(1e-6)).clamp(0.0, 1.0) * 4.0;
             let i = (s.floor() as usize).min(3);
             let f = s - i as f32;
-            for c in 0..3 {
-                let v = STOPS[i][c] * (1.0 - f) + STOPS[i + 1][c] * f;
-                data.push((v * 255.0 + 0.5) as u8);
+            for (a, b) in STOPS[i].iter().zip(&STOPS[i + 1]) {
+                data.push(((a * (1.0 - f) + b * f) * 255.0 + 0.5) as u8);
             }
         }
         RgbImage {

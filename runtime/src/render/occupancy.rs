@@ -201,7 +201,7 @@ impl SamplePlacement {
                 t1 = t1.min(ta.max(tb));
             }
         }
-        if !(t0 <= t1) {
+        if t0.partial_cmp(&t1).is_none_or(|o| o.is_gt()) {
             return 0;
         }
         // DDA from the cell at t0.
