@@ -2,6 +2,7 @@
 
 mod alloc_counter;
 mod bench;
+mod cli_vision;
 mod dynamics_cmd;
 
 use std::path::PathBuf;
@@ -34,10 +35,15 @@ enum Command {
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
-    /// Latency of the dynamics step on synthetic scenes (variant from the weights).
+    /// Latency of a stage on synthetic scenes: the dynamics step (variant from the
+    /// weights), the encoder (2 cameras, 240×320 and 480×640, 65536 particles) or the
+    /// renderer (131072 particles, 120×160 and 480×640).
     Bench {
         #[arg(long)]
         weights: PathBuf,
+        /// dynamics, encode or render.
+        #[arg(long, default_value = "dynamics")]
+        stage: String,
         /// Particle counts, comma-separated.
         #[arg(
             long,
@@ -54,6 +60,8 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    #[command(flatten)]
+    Vision(cli_vision::VisionCommand),
 }
 
 fn main() {
@@ -68,11 +76,16 @@ fn main() {
         } => dynamics_cmd::run(&weights, &input, &output, seed, threads),
         Command::Bench {
             weights,
+            stage,
             particles,
             threads,
             steps,
             json,
-        } => bench::run(&weights, &particles, threads, steps, json),
+        } => match stage.as_str() {
+            "dynamics" => bench::run(&weights, &particles, threads, steps, json),
+            other => cli_vision::bench(other, &weights, threads, steps, json),
+        },
+        Command::Vision(v) => cli_vision::run(v),
     };
     if let Err(e) = result {
         eprintln!("hdvpd: error: {e}");

@@ -141,6 +141,8 @@ pub enum Error {
     Input(#[from] InputError),
     #[error("writing {path}: {reason}")]
     Output { path: String, reason: String },
+    #[error("reading {path}: {reason}")]
+    Read { path: String, reason: String },
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

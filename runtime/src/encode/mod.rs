@@ -5,6 +5,7 @@ pub mod bench;
 pub mod camera;
 pub mod conv;
 pub mod encoder;
+pub mod files;
 pub mod observation;
 pub mod synthetic;
 pub mod unet;

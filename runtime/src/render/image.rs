@@ -120,6 +120,10 @@ impl RgbImage {
 
     /// Reads an 8-bit RGB or RGBA PNG (alpha dropped).
     pub fn read_png(path: &Path) -> Result<Self, Error> {
+        let out_err = |p: &Path, e: std::io::Error| Error::Read {
+            path: p.display().to_string(),
+            reason: e.to_string(),
+        };
         let file = std::fs::File::open(path).map_err(|e| out_err(path, e))?;
         let mut dec = png::Decoder::new(std::io::BufReader::new(file));
         dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);

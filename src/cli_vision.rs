@@ -1,0 +1,459 @@
+//! `hdvpd synth-obs | encode | render | rollout` and `hdvpd bench --stage
+//! encode|render`: the encoder and renderer from the command line.
+//!
+//! Observation directories: `hdvpd_runtime::encode::files` (cameras.json + PNGs).
+//! Particle states: safetensors with `x [N,3]` and `f [N,F]` (f32); `render` also
+//! reads a dynamics output (`x_next`/`f_next`) or input (`x_last`/`f_last`).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
+use hdvpd_runtime::encode::bench::{bench_encode, synthetic_views, BenchRow};
+use hdvpd_runtime::encode::files::{
+    load_observations, read_skeleton_plan, save_observations, LoadedView,
+};
+use hdvpd_runtime::encode::{Camera, Encoder};
+use hdvpd_runtime::parallel::ThreadPool;
+use hdvpd_runtime::render::bench::{bench_render, encoded_scene};
+use hdvpd_runtime::render::{psnr, write_ply, Renderer, RgbImage, DEFAULT_GRID_CELLS};
+use hdvpd_runtime::tensor_file::{self, read_f32, MappedFile, TensorData, TensorOut};
+use hdvpd_runtime::Weights;
+
+use crate::alloc_counter::allocations;
+
+type CliResult<T = ()> = Result<T, Box<dyn std::error::Error>>;
+
+/// A particle state in memory.
+pub struct State {
+    pub x: Vec<[f32; 3]>,
+    pub f: Vec<f32>,
+}
+
+pub fn save_state(path: &Path, s: &State, feature_dim: usize) -> CliResult {
+    let flat: Vec<f32> = s.x.iter().flatten().copied().collect();
+    let n = s.x.len();
+    let tensors = vec![
+        TensorOut {
+            name: "x".into(),
+            shape: vec![n, 3],
+            data: TensorData::F32(&flat),
+        },
+        TensorOut {
+            name: "f".into(),
+            shape: vec![n, feature_dim],
+            data: TensorData::F32(&s.f),
+        },
+    ];
+    tensor_file::write_tensors(path, &tensors, &HashMap::new())?;
+    Ok(())
+}
+
+pub fn load_state(path: &Path, feature_dim: usize) -> CliResult<State> {
+    let file = MappedFile::open(path)?;
+    let (st, _) = file.parse()?;
+    for (xn, fname) in [("x", "f"), ("x_next", "f_next"), ("x_last", "f_last")] {
+        let Ok((sx, x)) = read_f32(&st, xn) else {
+            continue;
+        };
+        let (sf, f) = read_f32(&st, fname)?;
+        let n = x.len() / 3;
+        if sx != [n, 3] || sf != [n, feature_dim] {
+            return Err(format!(
+                "{}: `{xn}` {sx:?} / `{fname}` {sf:?}, expected [N,3] / [N,{feature_dim}]",
+                path.display()
+            )
+            .into());
+        }
+        let x = x.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        return Ok(State { x, f });
+    }
+    Err(format!(
+        "{}: no x/f, x_next/f_next or x_last/f_last tensors",
+        path.display()
+    )
+    .into())
+}
+
+fn encode_dir(
+    enc: &mut Encoder,
+    pool: &ThreadPool,
+    views: &[LoadedView],
+    n: usize,
+    seed: u64,
+) -> CliResult<State> {
+    let obs: Vec<_> = views.iter().map(LoadedView::observation).collect();
+    let mut x = vec![[0f32; 3]; n];
+    let mut f = vec![0f32; n * enc.feature_dim()];
+    enc.encode(pool, &obs, seed, &mut x, &mut f)?;
+    Ok(State { x, f })
+}
+
+fn max_size(views: &[LoadedView]) -> (usize, usize) {
+    views.iter().fold((8, 8), |(h, w), v| {
+        (h.max(v.camera.height), w.max(v.camera.width))
+    })
+}
+
+/// `hdvpd synth-obs`: writes synthetic views of the table-top rig.
+pub fn synth_obs(output: &Path, cameras: usize, height: usize, width: usize) -> CliResult {
+    let views = synthetic_views(cameras, height, width);
+    let refs: Vec<(Camera, &[u8], &[f32])> = views
+        .iter()
+        .map(|v| (v.camera, &v.rgb[..], &v.depth[..]))
+        .collect();
+    save_observations(output, &refs)?;
+    println!(
+        "synth-obs: {cameras} cameras {height}×{width} -> {}",
+        output.display()
+    );
+    Ok(())
+}
+
+/// `hdvpd encode`: observation directory → particle state (+ optional PLY).
+pub fn encode(
+    weights: &Path,
+    obs: &Path,
+    particles: usize,
+    seed: u64,
+    threads: usize,
+    output: &Path,
+    ply: Option<&Path>,
+) -> CliResult {
+    let w = Weights::load(weights)?;
+    let views = load_observations(obs)?;
+    let (h, wd) = max_size(&views);
+    let pool = ThreadPool::new(threads);
+    let mut enc = Encoder::new(&w, h, wd, views.len(), particles);
+    let t = std::time::Instant::now();
+    let s = encode_dir(&mut enc, &pool, &views, particles, seed)?;
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    let fdim = w.config().feature_dim;
+    save_state(output, &s, fdim)?;
+    if let Some(p) = ply {
+        write_ply(p, &s.x, &s.f, fdim, None)?;
+    }
+    println!(
+        "encode: {} cameras -> {particles} particles in {ms:.0} ms (cold) -> {}",
+        views.len(),
+        output.display()
+    );
+    Ok(())
+}
+
+/// Renders `state` from `cam`; returns (RGB image, depth image colour-mapped).
+fn render_images(
+    r: &mut Renderer,
+    pool: &ThreadPool,
+    cam: &Camera,
+    s: &State,
+) -> CliResult<(RgbImage, RgbImage, Vec<f32>)> {
+    let (h, w) = (cam.height, cam.width);
+    let mut rgb = vec![0f32; h * w * 3];
+    let mut depth = vec![0f32; h * w];
+    r.render(pool, cam, &s.x, &s.f, &mut rgb, &mut depth)?;
+    let img = RgbImage::from_f32(w, h, &rgb)?;
+    let dimg = RgbImage::from_depth(w, h, &depth, 0.1, 2.0);
+    Ok((img, dimg, depth))
+}
+
+fn gt_images(v: &LoadedView) -> CliResult<(RgbImage, RgbImage)> {
+    let (h, w) = (v.camera.height, v.camera.width);
+    let gt = RgbImage {
+        width: w,
+        height: h,
+        data: v.rgb.clone(),
+    };
+    let d: Vec<f32> = v.depth_mm.iter().map(|&z| z as f32 * 1e-3).collect();
+    Ok((gt, RgbImage::from_depth(w, h, &d, 0.1, 2.0)))
+}
+
+/// `hdvpd render`: a state seen by camera `camera` of `obs`, as a strip
+/// [prediction | ground truth | predicted depth | ground-truth depth].
+pub fn render(
+    weights: &Path,
+    state: &Path,
+    obs: &Path,
+    camera: usize,
+    threads: usize,
+    output: &Path,
+) -> CliResult {
+    let w = Weights::load(weights)?;
+    let s = load_state(state, w.config().feature_dim)?;
+    let views = load_observations(obs)?;
+    let v = views
+        .get(camera)
+        .ok_or_else(|| format!("camera {camera} not in {} cameras", views.len()))?;
+    let pool = ThreadPool::new(threads);
+    let mut r = Renderer::new(&w, s.x.len(), threads, DEFAULT_GRID_CELLS);
+    let t = std::time::Instant::now();
+    let (img, dimg, _) = render_images(&mut r, &pool, &v.camera, &s)?;
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    let (gt, gtd) = gt_images(v)?;
+    RgbImage::grid(&[vec![&img, &gt, &dimg, &gtd]])?.write_png(output)?;
+    println!(
+        "render: {} particles, camera {camera} {}×{} in {ms:.0} ms, PSNR {:.2} dB -> {}",
+        s.x.len(),
+        v.camera.height,
+        v.camera.width,
+        psnr(&img, &gt),
+        output.display()
+    );
+    Ok(())
+}
+
+/// `hdvpd rollout`: encode two timesteps, roll the dynamics along a skeleton plan and
+/// render every state from camera 0 into one PNG (a row per timestep), plus a PLY of
+/// the last state.
+#[allow(clippy::too_many_arguments)]
+pub fn rollout(
+    weights: &Path,
+    obs_prev: &Path,
+    obs_last: &Path,
+    plan: &Path,
+    particles: usize,
+    seed: u64,
+    threads: usize,
+    output: &Path,
+) -> CliResult {
+    let w = Weights::load(weights)?;
+    let fdim = w.config().feature_dim;
+    let skel = read_skeleton_plan(plan)?;
+    if skel.len() < 3 {
+        return Err("the plan needs at least 3 skeletons (T−2, T−1, one step)".into());
+    }
+    let (vp, vl) = (load_observations(obs_prev)?, load_observations(obs_last)?);
+    let (h, wd) = max_size(&vp);
+    let pool = ThreadPool::new(threads);
+    let mut enc = Encoder::new(&w, h, wd, vp.len().max(vl.len()), particles);
+    let mut prev = encode_dir(&mut enc, &pool, &vp, particles, seed)?;
+    let mut last = encode_dir(&mut enc, &pool, &vl, particles, seed + 1)?;
+    let mut rt = Runtime::new(&w, particles, threads)?;
+    let mut r = Renderer::new(&w, particles, threads, DEFAULT_GRID_CELLS);
+    let cam = vl[0].camera;
+    let (gt, gtd) = gt_images(&vl[0])?;
+    let mut rows = vec![];
+    let (img, dimg, _) = render_images(&mut r, &pool, &cam, &last)?;
+    rows.push((img, dimg));
+    let mut next = State {
+        x: vec![[0f32; 3]; particles],
+        f: vec![0f32; particles * fdim],
+    };
+    for step in 0..skel.len() - 2 {
+        let skeletons = [skel[step], skel[step + 1], skel[step + 2]];
+        let input = StepInput {
+            x_prev: &prev.x,
+            f_prev: &prev.f,
+            x_last: &last.x,
+            f_last: &last.f,
+            skeletons: &skeletons,
+        };
+        rt.step(
+            &input,
+            AnchorChoice::Seeded(seed + 100 + step as u64),
+            &mut next.x,
+            &mut next.f,
+        )?;
+        let (img, dimg, _) = render_images(&mut r, &pool, &cam, &next)?;
+        rows.push((img, dimg));
+        std::mem::swap(&mut prev, &mut last);
+        std::mem::swap(&mut last, &mut next);
+    }
+    let grid: Vec<Vec<&RgbImage>> = rows
+        .iter()
+        .enumerate()
+        .map(|(i, (a, b))| {
+            if i == 0 {
+                vec![a, b, &gt, &gtd]
+            } else {
+                vec![a, b]
+            }
+        })
+        .collect();
+    RgbImage::grid(&grid)?.write_png(output)?;
+    let ply: PathBuf = output.with_extension("ply");
+    write_ply(&ply, &last.x, &last.f, fdim, None)?;
+    println!(
+        "rollout: {} steps of {particles} particles -> {} (+ {})",
+        skel.len() - 2,
+        output.display(),
+        ply.display()
+    );
+    Ok(())
+}
+
+/// `hdvpd bench --stage encode|render`: the table of docs/perf-vision.md.
+pub fn bench(
+    stage: &str,
+    weights: &Path,
+    threads: usize,
+    iterations: usize,
+    json: bool,
+) -> CliResult {
+    let w = Weights::load(weights)?;
+    let pool = ThreadPool::new(threads);
+    let count = || allocations();
+    let mut rows: Vec<BenchRow> = Vec::new();
+    match stage {
+        "encode" => {
+            for (h, wd) in [(240, 320), (480, 640)] {
+                rows.push(bench_encode(
+                    &pool, &w, 2, h, wd, 65536, iterations, &count,
+                )?);
+                print_row(rows.last().expect("row"), json, rows.len() == 1);
+            }
+        }
+        "render" => {
+            let (x, f) = encoded_scene(&pool, &w, 131072)?;
+            for (h, wd) in [(120, 160), (480, 640)] {
+                rows.push(bench_render(&pool, &w, &x, &f, h, wd, iterations, &count)?);
+                print_row(rows.last().expect("row"), json, rows.len() == 1);
+            }
+        }
+        other => return Err(format!("unknown stage `{other}` (dynamics, encode, render)").into()),
+    }
+    Ok(())
+}
+
+fn print_row(r: &BenchRow, json: bool, header: bool) {
+    if json {
+        println!("{}", r.to_json());
+        return;
+    }
+    if header {
+        println!(
+            "{:>7} {:>4} {:>9} {:>9} {:>9} {:>9} {:>7} {:>8} {:>7}",
+            "stage", "cams", "size", "particles", "p50 ms", "p99 ms", "allocs", "GFLOP", "GFLOP/s"
+        );
+    }
+    println!(
+        "{:>7} {:>4} {:>9} {:>9} {:>9.1} {:>9.1} {:>7} {:>8.2} {:>7.1}",
+        r.stage,
+        r.cameras,
+        format!("{}x{}", r.height, r.width),
+        r.particles,
+        r.p50_ms,
+        r.p99_ms,
+        r.allocs_per_call,
+        r.flops as f64 / 1e9,
+        r.gflops
+    );
+}
+
+/// The vision subcommands (flattened into `hdvpd`'s command list).
+#[derive(clap::Subcommand)]
+pub enum VisionCommand {
+    /// Write synthetic RGB-D views of a table-top scene as an observation directory.
+    SynthObs {
+        #[arg(long)]
+        output: PathBuf,
+        #[arg(long, default_value_t = 2)]
+        cameras: usize,
+        #[arg(long, default_value_t = 240)]
+        height: usize,
+        #[arg(long, default_value_t = 320)]
+        width: usize,
+    },
+    /// Observation directory (cameras.json + PNGs) → particle state (safetensors x, f).
+    Encode {
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long)]
+        obs: PathBuf,
+        #[arg(long, default_value_t = 65536)]
+        particles: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long)]
+        output: PathBuf,
+        /// Also write the particles as a PLY point cloud.
+        #[arg(long)]
+        ply: Option<PathBuf>,
+    },
+    /// Render a particle state from a camera of an observation directory: PNG strip
+    /// [prediction | ground truth | predicted depth | ground-truth depth].
+    Render {
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long)]
+        state: PathBuf,
+        #[arg(long)]
+        obs: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        camera: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long)]
+        output: PathBuf,
+    },
+    /// Encode T−2 and T−1, roll the dynamics along a skeleton plan (JSON), render
+    /// every state from camera 0 (PNG, a row per timestep) and save the last as PLY.
+    Rollout {
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long)]
+        obs_prev: PathBuf,
+        #[arg(long)]
+        obs_last: PathBuf,
+        #[arg(long)]
+        plan: PathBuf,
+        #[arg(long, default_value_t = 65536)]
+        particles: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long)]
+        output: PathBuf,
+    },
+}
+
+pub fn run(cmd: VisionCommand) -> CliResult {
+    match cmd {
+        VisionCommand::SynthObs {
+            output,
+            cameras,
+            height,
+            width,
+        } => synth_obs(&output, cameras, height, width),
+        VisionCommand::Encode {
+            weights,
+            obs,
+            particles,
+            seed,
+            threads,
+            output,
+            ply,
+        } => encode(
+            &weights,
+            &obs,
+            particles,
+            seed,
+            threads,
+            &output,
+            ply.as_deref(),
+        ),
+        VisionCommand::Render {
+            weights,
+            state,
+            obs,
+            camera,
+            threads,
+            output,
+        } => render(&weights, &state, &obs, camera, threads, &output),
+        VisionCommand::Rollout {
+            weights,
+            obs_prev,
+            obs_last,
+            plan,
+            particles,
+            seed,
+            threads,
+            output,
+        } => rollout(
+            &weights, &obs_prev, &obs_last, &plan, particles, seed, threads, &output,
+        ),
+    }
+}
