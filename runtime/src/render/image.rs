@@ -21,6 +21,13 @@ fn out_err(path: &Path, e: impl std::fmt::Display) -> Error {
     }
 }
 
+fn read_err(path: &Path, e: impl std::fmt::Display) -> Error {
+    Error::Read {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    }
+}
+
 impl RgbImage {
     /// From floats in [0, 1] (clamped), `H·W·3`.
     pub fn from_f32(width: usize, height: usize, rgb: &[f32]) -> Result<Self, InputError> {
@@ -120,16 +127,12 @@ impl RgbImage {
 
     /// Reads an 8-bit RGB or RGBA PNG (alpha dropped).
     pub fn read_png(path: &Path) -> Result<Self, Error> {
-        let out_err = |p: &Path, e: std::io::Error| Error::Read {
-            path: p.display().to_string(),
-            reason: e.to_string(),
-        };
-        let file = std::fs::File::open(path).map_err(|e| out_err(path, e))?;
+        let file = std::fs::File::open(path).map_err(|e| read_err(path, e))?;
         let mut dec = png::Decoder::new(std::io::BufReader::new(file));
         dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
-        let mut reader = dec.read_info().map_err(|e| out_err(path, e))?;
+        let mut reader = dec.read_info().map_err(|e| read_err(path, e))?;
         let mut buf = vec![0; reader.output_buffer_size().unwrap_or(0)];
-        let info = reader.next_frame(&mut buf).map_err(|e| out_err(path, e))?;
+        let info = reader.next_frame(&mut buf).map_err(|e| read_err(path, e))?;
         let (w, h) = (info.width as usize, info.height as usize);
         let ch = match info.color_type {
             png::ColorType::Rgb => 3,
