@@ -322,18 +322,28 @@ fn print_row(r: &BenchRow, json: bool, header: bool) {
     }
     if header {
         println!(
-            "{:>7} {:>4} {:>9} {:>9} {:>9} {:>9} {:>7} {:>8} {:>7}",
-            "stage", "cams", "size", "particles", "p50 ms", "p99 ms", "allocs", "GFLOP", "GFLOP/s"
+            "{:>7} {:>4} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7} {:>8} {:>7}",
+            "stage",
+            "cams",
+            "size",
+            "particles",
+            "p50 ms",
+            "p99 ms",
+            "cpu ms",
+            "allocs",
+            "GFLOP",
+            "GFLOP/s"
         );
     }
     println!(
-        "{:>7} {:>4} {:>9} {:>9} {:>9.1} {:>9.1} {:>7} {:>8.2} {:>7.1}",
+        "{:>7} {:>4} {:>9} {:>9} {:>9.1} {:>9.1} {:>9.1} {:>7} {:>8.2} {:>7.1}",
         r.stage,
         r.cameras,
         format!("{}x{}", r.height, r.width),
         r.particles,
         r.p50_ms,
         r.p99_ms,
+        r.cpu_ms_per_call,
         r.allocs_per_call,
         r.flops as f64 / 1e9,
         r.gflops

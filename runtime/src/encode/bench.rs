@@ -26,7 +26,11 @@ pub struct BenchRow {
     pub p50_ms: f64,
     pub p99_ms: f64,
     pub allocs_per_call: f64,
+    /// CPU time of all threads per call (ms): on a shared machine, cpu_ms / threads
+    /// estimates the unloaded latency better than wall time.
+    pub cpu_ms_per_call: f64,
     pub flops: u64,
+    /// FLOPs / p50 wall time.
     pub gflops: f64,
 }
 
@@ -34,6 +38,20 @@ impl BenchRow {
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("bench row serializes")
     }
+}
+
+/// CPU time of all this process's threads, seconds (Linux schedstat; NaN elsewhere).
+/// Reads files, so it allocates: call it outside allocation-counted regions.
+pub fn process_cpu_seconds() -> f64 {
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return f64::NAN;
+    };
+    tasks
+        .filter_map(|t| t.ok())
+        .filter_map(|t| std::fs::read_to_string(t.path().join("schedstat")).ok())
+        .filter_map(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .sum::<f64>()
+        * 1e-9
 }
 
 /// p50 and p99 of durations in ms.
@@ -81,6 +99,7 @@ pub fn bench_encode(
     let mut feat = vec![0f32; particles * f];
     let stats = enc.encode(pool, &obs, 0, &mut x, &mut feat)?;
     let mut times = Vec::with_capacity(iterations);
+    let cpu0 = process_cpu_seconds();
     let a0 = allocations();
     for i in 0..iterations {
         let t = Instant::now();
@@ -88,6 +107,7 @@ pub fn bench_encode(
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let allocs = (allocations() - a0) as f64 / iterations.max(1) as f64;
+    let cpu_ms = (process_cpu_seconds() - cpu0) * 1e3 / iterations.max(1) as f64;
     let (p50, p99) = percentiles(&mut times);
     Ok(BenchRow {
         stage: "encode",
@@ -100,6 +120,7 @@ pub fn bench_encode(
         p50_ms: p50,
         p99_ms: p99,
         allocs_per_call: allocs,
+        cpu_ms_per_call: cpu_ms,
         flops: stats.flops,
         gflops: stats.flops as f64 / (p50 * 1e6),
     })

@@ -3,14 +3,15 @@
 use std::time::Instant;
 
 use super::renderer::{Renderer, DEFAULT_GRID_CELLS};
-use crate::encode::bench::{percentiles, synthetic_views, BenchRow};
+use crate::encode::bench::{percentiles, process_cpu_seconds, synthetic_views, BenchRow};
 use crate::encode::rig_camera;
 use crate::encode::{Depth, Encoder, Observation};
 use crate::error::InputError;
 use crate::parallel::ThreadPool;
 use crate::weights::Weights;
 
-/// A realistic particle state: `particles` encoded from two synthetic 480×640 views.
+/// A realistic particle state: `particles` encoded from two synthetic 480×640 views
+/// (≈ 390 k candidate pixels, so 131 072 are drawn without replacement).
 pub fn encoded_scene(
     pool: &ThreadPool,
     weights: &Weights,
@@ -53,6 +54,7 @@ pub fn bench_render(
     let mut depth = vec![0f32; height * width];
     let stats = r.render(pool, &cam, positions, features, &mut rgb, &mut depth)?;
     let mut times = Vec::with_capacity(iterations);
+    let cpu0 = process_cpu_seconds();
     let a0 = allocations();
     for _ in 0..iterations {
         let t = Instant::now();
@@ -60,6 +62,7 @@ pub fn bench_render(
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let allocs = (allocations() - a0) as f64 / iterations.max(1) as f64;
+    let cpu_ms = (process_cpu_seconds() - cpu0) * 1e3 / iterations.max(1) as f64;
     let (p50, p99) = percentiles(&mut times);
     Ok(BenchRow {
         stage: "render",
@@ -72,6 +75,7 @@ pub fn bench_render(
         p50_ms: p50,
         p99_ms: p99,
         allocs_per_call: allocs,
+        cpu_ms_per_call: cpu_ms,
         flops: stats.flops,
         gflops: stats.flops as f64 / (p50 * 1e6),
     })
