@@ -34,7 +34,7 @@ fn encode(c: &mut Criterion) {
             })
             .collect();
         let n = 65536;
-        let mut enc = Encoder::new(&w, h, wd, 2, n);
+        let mut enc = Encoder::new(&w, h, wd, 2, n, THREADS);
         let mut x = vec![[0f32; 3]; n];
         let mut f = vec![0f32; n * enc.feature_dim()];
         g.bench_function(format!("2cams_{h}x{wd}_n{n}"), |b| {

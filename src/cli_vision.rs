@@ -124,7 +124,7 @@ pub fn encode(
     let views = load_observations(obs)?;
     let (h, wd) = max_size(&views);
     let pool = ThreadPool::new(threads);
-    let mut enc = Encoder::new(&w, h, wd, views.len(), particles);
+    let mut enc = Encoder::new(&w, h, wd, views.len(), particles, pool.threads());
     let t = std::time::Instant::now();
     let s = encode_dir(&mut enc, &pool, &views, particles, seed)?;
     let ms = t.elapsed().as_secs_f64() * 1e3;
@@ -225,7 +225,7 @@ pub fn rollout(
     let (vp, vl) = (load_observations(obs_prev)?, load_observations(obs_last)?);
     let (h, wd) = max_size(&vp);
     let pool = ThreadPool::new(threads);
-    let mut enc = Encoder::new(&w, h, wd, vp.len().max(vl.len()), particles);
+    let mut enc = Encoder::new(&w, h, wd, vp.len().max(vl.len()), particles, pool.threads());
     let mut prev = encode_dir(&mut enc, &pool, &vp, particles, seed)?;
     let mut last = encode_dir(&mut enc, &pool, &vl, particles, seed + 1)?;
     let mut rt = Runtime::new(&w, particles, threads)?;

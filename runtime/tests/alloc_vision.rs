@@ -46,7 +46,7 @@ fn encode_and_render_allocate_nothing_after_warm_up() {
         })
         .collect();
     let pool = ThreadPool::new(2);
-    let mut enc = Encoder::new(&weights, h, w, 2, n);
+    let mut enc = Encoder::new(&weights, h, w, 2, n, 2);
     let mut x = vec![[0f32; 3]; n];
     let mut feat = vec![0f32; n * f];
     let mut ren = Renderer::new(&weights, n, 2, 1 << 20);

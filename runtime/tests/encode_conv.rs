@@ -268,35 +268,100 @@ fn unet_matches_naive_f64_and_is_thread_count_independent() {
     let mut cfg = ModelConfig::preset(Preset::Small, Variant::Interlacer);
     cfg.encoder.channels = [8, 16, 24, 32, 40, 24, 16, 8];
     let weights = Weights::init(&cfg, 5, true);
-    let (h, w) = (16, 24);
-    let mut rng = SplitMix64::new(3);
-    let rgb: Vec<u8> = (0..h * w * 3).map(|_| rng.below(256) as u8).collect();
-    let want = unet_ref(&weights, &rgb, h, w);
-    let f = cfg.feature_dim;
-    let mut results = Vec::new();
-    for threads in [1, 2] {
-        let pool = ThreadPool::new(threads);
-        // Capacity larger than the image: buffers are reused at a smaller size.
-        let mut net = UNet::new(&weights, 32, 40);
-        net.run(&pool, &vec![200u8; 32 * 40 * 3], 32, 40);
-        net.run(&pool, &rgb, h, w);
-        let (mut e, mut m) = (0.0f64, 1e-12f64);
-        let mut got = vec![0.0f32; f * h * w];
-        for y in 0..h {
-            for x in 0..w {
-                net.features_at(y, x, &mut got[(y * w + x) * f..(y * w + x + 1) * f]);
-                for o in 0..f {
-                    let r = want.v[o * h * w + y * w + x];
-                    e = e.max((got[(y * w + x) * f + o] as f64 - r).abs());
-                    m = m.max(r.abs());
+    // 16×24: level 3 is 2×3 (odd → direct kernel); 32×32: level 3 is 4×4 (Winograd).
+    for (h, w) in [(16usize, 24usize), (32, 32)] {
+        let mut rng = SplitMix64::new(3);
+        let rgb: Vec<u8> = (0..h * w * 3).map(|_| rng.below(256) as u8).collect();
+        let want = unet_ref(&weights, &rgb, h, w);
+        let f = cfg.feature_dim;
+        let mut results = Vec::new();
+        for threads in [1, 2] {
+            let pool = ThreadPool::new(threads);
+            // Capacity larger than the image: buffers are reused at a smaller size.
+            let mut net = UNet::new(&weights, 32, 40, 2);
+            net.run(&pool, &vec![200u8; 32 * 40 * 3], 32, 40);
+            net.run(&pool, &rgb, h, w);
+            let (mut e, mut m) = (0.0f64, 1e-12f64);
+            let mut got = vec![0.0f32; f * h * w];
+            for y in 0..h {
+                for x in 0..w {
+                    net.features_at(y, x, &mut got[(y * w + x) * f..(y * w + x + 1) * f]);
+                    for o in 0..f {
+                        let r = want.v[o * h * w + y * w + x];
+                        e = e.max((got[(y * w + x) * f + o] as f64 - r).abs());
+                        m = m.max(r.abs());
+                    }
                 }
             }
+            assert!(e / m < 1e-5, "U-Net rel err {} ({threads} threads)", e / m);
+            results.push(got);
         }
-        assert!(e / m < 1e-5, "U-Net rel err {} ({threads} threads)", e / m);
-        results.push(got);
+        assert_eq!(
+            results[0], results[1],
+            "bits differ between 1 and 2 threads"
+        );
     }
-    assert_eq!(
-        results[0], results[1],
-        "bits differ between 1 and 2 threads"
-    );
+}
+
+#[test]
+fn winograd_conv_matches_naive_f64() {
+    use hdvpd_runtime::encode::winograd::{Winograd3x3, WinogradScratch};
+    use hdvpd_runtime::scratch::PerThread;
+    let mut rng = SplitMix64::new(12);
+    for threads in [1, 2] {
+        let pool = ThreadPool::new(threads);
+        let scratch = PerThread::new(threads, || WinogradScratch::new(64, 64));
+        // Several chunks of tiles per row (w/2 > 16), partial chunks, 16/32/48 blocks.
+        for &(cin, cout, h, w) in &[
+            (3, 8, 6, 10),
+            (5, 32, 4, 40),
+            (7, 40, 8, 6),
+            (64, 48, 2, 70),
+        ] {
+            let x = Img {
+                c: cin,
+                h,
+                w,
+                v: random(&mut rng, cin * h * w, 1.0)
+                    .iter()
+                    .map(|&v| v as f64)
+                    .collect(),
+            };
+            let wt = random(&mut rng, cout * cin * 9, 0.5);
+            let b = random(&mut rng, cout, 0.2);
+            let want = conv_ref(&x, &wt, &b, cout);
+            for portable in [false, true] {
+                let conv = Winograd3x3::new(&wt, &b, cin, cout);
+                let conv = if portable { conv.portable() } else { conv };
+                let mut input = FeatureMap::with_capacity(h, w, cin + 1);
+                load(&mut input, &x);
+                let mut out = FeatureMap::with_capacity(h, w, cout + 2);
+                let mut pooled = FeatureMap::with_capacity(h / 2, w / 2, cout);
+                conv.run(
+                    &pool,
+                    &scratch,
+                    &input,
+                    Output::Pooled {
+                        map: &mut out,
+                        channel: 2,
+                        pooled: &mut pooled,
+                    },
+                );
+                let e = rel_err(&out, 2, &want);
+                assert!(e < 1e-5, "winograd {cin}->{cout} {h}x{w}: rel err {e}");
+                assert!(rel_err(&pooled, 0, &pool_ref(&want)) < 1e-5);
+                let mut up = FeatureMap::with_capacity(2 * h, 2 * w, cout);
+                conv.run(
+                    &pool,
+                    &scratch,
+                    &input,
+                    Output::Upsampled {
+                        map: &mut up,
+                        channel: 0,
+                    },
+                );
+                assert!(rel_err(&up, 0, &up_ref(&want)) < 1e-5);
+            }
+        }
+    }
 }

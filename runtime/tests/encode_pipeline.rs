@@ -84,7 +84,7 @@ fn obs(v: &[hdvpd_runtime::encode::SyntheticView]) -> Vec<Observation<'_>> {
 fn validation_errors_are_typed() {
     let weights = small();
     let pool = ThreadPool::new(1);
-    let mut enc = Encoder::new(&weights, 48, 64, 2, 512);
+    let mut enc = Encoder::new(&weights, 48, 64, 2, 512, 2);
     let f = enc.feature_dim();
     let v = views(48, 64);
     let mut x = vec![[0f32; 3]; 512];
@@ -171,7 +171,7 @@ fn encode_is_deterministic_subsamples_exactly_and_features_match_unet() {
     let mut results = Vec::new();
     for threads in [1, 2] {
         let pool = ThreadPool::new(threads);
-        let mut enc = Encoder::new(&weights, h, w, 2, 8192);
+        let mut enc = Encoder::new(&weights, h, w, 2, 8192, 2);
         let mut x = vec![[0f32; 3]; n];
         let mut feat = vec![0f32; n * f];
         let s = enc.encode(&pool, &o, 42, &mut x, &mut feat).unwrap();
@@ -194,7 +194,7 @@ fn encode_is_deterministic_subsamples_exactly_and_features_match_unet() {
     let pool = ThreadPool::new(1);
     let mut nets: Vec<UNet> = Vec::new();
     for view in &v {
-        let mut net = UNet::new(&weights, h, w);
+        let mut net = UNet::new(&weights, h, w, 2);
         net.run(&pool, &view.rgb, h, w);
         nets.push(net);
     }
@@ -219,7 +219,7 @@ fn encode_is_deterministic_subsamples_exactly_and_features_match_unet() {
         assert!(found, "particle {i} is no pixel's unprojection");
     }
     // Another seed gives another sample.
-    let mut enc = Encoder::new(&weights, h, w, 2, 8192);
+    let mut enc = Encoder::new(&weights, h, w, 2, 8192, 2);
     let mut x2 = vec![[0f32; 3]; n];
     let mut f2 = vec![0f32; n * f];
     enc.encode(&pool, &o, 43, &mut x2, &mut f2).unwrap();
@@ -234,7 +234,7 @@ fn short_of_candidates_takes_all_then_draws_with_replacement() {
     let v = views(h, w);
     let o = obs(&v);
     let pool = ThreadPool::new(2);
-    let mut enc = Encoder::new(&weights, h, w, 2, 4096);
+    let mut enc = Encoder::new(&weights, h, w, 2, 4096, 2);
     let n = 1000; // > 2·16·16 pixels
     let mut x = vec![[0f32; 3]; n];
     let mut feat = vec![0f32; n * f];

@@ -93,7 +93,7 @@ pub fn bench_encode(
             depth: Depth::Meters(&v.depth),
         })
         .collect();
-    let mut enc = Encoder::new(weights, height, width, cameras, particles);
+    let mut enc = Encoder::new(weights, height, width, cameras, particles, pool.threads());
     let f = enc.feature_dim();
     let mut x = vec![[0f32; 3]; particles];
     let mut feat = vec![0f32; particles * f];

@@ -93,6 +93,13 @@ impl FeatureMap {
         &self.data[o..o + self.cs]
     }
 
+    /// Channels of padded pixel (py, px) (the border ring is row/column 0 and h+1/w+1).
+    #[inline]
+    pub(crate) fn padded(&self, py: usize, px: usize) -> &[f32] {
+        let o = (py * (self.w + 2) + px) * self.cs;
+        &self.data[o..o + self.cs]
+    }
+
     #[inline]
     pub fn pixel_mut(&mut self, y: usize, x: usize) -> &mut [f32] {
         let o = self.offset(y, x);
@@ -308,7 +315,7 @@ impl RawMap {
     }
 }
 
-struct Sink {
+pub(crate) struct Sink {
     main: RawMap,
     pooled: Option<RawMap>,
     upsampled: bool,
@@ -318,7 +325,7 @@ struct Sink {
 unsafe impl Sync for Sink {}
 
 impl Sink {
-    fn new(out: Output<'_>, h: usize, w: usize, cout: usize) -> Self {
+    pub(crate) fn new(out: Output<'_>, h: usize, w: usize, cout: usize) -> Self {
         match out {
             Output::Plain { map, channel } => Sink {
                 main: RawMap::new(map, channel, h, w, cout),
@@ -351,7 +358,7 @@ impl Sink {
     /// # Safety
     /// See [`RawMap::write`].
     #[inline]
-    unsafe fn emit(&self, y: usize, x: usize, c0: usize, v: &[f32]) {
+    pub(crate) unsafe fn emit(&self, y: usize, x: usize, c0: usize, v: &[f32]) {
         if self.upsampled {
             for (dy, dx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
                 self.main.write(2 * y + dy, 2 * x + dx, c0, v, None);
@@ -367,7 +374,7 @@ impl Sink {
     }
 }
 
-fn simd_available() -> bool {
+pub(crate) fn simd_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx512f")

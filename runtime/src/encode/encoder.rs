@@ -54,19 +54,20 @@ pub struct Encoder {
 }
 
 impl Encoder {
-    /// Buffers for up to `max_cameras` images of at most `max_h × max_w` and up to
-    /// `max_particles` particles per call.
+    /// Buffers for up to `max_cameras` images of at most `max_h × max_w`, up to
+    /// `max_particles` particles per call and pools of up to `threads` threads.
     pub fn new(
         weights: &Weights,
         max_h: usize,
         max_w: usize,
         max_cameras: usize,
         max_particles: usize,
+        threads: usize,
     ) -> Self {
         let cfg = &weights.config().encoder;
         let pixels = max_cameras * max_h * max_w;
         Encoder {
-            unet: UNet::new(weights, max_h, max_w),
+            unet: UNet::new(weights, max_h, max_w, threads),
             max_h,
             max_w,
             max_cameras,

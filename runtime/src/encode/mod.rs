@@ -9,6 +9,7 @@ pub mod files;
 pub mod observation;
 pub mod synthetic;
 pub mod unet;
+pub mod winograd;
 
 pub use camera::{validate_pose, Camera, Intrinsics, Pose};
 pub use encoder::{EncodeStats, Encoder};

@@ -15,7 +15,9 @@
 //! ```
 
 use super::conv::{Conv3x3, FeatureMap, Output};
+use super::winograd::{Winograd3x3, WinogradScratch};
 use crate::parallel::ThreadPool;
+use crate::scratch::PerThread;
 use crate::weights::Weights;
 
 /// The 1×1 output conv, transposed to `[cin][F]` for a vectorizable inner loop.
@@ -60,8 +62,59 @@ impl OutConv {
     }
 }
 
+/// One 3×3 conv of the net: Winograd where the input has ≥ 8 channels, direct for
+/// the RGB layer; level-3 layers keep the direct form too for odd sides (H or W not
+/// divisible by 16).
+struct Layer {
+    direct: Option<Conv3x3>,
+    winograd: Option<Winograd3x3>,
+}
+
+impl Layer {
+    fn new(weight: &[f32], bias: &[f32], cin: usize, cout: usize, level: usize) -> Self {
+        let wino = cin >= 8;
+        Layer {
+            direct: (!wino || level == 3).then(|| Conv3x3::new(weight, bias, cin, cout)),
+            winograd: wino.then(|| Winograd3x3::new(weight, bias, cin, cout)),
+        }
+    }
+
+    fn run(
+        &self,
+        pool: &ThreadPool,
+        scratch: &PerThread<WinogradScratch>,
+        input: &FeatureMap,
+        out: Output<'_>,
+    ) {
+        let even = input.height() % 2 == 0 && input.width() % 2 == 0;
+        match (&self.winograd, &self.direct) {
+            (Some(w), _) if even => w.run(pool, scratch, input, out),
+            (_, Some(d)) => d.run(pool, input, out),
+            _ => unreachable!("level < 3 maps have even sides"),
+        }
+    }
+
+    fn flops(&self, h: usize, w: usize) -> u64 {
+        match (&self.winograd, &self.direct) {
+            (Some(c), _) => c.flops(h, w),
+            (_, Some(c)) => c.flops(h, w),
+            _ => 0,
+        }
+    }
+
+    fn channels(&self) -> (usize, usize) {
+        match (&self.winograd, &self.direct) {
+            (Some(c), _) => (c.cin(), c.cout()),
+            (_, Some(c)) => (c.cin(), c.cout()),
+            _ => (0, 0),
+        }
+    }
+}
+
 pub struct UNet {
-    convs: Vec<Conv3x3>,
+    convs: Vec<Layer>,
+    scratch: PerThread<WinogradScratch>,
+    scratch_threads: usize,
     pub(crate) out: OutConv,
     rgb: FeatureMap,
     /// Intermediate (first conv of a block) per level.
@@ -78,7 +131,7 @@ pub struct UNet {
 impl UNet {
     /// Packs the weights and sizes every buffer for images up to `max_h × max_w`
     /// (sides divisible by 8).
-    pub fn new(weights: &Weights, max_h: usize, max_w: usize) -> Self {
+    pub fn new(weights: &Weights, max_h: usize, max_w: usize, threads: usize) -> Self {
         let cfg = weights.config();
         let c = cfg.encoder.channels;
         let ins = [
@@ -100,7 +153,8 @@ impl UNet {
                 let p = format!("encoder.{name}.conv{j}");
                 let w = weights.get(&format!("{p}.weight"));
                 let b = weights.get(&format!("{p}.bias"));
-                convs.push(Conv3x3::new(w, b, cin, c[i]));
+                let level = if i < 4 { i } else { 7 - i };
+                convs.push(Layer::new(w, b, cin, c[i], level));
             }
         }
         let out = OutConv::new(
@@ -112,7 +166,13 @@ impl UNet {
         let lv = |l: usize| (max_h >> l, max_w >> l);
         let map = |l: usize, cs: usize| FeatureMap::with_capacity(lv(l).0, lv(l).1, cs);
         // Mid maps hold the widest block-internal map of each level (down or up).
+        let (max_cin, max_cout) = convs.iter().fold((1, 1), |(a, b), l| {
+            let (i, o) = l.channels();
+            (a.max(i), b.max(o))
+        });
         UNet {
+            scratch: PerThread::new(threads.max(1), || WinogradScratch::new(max_cin, max_cout)),
+            scratch_threads: threads.max(1),
             convs,
             out,
             rgb: map(0, 3),
@@ -151,6 +211,10 @@ impl UNet {
     /// afterwards [`UNet::features_at`] gives F features of any pixel.
     pub fn run(&mut self, pool: &ThreadPool, rgb: &[u8], h: usize, w: usize) {
         assert!(h.is_multiple_of(8) && w.is_multiple_of(8) && rgb.len() == h * w * 3);
+        assert!(
+            pool.threads() <= self.scratch_threads,
+            "pool larger than the U-Net's scratch"
+        );
         self.rgb.set_size(h, w);
         for y in 0..h {
             for x in 0..w {
@@ -163,39 +227,44 @@ impl UNet {
         }
         let c = self.channels;
         let cv = &self.convs;
+        let sc = &self.scratch;
         let [m0, m1, m2, m3] = &mut self.mid;
         let [cat0, cat1, cat2] = &mut self.cat;
         let [p1, p2, p3] = &mut self.pooled;
         // Down path; each block's second conv writes the skip into its cat slice.
         cv[0].run(
             pool,
+            sc,
             &self.rgb,
             Output::Plain {
                 map: m0,
                 channel: 0,
             },
         );
-        cv[1].run(pool, m0, pooled(cat0, c[6], p1));
+        cv[1].run(pool, sc, m0, pooled(cat0, c[6], p1));
         cv[2].run(
             pool,
+            sc,
             p1,
             Output::Plain {
                 map: m1,
                 channel: 0,
             },
         );
-        cv[3].run(pool, m1, pooled(cat1, c[5], p2));
+        cv[3].run(pool, sc, m1, pooled(cat1, c[5], p2));
         cv[4].run(
             pool,
+            sc,
             p2,
             Output::Plain {
                 map: m2,
                 channel: 0,
             },
         );
-        cv[5].run(pool, m2, pooled(cat2, c[4], p3));
+        cv[5].run(pool, sc, m2, pooled(cat2, c[4], p3));
         cv[6].run(
             pool,
+            sc,
             p3,
             Output::Plain {
                 map: m3,
@@ -204,6 +273,7 @@ impl UNet {
         );
         cv[7].run(
             pool,
+            sc,
             m3,
             Output::Plain {
                 map: &mut self.b3,
@@ -214,6 +284,7 @@ impl UNet {
         // level's cat buffer.
         cv[8].run(
             pool,
+            sc,
             &self.b3,
             Output::Plain {
                 map: m3,
@@ -222,6 +293,7 @@ impl UNet {
         );
         cv[9].run(
             pool,
+            sc,
             m3,
             Output::Upsampled {
                 map: cat2,
@@ -230,6 +302,7 @@ impl UNet {
         );
         cv[10].run(
             pool,
+            sc,
             cat2,
             Output::Plain {
                 map: m2,
@@ -238,6 +311,7 @@ impl UNet {
         );
         cv[11].run(
             pool,
+            sc,
             m2,
             Output::Upsampled {
                 map: cat1,
@@ -246,6 +320,7 @@ impl UNet {
         );
         cv[12].run(
             pool,
+            sc,
             cat1,
             Output::Plain {
                 map: m1,
@@ -254,6 +329,7 @@ impl UNet {
         );
         cv[13].run(
             pool,
+            sc,
             m1,
             Output::Upsampled {
                 map: cat0,
@@ -262,6 +338,7 @@ impl UNet {
         );
         cv[14].run(
             pool,
+            sc,
             cat0,
             Output::Plain {
                 map: m0,
@@ -270,6 +347,7 @@ impl UNet {
         );
         cv[15].run(
             pool,
+            sc,
             m0,
             Output::Plain {
                 map: &mut self.u3,

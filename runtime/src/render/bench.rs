@@ -27,7 +27,7 @@ pub fn encoded_scene(
             depth: Depth::Meters(&v.depth),
         })
         .collect();
-    let mut enc = Encoder::new(weights, h, w, 2, particles);
+    let mut enc = Encoder::new(weights, h, w, 2, particles, pool.threads());
     let mut x = vec![[0f32; 3]; particles];
     let mut f = vec![0f32; particles * enc.feature_dim()];
     enc.encode(pool, &obs, 7, &mut x, &mut f)?;
