@@ -52,7 +52,8 @@ fn render(c: &mut Criterion) {
     let mut r = Renderer::new(&w, n, THREADS, DEFAULT_GRID_CELLS);
     let mut g = c.benchmark_group("render");
     g.sample_size(10);
-    for (h, wd) in [(120, 160), (480, 640)] {
+    // 480×640 takes tens of seconds per render: measured by `hdvpd bench --stage render`.
+    for (h, wd) in [(120, 160)] {
         let cam = rig_camera(0, h, wd);
         let mut rgb = vec![0f32; h * wd * 3];
         let mut depth = vec![0f32; h * wd];
