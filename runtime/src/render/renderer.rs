@@ -104,10 +104,7 @@ impl Renderer {
                 lin(2, width, 4),
             ],
             placement: SamplePlacement::with_capacity(r.cell, max_cells),
-            // Twice the points' capacity: KnnGrid's cell count can round one row per
-            // axis past its budget of 8 cells per point when n = capacity (reported to
-            // the neighbours module's owner); the slack keeps the budget below it.
-            knn: KnnGrid::with_capacity(2 * max_particles + 8),
+            knn: KnnGrid::with_capacity(max_particles),
             tiles: PerThread::new(threads.max(1), || Tile {
                 ks: vec![0; rows],
                 counts: [0; RAYS_PER_TASK],
