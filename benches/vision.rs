@@ -15,7 +15,11 @@ use hdvpd_runtime::Weights;
 const THREADS: usize = 2;
 
 fn weights() -> Weights {
-    Weights::init(&ModelConfig::preset(Preset::Paper, Variant::Interlacer), 1, true)
+    Weights::init(
+        &ModelConfig::preset(Preset::Paper, Variant::Interlacer),
+        1,
+        true,
+    )
 }
 
 fn encode(c: &mut Criterion) {
@@ -53,14 +57,13 @@ fn render(c: &mut Criterion) {
     let mut g = c.benchmark_group("render");
     g.sample_size(10);
     // 480×640 takes tens of seconds per render: measured by `hdvpd bench --stage render`.
-    for (h, wd) in [(120, 160)] {
-        let cam = rig_camera(0, h, wd);
-        let mut rgb = vec![0f32; h * wd * 3];
-        let mut depth = vec![0f32; h * wd];
-        g.bench_function(format!("{h}x{wd}_n{n}"), |b| {
-            b.iter(|| r.render(&pool, &cam, &x, &f, &mut rgb, &mut depth).unwrap())
-        });
-    }
+    let (h, wd) = (120, 160);
+    let cam = rig_camera(0, h, wd);
+    let mut rgb = vec![0f32; h * wd * 3];
+    let mut depth = vec![0f32; h * wd];
+    g.bench_function(format!("{h}x{wd}_n{n}"), |b| {
+        b.iter(|| r.render(&pool, &cam, &x, &f, &mut rgb, &mut depth).unwrap())
+    });
     g.finish();
 }
 

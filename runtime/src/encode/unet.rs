@@ -86,7 +86,7 @@ impl Layer {
         input: &FeatureMap,
         out: Output<'_>,
     ) {
-        let even = input.height() % 2 == 0 && input.width() % 2 == 0;
+        let even = input.height().is_multiple_of(2) && input.width().is_multiple_of(2);
         match (&self.winograd, &self.direct) {
             (Some(w), _) if even => w.run(pool, scratch, input, out),
             (_, Some(d)) => d.run(pool, input, out),

@@ -135,7 +135,7 @@ impl Winograd3x3 {
         out: Output<'_>,
     ) {
         let (h, w) = (input.height(), input.width());
-        assert!(h % 2 == 0 && w % 2 == 0 && input.stride() >= self.cin);
+        assert!(h.is_multiple_of(2) && w.is_multiple_of(2) && input.stride() >= self.cin);
         let sink = Sink::new(out, h, w, self.cout);
         let (trows, tcols) = (h / 2, w / 2);
         let chunks = tcols.div_ceil(CHUNK);
