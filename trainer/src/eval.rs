@@ -105,6 +105,28 @@ pub struct StepScore {
     /// own scores at input steps.
     pub static_psnr: f64,
     pub static_ssim: f64,
+    /// PSNR over the pixels whose target differs (> 0.05 in a channel) from the same
+    /// camera's last input frame: where motion is; NaN at input steps or if none.
+    pub changed_psnr: f64,
+    pub static_changed_psnr: f64,
+    pub changed_pixels: usize,
+}
+
+/// PSNR over the pixels in `mask`.
+pub fn masked_psnr(a: &[f32], b: &[f32], mask: &[bool]) -> f64 {
+    let (mut se, mut n) = (0.0, 0usize);
+    for (i, &m) in mask.iter().enumerate() {
+        if m {
+            for c in 0..3 {
+                se += ((a[3 * i + c] - b[3 * i + c]) as f64).powi(2);
+            }
+            n += 3;
+        }
+    }
+    if n == 0 {
+        return f64::NAN;
+    }
+    10.0 * (1.0 / (se / n as f64).max(1e-12)).log10()
 }
 
 /// Scores of one snippet with `predicted` steps, seeded like training (no jitter).
@@ -126,19 +148,31 @@ pub fn evaluate_snippet(
             ..Default::default()
         };
         let cams = sn.frames[t].len() as f64;
-        for fr in &sn.frames[t] {
+        let (mut img_all, mut base_all, mut tgt_all, mut mask_all) =
+            (vec![], vec![], vec![], vec![]);
+        for (ci, fr) in sn.frames[t].iter().enumerate() {
             let target = target_frame(fr, c.encoder.max_depth);
             let img = render_frame(p, s, fr)?;
             sc.psnr += psnr(&img, &target) / cams;
             sc.ssim += ssim(&img, &target, fr.width, fr.height) / cams;
             let base = if t < 2 {
-                img
+                img.clone()
             } else {
                 render_frame(p, &s1, fr)?
             };
             sc.static_psnr += psnr(&base, &target) / cams;
             sc.static_ssim += ssim(&base, &target, fr.width, fr.height) / cams;
+            let last = target_frame(&sn.frames[1][ci], c.encoder.max_depth);
+            mask_all.extend((0..fr.width * fr.height).map(|i| {
+                t >= 2 && (0..3).any(|k| (target[3 * i + k] - last[3 * i + k]).abs() > 0.05)
+            }));
+            img_all.extend(img);
+            base_all.extend(base);
+            tgt_all.extend(target);
         }
+        sc.changed_pixels = mask_all.iter().filter(|&&m| m).count();
+        sc.changed_psnr = masked_psnr(&img_all, &tgt_all, &mask_all);
+        sc.static_changed_psnr = masked_psnr(&base_all, &tgt_all, &mask_all);
         out.push(sc);
     }
     Ok(out)
@@ -163,5 +197,8 @@ mod tests {
             .sum::<f64>()
             / a.len() as f64;
         assert!((psnr(&a, &b) - (-10.0 * mse.log10())).abs() < 1e-9);
+        let all = vec![true; w * h];
+        assert!((masked_psnr(&a, &b, &all) - psnr(&a, &b)).abs() < 1e-9);
+        assert!(masked_psnr(&a, &b, &vec![false; w * h]).is_nan());
     }
 }

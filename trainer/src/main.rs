@@ -81,7 +81,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             let ck = Checkpoint::load(&checkpoint)?;
             let p = Params::from_weights(&ck.weights()?, candle_core::DType::F32)?;
             let source = run.source()?;
-            let mut sums: Vec<[f64; 4]> = vec![[0.0; 4]; 2 + run.predicted];
+            let mut sums: Vec<[f64; 6]> = vec![[0.0; 6]; 2 + run.predicted];
             for i in first..first + count {
                 let sn = source.get(i)?;
                 sn.check(2 + run.predicted)?;
@@ -89,22 +89,29 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                 for s in evaluate_snippet(&p, &sn, run.predicted, seed)? {
                     println!("{}", serde_json::json!({"snippet": i, "score": s}));
                     let a = &mut sums[s.timestep];
-                    for (k, v) in [s.psnr, s.ssim, s.static_psnr, s.static_ssim]
-                        .into_iter()
-                        .enumerate()
-                    {
+                    let parts = [
+                        s.psnr,
+                        s.ssim,
+                        s.static_psnr,
+                        s.static_ssim,
+                        s.changed_psnr,
+                        s.static_changed_psnr,
+                    ];
+                    for (k, v) in parts.into_iter().enumerate() {
                         a[k] += v / count as f64;
                     }
                 }
             }
             for (t, a) in sums.iter().enumerate() {
                 eprintln!(
-                    "t{t} ({}): PSNR {:.2} SSIM {:.4} | static PSNR {:.2} SSIM {:.4}",
+                    "t{t} ({}): PSNR {:.2} SSIM {:.4} | static PSNR {:.2} SSIM {:.4} | changed pixels: PSNR {:.2} vs static {:.2}",
                     if t < 2 { "input" } else { "predicted" },
                     a[0],
                     a[1],
                     a[2],
-                    a[3]
+                    a[3],
+                    a[4],
+                    a[5]
                 );
             }
             Ok(())
