@@ -8,6 +8,7 @@ use std::time::Instant;
 use clap::{Parser, Subcommand};
 use hdvpd_runtime::rng::SplitMix64;
 use hdvpd_trainer::checkpoint::Checkpoint;
+use hdvpd_trainer::dynamics::{dynamics_step, points_of, StepPlan};
 use hdvpd_trainer::eval::evaluate_snippet;
 use hdvpd_trainer::model::{encode_step, render_loss, rollout, snippet_loss};
 use hdvpd_trainer::train::{RunConfig, Trainer};
@@ -135,6 +136,19 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                     .collect();
                 let states = rollout(&p, s0, s1, &kin, seed)?;
                 let t_dyn = t.elapsed().as_secs_f64();
+                let t = Instant::now();
+                let plan = StepPlan::build(
+                    &p,
+                    &points_of(&states[0].x)?,
+                    &points_of(&states[1].x)?,
+                    &kin[0],
+                    seed,
+                )?;
+                let t_plan = t.elapsed().as_secs_f64();
+                let t = Instant::now();
+                dynamics_step(&p, &states[0], &states[1], &kin[0], &plan)?;
+                let t_step = t.elapsed().as_secs_f64();
+                eprintln!("one dynamics step: graph building {t_plan:.3} s, differentiable forward {t_step:.3} s");
                 let t = Instant::now();
                 render_loss(
                     &p,

@@ -33,7 +33,8 @@ pub fn layer_norm(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
 /// Written out rather than `Tensor::gelu`, whose backward uses 6-digit constants.
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
     let c = (2.0 / std::f64::consts::PI).sqrt();
-    let inner = ((x.powf(3.0)? * 0.044715)? + x)?.affine(c, 0.0)?;
+    // x·(1 + 0.044715x²) rather than powf(3): powf is a transcendental per element.
+    let inner = ((x.sqr()? * 0.044715)? + 1.0)?.mul(x)?.affine(c, 0.0)?;
     ((inner.tanh()? + 1.0)? * x)?.affine(0.5, 0.0)
 }
 
