@@ -28,6 +28,8 @@ fn checkpoint_converts_to_valid_weights_in_f32_and_f16() {
         let w = Weights::load(&out32).unwrap();
         assert_eq!(w.config(), &c);
         assert_eq!(w.metadata.get("hdvpd_step").map(String::as_str), Some("42"));
+        // The runtime accepts what the exporter wrote.
+        hdvpd_runtime::Runtime::new(&w, 64, 1).unwrap();
 
         let out16 = dir.join("w16.safetensors");
         let r = convert(&ck, &out16, StorageDtype::F16).unwrap();
