@@ -52,9 +52,12 @@ impl Occupancy {
     }
 }
 
-/// Number of candidate samples per ray: the δ intervals that tile [near, far].
+/// Number of candidate samples per ray, the runtime's rule
+/// (`render::SampleParams::candidates`): k with near + (k+1)·δ ≤ far, in f64 with
+/// 1e-6 slack (380 for the defaults).
 pub fn candidate_count(c: &ModelConfig) -> usize {
-    ((c.renderer.far - c.renderer.near) / c.renderer.step).round() as usize
+    let r = &c.renderer;
+    ((r.far as f64 - r.near as f64) / r.step as f64 + 1e-6).floor() as usize
 }
 
 /// Kept sample depths t of one ray, front to back (SPEC §4): candidates
