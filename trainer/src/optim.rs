@@ -50,12 +50,15 @@ impl AdamW {
                 .var(n)
                 .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
             let w = var.as_tensor();
+            // Detached: gradients are built by ops on the forward graph, and a moment
+            // computed from them would keep every step's activations alive (this leaked
+            // ~130 MB per step until the OOM killer stopped a run).
             let g = match grads.get(n) {
-                Some(g) => g.clone(),
+                Some(g) => g.detach(),
                 None => w.zeros_like()?,
             };
-            let m = ((&self.m[n] * self.beta1)? + (&g * (1.0 - self.beta1))?)?;
-            let v = ((&self.v[n] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
+            let m = ((&self.m[n] * self.beta1)? + (&g * (1.0 - self.beta1))?)?.detach();
+            let v = ((&self.v[n] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?.detach();
             let update = ((&m / bc1)? / ((&v / bc2)?.sqrt()? + self.eps)?)?;
             let decayed = (w * (1.0 - lr * self.weight_decay))?;
             var.set(&(decayed - (update * lr)?)?)?;

@@ -292,9 +292,10 @@ impl Trainer {
             let g = scaled.backward()?;
             for n in self.params.names() {
                 if let Some(gi) = g.get(self.params.get(n)?) {
+                    let gi = gi.detach(); // see AdamW::step: no graph may outlive the step
                     let acc = match grads.remove(n) {
                         Some(a) => (a + gi)?,
-                        None => gi.clone(),
+                        None => gi,
                     };
                     grads.insert(n.clone(), acc);
                 }

@@ -112,6 +112,14 @@ fn resume_continues_with_the_same_next_step_loss() {
         }
     }
     let next_a = a.train_step().unwrap();
+    // Nothing kept across steps may hold a computation graph (it would keep every
+    // step's activations alive: a memory leak that grows per step).
+    for n in a.params.names() {
+        assert!(
+            !a.opt.m[n].track_op() && !a.opt.v[n].track_op(),
+            "AdamW state of {n} holds a graph"
+        );
+    }
 
     let ck = Checkpoint::load(&path).unwrap();
     assert_eq!(ck.step, 2);
