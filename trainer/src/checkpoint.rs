@@ -1,0 +1,116 @@
+//! Checkpoints: parameters and AdamW moments as f32 safetensors (written by the
+//! runtime's `tensor_file`, which keeps `__metadata__`: candle's save drops it), with
+//! the model config, training step, optimizer step and run config in the metadata.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use hdvpd_runtime::config::{FORMAT_VERSION, METADATA_CONFIG_KEY, METADATA_FORMAT_KEY};
+use hdvpd_runtime::tensor_file::{self, read_f32, MappedFile, TensorData, TensorOut};
+use hdvpd_runtime::{ModelConfig, Weights};
+
+use crate::error::{Result, TrainError};
+use crate::optim::AdamW;
+use crate::params::Params;
+
+pub const METADATA_STEP: &str = "hdvpd_step";
+pub const METADATA_ADAM_T: &str = "hdvpd_adam_t";
+pub const METADATA_RUN: &str = "hdvpd_run";
+const M_PREFIX: &str = "adam.m.";
+const V_PREFIX: &str = "adam.v.";
+
+fn values(t: &Tensor) -> Result<Vec<f32>> {
+    Ok(t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+}
+
+/// Writes parameters, optimizer state and metadata to `path` (atomic rename).
+pub fn save(path: &Path, p: &Params, opt: &AdamW, step: u64, run_json: &str) -> Result<()> {
+    let mut owned: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
+    for n in p.names() {
+        let dims = p.get(n)?.dims().to_vec();
+        owned.push((n.clone(), dims.clone(), values(p.get(n)?)?));
+        owned.push((format!("{M_PREFIX}{n}"), dims.clone(), values(&opt.m[n])?));
+        owned.push((format!("{V_PREFIX}{n}"), dims, values(&opt.v[n])?));
+    }
+    let tensors: Vec<TensorOut> = owned
+        .iter()
+        .map(|(name, shape, v)| TensorOut {
+            name: name.clone(),
+            shape: shape.clone(),
+            data: TensorData::F32(v),
+        })
+        .collect();
+    let mut meta = HashMap::new();
+    meta.insert(METADATA_CONFIG_KEY.to_string(), p.config().to_json());
+    meta.insert(METADATA_FORMAT_KEY.to_string(), FORMAT_VERSION.to_string());
+    meta.insert(METADATA_STEP.to_string(), step.to_string());
+    meta.insert(METADATA_ADAM_T.to_string(), opt.t.to_string());
+    meta.insert(METADATA_RUN.to_string(), run_json.to_string());
+    tensor_file::write_tensors(path, &tensors, &meta)?;
+    Ok(())
+}
+
+/// A loaded checkpoint.
+pub struct Checkpoint {
+    pub config: ModelConfig,
+    pub step: u64,
+    pub adam_t: u64,
+    pub run_json: String,
+    /// Every tensor of the file (parameters and `adam.*`), as f32.
+    pub tensors: HashMap<String, (Vec<usize>, Vec<f32>)>,
+}
+
+impl Checkpoint {
+    pub fn load(path: &Path) -> Result<Self> {
+        let file = MappedFile::open(path)?;
+        let (st, meta) = file.parse()?;
+        let bad = |reason: String| TrainError::File {
+            path: path.display().to_string(),
+            reason,
+        };
+        let get = |k: &str| meta.get(k).cloned().ok_or_else(|| bad(format!("no `{k}` in metadata; not a trainer checkpoint")));
+        let config = ModelConfig::from_json(&get(METADATA_CONFIG_KEY)?)?;
+        let step = get(METADATA_STEP)?.parse().map_err(|e| bad(format!("step: {e}")))?;
+        let adam_t = get(METADATA_ADAM_T)?.parse().map_err(|e| bad(format!("adam_t: {e}")))?;
+        let mut tensors = HashMap::new();
+        for name in st.names() {
+            if !name.starts_with(tensor_file::PAD_PREFIX) {
+                tensors.insert(name.to_string(), read_f32(&st, name)?);
+            }
+        }
+        Ok(Checkpoint {
+            config,
+            step,
+            adam_t,
+            run_json: get(METADATA_RUN)?,
+            tensors,
+        })
+    }
+
+    /// The model weights alone, validated against the schema.
+    pub fn weights(&self) -> Result<Weights> {
+        let named = self
+            .tensors
+            .iter()
+            .filter(|(n, _)| !n.starts_with("adam."))
+            .map(|(n, v)| (n.clone(), v.clone()))
+            .collect();
+        Ok(Weights::from_tensors(self.config.clone(), named)?)
+    }
+
+    /// Parameters and optimizer state to continue training exactly where it stopped.
+    pub fn restore(&self, weight_decay: f64) -> Result<(Params, AdamW)> {
+        let p = Params::from_weights(&self.weights()?, DType::F32)?;
+        let mut opt = AdamW::new(&p, weight_decay)?;
+        opt.t = self.adam_t;
+        for n in p.names() {
+            for (prefix, map) in [(M_PREFIX, &mut opt.m), (V_PREFIX, &mut opt.v)] {
+                let key = format!("{prefix}{n}");
+                let (shape, v) = self.tensors.get(&key).ok_or(hdvpd_runtime::WeightsError::MissingTensor { name: key.clone() })?;
+                map.insert(n.clone(), Tensor::from_slice(v, shape.as_slice(), &Device::Cpu)?);
+            }
+        }
+        Ok((p, opt))
+    }
+}

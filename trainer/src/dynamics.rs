@@ -1,0 +1,239 @@
+//! The dynamics step of SPEC.md §3 (Interlacer and the `performer-pct` variant):
+//! graph building (anchors, kNN — no gradient) is separate from the differentiable
+//! forward, so gradient checks can hold the graph fixed.
+
+use candle_core::{DType, Device, Result, Tensor, D};
+use hdvpd_runtime::config::{SKELETON_POINTS, SKELETON_STEPS};
+use hdvpd_runtime::rng::{sample_without_replacement, SplitMix64};
+use hdvpd_runtime::schema::{step_prefix, trunk_block_prefix};
+use hdvpd_runtime::{InputError, Variant};
+
+use crate::knn::KnnGrid;
+use crate::nn::{layer_norm, linear, mlp_gelu, safe_norm};
+use crate::params::Params;
+
+/// Particles of one timestep: positions [N,3] and features [N,F].
+#[derive(Clone, Debug)]
+pub struct SceneState {
+    pub x: Tensor,
+    pub f: Tensor,
+}
+
+/// The fixed graph of one Neighbor-Attender call over P points.
+pub struct NaPlan {
+    /// Anchor point indices [r], in draw order.
+    pub anchors: Tensor,
+    /// Neighbours of each anchor [r·s], row-major, sorted by (distance², index).
+    pub neighbors: Tensor,
+    /// For every point, the slot (0..r) of its nearest anchor [P].
+    pub nearest_anchor: Tensor,
+    pub r: usize,
+    pub s: usize,
+}
+
+impl NaPlan {
+    /// SPEC §3 NA steps 1, 2 and 5: r = ⌈P/divisor⌉ anchors sampled without replacement
+    /// with `seed`, s-NN of every anchor among all points, nearest anchor of every point.
+    pub fn build(
+        points: &[[f32; 3]],
+        divisor: usize,
+        s: usize,
+        seed: u64,
+    ) -> std::result::Result<Self, InputError> {
+        let p = points.len();
+        let grid = KnnGrid::new(points)?;
+        let r = p.div_ceil(divisor);
+        let s = s.min(p);
+        let mut scratch = vec![0u32; p];
+        let mut anchors = vec![0u32; r];
+        sample_without_replacement(seed, p, &mut scratch, &mut anchors);
+        let mut nbr = vec![0u32; r * s];
+        let mut d2 = vec![0f32; s];
+        for (i, &a) in anchors.iter().enumerate() {
+            grid.knn(points[a as usize], s, &mut nbr[i * s..(i + 1) * s], &mut d2);
+        }
+        let anchor_pts: Vec<[f32; 3]> = anchors.iter().map(|&a| points[a as usize]).collect();
+        let agrid = KnnGrid::new(&anchor_pts)?;
+        let nearest: Vec<u32> = points.iter().map(|&q| agrid.nearest(q).0).collect();
+        let dev = &Device::Cpu;
+        let t = |v: Vec<u32>| Tensor::from_vec(v.clone(), v.len(), dev).expect("u32 tensor");
+        Ok(NaPlan {
+            anchors: t(anchors),
+            neighbors: t(nbr),
+            nearest_anchor: t(nearest),
+            r,
+            s,
+        })
+    }
+}
+
+/// The graphs of one dynamics step (Interlacer only; `performer-pct` has none).
+pub struct StepPlan {
+    pub step: Vec<NaPlan>,
+    pub trunk: Option<NaPlan>,
+}
+
+/// Seed of the anchors of NA layer `label` within a dynamics step seeded `seed`.
+/// Labels: `dynamics.step0.na`, `dynamics.step1.na`, `dynamics.trunk.na`.
+pub fn anchor_seed(seed: u64, label: &str) -> u64 {
+    SplitMix64::derived(seed, label).next_u64()
+}
+
+/// Positions of a tensor [P,3] as f32 triples (for graph building).
+pub fn points_of(x: &Tensor) -> Result<Vec<[f32; 3]>> {
+    Ok(x.to_dtype(DType::F32)?
+        .to_vec2::<f32>()?
+        .into_iter()
+        .map(|r| [r[0], r[1], r[2]])
+        .collect())
+}
+
+impl StepPlan {
+    /// Builds the graphs from the two input states' positions and the 78 kinematic
+    /// points (token order of the trunk: T−2 scene, T−1 scene, kinematic).
+    pub fn build(
+        p: &Params,
+        x0: &[[f32; 3]],
+        x1: &[[f32; 3]],
+        kin: &[[f32; 3]],
+        seed: u64,
+    ) -> std::result::Result<Self, InputError> {
+        let d = &p.config().dynamics;
+        if d.variant != Variant::Interlacer {
+            return Ok(StepPlan {
+                step: vec![],
+                trunk: None,
+            });
+        }
+        let na = |pts: &[[f32; 3]], label: &str| {
+            NaPlan::build(pts, d.anchor_divisor, d.neighbors, anchor_seed(seed, label))
+        };
+        let all: Vec<[f32; 3]> = x0.iter().chain(x1).chain(kin).cloned().collect();
+        Ok(StepPlan {
+            step: vec![na(x0, "dynamics.step0.na")?, na(x1, "dynamics.step1.na")?],
+            trunk: Some(na(&all, "dynamics.trunk.na")?),
+        })
+    }
+}
+
+/// Neighbor-Attender `NA(x, h; Din → Dout)` of SPEC §3 over a fixed graph.
+pub fn neighbor_attender(
+    p: &Params,
+    prefix: &str,
+    x: &Tensor,
+    h: &Tensor,
+    plan: &NaPlan,
+) -> Result<Tensor> {
+    let (r, s) = (plan.r, plan.s);
+    let din = h.dim(1)?;
+    let xi = x.index_select(&plan.anchors, 0)?; // [r,3]
+    let xj = x.index_select(&plan.neighbors, 0)?.reshape((r, s, 3))?;
+    let xi_b = xi.unsqueeze(1)?.broadcast_as((r, s, 3))?;
+    let diff = (&xi_b - &xj)?;
+    let dist = safe_norm(&diff)?;
+    let hj = h.index_select(&plan.neighbors, 0)?.reshape((r, s, din))?;
+    let e = Tensor::cat(&[&xi_b.contiguous()?, &xj, &diff, &dist, &hj], 2)?;
+    let logits = mlp_gelu(p, &format!("{prefix}.edge_mlp"), &e)?; // [r,s,1]
+    let w = candle_nn::ops::softmax(&logits, 1)?;
+    let agg = e.broadcast_mul(&w)?.sum(1)?; // [r, 10+Din]
+    let fa = agg.index_select(&plan.nearest_anchor, 0)?;
+    let xa = xi.index_select(&plan.nearest_anchor, 0)?;
+    let u = Tensor::cat(&[h, &fa, &(x - xa)?], 1)?;
+    let out = mlp_gelu(p, &format!("{prefix}.update_mlp"), &u)?;
+    if out.dim(1)? == din {
+        out + h
+    } else {
+        Ok(out)
+    }
+}
+
+/// Pre-LN attention block; `softmax` selects quadratic attention, otherwise the
+/// Performer's linear attention with φ(z) = ReLU(z) + 1e-3.
+pub fn attention_block(p: &Params, prefix: &str, h: &Tensor, softmax: bool) -> Result<Tensor> {
+    let u = layer_norm(p, &format!("{prefix}.ln_attn"), h)?;
+    let q = linear(p, &format!("{prefix}.attn.q"), &u)?;
+    let k = linear(p, &format!("{prefix}.attn.k"), &u)?;
+    let v = linear(p, &format!("{prefix}.attn.v"), &u)?;
+    let a = if softmax {
+        let scale = 1.0 / (q.dim(1)? as f64).sqrt();
+        let logits = (q.matmul(&k.t()?)? * scale)?;
+        candle_nn::ops::softmax(&logits, D::Minus1)?.matmul(&v)?
+    } else {
+        let phq = (q.relu()? + 1e-3)?;
+        let phk = (k.relu()? + 1e-3)?;
+        let kv = phk.t()?.matmul(&v)?; // [kd, vd]
+        let ksum = phk.sum_keepdim(0)?.t()?; // [kd, 1]
+        phq.matmul(&kv)?.broadcast_div(&phq.matmul(&ksum)?)?
+    };
+    let h = (h + linear(p, &format!("{prefix}.attn.o"), &a)?)?;
+    let f = mlp_gelu(p, &format!("{prefix}.ffn"), &layer_norm(p, &format!("{prefix}.ln_ffn"), &h)?)?;
+    h + f
+}
+
+/// Kinematic token inputs [78, 32]: onehot(joint, 26) ⊕ onehot(step, 3) ⊕ x, in
+/// order (step, joint) with step 0 = T−2; `kin` holds the 78 points in that order.
+pub fn kinematic_input(kin: &[[f32; 3]], dtype: DType) -> Result<Tensor> {
+    let width = SKELETON_POINTS + SKELETON_STEPS + 3;
+    let mut v = vec![0f32; kin.len() * width];
+    for (i, x) in kin.iter().enumerate() {
+        let row = &mut v[i * width..(i + 1) * width];
+        row[i % SKELETON_POINTS] = 1.0;
+        row[SKELETON_POINTS + i / SKELETON_POINTS] = 1.0;
+        row[SKELETON_POINTS + SKELETON_STEPS..].copy_from_slice(x);
+    }
+    Tensor::from_vec(v, (kin.len(), width), &Device::Cpu)?.to_dtype(dtype)
+}
+
+/// One dynamics step: states at T−2 and T−1 and the kinematic points of T−2, T−1, T
+/// → state at T (SPEC §3 steps 1–5).
+pub fn dynamics_step(
+    p: &Params,
+    s0: &SceneState,
+    s1: &SceneState,
+    kin: &[[f32; 3]],
+    plan: &StepPlan,
+) -> Result<SceneState> {
+    let c = p.config();
+    let n = s1.x.dim(0)?;
+    let interlacer = c.dynamics.variant == Variant::Interlacer;
+    let mut tokens = Vec::new();
+    for (t, s) in [s0, s1].into_iter().enumerate() {
+        let pre = step_prefix(t);
+        let h0 = Tensor::cat(&[&s.f, &s.x], 1)?;
+        let h = if interlacer {
+            neighbor_attender(p, &format!("{pre}.na"), &s.x, &h0, &plan.step[t])?
+        } else {
+            linear(p, &format!("{pre}.embed"), &h0)?
+        };
+        tokens.push(attention_block(p, &format!("{pre}.block"), &h, false)?);
+    }
+    let kin_in = kinematic_input(kin, p.dtype())?;
+    let hk = linear(p, "dynamics.kinematic_embed", &kin_in)?;
+    tokens.push(attention_block(p, "dynamics.kinematic_block", &hk, true)?);
+    let mut h = Tensor::cat(&tokens, 0)?;
+    if interlacer {
+        let kin_x = kin_input_positions(&kin_in)?;
+        let x = Tensor::cat(&[&s0.x, &s1.x, &kin_x], 0)?;
+        h = neighbor_attender(p, "dynamics.trunk.na", &x, &h, plan.trunk.as_ref().unwrap())?;
+    }
+    for i in 0..c.dynamics.trunk_blocks {
+        h = attention_block(p, &trunk_block_prefix(i), &h, false)?;
+    }
+    head(p, &h.narrow(0, n, n)?, s1)
+}
+
+fn kin_input_positions(kin_in: &Tensor) -> Result<Tensor> {
+    kin_in.narrow(1, SKELETON_POINTS + SKELETON_STEPS, 3)
+}
+
+/// SPEC §3 step 5: `y = Linear(LN(h))`, Δx = bound·tanh(y[0:3]), Δf = y[3:].
+pub fn head(p: &Params, h: &Tensor, prev: &SceneState) -> Result<SceneState> {
+    let c = p.config();
+    let y = linear(p, "dynamics.head.linear", &layer_norm(p, "dynamics.head.ln", h)?)?;
+    let dx = (y.narrow(1, 0, 3)?.tanh()? * c.dynamics.max_displacement as f64)?;
+    let df = y.narrow(1, 3, c.feature_dim)?;
+    Ok(SceneState {
+        x: (&prev.x + dx)?,
+        f: (&prev.f + df)?,
+    })
+}

@@ -1,0 +1,20 @@
+//! hdvpd-trainer: the HD-VPD model of SPEC.md in candle (reverse-mode autodiff),
+//! with the training loop, checkpoints and evaluation. Tensor names and shapes come
+//! from `hdvpd_runtime::schema`, so a checkpoint exports straight to runtime weights.
+
+pub mod checkpoint;
+pub mod data;
+pub mod dynamics;
+pub mod encoder;
+pub mod error;
+pub mod gradcheck;
+pub mod knn;
+pub mod model;
+pub mod nn;
+pub mod optim;
+pub mod params;
+pub mod render;
+pub mod train;
+
+pub use error::{Result, TrainError};
+pub use params::Params;

@@ -1,0 +1,113 @@
+//! The training objective of SPEC §5 on one snippet: encode the two input timesteps,
+//! roll the dynamics out K steps, render sampled rays of every timestep from its own
+//! particles, mean squared RGB error.
+
+use candle_core::{Device, Result, Tensor};
+use hdvpd_runtime::rng::SplitMix64;
+
+use crate::data::{CameraFrame, Snippet};
+use crate::dynamics::{dynamics_step, points_of, SceneState, StepPlan};
+use crate::encoder::{encode, EncodePlan};
+use crate::params::Params;
+use crate::render::{render, Ray, RenderPlan};
+
+fn input_err(e: hdvpd_runtime::InputError) -> candle_core::Error {
+    candle_core::Error::Msg(e.to_string())
+}
+
+/// Seed of a named random choice within the snippet seeded `seed`.
+pub fn sub_seed(seed: u64, label: &str) -> u64 {
+    SplitMix64::derived(seed, label).next_u64()
+}
+
+/// `count` rays drawn uniformly (with replacement) from the pixels of all cameras,
+/// with their target colours (white where depth is invalid or beyond max_depth).
+pub fn sample_rays(frames: &[CameraFrame], count: usize, max_depth: f32, seed: u64) -> (Vec<Ray>, Vec<f32>) {
+    let total: usize = frames.iter().map(|f| f.width * f.height).sum();
+    let mut rng = SplitMix64::new(seed);
+    let mut rays = Vec::with_capacity(count);
+    let mut target = Vec::with_capacity(3 * count);
+    for _ in 0..count {
+        let mut i = rng.below(total);
+        let fr = frames
+            .iter()
+            .find(|f| {
+                let n = f.width * f.height;
+                if i < n {
+                    true
+                } else {
+                    i -= n;
+                    false
+                }
+            })
+            .expect("pixel index within frames");
+        let (dir, origin) = fr.ray(i % fr.width, i / fr.width);
+        rays.push(Ray { origin, dir });
+        target.extend(fr.target(i, max_depth));
+    }
+    (rays, target)
+}
+
+/// Encodes timestep `t` of a snippet with the seed rule of the trainer.
+pub fn encode_step(p: &Params, sn: &Snippet, t: usize, seed: u64) -> Result<SceneState> {
+    let c = p.config();
+    let plan = EncodePlan::build(c, &sn.frames[t], c.particles, sub_seed(seed, &format!("encode{t}")))
+        .map_err(input_err)?;
+    encode(p, &sn.frames[t], &plan)
+}
+
+/// Rolls the dynamics from two states over the kinematic points of each predicted
+/// step; `kin[i]` holds the 78 points of the step predicting the i-th new state.
+pub fn rollout(p: &Params, s0: SceneState, s1: SceneState, kin: &[Vec<[f32; 3]>], seed: u64) -> Result<Vec<SceneState>> {
+    let mut states = vec![s0, s1];
+    for (i, k) in kin.iter().enumerate() {
+        let n = states.len();
+        let plan = StepPlan::build(
+            p,
+            &points_of(&states[n - 2].x)?,
+            &points_of(&states[n - 1].x)?,
+            k,
+            sub_seed(seed, &format!("dynamics{i}")),
+        )
+        .map_err(input_err)?;
+        let next = dynamics_step(p, &states[n - 2], &states[n - 1], k, &plan)?;
+        states.push(next);
+    }
+    Ok(states)
+}
+
+/// Loss of one snippet and the MSE of every timestep (inputs first).
+pub struct SnippetLoss {
+    pub loss: Tensor,
+    pub per_step: Vec<f64>,
+}
+
+/// Mean squared RGB error of rendered rays vs targets over states[t] and frames[t].
+pub fn render_loss(p: &Params, states: &[SceneState], frames: &[Vec<CameraFrame>], rays: usize, seed: u64, jitter: bool) -> Result<SnippetLoss> {
+    let c = p.config();
+    let mut losses = Vec::new();
+    let mut per_step = Vec::new();
+    for (t, (s, fr)) in states.iter().zip(frames).enumerate() {
+        let (ray, target) = sample_rays(fr, rays, c.encoder.max_depth, sub_seed(seed, &format!("rays{t}")));
+        let mut rng = SplitMix64::new(sub_seed(seed, &format!("jitter{t}")));
+        let plan = RenderPlan::build(c, &points_of(&s.x)?, &ray, jitter.then_some(&mut rng), p.dtype())
+            .map_err(input_err)?;
+        let rgb = render(p, s, &plan)?;
+        let target = Tensor::from_vec(target, (rays, 3), &Device::Cpu)?.to_dtype(p.dtype())?;
+        let mse = (rgb - target)?.sqr()?.mean_all()?;
+        per_step.push(mse.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?);
+        losses.push(mse);
+    }
+    let loss = (Tensor::stack(&losses, 0)?.mean_all())?;
+    Ok(SnippetLoss { loss, per_step })
+}
+
+/// SPEC §5 on one snippet: 2 input + `predicted` steps, `rays` rays per timestep.
+pub fn snippet_loss(p: &Params, sn: &Snippet, predicted: usize, rays: usize, seed: u64, jitter: bool) -> Result<SnippetLoss> {
+    let steps = 2 + predicted;
+    let s0 = encode_step(p, sn, 0, seed)?;
+    let s1 = encode_step(p, sn, 1, seed)?;
+    let kin: Vec<Vec<[f32; 3]>> = (2..steps).map(|t| sn.kinematic_points(t)).collect();
+    let states = rollout(p, s0, s1, &kin, seed)?;
+    render_loss(p, &states, &sn.frames[..steps], rays, seed, jitter)
+}

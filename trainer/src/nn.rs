@@ -1,0 +1,65 @@
+//! Differentiable building blocks, written from plain candle ops whose backward is
+//! known to be right (candle's fused LayerNorm/softmax_last_dim have none; see
+//! shared/notes/rust-ml-findings.md). Every function here has a finite-difference test.
+
+use candle_core::{Result, Tensor, D};
+
+use crate::params::Params;
+
+/// `x·Wᵀ + b` over the last axis of `x` (any leading shape); `P.weight [out, in]`.
+pub fn linear(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
+    let w = p.get(&format!("{prefix}.weight"))?;
+    let b = p.get(&format!("{prefix}.bias"))?;
+    let dims = x.dims().to_vec();
+    let input = *dims.last().expect("linear input has an axis");
+    let y = x
+        .reshape(((), input))?
+        .matmul(&w.t()?)?
+        .broadcast_add(b)?;
+    let mut out = dims;
+    *out.last_mut().unwrap() = w.dim(0)?;
+    y.reshape(out)
+}
+
+/// LayerNorm over the last axis, eps 1e-5 (SPEC §3), from differentiable ops.
+pub fn layer_norm(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
+    let w = p.get(&format!("{prefix}.weight"))?;
+    let b = p.get(&format!("{prefix}.bias"))?;
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let xc = x.broadcast_sub(&mean)?;
+    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+    let y = xc.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
+    y.broadcast_mul(w)?.broadcast_add(b)
+}
+
+/// GELU, tanh approximation (SPEC §3): ½x(1 + tanh(√(2/π)(x + 0.044715x³))).
+/// Written out rather than `Tensor::gelu`, whose backward uses 6-digit constants.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    let c = (2.0 / std::f64::consts::PI).sqrt();
+    let inner = ((x.powf(3.0)? * 0.044715)? + x)?.affine(c, 0.0)?;
+    ((inner.tanh()? + 1.0)? * x)?.affine(0.5, 0.0)
+}
+
+/// `Linear → GELU → Linear` with tensors `P.0`, `P.1`.
+pub fn mlp_gelu(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
+    let h = gelu(&linear(p, &format!("{prefix}.0"), x)?)?;
+    linear(p, &format!("{prefix}.1"), &h)
+}
+
+/// Numerically safe softplus: max(x, 0) + log(1 + e^(−|x|)).
+pub fn softplus(x: &Tensor) -> Result<Tensor> {
+    x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
+}
+
+/// Logistic sigmoid 1 / (1 + e^(−x)).
+pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
+    (x.neg()?.exp()? + 1.0)?.recip()
+}
+
+/// Euclidean norm over the last axis, keeping it: √(‖v‖² + ε²) − ε with ε = 1e-6.
+/// A point is its own neighbour (distance 0), where the plain norm's gradient is 0/0;
+/// this form is exact at 0 with gradient 0 there and differs from ‖v‖ by < 1e-6 m.
+pub fn safe_norm(v: &Tensor) -> Result<Tensor> {
+    const EPS: f64 = 1e-6;
+    ((v.sqr()?.sum_keepdim(D::Minus1)? + EPS * EPS)?.sqrt()? - EPS)
+}

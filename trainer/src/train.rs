@@ -1,0 +1,308 @@
+//! A training run = a TOML run config + `hdvpd-train train --config FILE`.
+//! Every random choice of step s derives from (seed, s), so a resumed run draws the
+//! same snippets, rays and jitter as an uninterrupted one.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Tensor};
+use hdvpd_runtime::rng::SplitMix64;
+use hdvpd_runtime::{ModelConfig, Preset, Variant};
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::{self, Checkpoint};
+use crate::data::{synthetic_snippet, Snippet, SnippetSource};
+use crate::error::{Result, TrainError};
+use crate::model::snippet_loss;
+use crate::optim::{clip_global_norm, AdamW, Schedule};
+use crate::params::Params;
+
+/// Which model to train.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelChoice {
+    /// `small` or `paper`.
+    pub preset: String,
+    pub variant: String,
+    /// Overrides of the preset (all optional).
+    pub particles: Option<usize>,
+    pub feature_dim: Option<usize>,
+    pub max_samples: Option<usize>,
+    /// A full config JSON file instead of preset + overrides.
+    pub config_json: Option<PathBuf>,
+}
+
+impl ModelChoice {
+    pub fn resolve(&self) -> Result<ModelConfig> {
+        if let Some(path) = &self.config_json {
+            let s = std::fs::read_to_string(path).map_err(|e| TrainError::File {
+                path: path.display().to_string(),
+                reason: e.to_string(),
+            })?;
+            return Ok(ModelConfig::from_json(&s)?);
+        }
+        let preset: Preset = self.preset.parse()?;
+        let variant: Variant = self.variant.parse()?;
+        let mut c = ModelConfig::preset(preset, variant);
+        if let Some(n) = self.particles {
+            c.particles = n;
+        }
+        if let Some(f) = self.feature_dim {
+            c.feature_dim = f;
+        }
+        if let Some(s) = self.max_samples {
+            c.renderer.max_samples = s;
+        }
+        c.validate()?;
+        Ok(c)
+    }
+}
+
+/// Where snippets come from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum DataChoice {
+    /// Analytic push scenes (tests, smoke runs): `count` snippets.
+    Synthetic {
+        count: usize,
+        width: usize,
+        height: usize,
+        push: f32,
+    },
+}
+
+/// Analytic snippets, generated on demand.
+pub struct SyntheticSource {
+    pub count: usize,
+    pub steps: usize,
+    pub width: usize,
+    pub height: usize,
+    pub push: f32,
+}
+
+impl SnippetSource for SyntheticSource {
+    fn len(&self) -> usize {
+        self.count
+    }
+    fn get(&self, index: usize) -> Result<Snippet> {
+        Ok(synthetic_snippet(self.steps, self.width, self.height, self.push, index as u64))
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    pub name: String,
+    /// Checkpoints and the JSONL log go here.
+    pub out_dir: PathBuf,
+    pub seed: u64,
+    pub steps: u64,
+    #[serde(default = "default_batch")]
+    pub batch: usize,
+    /// Predicted steps K (paper 6).
+    #[serde(default = "default_predicted")]
+    pub predicted: usize,
+    /// Rays per timestep (paper 128).
+    #[serde(default = "default_rays")]
+    pub rays: usize,
+    #[serde(default)]
+    pub schedule: Schedule,
+    #[serde(default = "default_wd")]
+    pub weight_decay: f64,
+    /// Global gradient-norm clip (paper 0.01).
+    #[serde(default = "default_clip")]
+    pub grad_clip: f64,
+    #[serde(default = "default_every")]
+    pub checkpoint_every: u64,
+    pub model: ModelChoice,
+    pub data: DataChoice,
+}
+
+fn default_batch() -> usize {
+    16
+}
+fn default_predicted() -> usize {
+    6
+}
+fn default_rays() -> usize {
+    128
+}
+fn default_wd() -> f64 {
+    1e-3
+}
+fn default_clip() -> f64 {
+    0.01
+}
+fn default_every() -> u64 {
+    500
+}
+
+impl RunConfig {
+    pub fn from_toml(s: &str) -> Result<Self> {
+        let c: RunConfig = toml::from_str(s).map_err(|e| TrainError::RunConfig(e.to_string()))?;
+        if c.batch == 0 || c.rays == 0 || c.steps == 0 || c.checkpoint_every == 0 {
+            return Err(TrainError::RunConfig("batch, rays, steps and checkpoint_every must be > 0".into()));
+        }
+        Ok(c)
+    }
+
+    pub fn load(path: &Path) -> Result<Self> {
+        let s = std::fs::read_to_string(path).map_err(|e| TrainError::File {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        Self::from_toml(&s)
+    }
+
+    pub fn source(&self) -> Box<dyn SnippetSource> {
+        match &self.data {
+            DataChoice::Synthetic { count, width, height, push } => Box::new(SyntheticSource {
+                count: *count,
+                steps: 2 + self.predicted,
+                width: *width,
+                height: *height,
+                push: *push,
+            }),
+        }
+    }
+
+    pub fn checkpoint_path(&self, step: u64) -> PathBuf {
+        self.out_dir.join(format!("{}-step{step:07}.safetensors", self.name))
+    }
+}
+
+/// What one optimizer step reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct StepLog {
+    pub step: u64,
+    pub loss: f64,
+    pub lr: f64,
+    pub grad_norm: f64,
+    /// MSE per timestep (2 inputs, then predictions), averaged over the batch.
+    pub per_step: Vec<f64>,
+    pub seconds: f64,
+}
+
+/// A run in progress: parameters, optimizer, position.
+pub struct Trainer {
+    pub run: RunConfig,
+    pub params: Params,
+    pub opt: AdamW,
+    pub step: u64,
+    source: Box<dyn SnippetSource>,
+}
+
+impl Trainer {
+    pub fn new(run: RunConfig) -> Result<Self> {
+        let config = run.model.resolve()?;
+        let params = Params::init(&config, run.seed, true, DType::F32)?;
+        let opt = AdamW::new(&params, run.weight_decay)?;
+        let source = run.source();
+        if source.is_empty() {
+            return Err(TrainError::Data("the data source has no snippets".into()));
+        }
+        Ok(Trainer { run, params, opt, step: 0, source })
+    }
+
+    /// Continues from a checkpoint (parameters, moments, step).
+    pub fn resume(run: RunConfig, path: &Path) -> Result<Self> {
+        let ck = Checkpoint::load(path)?;
+        let config = run.model.resolve()?;
+        if ck.config != config {
+            return Err(TrainError::RunConfig(format!(
+                "{}: checkpoint model config differs from the run config's",
+                path.display()
+            )));
+        }
+        let (params, opt) = ck.restore(run.weight_decay)?;
+        let source = run.source();
+        Ok(Trainer { run, params, opt, step: ck.step, source })
+    }
+
+    /// One optimizer step over a batch; gradients are accumulated snippet by snippet
+    /// (one backward each) to bound memory.
+    pub fn train_step(&mut self) -> Result<StepLog> {
+        let t0 = Instant::now();
+        let r = &self.run;
+        let step_seed = SplitMix64::derived(r.seed, &format!("step{}", self.step)).next_u64();
+        let mut pick = SplitMix64::new(step_seed);
+        let mut grads: HashMap<String, Tensor> = HashMap::new();
+        let mut loss_sum = 0.0;
+        let mut per_step = vec![0.0; 2 + r.predicted];
+        for b in 0..r.batch {
+            let sn = self.source.get(pick.below(self.source.len()))?;
+            sn.check(2 + r.predicted)?;
+            let seed = SplitMix64::derived(step_seed, &format!("snippet{b}")).next_u64();
+            let out = snippet_loss(&self.params, &sn, r.predicted, r.rays, seed, true)?;
+            let scaled = (out.loss / r.batch as f64)?;
+            loss_sum += scaled.to_scalar::<f32>()? as f64;
+            for (a, v) in per_step.iter_mut().zip(&out.per_step) {
+                *a += v / r.batch as f64;
+            }
+            let g = scaled.backward()?;
+            for n in self.params.names() {
+                if let Some(gi) = g.get(self.params.get(n)?) {
+                    let acc = match grads.remove(n) {
+                        Some(a) => (a + gi)?,
+                        None => gi.clone(),
+                    };
+                    grads.insert(n.clone(), acc);
+                }
+            }
+        }
+        let grad_norm = clip_global_norm(&mut grads, r.grad_clip)?;
+        let lr = r.schedule.lr(self.step, r.steps);
+        self.opt.step(&self.params, &grads, lr)?;
+        self.step += 1;
+        Ok(StepLog {
+            step: self.step,
+            loss: loss_sum,
+            lr,
+            grad_norm,
+            per_step,
+            seconds: t0.elapsed().as_secs_f64(),
+        })
+    }
+
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let json = serde_json::to_string(&self.run).expect("run config serializes");
+        checkpoint::save(path, &self.params, &self.opt, self.step, &json)
+    }
+
+    /// Trains to `run.steps` with a progress bar and a JSONL log in `out_dir`.
+    pub fn run(&mut self, quiet: bool) -> Result<()> {
+        let io = |e: std::io::Error| TrainError::File {
+            path: self.run.out_dir.display().to_string(),
+            reason: e.to_string(),
+        };
+        std::fs::create_dir_all(&self.run.out_dir).map_err(io)?;
+        let log_path = self.run.out_dir.join(format!("{}.jsonl", self.run.name));
+        let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path).map_err(io)?;
+        let bar = if quiet {
+            indicatif::ProgressBar::hidden()
+        } else {
+            indicatif::ProgressBar::new(self.run.steps)
+        };
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}")
+                .expect("valid template"),
+        );
+        bar.set_position(self.step);
+        let start = Instant::now();
+        let first = self.step;
+        while self.step < self.run.steps {
+            let s = self.train_step()?;
+            writeln!(log, "{}", serde_json::to_string(&s).expect("log serializes")).map_err(io)?;
+            let rate = (self.step - first) as f64 / start.elapsed().as_secs_f64();
+            bar.set_message(format!("loss {:.5} lr {:.1e} |g| {:.3} {:.2} steps/s", s.loss, s.lr, s.grad_norm, rate));
+            bar.set_position(self.step);
+            if self.step % self.run.checkpoint_every == 0 || self.step == self.run.steps {
+                self.save(&self.run.checkpoint_path(self.step))?;
+            }
+        }
+        bar.finish();
+        Ok(())
+    }
+}
