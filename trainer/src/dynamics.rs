@@ -8,7 +8,7 @@ use hdvpd_runtime::rng::{sample_without_replacement, SplitMix64};
 use hdvpd_runtime::schema::{step_prefix, trunk_block_prefix};
 use hdvpd_runtime::{InputError, Variant};
 
-use crate::knn::KnnGrid;
+use crate::knn::grid;
 use crate::nn::{layer_norm, linear, mlp_gelu, safe_norm};
 use crate::params::Params;
 
@@ -21,7 +21,7 @@ pub struct SceneState {
 
 /// The fixed graph of one Neighbor-Attender call over P points.
 pub struct NaPlan {
-    /// Anchor point indices [r], in draw order.
+    /// Anchor point indices [r], sorted ascending (as the runtime does).
     pub anchors: Tensor,
     /// Neighbours of each anchor [r·s], row-major, sorted by (distance², index).
     pub neighbors: Tensor,
@@ -41,20 +41,24 @@ impl NaPlan {
         seed: u64,
     ) -> std::result::Result<Self, InputError> {
         let p = points.len();
-        let grid = KnnGrid::new(points)?;
+        let points_grid = grid(points)?;
         let r = p.div_ceil(divisor);
         let s = s.min(p);
         let mut scratch = vec![0u32; p];
         let mut anchors = vec![0u32; r];
         sample_without_replacement(seed, p, &mut scratch, &mut anchors);
+        anchors.sort_unstable();
         let mut nbr = vec![0u32; r * s];
         let mut d2 = vec![0f32; s];
         for (i, &a) in anchors.iter().enumerate() {
-            grid.knn(points[a as usize], s, &mut nbr[i * s..(i + 1) * s], &mut d2);
+            points_grid.knn(points[a as usize], s, &mut nbr[i * s..(i + 1) * s], &mut d2);
         }
         let anchor_pts: Vec<[f32; 3]> = anchors.iter().map(|&a| points[a as usize]).collect();
-        let agrid = KnnGrid::new(&anchor_pts)?;
-        let nearest: Vec<u32> = points.iter().map(|&q| agrid.nearest(q).0).collect();
+        let agrid = grid(&anchor_pts)?;
+        let nearest: Vec<u32> = points
+            .iter()
+            .map(|&q| agrid.nearest(q).map_or(0, |(i, _)| i))
+            .collect();
         let dev = &Device::Cpu;
         let t = |v: Vec<u32>| Tensor::from_vec(v.clone(), v.len(), dev).expect("u32 tensor");
         Ok(NaPlan {
@@ -73,10 +77,15 @@ pub struct StepPlan {
     pub trunk: Option<NaPlan>,
 }
 
-/// Seed of the anchors of NA layer `label` within a dynamics step seeded `seed`.
-/// Labels: `dynamics.step0.na`, `dynamics.step1.na`, `dynamics.trunk.na`.
+/// Seed of the anchors of one NA layer within a dynamics step seeded `seed`; labels
+/// `anchors_prev` (T−2), `anchors_last` (T−1), `anchors_trunk`, as in the runtime.
 pub fn anchor_seed(seed: u64, label: &str) -> u64 {
     SplitMix64::derived(seed, label).next_u64()
+}
+
+/// Seed of rollout step `h` of a rollout seeded `seed` (the runtime's rule).
+pub fn rollout_step_seed(seed: u64, h: usize) -> u64 {
+    SplitMix64::derived(seed, "rollout").next_u64() ^ (h as u64)
 }
 
 /// Positions of a tensor [P,3] as f32 triples (for graph building).
@@ -110,8 +119,8 @@ impl StepPlan {
         };
         let all: Vec<[f32; 3]> = x0.iter().chain(x1).chain(kin).cloned().collect();
         Ok(StepPlan {
-            step: vec![na(x0, "dynamics.step0.na")?, na(x1, "dynamics.step1.na")?],
-            trunk: Some(na(&all, "dynamics.trunk.na")?),
+            step: vec![na(x0, "anchors_prev")?, na(x1, "anchors_last")?],
+            trunk: Some(na(&all, "anchors_trunk")?),
         })
     }
 }

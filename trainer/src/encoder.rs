@@ -23,6 +23,19 @@ fn block(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
     conv(p, &format!("{prefix}.conv1"), &h, 1)?.relu()
 }
 
+/// 2×2 max pooling, stride 2, with the gradient split evenly among tied maxima.
+/// Not candle 0.11's `max_pool2d`, whose backward scales the gradient by 1/4; nor a
+/// plain `max` reduction, which gives every tied maximum the full gradient (ties are
+/// common: uniform image regions give equal activations).
+pub fn max_pool2(x: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    let windows = |t: &Tensor| t.reshape((b, c, h / 2, 2, w / 2, 2));
+    let m = windows(&x.detach())?.max(5)?.max(3)?;
+    let mask = x.eq(&m.upsample_nearest2d(h, w)?)?.to_dtype(x.dtype())?;
+    let count = windows(&mask)?.sum(5)?.sum(3)?;
+    windows(&(x * mask)?)?.sum(5)?.sum(3)?.div(&count)
+}
+
 fn up2(x: &Tensor) -> Result<Tensor> {
     let (_, _, h, w) = x.dims4()?;
     x.upsample_nearest2d(2 * h, 2 * w)
@@ -32,9 +45,9 @@ fn up2(x: &Tensor) -> Result<Tensor> {
 pub fn unet(p: &Params, img: &Tensor) -> Result<Tensor> {
     let names = unet_block_channels(p.config()).map(|(n, _, _)| n);
     let b0 = block(p, &names[0], img)?;
-    let b1 = block(p, &names[1], &b0.max_pool2d(2)?)?;
-    let b2 = block(p, &names[2], &b1.max_pool2d(2)?)?;
-    let b3 = block(p, &names[3], &b2.max_pool2d(2)?)?;
+    let b1 = block(p, &names[1], &max_pool2(&b0)?)?;
+    let b2 = block(p, &names[2], &max_pool2(&b1)?)?;
+    let b3 = block(p, &names[3], &max_pool2(&b2)?)?;
     let u0 = block(p, &names[4], &b3)?;
     let u1 = block(p, &names[5], &Tensor::cat(&[&up2(&u0)?, &b2], 1)?)?;
     let u2 = block(p, &names[6], &Tensor::cat(&[&up2(&u1)?, &b1], 1)?)?;

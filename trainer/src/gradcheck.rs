@@ -8,9 +8,14 @@ use hdvpd_runtime::rng::SplitMix64;
 #[derive(Debug, Clone)]
 pub struct GradCheck {
     pub name: String,
-    /// max |fd − autodiff| over probes / max |autodiff| over probes.
+    /// max |fd − autodiff| over probes / max(max |gradient| over this var's probes,
+    /// 1e-3 × the largest gradient of all checked vars): errors are relative to the
+    /// gradient scale of the function, so a var with a near-zero gradient is not
+    /// judged by finite-difference rounding noise alone.
     pub normalized_error: f64,
     pub max_abs_grad: f64,
+    /// max |autodiff gradient| over the whole tensor (0 = graph cut).
+    pub tensor_max_grad: f64,
     pub probes: usize,
 }
 
@@ -52,23 +57,32 @@ pub fn check<F: Fn() -> Result<Tensor>>(
         };
         let (mut max_err, mut max_g) = (0f64, 0f64);
         for &i in &coords {
-            let mut eval = |delta: f64| -> Result<f64> {
+            let eval = |delta: f64| -> Result<f64> {
                 let mut v = base.clone();
                 v[i] += delta;
                 var.set(&Tensor::from_vec(v, var.dims(), var.device())?.to_dtype(var.dtype())?)?;
                 scalar(&f()?)
             };
             let fd = (eval(h)? - eval(-h)?) / (2.0 * h);
+            if std::env::var("HDVPD_GRADCHECK_VERBOSE").is_ok() {
+                eprintln!("  {name}[{i}]: fd {fd:.6e} autodiff {:.6e}", an[i]);
+            }
             max_err = max_err.max((fd - an[i]).abs());
             max_g = max_g.max(an[i].abs()).max(fd.abs());
         }
         var.set(&Tensor::from_vec(base, var.dims(), var.device())?.to_dtype(var.dtype())?)?;
         out.push(GradCheck {
             name: name.clone(),
-            normalized_error: if max_g > 0.0 { max_err / max_g } else { 0.0 },
+            normalized_error: max_err,
             max_abs_grad: max_g,
+            tensor_max_grad: an.iter().fold(0f64, |m, g| m.max(g.abs())),
             probes: coords.len(),
         });
+    }
+    let scale = out.iter().map(|c| c.max_abs_grad).fold(0.0, f64::max);
+    for c in &mut out {
+        let denom = c.max_abs_grad.max(1e-3 * scale);
+        c.normalized_error = if denom > 0.0 { c.normalized_error / denom } else { 0.0 };
     }
     Ok(out)
 }
@@ -85,6 +99,6 @@ pub fn assert_ok(checks: &[GradCheck], tol: f64) {
             c.max_abs_grad,
             c.probes
         );
-        assert!(c.max_abs_grad > 0.0, "{}: gradient is identically zero", c.name);
+        assert!(c.tensor_max_grad > 0.0, "{}: gradient is identically zero", c.name);
     }
 }

@@ -7,6 +7,7 @@ pub mod data;
 pub mod dynamics;
 pub mod encoder;
 pub mod error;
+pub mod eval;
 pub mod gradcheck;
 pub mod knn;
 pub mod model;

@@ -6,7 +6,7 @@ use candle_core::{Device, Result, Tensor};
 use hdvpd_runtime::rng::SplitMix64;
 
 use crate::data::{CameraFrame, Snippet};
-use crate::dynamics::{dynamics_step, points_of, SceneState, StepPlan};
+use crate::dynamics::{dynamics_step, points_of, rollout_step_seed, SceneState, StepPlan};
 use crate::encoder::{encode, EncodePlan};
 use crate::params::Params;
 use crate::render::{render, Ray, RenderPlan};
@@ -56,21 +56,43 @@ pub fn encode_step(p: &Params, sn: &Snippet, t: usize, seed: u64) -> Result<Scen
     encode(p, &sn.frames[t], &plan)
 }
 
+/// The fixed (non-differentiable) choices of a forward pass: dynamics graphs and ray
+/// samples. Normally rebuilt every pass; gradient checks freeze them, because sample
+/// placement and neighbour sets are piecewise constant in the positions and a finite
+/// difference across one of their jumps measures the jump, not the gradient.
+#[derive(Default)]
+pub struct Plans {
+    pub steps: Vec<StepPlan>,
+    pub renders: Vec<RenderPlan>,
+    /// Reuse the stored plans instead of building new ones.
+    pub frozen: bool,
+}
+
 /// Rolls the dynamics from two states over the kinematic points of each predicted
 /// step; `kin[i]` holds the 78 points of the step predicting the i-th new state.
 pub fn rollout(p: &Params, s0: SceneState, s1: SceneState, kin: &[Vec<[f32; 3]>], seed: u64) -> Result<Vec<SceneState>> {
+    rollout_planned(p, s0, s1, kin, seed, &mut Plans::default())
+}
+
+pub fn rollout_planned(p: &Params, s0: SceneState, s1: SceneState, kin: &[Vec<[f32; 3]>], seed: u64, plans: &mut Plans) -> Result<Vec<SceneState>> {
     let mut states = vec![s0, s1];
+    if !plans.frozen {
+        plans.steps.clear();
+    }
     for (i, k) in kin.iter().enumerate() {
         let n = states.len();
-        let plan = StepPlan::build(
-            p,
-            &points_of(&states[n - 2].x)?,
-            &points_of(&states[n - 1].x)?,
-            k,
-            sub_seed(seed, &format!("dynamics{i}")),
-        )
-        .map_err(input_err)?;
-        let next = dynamics_step(p, &states[n - 2], &states[n - 1], k, &plan)?;
+        if !plans.frozen {
+            let plan = StepPlan::build(
+                p,
+                &points_of(&states[n - 2].x)?,
+                &points_of(&states[n - 1].x)?,
+                k,
+                rollout_step_seed(sub_seed(seed, "rollout"), i),
+            )
+            .map_err(input_err)?;
+            plans.steps.push(plan);
+        }
+        let next = dynamics_step(p, &states[n - 2], &states[n - 1], k, &plans.steps[i])?;
         states.push(next);
     }
     Ok(states)
@@ -84,15 +106,26 @@ pub struct SnippetLoss {
 
 /// Mean squared RGB error of rendered rays vs targets over states[t] and frames[t].
 pub fn render_loss(p: &Params, states: &[SceneState], frames: &[Vec<CameraFrame>], rays: usize, seed: u64, jitter: bool) -> Result<SnippetLoss> {
+    render_loss_planned(p, states, frames, rays, seed, jitter, &mut Plans::default())
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn render_loss_planned(p: &Params, states: &[SceneState], frames: &[Vec<CameraFrame>], rays: usize, seed: u64, jitter: bool, plans: &mut Plans) -> Result<SnippetLoss> {
     let c = p.config();
+    if !plans.frozen {
+        plans.renders.clear();
+    }
     let mut losses = Vec::new();
     let mut per_step = Vec::new();
     for (t, (s, fr)) in states.iter().zip(frames).enumerate() {
         let (ray, target) = sample_rays(fr, rays, c.encoder.max_depth, sub_seed(seed, &format!("rays{t}")));
-        let mut rng = SplitMix64::new(sub_seed(seed, &format!("jitter{t}")));
-        let plan = RenderPlan::build(c, &points_of(&s.x)?, &ray, jitter.then_some(&mut rng), p.dtype())
-            .map_err(input_err)?;
-        let rgb = render(p, s, &plan)?;
+        if !plans.frozen {
+            let mut rng = SplitMix64::new(sub_seed(seed, &format!("jitter{t}")));
+            let plan = RenderPlan::build(c, &points_of(&s.x)?, &ray, jitter.then_some(&mut rng), p.dtype())
+                .map_err(input_err)?;
+            plans.renders.push(plan);
+        }
+        let rgb = render(p, s, &plans.renders[t])?;
         let target = Tensor::from_vec(target, (rays, 3), &Device::Cpu)?.to_dtype(p.dtype())?;
         let mse = (rgb - target)?.sqr()?.mean_all()?;
         per_step.push(mse.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?);
@@ -104,10 +137,15 @@ pub fn render_loss(p: &Params, states: &[SceneState], frames: &[Vec<CameraFrame>
 
 /// SPEC §5 on one snippet: 2 input + `predicted` steps, `rays` rays per timestep.
 pub fn snippet_loss(p: &Params, sn: &Snippet, predicted: usize, rays: usize, seed: u64, jitter: bool) -> Result<SnippetLoss> {
+    snippet_loss_planned(p, sn, predicted, rays, seed, jitter, &mut Plans::default())
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn snippet_loss_planned(p: &Params, sn: &Snippet, predicted: usize, rays: usize, seed: u64, jitter: bool, plans: &mut Plans) -> Result<SnippetLoss> {
     let steps = 2 + predicted;
     let s0 = encode_step(p, sn, 0, seed)?;
     let s1 = encode_step(p, sn, 1, seed)?;
     let kin: Vec<Vec<[f32; 3]>> = (2..steps).map(|t| sn.kinematic_points(t)).collect();
-    let states = rollout(p, s0, s1, &kin, seed)?;
-    render_loss(p, &states, &sn.frames[..steps], rays, seed, jitter)
+    let states = rollout_planned(p, s0, s1, &kin, seed, plans)?;
+    render_loss_planned(p, &states, &sn.frames[..steps], rays, seed, jitter, plans)
 }

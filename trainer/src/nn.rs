@@ -61,5 +61,5 @@ pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
 /// this form is exact at 0 with gradient 0 there and differs from ‖v‖ by < 1e-6 m.
 pub fn safe_norm(v: &Tensor) -> Result<Tensor> {
     const EPS: f64 = 1e-6;
-    ((v.sqr()?.sum_keepdim(D::Minus1)? + EPS * EPS)?.sqrt()? - EPS)
+    (v.sqr()?.sum_keepdim(D::Minus1)? + EPS * EPS)?.sqrt()? - EPS
 }

@@ -10,7 +10,7 @@ use hdvpd_runtime::rng::SplitMix64;
 use hdvpd_runtime::{InputError, ModelConfig};
 
 use crate::dynamics::SceneState;
-use crate::knn::KnnGrid;
+use crate::knn::grid;
 use crate::nn::{linear, safe_norm, sigmoid, softplus};
 use crate::params::Params;
 
@@ -112,7 +112,7 @@ impl RenderPlan {
     ) -> std::result::Result<Self, InputError> {
         let r = &c.renderer;
         let occ = Occupancy::new(points, r.cell);
-        let grid = KnnGrid::new(points)?;
+        let grid = grid(points)?;
         let k = r.neighbors.min(points.len());
         let (mut pos, mut dir, mut len, mut nbr, mut slot, mut ray_i, mut ts) =
             (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
@@ -166,7 +166,7 @@ pub fn sample_features(p: &Params, state: &SceneState, plan: &RenderPlan) -> Res
     let mut parts = Vec::new();
     let mut total = None;
     for &[radius, width] in &c.renderer.kernels {
-        let w = ((d - radius as f64)? / width as f64)?.sqr()?.neg()?.exp()?;
+        let w = ((&d - radius as f64)? / width as f64)?.sqr()?.neg()?.exp()?;
         let s = w.sum(1)?; // [Q,1]
         let g = fj.broadcast_mul(&w)?.sum(1)?.broadcast_div(&(&s + 1e-6)?)?;
         parts.push(g);

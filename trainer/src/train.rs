@@ -273,8 +273,9 @@ impl Trainer {
 
     /// Trains to `run.steps` with a progress bar and a JSONL log in `out_dir`.
     pub fn run(&mut self, quiet: bool) -> Result<()> {
+        let dir = self.run.out_dir.display().to_string();
         let io = |e: std::io::Error| TrainError::File {
-            path: self.run.out_dir.display().to_string(),
+            path: dir.clone(),
             reason: e.to_string(),
         };
         std::fs::create_dir_all(&self.run.out_dir).map_err(io)?;

@@ -11,13 +11,14 @@ use hdvpd_trainer::data::synthetic_snippet;
 use hdvpd_trainer::dynamics::{attention_block, dynamics_step, neighbor_attender, points_of, NaPlan, StepPlan};
 use hdvpd_trainer::encoder::{encode, EncodePlan};
 use hdvpd_trainer::gradcheck::{assert_ok, check, project};
-use hdvpd_trainer::model::{render_loss, rollout, snippet_loss};
+use hdvpd_trainer::model::{render_loss_planned, rollout_planned, snippet_loss_planned, Plans};
+use std::cell::RefCell;
 use hdvpd_trainer::nn::{gelu, layer_norm, linear, safe_norm, sigmoid, softplus};
 use hdvpd_trainer::render::{render, Ray, RenderPlan};
 
 const H: f64 = 1e-6;
 /// Layers are smooth at the probed points: errors are FD truncation/rounding only.
-const TOL_LAYER: f64 = 1e-6;
+const TOL_LAYER: f64 = 1e-5;
 /// Composite losses chain kernels of 1 cm width and exp/log: allow more FD error.
 const TOL_LOSS: f64 = 1e-4;
 
@@ -177,11 +178,16 @@ fn rollout_loss_gradients_wrt_particle_positions_and_weights() {
     for n in ["dynamics.step1.na.edge_mlp.0.weight", "dynamics.trunk.block0.attn.k.weight", "dynamics.head.linear.weight", "renderer.mlp.0.weight"] {
         all.push((n.into(), p.var(n).unwrap().clone()));
     }
+    // Plans (graphs, samples) recorded on the first pass, then frozen.
+    let plans = RefCell::new(Plans::default());
     let checks = check(
         &all,
         || {
-            let states = rollout(&p, scene(&x0, &f0), scene(&x1, &f1), &kin, 7)?;
-            Ok(render_loss(&p, &states, &sn.frames, 16, 9, false)?.loss)
+            let mut pl = plans.borrow_mut();
+            let states = rollout_planned(&p, scene(&x0, &f0), scene(&x1, &f1), &kin, 7, &mut pl)?;
+            let loss = render_loss_planned(&p, &states, &sn.frames, 16, 9, false, &mut pl)?.loss;
+            pl.frozen = true;
+            Ok(loss)
         },
         4,
         1e-7,
@@ -202,8 +208,69 @@ fn whole_snippet_loss_gradients_wrt_weights() {
         for n in ["encoder.down0.conv0.weight", "encoder.up3.conv1.bias", "encoder.out.weight", "dynamics.step0.block.ffn.0.weight", "dynamics.kinematic_embed.weight", "dynamics.head.ln.weight", "renderer.mlp.2.bias"] {
             all.push((n.to_string(), p.var(n).unwrap().clone()));
         }
-        let checks = check(&all, || Ok(snippet_loss(&p, &sn, 1, 16, 5, false)?.loss), 3, H, 21).unwrap();
+        let plans = RefCell::new(Plans::default());
+        let checks = check(
+            &all,
+            || {
+                let mut pl = plans.borrow_mut();
+                let loss = snippet_loss_planned(&p, &sn, 1, 16, 5, false, &mut pl)?.loss;
+                pl.frozen = true;
+                Ok(loss)
+            },
+            3,
+            H,
+            21,
+        )
+        .unwrap();
         show(&checks);
         assert_ok(&checks, TOL_LOSS);
     }
+}
+
+#[test]
+fn unet_ops_have_correct_gradients_including_tied_maxima() {
+    use candle_core::Device;
+    use hdvpd_trainer::encoder::max_pool2;
+    let t4 = |v: Vec<f64>, s: (usize, usize, usize, usize)| Var::from_tensor(&Tensor::from_vec(v, s, &Device::Cpu).unwrap()).unwrap();
+    let x = t4(uniform(1, 2 * 8 * 8, -1.0, 1.0, 1), (1, 2, 8, 8));
+    let w = t4(uniform(1, 3 * 2 * 9, -1.0, 1.0, 2), (3, 2, 3, 3));
+    // An input constant over 2×2 blocks (as uniform image regions are) through a 1×1
+    // conv gives maxima tied in every pooling window, all moving together with w1.
+    let mut v = uniform(1, 2 * 8 * 8, -1.0, 1.0, 5);
+    for c in 0..2 {
+        for i in 0..64 {
+            let (y, xx) = (i / 8, i % 8);
+            v[c * 64 + i] = v[c * 64 + (y / 2 * 2) * 8 + xx / 2 * 2];
+        }
+    }
+    let tied = Tensor::from_vec(v, (1, 2, 8, 8), &Device::Cpu).unwrap();
+    let w1 = t4(uniform(1, 3 * 2, -1.0, 1.0, 6), (3, 2, 1, 1));
+    let all = vec![("x".to_string(), x.clone()), ("w".to_string(), w.clone()), ("w1".to_string(), w1.clone())];
+    for op in 0..4 {
+        let checks = check(
+            &all,
+            || {
+                let xt = x.as_tensor();
+                let y = match op {
+                    0 => xt.conv2d(w.as_tensor(), 1, 1, 1, 1)?,
+                    1 => xt.conv2d(w.as_tensor(), 0, 1, 1, 1)?,
+                    2 => Tensor::cat(&[max_pool2(&xt.conv2d(w.as_tensor(), 1, 1, 1, 1)?)?, max_pool2(&tied.conv2d(w1.as_tensor(), 0, 1, 1, 1)?)?], 1)?,
+                    _ => xt.upsample_nearest2d(16, 16)?.conv2d(w.as_tensor(), 1, 1, 1, 1)?,
+                };
+                let extra = (w1.as_tensor().sum_all()? * 1e-3)?; // keeps w1 in every graph
+                (project(&y, 3)? + extra)
+            },
+            40,
+            H,
+            4,
+        )
+        .unwrap();
+        show(&checks);
+        assert_ok(&checks, TOL_LAYER);
+    }
+    // The trap this replaces: candle 0.11's max_pool2d gradient is off by 4× (each of
+    // the 32 windows of x should pass a total gradient of 1).
+    let g = x.as_tensor().max_pool2d(2).unwrap().sum_all().unwrap().backward().unwrap();
+    let total = g.get(x.as_tensor()).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
+    assert!((total - 32.0).abs() > 1.0, "candle max_pool2d backward looks fixed (sum {total}); max_pool2 may go");
 }

@@ -12,7 +12,7 @@ pub fn tiny(variant: Variant) -> ModelConfig {
     let mut c = ModelConfig::preset(Preset::Small, variant);
     c.feature_dim = 4;
     c.particles = 48;
-    c.encoder.channels = [2, 3, 4, 4, 4, 3, 2, 2];
+    c.encoder.channels = [4, 6, 8, 8, 8, 6, 4, 4];
     let d = &mut c.dynamics;
     d.width = 8;
     d.key_dim = 4;
@@ -32,11 +32,16 @@ pub fn params(c: &ModelConfig, dtype: DType) -> Params {
     Params::init(c, 11, false, dtype).unwrap()
 }
 
-/// All parameters whose name starts with `prefix`, as (name, var) for gradcheck.
+/// Parameters whose gradient is zero by construction: a constant added to all
+/// softmax logits (the edge MLP's output bias, the softmax block's key bias) cancels.
+pub const SHIFT_INVARIANT: [&str; 2] = [".edge_mlp.1.bias", "kinematic_block.attn.k.bias"];
+
+/// All parameters whose name starts with `prefix`, as (name, var) for gradcheck
+/// (without the shift-invariant ones, which `invariant_vars` returns).
 pub fn vars(p: &Params, prefix: &str) -> Vec<(String, Var)> {
     p.names()
         .iter()
-        .filter(|n| n.starts_with(prefix))
+        .filter(|n| n.starts_with(prefix) && !SHIFT_INVARIANT.iter().any(|s| n.ends_with(s)))
         .map(|n| (n.clone(), p.var(n).unwrap().clone()))
         .collect()
 }
