@@ -69,10 +69,18 @@ impl Checkpoint {
             path: path.display().to_string(),
             reason,
         };
-        let get = |k: &str| meta.get(k).cloned().ok_or_else(|| bad(format!("no `{k}` in metadata; not a trainer checkpoint")));
+        let get = |k: &str| {
+            meta.get(k)
+                .cloned()
+                .ok_or_else(|| bad(format!("no `{k}` in metadata; not a trainer checkpoint")))
+        };
         let config = ModelConfig::from_json(&get(METADATA_CONFIG_KEY)?)?;
-        let step = get(METADATA_STEP)?.parse().map_err(|e| bad(format!("step: {e}")))?;
-        let adam_t = get(METADATA_ADAM_T)?.parse().map_err(|e| bad(format!("adam_t: {e}")))?;
+        let step = get(METADATA_STEP)?
+            .parse()
+            .map_err(|e| bad(format!("step: {e}")))?;
+        let adam_t = get(METADATA_ADAM_T)?
+            .parse()
+            .map_err(|e| bad(format!("adam_t: {e}")))?;
         let mut tensors = HashMap::new();
         for name in st.names() {
             if !name.starts_with(tensor_file::PAD_PREFIX) {
@@ -107,8 +115,14 @@ impl Checkpoint {
         for n in p.names() {
             for (prefix, map) in [(M_PREFIX, &mut opt.m), (V_PREFIX, &mut opt.v)] {
                 let key = format!("{prefix}{n}");
-                let (shape, v) = self.tensors.get(&key).ok_or(hdvpd_runtime::WeightsError::MissingTensor { name: key.clone() })?;
-                map.insert(n.clone(), Tensor::from_slice(v, shape.as_slice(), &Device::Cpu)?);
+                let (shape, v) = self
+                    .tensors
+                    .get(&key)
+                    .ok_or(hdvpd_runtime::WeightsError::MissingTensor { name: key.clone() })?;
+                map.insert(
+                    n.clone(),
+                    Tensor::from_slice(v, shape.as_slice(), &Device::Cpu)?,
+                );
             }
         }
         Ok((p, opt))

@@ -56,7 +56,7 @@ impl CameraFrame {
                 self.depth.len()
             )));
         }
-        if self.width % 8 != 0 || self.height % 8 != 0 || n == 0 {
+        if !self.width.is_multiple_of(8) || !self.height.is_multiple_of(8) || n == 0 {
             return Err(TrainError::Data(format!(
                 "frame {}x{}: width and height must be positive multiples of 8",
                 self.width, self.height
@@ -115,7 +115,11 @@ pub fn look_at(eye: [f32; 3], target: [f32; 3]) -> [[f32; 4]; 4] {
         v.map(|x| x / l)
     };
     let cross = |a: [f32; 3], b: [f32; 3]| {
-        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
     };
     let f = norm([0, 1, 2].map(|i| target[i] - eye[i]));
     let r = norm(cross(f, [0.0, 0.0, 1.0]));
@@ -131,13 +135,26 @@ pub fn look_at(eye: [f32; 3], target: [f32; 3]) -> [[f32; 4]; 4] {
 /// An analytic push scene: a checkered table (z = 0 over [0,1]²), a red box that
 /// moves `push` metres along +y per step, and a skeleton that moves with it; two fixed
 /// cameras, `width`×`height` pixels. Deterministic in `seed` (box start).
-pub fn synthetic_snippet(steps: usize, width: usize, height: usize, push: f32, seed: u64) -> Snippet {
+pub fn synthetic_snippet(
+    steps: usize,
+    width: usize,
+    height: usize,
+    push: f32,
+    seed: u64,
+) -> Snippet {
     let mut rng = SplitMix64::new(seed);
     let bx = 0.35 + 0.2 * rng.next_f64() as f32;
     let by = 0.3 + 0.1 * rng.next_f64() as f32;
     let f = width as f32 * 0.9;
-    let k = [[f, 0.0, width as f32 / 2.0], [0.0, f, height as f32 / 2.0], [0.0, 0.0, 1.0]];
-    let cams = [look_at([0.5, -0.5, 0.8], [0.5, 0.45, 0.0]), look_at([1.4, 0.5, 0.7], [0.5, 0.5, 0.0])];
+    let k = [
+        [f, 0.0, width as f32 / 2.0],
+        [0.0, f, height as f32 / 2.0],
+        [0.0, 0.0, 1.0],
+    ];
+    let cams = [
+        look_at([0.5, -0.5, 0.8], [0.5, 0.45, 0.0]),
+        look_at([1.4, 0.5, 0.7], [0.5, 0.5, 0.0]),
+    ];
     let mut frames = Vec::new();
     let mut skeleton = Vec::new();
     for t in 0..steps {
@@ -200,7 +217,14 @@ fn cast(o: [f32; 3], d: [f32; 3], lo: [f32; 3], hi: [f32; 3]) -> (Option<f32>, [
         let p = [o[0] + t * d[0], o[1] + t * d[1]];
         if (0.0..=1.0).contains(&p[0]) && (0.0..=1.0).contains(&p[1]) {
             let checker = ((p[0] / 0.1).floor() + (p[1] / 0.1).floor()) as i64 % 2 == 0;
-            return (Some(t), if checker { [90, 120, 200] } else { [200, 200, 170] });
+            return (
+                Some(t),
+                if checker {
+                    [90, 120, 200]
+                } else {
+                    [200, 200, 170]
+                },
+            );
         }
     }
     (None, [255; 3])

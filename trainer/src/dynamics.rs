@@ -175,7 +175,11 @@ pub fn attention_block(p: &Params, prefix: &str, h: &Tensor, softmax: bool) -> R
         phq.matmul(&kv)?.broadcast_div(&phq.matmul(&ksum)?)?
     };
     let h = (h + linear(p, &format!("{prefix}.attn.o"), &a)?)?;
-    let f = mlp_gelu(p, &format!("{prefix}.ffn"), &layer_norm(p, &format!("{prefix}.ln_ffn"), &h)?)?;
+    let f = mlp_gelu(
+        p,
+        &format!("{prefix}.ffn"),
+        &layer_norm(p, &format!("{prefix}.ln_ffn"), &h)?,
+    )?;
     h + f
 }
 
@@ -238,7 +242,11 @@ fn kin_input_positions(kin_in: &Tensor) -> Result<Tensor> {
 /// SPEC §3 step 5: `y = Linear(LN(h))`, Δx = bound·tanh(y[0:3]), Δf = y[3:].
 pub fn head(p: &Params, h: &Tensor, prev: &SceneState) -> Result<SceneState> {
     let c = p.config();
-    let y = linear(p, "dynamics.head.linear", &layer_norm(p, "dynamics.head.ln", h)?)?;
+    let y = linear(
+        p,
+        "dynamics.head.linear",
+        &layer_norm(p, "dynamics.head.ln", h)?,
+    )?;
     let dx = (y.narrow(1, 0, 3)?.tanh()? * c.dynamics.max_displacement as f64)?;
     let df = y.narrow(1, 3, c.feature_dim)?;
     Ok(SceneState {

@@ -16,7 +16,10 @@ use crate::render::{render, Ray, RenderPlan};
 pub fn render_frame(p: &Params, s: &SceneState, fr: &CameraFrame) -> Result<Vec<f32>> {
     let c = p.config();
     let pts = points_of(&s.x)?;
-    let state = SceneState { x: s.x.detach(), f: s.f.detach() };
+    let state = SceneState {
+        x: s.x.detach(),
+        f: s.f.detach(),
+    };
     let rays: Vec<Ray> = (0..fr.height * fr.width)
         .map(|i| {
             let (dir, origin) = fr.ray(i % fr.width, i / fr.width);
@@ -26,7 +29,10 @@ pub fn render_frame(p: &Params, s: &SceneState, fr: &CameraFrame) -> Result<Vec<
     let mut out = Vec::with_capacity(rays.len() * 3);
     for chunk in rays.chunks(1024) {
         let plan = RenderPlan::build(c, &pts, chunk, None, p.dtype())?;
-        let rgb = render(p, &state, &plan)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let rgb = render(p, &state, &plan)?
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         out.extend(rgb);
     }
     Ok(out)
@@ -34,11 +40,18 @@ pub fn render_frame(p: &Params, s: &SceneState, fr: &CameraFrame) -> Result<Vec<
 
 /// Ground-truth target of a frame (white where masked), RGB in [0,1].
 pub fn target_frame(fr: &CameraFrame, max_depth: f32) -> Vec<f32> {
-    (0..fr.width * fr.height).flat_map(|i| fr.target(i, max_depth)).collect()
+    (0..fr.width * fr.height)
+        .flat_map(|i| fr.target(i, max_depth))
+        .collect()
 }
 
 pub fn psnr(a: &[f32], b: &[f32]) -> f64 {
-    let mse = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>() / a.len() as f64;
+    let mse = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| ((x - y) as f64).powi(2))
+        .sum::<f64>()
+        / a.len() as f64;
     10.0 * (1.0 / mse.max(1e-12)).log10()
 }
 
@@ -46,7 +59,9 @@ pub fn psnr(a: &[f32], b: &[f32]) -> f64 {
 /// range 1, per channel, averaged over valid window centres and channels.
 pub fn ssim(a: &[f32], b: &[f32], width: usize, height: usize) -> f64 {
     const R: usize = 5;
-    let g: Vec<f64> = (0..=2 * R).map(|i| (-((i as f64 - R as f64).powi(2)) / (2.0 * 1.5 * 1.5)).exp()).collect();
+    let g: Vec<f64> = (0..=2 * R)
+        .map(|i| (-((i as f64 - R as f64).powi(2)) / (2.0 * 1.5 * 1.5)).exp())
+        .collect();
     let gs: f64 = g.iter().sum::<f64>().powi(2);
     let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
     let (mut total, mut count) = (0.0, 0usize);
@@ -70,7 +85,8 @@ pub fn ssim(a: &[f32], b: &[f32], width: usize, height: usize) -> f64 {
                     }
                 }
                 let (va, vb, cov) = (aa - ma * ma, bb - mb * mb, ab - ma * mb);
-                total += ((2.0 * ma * mb + c1) * (2.0 * cov + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2));
+                total += ((2.0 * ma * mb + c1) * (2.0 * cov + c2))
+                    / ((ma * ma + mb * mb + c1) * (va + vb + c2));
                 count += 1;
             }
         }
@@ -92,7 +108,12 @@ pub struct StepScore {
 }
 
 /// Scores of one snippet with `predicted` steps, seeded like training (no jitter).
-pub fn evaluate_snippet(p: &Params, sn: &Snippet, predicted: usize, seed: u64) -> Result<Vec<StepScore>> {
+pub fn evaluate_snippet(
+    p: &Params,
+    sn: &Snippet,
+    predicted: usize,
+    seed: u64,
+) -> Result<Vec<StepScore>> {
     let c = p.config();
     let s0 = encode_step(p, sn, 0, seed)?;
     let s1 = encode_step(p, sn, 1, seed)?;
@@ -100,14 +121,21 @@ pub fn evaluate_snippet(p: &Params, sn: &Snippet, predicted: usize, seed: u64) -
     let states = rollout(p, s0, s1.clone(), &kin, sub_seed(seed, "eval"))?;
     let mut out = Vec::new();
     for (t, s) in states.iter().enumerate() {
-        let mut sc = StepScore { timestep: t, ..Default::default() };
+        let mut sc = StepScore {
+            timestep: t,
+            ..Default::default()
+        };
         let cams = sn.frames[t].len() as f64;
         for fr in &sn.frames[t] {
             let target = target_frame(fr, c.encoder.max_depth);
             let img = render_frame(p, s, fr)?;
             sc.psnr += psnr(&img, &target) / cams;
             sc.ssim += ssim(&img, &target, fr.width, fr.height) / cams;
-            let base = if t < 2 { img } else { render_frame(p, &s1, fr)? };
+            let base = if t < 2 {
+                img
+            } else {
+                render_frame(p, &s1, fr)?
+            };
             sc.static_psnr += psnr(&base, &target) / cams;
             sc.static_ssim += ssim(&base, &target, fr.width, fr.height) / cams;
         }
@@ -128,7 +156,12 @@ mod tests {
         assert!(psnr(&a, &a) > 100.0);
         let b: Vec<f32> = a.iter().map(|x| (x + 0.1).min(1.0)).collect();
         assert!(ssim(&a, &b, w, h) < 1.0);
-        let mse = a.iter().zip(&b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>() / a.len() as f64;
+        let mse = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| ((x - y) as f64).powi(2))
+            .sum::<f64>()
+            / a.len() as f64;
         assert!((psnr(&a, &b) - (-10.0 * mse.log10())).abs() < 1e-9);
     }
 }

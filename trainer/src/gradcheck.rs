@@ -23,13 +23,18 @@ pub struct GradCheck {
 /// with a distinct weight: Σ y ⊙ R, R ~ U(−1, 1) from `seed`.
 pub fn project(y: &Tensor, seed: u64) -> Result<Tensor> {
     let mut rng = SplitMix64::new(seed);
-    let r: Vec<f64> = (0..y.elem_count()).map(|_| rng.next_f64() * 2.0 - 1.0).collect();
+    let r: Vec<f64> = (0..y.elem_count())
+        .map(|_| rng.next_f64() * 2.0 - 1.0)
+        .collect();
     let r = Tensor::from_vec(r, y.dims(), y.device())?.to_dtype(y.dtype())?;
     (y * r)?.sum_all()
 }
 
 fn scalar(t: &Tensor) -> Result<f64> {
-    t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>().map(|v| v[0])
+    t.to_dtype(DType::F64)?
+        .flatten_all()?
+        .to_vec1::<f64>()
+        .map(|v| v[0])
 }
 
 /// Checks d f / d var at `probes` random coordinates of each var (all coordinates if
@@ -45,7 +50,11 @@ pub fn check<F: Fn() -> Result<Tensor>>(
     let mut rng = SplitMix64::new(seed);
     let mut out = Vec::new();
     for (name, var) in vars {
-        let base = var.as_tensor().flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+        let base = var
+            .as_tensor()
+            .flatten_all()?
+            .to_dtype(DType::F64)?
+            .to_vec1::<f64>()?;
         let an = match grads.get(var.as_tensor()) {
             Some(g) => g.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?,
             None => vec![0.0; base.len()],
@@ -82,7 +91,11 @@ pub fn check<F: Fn() -> Result<Tensor>>(
     let scale = out.iter().map(|c| c.max_abs_grad).fold(0.0, f64::max);
     for c in &mut out {
         let denom = c.max_abs_grad.max(1e-3 * scale);
-        c.normalized_error = if denom > 0.0 { c.normalized_error / denom } else { 0.0 };
+        c.normalized_error = if denom > 0.0 {
+            c.normalized_error / denom
+        } else {
+            0.0
+        };
     }
     Ok(out)
 }
@@ -99,6 +112,10 @@ pub fn assert_ok(checks: &[GradCheck], tol: f64) {
             c.max_abs_grad,
             c.probes
         );
-        assert!(c.tensor_max_grad > 0.0, "{}: gradient is identically zero", c.name);
+        assert!(
+            c.tensor_max_grad > 0.0,
+            "{}: gradient is identically zero",
+            c.name
+        );
     }
 }

@@ -7,7 +7,10 @@ use clap::{Parser, Subcommand};
 use hdvpd_trainer::train::{RunConfig, Trainer};
 
 #[derive(Parser)]
-#[command(name = "hdvpd-train", about = "Train the HD-VPD world model (SPEC.md §5)")]
+#[command(
+    name = "hdvpd-train",
+    about = "Train the HD-VPD world model (SPEC.md §5)"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -29,7 +32,11 @@ enum Cmd {
 
 fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
     match cli.cmd {
-        Cmd::Train { config, resume, quiet } => {
+        Cmd::Train {
+            config,
+            resume,
+            quiet,
+        } => {
             let run = RunConfig::load(&config)?;
             let mut t = match resume {
                 Some(ck) => Trainer::resume(run, &ck)?,

@@ -22,7 +22,12 @@ pub fn sub_seed(seed: u64, label: &str) -> u64 {
 
 /// `count` rays drawn uniformly (with replacement) from the pixels of all cameras,
 /// with their target colours (white where depth is invalid or beyond max_depth).
-pub fn sample_rays(frames: &[CameraFrame], count: usize, max_depth: f32, seed: u64) -> (Vec<Ray>, Vec<f32>) {
+pub fn sample_rays(
+    frames: &[CameraFrame],
+    count: usize,
+    max_depth: f32,
+    seed: u64,
+) -> (Vec<Ray>, Vec<f32>) {
     let total: usize = frames.iter().map(|f| f.width * f.height).sum();
     let mut rng = SplitMix64::new(seed);
     let mut rays = Vec::with_capacity(count);
@@ -51,8 +56,13 @@ pub fn sample_rays(frames: &[CameraFrame], count: usize, max_depth: f32, seed: u
 /// Encodes timestep `t` of a snippet with the seed rule of the trainer.
 pub fn encode_step(p: &Params, sn: &Snippet, t: usize, seed: u64) -> Result<SceneState> {
     let c = p.config();
-    let plan = EncodePlan::build(c, &sn.frames[t], c.particles, sub_seed(seed, &format!("encode{t}")))
-        .map_err(input_err)?;
+    let plan = EncodePlan::build(
+        c,
+        &sn.frames[t],
+        c.particles,
+        sub_seed(seed, &format!("encode{t}")),
+    )
+    .map_err(input_err)?;
     encode(p, &sn.frames[t], &plan)
 }
 
@@ -70,11 +80,24 @@ pub struct Plans {
 
 /// Rolls the dynamics from two states over the kinematic points of each predicted
 /// step; `kin[i]` holds the 78 points of the step predicting the i-th new state.
-pub fn rollout(p: &Params, s0: SceneState, s1: SceneState, kin: &[Vec<[f32; 3]>], seed: u64) -> Result<Vec<SceneState>> {
+pub fn rollout(
+    p: &Params,
+    s0: SceneState,
+    s1: SceneState,
+    kin: &[Vec<[f32; 3]>],
+    seed: u64,
+) -> Result<Vec<SceneState>> {
     rollout_planned(p, s0, s1, kin, seed, &mut Plans::default())
 }
 
-pub fn rollout_planned(p: &Params, s0: SceneState, s1: SceneState, kin: &[Vec<[f32; 3]>], seed: u64, plans: &mut Plans) -> Result<Vec<SceneState>> {
+pub fn rollout_planned(
+    p: &Params,
+    s0: SceneState,
+    s1: SceneState,
+    kin: &[Vec<[f32; 3]>],
+    seed: u64,
+    plans: &mut Plans,
+) -> Result<Vec<SceneState>> {
     let mut states = vec![s0, s1];
     if !plans.frozen {
         plans.steps.clear();
@@ -105,12 +128,27 @@ pub struct SnippetLoss {
 }
 
 /// Mean squared RGB error of rendered rays vs targets over states[t] and frames[t].
-pub fn render_loss(p: &Params, states: &[SceneState], frames: &[Vec<CameraFrame>], rays: usize, seed: u64, jitter: bool) -> Result<SnippetLoss> {
+pub fn render_loss(
+    p: &Params,
+    states: &[SceneState],
+    frames: &[Vec<CameraFrame>],
+    rays: usize,
+    seed: u64,
+    jitter: bool,
+) -> Result<SnippetLoss> {
     render_loss_planned(p, states, frames, rays, seed, jitter, &mut Plans::default())
 }
 
 #[allow(clippy::too_many_arguments)]
-pub fn render_loss_planned(p: &Params, states: &[SceneState], frames: &[Vec<CameraFrame>], rays: usize, seed: u64, jitter: bool, plans: &mut Plans) -> Result<SnippetLoss> {
+pub fn render_loss_planned(
+    p: &Params,
+    states: &[SceneState],
+    frames: &[Vec<CameraFrame>],
+    rays: usize,
+    seed: u64,
+    jitter: bool,
+    plans: &mut Plans,
+) -> Result<SnippetLoss> {
     let c = p.config();
     if !plans.frozen {
         plans.renders.clear();
@@ -118,11 +156,22 @@ pub fn render_loss_planned(p: &Params, states: &[SceneState], frames: &[Vec<Came
     let mut losses = Vec::new();
     let mut per_step = Vec::new();
     for (t, (s, fr)) in states.iter().zip(frames).enumerate() {
-        let (ray, target) = sample_rays(fr, rays, c.encoder.max_depth, sub_seed(seed, &format!("rays{t}")));
+        let (ray, target) = sample_rays(
+            fr,
+            rays,
+            c.encoder.max_depth,
+            sub_seed(seed, &format!("rays{t}")),
+        );
         if !plans.frozen {
             let mut rng = SplitMix64::new(sub_seed(seed, &format!("jitter{t}")));
-            let plan = RenderPlan::build(c, &points_of(&s.x)?, &ray, jitter.then_some(&mut rng), p.dtype())
-                .map_err(input_err)?;
+            let plan = RenderPlan::build(
+                c,
+                &points_of(&s.x)?,
+                &ray,
+                jitter.then_some(&mut rng),
+                p.dtype(),
+            )
+            .map_err(input_err)?;
             plans.renders.push(plan);
         }
         let rgb = render(p, s, &plans.renders[t])?;
@@ -136,12 +185,27 @@ pub fn render_loss_planned(p: &Params, states: &[SceneState], frames: &[Vec<Came
 }
 
 /// SPEC §5 on one snippet: 2 input + `predicted` steps, `rays` rays per timestep.
-pub fn snippet_loss(p: &Params, sn: &Snippet, predicted: usize, rays: usize, seed: u64, jitter: bool) -> Result<SnippetLoss> {
+pub fn snippet_loss(
+    p: &Params,
+    sn: &Snippet,
+    predicted: usize,
+    rays: usize,
+    seed: u64,
+    jitter: bool,
+) -> Result<SnippetLoss> {
     snippet_loss_planned(p, sn, predicted, rays, seed, jitter, &mut Plans::default())
 }
 
 #[allow(clippy::too_many_arguments)]
-pub fn snippet_loss_planned(p: &Params, sn: &Snippet, predicted: usize, rays: usize, seed: u64, jitter: bool, plans: &mut Plans) -> Result<SnippetLoss> {
+pub fn snippet_loss_planned(
+    p: &Params,
+    sn: &Snippet,
+    predicted: usize,
+    rays: usize,
+    seed: u64,
+    jitter: bool,
+    plans: &mut Plans,
+) -> Result<SnippetLoss> {
     let steps = 2 + predicted;
     let s0 = encode_step(p, sn, 0, seed)?;
     let s1 = encode_step(p, sn, 1, seed)?;

@@ -12,10 +12,7 @@ pub fn linear(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
     let b = p.get(&format!("{prefix}.bias"))?;
     let dims = x.dims().to_vec();
     let input = *dims.last().expect("linear input has an axis");
-    let y = x
-        .reshape(((), input))?
-        .matmul(&w.t()?)?
-        .broadcast_add(b)?;
+    let y = x.reshape(((), input))?.matmul(&w.t()?)?.broadcast_add(b)?;
     let mut out = dims;
     *out.last_mut().unwrap() = w.dim(0)?;
     y.reshape(out)

@@ -46,7 +46,9 @@ impl AdamW {
         let bc1 = 1.0 - self.beta1.powi(self.t as i32);
         let bc2 = 1.0 - self.beta2.powi(self.t as i32);
         for n in p.names() {
-            let var = p.var(n).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+            let var = p
+                .var(n)
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
             let w = var.as_tensor();
             let g = match grads.get(n) {
                 Some(g) => g.clone(),
@@ -64,11 +66,18 @@ impl AdamW {
     }
 }
 
-/// √(Σ‖g‖²) over all gradients.
+/// √(Σ‖g‖²) over all gradients, summed in name order (HashMap order varies between
+/// maps, and a resumed run must reproduce the norm bit for bit).
 pub fn global_norm(grads: &HashMap<String, Tensor>) -> Result<f64> {
+    let mut names: Vec<&String> = grads.keys().collect();
+    names.sort();
     let mut s = 0.0;
-    for g in grads.values() {
-        s += g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+    for n in names {
+        s += grads[n]
+            .sqr()?
+            .sum_all()?
+            .to_dtype(candle_core::DType::F64)?
+            .to_scalar::<f64>()?;
     }
     Ok(s.sqrt())
 }

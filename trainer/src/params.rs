@@ -10,6 +10,9 @@ use hdvpd_runtime::{ModelConfig, Weights};
 
 use crate::error::{Result, TrainError};
 
+/// Named tensors as (shape, values), the form `Weights::from_tensors` takes.
+pub type NamedTensors = HashMap<String, (Vec<usize>, Vec<f32>)>;
+
 pub struct Params {
     config: ModelConfig,
     /// Schema order; the optimizer and checkpoints walk this list.
@@ -46,6 +49,28 @@ impl Params {
         Self::from_weights(&Weights::init(config, seed, zero_head), dtype)
     }
 
+    /// Training start: the schema's init, except that the U-Net's convolutions use He
+    /// initialization (weights U(±√(6/fan_in)), i.e. the schema's bound ×√6; biases 0).
+    /// With the PyTorch default and no normalization layers, 17 ReLU convolutions shrink
+    /// the per-pixel signal until every pixel gets nearly the same feature, and the
+    /// renderer can only learn the mean colour (measured: the overfit test plateaus).
+    pub fn init_for_training(config: &ModelConfig, seed: u64, dtype: DType) -> Result<Self> {
+        let p = Self::init(config, seed, true, dtype)?;
+        for n in p.names.clone() {
+            if !n.starts_with("encoder.") {
+                continue;
+            }
+            let v = &p.vars[&n];
+            let t = if n.ends_with(".bias") {
+                v.as_tensor().zeros_like()?
+            } else {
+                (v.as_tensor() * 6f64.sqrt())?
+            };
+            v.set(&t)?;
+        }
+        Ok(p)
+    }
+
     pub fn config(&self) -> &ModelConfig {
         &self.config
     }
@@ -73,7 +98,7 @@ impl Params {
     }
 
     /// Named f32 copies, for checkpoints and export.
-    pub fn to_named_f32(&self) -> Result<HashMap<String, (Vec<usize>, Vec<f32>)>> {
+    pub fn to_named_f32(&self) -> Result<NamedTensors> {
         let mut out = HashMap::new();
         for n in &self.names {
             let t = self.vars[n].as_tensor();

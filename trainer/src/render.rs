@@ -120,7 +120,10 @@ impl RenderPlan {
         let mut idx = vec![0u32; k];
         for (i, ray) in rays.iter().enumerate() {
             let dn = ray.dir.iter().map(|v| v * v).sum::<f32>().sqrt();
-            for (s, t) in place_samples(c, &occ, ray, jitter.as_deref_mut()).into_iter().enumerate() {
+            for (s, t) in place_samples(c, &occ, ray, jitter.as_deref_mut())
+                .into_iter()
+                .enumerate()
+            {
                 let q = [0, 1, 2].map(|a| ray.origin[a] + t * ray.dir[a]);
                 grid.knn(q, k, &mut idx, &mut d2);
                 nbr.extend_from_slice(&idx);
@@ -157,16 +160,29 @@ impl RenderPlan {
 }
 
 /// NeRF MLP input at every kept sample: ⊕_m (g_m ⊕ log(1+s_m)) ⊕ direction, and Σ_m s_m.
-pub fn sample_features(p: &Params, state: &SceneState, plan: &RenderPlan) -> Result<(Tensor, Tensor)> {
+pub fn sample_features(
+    p: &Params,
+    state: &SceneState,
+    plan: &RenderPlan,
+) -> Result<(Tensor, Tensor)> {
     let c = p.config();
     let (q, k, fd) = (plan.samples, plan.k, c.feature_dim);
-    let xj = state.x.index_select(&plan.neighbors, 0)?.reshape((q, k, 3))?;
-    let fj = state.f.index_select(&plan.neighbors, 0)?.reshape((q, k, fd))?;
+    let xj = state
+        .x
+        .index_select(&plan.neighbors, 0)?
+        .reshape((q, k, 3))?;
+    let fj = state
+        .f
+        .index_select(&plan.neighbors, 0)?
+        .reshape((q, k, fd))?;
     let d = safe_norm(&plan.sample_pos.unsqueeze(1)?.broadcast_sub(&xj)?)?; // [Q,k,1]
     let mut parts = Vec::new();
     let mut total = None;
     for &[radius, width] in &c.renderer.kernels {
-        let w = ((&d - radius as f64)? / width as f64)?.sqr()?.neg()?.exp()?;
+        let w = ((&d - radius as f64)? / width as f64)?
+            .sqr()?
+            .neg()?
+            .exp()?;
         let s = w.sum(1)?; // [Q,1]
         let g = fj.broadcast_mul(&w)?.sum(1)?.broadcast_div(&(&s + 1e-6)?)?;
         parts.push(g);
@@ -181,7 +197,11 @@ pub fn sample_features(p: &Params, state: &SceneState, plan: &RenderPlan) -> Res
 }
 
 /// Per-sample density σ [Q,1] and colour [Q,3].
-pub fn sample_fields(p: &Params, state: &SceneState, plan: &RenderPlan) -> Result<(Tensor, Tensor)> {
+pub fn sample_fields(
+    p: &Params,
+    state: &SceneState,
+    plan: &RenderPlan,
+) -> Result<(Tensor, Tensor)> {
     let (input, total) = sample_features(p, state, plan)?;
     let h = linear(p, "renderer.mlp.0", &input)?.relu()?;
     let h = linear(p, "renderer.mlp.1", &h)?.relu()?;
@@ -207,13 +227,20 @@ pub fn render(p: &Params, state: &SceneState, plan: &RenderPlan) -> Result<Tenso
         .index_add(&plan.slot_index, &tau, 0)?
         .reshape((r, s))?;
     // exclusive prefix sum along the ray: Σ_{s'<s} τ_s' = padded · U, U[s', s] = [s' < s]
-    let tri: Vec<f32> = (0..s * s).map(|i| ((i / s) < (i % s)) as u8 as f32).collect();
+    let tri: Vec<f32> = (0..s * s)
+        .map(|i| ((i / s) < (i % s)) as u8 as f32)
+        .collect();
     let upper = Tensor::from_vec(tri, (s, s), dev)?.to_dtype(dt)?;
     let trans = padded.matmul(&upper)?.neg()?.exp()?;
     let alpha = (padded.neg()?.exp()?.neg()? + 1.0)?;
-    let weight = (trans * alpha)?.flatten_all()?.index_select(&plan.slot_index, 0)?;
-    let rgb = Tensor::zeros((r, 3), dt, dev)?
-        .index_add(&plan.ray_index, &color.broadcast_mul(&weight.unsqueeze(1)?)?, 0)?;
+    let weight = (trans * alpha)?
+        .flatten_all()?
+        .index_select(&plan.slot_index, 0)?;
+    let rgb = Tensor::zeros((r, 3), dt, dev)?.index_add(
+        &plan.ray_index,
+        &color.broadcast_mul(&weight.unsqueeze(1)?)?,
+        0,
+    )?;
     let t_end = padded.sum_keepdim(D::Minus1)?.neg()?.exp()?;
     rgb + white.broadcast_mul(&t_end)?
 }

@@ -87,7 +87,13 @@ impl SnippetSource for SyntheticSource {
         self.count
     }
     fn get(&self, index: usize) -> Result<Snippet> {
-        Ok(synthetic_snippet(self.steps, self.width, self.height, self.push, index as u64))
+        Ok(synthetic_snippet(
+            self.steps,
+            self.width,
+            self.height,
+            self.push,
+            index as u64,
+        ))
     }
 }
 
@@ -143,7 +149,9 @@ impl RunConfig {
     pub fn from_toml(s: &str) -> Result<Self> {
         let c: RunConfig = toml::from_str(s).map_err(|e| TrainError::RunConfig(e.to_string()))?;
         if c.batch == 0 || c.rays == 0 || c.steps == 0 || c.checkpoint_every == 0 {
-            return Err(TrainError::RunConfig("batch, rays, steps and checkpoint_every must be > 0".into()));
+            return Err(TrainError::RunConfig(
+                "batch, rays, steps and checkpoint_every must be > 0".into(),
+            ));
         }
         Ok(c)
     }
@@ -158,7 +166,12 @@ impl RunConfig {
 
     pub fn source(&self) -> Box<dyn SnippetSource> {
         match &self.data {
-            DataChoice::Synthetic { count, width, height, push } => Box::new(SyntheticSource {
+            DataChoice::Synthetic {
+                count,
+                width,
+                height,
+                push,
+            } => Box::new(SyntheticSource {
                 count: *count,
                 steps: 2 + self.predicted,
                 width: *width,
@@ -169,7 +182,8 @@ impl RunConfig {
     }
 
     pub fn checkpoint_path(&self, step: u64) -> PathBuf {
-        self.out_dir.join(format!("{}-step{step:07}.safetensors", self.name))
+        self.out_dir
+            .join(format!("{}-step{step:07}.safetensors", self.name))
     }
 }
 
@@ -197,13 +211,19 @@ pub struct Trainer {
 impl Trainer {
     pub fn new(run: RunConfig) -> Result<Self> {
         let config = run.model.resolve()?;
-        let params = Params::init(&config, run.seed, true, DType::F32)?;
+        let params = Params::init_for_training(&config, run.seed, DType::F32)?;
         let opt = AdamW::new(&params, run.weight_decay)?;
         let source = run.source();
         if source.is_empty() {
             return Err(TrainError::Data("the data source has no snippets".into()));
         }
-        Ok(Trainer { run, params, opt, step: 0, source })
+        Ok(Trainer {
+            run,
+            params,
+            opt,
+            step: 0,
+            source,
+        })
     }
 
     /// Continues from a checkpoint (parameters, moments, step).
@@ -218,7 +238,13 @@ impl Trainer {
         }
         let (params, opt) = ck.restore(run.weight_decay)?;
         let source = run.source();
-        Ok(Trainer { run, params, opt, step: ck.step, source })
+        Ok(Trainer {
+            run,
+            params,
+            opt,
+            step: ck.step,
+            source,
+        })
     }
 
     /// One optimizer step over a batch; gradients are accumulated snippet by snippet
@@ -280,26 +306,40 @@ impl Trainer {
         };
         std::fs::create_dir_all(&self.run.out_dir).map_err(io)?;
         let log_path = self.run.out_dir.join(format!("{}.jsonl", self.run.name));
-        let mut log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path).map_err(io)?;
+        let mut log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path)
+            .map_err(io)?;
         let bar = if quiet {
             indicatif::ProgressBar::hidden()
         } else {
             indicatif::ProgressBar::new(self.run.steps)
         };
         bar.set_style(
-            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}")
-                .expect("valid template"),
+            indicatif::ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}",
+            )
+            .expect("valid template"),
         );
         bar.set_position(self.step);
         let start = Instant::now();
         let first = self.step;
         while self.step < self.run.steps {
             let s = self.train_step()?;
-            writeln!(log, "{}", serde_json::to_string(&s).expect("log serializes")).map_err(io)?;
+            writeln!(
+                log,
+                "{}",
+                serde_json::to_string(&s).expect("log serializes")
+            )
+            .map_err(io)?;
             let rate = (self.step - first) as f64 / start.elapsed().as_secs_f64();
-            bar.set_message(format!("loss {:.5} lr {:.1e} |g| {:.3} {:.2} steps/s", s.loss, s.lr, s.grad_norm, rate));
+            bar.set_message(format!(
+                "loss {:.5} lr {:.1e} |g| {:.3} {:.2} steps/s",
+                s.loss, s.lr, s.grad_norm, rate
+            ));
             bar.set_position(self.step);
-            if self.step % self.run.checkpoint_every == 0 || self.step == self.run.steps {
+            if self.step.is_multiple_of(self.run.checkpoint_every) || self.step == self.run.steps {
                 self.save(&self.run.checkpoint_path(self.step))?;
             }
         }

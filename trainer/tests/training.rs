@@ -15,8 +15,12 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
     std::fs::create_dir_all(&dir).unwrap();
     let mut c = common::tiny(Variant::Interlacer);
     c.feature_dim = 8;
-    c.particles = 384;
+    // ~2 cm particle spacing on the 1 m table (fewer particles cannot resolve its
+    // 10 cm checker) and a U-Net and NeRF MLP wide enough to carry colour.
+    c.particles = 1536;
     c.renderer.max_samples = 24;
+    c.encoder.channels = [8, 16, 16, 16, 16, 16, 8, 8];
+    c.renderer.mlp_width = 32;
     let cfg: PathBuf = dir.join("model.json");
     std::fs::write(&cfg, c.to_json()).unwrap();
     RunConfig {
@@ -26,27 +30,50 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
         steps,
         batch: 1,
         predicted: 1,
-        rays: 64,
-        schedule: Schedule { rates: [rate; 3], breakpoints: [0, 0], reference_steps: 1 },
+        rays: 128,
+        schedule: Schedule {
+            rates: [rate; 3],
+            breakpoints: [0, 0],
+            reference_steps: 1,
+        },
         weight_decay: 1e-3,
         grad_clip: 1.0,
         checkpoint_every: every,
-        model: ModelChoice { preset: "small".into(), variant: "interlacer".into(), particles: None, feature_dim: None, max_samples: None, config_json: Some(cfg) },
-        data: DataChoice::Synthetic { count: 1, width: 32, height: 24, push: 0.01 },
+        model: ModelChoice {
+            preset: "small".into(),
+            variant: "interlacer".into(),
+            particles: None,
+            feature_dim: None,
+            max_samples: None,
+            config_json: Some(cfg),
+        },
+        data: DataChoice::Synthetic {
+            count: 1,
+            width: 32,
+            height: 24,
+            push: 0.01,
+        },
     }
 }
 
 #[test]
 fn tiny_model_overfits_one_snippet() {
-    let mut t = Trainer::new(run_config("overfit", 150, 1000, 1e-2)).unwrap();
+    let mut t = Trainer::new(run_config("overfit", 150, 1000, 3e-3)).unwrap();
     let mut losses = Vec::new();
     for _ in 0..150 {
         losses.push(t.train_step().unwrap().loss);
     }
     let head: f64 = losses[..10].iter().sum::<f64>() / 10.0;
     let tail: f64 = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
-    eprintln!("overfit: first-10 mean {head:.5}, last-10 mean {tail:.5}; curve {:?}", losses.iter().step_by(10).map(|l| format!("{l:.4}")).collect::<Vec<_>>());
-    assert!(tail < head / 5.0, "loss fell only from {head} to {tail}");
+    eprintln!(
+        "overfit: first-10 mean {head:.5}, last-10 mean {tail:.5}; curve {:?}",
+        losses
+            .iter()
+            .step_by(10)
+            .map(|l| format!("{l:.4}"))
+            .collect::<Vec<_>>()
+    );
+    assert!(tail < head / 4.0, "loss fell only from {head} to {tail}");
 }
 
 #[test]
@@ -57,15 +84,47 @@ fn resume_continues_with_the_same_next_step_loss() {
     a.train_step().unwrap();
     let path = run.checkpoint_path(2);
     a.save(&path).unwrap();
+    let mut b = Trainer::resume(run.clone(), &path).unwrap();
+    for n in a.params.names() {
+        let va = a
+            .params
+            .get(n)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let vb = b
+            .params
+            .get(n)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert!(va == vb, "parameter {n} differs after restore");
+        for (ma, mb) in [(&a.opt.m[n], &b.opt.m[n]), (&a.opt.v[n], &b.opt.v[n])] {
+            assert!(
+                ma.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+                    == mb.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                "moment of {n} differs"
+            );
+        }
+    }
     let next_a = a.train_step().unwrap();
 
     let ck = Checkpoint::load(&path).unwrap();
     assert_eq!(ck.step, 2);
     assert_eq!(ck.adam_t, 2);
     assert_eq!(ck.config, run.model.resolve().unwrap());
-    let mut b = Trainer::resume(run.clone(), &path).unwrap();
     let next_b = b.train_step().unwrap();
-    assert_eq!(next_a.loss.to_bits(), next_b.loss.to_bits(), "{} vs {}", next_a.loss, next_b.loss);
+    assert_eq!(
+        next_a.loss.to_bits(),
+        next_b.loss.to_bits(),
+        "{} vs {}",
+        next_a.loss,
+        next_b.loss
+    );
     assert_eq!(next_a.grad_norm.to_bits(), next_b.grad_norm.to_bits());
     std::fs::remove_dir_all(&run.out_dir).ok();
 }

@@ -48,11 +48,21 @@ pub fn vars(p: &Params, prefix: &str) -> Vec<(String, Var)> {
 
 pub fn uniform(rows: usize, cols: usize, lo: f64, hi: f64, seed: u64) -> Vec<f64> {
     let mut r = SplitMix64::new(seed);
-    (0..rows * cols).map(|_| lo + (hi - lo) * r.next_f64()).collect()
+    (0..rows * cols)
+        .map(|_| lo + (hi - lo) * r.next_f64())
+        .collect()
 }
 
 pub fn var(rows: usize, cols: usize, lo: f64, hi: f64, seed: u64) -> Var {
-    Var::from_tensor(&Tensor::from_vec(uniform(rows, cols, lo, hi, seed), (rows, cols), &Device::Cpu).unwrap()).unwrap()
+    Var::from_tensor(
+        &Tensor::from_vec(
+            uniform(rows, cols, lo, hi, seed),
+            (rows, cols),
+            &Device::Cpu,
+        )
+        .unwrap(),
+    )
+    .unwrap()
 }
 
 /// A random scene state: n points in a 10 cm cube around (0.5, 0.5, 0.1).
@@ -66,5 +76,8 @@ pub fn state(n: usize, f: usize, seed: u64) -> (Var, Var) {
 }
 
 pub fn scene(x: &Var, f: &Var) -> SceneState {
-    SceneState { x: x.as_tensor().clone(), f: f.as_tensor().clone() }
+    SceneState {
+        x: x.as_tensor().clone(),
+        f: f.as_tensor().clone(),
+    }
 }
