@@ -58,9 +58,15 @@ impl ConvertReport {
 
     /// A plain-text table, one line per tensor plus totals.
     pub fn table(&self) -> String {
-        let mut s = format!("{:<52} {:>9} {:>10} {:>10} {:>10}\n", "tensor", "params", "bytes", "max err", "rms err");
+        let mut s = format!(
+            "{:<52} {:>9} {:>10} {:>10} {:>10}\n",
+            "tensor", "params", "bytes", "max err", "rms err"
+        );
         for t in &self.tensors {
-            s += &format!("{:<52} {:>9} {:>10} {:>10.3e} {:>10.3e}\n", t.name, t.params, t.bytes, t.max_error, t.rms_error);
+            s += &format!(
+                "{:<52} {:>9} {:>10} {:>10.3e} {:>10.3e}\n",
+                t.name, t.params, t.bytes, t.max_error, t.rms_error
+            );
         }
         s += &format!(
             "{} tensors, {} parameters, {} bytes of tensor data, max error {:.3e} ({} variant, step {})\n",
@@ -80,11 +86,16 @@ pub fn read_checkpoint(path: &Path) -> Result<(Weights, HashMap<String, String>)
     let file = MappedFile::open(path)?;
     let (st, meta) = file.parse()?;
     let origin = path.display().to_string();
-    let json = meta.get(METADATA_CONFIG_KEY).ok_or(WeightsError::MissingConfig {
-        path: origin.clone(),
-        key: METADATA_CONFIG_KEY,
+    let json = meta
+        .get(METADATA_CONFIG_KEY)
+        .ok_or(WeightsError::MissingConfig {
+            path: origin.clone(),
+            key: METADATA_CONFIG_KEY,
+        })?;
+    let config = ModelConfig::from_json(json).map_err(|source| ConvertError::Config {
+        path: origin,
+        source,
     })?;
-    let config = ModelConfig::from_json(json).map_err(|source| ConvertError::Config { path: origin, source })?;
     let mut named = HashMap::new();
     for name in st.names() {
         if name.starts_with(PAD_PREFIX) || name.starts_with(OPTIMIZER_PREFIX) {
@@ -97,7 +108,11 @@ pub fn read_checkpoint(path: &Path) -> Result<(Weights, HashMap<String, String>)
 
 /// Converts `checkpoint` to a weights file at `out` in `dtype`, then reloads the file
 /// and measures the conversion error of every tensor.
-pub fn convert(checkpoint: &Path, out: &Path, dtype: StorageDtype) -> Result<ConvertReport, ConvertError> {
+pub fn convert(
+    checkpoint: &Path,
+    out: &Path,
+    dtype: StorageDtype,
+) -> Result<ConvertReport, ConvertError> {
     let (weights, meta) = read_checkpoint(checkpoint)?;
     let mut extra = HashMap::new();
     for k in CARRIED_METADATA {

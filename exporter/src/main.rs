@@ -30,6 +30,8 @@ enum Command {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// A trainer checkpoint → runtime weights, validated, with a conversion-error report.
+    Convert(hdvpd_export::convert::ConvertArgs),
 }
 
 fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
@@ -64,6 +66,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             );
             Ok(())
         }
+        Command::Convert(args) => Ok(hdvpd_export::convert::run(&args)?),
     }
 }
 

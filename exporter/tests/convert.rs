@@ -33,15 +33,29 @@ fn checkpoint_converts_to_valid_weights_in_f32_and_f16() {
         let r = convert(&ck, &out16, StorageDtype::F16).unwrap();
         assert_eq!(r.bytes(), 2 * r.params());
         for t in &r.tensors {
-            let max_abs = original.get(&t.name).iter().fold(0f32, |m, x| m.max(x.abs()));
-            assert!(t.max_error <= max_abs * 2f32.powi(-11) + 1e-7, "{}: {} vs |max| {}", t.name, t.max_error, max_abs);
+            let max_abs = original
+                .get(&t.name)
+                .iter()
+                .fold(0f32, |m, x| m.max(x.abs()));
+            assert!(
+                t.max_error <= max_abs * 2f32.powi(-11) + 1e-7,
+                "{}: {} vs |max| {}",
+                t.name,
+                t.max_error,
+                max_abs
+            );
         }
-        assert!(r.max_error() > 0.0, "f16 rounding must show up in the report");
+        assert!(
+            r.max_error() > 0.0,
+            "f16 rounding must show up in the report"
+        );
     }
     // A file without a config is refused with a reason.
     let bad = dir.join("bad.safetensors");
     hdvpd_runtime::tensor_file::write_tensors(&bad, &[], &Default::default()).unwrap();
-    let e = convert(&bad, &dir.join("x.safetensors"), StorageDtype::F32).unwrap_err().to_string();
+    let e = convert(&bad, &dir.join("x.safetensors"), StorageDtype::F32)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("hdvpd_config"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -80,6 +80,8 @@ pub struct Plans {
 
 /// Rolls the dynamics from two states over the kinematic points of each predicted
 /// step; `kin[i]` holds the 78 points of the step predicting the i-th new state.
+/// Step i draws its anchors from `rollout_step_seed(seed, i)`, as `Runtime::rollout`
+/// does with the same seed.
 pub fn rollout(
     p: &Params,
     s0: SceneState,
@@ -110,7 +112,7 @@ pub fn rollout_planned(
                 &points_of(&states[n - 2].x)?,
                 &points_of(&states[n - 1].x)?,
                 k,
-                rollout_step_seed(sub_seed(seed, "rollout"), i),
+                rollout_step_seed(seed, i),
             )
             .map_err(input_err)?;
             plans.steps.push(plan);
@@ -210,6 +212,6 @@ pub fn snippet_loss_planned(
     let s0 = encode_step(p, sn, 0, seed)?;
     let s1 = encode_step(p, sn, 1, seed)?;
     let kin: Vec<Vec<[f32; 3]>> = (2..steps).map(|t| sn.kinematic_points(t)).collect();
-    let states = rollout_planned(p, s0, s1, &kin, seed, plans)?;
+    let states = rollout_planned(p, s0, s1, &kin, sub_seed(seed, "rollout"), plans)?;
     render_loss_planned(p, &states, &sn.frames[..steps], rays, seed, jitter, plans)
 }
