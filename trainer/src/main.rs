@@ -3,8 +3,15 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use std::time::Instant;
+
 use clap::{Parser, Subcommand};
+use hdvpd_runtime::rng::SplitMix64;
+use hdvpd_trainer::checkpoint::Checkpoint;
+use hdvpd_trainer::eval::evaluate_snippet;
+use hdvpd_trainer::model::snippet_loss;
 use hdvpd_trainer::train::{RunConfig, Trainer};
+use hdvpd_trainer::{Params, TrainError};
 
 #[derive(Parser)]
 #[command(
@@ -28,6 +35,26 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
+    /// PSNR/SSIM per timestep vs the static baseline on snippets of the run's data
+    /// source (indices from --first), written as JSONL to stdout.
+    Eval {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// First snippet index (use indices not seen in training for held-out scores).
+        #[arg(long, default_value_t = 0)]
+        first: usize,
+        #[arg(long, default_value_t = 4)]
+        count: usize,
+    },
+    /// Times the forward and backward pass of one snippet with the run's settings.
+    Bench {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long, default_value_t = 3)]
+        reps: usize,
+    },
 }
 
 fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
@@ -43,6 +70,66 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                 None => Trainer::new(run)?,
             };
             t.run(quiet)
+        }
+        Cmd::Eval {
+            config,
+            checkpoint,
+            first,
+            count,
+        } => {
+            let run = RunConfig::load(&config)?;
+            let ck = Checkpoint::load(&checkpoint)?;
+            let p = Params::from_weights(&ck.weights()?, candle_core::DType::F32)?;
+            let source = run.source();
+            let mut sums: Vec<[f64; 4]> = vec![[0.0; 4]; 2 + run.predicted];
+            for i in first..first + count {
+                let sn = source.get(i)?;
+                sn.check(2 + run.predicted)?;
+                let seed = SplitMix64::derived(run.seed, &format!("eval{i}")).next_u64();
+                for s in evaluate_snippet(&p, &sn, run.predicted, seed)? {
+                    println!("{}", serde_json::json!({"snippet": i, "score": s}));
+                    let a = &mut sums[s.timestep];
+                    for (k, v) in [s.psnr, s.ssim, s.static_psnr, s.static_ssim]
+                        .into_iter()
+                        .enumerate()
+                    {
+                        a[k] += v / count as f64;
+                    }
+                }
+            }
+            for (t, a) in sums.iter().enumerate() {
+                eprintln!(
+                    "t{t} ({}): PSNR {:.2} SSIM {:.4} | static PSNR {:.2} SSIM {:.4}",
+                    if t < 2 { "input" } else { "predicted" },
+                    a[0],
+                    a[1],
+                    a[2],
+                    a[3]
+                );
+            }
+            Ok(())
+        }
+        Cmd::Bench { config, reps } => {
+            let run = RunConfig::load(&config)?;
+            let c = run.model.resolve()?;
+            let p = Params::init_for_training(&c, run.seed, candle_core::DType::F32)?;
+            let sn = run.source().get(0)?;
+            sn.check(2 + run.predicted)?;
+            for r in 0..reps {
+                let t0 = Instant::now();
+                let out = snippet_loss(&p, &sn, run.predicted, run.rays, r as u64, true)?;
+                let fwd = t0.elapsed().as_secs_f64();
+                let t1 = Instant::now();
+                let g = out.loss.backward().map_err(TrainError::from)?;
+                let bwd = t1.elapsed().as_secs_f64();
+                eprintln!(
+                    "snippet: N {} K {} rays {} — forward {:.3} s, backward {:.3} s ({} grads), loss {:.5}",
+                    c.particles, run.predicted, run.rays, fwd, bwd,
+                    p.names().iter().filter(|n| g.get(p.get(n).unwrap()).is_some()).count(),
+                    out.loss.to_scalar::<f32>().map_err(TrainError::from)?
+                );
+            }
+            Ok(())
         }
     }
 }

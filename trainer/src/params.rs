@@ -56,11 +56,17 @@ impl Params {
     /// renderer can only learn the mean colour (measured: the overfit test plateaus).
     pub fn init_for_training(config: &ModelConfig, seed: u64, dtype: DType) -> Result<Self> {
         let p = Self::init(config, seed, true, dtype)?;
-        for n in p.names.clone() {
+        p.he_init_encoder()?;
+        Ok(p)
+    }
+
+    /// Rescales the U-Net's schema init to He init in place (see `init_for_training`).
+    pub fn he_init_encoder(&self) -> Result<()> {
+        for n in self.names.clone() {
             if !n.starts_with("encoder.") {
                 continue;
             }
-            let v = &p.vars[&n];
+            let v = &self.vars[&n];
             let t = if n.ends_with(".bias") {
                 v.as_tensor().zeros_like()?
             } else {
@@ -68,7 +74,7 @@ impl Params {
             };
             v.set(&t)?;
         }
-        Ok(p)
+        Ok(())
     }
 
     pub fn config(&self) -> &ModelConfig {

@@ -1,0 +1,159 @@
+//! Rules of SPEC §1 and §4 the trainer must keep: subsampling, unprojection, sample
+//! placement; and the whole loss reaching every parameter (no silently cut graph).
+
+mod common;
+
+use candle_core::DType;
+use common::*;
+use hdvpd_runtime::rng::SplitMix64;
+use hdvpd_runtime::Variant;
+use hdvpd_trainer::data::synthetic_snippet;
+use hdvpd_trainer::encoder::{unproject, EncodePlan};
+use hdvpd_trainer::model::snippet_loss;
+use hdvpd_trainer::render::{candidate_count, place_samples, Occupancy, Ray};
+
+#[test]
+fn every_parameter_receives_a_gradient_from_the_loss() {
+    for v in [Variant::Interlacer, Variant::PerformerPct] {
+        let c = tiny(v);
+        let p = params(&c, DType::F64);
+        p.he_init_encoder().unwrap(); // distinct per-pixel features, as in training
+        let sn = synthetic_snippet(3, 16, 16, 0.01, 3);
+        let g = snippet_loss(&p, &sn, 1, 32, 5, true)
+            .unwrap()
+            .loss
+            .backward()
+            .unwrap();
+        for n in p.names() {
+            let grad = g
+                .get(p.get(n).unwrap())
+                .unwrap_or_else(|| panic!("{}: no gradient for {n}", v.name()));
+            let m = grad
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap();
+            if SHIFT_INVARIANT.iter().any(|s| n.ends_with(s)) {
+                assert!(m < 1e-12, "{n}: shift-invariant parameter has gradient {m}");
+            } else {
+                assert!(m > 0.0, "{}: gradient of {n} is zero", v.name());
+            }
+        }
+    }
+}
+
+#[test]
+fn subsampling_without_and_with_replacement() {
+    let mut c = tiny(Variant::Interlacer);
+    let sn = synthetic_snippet(1, 16, 16, 0.0, 1);
+    c.particles = 100;
+    let plan = EncodePlan::build(&c, &sn.frames[0], 100, 9).unwrap();
+    let mut px = plan.pixels.to_vec1::<u32>().unwrap();
+    px.sort();
+    px.dedup();
+    assert_eq!(px.len(), 100, "≥ N valid points: drawn without replacement");
+    let again = EncodePlan::build(&c, &sn.frames[0], 100, 9).unwrap();
+    assert_eq!(
+        again.pixels.to_vec1::<u32>().unwrap(),
+        plan.pixels.to_vec1::<u32>().unwrap()
+    );
+    // More particles than valid pixels: every valid pixel once, then repeats.
+    let plan = EncodePlan::build(&c, &sn.frames[0], 2000, 9).unwrap();
+    let px = plan.pixels.to_vec1::<u32>().unwrap();
+    let mut distinct = px.clone();
+    distinct.sort();
+    distinct.dedup();
+    let valid = sn.frames[0]
+        .iter()
+        .map(|f| f.depth.iter().filter(|&&z| z > 0.0 && z <= 2.0).count())
+        .sum::<usize>();
+    assert_eq!(px.len(), 2000);
+    assert!(
+        distinct.len() <= valid && distinct.len() > valid / 2,
+        "{} of {valid}",
+        distinct.len()
+    );
+    assert_eq!(px[..distinct.len()].len(), distinct.len());
+    // No valid depth at all is an error, not an empty state.
+    let mut empty = sn.frames[0].clone();
+    empty.iter_mut().for_each(|f| f.depth.fill(0.0));
+    assert!(EncodePlan::build(&c, &empty, 10, 1).is_err());
+}
+
+#[test]
+fn unprojection_inverts_the_pinhole_projection() {
+    let sn = synthetic_snippet(1, 16, 16, 0.0, 1);
+    let fr = &sn.frames[0][1];
+    let m = fr.cam_to_world;
+    for (u, v, z) in [(0usize, 0usize, 0.5f32), (7, 3, 1.2), (15, 15, 1.9)] {
+        let w = unproject(fr, u, v, z);
+        // world → camera with Rᵀ(w − t), then project.
+        let d = [w[0] - m[0][3], w[1] - m[1][3], w[2] - m[2][3]];
+        let c: Vec<f32> = (0..3)
+            .map(|i| (0..3).map(|r| m[r][i] * d[r]).sum())
+            .collect();
+        assert!((c[2] - z).abs() < 1e-5);
+        assert!((c[0] / c[2] * fr.k[0][0] + fr.k[0][2] - (u as f32 + 0.5)).abs() < 1e-3);
+        assert!((c[1] / c[2] * fr.k[1][1] + fr.k[1][2] - (v as f32 + 0.5)).abs() < 1e-3);
+        // The renderer's ray through the same pixel passes through the point at t = z.
+        let (dir, o) = fr.ray(u, v);
+        for a in 0..3 {
+            assert!((o[a] + z * dir[a] - w[a]).abs() < 1e-4);
+        }
+    }
+}
+
+#[test]
+fn no_candidate_within_one_cell_of_a_particle_is_skipped() {
+    let c = tiny(Variant::Interlacer);
+    let mut rng = SplitMix64::new(4);
+    let pts: Vec<[f32; 3]> = (0..200)
+        .map(|_| {
+            [
+                0.4 + 0.2 * rng.next_f64() as f32,
+                0.4 + 0.2 * rng.next_f64() as f32,
+                0.05 * rng.next_f64() as f32,
+            ]
+        })
+        .collect();
+    let occ = Occupancy::new(&pts, c.renderer.cell);
+    let mut cfg = c.clone();
+    cfg.renderer.max_samples = 10_000; // no cap: compare the whole kept set
+    for i in 0..40 {
+        let ray = Ray {
+            origin: [0.5, -0.3, 0.6],
+            dir: [(i as f32 - 20.0) * 0.01, 1.0, -0.7],
+        };
+        let kept = place_samples(&cfg, &occ, &ray, None);
+        for k in 0..candidate_count(&cfg) {
+            let t = cfg.renderer.near + (k as f32 + 0.5) * cfg.renderer.step;
+            let q = [0, 1, 2].map(|a| ray.origin[a] + t * ray.dir[a]);
+            let near = pts.iter().any(|p| {
+                (0..3).map(|a| (p[a] - q[a]).powi(2)).sum::<f32>().sqrt() < cfg.renderer.cell
+            });
+            if near {
+                assert!(
+                    kept.contains(&t),
+                    "ray {i}: sample at t = {t} within a cell of a particle was skipped"
+                );
+            }
+        }
+        // front to back, capped at S_max with the default config
+        let capped = place_samples(&c, &occ, &ray, None);
+        assert!(capped.len() <= c.renderer.max_samples);
+        assert_eq!(&kept[..capped.len()], &capped[..]);
+        assert!(kept.windows(2).all(|w| w[0] < w[1]));
+    }
+    // Jittered samples stay inside their candidate interval.
+    let mut jitter = SplitMix64::new(1);
+    let ray = Ray {
+        origin: [0.5, -0.3, 0.6],
+        dir: [0.0, 1.0, -0.7],
+    };
+    for t in place_samples(&cfg, &occ, &ray, Some(&mut jitter)) {
+        let k = ((t - cfg.renderer.near) / cfg.renderer.step).floor();
+        assert!(k >= 0.0 && (k as usize) < candidate_count(&cfg));
+    }
+}
