@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod data;
 pub mod dynamics;
 pub mod encoder;
+pub mod episodes;
 pub mod error;
 pub mod eval;
 pub mod gradcheck;

@@ -80,7 +80,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             let run = RunConfig::load(&config)?;
             let ck = Checkpoint::load(&checkpoint)?;
             let p = Params::from_weights(&ck.weights()?, candle_core::DType::F32)?;
-            let source = run.source();
+            let source = run.source()?;
             let mut sums: Vec<[f64; 4]> = vec![[0.0; 4]; 2 + run.predicted];
             for i in first..first + count {
                 let sn = source.get(i)?;
@@ -113,7 +113,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             let run = RunConfig::load(&config)?;
             let c = run.model.resolve()?;
             let p = Params::init_for_training(&c, run.seed, candle_core::DType::F32)?;
-            let sn = run.source().get(0)?;
+            let sn = run.source()?.get(0)?;
             sn.check(2 + run.predicted)?;
             for r in 0..reps {
                 let t0 = Instant::now();

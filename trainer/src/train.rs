@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{self, Checkpoint};
 use crate::data::{synthetic_snippet, Snippet, SnippetSource};
+use crate::episodes::EpisodeSource;
 use crate::error::{Result, TrainError};
 use crate::model::snippet_loss;
 use crate::optim::{clip_global_norm, AdamW, Schedule};
@@ -71,6 +72,21 @@ pub enum DataChoice {
         height: usize,
         push: f32,
     },
+    /// Windows of 2 + K steps from a dataset folder (docs/data.md).
+    Episodes {
+        dir: PathBuf,
+        #[serde(default = "default_split")]
+        split: String,
+        #[serde(default = "default_stride")]
+        stride: usize,
+    },
+}
+
+fn default_split() -> String {
+    "train".into()
+}
+fn default_stride() -> usize {
+    1
 }
 
 /// Analytic snippets, generated on demand.
@@ -164,8 +180,8 @@ impl RunConfig {
         Self::from_toml(&s)
     }
 
-    pub fn source(&self) -> Box<dyn SnippetSource> {
-        match &self.data {
+    pub fn source(&self) -> Result<Box<dyn SnippetSource>> {
+        Ok(match &self.data {
             DataChoice::Synthetic {
                 count,
                 width,
@@ -178,7 +194,13 @@ impl RunConfig {
                 height: *height,
                 push: *push,
             }),
-        }
+            DataChoice::Episodes { dir, split, stride } => Box::new(EpisodeSource::open(
+                dir,
+                split,
+                2 + self.predicted,
+                *stride,
+            )?),
+        })
     }
 
     pub fn checkpoint_path(&self, step: u64) -> PathBuf {
@@ -213,7 +235,7 @@ impl Trainer {
         let config = run.model.resolve()?;
         let params = Params::init_for_training(&config, run.seed, DType::F32)?;
         let opt = AdamW::new(&params, run.weight_decay)?;
-        let source = run.source();
+        let source = run.source()?;
         if source.is_empty() {
             return Err(TrainError::Data("the data source has no snippets".into()));
         }
@@ -237,7 +259,7 @@ impl Trainer {
             )));
         }
         let (params, opt) = ck.restore(run.weight_decay)?;
-        let source = run.source();
+        let source = run.source()?;
         Ok(Trainer {
             run,
             params,

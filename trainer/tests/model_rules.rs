@@ -157,3 +157,22 @@ fn no_candidate_within_one_cell_of_a_particle_is_skipped() {
         assert!(k >= 0.0 && (k as usize) < candidate_count(&cfg));
     }
 }
+
+#[test]
+fn episodes_of_the_shipped_sample_train() {
+    use hdvpd_trainer::data::SnippetSource;
+    use hdvpd_trainer::episodes::EpisodeSource;
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/sample");
+    let src = EpisodeSource::open(&dir, "train", 3, 4).unwrap();
+    assert!(src.len() >= 4);
+    let sn = src.get(0).unwrap();
+    sn.check(3).unwrap();
+    assert_eq!(sn.frames[0].len(), 2, "two cameras");
+    let c = tiny(Variant::Interlacer);
+    let p = params(&c, DType::F32);
+    let out = snippet_loss(&p, &sn, 1, 32, 1, true).unwrap();
+    let l = out.loss.to_scalar::<f32>().unwrap();
+    assert!(l.is_finite() && l > 0.0 && l < 1.0, "loss {l}");
+    assert!(EpisodeSource::open(&dir, "no-such-split", 3, 1).is_err());
+    assert!(src.get(10_000).is_err());
+}
