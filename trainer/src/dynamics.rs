@@ -8,6 +8,7 @@ use hdvpd_runtime::rng::{sample_without_replacement, SplitMix64};
 use hdvpd_runtime::schema::{step_prefix, trunk_block_prefix};
 use hdvpd_runtime::{InputError, Variant};
 
+use crate::gnn::{gnn_step, merged_points, GnnPlan};
 use crate::knn::grid;
 use crate::nn::{layer_norm, linear, mlp_gelu, safe_norm};
 use crate::params::Params;
@@ -75,6 +76,8 @@ impl NaPlan {
 pub struct StepPlan {
     pub step: Vec<NaPlan>,
     pub trunk: Option<NaPlan>,
+    /// Only for the `gnn` variant.
+    pub gnn: Option<GnnPlan>,
 }
 
 /// Seed of the anchors of one NA layer within a dynamics step seeded `seed`; labels
@@ -108,11 +111,22 @@ impl StepPlan {
         seed: u64,
     ) -> std::result::Result<Self, InputError> {
         let d = &p.config().dynamics;
-        if d.variant != Variant::Interlacer {
-            return Ok(StepPlan {
-                step: vec![],
-                trunk: None,
-            });
+        match d.variant {
+            Variant::Interlacer => {}
+            Variant::PerformerPct => {
+                return Ok(StepPlan {
+                    step: vec![],
+                    trunk: None,
+                    gnn: None,
+                })
+            }
+            Variant::Gnn => {
+                return Ok(StepPlan {
+                    step: vec![],
+                    trunk: None,
+                    gnn: Some(GnnPlan::build(p, &merged_points(x0, x1, kin), seed)?),
+                })
+            }
         }
         let na = |pts: &[[f32; 3]], label: &str| {
             NaPlan::build(pts, d.anchor_divisor, d.neighbors, anchor_seed(seed, label))
@@ -121,6 +135,7 @@ impl StepPlan {
         Ok(StepPlan {
             step: vec![na(x0, "anchors_prev")?, na(x1, "anchors_last")?],
             trunk: Some(na(&all, "anchors_trunk")?),
+            gnn: None,
         })
     }
 }
@@ -207,6 +222,9 @@ pub fn dynamics_step(
     plan: &StepPlan,
 ) -> Result<SceneState> {
     let c = p.config();
+    if let Some(g) = &plan.gnn {
+        return gnn_step(p, s0, s1, kin, g);
+    }
     let n = s1.x.dim(0)?;
     let interlacer = c.dynamics.variant == Variant::Interlacer;
     let mut tokens = Vec::new();

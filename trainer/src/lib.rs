@@ -9,6 +9,7 @@ pub mod encoder;
 pub mod episodes;
 pub mod error;
 pub mod eval;
+pub mod gnn;
 pub mod gradcheck;
 pub mod knn;
 pub mod model;

@@ -135,8 +135,8 @@ fn neighbor_attender_gradients_wrt_weights_positions_and_features() {
 }
 
 #[test]
-fn dynamics_step_gradients_for_both_variants() {
-    for v in [Variant::Interlacer, Variant::PerformerPct] {
+fn dynamics_step_gradients_for_all_variants() {
+    for v in [Variant::Interlacer, Variant::PerformerPct, Variant::Gnn] {
         let c = tiny(v);
         let p = params(&c, DType::F64);
         let (x0, f0) = state(30, 4, 31);
@@ -292,7 +292,7 @@ fn rollout_loss_gradients_wrt_particle_positions_and_weights() {
 
 #[test]
 fn whole_snippet_loss_gradients_wrt_weights() {
-    for v in [Variant::Interlacer, Variant::PerformerPct] {
+    for v in [Variant::Interlacer, Variant::PerformerPct, Variant::Gnn] {
         let c = tiny(v);
         let p = params(&c, DType::F64);
         let sn = synthetic_snippet(3, 16, 16, 0.01, 3);
@@ -301,11 +301,23 @@ fn whole_snippet_loss_gradients_wrt_weights() {
             "encoder.down0.conv0.weight",
             "encoder.up3.conv1.bias",
             "encoder.out.weight",
-            "dynamics.step0.block.ffn.0.weight",
-            "dynamics.kinematic_embed.weight",
             "dynamics.head.ln.weight",
             "renderer.mlp.2.bias",
         ] {
+            all.push((n.to_string(), p.var(n).unwrap().clone()));
+        }
+        let dynamics: &[&str] = match v {
+            Variant::Gnn => &[
+                "dynamics.gnn.encode_step0.0.weight",
+                "dynamics.gnn.process1.edge.0.weight",
+                "dynamics.gnn.to_abstract.1.bias",
+            ],
+            _ => &[
+                "dynamics.step0.block.ffn.0.weight",
+                "dynamics.kinematic_embed.weight",
+            ],
+        };
+        for n in dynamics {
             all.push((n.to_string(), p.var(n).unwrap().clone()));
         }
         let plans = RefCell::new(Plans::default());

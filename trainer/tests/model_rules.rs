@@ -14,7 +14,7 @@ use hdvpd_trainer::render::{candidate_count, place_samples, Occupancy, Ray};
 
 #[test]
 fn every_parameter_receives_a_gradient_from_the_loss() {
-    for v in [Variant::Interlacer, Variant::PerformerPct] {
+    for v in [Variant::Interlacer, Variant::PerformerPct, Variant::Gnn] {
         let c = tiny(v);
         let p = params(&c, DType::F64);
         p.he_init_encoder().unwrap(); // distinct per-pixel features, as in training

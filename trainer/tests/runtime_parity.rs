@@ -1,6 +1,6 @@
 //! The trainer's candle model and the runtime compute the same dynamics: same anchors
 //! from the same seed, and outputs that agree with the runtime's f64 reference and its
-//! optimized f32 step, for both attention variants, one step and a 2-step rollout.
+//! optimized f32 step, for all three variants, one step and a 2-step rollout.
 //!
 //! Tolerances (normalized error ‖a − b‖/‖b‖ of Δx and Δf): trainer f64 vs reference
 //! 1e-6 (the trainer's edge distance √(d² + 1e-12) − 1e-6 differs from d by < 1e-6 m);
@@ -46,7 +46,11 @@ fn deltas(s: &SceneState, base: &SceneState) -> (Vec<f64>, Vec<f64>) {
 
 #[test]
 fn one_step_matches_reference_and_runtime() {
-    for (variant, seed) in [(Variant::Interlacer, 3u64), (Variant::PerformerPct, 4)] {
+    for (variant, seed) in [
+        (Variant::Interlacer, 3u64),
+        (Variant::PerformerPct, 4),
+        (Variant::Gnn, 5),
+    ] {
         let c = ModelConfig::preset(Preset::Small, variant);
         let (n, fd) = (300, c.feature_dim);
         let w = Weights::init(&c, seed, false);
@@ -85,6 +89,13 @@ fn one_step_matches_reference_and_runtime() {
             assert_eq!(mine(0), used.prev);
             assert_eq!(mine(1), used.last);
             assert_eq!(mine(2), used.trunk);
+        }
+        if variant == Variant::Gnn {
+            assert_eq!(
+                plan.gnn.as_ref().unwrap().nodes.to_vec1::<u32>().unwrap(),
+                used.trunk,
+                "abstract nodes"
+            );
         }
         let (rx, rf) = reference_step(
             &w,
