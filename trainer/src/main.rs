@@ -9,7 +9,7 @@ use clap::{Parser, Subcommand};
 use hdvpd_runtime::rng::SplitMix64;
 use hdvpd_trainer::checkpoint::Checkpoint;
 use hdvpd_trainer::eval::evaluate_snippet;
-use hdvpd_trainer::model::snippet_loss;
+use hdvpd_trainer::model::{encode_step, render_loss, rollout, snippet_loss};
 use hdvpd_trainer::train::{RunConfig, Trainer};
 use hdvpd_trainer::{Params, TrainError};
 
@@ -116,6 +116,29 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             let sn = run.source()?.get(0)?;
             sn.check(2 + run.predicted)?;
             for r in 0..reps {
+                // Stage split of the forward pass (same work as snippet_loss).
+                let seed = r as u64;
+                let t = Instant::now();
+                let s0 = encode_step(&p, &sn, 0, seed)?;
+                let s1 = encode_step(&p, &sn, 1, seed)?;
+                let t_enc = t.elapsed().as_secs_f64();
+                let t = Instant::now();
+                let kin: Vec<Vec<[f32; 3]>> = (2..2 + run.predicted)
+                    .map(|t| sn.kinematic_points(t))
+                    .collect();
+                let states = rollout(&p, s0, s1, &kin, seed)?;
+                let t_dyn = t.elapsed().as_secs_f64();
+                let t = Instant::now();
+                render_loss(
+                    &p,
+                    &states,
+                    &sn.frames[..2 + run.predicted],
+                    run.rays,
+                    seed,
+                    true,
+                )?;
+                let t_ren = t.elapsed().as_secs_f64();
+                eprintln!("forward stages: encode 2 steps {t_enc:.3} s, dynamics {} steps {t_dyn:.3} s, render {} steps {t_ren:.3} s", run.predicted, 2 + run.predicted);
                 let t0 = Instant::now();
                 let out = snippet_loss(&p, &sn, run.predicted, run.rays, r as u64, true)?;
                 let fwd = t0.elapsed().as_secs_f64();
