@@ -11,7 +11,8 @@
 //! b3  ─up0.conv0→ a3' ─up0.conv1→ up2 → cat2[..c4]
 //! cat2 ─up1.conv0→ a2' ─up1.conv1→ up2 → cat1[..c5]
 //! cat1 ─up2.conv0→ a1' ─up2.conv1→ up2 → cat0[..c6]
-//! cat0 ─up3.conv0→ a0' ─up3.conv1→ u3  (the 1×1 `out` conv runs only at sampled pixels)
+//! cat0 ─up3.conv0→ a0' ─up3.conv1→ cat0[..c7] (= u3; cat0 is dead by then; the 1×1
+//!                                   `out` conv runs only at sampled pixels)
 //! ```
 
 use super::conv::{Conv3x3, FeatureMap, Output};
@@ -124,7 +125,6 @@ pub struct UNet {
     /// Pooled maps, levels 1..3 (index l−1).
     pooled: [FeatureMap; 3],
     b3: FeatureMap,
-    u3: FeatureMap,
     channels: [usize; 8],
 }
 
@@ -183,13 +183,12 @@ impl UNet {
                 map(3, c[3].max(c[4])),
             ],
             cat: [
-                map(0, c[6] + c[0]),
+                map(0, (c[6] + c[0]).max(c[7])),
                 map(1, c[5] + c[1]),
                 map(2, c[4] + c[2]),
             ],
             pooled: [map(1, c[0]), map(2, c[1]), map(3, c[2])],
             b3: map(3, c[3]),
-            u3: map(0, c[7]),
             channels: c,
         }
     }
@@ -350,7 +349,7 @@ impl UNet {
             sc,
             m0,
             Output::Plain {
-                map: &mut self.u3,
+                map: cat0,
                 channel: 0,
             },
         );
@@ -359,13 +358,13 @@ impl UNet {
     /// The last block's output (c7 channels) at pixel (y, x), after [`UNet::run`].
     #[inline]
     pub fn last_block(&self, y: usize, x: usize) -> &[f32] {
-        self.u3.pixel(y, x)
+        &self.cat[0].pixel(y, x)[..self.channels[7]]
     }
 
     /// The F output features of pixel (y, x) (1×1 conv of the last block).
     #[inline]
     pub fn features_at(&self, y: usize, x: usize, out: &mut [f32]) {
-        self.out.apply(self.u3.pixel(y, x), out);
+        self.out.apply(self.cat[0].pixel(y, x), out);
     }
 
     pub fn feature_dim(&self) -> usize {
