@@ -158,6 +158,12 @@ fn validation_errors_are_typed() {
     let mut big_f = vec![0f32; 513 * f];
     let e = enc.encode(&pool, &o, 1, &mut big, &mut big_f).unwrap_err();
     assert!(matches!(e, InputError::OverCapacity { .. }));
+    // A pool larger than the encoder's per-thread scratch.
+    let mut one = Encoder::new(&weights, 48, 64, 2, 512, 1);
+    let e = one
+        .encode(&ThreadPool::new(2), &o, 1, &mut x, &mut feat)
+        .unwrap_err();
+    assert!(e.to_string().contains("threads"), "{e}");
 }
 
 #[test]

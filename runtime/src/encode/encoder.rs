@@ -97,6 +97,13 @@ impl Encoder {
     ) -> Result<EncodeStats, InputError> {
         let n = positions.len();
         let f = self.feature_dim();
+        if pool.threads() > self.unet.max_threads() {
+            return Err(InputError::Other(format!(
+                "encoder built for {} threads, pool has {}",
+                self.unet.max_threads(),
+                pool.threads()
+            )));
+        }
         self.check_call(observations, n, features.len())?;
         let mut stats = EncodeStats {
             particles: n,

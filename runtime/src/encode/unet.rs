@@ -371,6 +371,11 @@ impl UNet {
         self.out.f
     }
 
+    /// Largest pool (threads) the scratch was sized for.
+    pub fn max_threads(&self) -> usize {
+        self.scratch_threads
+    }
+
     /// Input width of the 1×1 output conv (c7).
     pub fn out_cin(&self) -> usize {
         self.out.cin
