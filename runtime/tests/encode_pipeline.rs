@@ -294,3 +294,29 @@ fn short_of_candidates_takes_all_then_draws_with_replacement() {
     enc.encode(&pool, &o_m, 8, &mut xb, &mut fb).unwrap();
     assert_eq!((xa, fa), (xb, fb));
 }
+
+#[test]
+fn non_finite_and_far_depth_pixels_are_skipped_not_errors() {
+    let weights = small();
+    let f = weights.config().feature_dim;
+    let (h, w) = (16, 16);
+    let mut v = views(h, w);
+    for (i, z) in v[0].depth.iter_mut().enumerate() {
+        *z = match i % 4 {
+            0 => f32::NAN,
+            1 => f32::INFINITY,
+            2 => 2.5, // beyond the 2 m mask
+            _ => *z,
+        };
+    }
+    let o = obs(&v);
+    let pool = ThreadPool::new(1);
+    let mut enc = Encoder::new(&weights, h, w, 2, 256, 1);
+    let (mut x, mut feat) = (vec![[0f32; 3]; 256], vec![0f32; 256 * f]);
+    let s = enc.encode(&pool, &o, 3, &mut x, &mut feat).unwrap();
+    let valid_cam1 = v[1].depth.iter().filter(|&&z| z > 0.0 && z <= 2.0).count();
+    let valid_cam0 = v[0].depth.iter().filter(|&&z| z > 0.0 && z <= 2.0).count();
+    assert!(valid_cam0 <= h * w / 4);
+    assert_eq!(s.valid_depth, valid_cam0 + valid_cam1);
+    assert!(x.iter().flatten().chain(&feat).all(|v| v.is_finite()));
+}
