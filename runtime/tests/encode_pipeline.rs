@@ -158,6 +158,12 @@ fn validation_errors_are_typed() {
     let mut big_f = vec![0f32; 513 * f];
     let e = enc.encode(&pool, &o, 1, &mut big, &mut big_f).unwrap_err();
     assert!(matches!(e, InputError::OverCapacity { .. }));
+    // A pool larger than the encoder's per-thread scratch.
+    let mut one = Encoder::new(&weights, 48, 64, 2, 512, 1);
+    let e = one
+        .encode(&ThreadPool::new(2), &o, 1, &mut x, &mut feat)
+        .unwrap_err();
+    assert!(e.to_string().contains("threads"), "{e}");
 }
 
 #[test]
@@ -287,4 +293,30 @@ fn short_of_candidates_takes_all_then_draws_with_replacement() {
     enc.encode(&pool, &o_mm, 8, &mut xa, &mut fa).unwrap();
     enc.encode(&pool, &o_m, 8, &mut xb, &mut fb).unwrap();
     assert_eq!((xa, fa), (xb, fb));
+}
+
+#[test]
+fn non_finite_and_far_depth_pixels_are_skipped_not_errors() {
+    let weights = small();
+    let f = weights.config().feature_dim;
+    let (h, w) = (16, 16);
+    let mut v = views(h, w);
+    for (i, z) in v[0].depth.iter_mut().enumerate() {
+        *z = match i % 4 {
+            0 => f32::NAN,
+            1 => f32::INFINITY,
+            2 => 2.5, // beyond the 2 m mask
+            _ => *z,
+        };
+    }
+    let o = obs(&v);
+    let pool = ThreadPool::new(1);
+    let mut enc = Encoder::new(&weights, h, w, 2, 256, 1);
+    let (mut x, mut feat) = (vec![[0f32; 3]; 256], vec![0f32; 256 * f]);
+    let s = enc.encode(&pool, &o, 3, &mut x, &mut feat).unwrap();
+    let valid_cam1 = v[1].depth.iter().filter(|&&z| z > 0.0 && z <= 2.0).count();
+    let valid_cam0 = v[0].depth.iter().filter(|&&z| z > 0.0 && z <= 2.0).count();
+    assert!(valid_cam0 <= h * w / 4);
+    assert_eq!(s.valid_depth, valid_cam0 + valid_cam1);
+    assert!(x.iter().flatten().chain(&feat).all(|v| v.is_finite()));
 }
