@@ -3,7 +3,7 @@
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
+use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
 use hdvpd_runtime::neighbors::KnnGrid;
 use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
@@ -17,13 +17,7 @@ fn step(c: &mut Criterion) {
         for n in [4096usize, 16384] {
             let s = table_scene(n, config.feature_dim, 1);
             let mut rt = Runtime::new(&w, n, 2).unwrap();
-            let input = StepInput {
-                x_prev: &s.x_prev,
-                f_prev: &s.f_prev,
-                x_last: &s.x_last,
-                f_last: &s.f_last,
-                skeletons: &s.skeletons,
-            };
+            let input = s.step_input();
             let mut x = vec![[0f32; 3]; n];
             let mut f = vec![0f32; n * config.feature_dim];
             g.bench_with_input(BenchmarkId::new(variant.name(), n), &n, |b, _| {

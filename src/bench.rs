@@ -6,43 +6,14 @@ use std::path::Path;
 use std::time::Instant;
 
 use hdvpd_runtime::dynamics::flops::step_flops;
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput, STAGES};
+use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, STAGES};
 use hdvpd_runtime::kernels::peak::matmul_peak_gflops;
+use hdvpd_runtime::measure::{peak_rss_mb, percentiles, process_cpu_seconds};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
 
 use crate::alloc_counter::allocations;
-
-fn peak_rss_mb() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find(|l| l.starts_with("VmHWM:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|kb| kb.parse::<f64>().ok())
-        .map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
-/// CPU time of all this process's threads, seconds (Linux schedstat, ns precision).
-/// On a shared machine wall time includes waiting for a core; CPU time per thread
-/// is the better estimate of the unloaded step time.
-fn process_cpu_seconds() -> f64 {
-    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
-        return f64::NAN;
-    };
-    tasks
-        .filter_map(|t| t.ok())
-        .filter_map(|t| std::fs::read_to_string(t.path().join("schedstat")).ok())
-        .filter_map(|s| s.split_whitespace().next()?.parse::<f64>().ok())
-        .sum::<f64>()
-        * 1e-9
-}
-
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
-    sorted[i]
-}
 
 pub fn run(
     weights: &Path,
@@ -68,13 +39,7 @@ pub fn run(
     for &n in particles {
         let s = table_scene(n, c.feature_dim, 7);
         let mut rt = Runtime::new(&w, n, threads)?;
-        let input = StepInput {
-            x_prev: &s.x_prev,
-            f_prev: &s.f_prev,
-            x_last: &s.x_last,
-            f_last: &s.f_last,
-            skeletons: &s.skeletons,
-        };
+        let input = s.step_input();
         let mut x_next = vec![[0f32; 3]; n];
         let mut f_next = vec![0f32; n * c.feature_dim];
         for i in 0..2 {
@@ -100,12 +65,8 @@ pub fn run(
         let allocs = (allocations() - a0) as f64 / steps as f64;
         // (reading CPU time allocates: after the allocation count)
         let cpu_ms = (process_cpu_seconds() - cpu0) * 1e3 / steps as f64;
-        times.sort_by(|a, b| a.partial_cmp(b).unwrap());
-        let (p50, p99, max) = (
-            percentile(&times, 0.5),
-            percentile(&times, 0.99),
-            times[times.len() - 1],
-        );
+        let (p50, p99) = percentiles(&mut times);
+        let max = times[times.len() - 1];
         let flops: u64 = step_flops(&c, n).iter().sum();
         let gflops = flops as f64 / (p50 * 1e-3) / 1e9;
         let stage_ms: Vec<String> = STAGES

@@ -2,7 +2,7 @@
 //! (`valgrind --tool=callgrind`): one paper-preset Interlacer step on 16384 particles,
 //! one thread.
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
+use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
 use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
 
@@ -12,14 +12,9 @@ fn main() {
     let w = Weights::init(&c, 0, false);
     let s = table_scene(n, c.feature_dim, 1);
     let mut rt = Runtime::new(&w, n, 1).unwrap();
-    let input = StepInput {
-        x_prev: &s.x_prev,
-        f_prev: &s.f_prev,
-        x_last: &s.x_last,
-        f_last: &s.f_last,
-        skeletons: &s.skeletons,
-    };
+    let input = s.step_input();
     let (mut x, mut f) = (vec![[0f32; 3]; n], vec![0f32; n * c.feature_dim]);
-    rt.step(&input, AnchorChoice::Seeded(1), &mut x, &mut f).unwrap();
+    rt.step(&input, AnchorChoice::Seeded(1), &mut x, &mut f)
+        .unwrap();
     println!("{}", x[0][0]);
 }

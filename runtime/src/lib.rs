@@ -13,6 +13,7 @@ pub mod dynamics;
 pub mod encode;
 pub mod error;
 pub mod kernels;
+pub mod measure;
 pub mod neighbors;
 pub mod parallel;
 pub mod reference;

@@ -254,7 +254,13 @@ impl KnnGrid {
             for z in (cz - r).max(0)..=(cz + r).min(nz - 1) {
                 for y in (cy - r).max(0)..=(cy + r).min(ny - 1) {
                     let (x0, x1) = ((cx - r).max(0), (cx + r).min(nx - 1));
-                    let mut top = TopK { index: &mut *index, dist2: &mut *dist2, keys: &mut keys, found: &mut found, k };
+                    let mut top = TopK {
+                        index: &mut *index,
+                        dist2: &mut *dist2,
+                        keys: &mut keys,
+                        found: &mut found,
+                        k,
+                    };
                     if (z - cz).abs() == r || (y - cy).abs() == r {
                         self.scan_row(x0, x1, y, z, q, &mut top);
                     } else {

@@ -2,7 +2,7 @@
 //! with a box-shaped cluster (what unprojected depth looks like), moving slightly
 //! between the two states, and random skeletons above the table.
 
-use crate::dynamics::Skeleton;
+use crate::dynamics::{Skeleton, StepInput};
 use crate::rng::SplitMix64;
 
 pub struct Scene {
@@ -11,6 +11,19 @@ pub struct Scene {
     pub x_last: Vec<[f32; 3]>,
     pub f_last: Vec<f32>,
     pub skeletons: [Skeleton; 3],
+}
+
+impl Scene {
+    /// The scene as the input of one dynamics step.
+    pub fn step_input(&self) -> StepInput<'_> {
+        StepInput {
+            x_prev: &self.x_prev,
+            f_prev: &self.f_prev,
+            x_last: &self.x_last,
+            f_last: &self.f_last,
+            skeletons: &self.skeletons,
+        }
+    }
 }
 
 pub fn table_scene(n: usize, f: usize, seed: u64) -> Scene {

@@ -40,13 +40,7 @@ fn steps_and_rollouts_do_not_allocate_after_warm_up() {
         let n = 1500;
         let s = table_scene(n, f, 4);
         let mut rt = Runtime::new(&w, 2000, 2).unwrap();
-        let input = StepInput {
-            x_prev: &s.x_prev,
-            f_prev: &s.f_prev,
-            x_last: &s.x_last,
-            f_last: &s.f_last,
-            skeletons: &s.skeletons,
-        };
+        let input = s.step_input();
         let mut x = vec![[0f32; 3]; n];
         let mut fe = vec![0f32; n * f];
         let horizon = 4;

@@ -14,13 +14,7 @@ fn setup(n: usize) -> (Weights, Scene) {
 }
 
 fn input(s: &Scene) -> StepInput<'_> {
-    StepInput {
-        x_prev: &s.x_prev,
-        f_prev: &s.f_prev,
-        x_last: &s.x_last,
-        f_last: &s.f_last,
-        skeletons: &s.skeletons,
-    }
+    s.step_input()
 }
 
 fn run(rt: &mut Runtime, s: &Scene, choice: AnchorChoice<'_>) -> (Vec<[f32; 3]>, Vec<f32>) {

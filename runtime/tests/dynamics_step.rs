@@ -6,7 +6,7 @@
 //! only differences are f32 arithmetic and the fast exp/tanh (rel. err < 5e-7).
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::dynamics::{anchor_count, AnchorChoice, Runtime, StepInput};
+use hdvpd_runtime::dynamics::{anchor_count, AnchorChoice, Runtime};
 use hdvpd_runtime::reference::{dynamics_step, RefInput};
 use hdvpd_runtime::synthetic::table_scene as scene;
 use hdvpd_runtime::Weights;
@@ -22,13 +22,7 @@ fn check_against_reference(config: ModelConfig, n: usize, seed: u64) {
     w.round_to_f16();
     let f = config.feature_dim;
     let s = scene(n, f, seed + 1);
-    let input = StepInput {
-        x_prev: &s.x_prev,
-        f_prev: &s.f_prev,
-        x_last: &s.x_last,
-        f_last: &s.f_last,
-        skeletons: &s.skeletons,
-    };
+    let input = s.step_input();
     let mut rt = Runtime::new(&w, n + 7, 2).unwrap();
     let mut x_next = vec![[0f32; 3]; n];
     let mut f_next = vec![0f32; n * f];

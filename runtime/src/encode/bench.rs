@@ -2,6 +2,7 @@
 //! inputs and reports latency percentiles, allocations per call and GFLOP/s. The
 //! binary owns the counting allocator and passes its counter in.
 
+use crate::measure::{percentiles, process_cpu_seconds};
 use std::time::Instant;
 
 use serde::Serialize;
@@ -38,31 +39,6 @@ impl BenchRow {
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("bench row serializes")
     }
-}
-
-/// CPU time of all this process's threads, seconds (Linux schedstat; NaN elsewhere).
-/// Reads files, so it allocates: call it outside allocation-counted regions.
-pub fn process_cpu_seconds() -> f64 {
-    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
-        return f64::NAN;
-    };
-    tasks
-        .filter_map(|t| t.ok())
-        .filter_map(|t| std::fs::read_to_string(t.path().join("schedstat")).ok())
-        .filter_map(|s| s.split_whitespace().next()?.parse::<f64>().ok())
-        .sum::<f64>()
-        * 1e-9
-}
-
-/// p50 and p99 of durations in ms.
-pub fn percentiles(times_ms: &mut [f64]) -> (f64, f64) {
-    times_ms.sort_by(f64::total_cmp);
-    let n = times_ms.len();
-    if n == 0 {
-        return (0.0, 0.0);
-    }
-    let p99 = ((0.99 * n as f64).ceil() as usize).clamp(1, n) - 1;
-    (times_ms[n / 2], times_ms[p99])
 }
 
 /// Synthetic views of the fixed rig.

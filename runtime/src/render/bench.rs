@@ -3,10 +3,11 @@
 use std::time::Instant;
 
 use super::renderer::{Renderer, DEFAULT_GRID_CELLS};
-use crate::encode::bench::{percentiles, process_cpu_seconds, synthetic_views, BenchRow};
+use crate::encode::bench::{synthetic_views, BenchRow};
 use crate::encode::rig_camera;
 use crate::encode::{Depth, Encoder, Observation};
 use crate::error::InputError;
+use crate::measure::{percentiles, process_cpu_seconds};
 use crate::parallel::ThreadPool;
 use crate::weights::Weights;
 

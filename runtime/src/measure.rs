@@ -1,0 +1,38 @@
+//! Measurement helpers shared by every benchmark (CLI and criterion): CPU time of
+//! the process's threads, peak RSS and latency percentiles.
+
+/// CPU time of all this process's threads, seconds (Linux schedstat; NaN elsewhere).
+/// Reads files, so it allocates: call it outside allocation-counted regions.
+pub fn process_cpu_seconds() -> f64 {
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return f64::NAN;
+    };
+    tasks
+        .filter_map(|t| t.ok())
+        .filter_map(|t| std::fs::read_to_string(t.path().join("schedstat")).ok())
+        .filter_map(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .sum::<f64>()
+        * 1e-9
+}
+
+/// p50 and p99 of durations in ms.
+pub fn percentiles(times_ms: &mut [f64]) -> (f64, f64) {
+    times_ms.sort_by(f64::total_cmp);
+    let n = times_ms.len();
+    if n == 0 {
+        return (0.0, 0.0);
+    }
+    let p99 = ((0.99 * n as f64).ceil() as usize).clamp(1, n) - 1;
+    (times_ms[n / 2], times_ms[p99])
+}
+
+/// Peak resident set size in MiB (Linux `VmHWM`; NaN elsewhere). Allocates.
+pub fn peak_rss_mb() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|kb| kb.parse::<f64>().ok())
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
