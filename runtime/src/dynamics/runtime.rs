@@ -211,7 +211,9 @@ impl Runtime {
         check_len("f_next", f_next.len(), n * self.config.feature_dim)?;
         self.choose_anchors(n, anchors)?;
         self.stage_seconds[0] = start.elapsed().as_secs_f64();
-        self.forward(input, n, x_next, f_next)
+        let in_alt = self.forward(input, n)?;
+        self.apply_head(n, in_alt, x_next, f_next);
+        Ok(())
     }
 
     /// Rolls out `H = skeletons.len() − 2` steps from two states; step h predicts
@@ -400,13 +402,9 @@ impl Runtime {
         Ok(())
     }
 
-    fn forward(
-        &mut self,
-        input: &StepInput<'_>,
-        n: usize,
-        x_next: &mut [[f32; 3]],
-        f_next: &mut [f32],
-    ) -> Result<(), Error> {
+    /// Runs the network up to the head; returns whether the final tokens are in
+    /// `tokens_alt` (after the trunk NA's ping-pong) rather than `tokens`.
+    fn forward(&mut self, input: &StepInput<'_>, n: usize) -> Result<bool, Error> {
         let f = self.config.feature_dim;
         let d = self.config.dynamics.width;
         let m = 2 * n + KINEMATIC_PARTICLES;
@@ -414,7 +412,7 @@ impl Runtime {
         self.sort_spatially(input, n)?;
         let net = match &self.network {
             Network::Attention(net) => net,
-            Network::Gnn(..) => return self.forward_gnn(input, n, x_next, f_next),
+            Network::Gnn(..) => return self.forward_gnn(input, n).map(|()| false),
         };
         for t in 0..2 {
             fill_tokens(
@@ -495,8 +493,19 @@ impl Runtime {
             let update = if i + 1 == blocks { n..2 * n } else { 0..m };
             block.performer(&self.pool, cur, update, &mut self.performer, &self.scratch);
         }
-        let t5 = std::time::Instant::now();
-        self.stage_seconds[5] = (t5 - t4).as_secs_f64();
+        self.stage_seconds[5] = t4.elapsed().as_secs_f64();
+        Ok(net.trunk_na.is_some())
+    }
+
+    /// The head on the T−1 tokens of the final token buffer, into caller order.
+    fn apply_head(&mut self, n: usize, in_alt: bool, x_next: &mut [[f32; 3]], f_next: &mut [f32]) {
+        let t = std::time::Instant::now();
+        let (w, f) = (self.config.head_width(), self.config.feature_dim);
+        let tokens = if in_alt {
+            &self.tokens_alt
+        } else {
+            &self.tokens
+        };
         let ctx = HeadContext {
             perm: &self.perm[1][..n],
             x_last: &self.sorted_x[1][..n],
@@ -504,21 +513,14 @@ impl Runtime {
             head: &self.head,
             pool: &self.pool,
             scratch: &self.scratch,
-            width: d,
+            width: w,
             features: f,
         };
-        ctx.apply(&cur[n * d..2 * n * d], x_next, f_next);
-        self.stage_seconds[6] = t5.elapsed().as_secs_f64();
-        Ok(())
+        ctx.apply(&tokens[n * w..2 * n * w], x_next, f_next);
+        self.stage_seconds[6] = t.elapsed().as_secs_f64();
     }
 
-    fn forward_gnn(
-        &mut self,
-        input: &StepInput<'_>,
-        n: usize,
-        x_next: &mut [[f32; 3]],
-        f_next: &mut [f32],
-    ) -> Result<(), Error> {
+    fn forward_gnn(&mut self, input: &StepInput<'_>, n: usize) -> Result<(), Error> {
         let f = self.config.feature_dim;
         let m = 2 * n + KINEMATIC_PARTICLES;
         let tf = f + 3;
@@ -560,20 +562,7 @@ impl Runtime {
             bufs,
             &self.scratch,
         )?;
-        let t2 = std::time::Instant::now();
-        self.stage_seconds[4] = (t2 - t1).as_secs_f64();
-        let ctx = HeadContext {
-            perm: &self.perm[1][..n],
-            x_last: &self.sorted_x[1][..n],
-            f_last: &self.sorted_f[1][..n * f],
-            head: &self.head,
-            pool: &self.pool,
-            scratch: &self.scratch,
-            width: l,
-            features: f,
-        };
-        ctx.apply(&self.tokens[n * l..2 * n * l], x_next, f_next);
-        self.stage_seconds[6] = t2.elapsed().as_secs_f64();
+        self.stage_seconds[4] = t1.elapsed().as_secs_f64();
         Ok(())
     }
 }
