@@ -6,7 +6,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::encode::bench::synthetic_views;
-use hdvpd_runtime::encode::{rig_camera, Depth, Encoder, Observation};
+use hdvpd_runtime::encode::{rig_camera, Encoder, Observation};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::bench::encoded_scene;
 use hdvpd_runtime::render::{Renderer, DEFAULT_GRID_CELLS};
@@ -29,14 +29,7 @@ fn encode(c: &mut Criterion) {
     g.sample_size(10);
     for (h, wd) in [(240, 320), (480, 640)] {
         let views = synthetic_views(2, h, wd);
-        let obs: Vec<Observation<'_>> = views
-            .iter()
-            .map(|v| Observation {
-                camera: v.camera,
-                rgb: &v.rgb,
-                depth: Depth::Meters(&v.depth),
-            })
-            .collect();
+        let obs: Vec<Observation<'_>> = views.iter().map(|v| v.observation()).collect();
         let n = 65536;
         let mut enc = Encoder::new(&w, h, wd, 2, n, THREADS);
         let mut x = vec![[0f32; 3]; n];

@@ -5,7 +5,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::encode::{render_view, rig_camera, Depth, Encoder, Observation};
+use hdvpd_runtime::encode::{render_view, rig_camera, Encoder, Observation};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::Renderer;
 use hdvpd_runtime::Weights;
@@ -37,14 +37,7 @@ fn encode_and_render_allocate_nothing_after_warm_up() {
     let f = cfg.feature_dim;
     let (h, w, n) = (48, 64, 2000);
     let views: Vec<_> = (0..2).map(|c| render_view(&rig_camera(c, h, w))).collect();
-    let obs: Vec<Observation<'_>> = views
-        .iter()
-        .map(|v| Observation {
-            camera: v.camera,
-            rgb: &v.rgb,
-            depth: Depth::Meters(&v.depth),
-        })
-        .collect();
+    let obs: Vec<Observation<'_>> = views.iter().map(|v| v.observation()).collect();
     let pool = ThreadPool::new(2);
     let mut enc = Encoder::new(&weights, h, w, 2, n, 2);
     let mut x = vec![[0f32; 3]; n];

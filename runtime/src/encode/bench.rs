@@ -8,7 +8,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use super::encoder::Encoder;
-use super::observation::{Depth, Observation};
+use super::observation::Observation;
 use super::synthetic::{render_view, rig_camera, SyntheticView};
 use crate::error::InputError;
 use crate::parallel::ThreadPool;
@@ -61,14 +61,7 @@ pub fn bench_encode(
     allocations: &dyn Fn() -> u64,
 ) -> Result<BenchRow, InputError> {
     let views = synthetic_views(cameras, height, width);
-    let obs: Vec<Observation<'_>> = views
-        .iter()
-        .map(|v| Observation {
-            camera: v.camera,
-            rgb: &v.rgb,
-            depth: Depth::Meters(&v.depth),
-        })
-        .collect();
+    let obs: Vec<Observation<'_>> = views.iter().map(|v| v.observation()).collect();
     let mut enc = Encoder::new(weights, height, width, cameras, particles, pool.threads());
     let f = enc.feature_dim();
     let mut x = vec![[0f32; 3]; particles];

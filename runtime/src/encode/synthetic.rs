@@ -10,6 +10,17 @@ pub struct SyntheticView {
     pub depth: Vec<f32>,
 }
 
+impl SyntheticView {
+    /// The view as an encoder input (depth in metres).
+    pub fn observation(&self) -> super::Observation<'_> {
+        super::Observation {
+            camera: self.camera,
+            rgb: &self.rgb,
+            depth: super::Depth::Meters(&self.depth),
+        }
+    }
+}
+
 /// Camera-to-world pose of a camera at `eye` looking at `target` (world z up).
 pub fn look_at(eye: [f32; 3], target: [f32; 3]) -> Pose {
     let sub = |a: [f32; 3], b: [f32; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];

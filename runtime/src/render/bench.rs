@@ -5,7 +5,7 @@ use std::time::Instant;
 use super::renderer::{Renderer, DEFAULT_GRID_CELLS};
 use crate::encode::bench::{synthetic_views, BenchRow};
 use crate::encode::rig_camera;
-use crate::encode::{Depth, Encoder, Observation};
+use crate::encode::{Encoder, Observation};
 use crate::error::InputError;
 use crate::measure::{percentiles, process_cpu_seconds};
 use crate::parallel::ThreadPool;
@@ -20,14 +20,7 @@ pub fn encoded_scene(
 ) -> Result<(Vec<[f32; 3]>, Vec<f32>), InputError> {
     let (h, w) = (480, 640);
     let views = synthetic_views(2, h, w);
-    let obs: Vec<Observation<'_>> = views
-        .iter()
-        .map(|v| Observation {
-            camera: v.camera,
-            rgb: &v.rgb,
-            depth: Depth::Meters(&v.depth),
-        })
-        .collect();
+    let obs: Vec<Observation<'_>> = views.iter().map(|v| v.observation()).collect();
     let mut enc = Encoder::new(weights, h, w, 2, particles, pool.threads());
     let mut x = vec![[0f32; 3]; particles];
     let mut f = vec![0f32; particles * enc.feature_dim()];
