@@ -398,19 +398,33 @@ pub enum VisionCommand {
         #[arg(long)]
         output: PathBuf,
     },
-    /// Encode T−2 and T−1, roll the dynamics along a skeleton plan (JSON), render
-    /// every state from camera 0 (PNG, a row per timestep) and save the last as PLY.
+    /// Predict a plan's outcome. With --episode: encode two timesteps of a recorded
+    /// episode, roll the dynamics along its skeleton, write ground truth / prediction /
+    /// static baseline per camera and step into the --output folder (rollout.png,
+    /// rollout.jsonl) and print per-step latency and PSNR. With --obs-prev/--obs-last/
+    /// --plan: observation folders and a skeleton plan (JSON); --output is one PNG (a
+    /// row per timestep, camera 0) and the last state is saved as PLY beside it.
     Rollout {
         #[arg(long)]
         weights: PathBuf,
+        /// An episode file (docs/data.md).
+        #[arg(long, conflicts_with_all = ["obs_prev", "obs_last", "plan"])]
+        episode: Option<PathBuf>,
+        /// First input timestep of the episode.
+        #[arg(long, default_value_t = 0, requires = "episode")]
+        start: usize,
+        /// Predicted steps (default: to the end of the episode).
+        #[arg(long, requires = "episode")]
+        horizon: Option<usize>,
+        #[arg(long, required_unless_present = "episode")]
+        obs_prev: Option<PathBuf>,
+        #[arg(long, required_unless_present = "episode")]
+        obs_last: Option<PathBuf>,
+        #[arg(long, required_unless_present = "episode")]
+        plan: Option<PathBuf>,
+        /// Default: the model config's particle count with --episode, else 65536.
         #[arg(long)]
-        obs_prev: PathBuf,
-        #[arg(long)]
-        obs_last: PathBuf,
-        #[arg(long)]
-        plan: PathBuf,
-        #[arg(long, default_value_t = 65536)]
-        particles: usize,
+        particles: Option<usize>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long, default_value_t = 2)]
@@ -455,6 +469,9 @@ pub fn run(cmd: VisionCommand) -> CliResult {
         } => render(&weights, &state, &obs, camera, threads, &output),
         VisionCommand::Rollout {
             weights,
+            episode,
+            start,
+            horizon,
             obs_prev,
             obs_last,
             plan,
@@ -462,8 +479,30 @@ pub fn run(cmd: VisionCommand) -> CliResult {
             seed,
             threads,
             output,
-        } => rollout(
-            &weights, &obs_prev, &obs_last, &plan, particles, seed, threads, &output,
-        ),
+        } => match (episode, obs_prev, obs_last, plan) {
+            (Some(episode), ..) => {
+                crate::episode_rollout::rollout_episode(&crate::episode_rollout::EpisodeRollout {
+                    weights: &weights,
+                    episode: &episode,
+                    start,
+                    horizon,
+                    particles,
+                    seed,
+                    threads,
+                    out_dir: &output,
+                })
+            }
+            (None, Some(obs_prev), Some(obs_last), Some(plan)) => rollout(
+                &weights,
+                &obs_prev,
+                &obs_last,
+                &plan,
+                particles.unwrap_or(65536),
+                seed,
+                threads,
+                &output,
+            ),
+            _ => Err("rollout needs --episode, or --obs-prev, --obs-last and --plan".into()),
+        },
     }
 }

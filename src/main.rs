@@ -4,6 +4,7 @@ mod alloc_counter;
 mod bench;
 mod cli_vision;
 mod dynamics_cmd;
+mod episode_rollout;
 
 use std::path::PathBuf;
 

@@ -139,3 +139,63 @@ fn synth_encode_render_rollout() {
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown stage"));
 }
+
+/// The README's main job on a shipped sample episode: ground truth / prediction /
+/// static rows per camera, a JSONL line per predicted step; bad requests are one line.
+#[test]
+fn rollout_of_a_sample_episode() {
+    let cfg = ModelConfig::preset(Preset::Small, Variant::Interlacer);
+    let weights = tmp("small-episode.safetensors");
+    Weights::init(&cfg, 9, true)
+        .save(&weights, StorageDtype::F16, &HashMap::new())
+        .unwrap();
+    let episode = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/data/sample/episodes/push_00000.safetensors"
+    );
+    let out_dir = tmp("episode-rollout");
+    let stdout = ok(hdvpd()
+        .args([
+            "rollout",
+            "--particles",
+            "1024",
+            "--horizon",
+            "2",
+            "--start",
+            "3",
+        ])
+        .args(["--episode", episode, "--weights"])
+        .arg(&weights)
+        .arg("--output")
+        .arg(&out_dir));
+    assert!(stdout.contains("t=5: dynamics"), "{stdout}");
+    let img = RgbImage::read_png(&out_dir.join("rollout.png")).unwrap();
+    // 2 cameras × (truth, prediction, static) rows of 120×160, 2 columns, 2 px gaps.
+    assert_eq!((img.width, img.height), (2 * 160 + 2, 6 * 120 + 5 * 2));
+    let log = std::fs::read_to_string(out_dir.join("rollout.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2);
+    assert_eq!(
+        (lines[0]["t"].as_u64(), lines[1]["t"].as_u64()),
+        (Some(5), Some(6))
+    );
+    assert!(lines[0]["psnr"].as_f64().unwrap() > 5.0);
+
+    // The episode has 10 steps: inputs 8, 9 leave nothing to predict.
+    let out = hdvpd()
+        .args(["rollout", "--start", "8", "--episode", episode, "--weights"])
+        .arg(&weights)
+        .arg("--output")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("nothing to predict") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+}

@@ -71,6 +71,19 @@ impl CameraFrame {
 pub struct Snippet {
     pub frames: Vec<Vec<CameraFrame>>,
     pub skeleton: Vec<[[f32; 3]; SKELETON_POINTS]>,
+    /// Evaluation-only ground truth, where the episode has it.
+    pub labels: Option<Labels>,
+}
+
+#[derive(Clone, Debug)]
+/// Per-pixel ids and object poses of a snippet (docs/data.md `object_ids`,
+/// `object_poses`): what the eval needs to score the regions where objects move.
+pub struct Labels {
+    /// `ids[t][camera]`, `H·W`: 0 background, o + 1 object o, `robot_id` robot.
+    pub ids: Vec<Vec<Vec<u8>>>,
+    /// `poses[t][object]`: position (m) and quaternion.
+    pub poses: Vec<Vec<[f32; 7]>>,
+    pub robot_id: u8,
 }
 
 impl Snippet {
@@ -191,7 +204,11 @@ pub fn synthetic_snippet(
         }
         skeleton.push(sk);
     }
-    Snippet { frames, skeleton }
+    Snippet {
+        frames,
+        skeleton,
+        labels: None,
+    }
 }
 
 /// Ray (parameter = camera-z depth, since d has camera-z component 1) against the box

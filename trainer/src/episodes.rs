@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use hdvpd_data::{Dataset, SnippetSpec};
 
-use crate::data::{CameraFrame, Snippet, SnippetSource};
+use crate::data::{CameraFrame, Labels, Snippet, SnippetSource};
 use crate::error::{Result, TrainError};
 
 fn data_err(e: hdvpd_data::DataError) -> TrainError {
@@ -54,6 +54,8 @@ impl SnippetSource for EpisodeSource {
         let (width, height) = (ep.width(), ep.height());
         let mut frames = Vec::with_capacity(w.len);
         let mut skeleton = Vec::with_capacity(w.len);
+        let (mut ids, mut poses) = (Vec::new(), Vec::new());
+        let mut labelled = ep.meta().robot_id.is_some();
         for t in w.steps() {
             let mut row = Vec::with_capacity(ep.cameras());
             for c in 0..ep.cameras() {
@@ -68,7 +70,30 @@ impl SnippetSource for EpisodeSource {
             }
             frames.push(row);
             skeleton.push(ep.skeleton(t).map_err(data_err)?);
+            if labelled {
+                let mut step_ids = Vec::with_capacity(ep.cameras());
+                for c in 0..ep.cameras() {
+                    match ep.object_ids(t, c).map_err(data_err)? {
+                        Some(v) => step_ids.push(v.to_vec()),
+                        None => labelled = false,
+                    }
+                }
+                ids.push(step_ids);
+                match ep.object_poses(t).map_err(data_err)? {
+                    Some(p) => poses.push(p),
+                    None => labelled = false,
+                }
+            }
         }
-        Ok(Snippet { frames, skeleton })
+        let labels = labelled.then(|| Labels {
+            ids,
+            poses,
+            robot_id: ep.meta().robot_id.unwrap_or(255),
+        });
+        Ok(Snippet {
+            frames,
+            skeleton,
+            labels,
+        })
     }
 }

@@ -5,7 +5,7 @@
 use candle_core::DType;
 use serde::Serialize;
 
-use crate::data::{CameraFrame, Snippet};
+use crate::data::{CameraFrame, Labels, Snippet};
 use crate::dynamics::{points_of, SceneState};
 use crate::error::Result;
 use crate::model::{encode_step, rollout, sub_seed};
@@ -110,6 +110,44 @@ pub struct StepScore {
     pub changed_psnr: f64,
     pub static_changed_psnr: f64,
     pub changed_pixels: usize,
+    /// PSNR over the pixels of objects that moved (> 2 mm or > 1°) between the last
+    /// input and this step, in either frame (needs the episode's ids and poses).
+    /// NaN at input steps, without labels, or when no object moved.
+    pub object_psnr: f64,
+    pub static_object_psnr: f64,
+    pub object_pixels: usize,
+    /// PSNR over the robot's pixels in either frame (same conditions).
+    pub robot_psnr: f64,
+    pub static_robot_psnr: f64,
+}
+
+/// Did object `o` move between poses `a` and `b` (> 2 mm, or > 1° of rotation)?
+fn moved(a: &[f32; 7], b: &[f32; 7]) -> bool {
+    let dp = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
+    let dot = (a[3] * b[3] + a[4] * b[4] + a[5] * b[5] + a[6] * b[6])
+        .abs()
+        .min(1.0);
+    let angle = 2.0 * dot.acos();
+    dp > 0.002 || angle > 1f32.to_radians()
+}
+
+/// Pixel masks of step t (all cameras concatenated): moved objects, robot.
+fn region_masks(l: &Labels, t: usize) -> (Vec<bool>, Vec<bool>) {
+    let moving: Vec<bool> = l.poses[t]
+        .iter()
+        .zip(&l.poses[1])
+        .map(|(a, b)| moved(a, b))
+        .collect();
+    let is_moving =
+        |id: u8| id != 0 && id != l.robot_id && moving.get(id as usize - 1) == Some(&true);
+    let (mut obj, mut robot) = (Vec::new(), Vec::new());
+    for (now, last) in l.ids[t].iter().zip(&l.ids[1]) {
+        for (&a, &b) in now.iter().zip(last) {
+            obj.push(is_moving(a) || is_moving(b));
+            robot.push(a == l.robot_id || b == l.robot_id);
+        }
+    }
+    (obj, robot)
 }
 
 /// PSNR over the pixels in `mask`.
@@ -129,20 +167,38 @@ pub fn masked_psnr(a: &[f32], b: &[f32], mask: &[bool]) -> f64 {
     10.0 * (1.0 / (se / n as f64).max(1e-12)).log10()
 }
 
+/// Full frames of one camera at one timestep, RGB in [0,1]: ground truth, the model's
+/// rendering and the static baseline's.
+pub struct FrameTriple {
+    pub width: usize,
+    pub height: usize,
+    pub target: Vec<f32>,
+    pub model: Vec<f32>,
+    pub baseline: Vec<f32>,
+}
+
+/// Scores per timestep and the frames they were computed from (`frames[t][camera]`).
+pub struct SnippetEval {
+    pub scores: Vec<StepScore>,
+    pub frames: Vec<Vec<FrameTriple>>,
+}
+
 /// Scores of one snippet with `predicted` steps, seeded like training (no jitter).
 pub fn evaluate_snippet(
     p: &Params,
     sn: &Snippet,
     predicted: usize,
     seed: u64,
-) -> Result<Vec<StepScore>> {
+) -> Result<SnippetEval> {
     let c = p.config();
     let s0 = encode_step(p, sn, 0, seed)?;
     let s1 = encode_step(p, sn, 1, seed)?;
     let kin: Vec<Vec<[f32; 3]>> = (2..2 + predicted).map(|t| sn.kinematic_points(t)).collect();
     let states = rollout(p, s0, s1.clone(), &kin, sub_seed(seed, "eval"))?;
     let mut out = Vec::new();
+    let mut frames = Vec::new();
     for (t, s) in states.iter().enumerate() {
+        let mut row = Vec::new();
         let mut sc = StepScore {
             timestep: t,
             ..Default::default()
@@ -166,16 +222,37 @@ pub fn evaluate_snippet(
             mask_all.extend((0..fr.width * fr.height).map(|i| {
                 t >= 2 && (0..3).any(|k| (target[3 * i + k] - last[3 * i + k]).abs() > 0.05)
             }));
-            img_all.extend(img);
-            base_all.extend(base);
-            tgt_all.extend(target);
+            img_all.extend(&img);
+            base_all.extend(&base);
+            tgt_all.extend(&target);
+            row.push(FrameTriple {
+                width: fr.width,
+                height: fr.height,
+                target,
+                model: img,
+                baseline: base,
+            });
         }
+        frames.push(row);
         sc.changed_pixels = mask_all.iter().filter(|&&m| m).count();
         sc.changed_psnr = masked_psnr(&img_all, &tgt_all, &mask_all);
         sc.static_changed_psnr = masked_psnr(&base_all, &tgt_all, &mask_all);
+        (sc.object_psnr, sc.static_object_psnr) = (f64::NAN, f64::NAN);
+        (sc.robot_psnr, sc.static_robot_psnr) = (f64::NAN, f64::NAN);
+        if let (true, Some(l)) = (t >= 2, &sn.labels) {
+            let (obj, robot) = region_masks(l, t);
+            sc.object_pixels = obj.iter().filter(|&&m| m).count();
+            sc.object_psnr = masked_psnr(&img_all, &tgt_all, &obj);
+            sc.static_object_psnr = masked_psnr(&base_all, &tgt_all, &obj);
+            sc.robot_psnr = masked_psnr(&img_all, &tgt_all, &robot);
+            sc.static_robot_psnr = masked_psnr(&base_all, &tgt_all, &robot);
+        }
         out.push(sc);
     }
-    Ok(out)
+    Ok(SnippetEval {
+        scores: out,
+        frames,
+    })
 }
 
 #[cfg(test)]
@@ -200,5 +277,30 @@ mod tests {
         let all = vec![true; w * h];
         assert!((masked_psnr(&a, &b, &all) - psnr(&a, &b)).abs() < 1e-9);
         assert!(masked_psnr(&a, &b, &vec![false; w * h]).is_nan());
+    }
+
+    #[test]
+    fn moved_objects_and_robot_masks() {
+        let still = [0.5, 0.5, 0.02, 1.0, 0.0, 0.0, 0.0];
+        let shifted = [0.503, 0.5, 0.02, 1.0, 0.0, 0.0, 0.0];
+        let half = (1f32.to_radians()).sin(); // a 2° turn about z
+        let turned = [0.5, 0.5, 0.02, (1.0 - half * half).sqrt(), 0.0, 0.0, half];
+        assert!(!moved(&still, &still) && moved(&still, &shifted) && moved(&still, &turned));
+        // Step 0 unused; ids at steps 1 (last input) and 2; objects 0 (moves), 1 (still).
+        let l = Labels {
+            ids: vec![
+                vec![vec![0; 4]],
+                vec![vec![1, 0, 2, 255]],
+                vec![vec![0, 1, 2, 0]],
+            ],
+            poses: vec![vec![still, still]; 2]
+                .into_iter()
+                .chain([vec![shifted, still]])
+                .collect(),
+            robot_id: 255,
+        };
+        let (obj, robot) = region_masks(&l, 2);
+        assert_eq!(obj, vec![true, true, false, false]);
+        assert_eq!(robot, vec![false, false, false, true]);
     }
 }

@@ -16,6 +16,7 @@ pub mod model;
 pub mod nn;
 pub mod optim;
 pub mod params;
+pub mod plot;
 pub mod render;
 pub mod train;
 

@@ -48,6 +48,22 @@ enum Cmd {
         first: usize,
         #[arg(long, default_value_t = 4)]
         count: usize,
+        /// Index step between evaluated snippets (windows are listed episode by
+        /// episode, so a step coprime with the windows per episode spreads them).
+        #[arg(long, default_value_t = 1)]
+        every: usize,
+        /// Also write one PNG per snippet here: per camera, rows ground truth / model /
+        /// static baseline, one column per timestep.
+        #[arg(long)]
+        png: Option<PathBuf>,
+    },
+    /// Training curve of a run's JSONL log as a PNG (MSE per step, log scale):
+    /// reconstructions blue, predicted steps red, 20-step moving averages.
+    Plot {
+        #[arg(long)]
+        log: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
     },
     /// Times the forward and backward pass of one snippet with the run's settings.
     Bench {
@@ -77,19 +93,29 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             checkpoint,
             first,
             count,
+            every,
+            png,
         } => {
             let run = RunConfig::load(&config)?;
             let ck = Checkpoint::load(&checkpoint)?;
             let p = Params::from_weights(&ck.weights()?, candle_core::DType::F32)?;
             let source = run.source()?;
-            let mut sums: Vec<[f64; 6]> = vec![[0.0; 6]; 2 + run.predicted];
-            for i in first..first + count {
+            // Per timestep and metric: sum and count of the finite values (region
+            // scores are NaN where a snippet has no such pixels).
+            let mut sums: Vec<[(f64, usize); 10]> = vec![[(0.0, 0); 10]; 2 + run.predicted];
+            let mut i = first;
+            for _ in 0..count {
                 let sn = source.get(i)?;
                 sn.check(2 + run.predicted)?;
                 let seed = SplitMix64::derived(run.seed, &format!("eval{i}")).next_u64();
-                for s in evaluate_snippet(&p, &sn, run.predicted, seed)? {
+                let ev = evaluate_snippet(&p, &sn, run.predicted, seed)?;
+                if let Some(dir) = &png {
+                    let path = dir.join(format!("snippet{i:05}.png"));
+                    write_strip(&ev, &path)?;
+                    eprintln!("wrote {}", path.display());
+                }
+                for s in ev.scores {
                     println!("{}", serde_json::json!({"snippet": i, "score": s}));
-                    let a = &mut sums[s.timestep];
                     let parts = [
                         s.psnr,
                         s.ssim,
@@ -97,24 +123,36 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                         s.static_ssim,
                         s.changed_psnr,
                         s.static_changed_psnr,
+                        s.object_psnr,
+                        s.static_object_psnr,
+                        s.robot_psnr,
+                        s.static_robot_psnr,
                     ];
-                    for (k, v) in parts.into_iter().enumerate() {
-                        a[k] += v / count as f64;
+                    for (a, v) in sums[s.timestep].iter_mut().zip(parts) {
+                        if v.is_finite() {
+                            *a = (a.0 + v, a.1 + 1);
+                        }
                     }
                 }
+                i += every.max(1);
+                if i >= source.len() {
+                    break;
+                }
             }
+            let mean = |a: (f64, usize)| if a.1 == 0 { f64::NAN } else { a.0 / a.1 as f64 };
             for (t, a) in sums.iter().enumerate() {
+                let m: Vec<f64> = a.iter().map(|&x| mean(x)).collect();
                 eprintln!(
-                    "t{t} ({}): PSNR {:.2} SSIM {:.4} | static PSNR {:.2} SSIM {:.4} | changed pixels: PSNR {:.2} vs static {:.2}",
+                    "t{t} ({}): PSNR {:.2} SSIM {:.4} | static PSNR {:.2} SSIM {:.4} | changed pixels: {:.2} vs static {:.2} | moved objects: {:.2} vs {:.2} ({} snippets) | robot: {:.2} vs {:.2}",
                     if t < 2 { "input" } else { "predicted" },
-                    a[0],
-                    a[1],
-                    a[2],
-                    a[3],
-                    a[4],
-                    a[5]
+                    m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], a[6].1, m[8], m[9]
                 );
             }
+            Ok(())
+        }
+        Cmd::Plot { log, output } => {
+            hdvpd_trainer::plot::training_curve(&log, &output)?;
+            eprintln!("wrote {}", output.display());
             Ok(())
         }
         Cmd::Bench { config, reps } => {
@@ -137,18 +175,22 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                 let states = rollout(&p, s0, s1, &kin, seed)?;
                 let t_dyn = t.elapsed().as_secs_f64();
                 let t = Instant::now();
-                let plan = StepPlan::build(
-                    &p,
-                    &points_of(&states[0].x)?,
-                    &points_of(&states[1].x)?,
-                    &kin[0],
-                    seed,
-                )?;
-                let t_plan = t.elapsed().as_secs_f64();
-                let t = Instant::now();
-                dynamics_step(&p, &states[0], &states[1], &kin[0], &plan)?;
-                let t_step = t.elapsed().as_secs_f64();
-                eprintln!("one dynamics step: graph building {t_plan:.3} s, differentiable forward {t_step:.3} s");
+                if kin.is_empty() {
+                    eprintln!("K = 0: no dynamics step to time");
+                } else {
+                    let plan = StepPlan::build(
+                        &p,
+                        &points_of(&states[0].x)?,
+                        &points_of(&states[1].x)?,
+                        &kin[0],
+                        seed,
+                    )?;
+                    let t_plan = t.elapsed().as_secs_f64();
+                    let t = Instant::now();
+                    dynamics_step(&p, &states[0], &states[1], &kin[0], &plan)?;
+                    let t_step = t.elapsed().as_secs_f64();
+                    eprintln!("one dynamics step: graph building {t_plan:.3} s, differentiable forward {t_step:.3} s");
+                }
                 let t = Instant::now();
                 render_loss(
                     &p,
@@ -176,6 +218,39 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             Ok(())
         }
     }
+}
+
+/// Per camera three rows (ground truth, model, static), one column per timestep.
+fn write_strip(
+    ev: &hdvpd_trainer::eval::SnippetEval,
+    path: &std::path::Path,
+) -> hdvpd_trainer::Result<()> {
+    use hdvpd_runtime::render::RgbImage;
+    let img_err = |e: hdvpd_runtime::InputError| TrainError::Data(e.to_string());
+    let cameras = ev.frames.first().map_or(0, Vec::len);
+    let mut rows: Vec<Vec<RgbImage>> = Vec::new();
+    for c in 0..cameras {
+        for pick in 0..3 {
+            let mut row = Vec::new();
+            for f in &ev.frames {
+                let f = &f[c];
+                let v = [&f.target, &f.model, &f.baseline][pick];
+                row.push(RgbImage::from_f32(f.width, f.height, v).map_err(img_err)?);
+            }
+            rows.push(row);
+        }
+    }
+    let refs: Vec<Vec<&RgbImage>> = rows.iter().map(|r| r.iter().collect()).collect();
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| TrainError::File {
+            path: dir.display().to_string(),
+            reason: e.to_string(),
+        })?;
+    }
+    RgbImage::grid(&refs)
+        .map_err(img_err)?
+        .write_png(path)
+        .map_err(|e| TrainError::Data(e.to_string()))
 }
 
 fn main() -> ExitCode {

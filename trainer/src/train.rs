@@ -138,6 +138,12 @@ pub struct RunConfig {
     pub grad_clip: f64,
     #[serde(default = "default_every")]
     pub checkpoint_every: u64,
+    /// Snippets of a batch computed at once, one thread each (0 = one per core).
+    /// The gradients are summed in batch order, so the result does not depend on it.
+    /// Default 1: candle's CPU kernels already use every core (measured on 2 cores:
+    /// 2 threads were no faster and used twice the memory).
+    #[serde(default = "default_threads")]
+    pub threads: usize,
     pub model: ModelChoice,
     pub data: DataChoice,
 }
@@ -156,6 +162,9 @@ fn default_wd() -> f64 {
 }
 fn default_clip() -> f64 {
     0.01
+}
+fn default_threads() -> usize {
+    1
 }
 fn default_every() -> u64 {
     500
@@ -221,6 +230,32 @@ pub struct StepLog {
     pub seconds: f64,
 }
 
+/// Loss (scaled by 1/batch) and detached gradients of one snippet of a batch.
+struct SnippetGrads {
+    loss: f64,
+    per_step: Vec<f64>,
+    grads: Vec<(String, Tensor)>,
+}
+
+fn snippet_grads(params: &Params, r: &RunConfig, sn: &Snippet, seed: u64) -> Result<SnippetGrads> {
+    let out = snippet_loss(params, sn, r.predicted, r.rays, seed, true)?;
+    let scaled = (out.loss / r.batch as f64)?;
+    let loss = scaled.to_scalar::<f32>()? as f64;
+    let g = scaled.backward()?;
+    let mut grads = Vec::new();
+    for n in params.names() {
+        if let Some(gi) = g.get(params.get(n)?) {
+            // see AdamW::step: no graph may outlive the step
+            grads.push((n.clone(), gi.detach()));
+        }
+    }
+    Ok(SnippetGrads {
+        loss,
+        per_step: out.per_step,
+        grads,
+    })
+}
+
 /// A run in progress: parameters, optimizer, position.
 pub struct Trainer {
     pub run: RunConfig,
@@ -276,28 +311,47 @@ impl Trainer {
         let r = &self.run;
         let step_seed = SplitMix64::derived(r.seed, &format!("step{}", self.step)).next_u64();
         let mut pick = SplitMix64::new(step_seed);
-        let mut grads: HashMap<String, Tensor> = HashMap::new();
-        let mut loss_sum = 0.0;
-        let mut per_step = vec![0.0; 2 + r.predicted];
+        let mut picked = Vec::with_capacity(r.batch);
         for b in 0..r.batch {
             let sn = self.source.get(pick.below(self.source.len()))?;
             sn.check(2 + r.predicted)?;
             let seed = SplitMix64::derived(step_seed, &format!("snippet{b}")).next_u64();
-            let out = snippet_loss(&self.params, &sn, r.predicted, r.rays, seed, true)?;
-            let scaled = (out.loss / r.batch as f64)?;
-            loss_sum += scaled.to_scalar::<f32>()? as f64;
-            for (a, v) in per_step.iter_mut().zip(&out.per_step) {
-                *a += v / r.batch as f64;
-            }
-            let g = scaled.backward()?;
-            for n in self.params.names() {
-                if let Some(gi) = g.get(self.params.get(n)?) {
-                    let gi = gi.detach(); // see AdamW::step: no graph may outlive the step
-                    let acc = match grads.remove(n) {
+            picked.push((sn, seed));
+        }
+        let threads = match r.threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        };
+        let mut grads: HashMap<String, Tensor> = HashMap::new();
+        let mut loss_sum = 0.0;
+        let mut per_step = vec![0.0; 2 + r.predicted];
+        for group in picked.chunks(threads.max(1)) {
+            let outs: Vec<Result<SnippetGrads>> = std::thread::scope(|scope| {
+                let handles: Vec<_> = group
+                    .iter()
+                    .map(|(sn, seed)| {
+                        let params = &self.params;
+                        scope.spawn(move || snippet_grads(params, r, sn, *seed))
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| h.join().expect("snippet thread panicked"))
+                    .collect()
+            });
+            // Summed in batch order whatever the thread count: same bits.
+            for out in outs {
+                let out = out?;
+                loss_sum += out.loss;
+                for (a, v) in per_step.iter_mut().zip(&out.per_step) {
+                    *a += v / r.batch as f64;
+                }
+                for (n, gi) in out.grads {
+                    let acc = match grads.remove(&n) {
                         Some(a) => (a + gi)?,
                         None => gi,
                     };
-                    grads.insert(n.clone(), acc);
+                    grads.insert(n, acc);
                 }
             }
         }

@@ -39,6 +39,7 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
         weight_decay: 1e-3,
         grad_clip: 1.0,
         checkpoint_every: every,
+        threads: 1,
         model: ModelChoice {
             preset: "small".into(),
             variant: "interlacer".into(),
@@ -134,5 +135,32 @@ fn resume_continues_with_the_same_next_step_loss() {
         next_b.loss
     );
     assert_eq!(next_a.grad_norm.to_bits(), next_b.grad_norm.to_bits());
+    std::fs::remove_dir_all(&run.out_dir).ok();
+}
+
+#[test]
+fn parallel_snippets_give_the_same_step_as_sequential() {
+    let mut run = run_config("threads", 2, 1000, 3e-3);
+    run.batch = 2;
+    run.data = DataChoice::Synthetic {
+        count: 4,
+        width: 32,
+        height: 24,
+        push: 0.01,
+    };
+    let mut seq = Trainer::new(run.clone()).unwrap();
+    run.threads = 2;
+    let mut par = Trainer::new(run.clone()).unwrap();
+    for _ in 0..2 {
+        let (a, b) = (seq.train_step().unwrap(), par.train_step().unwrap());
+        assert_eq!(
+            a.loss.to_bits(),
+            b.loss.to_bits(),
+            "{} vs {}",
+            a.loss,
+            b.loss
+        );
+        assert_eq!(a.grad_norm.to_bits(), b.grad_norm.to_bits());
+    }
     std::fs::remove_dir_all(&run.out_dir).ok();
 }

@@ -1,0 +1,235 @@
+//! `hdvpd rollout --episode`: the main job on a recorded episode (docs/data.md format).
+//! Encode the two input timesteps from every camera, roll the dynamics along the
+//! episode's recorded skeleton (the robot's plan), render each predicted state from
+//! every camera at that timestep's pose, and put it next to the ground truth and the
+//! static baseline (the last input particles, not moved). Prints per-step latency and
+//! PSNR; writes one PNG strip and a JSONL log.
+
+use std::io::Write;
+use std::path::Path;
+use std::time::Instant;
+
+use hdvpd_data::Episode;
+use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
+use hdvpd_runtime::encode::{depth_is_valid, Camera, Depth, Encoder, Intrinsics, Observation};
+use hdvpd_runtime::parallel::ThreadPool;
+use hdvpd_runtime::render::{Renderer, RgbImage, DEFAULT_GRID_CELLS};
+use hdvpd_runtime::Weights;
+
+use crate::cli_vision::State;
+
+type CliResult<T = ()> = Result<T, Box<dyn std::error::Error>>;
+
+/// What `rollout_episode` reads and writes.
+pub struct EpisodeRollout<'a> {
+    pub weights: &'a Path,
+    pub episode: &'a Path,
+    /// First input timestep (inputs `start`, `start + 1`).
+    pub start: usize,
+    /// Predicted steps; `None` = to the end of the episode.
+    pub horizon: Option<usize>,
+    /// Particles; `None` = the model config's count.
+    pub particles: Option<usize>,
+    pub seed: u64,
+    pub threads: usize,
+    pub out_dir: &'a Path,
+}
+
+struct Frame {
+    camera: Camera,
+    rgb: Vec<u8>,
+    depth: Vec<f32>,
+}
+
+fn frame(ep: &Episode, t: usize, c: usize) -> CliResult<Frame> {
+    let cam = ep.camera(t, c)?;
+    Ok(Frame {
+        camera: Camera {
+            width: ep.width(),
+            height: ep.height(),
+            intrinsics: Intrinsics::from_matrix(c, cam.k)?,
+            camera_to_world: cam.cam_to_world,
+        },
+        rgb: ep.rgb(t, c)?.to_vec(),
+        depth: ep.depth_m(t, c)?,
+    })
+}
+
+/// Ground truth as the trainer scores it: white where depth is invalid or beyond the
+/// encoder's range (the model has no particles there).
+fn target(fr: &Frame, max_depth: f32) -> Vec<f32> {
+    let mut out = Vec::with_capacity(fr.rgb.len());
+    for (i, &z) in fr.depth.iter().enumerate() {
+        for k in 0..3 {
+            out.push(if depth_is_valid(z, max_depth) {
+                fr.rgb[3 * i + k] as f32 / 255.0
+            } else {
+                1.0
+            });
+        }
+    }
+    out
+}
+
+fn psnr(a: &[f32], b: &[f32]) -> f64 {
+    let mse = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| ((x - y) as f64).powi(2))
+        .sum::<f64>()
+        / a.len() as f64;
+    10.0 * (1.0 / mse.max(1e-12)).log10()
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
+    let w = Weights::load(a.weights)?;
+    let config = w.config().clone();
+    let ep = Episode::open(a.episode)?;
+    let steps = ep.steps();
+    if a.start + 3 > steps {
+        return Err(format!(
+            "{}: {steps} steps; inputs at {} and {} leave nothing to predict",
+            a.episode.display(),
+            a.start,
+            a.start + 1
+        )
+        .into());
+    }
+    let horizon = a.horizon.unwrap_or(steps - a.start - 2);
+    if horizon == 0 || a.start + 2 + horizon > steps {
+        return Err(format!(
+            "horizon {horizon}: the episode has {} steps after the inputs",
+            steps - a.start - 2
+        )
+        .into());
+    }
+    let n = a.particles.unwrap_or(config.particles);
+    let fdim = config.feature_dim;
+    let cams = ep.cameras();
+    let (h, wd) = (ep.height(), ep.width());
+    let max_depth = config.encoder.max_depth;
+    std::fs::create_dir_all(a.out_dir)?;
+
+    let pool = ThreadPool::new(a.threads);
+    let mut enc = Encoder::new(&w, h, wd, cams, n, pool.threads());
+    let mut rt = Runtime::new(&w, n, a.threads)?;
+    let mut renderer = Renderer::new(&w, n, a.threads, DEFAULT_GRID_CELLS);
+    let mut state = |t: usize, seed: u64| -> CliResult<(State, f64)> {
+        let frames: Vec<Frame> = (0..cams)
+            .map(|c| frame(&ep, t, c))
+            .collect::<CliResult<_>>()?;
+        let obs: Vec<Observation> = frames
+            .iter()
+            .map(|f| Observation {
+                camera: f.camera,
+                rgb: &f.rgb,
+                depth: Depth::Meters(&f.depth),
+            })
+            .collect();
+        let mut s = State {
+            x: vec![[0f32; 3]; n],
+            f: vec![0f32; n * fdim],
+        };
+        let t0 = Instant::now();
+        enc.encode(&pool, &obs, seed, &mut s.x, &mut s.f)?;
+        Ok((s, ms(t0)))
+    };
+    let (mut prev, enc_a) = state(a.start, a.seed)?;
+    let (mut last, enc_b) = state(a.start + 1, a.seed + 1)?;
+    let static_state = State {
+        x: last.x.clone(),
+        f: last.f.clone(),
+    };
+    println!(
+        "rollout: {} ({} cameras {h}×{wd}), {} variant, {n} particles, {horizon} steps from t={}",
+        a.episode.display(),
+        cams,
+        config.dynamics.variant.name(),
+        a.start
+    );
+    println!(
+        "  encode t={} {enc_a:.0} ms, t={} {enc_b:.0} ms (first call includes warm-up)",
+        a.start,
+        a.start + 1
+    );
+
+    let mut rgb = vec![0f32; h * wd * 3];
+    let mut depth = vec![0f32; h * wd];
+    let mut render = |r: &mut Renderer, cam: &Camera, s: &State| -> CliResult<(Vec<f32>, f64)> {
+        let t0 = Instant::now();
+        r.render(&pool, cam, &s.x, &s.f, &mut rgb, &mut depth)?;
+        Ok((rgb.clone(), ms(t0)))
+    };
+    let mut next = State {
+        x: vec![[0f32; 3]; n],
+        f: vec![0f32; n * fdim],
+    };
+    // Per camera: rows ground truth / prediction / static; a column per predicted step.
+    let mut rows: Vec<Vec<RgbImage>> = (0..3 * cams).map(|_| Vec::new()).collect();
+    let log_path = a.out_dir.join("rollout.jsonl");
+    let mut log = std::fs::File::create(&log_path)?;
+    let (mut sum_model, mut sum_static) = (0.0, 0.0);
+    let mut step_ms = Vec::new();
+    for k in 0..horizon {
+        let t = a.start + 2 + k;
+        let skeletons = [ep.skeleton(t - 2)?, ep.skeleton(t - 1)?, ep.skeleton(t)?];
+        let input = StepInput {
+            x_prev: &prev.x,
+            f_prev: &prev.f,
+            x_last: &last.x,
+            f_last: &last.f,
+            skeletons: &skeletons,
+        };
+        let t0 = Instant::now();
+        rt.step(
+            &input,
+            AnchorChoice::Seeded(a.seed + 100 + k as u64),
+            &mut next.x,
+            &mut next.f,
+        )?;
+        let dyn_ms = ms(t0);
+        step_ms.push(dyn_ms);
+        let (mut p_model, mut p_static, mut render_ms) = (0.0, 0.0, 0.0);
+        for c in 0..cams {
+            let fr = frame(&ep, t, c)?;
+            let gt = target(&fr, max_depth);
+            let (pred, r_ms) = render(&mut renderer, &fr.camera, &next)?;
+            let (base, _) = render(&mut renderer, &fr.camera, &static_state)?;
+            render_ms += r_ms;
+            p_model += psnr(&pred, &gt) / cams as f64;
+            p_static += psnr(&base, &gt) / cams as f64;
+            for (row, img) in [&gt, &pred, &base].into_iter().enumerate() {
+                rows[3 * c + row].push(RgbImage::from_f32(wd, h, img)?);
+            }
+        }
+        sum_model += p_model / horizon as f64;
+        sum_static += p_static / horizon as f64;
+        println!(
+            "  t={t}: dynamics {dyn_ms:.1} ms, render {cams} views {render_ms:.0} ms | PSNR model {p_model:.2} dB, static {p_static:.2} dB"
+        );
+        writeln!(
+            log,
+            "{{\"t\":{t},\"dynamics_ms\":{dyn_ms:.3},\"render_ms\":{render_ms:.3},\"psnr\":{p_model:.4},\"static_psnr\":{p_static:.4}}}"
+        )?;
+        std::mem::swap(&mut prev, &mut last);
+        std::mem::swap(&mut last, &mut next);
+    }
+    let png = a.out_dir.join("rollout.png");
+    let refs: Vec<Vec<&RgbImage>> = rows.iter().map(|r| r.iter().collect()).collect();
+    RgbImage::grid(&refs)?.write_png(&png)?;
+    step_ms.sort_by(f64::total_cmp);
+    println!(
+        "  mean PSNR over {horizon} predicted steps: model {sum_model:.2} dB, static {sum_static:.2} dB; dynamics step median {:.1} ms",
+        step_ms[step_ms.len() / 2]
+    );
+    println!(
+        "  wrote {} (per camera: ground truth / prediction / static, one column per step) and {}",
+        png.display(),
+        log_path.display()
+    );
+    Ok(())
+}

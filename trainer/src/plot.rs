@@ -1,0 +1,249 @@
+//! Training curve as a PNG, drawn by hand (no plotting dependency for one chart):
+//! MSE per optimizer step on a log axis, reconstructions (the two input timesteps) in
+//! blue and predicted timesteps in red, each as a 20-step moving average over the raw
+//! values in light colours. Decade grid lines are labelled with a 3×5 pixel font.
+
+use std::path::Path;
+
+use hdvpd_runtime::render::RgbImage;
+
+use crate::error::{Result, TrainError};
+
+const W: usize = 900;
+const H: usize = 420;
+const LEFT: usize = 48;
+const RIGHT: usize = 12;
+const TOP: usize = 12;
+const BOTTOM: usize = 28;
+
+/// 3×5 glyphs, rows top to bottom, 3 bits each (MSB = left).
+fn glyph(c: char) -> Option<[u8; 5]> {
+    Some(match c {
+        '0' => [7, 5, 5, 5, 7],
+        '1' => [2, 6, 2, 2, 7],
+        '2' => [7, 1, 7, 4, 7],
+        '3' => [7, 1, 7, 1, 7],
+        '4' => [5, 5, 7, 1, 1],
+        '5' => [7, 4, 7, 1, 7],
+        '6' => [7, 4, 7, 5, 7],
+        '7' => [7, 1, 1, 1, 1],
+        '8' => [7, 5, 7, 5, 7],
+        '9' => [7, 5, 7, 1, 7],
+        '-' => [0, 0, 7, 0, 0],
+        'e' => [0, 7, 7, 4, 7],
+        '.' => [0, 0, 0, 0, 2],
+        _ => return None,
+    })
+}
+
+struct Canvas {
+    data: Vec<u8>,
+}
+
+impl Canvas {
+    fn set(&mut self, x: i64, y: i64, rgb: [u8; 3]) {
+        if x >= 0 && y >= 0 && (x as usize) < W && (y as usize) < H {
+            let i = (y as usize * W + x as usize) * 3;
+            self.data[i..i + 3].copy_from_slice(&rgb);
+        }
+    }
+
+    fn line(&mut self, (x0, y0): (f64, f64), (x1, y1): (f64, f64), rgb: [u8; 3]) {
+        let n = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
+        for k in 0..=n {
+            let t = k as f64 / n as f64;
+            let x = x0 + t * (x1 - x0);
+            let y = y0 + t * (y1 - y0);
+            self.set(x.round() as i64, y.round() as i64, rgb);
+        }
+    }
+
+    /// Text with its top-left corner at (x, y), 2× scaled glyphs.
+    fn text(&mut self, x: i64, y: i64, s: &str) {
+        for (k, c) in s.chars().enumerate() {
+            let Some(g) = glyph(c) else { continue };
+            for (r, bits) in g.iter().enumerate() {
+                for col in 0..3 {
+                    if bits >> (2 - col) & 1 == 1 {
+                        for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                            let px = x + (k as i64) * 8 + 2 * col as i64 + dx;
+                            self.set(px, y + 2 * r as i64 + dy, [60, 60, 60]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn moving_average(v: &[f64], window: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(v.len());
+    let mut sum = 0.0;
+    for i in 0..v.len() {
+        sum += v[i];
+        if i >= window {
+            sum -= v[i - window];
+        }
+        out.push(sum / (i + 1).min(window) as f64);
+    }
+    out
+}
+
+/// Per logged step: (step, mean MSE of the inputs, mean MSE of the predictions).
+fn read_log(path: &Path) -> Result<Vec<(f64, f64, Option<f64>)>> {
+    let text = std::fs::read_to_string(path).map_err(|e| TrainError::File {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    })?;
+    let mut rows = Vec::new();
+    for (i, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let bad = |what: &str| TrainError::File {
+            path: path.display().to_string(),
+            reason: format!("line {}: {what}", i + 1),
+        };
+        let v: serde_json::Value = serde_json::from_str(line).map_err(|e| bad(&e.to_string()))?;
+        let step = v["step"].as_f64().ok_or_else(|| bad("no `step`"))?;
+        let per: Vec<f64> = v["per_step"]
+            .as_array()
+            .ok_or_else(|| bad("no `per_step`"))?
+            .iter()
+            .filter_map(|x| x.as_f64())
+            .collect();
+        if per.len() < 2 {
+            return Err(bad("`per_step` has fewer than 2 entries"));
+        }
+        let rec = (per[0] + per[1]) / 2.0;
+        let pred = (per.len() > 2).then(|| per[2..].iter().sum::<f64>() / (per.len() - 2) as f64);
+        rows.push((step, rec, pred));
+    }
+    if rows.is_empty() {
+        return Err(TrainError::File {
+            path: path.display().to_string(),
+            reason: "the log has no steps".into(),
+        });
+    }
+    Ok(rows)
+}
+
+/// Draws the curve of the JSONL log `log` (see `train::StepLog`) into `output`.
+pub fn training_curve(log: &Path, output: &Path) -> Result<()> {
+    let rows = read_log(log)?;
+    let rec: Vec<f64> = rows.iter().map(|r| r.1).collect();
+    let pred: Vec<f64> = rows.iter().filter_map(|r| r.2).collect();
+    let all = rec.iter().chain(&pred).copied().filter(|v| *v > 0.0);
+    let (lo, hi) = all.fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(v), b.max(v)));
+    let (dlo, dhi) = (
+        lo.log10().floor(),
+        hi.log10().ceil().max(lo.log10().floor() + 1.0),
+    );
+    let (s0, s1) = (rows[0].0, rows[rows.len() - 1].0.max(rows[0].0 + 1.0));
+    let px = |s: f64| LEFT as f64 + (s - s0) / (s1 - s0) * (W - LEFT - RIGHT) as f64;
+    let py = |v: f64| {
+        let t = (v.max(1e-12).log10() - dlo) / (dhi - dlo);
+        TOP as f64 + (1.0 - t) * (H - TOP - BOTTOM) as f64
+    };
+    let mut c = Canvas {
+        data: vec![255; W * H * 3],
+    };
+    let (x_min, x_max) = (LEFT as f64, (W - RIGHT) as f64);
+    let (y_min, y_max) = (TOP as f64, (H - BOTTOM) as f64);
+    // Decade and in-decade grid lines, decade labels.
+    let mut d = dlo;
+    while d <= dhi {
+        for m in 1..10 {
+            let v = 10f64.powf(d) * m as f64;
+            if v.log10() > dhi + 1e-9 {
+                break;
+            }
+            let shade = if m == 1 { 190 } else { 235 };
+            c.line((x_min, py(v)), (x_max, py(v)), [shade; 3]);
+        }
+        c.text(2, py(10f64.powf(d)) as i64 - 5, &format!("1e{}", d as i64));
+        d += 1.0;
+    }
+    c.line((x_min, y_min), (x_min, y_max), [60; 3]);
+    c.line((x_min, y_max), (x_max, y_max), [60; 3]);
+    // Step labels at the ends of the x axis.
+    c.text(
+        LEFT as i64,
+        (H - BOTTOM + 8) as i64,
+        &format!("{}", s0 as u64),
+    );
+    let last = format!("{}", s1 as u64);
+    c.text(
+        (W - RIGHT) as i64 - 8 * last.len() as i64,
+        (H - BOTTOM + 8) as i64,
+        &last,
+    );
+    let series = |c: &mut Canvas, v: &[(f64, f64)], raw: [u8; 3], avg: [u8; 3]| {
+        let vals: Vec<f64> = v.iter().map(|p| p.1).collect();
+        let smooth = moving_average(&vals, 20);
+        for w in v.windows(2) {
+            c.line((px(w[0].0), py(w[0].1)), (px(w[1].0), py(w[1].1)), raw);
+        }
+        for (i, w) in smooth.windows(2).enumerate() {
+            c.line((px(v[i].0), py(w[0])), (px(v[i + 1].0), py(w[1])), avg);
+        }
+    };
+    let rec_pts: Vec<(f64, f64)> = rows.iter().map(|r| (r.0, r.1)).collect();
+    let pred_pts: Vec<(f64, f64)> = rows.iter().filter_map(|r| r.2.map(|p| (r.0, p))).collect();
+    series(&mut c, &rec_pts, [190, 205, 240], [30, 80, 200]);
+    series(&mut c, &pred_pts, [245, 195, 190], [200, 40, 30]);
+    let img = RgbImage {
+        width: W,
+        height: H,
+        data: c.data,
+    };
+    img.write_png(output).map_err(|e| TrainError::File {
+        path: output.display().to_string(),
+        reason: e.to_string(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn moving_average_of_a_ramp() {
+        let v: Vec<f64> = (0..5).map(|i| i as f64).collect();
+        assert_eq!(moving_average(&v, 2), vec![0.0, 0.5, 1.5, 2.5, 3.5]);
+    }
+
+    #[test]
+    fn curve_from_a_log_and_errors_for_bad_logs() {
+        let dir = std::env::temp_dir().join(format!("hdvpd-plot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let log = dir.join("run.jsonl");
+        let lines: Vec<String> = (1..=50)
+            .map(|s| {
+                let r = 0.1 / s as f64;
+                format!(
+                    r#"{{"step":{s},"loss":{r},"per_step":[{r},{r},{},{}]}}"#,
+                    2.0 * r,
+                    3.0 * r
+                )
+            })
+            .collect();
+        std::fs::write(&log, lines.join("\n")).unwrap();
+        let png = dir.join("curve.png");
+        training_curve(&log, &png).unwrap();
+        let img = RgbImage::read_png(&png).unwrap();
+        assert_eq!((img.width, img.height), (W, H));
+        // Both series were drawn.
+        let has = |rgb: [u8; 3]| img.data.chunks(3).any(|p| p == rgb);
+        assert!(has([30, 80, 200]) && has([200, 40, 30]));
+        std::fs::write(&log, "{\"step\": 1}\n").unwrap();
+        assert!(training_curve(&log, &png)
+            .unwrap_err()
+            .to_string()
+            .contains("per_step"));
+        std::fs::write(&log, "").unwrap();
+        assert!(training_curve(&log, &png).is_err());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
