@@ -3,7 +3,7 @@
 //! episode's recorded skeleton (the robot's plan), render each predicted state from
 //! every camera at that timestep's pose, and put it next to the ground truth and the
 //! static baseline (the last input particles, not moved). Prints per-step latency and
-//! PSNR; writes one PNG strip and a JSONL log.
+//! PSNR (of the 8-bit images); writes one PNG strip and a JSONL log.
 
 use std::io::Write;
 use std::path::Path;
@@ -13,7 +13,7 @@ use hdvpd_data::Episode;
 use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
 use hdvpd_runtime::encode::{depth_is_valid, Camera, Depth, Encoder, Intrinsics, Observation};
 use hdvpd_runtime::parallel::ThreadPool;
-use hdvpd_runtime::render::{Renderer, RgbImage, DEFAULT_GRID_CELLS};
+use hdvpd_runtime::render::{psnr, Renderer, RgbImage, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::Weights;
 
 use crate::cli_vision::State;
@@ -69,16 +69,6 @@ fn target(fr: &Frame, max_depth: f32) -> Vec<f32> {
         }
     }
     out
-}
-
-fn psnr(a: &[f32], b: &[f32]) -> f64 {
-    let mse = a
-        .iter()
-        .zip(b)
-        .map(|(x, y)| ((x - y) as f64).powi(2))
-        .sum::<f64>()
-        / a.len() as f64;
-    10.0 * (1.0 / mse.max(1e-12)).log10()
 }
 
 fn ms(t: Instant) -> f64 {
@@ -200,10 +190,12 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
             let (pred, r_ms) = render(&mut renderer, &fr.camera, &next)?;
             let (base, _) = render(&mut renderer, &fr.camera, &static_state)?;
             render_ms += r_ms;
+            let [gt, pred, base] = [&gt, &pred, &base].map(|v| RgbImage::from_f32(wd, h, v));
+            let (gt, pred, base) = (gt?, pred?, base?);
             p_model += psnr(&pred, &gt) / cams as f64;
             p_static += psnr(&base, &gt) / cams as f64;
-            for (row, img) in [&gt, &pred, &base].into_iter().enumerate() {
-                rows[3 * c + row].push(RgbImage::from_f32(wd, h, img)?);
+            for (row, img) in [gt, pred, base].into_iter().enumerate() {
+                rows[3 * c + row].push(img);
             }
         }
         sum_model += p_model / horizon as f64;

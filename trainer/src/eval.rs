@@ -131,6 +131,13 @@ fn moved(a: &[f32; 7], b: &[f32; 7]) -> bool {
     dp > 0.002 || angle > 1f32.to_radians()
 }
 
+/// Does any object move between steps `a` and `b` of the snippet? False without labels.
+pub fn objects_move(sn: &Snippet, a: usize, b: usize) -> bool {
+    sn.labels
+        .as_ref()
+        .is_some_and(|l| l.poses[a].iter().zip(&l.poses[b]).any(|(p, q)| moved(p, q)))
+}
+
 /// Pixel masks of step t (all cameras concatenated): moved objects, robot.
 fn region_masks(l: &Labels, t: usize) -> (Vec<bool>, Vec<bool>) {
     let moving: Vec<bool> = l.poses[t]

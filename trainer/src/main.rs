@@ -52,6 +52,11 @@ enum Cmd {
         /// episode, so a step coprime with the windows per episode spreads them).
         #[arg(long, default_value_t = 1)]
         every: usize,
+        /// Only snippets in which an object moves between the last input and the last
+        /// predicted step (needs the episodes' object poses); others are skipped and
+        /// do not count towards --count.
+        #[arg(long)]
+        moving_only: bool,
         /// Also write one PNG per snippet here: per camera, rows ground truth / model /
         /// static baseline, one column per timestep.
         #[arg(long)]
@@ -94,6 +99,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             first,
             count,
             every,
+            moving_only,
             png,
         } => {
             let run = RunConfig::load(&config)?;
@@ -104,9 +110,18 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             // scores are NaN where a snippet has no such pixels).
             let mut sums: Vec<[(f64, usize); 10]> = vec![[(0.0, 0); 10]; 2 + run.predicted];
             let mut i = first;
-            for _ in 0..count {
+            let mut done = 0;
+            // Synthetic sources generate any index (those past `len` were never
+            // trained on); episode sources report an index out of range as an error.
+            // With --moving-only, running out of windows ends the evaluation.
+            while done < count && !(moving_only && i >= source.len()) {
                 let sn = source.get(i)?;
                 sn.check(2 + run.predicted)?;
+                if moving_only && !hdvpd_trainer::eval::objects_move(&sn, 1, 1 + run.predicted) {
+                    i += every.max(1);
+                    continue;
+                }
+                done += 1;
                 let seed = SplitMix64::derived(run.seed, &format!("eval{i}")).next_u64();
                 let ev = evaluate_snippet(&p, &sn, run.predicted, seed)?;
                 if let Some(dir) = &png {
@@ -135,9 +150,9 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                     }
                 }
                 i += every.max(1);
-                if i >= source.len() {
-                    break;
-                }
+            }
+            if done < count {
+                eprintln!("eval: {done} of {count} snippets (the source ran out)");
             }
             let mean = |a: (f64, usize)| if a.1 == 0 { f64::NAN } else { a.0 / a.1 as f64 };
             for (t, a) in sums.iter().enumerate() {
