@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use hdvpd_data::Episode;
 use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
-use hdvpd_runtime::encode::{depth_is_valid, Camera, Depth, Encoder, Intrinsics, Observation};
+use hdvpd_runtime::encode::{target_color, Camera, Depth, Encoder, Intrinsics, Observation};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::{psnr, Renderer, RgbImage, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::Weights;
@@ -55,20 +55,11 @@ fn frame(ep: &Episode, t: usize, c: usize) -> CliResult<Frame> {
     })
 }
 
-/// Ground truth as the trainer scores it: white where depth is invalid or beyond the
-/// encoder's range (the model has no particles there).
+/// Ground truth as the trainer scores it (`target_color`).
 fn target(fr: &Frame, max_depth: f32) -> Vec<f32> {
-    let mut out = Vec::with_capacity(fr.rgb.len());
-    for (i, &z) in fr.depth.iter().enumerate() {
-        for k in 0..3 {
-            out.push(if depth_is_valid(z, max_depth) {
-                fr.rgb[3 * i + k] as f32 / 255.0
-            } else {
-                1.0
-            });
-        }
-    }
-    out
+    (0..fr.depth.len())
+        .flat_map(|i| target_color(&fr.rgb, fr.depth[i], i, max_depth))
+        .collect()
 }
 
 fn ms(t: Instant) -> f64 {

@@ -38,11 +38,7 @@ impl CameraFrame {
 
     /// Target colour of a pixel in [0,1]: white where depth is invalid or > max_depth.
     pub fn target(&self, pixel: usize, max_depth: f32) -> [f32; 3] {
-        let z = self.depth[pixel];
-        if !(z.is_finite() && z > 0.0 && z <= max_depth) {
-            return [1.0; 3];
-        }
-        [0, 1, 2].map(|c| self.rgb[pixel * 3 + c] as f32 / 255.0)
+        hdvpd_runtime::encode::target_color(&self.rgb, self.depth[pixel], pixel, max_depth)
     }
 
     pub fn check(&self) -> Result<()> {

@@ -13,5 +13,5 @@ pub mod winograd;
 
 pub use camera::{validate_pose, Camera, Intrinsics, Pose};
 pub use encoder::{EncodeStats, Encoder};
-pub use observation::{depth_is_valid, Depth, Observation, SIDE_MULTIPLE};
+pub use observation::{depth_is_valid, target_color, Depth, Observation, SIDE_MULTIPLE};
 pub use synthetic::{look_at, render_view, rig_camera, SyntheticView};

@@ -44,6 +44,18 @@ pub fn depth_is_valid(z: f32, max_depth: f32) -> bool {
     z.is_finite() && z > 0.0 && z <= max_depth
 }
 
+/// The colour a rendering of pixel `pixel` is scored against, in [0, 1]: its RGB where
+/// the depth is valid, white elsewhere (no particle is made there and the renderer
+/// composites against white). Used by the trainer's loss and eval and by the CLI.
+#[inline]
+pub fn target_color(rgb: &[u8], depth_m: f32, pixel: usize, max_depth: f32) -> [f32; 3] {
+    if depth_is_valid(depth_m, max_depth) {
+        [0, 1, 2].map(|c| rgb[pixel * 3 + c] as f32 / 255.0)
+    } else {
+        [1.0; 3]
+    }
+}
+
 /// One camera's images at one timestep.
 #[derive(Clone, Copy, Debug)]
 pub struct Observation<'a> {
