@@ -8,7 +8,8 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
+use hdvpd_runtime::config::SKELETON_STEPS;
+use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, Skeleton, StepInput};
 use hdvpd_runtime::encode::bench::{bench_encode, synthetic_views, BenchRow};
 use hdvpd_runtime::encode::files::{
     load_observations, read_skeleton_plan, save_observations, LoadedView,
@@ -25,9 +26,35 @@ use crate::alloc_counter::allocations;
 type CliResult<T = ()> = Result<T, Box<dyn std::error::Error>>;
 
 /// A particle state in memory.
+#[derive(Clone)]
 pub struct State {
     pub x: Vec<[f32; 3]>,
     pub f: Vec<f32>,
+}
+
+impl State {
+    /// `n` particles at the origin with zero features (an output buffer).
+    pub fn zeros(n: usize, feature_dim: usize) -> Self {
+        State {
+            x: vec![[0f32; 3]; n],
+            f: vec![0f32; n * feature_dim],
+        }
+    }
+
+    /// The dynamics input predicting the state after `last` (`prev` one step earlier).
+    pub fn step_input<'a>(
+        prev: &'a State,
+        last: &'a State,
+        skeletons: &'a [Skeleton; SKELETON_STEPS],
+    ) -> StepInput<'a> {
+        StepInput {
+            x_prev: &prev.x,
+            f_prev: &prev.f,
+            x_last: &last.x,
+            f_last: &last.f,
+            skeletons,
+        }
+    }
 }
 
 pub fn save_state(path: &Path, s: &State, feature_dim: usize) -> CliResult {
@@ -235,19 +262,10 @@ pub fn rollout(
     let mut rows = vec![];
     let (img, dimg, _) = render_images(&mut r, &pool, &cam, &last)?;
     rows.push((img, dimg));
-    let mut next = State {
-        x: vec![[0f32; 3]; particles],
-        f: vec![0f32; particles * fdim],
-    };
+    let mut next = State::zeros(particles, fdim);
     for step in 0..skel.len() - 2 {
         let skeletons = [skel[step], skel[step + 1], skel[step + 2]];
-        let input = StepInput {
-            x_prev: &prev.x,
-            f_prev: &prev.f,
-            x_last: &last.x,
-            f_last: &last.f,
-            skeletons: &skeletons,
-        };
+        let input = State::step_input(&prev, &last, &skeletons);
         rt.step(
             &input,
             AnchorChoice::Seeded(seed + 100 + step as u64),

@@ -10,7 +10,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use hdvpd_data::Episode;
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
+use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
 use hdvpd_runtime::encode::{target_color, Camera, Depth, Encoder, Intrinsics, Observation};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::{psnr, Renderer, RgbImage, DEFAULT_GRID_CELLS};
@@ -111,20 +111,14 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
                 depth: Depth::Meters(&f.depth),
             })
             .collect();
-        let mut s = State {
-            x: vec![[0f32; 3]; n],
-            f: vec![0f32; n * fdim],
-        };
+        let mut s = State::zeros(n, fdim);
         let t0 = Instant::now();
         enc.encode(&pool, &obs, seed, &mut s.x, &mut s.f)?;
         Ok((s, ms(t0)))
     };
     let (mut prev, enc_a) = state(a.start, a.seed)?;
     let (mut last, enc_b) = state(a.start + 1, a.seed + 1)?;
-    let static_state = State {
-        x: last.x.clone(),
-        f: last.f.clone(),
-    };
+    let static_state = last.clone();
     println!(
         "rollout: {} ({} cameras {h}×{wd}), {} variant, {n} particles, {horizon} steps from t={}",
         a.episode.display(),
@@ -145,10 +139,7 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         r.render(&pool, cam, &s.x, &s.f, &mut rgb, &mut depth)?;
         Ok((rgb.clone(), ms(t0)))
     };
-    let mut next = State {
-        x: vec![[0f32; 3]; n],
-        f: vec![0f32; n * fdim],
-    };
+    let mut next = State::zeros(n, fdim);
     // Per camera: rows ground truth / prediction / static; a column per predicted step.
     let mut rows: Vec<Vec<RgbImage>> = (0..3 * cams).map(|_| Vec::new()).collect();
     let log_path = a.out_dir.join("rollout.jsonl");
@@ -158,13 +149,7 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
     for k in 0..horizon {
         let t = a.start + 2 + k;
         let skeletons = [ep.skeleton(t - 2)?, ep.skeleton(t - 1)?, ep.skeleton(t)?];
-        let input = StepInput {
-            x_prev: &prev.x,
-            f_prev: &prev.f,
-            x_last: &last.x,
-            f_last: &last.f,
-            skeletons: &skeletons,
-        };
+        let input = State::step_input(&prev, &last, &skeletons);
         let t0 = Instant::now();
         rt.step(
             &input,
