@@ -8,6 +8,7 @@ use std::time::Instant;
 use hdvpd_runtime::dynamics::flops::step_flops;
 use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, STAGES};
 use hdvpd_runtime::kernels::peak::matmul_peak_gflops;
+use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::measure::{peak_rss_mb, percentiles, process_cpu_seconds};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::synthetic::table_scene;
@@ -21,6 +22,7 @@ pub fn run(
     threads: usize,
     steps: usize,
     json: bool,
+    precision: MatmulPrecision,
 ) -> Result<(), Box<dyn std::error::Error>> {
     let w = Weights::load(weights)?;
     let c = w.config().clone();
@@ -28,8 +30,9 @@ pub fn run(
     let variant = c.dynamics.variant.name();
     if !json {
         println!(
-            "variant {variant}, D {}, threads {threads}, matmul peak {peak:.0} GFLOP/s",
-            c.dynamics.width
+            "variant {variant}, D {}, threads {threads}, matmuls {}, f32 matmul peak {peak:.0} GFLOP/s",
+            c.dynamics.width,
+            precision.name()
         );
         println!(
             "{:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>8} {:>7} {:>6}",
@@ -39,6 +42,7 @@ pub fn run(
     for &n in particles {
         let s = table_scene(n, c.feature_dim, 7);
         let mut rt = Runtime::new(&w, n, threads)?;
+        rt.set_matmul_precision(precision)?;
         let input = s.step_input();
         let mut x_next = vec![[0f32; 3]; n];
         let mut f_next = vec![0f32; n * c.feature_dim];
@@ -76,7 +80,8 @@ pub fn run(
             .collect();
         if json {
             println!(
-                "{{\"variant\": \"{variant}\", \"particles\": {n}, \"threads\": {threads}, \"p50_ms\": {p50:.2}, \"p99_ms\": {p99:.2}, \"max_ms\": {max:.2}, \"allocs_per_step\": {allocs}, \"peak_rss_mb\": {:.1}, \"flops_per_step\": {flops}, \"gflops\": {gflops:.1}, \"matmul_peak_gflops\": {peak:.1}, \"cpu_ms_per_step\": {cpu_ms:.1}, \"stage_ms\": {{{}}}}}",
+                "{{\"variant\": \"{variant}\", \"precision\": \"{}\", \"particles\": {n}, \"threads\": {threads}, \"p50_ms\": {p50:.2}, \"p99_ms\": {p99:.2}, \"max_ms\": {max:.2}, \"allocs_per_step\": {allocs}, \"peak_rss_mb\": {:.1}, \"flops_per_step\": {flops}, \"gflops\": {gflops:.1}, \"matmul_peak_gflops\": {peak:.1}, \"cpu_ms_per_step\": {cpu_ms:.1}, \"stage_ms\": {{{}}}}}",
+                precision.name(),
                 peak_rss_mb(),
                 stage_ms.join(", ")
             );

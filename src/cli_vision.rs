@@ -8,6 +8,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::config::SKELETON_STEPS;
 use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, Skeleton, StepInput};
 use hdvpd_runtime::encode::bench::{bench_encode, synthetic_views, BenchRow};
@@ -307,6 +308,7 @@ pub fn bench(
     threads: usize,
     iterations: usize,
     json: bool,
+    precision: MatmulPrecision,
 ) -> CliResult {
     let w = Weights::load(weights)?;
     let pool = ThreadPool::new(threads);
@@ -316,7 +318,7 @@ pub fn bench(
         "encode" => {
             for (h, wd) in [(240, 320), (480, 640)] {
                 rows.push(bench_encode(
-                    &pool, &w, 2, h, wd, 65536, iterations, &count,
+                    &pool, &w, 2, h, wd, 65536, iterations, precision, &count,
                 )?);
                 print_row(rows.last().expect("row"), json, rows.len() == 1);
             }

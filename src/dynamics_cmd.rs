@@ -8,6 +8,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, Skeleton, StepInput};
+use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::tensor_file::{self, read_f32, read_indices, MappedFile, TensorData, TensorOut};
 use hdvpd_runtime::Weights;
 
@@ -20,7 +21,14 @@ fn points(name: &str, shape: &[usize], v: Vec<f32>) -> Result<Vec<[f32; 3]>, Str
     Ok(v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
 }
 
-pub fn run(weights: &Path, input: &Path, output: &Path, seed: u64, threads: usize) -> CliResult {
+pub fn run(
+    weights: &Path,
+    input: &Path,
+    output: &Path,
+    seed: u64,
+    threads: usize,
+    precision: MatmulPrecision,
+) -> CliResult {
     let w = Weights::load(weights)?;
     let f = w.config().feature_dim;
     let file = MappedFile::open(input)?;
@@ -60,6 +68,7 @@ pub fn run(weights: &Path, input: &Path, output: &Path, seed: u64, threads: usiz
         }
     };
     let mut rt = Runtime::new(&w, n, threads)?;
+    rt.set_matmul_precision(precision)?;
     let mut x_next = vec![[0f32; 3]; n];
     let mut f_next = vec![0f32; n * f];
     let input = StepInput {

@@ -9,6 +9,7 @@ mod episode_rollout;
 use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
+use hdvpd_runtime::kernels::MatmulPrecision;
 
 #[global_allocator]
 static ALLOCATOR: alloc_counter::CountingAllocator = alloc_counter::CountingAllocator;
@@ -35,6 +36,10 @@ enum Command {
         seed: u64,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// Weight matmul arithmetic: f32 (reference) or bf16 (AMX tiles; Sapphire
+        /// Rapids or later).
+        #[arg(long, default_value = "f32")]
+        precision: MatmulPrecision,
     },
     /// Latency of a stage on synthetic scenes: the dynamics step (variant from the
     /// weights), the encoder (2 cameras, 240×320 and 480×640, 65536 particles) or the
@@ -60,6 +65,10 @@ enum Command {
         /// One JSON object per line instead of a table.
         #[arg(long)]
         json: bool,
+        /// Weight matmul arithmetic: f32 (reference) or bf16 (AMX tiles; Sapphire
+        /// Rapids or later).
+        #[arg(long, default_value = "f32")]
+        precision: MatmulPrecision,
     },
     #[command(flatten)]
     Vision(cli_vision::VisionCommand),
@@ -74,7 +83,8 @@ fn main() {
             output,
             seed,
             threads,
-        } => dynamics_cmd::run(&weights, &input, &output, seed, threads),
+            precision,
+        } => dynamics_cmd::run(&weights, &input, &output, seed, threads, precision),
         Command::Bench {
             weights,
             stage,
@@ -82,9 +92,10 @@ fn main() {
             threads,
             steps,
             json,
+            precision,
         } => match stage.as_str() {
-            "dynamics" => bench::run(&weights, &particles, threads, steps, json),
-            other => cli_vision::bench(other, &weights, threads, steps, json),
+            "dynamics" => bench::run(&weights, &particles, threads, steps, json, precision),
+            other => cli_vision::bench(other, &weights, threads, steps, json, precision),
         },
         Command::Vision(v) => cli_vision::run(v),
     };

@@ -43,7 +43,17 @@ fn main() {
             let (x, f) = encoded_scene(&pool, &weights, n).unwrap();
             bench_render(&pool, &weights, &x, &f, h, w, iters, &count)
         }
-        _ => bench_encode(&pool, &weights, 2, h, w, n, iters, &count),
+        _ => bench_encode(
+            &pool,
+            &weights,
+            2,
+            h,
+            w,
+            n,
+            iters,
+            Default::default(),
+            &count,
+        ),
     };
     match row {
         Ok(r) => println!("{}", r.to_json()),

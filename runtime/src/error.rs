@@ -143,6 +143,8 @@ pub enum Error {
     Output { path: String, reason: String },
     #[error("reading {path}: {reason}")]
     Read { path: String, reason: String },
+    #[error("{0}")]
+    Unsupported(String),
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -356,10 +356,17 @@ impl KnnGrid {
             } else {
                 f32::INFINITY
             };
-            for (i, &d) in d2.iter().enumerate().take(len) {
-                if d > worst {
-                    continue;
-                }
+            // Candidates as a bit mask (one vector compare), then only their bits are
+            // visited: a per-point branch on `d > worst` mispredicts often.
+            let mut mask = 0u32;
+            for (i, &d) in d2.iter().enumerate() {
+                mask |= ((d <= worst) as u32) << i;
+            }
+            mask &= (1u32 << len) - 1;
+            while mask != 0 {
+                let i = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                let d = d2[i];
                 let key = self.sorted_tie[s + i];
                 if *found == k && !before(d, key, dist2[k - 1], keys[k - 1]) {
                     continue;

@@ -8,7 +8,7 @@ use faer::{Accum, MatMut, MatRef, Par};
 
 use crate::kernels::linear::gemm;
 use crate::kernels::norm::dot;
-use crate::kernels::{Activation, LayerNorm, Linear, TILE};
+use crate::kernels::{Activation, LayerNorm, Linear, MatmulPrecision, TILE};
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
@@ -118,6 +118,20 @@ impl AttentionBlock {
             ffn0: lin("ffn.0", h, d),
             ffn1: lin("ffn.1", d, h),
         }
+    }
+
+    /// The block's weight matmuls in `p`; false where `p` is not available. (The
+    /// per-call K×D product φ(q)·KVO stays f32: it is not a weight.)
+    pub fn set_precision(&mut self, p: MatmulPrecision) -> bool {
+        [
+            &mut self.qkv,
+            &mut self.o,
+            &mut self.qk,
+            &mut self.ffn0,
+            &mut self.ffn1,
+        ]
+        .into_iter()
+        .all(|l| l.set_precision(p))
     }
 
     /// Scratch floats per thread this block needs for a tile.

@@ -10,7 +10,7 @@ use crate::config::{KINEMATIC_INPUT, KINEMATIC_PARTICLES};
 use crate::error::InputError;
 use crate::kernels::activation::{bias_activation, gelu};
 use crate::kernels::linear::gemm;
-use crate::kernels::{Activation, Linear, TILE};
+use crate::kernels::{Activation, Linear, MatmulPrecision, TILE};
 use crate::neighbors::KnnGrid;
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::schema::gnn_process_prefix;
@@ -37,6 +37,10 @@ impl Mlp {
     fn forward(&self, x: &[f32], hidden: &mut [f32], out: &mut [f32]) {
         self.l0.forward(x, hidden, Activation::Gelu);
         self.l1.forward(hidden, out, Activation::None);
+    }
+
+    fn set_precision(&mut self, p: MatmulPrecision) -> bool {
+        self.l0.set_precision(p) && self.l1.set_precision(p)
     }
 
     /// Row block `rows` of the first layer's `[in, L]` matrix.
@@ -115,6 +119,20 @@ impl GnnNetwork {
                 .collect(),
             from_abstract: Mlp::load(w, "dynamics.gnn.from_abstract", 2 * l + 3, l),
         }
+    }
+
+    /// The MLPs' matmuls in `p` (the split first layers of the edge, node and
+    /// abstract→particle MLPs, applied by row block, stay f32); false where `p` is not
+    /// available.
+    pub fn set_precision(&mut self, p: MatmulPrecision) -> bool {
+        let mut ok = self.encode_kinematic.set_precision(p) && self.to_abstract.set_precision(p);
+        for m in &mut self.encode_step {
+            ok &= m.set_precision(p);
+        }
+        for (e, n) in &mut self.process {
+            ok &= e.set_precision(p) && n.set_precision(p);
+        }
+        ok && self.from_abstract.set_precision(p)
     }
 
     pub fn scratch_floats(&self) -> usize {

@@ -14,9 +14,8 @@
 use crate::config::EDGE_GEOMETRY;
 use crate::error::InputError;
 use crate::kernels::activation::{bias_activation, gelu};
-use crate::kernels::linear::gemm;
 use crate::kernels::norm::dot;
-use crate::kernels::{Activation, Linear, TILE};
+use crate::kernels::{Activation, Linear, MatmulPrecision, TILE};
 use crate::neighbors::KnnGrid;
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::scratch::{PerThread, Scratch};
@@ -110,12 +109,8 @@ impl NeighborAttender {
         let edge_xj = b.iter().zip(&cc).map(|(x, y)| x - y).collect();
         let zeros_d = vec![0.0; d];
         let u0 = w.get(&format!("{prefix}.update_mlp.0.weight"));
-        let as_linear = |wt: Vec<f32>, bias: &[f32], rows: usize| Linear {
-            input: rows,
-            output: d,
-            w: wt,
-            b: bias.to_vec(),
-        };
+        let as_linear =
+            |wt: Vec<f32>, bias: &[f32], rows: usize| Linear::new(rows, d, wt, bias.to_vec());
         NeighborAttender {
             din,
             dout,
@@ -142,6 +137,18 @@ impl NeighborAttender {
                 d,
             ),
         }
+    }
+
+    /// The layer's weight matmuls in `p`; false where `p` is not available.
+    pub fn set_precision(&mut self, p: MatmulPrecision) -> bool {
+        [
+            &mut self.edge_h,
+            &mut self.update_h,
+            &mut self.update_f,
+            &mut self.update_out,
+        ]
+        .into_iter()
+        .all(|l| l.set_precision(p))
     }
 
     pub fn scratch_floats(&self) -> usize {
@@ -191,13 +198,8 @@ impl NeighborAttender {
             pool.run(p.div_ceil(TILE), &|t, _| {
                 let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(p));
                 let o = unsafe { pt.range(r0 * d, r1 * d) };
-                gemm(
-                    &h[r0 * din..r1 * din],
-                    din,
-                    self.edge_h.weight(),
-                    o,
-                    Accum::Replace,
-                );
+                self.edge_h
+                    .matmul(&h[r0 * din..r1 * din], o, Accum::Replace);
                 for (row, xp) in o.chunks_exact_mut(d).zip(&x[r0..r1]) {
                     add_xw(row, xp, &self.edge_xj);
                 }
@@ -265,7 +267,7 @@ impl NeighborAttender {
                     }
                 }
                 let terms = &mut s.c[..(a1 - a0) * d];
-                gemm(fagg, ew, self.update_f.weight(), terms, Accum::Replace);
+                self.update_f.matmul(fagg, terms, Accum::Replace);
                 for (&ai, row) in order[a0..a1].iter().zip(terms.chunks_exact(d)) {
                     let ai = ai as usize;
                     // SAFETY: each anchor appears once in `order`.
@@ -285,13 +287,8 @@ impl NeighborAttender {
                 let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(p));
                 let s = unsafe { scratch.get(thread) };
                 let hid = &mut s.a[..(r1 - r0) * d];
-                gemm(
-                    &h[r0 * din..r1 * din],
-                    din,
-                    self.update_h.weight(),
-                    hid,
-                    Accum::Replace,
-                );
+                self.update_h
+                    .matmul(&h[r0 * din..r1 * din], hid, Accum::Replace);
                 let nr = unsafe { near.range(r0, r1) };
                 for ((row, xp), n) in hid.chunks_exact_mut(d).zip(&x[r0..r1]).zip(nr.iter_mut()) {
                     let (a, _) = agrid.nearest(*xp).expect("anchors are non-empty");

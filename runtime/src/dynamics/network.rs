@@ -2,7 +2,7 @@
 //! layers, packed once from validated weights.
 
 use crate::config::{ModelConfig, Variant, KINEMATIC_INPUT};
-use crate::kernels::{LayerNorm, Linear};
+use crate::kernels::{LayerNorm, Linear, MatmulPrecision};
 use crate::schema::{step_prefix, trunk_block_prefix};
 use crate::weights::Weights;
 
@@ -92,6 +92,25 @@ impl AttentionNetwork {
                 .map(|i| AttentionBlock::load(w, &trunk_block_prefix(i)))
                 .collect(),
         }
+    }
+
+    /// Every weight matmul in `p`; false where `p` is not available.
+    pub fn set_precision(&mut self, p: MatmulPrecision) -> bool {
+        let mut ok = self.kinematic_embed.set_precision(p) && self.kinematic_block.set_precision(p);
+        for s in &mut self.steps {
+            ok &= match &mut s.encoder {
+                StepEncoder::NeighborAttender(na) => na.set_precision(p),
+                StepEncoder::Embed(l) => l.set_precision(p),
+            };
+            ok &= s.block.set_precision(p);
+        }
+        if let Some(na) = &mut self.trunk_na {
+            ok &= na.set_precision(p);
+        }
+        for b in &mut self.trunk {
+            ok &= b.set_precision(p);
+        }
+        ok
     }
 
     pub fn scratch_floats(&self) -> usize {

@@ -4,7 +4,7 @@
 use crate::config::{ModelConfig, Variant, KINEMATIC_INPUT, KINEMATIC_PARTICLES, SKELETON_STEPS};
 use crate::error::{Error, InputError};
 use crate::kernels::activation::fast_tanh;
-use crate::kernels::{Activation, TILE};
+use crate::kernels::{Activation, MatmulPrecision, TILE};
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::rng::{sample_without_replacement, SplitMix64};
 use crate::scratch::{PerThread, Scratch};
@@ -92,6 +92,7 @@ pub struct Runtime {
     sample_scratch: Vec<u32>,
     /// Seconds spent per stage in the last step (see [`STAGES`]).
     stage_seconds: [f64; 7],
+    precision: MatmulPrecision,
 }
 
 /// Number of anchors of a set of `p` points.
@@ -165,8 +166,36 @@ impl Runtime {
             trunk_ids: vec![0; m],
             sample_scratch: vec![0; m],
             stage_seconds: [0.0; 7],
+            precision: MatmulPrecision::F32,
             config,
         })
+    }
+
+    /// Chooses the arithmetic of the weight matmuls (default f32, the reference).
+    /// `Bf16` runs them on AMX tiles with bf16 operands and f32 accumulation — about
+    /// 2× faster per step on Sapphire Rapids, within the bf16 tolerance stated in
+    /// docs/model.md — and is an error where the CPU or OS has no AMX. Set-up time:
+    /// packs the bf16 weights once.
+    pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<(), Error> {
+        if !p.available() {
+            return Err(Error::Unsupported(format!(
+                "{} matmuls need Intel AMX-BF16 (Sapphire Rapids or later, Linux), \
+                 which this machine does not offer; use f32",
+                p.name()
+            )));
+        }
+        let ok = match &mut self.network {
+            Network::Attention(net) => net.set_precision(p),
+            Network::Gnn(net, _) => net.set_precision(p),
+        };
+        let ok = ok && self.head.linear.set_precision(p);
+        debug_assert!(ok, "availability was checked");
+        self.precision = p;
+        Ok(())
+    }
+
+    pub fn matmul_precision(&self) -> MatmulPrecision {
+        self.precision
     }
 
     pub fn config(&self) -> &ModelConfig {

@@ -10,7 +10,8 @@ use serde::Serialize;
 use super::encoder::Encoder;
 use super::observation::Observation;
 use super::synthetic::{render_view, rig_camera, SyntheticView};
-use crate::error::InputError;
+use crate::error::Error;
+use crate::kernels::MatmulPrecision;
 use crate::parallel::ThreadPool;
 use crate::weights::Weights;
 
@@ -23,6 +24,8 @@ pub struct BenchRow {
     pub width: usize,
     pub particles: usize,
     pub threads: usize,
+    /// Arithmetic of the stage's matmuls (`f32` or `bf16`).
+    pub precision: &'static str,
     pub iterations: usize,
     pub p50_ms: f64,
     pub p99_ms: f64,
@@ -58,11 +61,13 @@ pub fn bench_encode(
     width: usize,
     particles: usize,
     iterations: usize,
+    precision: MatmulPrecision,
     allocations: &dyn Fn() -> u64,
-) -> Result<BenchRow, InputError> {
+) -> Result<BenchRow, Error> {
     let views = synthetic_views(cameras, height, width);
     let obs: Vec<Observation<'_>> = views.iter().map(|v| v.observation()).collect();
     let mut enc = Encoder::new(weights, height, width, cameras, particles, pool.threads());
+    enc.set_matmul_precision(precision)?;
     let f = enc.feature_dim();
     let mut x = vec![[0f32; 3]; particles];
     let mut feat = vec![0f32; particles * f];
@@ -85,6 +90,7 @@ pub fn bench_encode(
         width,
         particles,
         threads: pool.threads(),
+        precision: precision.name(),
         iterations,
         p50_ms: p50,
         p99_ms: p99,

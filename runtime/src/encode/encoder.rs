@@ -10,7 +10,8 @@
 
 use super::observation::{depth_is_valid, Observation};
 use super::unet::UNet;
-use crate::error::InputError;
+use crate::error::{Error, InputError};
+use crate::kernels::MatmulPrecision;
 use crate::parallel::{for_each_chunk, ThreadPool};
 use crate::rng::{sample_without_replacement, SplitMix64};
 use crate::weights::Weights;
@@ -83,6 +84,22 @@ impl Encoder {
 
     pub fn feature_dim(&self) -> usize {
         self.unet.feature_dim()
+    }
+
+    /// Arithmetic of the U-Net's Winograd GEMMs (the bulk of its FLOPs; the RGB
+    /// layer and the 1×1 output conv stay f32). `Bf16` runs them on AMX tiles and is
+    /// an error where the CPU has none. Set-up time only.
+    pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<(), Error> {
+        if !p.available() {
+            return Err(Error::Unsupported(format!(
+                "{} matmuls need Intel AMX-BF16 (Sapphire Rapids or later, Linux), \
+                 which this machine does not offer; use f32",
+                p.name()
+            )));
+        }
+        let ok = self.unet.set_precision(p);
+        debug_assert!(ok, "availability was checked");
+        Ok(())
     }
 
     /// Encodes one timestep's observations into `positions[..n]` and

@@ -17,6 +17,7 @@
 
 use super::conv::{Conv3x3, FeatureMap, Output};
 use super::winograd::{Winograd3x3, WinogradScratch};
+use crate::kernels::MatmulPrecision;
 use crate::parallel::ThreadPool;
 use crate::scratch::PerThread;
 use crate::weights::Weights;
@@ -95,6 +96,10 @@ impl Layer {
         }
     }
 
+    fn set_precision(&mut self, p: MatmulPrecision) -> bool {
+        self.winograd.as_mut().is_none_or(|w| w.set_precision(p))
+    }
+
     fn flops(&self, h: usize, w: usize) -> u64 {
         match (&self.winograd, &self.direct) {
             (Some(c), _) => c.flops(h, w),
@@ -129,6 +134,11 @@ pub struct UNet {
 }
 
 impl UNet {
+    /// The Winograd layers' GEMMs in `p`; false where `p` is not available.
+    pub fn set_precision(&mut self, p: MatmulPrecision) -> bool {
+        self.convs.iter_mut().all(|l| l.set_precision(p))
+    }
+
     /// Packs the weights and sizes every buffer for images up to `max_h × max_w`
     /// (sides divisible by 8).
     pub fn new(weights: &Weights, max_h: usize, max_w: usize, threads: usize) -> Self {

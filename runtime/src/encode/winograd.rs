@@ -10,6 +10,8 @@
 //! the f64 direct convolution with the same tolerance as the direct kernel).
 
 use super::conv::{FeatureMap, Output, Sink};
+use crate::kernels::amx::{self, PackedBf16};
+use crate::kernels::MatmulPrecision;
 use crate::parallel::ThreadPool;
 use crate::scratch::PerThread;
 
@@ -29,6 +31,9 @@ pub struct Winograd3x3 {
     packed: Vec<f32>,
     bias: Vec<f32>,
     simd: bool,
+    /// `U_ξ` `[cin, cout_pad]` in bf16 AMX layout, one per ξ, while the layer runs
+    /// in bf16.
+    amx: Option<Vec<PackedBf16>>,
 }
 
 /// Per-thread scratch: transformed inputs and products for one chunk.
@@ -104,7 +109,40 @@ impl Winograd3x3 {
             packed,
             bias: bias.to_vec(),
             simd: super::conv::simd_available(),
+            amx: None,
         }
+    }
+
+    /// The 16 GEMMs in `p` (bf16 on AMX packs `U` once); false where unavailable.
+    pub fn set_precision(&mut self, p: MatmulPrecision) -> bool {
+        match p {
+            MatmulPrecision::F32 => self.amx = None,
+            MatmulPrecision::Bf16 => {
+                if !amx::available() {
+                    return false;
+                }
+                let cout_pad: usize = self.blocks.iter().map(|b| b.width).sum();
+                let cin = self.cin;
+                let per_xi = cin * cout_pad;
+                let packs = (0..16)
+                    .map(|xi| {
+                        let mut u = vec![0f32; per_xi];
+                        let mut off = xi * per_xi;
+                        for b in &self.blocks {
+                            for i in 0..cin {
+                                for j in 0..b.width {
+                                    u[i * cout_pad + b.co0 + j] = self.packed[off + i * b.width + j];
+                                }
+                            }
+                            off += cin * b.width;
+                        }
+                        PackedBf16::pack(&u, cin, cout_pad)
+                    })
+                    .collect();
+                self.amx = Some(packs);
+            }
+        }
+        true
     }
 
     /// Forces the portable GEMM kernel (tests).
@@ -194,7 +232,14 @@ impl Winograd3x3 {
         // 16 GEMMs per channel block: M[ξ][t][co].
         let cout_pad: usize = self.blocks.iter().map(|b| b.width).sum();
         let m = &mut s.m[..16 * CHUNK * cout_pad];
-        for xi in 0..16 {
+        if let Some(packs) = &self.amx {
+            for (xi, u) in packs.iter().enumerate() {
+                let a = &v[xi * CHUNK * cin..(xi * CHUNK + n) * cin];
+                let o = xi * CHUNK * cout_pad;
+                amx::matmul(a, u, &mut m[o..o + n * cout_pad], false);
+            }
+        }
+        for xi in (0..16).filter(|_| self.amx.is_none()) {
             let mut off = xi * cin * cout_pad;
             for b in &self.blocks {
                 let wts = &self.packed[off..off + cin * b.width];

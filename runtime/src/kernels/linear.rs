@@ -1,11 +1,51 @@
 //! A linear layer on row tiles: `out = act(x·W + b)` or `out += x·W + b`, with the
-//! matmul done by faer (sequential; the caller parallelizes over tiles) and the bias
-//! and activation fused into one pass over the tile while it is in cache.
+//! matmul done by faer in f32 or, where chosen and available, by AMX tiles in bf16
+//! (sequential; the caller parallelizes over tiles), and the bias and activation
+//! fused into one pass over the tile while it is in cache.
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
 use super::activation::{bias_activation, Activation};
+use super::amx::{self, PackedBf16};
+
+/// Arithmetic of the weight matmuls.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum MatmulPrecision {
+    /// f32 operands and accumulation (faer): the reference path, on every CPU.
+    #[default]
+    F32,
+    /// bf16 operands (rounded to nearest even), f32 accumulation, on AMX tiles
+    /// (x86 Sapphire Rapids and later); [`MatmulPrecision::available`] tells.
+    Bf16,
+}
+
+impl MatmulPrecision {
+    pub fn available(self) -> bool {
+        match self {
+            MatmulPrecision::F32 => true,
+            MatmulPrecision::Bf16 => amx::available(),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            MatmulPrecision::F32 => "f32",
+            MatmulPrecision::Bf16 => "bf16",
+        }
+    }
+}
+
+impl std::str::FromStr for MatmulPrecision {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "f32" => Ok(MatmulPrecision::F32),
+            "bf16" => Ok(MatmulPrecision::Bf16),
+            _ => Err(format!("unknown matmul precision `{s}` (f32 or bf16)")),
+        }
+    }
+}
 
 /// Weights prepacked at load: `w` is `[input, output]` row-major (the file stores
 /// PyTorch's `[output, input]`).
@@ -15,6 +55,8 @@ pub struct Linear {
     pub output: usize,
     pub w: Vec<f32>,
     pub b: Vec<f32>,
+    /// The bf16 AMX copy of `w`, present while the layer runs in bf16.
+    packed: Option<PackedBf16>,
 }
 
 impl Linear {
@@ -28,11 +70,55 @@ impl Linear {
                 w[i * output + o] = weight[o * input + i];
             }
         }
+        Linear::new(input, output, w, bias.to_vec())
+    }
+
+    /// From `w` `[input, output]` row-major and `b` `[output]`.
+    pub fn new(input: usize, output: usize, w: Vec<f32>, b: Vec<f32>) -> Self {
+        assert_eq!(w.len(), input * output);
+        assert_eq!(b.len(), output);
         Linear {
             input,
             output,
             w,
-            b: bias.to_vec(),
+            b,
+            packed: None,
+        }
+    }
+
+    /// Chooses the matmul arithmetic (packs the bf16 copy once; set-up time only).
+    /// `Bf16` on a CPU without AMX is refused: `false`, and the layer stays f32.
+    pub fn set_precision(&mut self, precision: MatmulPrecision) -> bool {
+        match precision {
+            MatmulPrecision::F32 => self.packed = None,
+            MatmulPrecision::Bf16 => {
+                if !amx::available() {
+                    return false;
+                }
+                if self.packed.is_none() {
+                    self.packed = Some(PackedBf16::pack(&self.w, self.input, self.output));
+                }
+            }
+        }
+        true
+    }
+
+    pub fn precision(&self) -> MatmulPrecision {
+        if self.packed.is_some() {
+            MatmulPrecision::Bf16
+        } else {
+            MatmulPrecision::F32
+        }
+    }
+
+    /// `out {=, +=} x·W` (no bias) in the layer's precision.
+    pub fn matmul(&self, x: &[f32], out: &mut [f32], accum: Accum) {
+        match &self.packed {
+            Some(p) => {
+                let rows = x.len() / self.input;
+                amx::matmul(x, p, &mut out[..rows * self.output], accum == Accum::Add)
+            }
+            None => gemm(x, self.input, self.weight(), out, accum),
         }
     }
 
@@ -53,13 +139,13 @@ impl Linear {
     pub fn forward(&self, x: &[f32], out: &mut [f32], act: Activation) {
         let rows = x.len() / self.input;
         debug_assert_eq!(out.len(), rows * self.output);
-        gemm(x, self.input, self.weight(), out, Accum::Replace);
+        self.matmul(x, out, Accum::Replace);
         bias_activation(out, &self.b, act);
     }
 
     /// Residual form: `out[r, :] += x[r, :]·W + b`.
     pub fn forward_add(&self, x: &[f32], out: &mut [f32]) {
-        gemm(x, self.input, self.weight(), out, Accum::Add);
+        self.matmul(x, out, Accum::Add);
         bias_activation(out, &self.b, Activation::None);
     }
 }

@@ -6,12 +6,13 @@
 //! Every kernel has a naive f64 reference in `crate::reference` and a test.
 
 pub mod activation;
+pub mod amx;
 pub mod linear;
 pub mod norm;
 pub mod peak;
 
 pub use activation::{fast_exp, gelu, Activation};
-pub use linear::Linear;
+pub use linear::{Linear, MatmulPrecision};
 pub use norm::{layer_norm_rows, LayerNorm};
 
 /// Rows per tile: a tile's activations (≤ 256 × 128 f32 = 128 KiB) stay in L2

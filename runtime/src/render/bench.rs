@@ -65,6 +65,7 @@ pub fn bench_render(
         width,
         particles: n,
         threads: pool.threads(),
+        precision: "f32",
         iterations,
         p50_ms: p50,
         p99_ms: p99,

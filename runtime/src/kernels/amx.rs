@@ -1,0 +1,461 @@
+//! BF16 matmul on Intel AMX tiles (Sapphire Rapids and later): `out {=, +=} x·W`
+//! with x rounded to bf16, W prepacked in bf16 and f32 accumulation.
+//!
+//! Why: the dynamics' matmuls have K = 16…128 and reach ~45 % of the f32 FMA peak
+//! (faer); one `tdpbf16ps` does 16·16·32 multiply-adds, 16× an AVX-512 FMA's work.
+//! The price is bf16 rounding of both operands (relative 2⁻⁹ each, accumulation
+//! stays f32): tested against the f64 reference with a bf16 bound, and opt-in
+//! (`MatmulPrecision::Bf16`); the f32 path is the reference and the default.
+//!
+//! Layout: tiles of 16 rows × 64 bytes. A tile = 16 rows of x × 32 k (bf16);
+//! B tile = 16 k-pairs × 16 columns (VNNI: pairs of consecutive k per column);
+//! C tile = 16 × 16 f32. A call computes 32 × 32 blocks of `out` with 2 A, 2 B and
+//! 4 C tiles (all 8 registers), loading C from `out` for `+=` so accumulation
+//! costs nothing extra. Rows are converted to bf16 32 at a time on the stack.
+//!
+//! The instructions are written as inline assembly: Rust's AMX intrinsics are not
+//! stable. Linux hands out AMX state only on request (`arch_prctl`), once per process.
+
+use std::sync::OnceLock;
+
+/// Largest K (after padding to 32) a packed weight may have.
+pub const MAX_K: usize = 512;
+
+/// Whether this CPU and OS run AMX-BF16 (checked once; requests the tile state).
+pub fn available() -> bool {
+    static OK: OnceLock<bool> = OnceLock::new();
+    *OK.get_or_init(detect)
+}
+
+#[cfg(target_arch = "x86_64")]
+fn detect() -> bool {
+    use std::arch::x86_64::__cpuid_count;
+    let leaf7 = __cpuid_count(7, 0);
+    let (amx_bf16, amx_tile) = (leaf7.edx >> 22 & 1 == 1, leaf7.edx >> 24 & 1 == 1);
+    if !(amx_bf16 && amx_tile) {
+        return false;
+    }
+    request_tile_state()
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn detect() -> bool {
+    false
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn request_tile_state() -> bool {
+    const ARCH_REQ_XCOMP_PERM: i64 = 0x1023;
+    const XFEATURE_XTILEDATA: i64 = 18;
+    let ret: i64;
+    // SAFETY: the arch_prctl syscall (158) only changes this process's permission to
+    // use the AMX tile state; no memory is passed.
+    unsafe {
+        std::arch::asm!(
+            "syscall",
+            inlateout("rax") 158i64 => ret,
+            in("rdi") ARCH_REQ_XCOMP_PERM,
+            in("rsi") XFEATURE_XTILEDATA,
+            lateout("rcx") _,
+            lateout("r11") _,
+            options(nostack)
+        );
+    }
+    ret == 0
+}
+
+#[cfg(all(target_arch = "x86_64", not(target_os = "linux")))]
+fn request_tile_state() -> bool {
+    false
+}
+
+/// f32 → bf16, round to nearest even (inputs are finite).
+#[inline(always)]
+pub fn to_bf16(v: f32) -> u16 {
+    let b = v.to_bits();
+    ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
+}
+
+#[inline(always)]
+pub fn from_bf16(v: u16) -> f32 {
+    f32::from_bits((v as u32) << 16)
+}
+
+/// A `[k, n]` weight in bf16 B-tile layout, k padded to 32 and n to 32.
+#[derive(Clone, Debug)]
+pub struct PackedBf16 {
+    pub k: usize,
+    pub n: usize,
+    kp: usize,
+    np: usize,
+    /// Tile (column tile ct, k step ks) at `((ct·ksteps + ks)·16)·32` u16, 64-byte rows.
+    data: Vec<u16>,
+}
+
+impl PackedBf16 {
+    /// From a row-major `[k, n]` f32 matrix.
+    pub fn pack(w: &[f32], k: usize, n: usize) -> Self {
+        assert_eq!(w.len(), k * n);
+        let (kp, np) = (k.div_ceil(32) * 32, n.div_ceil(32) * 32);
+        assert!(kp <= MAX_K, "K {k} above the AMX kernel's {MAX_K}");
+        let ksteps = kp / 32;
+        let mut data = vec![0u16; kp * np];
+        for ct in 0..np / 16 {
+            for ks in 0..ksteps {
+                let tile = (ct * ksteps + ks) * 16 * 32;
+                for r in 0..16 {
+                    for c in 0..16 {
+                        for p in 0..2 {
+                            let (kk, col) = (ks * 32 + 2 * r + p, ct * 16 + c);
+                            if kk < k && col < n {
+                                data[tile + r * 32 + c * 2 + p] = to_bf16(w[kk * n + col]);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        PackedBf16 { k, n, kp, np, data }
+    }
+
+    fn tile(&self, ct: usize, ks: usize) -> *const u16 {
+        let ksteps = self.kp / 32;
+        self.data[(ct * ksteps + ks) * 16 * 32..].as_ptr()
+    }
+}
+
+/// Palette-1 tile configuration: 8 tiles of 16 rows × 64 bytes.
+#[repr(C, align(64))]
+struct TileConfig([u8; 64]);
+
+impl TileConfig {
+    fn full() -> Self {
+        let mut c = [0u8; 64];
+        c[0] = 1; // palette
+        for t in 0..8 {
+            c[16 + 2 * t] = 64; // bytes per row (u16 little endian)
+            c[48 + t] = 16; // rows
+        }
+        TileConfig(c)
+    }
+}
+
+/// `out (rows × n) {=, +=} bf16(x) (rows × k) · W`; `add` selects `+=`.
+/// Panics unless [`available`] (callers check it when choosing the path).
+pub fn matmul(x: &[f32], w: &PackedBf16, out: &mut [f32], add: bool) {
+    assert!(available(), "AMX matmul called on a CPU/OS without AMX");
+    let (k, n) = (w.k, w.n);
+    let rows = x.len() / k;
+    assert!(out.len() >= rows * n);
+    if rows == 0 {
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: AMX is available (checked above); every tile access stays inside the
+    // stack buffers, the packed weight, or the `rows × n` range of `out` (partial
+    // blocks go through the staging buffer).
+    unsafe {
+        matmul_tiles(x, w, out, rows, add)
+    }
+}
+
+// AVX-512 is on every AMX CPU: the conversion and staging loops use it.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, add: bool) {
+    use std::arch::asm;
+    let (k, n, kp) = (w.k, w.n, w.kp);
+    let ksteps = kp / 32;
+    let cfg = TileConfig::full();
+    asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack));
+    // 32 rows of x in bf16, k padded with zeros; rows past the end stay zero.
+    let mut a_buf = std::mem::MaybeUninit::<[u16; 32 * MAX_K]>::uninit();
+    // SAFETY: every element of the first 32·kp is written below before a tile load.
+    let a = &mut *a_buf.as_mut_ptr();
+    let a_stride = kp * 2;
+    let mut stage = Staging([0f32; 32 * 32]); // 4 KiB: only partial blocks use it
+    for r0 in (0..rows).step_by(32) {
+        let rb = (rows - r0).min(32);
+        for r in 0..if rb <= 16 { 16 } else { 32 } {
+            let dst = &mut a[r * kp..(r + 1) * kp];
+            if r < rb {
+                let src = &x[(r0 + r) * k..(r0 + r + 1) * k];
+                for (d, s) in dst.iter_mut().zip(src) {
+                    *d = to_bf16(*s);
+                }
+                dst[k..].fill(0);
+            } else {
+                dst.fill(0);
+            }
+        }
+        for c0 in (0..w.np).step_by(32) {
+            let direct = (rb == 32 || rb == 16) && c0 + 32 <= n;
+            let (c_ptr, c_stride) = if direct {
+                (out.as_mut_ptr().add(r0 * n + c0), n * 4)
+            } else {
+                let s = &mut stage.0;
+                for r in 0..32 {
+                    for c in 0..32 {
+                        s[r * 32 + c] = if add && r < rb && c0 + c < n {
+                            out[(r0 + r) * n + c0 + c]
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+                (s.as_mut_ptr(), 32 * 4)
+            };
+            if rb <= 16 {
+                // One row tile: half the tiles, no work on padding rows.
+                block_16x32(
+                    c_ptr,
+                    c_stride,
+                    add || !direct,
+                    a.as_ptr(),
+                    a_stride,
+                    w,
+                    c0,
+                    ksteps,
+                );
+            } else {
+                block_32x32(
+                    c_ptr,
+                    c_stride,
+                    add || !direct,
+                    a.as_ptr(),
+                    a_stride,
+                    w,
+                    c0,
+                    ksteps,
+                );
+            }
+            if !direct {
+                let s = &stage.0;
+                for r in 0..rb {
+                    for c in 0..32.min(n.saturating_sub(c0)) {
+                        out[(r0 + r) * n + c0 + c] = s[r * 32 + c];
+                    }
+                }
+            }
+        }
+    }
+    asm!("tilerelease", options(nostack, nomem));
+}
+
+/// C (32 × 32 at `c_ptr`, row stride `c_stride` bytes) {=, +=} A (32 rows at `a`,
+/// stride `a_stride` bytes) · W columns c0..c0+32.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn block_32x32(
+    c_ptr: *mut f32,
+    c_stride: usize,
+    load_c: bool,
+    a: *const u16,
+    a_stride: usize,
+    w: &PackedBf16,
+    c0: usize,
+    ksteps: usize,
+) {
+    use std::arch::asm;
+    let kp = w.kp;
+    {
+        let c_lo = c_ptr.add(16 * c_stride / 4);
+        if load_c {
+            asm!(
+                "tileloadd tmm0, [{p} + {s}*1]",
+                "tileloadd tmm1, [{q} + {s}*1]",
+                "tileloadd tmm2, [{r} + {s}*1]",
+                "tileloadd tmm3, [{t} + {s}*1]",
+                p = in(reg) c_ptr,
+                q = in(reg) c_ptr.add(16),
+                r = in(reg) c_lo,
+                t = in(reg) c_lo.add(16),
+                s = in(reg) c_stride,
+                options(nostack, readonly)
+            );
+        } else {
+            asm!(
+                "tilezero tmm0",
+                "tilezero tmm1",
+                "tilezero tmm2",
+                "tilezero tmm3",
+                options(nostack, nomem)
+            );
+        }
+        let (ct0, ct1) = (c0 / 16, c0 / 16 + 1);
+        for ks in 0..ksteps {
+            let a0 = a.add(ks * 32);
+            let a1 = a0.add(16 * kp);
+            asm!(
+                "tileloadd tmm4, [{a0} + {sa}*1]",
+                "tileloadd tmm5, [{a1} + {sa}*1]",
+                "tileloadd tmm6, [{b0} + {sb}*1]",
+                "tileloadd tmm7, [{b1} + {sb}*1]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                a0 = in(reg) a0,
+                a1 = in(reg) a1,
+                b0 = in(reg) w.tile(ct0, ks),
+                b1 = in(reg) w.tile(ct1, ks),
+                sa = in(reg) a_stride,
+                sb = in(reg) 64usize,
+                options(nostack, readonly)
+            );
+        }
+        asm!(
+            "tilestored [{p} + {s}*1], tmm0",
+            "tilestored [{q} + {s}*1], tmm1",
+            "tilestored [{r} + {s}*1], tmm2",
+            "tilestored [{t} + {s}*1], tmm3",
+            p = in(reg) c_ptr,
+            q = in(reg) c_ptr.add(16),
+            r = in(reg) c_lo,
+            t = in(reg) c_lo.add(16),
+            s = in(reg) c_stride,
+            options(nostack)
+        );
+    }
+}
+
+/// As [`block_32x32`] for 16 rows (tiles 0, 1 = C, 4 = A, 6, 7 = B).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn block_16x32(
+    c_ptr: *mut f32,
+    c_stride: usize,
+    load_c: bool,
+    a: *const u16,
+    a_stride: usize,
+    w: &PackedBf16,
+    c0: usize,
+    ksteps: usize,
+) {
+    use std::arch::asm;
+    if load_c {
+        asm!(
+            "tileloadd tmm0, [{p} + {s}*1]",
+            "tileloadd tmm1, [{q} + {s}*1]",
+            p = in(reg) c_ptr,
+            q = in(reg) c_ptr.add(16),
+            s = in(reg) c_stride,
+            options(nostack, readonly)
+        );
+    } else {
+        asm!("tilezero tmm0", "tilezero tmm1", options(nostack, nomem));
+    }
+    let (ct0, ct1) = (c0 / 16, c0 / 16 + 1);
+    for ks in 0..ksteps {
+        asm!(
+            "tileloadd tmm4, [{a0} + {sa}*1]",
+            "tileloadd tmm6, [{b0} + {sb}*1]",
+            "tileloadd tmm7, [{b1} + {sb}*1]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            a0 = in(reg) a.add(ks * 32),
+            b0 = in(reg) w.tile(ct0, ks),
+            b1 = in(reg) w.tile(ct1, ks),
+            sa = in(reg) a_stride,
+            sb = in(reg) 64usize,
+            options(nostack, readonly)
+        );
+    }
+    asm!(
+        "tilestored [{p} + {s}*1], tmm0",
+        "tilestored [{q} + {s}*1], tmm1",
+        p = in(reg) c_ptr,
+        q = in(reg) c_ptr.add(16),
+        s = in(reg) c_stride,
+        options(nostack)
+    );
+}
+
+#[repr(C, align(64))]
+struct Staging([f32; 32 * 32]);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::SplitMix64;
+
+    fn reference(x: &[f32], w: &[f32], k: usize, n: usize, init: &[f32]) -> Vec<f64> {
+        let rows = x.len() / k;
+        let mut out: Vec<f64> = init.iter().map(|&v| v as f64).collect();
+        for r in 0..rows {
+            for c in 0..n {
+                let mut s = 0f64;
+                for i in 0..k {
+                    s += from_bf16(to_bf16(x[r * k + i])) as f64
+                        * from_bf16(to_bf16(w[i * n + c])) as f64;
+                }
+                out[r * n + c] += s;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn bf16_rounding_is_nearest_even() {
+        assert_eq!(to_bf16(1.0), 0x3F80);
+        assert_eq!(from_bf16(to_bf16(-2.5)), -2.5);
+        // 1 + 2⁻⁸ is halfway between bf16 1 and 1 + 2⁻⁷: ties to even (1).
+        assert_eq!(from_bf16(to_bf16(1.0 + 1.0 / 256.0)), 1.0);
+        assert_eq!(from_bf16(to_bf16(1.0 + 3.0 / 512.0)), 1.0 + 1.0 / 128.0);
+    }
+
+    /// Against f64 sums of the same bf16-rounded operands: only the f32
+    /// accumulation order differs, so the bound is f32-tight (1e-5 normalized).
+    #[test]
+    fn amx_matches_reference_on_awkward_shapes() {
+        if !available() {
+            eprintln!("skipped: no AMX on this machine");
+            return;
+        }
+        let mut rng = SplitMix64::new(11);
+        for &(rows, k, n) in &[
+            (1, 3, 1),
+            (31, 16, 64),
+            (32, 64, 128),
+            (33, 64, 64),
+            (256, 128, 64),
+            (70, 74, 32),
+            (5, 26, 3),
+            (100, 200, 48),
+            (16, 96, 48),
+            (16, 32, 32),
+        ] {
+            for add in [false, true] {
+                let x: Vec<f32> = (0..rows * k)
+                    .map(|_| rng.next_f64() as f32 * 2.0 - 1.0)
+                    .collect();
+                let w: Vec<f32> = (0..k * n)
+                    .map(|_| rng.next_f64() as f32 * 2.0 - 1.0)
+                    .collect();
+                let init: Vec<f32> = (0..rows * n)
+                    .map(|_| if add { rng.next_f64() as f32 } else { 0.0 })
+                    .collect();
+                let packed = PackedBf16::pack(&w, k, n);
+                let mut out = if add {
+                    init.clone()
+                } else {
+                    vec![f32::NAN; rows * n]
+                };
+                matmul(&x, &packed, &mut out, add);
+                let want = reference(&x, &w, k, n, &init);
+                let (mut num, mut den) = (0f64, 0f64);
+                for (o, r) in out.iter().zip(&want) {
+                    num += (*o as f64 - r).powi(2);
+                    den += r * r;
+                }
+                let err = (num / den.max(1e-30)).sqrt();
+                assert!(
+                    err < 1e-5,
+                    "{rows}×{k}×{n} add={add}: normalized error {err}"
+                );
+            }
+        }
+    }
+}
