@@ -8,7 +8,6 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::config::SKELETON_STEPS;
 use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, Skeleton, StepInput};
 use hdvpd_runtime::encode::bench::{bench_encode, synthetic_views, BenchRow};
@@ -16,6 +15,7 @@ use hdvpd_runtime::encode::files::{
     load_observations, read_skeleton_plan, save_observations, LoadedView,
 };
 use hdvpd_runtime::encode::{Camera, Encoder};
+use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::bench::{bench_render, encoded_scene};
 use hdvpd_runtime::render::{psnr, write_ply, Renderer, RgbImage, DEFAULT_GRID_CELLS};

@@ -7,6 +7,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
+use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
 
@@ -33,13 +34,22 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn steps_and_rollouts_do_not_allocate_after_warm_up() {
-    for variant in [Variant::Interlacer, Variant::PerformerPct, Variant::Gnn] {
+    // bf16 (AMX) only where the CPU has it; f32 everywhere.
+    let precisions: Vec<MatmulPrecision> = [MatmulPrecision::F32, MatmulPrecision::Bf16]
+        .into_iter()
+        .filter(|p| p.available())
+        .collect();
+    let cases = [Variant::Interlacer, Variant::PerformerPct, Variant::Gnn]
+        .into_iter()
+        .flat_map(|v| precisions.iter().map(move |&p| (v, p)));
+    for (variant, precision) in cases {
         let config = ModelConfig::preset(Preset::Small, variant);
         let w = Weights::init(&config, 3, false);
         let f = config.feature_dim;
         let n = 1500;
         let s = table_scene(n, f, 4);
         let mut rt = Runtime::new(&w, 2000, 2).unwrap();
+        rt.set_matmul_precision(precision).unwrap();
         let input = s.step_input();
         let mut x = vec![[0f32; 3]; n];
         let mut fe = vec![0f32; n * f];
@@ -93,7 +103,7 @@ fn steps_and_rollouts_do_not_allocate_after_warm_up() {
         assert_eq!(
             after - before,
             0,
-            "{variant:?}: allocations in steady state"
+            "{variant:?} {precision:?}: allocations in steady state"
         );
     }
 }

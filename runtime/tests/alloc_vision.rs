@@ -6,6 +6,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::encode::{render_view, rig_camera, Encoder, Observation};
+use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::Renderer;
 use hdvpd_runtime::Weights;
@@ -62,6 +63,16 @@ fn encode_and_render_allocate_nothing_after_warm_up() {
         assert!(s.samples > 0);
     }
     let after_render = ALLOCS.load(Ordering::SeqCst);
+    if MatmulPrecision::Bf16.available() {
+        enc.set_matmul_precision(MatmulPrecision::Bf16).unwrap();
+        enc.encode(&pool, &obs, 0, &mut x, &mut feat).unwrap();
+        let before_bf16 = ALLOCS.load(Ordering::SeqCst);
+        for seed in 1..4 {
+            enc.encode(&pool, &obs, seed, &mut x, &mut feat).unwrap();
+        }
+        let after = ALLOCS.load(Ordering::SeqCst);
+        assert_eq!(after - before_bf16, 0, "allocations in 3 bf16 encodes");
+    }
     assert_eq!(after_encode - before, 0, "allocations in 3 encodes");
     assert_eq!(after_render - after_encode, 0, "allocations in 3 renders");
 }

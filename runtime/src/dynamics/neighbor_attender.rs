@@ -14,7 +14,6 @@
 use crate::config::EDGE_GEOMETRY;
 use crate::error::InputError;
 use crate::kernels::activation::{bias_activation, gelu};
-use crate::kernels::norm::dot;
 use crate::kernels::{Activation, Linear, MatmulPrecision, TILE};
 use crate::neighbors::KnnGrid;
 use crate::parallel::{SharedMut, ThreadPool};
@@ -218,53 +217,17 @@ impl NeighborAttender {
                 let s = unsafe { scratch.get(thread) };
                 let (fagg, rest) = s.a.split_at_mut((a1 - a0) * ew);
                 let pre = &mut rest[..d];
-                let z = &mut s.b[..d];
-                let mut logits = [0f32; 64];
+                let edges = EdgeInputs {
+                    x,
+                    h,
+                    din,
+                    grid,
+                    point_term,
+                    neighbors: s_nb,
+                };
                 for (&ai, frow) in order[a0..a1].iter().zip(fagg.chunks_exact_mut(ew)) {
                     let xi = x[anchors[ai as usize] as usize];
-                    let m = grid.knn(xi, s_nb, &mut s.idx, &mut s.d2);
-                    anchor_pre(pre, &xi, &self.edge_xi, &self.edge_bias);
-                    for e in 0..m {
-                        let j = s.idx[e] as usize;
-                        let norm = s.d2[e].sqrt();
-                        edge_hidden(
-                            z,
-                            &point_term[j * d..(j + 1) * d],
-                            pre,
-                            norm,
-                            &self.edge_norm,
-                        );
-                        logits[e] = dot(z, &self.edge_out) + self.edge_out_bias;
-                    }
-                    let max = logits[..m].iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-                    let mut sum = 0.0;
-                    for l in &mut logits[..m] {
-                        *l = (*l - max).exp();
-                        sum += *l;
-                    }
-                    frow.fill(0.0);
-                    for e in 0..m {
-                        let w = logits[e] / sum;
-                        let j = s.idx[e] as usize;
-                        let xj = x[j];
-                        let diff = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
-                        let geo = [
-                            xi[0],
-                            xi[1],
-                            xi[2],
-                            xj[0],
-                            xj[1],
-                            xj[2],
-                            diff[0],
-                            diff[1],
-                            diff[2],
-                            s.d2[e].sqrt(),
-                        ];
-                        for (f, g) in frow[..EDGE_GEOMETRY].iter_mut().zip(geo) {
-                            *f += w * g;
-                        }
-                        axpy(&mut frow[EDGE_GEOMETRY..], w, &h[j * din..(j + 1) * din]);
-                    }
+                    anchor_aggregate(self, &edges, xi, pre, frow, &mut s.idx, &mut s.d2);
                 }
                 let terms = &mut s.c[..(a1 - a0) * d];
                 self.update_f.matmul(fagg, terms, Accum::Replace);
@@ -290,15 +253,16 @@ impl NeighborAttender {
                 self.update_h
                     .matmul(&h[r0 * din..r1 * din], hid, Accum::Replace);
                 let nr = unsafe { near.range(r0, r1) };
-                for ((row, xp), n) in hid.chunks_exact_mut(d).zip(&x[r0..r1]).zip(nr.iter_mut()) {
-                    let (a, _) = agrid.nearest(*xp).expect("anchors are non-empty");
-                    *n = a;
-                    let xa = x[anchors[a as usize] as usize];
-                    let off = [xp[0] - xa[0], xp[1] - xa[1], xp[2] - xa[2]];
-                    let term = &aterm[a as usize * d..(a as usize + 1) * d];
-                    row.iter_mut().zip(term).for_each(|(o, t)| *o += t);
-                    add_xw(row, &off, &self.update_offset);
-                }
+                add_anchor_terms(
+                    hid,
+                    &x[r0..r1],
+                    x,
+                    anchors,
+                    agrid,
+                    aterm,
+                    &self.update_offset,
+                    nr,
+                );
                 bias_activation(hid, &self.update_h.b, Activation::Gelu);
                 let o = unsafe { outs.range(r0 * dout, r1 * dout) };
                 if residual {
@@ -313,8 +277,106 @@ impl NeighborAttender {
     }
 }
 
+/// What the edge stage reads for every anchor.
+struct EdgeInputs<'a> {
+    x: &'a [[f32; 3]],
+    h: &'a [f32],
+    din: usize,
+    grid: &'a KnnGrid,
+    point_term: &'a [f32],
+    neighbors: usize,
+}
+
+/// One anchor's edges: kNN, logits `w₂·GELU(point_j + anchor_i + ‖x_i−x_j‖·w_n) + b₂`,
+/// softmax, and the weighted edge features `f'_i = Σ_j softmax_j · e_ij` into `frow`.
+/// Compiled per instruction set as a whole, so the fused loops inline at full width.
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+fn anchor_aggregate(
+    na: &NeighborAttender,
+    e: &EdgeInputs<'_>,
+    xi: [f32; 3],
+    pre: &mut [f32],
+    frow: &mut [f32],
+    idx: &mut [u32],
+    d2: &mut [f32],
+) {
+    let (d, din) = (na.width, e.din);
+    let m = e.grid.knn(xi, e.neighbors, idx, d2);
+    anchor_pre(pre, &xi, &na.edge_xi, &na.edge_bias);
+    let mut logits = [0f32; 64];
+    for k in 0..m {
+        let j = idx[k] as usize;
+        let point = &e.point_term[j * d..(j + 1) * d];
+        logits[k] =
+            edge_logit(point, pre, d2[k].sqrt(), &na.edge_norm, &na.edge_out) + na.edge_out_bias;
+    }
+    let max = logits[..m].iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    let mut sum = 0.0;
+    for l in &mut logits[..m] {
+        *l = (*l - max).exp();
+        sum += *l;
+    }
+    frow.fill(0.0);
+    for k in 0..m {
+        let w = logits[k] / sum;
+        let j = idx[k] as usize;
+        let xj = e.x[j];
+        let diff = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
+        let geo = [
+            xi[0],
+            xi[1],
+            xi[2],
+            xj[0],
+            xj[1],
+            xj[2],
+            diff[0],
+            diff[1],
+            diff[2],
+            d2[k].sqrt(),
+        ];
+        for (f, g) in frow[..EDGE_GEOMETRY].iter_mut().zip(geo) {
+            *f += w * g;
+        }
+        axpy(&mut frow[EDGE_GEOMETRY..], w, &e.h[j * din..(j + 1) * din]);
+    }
+}
+
+/// Stage 3's per-point part: nearest anchor a(p) (into `nearest`), then
+/// `row += f'_a·U_f + (x_p − x_a)·U_r` for each row of a point tile.
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+#[allow(clippy::too_many_arguments)]
+fn add_anchor_terms(
+    hid: &mut [f32],
+    tile_x: &[[f32; 3]],
+    x: &[[f32; 3]],
+    anchors: &[u32],
+    agrid: &KnnGrid,
+    aterm: &[f32],
+    update_offset: &[f32],
+    nearest: &mut [u32],
+) {
+    let d = update_offset.len() / 3;
+    for ((row, xp), n) in hid.chunks_exact_mut(d).zip(tile_x).zip(nearest.iter_mut()) {
+        let (a, _) = agrid.nearest(*xp).expect("anchors are non-empty");
+        *n = a;
+        let xa = x[anchors[a as usize] as usize];
+        let off = [xp[0] - xa[0], xp[1] - xa[1], xp[2] - xa[2]];
+        let term = &aterm[a as usize * d..(a as usize + 1) * d];
+        row.iter_mut().zip(term).for_each(|(o, t)| *o += t);
+        add_xw(row, &off, update_offset);
+    }
+}
+
 /// `row += v·W` for a 3-vector v and `W` `[3, D]`.
-#[inline]
+#[inline(always)]
 fn add_xw(row: &mut [f32], v: &[f32; 3], w: &[f32]) {
     let d = row.len();
     let (w0, rest) = w.split_at(d);
@@ -325,26 +387,37 @@ fn add_xw(row: &mut [f32], v: &[f32; 3], w: &[f32]) {
 }
 
 /// The anchor's share of the edge pre-activation: `x_i(A+C) + b`.
+#[inline(always)]
 fn anchor_pre(pre: &mut [f32], xi: &[f32; 3], wxi: &[f32], b: &[f32]) {
     pre.copy_from_slice(b);
     add_xw(pre, xi, wxi);
 }
 
-/// Edge hidden layer: `z = GELU(point_j + anchor_i + ‖x_i − x_j‖·w_n)`.
-#[multiversion::multiversion(targets(
-    "x86_64+avx512f+avx512bw+avx512vl+fma",
-    "x86_64+avx2+fma",
-    "aarch64+neon"
-))]
-fn edge_hidden(z: &mut [f32], point: &[f32], anchor: &[f32], norm: f32, wn: &[f32]) {
-    let d = z.len();
-    let (point, anchor, wn) = (&point[..d], &anchor[..d], &wn[..d]);
-    for i in 0..d {
-        z[i] = gelu(point[i] + anchor[i] + norm * wn[i]);
+/// Edge logit without its bias: `w₂·GELU(point + anchor + norm·w_n)`, one pass with
+/// lane-parallel accumulation (the hidden vector is never stored).
+#[inline(always)]
+fn edge_logit(point: &[f32], anchor: &[f32], norm: f32, wn: &[f32], wo: &[f32]) -> f32 {
+    let d = point.len();
+    let (anchor, wn, wo) = (&anchor[..d], &wn[..d], &wo[..d]);
+    let mut acc = [0f32; 16];
+    let lanes = point
+        .chunks_exact(16)
+        .zip(anchor.chunks_exact(16))
+        .zip(wn.chunks_exact(16).zip(wo.chunks_exact(16)));
+    for ((p, a), (w, o)) in lanes {
+        let (p, a, w, o) = (&p[..16], &a[..16], &w[..16], &o[..16]);
+        for l in 0..16 {
+            acc[l] += gelu(p[l] + a[l] + norm * w[l]) * o[l];
+        }
     }
+    let mut tail = 0.0;
+    for k in d / 16 * 16..d {
+        tail += gelu(point[k] + anchor[k] + norm * wn[k]) * wo[k];
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
-#[inline]
+#[inline(always)]
 fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
     y.iter_mut().zip(x).for_each(|(y, x)| *y += a * x);
 }

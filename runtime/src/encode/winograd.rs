@@ -131,7 +131,8 @@ impl Winograd3x3 {
                         for b in &self.blocks {
                             for i in 0..cin {
                                 for j in 0..b.width {
-                                    u[i * cout_pad + b.co0 + j] = self.packed[off + i * b.width + j];
+                                    u[i * cout_pad + b.co0 + j] =
+                                        self.packed[off + i * b.width + j];
                                 }
                             }
                             off += cin * b.width;
