@@ -24,7 +24,7 @@ use hdvpd_runtime::Weights;
 
 use crate::alloc_counter::allocations;
 
-type CliResult<T = ()> = Result<T, Box<dyn std::error::Error>>;
+pub type CliResult<T = ()> = Result<T, Box<dyn std::error::Error>>;
 
 /// A particle state in memory.
 #[derive(Clone)]
@@ -330,7 +330,11 @@ pub fn bench(
                 print_row(rows.last().expect("row"), json, rows.len() == 1);
             }
         }
-        other => return Err(format!("unknown stage `{other}` (dynamics, encode, render)").into()),
+        other => {
+            return Err(
+                format!("unknown stage `{other}` (dynamics, encode, render, control)").into(),
+            )
+        }
     }
     Ok(())
 }
@@ -449,6 +453,10 @@ pub enum VisionCommand {
         seed: u64,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// Matmul arithmetic of the encoder and dynamics (with --episode): f32, or
+        /// bf16 on AMX (Sapphire Rapids or later).
+        #[arg(long, default_value = "f32")]
+        precision: MatmulPrecision,
         #[arg(long)]
         output: PathBuf,
     },
@@ -498,6 +506,7 @@ pub fn run(cmd: VisionCommand) -> CliResult {
             particles,
             seed,
             threads,
+            precision,
             output,
         } => match (episode, obs_prev, obs_last, plan) {
             (Some(episode), ..) => {
@@ -509,6 +518,7 @@ pub fn run(cmd: VisionCommand) -> CliResult {
                     particles,
                     seed,
                     threads,
+                    precision,
                     out_dir: &output,
                 })
             }

@@ -12,6 +12,7 @@ use std::time::Instant;
 use hdvpd_data::Episode;
 use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
 use hdvpd_runtime::encode::{target_color, Camera, Depth, Encoder, Intrinsics, Observation};
+use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::{psnr, Renderer, RgbImage, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::Weights;
@@ -32,6 +33,7 @@ pub struct EpisodeRollout<'a> {
     pub particles: Option<usize>,
     pub seed: u64,
     pub threads: usize,
+    pub precision: MatmulPrecision,
     pub out_dir: &'a Path,
 }
 
@@ -97,7 +99,9 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
 
     let pool = ThreadPool::new(a.threads);
     let mut enc = Encoder::new(&w, h, wd, cams, n, pool.threads());
+    enc.set_matmul_precision(a.precision)?;
     let mut rt = Runtime::new(&w, n, a.threads)?;
+    rt.set_matmul_precision(a.precision)?;
     let mut renderer = Renderer::new(&w, n, a.threads, DEFAULT_GRID_CELLS);
     let mut state = |t: usize, seed: u64| -> CliResult<(State, f64)> {
         let frames: Vec<Frame> = (0..cams)

@@ -3,6 +3,7 @@
 mod alloc_counter;
 mod bench;
 mod cli_vision;
+mod control_bench;
 mod dynamics_cmd;
 mod episode_rollout;
 
@@ -42,12 +43,13 @@ enum Command {
         precision: MatmulPrecision,
     },
     /// Latency of a stage on synthetic scenes: the dynamics step (variant from the
-    /// weights), the encoder (2 cameras, 240×320 and 480×640, 65536 particles) or the
-    /// renderer (131072 particles, 120×160 and 480×640).
+    /// weights), the encoder (2 cameras, 240×320 and 480×640, 65536 particles), the
+    /// renderer (131072 particles, 120×160 and 480×640), or the control step
+    /// (`control`: encode 2 × 240×320 + one dynamics step at 65536, timed together).
     Bench {
         #[arg(long)]
         weights: PathBuf,
-        /// dynamics, encode or render.
+        /// dynamics, encode, render or control.
         #[arg(long, default_value = "dynamics")]
         stage: String,
         /// Particle counts, comma-separated.
@@ -95,6 +97,7 @@ fn main() {
             precision,
         } => match stage.as_str() {
             "dynamics" => bench::run(&weights, &particles, threads, steps, json, precision),
+            "control" => control_bench::run(&weights, threads, steps, json, precision),
             other => cli_vision::bench(other, &weights, threads, steps, json, precision),
         },
         Command::Vision(v) => cli_vision::run(v),
