@@ -13,6 +13,9 @@
 
 use crate::error::InputError;
 
+mod nearest_block;
+pub use nearest_block::NearestCache;
+
 /// Mean points per occupied cell the build aims for, by default (16-NN queries;
 /// measured on a table-top cloud: 4 beat 2.5, 5, 8 and 12).
 pub const DEFAULT_OCCUPANCY: f32 = 4.0;
@@ -56,7 +59,13 @@ impl KnnGrid {
     /// As [`KnnGrid::with_capacity`], aiming at `occupancy` points per occupied cell
     /// (≈ k/2 for k-NN queries; ~2 for nearest-point queries).
     pub fn with_occupancy(max_points: usize, occupancy: f32) -> Self {
-        let max_cells = (8 * max_points).max(8);
+        Self::with_cells(max_points, occupancy, 8 * max_points)
+    }
+
+    /// As [`KnnGrid::with_occupancy`] with room for `max_cells` cells (a grid built
+    /// in another grid's geometry needs that grid's cell budget).
+    pub fn with_cells(max_points: usize, occupancy: f32, max_cells: usize) -> Self {
+        let max_cells = max_cells.max(8);
         KnnGrid {
             max_points,
             occupancy: occupancy.max(1.0),
@@ -151,7 +160,13 @@ impl KnnGrid {
             self.set_cell(cell, extent, budget);
         }
         self.count_cells(points);
-        // Prefix sums, then scatter (counting sort, stable in point index).
+        self.scatter(points, ids);
+        Ok(())
+    }
+
+    /// Prefix sums of the cell counts in `start`, then the stable scatter of the
+    /// points into cell order (counting sort).
+    fn scatter(&mut self, points: &[[f32; 3]], ids: Option<&[u32]>) {
         let cells = self.cells();
         let mut sum = 0u32;
         for c in 0..cells {
@@ -173,7 +188,6 @@ impl KnnGrid {
             self.start[c] = self.start[c - 1];
         }
         self.start[0] = 0;
-        Ok(())
     }
 
     fn cells(&self) -> usize {
@@ -232,6 +246,17 @@ impl KnnGrid {
         &self.sorted_index[..self.n]
     }
 
+    /// Re-indexes the grid for the same points stored in [`KnnGrid::cell_order`]:
+    /// afterwards index s means the s-th point of that order, and ties still break by
+    /// the original index (or id). The result equals `build_with_ids(sorted, ids)`
+    /// with `ids = cell_order()` (same extent and counts → same cells; the counting
+    /// sort is stable), without a second build.
+    pub fn renumber_in_cell_order(&mut self) {
+        for (s, i) in self.sorted_index[..self.n].iter_mut().enumerate() {
+            *i = s as u32;
+        }
+    }
+
     /// The `k` nearest indexed points to `q` (exact; sorted by distance², then index),
     /// written to `index[..m]`, `dist2[..m]` with m = min(k, len()), returned.
     pub fn knn(&self, q: [f32; 3], k: usize, index: &mut [u32], dist2: &mut [f32]) -> usize {
@@ -244,8 +269,31 @@ impl KnnGrid {
         if k == 0 {
             return 0;
         }
+        if k <= 16 {
+            // Fixed 16 lanes: branch-free vector insertion (the common case).
+            let mut top = Top16::new(k);
+            self.search(q, &mut top);
+            index[..top.found].copy_from_slice(&top.index[..top.found]);
+            dist2[..top.found].copy_from_slice(&top.dist2[..top.found]);
+            return top.found;
+        }
         let mut found = 0usize;
         let mut keys = [0u32; MAX_K];
+        let mut top = TopK {
+            index,
+            dist2,
+            keys: &mut keys,
+            found: &mut found,
+            k,
+        };
+        self.search(q, &mut top);
+        found
+    }
+
+    /// Chebyshev rings of cells around `q`'s cell until the selection is full and
+    /// closer than every unvisited cell.
+    #[inline(always)]
+    fn search<S: Selection>(&self, q: [f32; 3], top: &mut S) {
         let c = [self.coord(&q, 0), self.coord(&q, 1), self.coord(&q, 2)];
         let [nx, ny, nz] = self.dims.map(|d| d as isize);
         let (cx, cy, cz) = (c[0] as isize, c[1] as isize, c[2] as isize);
@@ -254,34 +302,26 @@ impl KnnGrid {
             for z in (cz - r).max(0)..=(cz + r).min(nz - 1) {
                 for y in (cy - r).max(0)..=(cy + r).min(ny - 1) {
                     let (x0, x1) = ((cx - r).max(0), (cx + r).min(nx - 1));
-                    let mut top = TopK {
-                        index: &mut *index,
-                        dist2: &mut *dist2,
-                        keys: &mut keys,
-                        found: &mut found,
-                        k,
-                    };
                     if (z - cz).abs() == r || (y - cy).abs() == r {
-                        self.scan_row(x0, x1, y, z, q, &mut top);
+                        self.scan_row(x0, x1, y, z, q, top);
                     } else {
                         if cx - r >= 0 {
-                            self.scan_row(cx - r, cx - r, y, z, q, &mut top);
+                            self.scan_row(cx - r, cx - r, y, z, q, top);
                         }
                         if cx + r < nx && r > 0 {
-                            self.scan_row(cx + r, cx + r, y, z, q, &mut top);
+                            self.scan_row(cx + r, cx + r, y, z, q, top);
                         }
                     }
                 }
             }
-            if found == k {
+            if top.full() {
                 match self.unvisited_bound(q, c, r as usize) {
                     None => break,
-                    Some(b) if dist2[k - 1] < b * b => break,
+                    Some(b) if top.worst() < b * b => break,
                     Some(_) => {}
                 }
             }
         }
-        found
     }
 
     /// Distance along axis `a` from `q` to cell slab `c` (minus rounding slack).
@@ -296,10 +336,18 @@ impl KnnGrid {
     /// k-th distance: the whole row when its (y, z) gap is too far, else the x cells
     /// outside the reachable interval. Exact: skipped points are strictly farther.
     #[inline(always)]
-    fn scan_row(&self, x0: isize, x1: isize, y: isize, z: isize, q: [f32; 3], top: &mut TopK<'_>) {
+    fn scan_row<S: Selection>(
+        &self,
+        x0: isize,
+        x1: isize,
+        y: isize,
+        z: isize,
+        q: [f32; 3],
+        top: &mut S,
+    ) {
         let (mut x0, mut x1) = (x0, x1);
-        if *top.found == top.k {
-            let worst = top.dist2[top.k - 1];
+        if top.full() {
+            let worst = top.worst();
             let (gy, gz) = (self.gap(1, y, q[1]), self.gap(2, z, q[2]));
             let g = gy * gy + gz * gz;
             if g > worst {
@@ -315,7 +363,7 @@ impl KnnGrid {
             }
         }
         let run = self.run(x0, x1, y, z);
-        self.scan(run, q, top.k, top.index, top.dist2, top.keys, top.found);
+        top.offer(self, run, q);
     }
 
     /// The sorted-array range of the cells x0..=x1 of row (y, z): contiguous.
@@ -326,69 +374,6 @@ impl KnnGrid {
             self.start[row + x0 as usize] as usize,
             self.start[row + x1 as usize + 1] as usize,
         )
-    }
-
-    /// Offers the points of `range` to the sorted top-k `index`/`dist2`/`keys`.
-    #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    fn scan(
-        &self,
-        (a, b): (usize, usize),
-        q: [f32; 3],
-        k: usize,
-        index: &mut [u32],
-        dist2: &mut [f32],
-        keys: &mut [u32; MAX_K],
-        found: &mut usize,
-    ) {
-        let mut s = a;
-        while s < b {
-            let e = (s + 16).min(b);
-            let len = e - s;
-            let mut d2 = [f32::INFINITY; 16];
-            let (xs, ys, zs) = (&self.sx[s..e], &self.sy[s..e], &self.sz[s..e]);
-            for i in 0..len {
-                let (dx, dy, dz) = (xs[i] - q[0], ys[i] - q[1], zs[i] - q[2]);
-                d2[i] = dx * dx + dy * dy + dz * dz;
-            }
-            let worst = if *found == k {
-                dist2[k - 1]
-            } else {
-                f32::INFINITY
-            };
-            // Candidates as a bit mask (one vector compare), then only their bits are
-            // visited: a per-point branch on `d > worst` mispredicts often.
-            let mut mask = 0u32;
-            for (i, &d) in d2.iter().enumerate() {
-                mask |= ((d <= worst) as u32) << i;
-            }
-            mask &= (1u32 << len) - 1;
-            while mask != 0 {
-                let i = mask.trailing_zeros() as usize;
-                mask &= mask - 1;
-                let d = d2[i];
-                let key = self.sorted_tie[s + i];
-                if *found == k && !before(d, key, dist2[k - 1], keys[k - 1]) {
-                    continue;
-                }
-                let mut j = if *found < k {
-                    *found += 1;
-                    *found - 1
-                } else {
-                    k - 1
-                };
-                while j > 0 && before(d, key, dist2[j - 1], keys[j - 1]) {
-                    dist2[j] = dist2[j - 1];
-                    index[j] = index[j - 1];
-                    keys[j] = keys[j - 1];
-                    j -= 1;
-                }
-                dist2[j] = d;
-                index[j] = self.sorted_index[s + i];
-                keys[j] = key;
-            }
-            s = e;
-        }
     }
 
     #[inline(always)]
@@ -429,13 +414,183 @@ fn knn_dispatch(g: &KnnGrid, q: [f32; 3], k: usize, index: &mut [u32], dist2: &m
     g.knn_inline(q, k, index, dist2)
 }
 
-/// The running top-k of a query.
+/// A query's running selection of its k best (distance², tie key) points.
+trait Selection {
+    /// k points found.
+    fn full(&self) -> bool;
+    /// The k-th best distance² (when full).
+    fn worst(&self) -> f32;
+    /// Offers the sorted points `range` of `grid`.
+    fn offer(&mut self, grid: &KnnGrid, range: (usize, usize), q: [f32; 3]);
+}
+
+/// Distances² from `q` of up to 16 sorted points from `s` (∞ past the end).
+#[inline(always)]
+fn block_dist2(grid: &KnnGrid, s: usize, e: usize, q: [f32; 3]) -> [f32; 16] {
+    let mut d2 = [f32::INFINITY; 16];
+    let (xs, ys, zs) = (&grid.sx[s..e], &grid.sy[s..e], &grid.sz[s..e]);
+    for i in 0..e - s {
+        let (dx, dy, dz) = (xs[i] - q[0], ys[i] - q[1], zs[i] - q[2]);
+        d2[i] = dx * dx + dy * dy + dz * dz;
+    }
+    d2
+}
+
+/// The first `len` lanes of `d2` not above `worst`, as a bit mask (one vector
+/// compare; a per-point branch would mispredict often).
+#[inline(always)]
+fn candidates(d2: &[f32; 16], len: usize, worst: f32) -> u32 {
+    let mut mask = 0u32;
+    for (i, &d) in d2.iter().enumerate() {
+        mask |= ((d <= worst) as u32) << i;
+    }
+    mask & ((1u32 << len) - 1)
+}
+
+/// The running top-k (k ≤ 16) in fixed 16-lane arrays, sorted, padded with
+/// (∞, u32::MAX): an insertion is a few vector compares and blends, no branches.
+struct Top16 {
+    dist2: [f32; 16],
+    index: [u32; 16],
+    keys: [u32; 16],
+    found: usize,
+    k: usize,
+}
+
+impl Top16 {
+    fn new(k: usize) -> Self {
+        Top16 {
+            dist2: [f32::INFINITY; 16],
+            index: [0; 16],
+            keys: [u32::MAX; 16],
+            found: 0,
+            k,
+        }
+    }
+
+    /// Inserts (d, key) in sorted position with lane masks and blends only (the
+    /// loops vectorize to a few 16-lane compares, permutes and blends).
+    #[inline(always)]
+    fn insert(&mut self, d: f32, index: u32, key: u32) {
+        let od = self.dist2.map(f32::to_bits);
+        let (oi, ok) = (self.index, self.keys);
+        // keep[j] = all ones where lane j stays before the new entry (a prefix).
+        let mut keep = [0u32; 16];
+        for j in 0..16 {
+            let before = (self.dist2[j] < d) | ((self.dist2[j] == d) & (ok[j] < key));
+            keep[j] = 0u32.wrapping_sub(before as u32);
+        }
+        // Lane j's value if it does not keep: the new entry where lane j−1 keeps
+        // (or j = 0), else lane j−1's old value.
+        let db = d.to_bits();
+        let (mut sd, mut si, mut sk) = ([db; 16], [index; 16], [key; 16]);
+        for j in 1..16 {
+            let m = keep[j - 1];
+            sd[j] = (db & m) | (od[j - 1] & !m);
+            si[j] = (index & m) | (oi[j - 1] & !m);
+            sk[j] = (key & m) | (ok[j - 1] & !m);
+        }
+        for j in 0..16 {
+            let m = keep[j];
+            self.dist2[j] = f32::from_bits((od[j] & m) | (sd[j] & !m));
+            self.index[j] = (oi[j] & m) | (si[j] & !m);
+            self.keys[j] = (ok[j] & m) | (sk[j] & !m);
+        }
+        self.found = (self.found + 1).min(self.k);
+    }
+}
+
+impl Selection for Top16 {
+    #[inline(always)]
+    fn full(&self) -> bool {
+        self.found == self.k
+    }
+
+    #[inline(always)]
+    fn worst(&self) -> f32 {
+        self.dist2[self.k - 1]
+    }
+
+    #[inline(always)]
+    fn offer(&mut self, grid: &KnnGrid, (a, b): (usize, usize), q: [f32; 3]) {
+        let mut s = a;
+        while s < b {
+            let e = (s + 16).min(b);
+            let d2 = block_dist2(grid, s, e, q);
+            let mut mask = candidates(&d2, e - s, self.dist2[self.k - 1]);
+            while mask != 0 {
+                let i = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                let key = grid.sorted_tie[s + i];
+                if before(d2[i], key, self.dist2[self.k - 1], self.keys[self.k - 1]) {
+                    self.insert(d2[i], grid.sorted_index[s + i], key);
+                }
+            }
+            s = e;
+        }
+    }
+}
+
+/// The running top-k of a query, any k ≤ [`MAX_K`] (insertion sort in slices).
 struct TopK<'a> {
     index: &'a mut [u32],
     dist2: &'a mut [f32],
     keys: &'a mut [u32; MAX_K],
     found: &'a mut usize,
     k: usize,
+}
+
+impl Selection for TopK<'_> {
+    #[inline(always)]
+    fn full(&self) -> bool {
+        *self.found == self.k
+    }
+
+    #[inline(always)]
+    fn worst(&self) -> f32 {
+        self.dist2[self.k - 1]
+    }
+
+    #[inline(always)]
+    fn offer(&mut self, grid: &KnnGrid, (a, b): (usize, usize), q: [f32; 3]) {
+        let k = self.k;
+        let mut s = a;
+        while s < b {
+            let e = (s + 16).min(b);
+            let d2 = block_dist2(grid, s, e, q);
+            let worst = if *self.found == k {
+                self.dist2[k - 1]
+            } else {
+                f32::INFINITY
+            };
+            let mut mask = candidates(&d2, e - s, worst);
+            while mask != 0 {
+                let i = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                let d = d2[i];
+                let key = grid.sorted_tie[s + i];
+                if *self.found == k && !before(d, key, self.dist2[k - 1], self.keys[k - 1]) {
+                    continue;
+                }
+                let mut j = if *self.found < k {
+                    *self.found += 1;
+                    *self.found - 1
+                } else {
+                    k - 1
+                };
+                while j > 0 && before(d, key, self.dist2[j - 1], self.keys[j - 1]) {
+                    self.dist2[j] = self.dist2[j - 1];
+                    self.index[j] = self.index[j - 1];
+                    self.keys[j] = self.keys[j - 1];
+                    j -= 1;
+                }
+                self.dist2[j] = d;
+                self.index[j] = grid.sorted_index[s + i];
+                self.keys[j] = key;
+            }
+            s = e;
+        }
+    }
 }
 
 /// Smallest cell edge h (by bisection) with Π_a (⌊e_a/h⌋ + 1) ≤ budget.

@@ -3,6 +3,12 @@
 
 use std::cell::UnsafeCell;
 
+use crate::neighbors::NearestCache;
+
+/// Candidates a nearest-point block may hold (27 cells of ~1 anchor each, with room
+/// for dense regions; larger blocks take the plain query).
+const NEAREST_BLOCK: usize = 256;
+
 pub struct PerThread<T> {
     slots: Vec<UnsafeCell<T>>,
 }
@@ -34,6 +40,8 @@ pub struct Scratch {
     pub c: Vec<f32>,
     pub idx: Vec<u32>,
     pub d2: Vec<f32>,
+    /// The last nearest-anchor block (reset per task).
+    pub nearest: NearestCache,
 }
 
 impl Scratch {
@@ -44,6 +52,7 @@ impl Scratch {
             c: vec![0.0; floats],
             idx: vec![0; neighbors],
             d2: vec![0.0; neighbors],
+            nearest: NearestCache::new(NEAREST_BLOCK),
         }
     }
 }

@@ -134,3 +134,65 @@ fn random_shapes_and_sizes_build_and_match() {
         check(&pts, &queries, 1 + case % 20);
     }
 }
+
+#[test]
+fn block_cached_nearest_in_shared_geometry_is_exact() {
+    use hdvpd_runtime::neighbors::NearestCache;
+    let mut rng = SplitMix64::new(17);
+    // Random volume, a thin surface with a dense cluster (blocks overflowing the
+    // cache), all-equal points, and a cluster with far outliers.
+    let mut clouds = vec![uniform(&mut rng, 4000, -1.0, 1.0)];
+    let mut surface: Vec<[f32; 3]> = (0..6000)
+        .map(|_| {
+            [
+                rng.next_f64() as f32,
+                rng.next_f64() as f32,
+                0.01 * rng.next_f64() as f32,
+            ]
+        })
+        .collect();
+    surface.extend(uniform(&mut rng, 3000, 0.4, 0.41));
+    clouds.push(surface);
+    clouds.push(vec![[0.3, -0.2, 1.0]; 500]);
+    let mut outliers = uniform(&mut rng, 3000, 0.0, 1e-3);
+    outliers.extend([[1000.0, 1000.0, 1000.0], [-500.0, 0.0, 20.0]]);
+    clouds.push(outliers);
+    for (c, pts) in clouds.iter().enumerate() {
+        let mut grid = KnnGrid::with_capacity(pts.len());
+        grid.build(pts).unwrap();
+        let anchors: Vec<[f32; 3]> = pts.iter().step_by(4).copied().collect();
+        let mut plain = KnnGrid::with_occupancy(anchors.len(), 2.0);
+        plain.build(&anchors).unwrap();
+        let mut like = KnnGrid::with_cells(anchors.len(), 2.0, 8 * pts.len());
+        assert!(
+            like.build_like(&anchors, &grid).unwrap(),
+            "cloud {c}: same geometry"
+        );
+        let mut cache = NearestCache::new(64);
+        // Queries in the point grid's order (the runtime's case), then random ones,
+        // far outside ones and exact duplicates of points.
+        let mut queries: Vec<[f32; 3]> =
+            grid.cell_order().iter().map(|&i| pts[i as usize]).collect();
+        queries.extend(uniform(&mut rng, 500, -1.5, 1.5));
+        queries.extend([[5000.0, 0.0, 0.0], [0.3, -0.2, 1.0]]);
+        for q in &queries {
+            assert_eq!(
+                like.nearest_cached(*q, &mut cache),
+                plain.nearest(*q),
+                "cloud {c} query {q:?}"
+            );
+        }
+        // Rebuilt on moved points: after a reset the cache is exact again.
+        let moved: Vec<[f32; 3]> = anchors.iter().map(|p| [p[0] + 0.01, p[1], p[2]]).collect();
+        plain.build(&moved).unwrap();
+        like.build_like(&moved, &grid).unwrap();
+        cache.reset();
+        for q in queries.iter().take(400) {
+            assert_eq!(
+                like.nearest_cached(*q, &mut cache),
+                plain.nearest(*q),
+                "cloud {c} moved"
+            );
+        }
+    }
+}

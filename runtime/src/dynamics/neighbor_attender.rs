@@ -72,7 +72,8 @@ impl NaBuffers {
     pub fn new(capacity: usize, max_anchors: usize, width: usize) -> Self {
         NaBuffers {
             grid: KnnGrid::with_capacity(capacity),
-            anchor_grid: KnnGrid::with_occupancy(max_anchors, 2.0),
+            // In the point grid's cell geometry: its cell budget.
+            anchor_grid: KnnGrid::with_cells(max_anchors, 2.0, 8 * capacity),
             anchor_pos: vec![[0.0; 3]; max_anchors],
             point_term: vec![0.0; capacity * width],
             anchor_term: vec![0.0; max_anchors * width],
@@ -158,7 +159,9 @@ impl NeighborAttender {
     /// `out = NA(x, h)`: `x` `[P]`, `h` `[P, Din]`, `out` `[P, Dout]`; `anchors`
     /// distinct point indices, listed in the order of their ids; `ids[i]` is point
     /// i's index in the caller's numbering, which breaks distance ties (SPEC: "ties
-    /// broken by index") when points are stored permuted.
+    /// broken by index") when points are stored permuted. `grid`: a grid over `x`
+    /// with these ids if the caller has one (see
+    /// [`KnnGrid::renumber_in_cell_order`]); else the layer builds its own.
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
@@ -170,19 +173,29 @@ impl NeighborAttender {
         out: &mut [f32],
         bufs: &mut NaBuffers,
         scratch: &PerThread<Scratch>,
+        grid: Option<&KnnGrid>,
     ) -> Result<(), InputError> {
         let (p, d, din) = (x.len(), self.width, self.din);
         let r = anchors.len();
-        bufs.grid.build_with_ids(x, Some(ids))?;
+        let grid = match grid {
+            Some(g) => {
+                debug_assert_eq!(g.len(), p);
+                g
+            }
+            None => {
+                bufs.grid.build_with_ids(x, Some(ids))?;
+                &bufs.grid
+            }
+        };
         for (slot, &a) in bufs.anchor_pos[..r].iter_mut().zip(anchors) {
             *slot = x[a as usize];
         }
-        bufs.anchor_grid.build(&bufs.anchor_pos[..r])?;
+        bufs.anchor_grid.build_like(&bufs.anchor_pos[..r], grid)?;
         for (slot, &a) in anchors.iter().enumerate() {
             bufs.anchor_slot[a as usize] = slot as u32;
         }
         let mut next = 0;
-        for &pt in bufs.grid.cell_order() {
+        for &pt in grid.cell_order() {
             let slot = std::mem::replace(&mut bufs.anchor_slot[pt as usize], u32::MAX);
             if slot != u32::MAX {
                 bufs.order[next] = slot;
@@ -211,7 +224,7 @@ impl NeighborAttender {
         let ew = EDGE_GEOMETRY + din;
         {
             let at = SharedMut::new(&mut bufs.anchor_term[..r * d]);
-            let (grid, point_term, order) = (&bufs.grid, &bufs.point_term, &bufs.order);
+            let (point_term, order) = (&bufs.point_term, &bufs.order);
             pool.run(r.div_ceil(ANCHOR_TILE), &|t, thread| {
                 let (a0, a1) = (t * ANCHOR_TILE, ((t + 1) * ANCHOR_TILE).min(r));
                 let s = unsafe { scratch.get(thread) };
@@ -239,29 +252,46 @@ impl NeighborAttender {
             });
         }
 
+        // Stage 2b: every point's nearest anchor, queried in the point grid's cell
+        // order so that the points of a cell share one gathered block of anchors.
+        {
+            let near = SharedMut::new(&mut bufs.nearest[..p]);
+            let (agrid, cells) = (&bufs.anchor_grid, grid.cell_order());
+            pool.run(p.div_ceil(TILE), &|t, thread| {
+                let s = unsafe { scratch.get(thread) };
+                // The anchor grid was rebuilt for this call: no stale block.
+                s.nearest.reset();
+                for &pt in &cells[t * TILE..((t + 1) * TILE).min(p)] {
+                    let pt = pt as usize;
+                    let (a, _) = agrid
+                        .nearest_cached(x[pt], &mut s.nearest)
+                        .expect("anchors are non-empty");
+                    // SAFETY: each point appears once in the cell order.
+                    unsafe { near.range(pt, pt + 1)[0] = a };
+                }
+            });
+        }
+
         // Stage 3: per point tile — nearest anchor, update MLP (+ residual).
         let residual = self.din == self.dout;
         let dout = self.dout;
         {
             let outs = SharedMut::new(&mut out[..p * dout]);
-            let near = SharedMut::new(&mut bufs.nearest[..p]);
-            let (agrid, aterm) = (&bufs.anchor_grid, &bufs.anchor_term);
+            let (near, aterm) = (&bufs.nearest[..p], &bufs.anchor_term);
             pool.run(p.div_ceil(TILE), &|t, thread| {
                 let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(p));
                 let s = unsafe { scratch.get(thread) };
                 let hid = &mut s.a[..(r1 - r0) * d];
                 self.update_h
                     .matmul(&h[r0 * din..r1 * din], hid, Accum::Replace);
-                let nr = unsafe { near.range(r0, r1) };
                 add_anchor_terms(
                     hid,
                     &x[r0..r1],
                     x,
                     anchors,
-                    agrid,
                     aterm,
                     &self.update_offset,
-                    nr,
+                    &near[r0..r1],
                 );
                 bias_activation(hid, &self.update_h.b, Activation::Gelu);
                 let o = unsafe { outs.range(r0 * dout, r1 * dout) };
@@ -345,8 +375,8 @@ fn anchor_aggregate(
     }
 }
 
-/// Stage 3's per-point part: nearest anchor a(p) (into `nearest`), then
-/// `row += f'_a·U_f + (x_p − x_a)·U_r` for each row of a point tile.
+/// Stage 3's per-point part: `row += f'_a·U_f + (x_p − x_a)·U_r` with a = a(p),
+/// the point's nearest anchor, for each row of a point tile.
 #[multiversion::multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512vl+fma",
     "x86_64+avx2+fma",
@@ -358,15 +388,12 @@ fn add_anchor_terms(
     tile_x: &[[f32; 3]],
     x: &[[f32; 3]],
     anchors: &[u32],
-    agrid: &KnnGrid,
     aterm: &[f32],
     update_offset: &[f32],
-    nearest: &mut [u32],
+    nearest: &[u32],
 ) {
     let d = update_offset.len() / 3;
-    for ((row, xp), n) in hid.chunks_exact_mut(d).zip(tile_x).zip(nearest.iter_mut()) {
-        let (a, _) = agrid.nearest(*xp).expect("anchors are non-empty");
-        *n = a;
+    for ((row, xp), &a) in hid.chunks_exact_mut(d).zip(tile_x).zip(nearest) {
         let xa = x[anchors[a as usize] as usize];
         let off = [xp[0] - xa[0], xp[1] - xa[1], xp[2] - xa[2]];
         let term = &aterm[a as usize * d..(a as usize + 1) * d];

@@ -5,6 +5,7 @@ use crate::config::{ModelConfig, Variant, KINEMATIC_INPUT, KINEMATIC_PARTICLES, 
 use crate::error::{Error, InputError};
 use crate::kernels::activation::fast_tanh;
 use crate::kernels::{Activation, MatmulPrecision, TILE};
+use crate::neighbors::KnnGrid;
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::rng::{sample_without_replacement, SplitMix64};
 use crate::scratch::{PerThread, Scratch};
@@ -90,6 +91,8 @@ pub struct Runtime {
     sorted_f: [Vec<f32>; 2],
     trunk_ids: Vec<u32>,
     sample_scratch: Vec<u32>,
+    /// Per input state: the grid that sorts it, then its step NA's grid.
+    sort_grids: [KnnGrid; 2],
     /// Seconds spent per stage in the last step (see [`STAGES`]).
     stage_seconds: [f64; 7],
     precision: MatmulPrecision,
@@ -165,6 +168,10 @@ impl Runtime {
             sorted_f: [vec![0.0; capacity * f], vec![0.0; capacity * f]],
             trunk_ids: vec![0; m],
             sample_scratch: vec![0; m],
+            sort_grids: [
+                KnnGrid::with_capacity(capacity),
+                KnnGrid::with_capacity(capacity),
+            ],
             stage_seconds: [0.0; 7],
             precision: MatmulPrecision::F32,
             config,
@@ -388,9 +395,26 @@ impl Runtime {
     fn sort_spatially(&mut self, input: &StepInput<'_>, n: usize) -> Result<(), InputError> {
         let f = self.config.feature_dim;
         let states = [(input.x_prev, input.f_prev), (input.x_last, input.f_last)];
+        // Both grids at once (one per thread); each is then re-indexed for the sorted
+        // points and serves as its step's Neighbor-Attender grid (no second build).
+        {
+            let grids = SharedMut::new(&mut self.sort_grids[..]);
+            let mut errors: [Option<InputError>; 2] = [None, None];
+            let errs = SharedMut::new(&mut errors[..]);
+            self.pool.run(2, &|t, _| {
+                // SAFETY: task t owns grid t and error slot t.
+                let g = unsafe { &mut grids.range(t, t + 1)[0] };
+                if let Err(e) = g.build(states[t].0) {
+                    unsafe { errs.range(t, t + 1)[0] = Some(e) };
+                }
+            });
+            if let Some(e) = errors.into_iter().flatten().next() {
+                return Err(e);
+            }
+        }
         for (t, (x, feats)) in states.into_iter().enumerate() {
-            self.na.grid.build(x)?;
-            self.perm[t][..n].copy_from_slice(self.na.grid.cell_order());
+            self.perm[t][..n].copy_from_slice(self.sort_grids[t].cell_order());
+            self.sort_grids[t].renumber_in_cell_order();
             for (i, &o) in self.perm[t][..n].iter().enumerate() {
                 let o = o as usize;
                 self.inverse[t * n + o] = i as u32;
@@ -464,6 +488,7 @@ impl Runtime {
                     out,
                     &mut self.na,
                     &self.scratch,
+                    Some(&self.sort_grids[t]),
                 )?,
                 StepEncoder::Embed(lin) => {
                     let tokens_in = &self.token_in[..n * tf];
@@ -509,6 +534,7 @@ impl Runtime {
                 &mut self.tokens_alt[..m * d],
                 &mut self.na,
                 &self.scratch,
+                None,
             )?;
             &mut self.tokens_alt[..m * d]
         } else {

@@ -1,0 +1,61 @@
+//! Wall time of the Neighbor-Attender's searches on a table-top cloud, one thread:
+//! grid builds, 16-NN of every 4th point, and the nearest anchor of every point
+//! in grid order as the runtime issues them.
+//! `cargo run --release -p hdvpd-runtime --example knn_timing -- 262144`
+use hdvpd_runtime::neighbors::KnnGrid;
+use hdvpd_runtime::synthetic::table_scene;
+use std::time::Instant;
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn main() {
+    let n: usize = std::env::args()
+        .nth(1)
+        .map_or(262144, |s| s.parse().unwrap());
+    let s = table_scene(n, 1, 2);
+    let pts = &s.x_last;
+    // Points per occupied cell of the point grid (default: the runtime's).
+    let occupancy: f32 = std::env::args()
+        .nth(2)
+        .map_or(hdvpd_runtime::neighbors::DEFAULT_OCCUPANCY, |s| {
+            s.parse().unwrap()
+        });
+    let mut grid = KnnGrid::with_occupancy(n, occupancy);
+    let anchors: Vec<[f32; 3]> = pts.iter().step_by(4).copied().collect();
+    let mut agrid = KnnGrid::with_occupancy(anchors.len(), 2.0);
+    let t = Instant::now();
+    grid.build(pts).unwrap();
+    let build_points = ms(t);
+    let t = Instant::now();
+    agrid.build(&anchors).unwrap();
+    let build_anchors = ms(t);
+    let (mut idx, mut d2) = ([0u32; 16], [0f32; 16]);
+    let mut acc = 0u64;
+    let t = Instant::now();
+    for q in grid.cell_order().iter().step_by(4) {
+        acc += grid.knn(pts[*q as usize], 16, &mut idx, &mut d2) as u64 + idx[15] as u64;
+    }
+    let knn16 = ms(t);
+    let t = Instant::now();
+    for q in grid.cell_order().iter().step_by(4) {
+        acc += grid.knn(pts[*q as usize], 1, &mut idx, &mut d2) as u64 + idx[0] as u64;
+    }
+    let knn1 = ms(t);
+    let t = Instant::now();
+    for q in grid.cell_order().iter().step_by(4) {
+        acc += grid.knn(pts[*q as usize], 4, &mut idx, &mut d2) as u64 + idx[0] as u64;
+    }
+    let knn4 = ms(t);
+    let t = Instant::now();
+    for q in grid.cell_order() {
+        acc += agrid.nearest(pts[*q as usize]).unwrap().0 as u64;
+    }
+    let plain = ms(t);
+    println!(
+        "{n} points (occupancy {occupancy}): build {build_points:.1} + {build_anchors:.1} ms, 16-NN ×{} {knn16:.1} ms (same queries 1-NN {knn1:.1}, 4-NN {knn4:.1}), \
+         nearest ×{n} {plain:.1} ms ({acc})",
+        anchors.len()
+    );
+}
