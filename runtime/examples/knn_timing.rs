@@ -2,7 +2,7 @@
 //! grid builds, 16-NN of every 4th point, and the nearest anchor of every point
 //! in grid order as the runtime issues them.
 //! `cargo run --release -p hdvpd-runtime --example knn_timing -- 262144`
-use hdvpd_runtime::neighbors::KnnGrid;
+use hdvpd_runtime::neighbors::{KnnGrid, NearestCache};
 use hdvpd_runtime::synthetic::table_scene;
 use std::time::Instant;
 
@@ -53,9 +53,30 @@ fn main() {
         acc += agrid.nearest(pts[*q as usize]).unwrap().0 as u64;
     }
     let plain = ms(t);
+    // The runtime's way: anchors as members of the point grid, block-cached
+    // queries in cell order, the anchor grid for what a block cannot prove.
+    let mut member = vec![u32::MAX; n];
+    for (slot, i) in (0..n).step_by(4).enumerate() {
+        member[i] = slot as u32;
+    }
+    let member: Vec<u32> = grid
+        .cell_order()
+        .iter()
+        .map(|&i| member[i as usize])
+        .collect();
+    let mut cache = NearestCache::new(1024);
+    let t = Instant::now();
+    for q in grid.cell_order() {
+        let q = pts[*q as usize];
+        let a = grid
+            .nearest_member_cached(q, &member, &mut cache)
+            .or_else(|| agrid.nearest(q));
+        acc += a.unwrap().0 as u64;
+    }
+    let cached = ms(t);
     println!(
         "{n} points (occupancy {occupancy}): build {build_points:.1} + {build_anchors:.1} ms, 16-NN ×{} {knn16:.1} ms (same queries 1-NN {knn1:.1}, 4-NN {knn4:.1}), \
-         nearest ×{n} {plain:.1} ms ({acc})",
+         nearest ×{n} {plain:.1} ms, block-cached {cached:.1} ms ({acc})",
         anchors.len()
     );
 }

@@ -59,13 +59,7 @@ impl KnnGrid {
     /// As [`KnnGrid::with_capacity`], aiming at `occupancy` points per occupied cell
     /// (≈ k/2 for k-NN queries; ~2 for nearest-point queries).
     pub fn with_occupancy(max_points: usize, occupancy: f32) -> Self {
-        Self::with_cells(max_points, occupancy, 8 * max_points)
-    }
-
-    /// As [`KnnGrid::with_occupancy`] with room for `max_cells` cells (a grid built
-    /// in another grid's geometry needs that grid's cell budget).
-    pub fn with_cells(max_points: usize, occupancy: f32, max_cells: usize) -> Self {
-        let max_cells = max_cells.max(8);
+        let max_cells = (8 * max_points).max(8);
         KnnGrid {
             max_points,
             occupancy: occupancy.max(1.0),

@@ -5,9 +5,9 @@ use std::cell::UnsafeCell;
 
 use crate::neighbors::NearestCache;
 
-/// Candidates a nearest-point block may hold (27 cells of ~1 anchor each, with room
-/// for dense regions; larger blocks take the plain query).
-const NEAREST_BLOCK: usize = 256;
+/// Points a nearest-anchor block may scan (27 cells of ~4 points, with room for
+/// dense regions; larger blocks take the plain query).
+const NEAREST_BLOCK: usize = 1024;
 
 pub struct PerThread<T> {
     slots: Vec<UnsafeCell<T>>,

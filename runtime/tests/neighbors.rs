@@ -136,7 +136,7 @@ fn random_shapes_and_sizes_build_and_match() {
 }
 
 #[test]
-fn block_cached_nearest_in_shared_geometry_is_exact() {
+fn block_cached_nearest_member_is_exact() {
     use hdvpd_runtime::neighbors::NearestCache;
     let mut rng = SplitMix64::new(17);
     // Random volume, a thin surface with a dense cluster (blocks overflowing the
@@ -160,14 +160,21 @@ fn block_cached_nearest_in_shared_geometry_is_exact() {
     for (c, pts) in clouds.iter().enumerate() {
         let mut grid = KnnGrid::with_capacity(pts.len());
         grid.build(pts).unwrap();
-        let anchors: Vec<[f32; 3]> = pts.iter().step_by(4).copied().collect();
-        let mut plain = KnnGrid::with_occupancy(anchors.len(), 2.0);
-        plain.build(&anchors).unwrap();
-        let mut like = KnnGrid::with_cells(anchors.len(), 2.0, 8 * pts.len());
-        assert!(
-            like.build_like(&anchors, &grid).unwrap(),
-            "cloud {c}: same geometry"
-        );
+        // Every 4th point is a member, ids in point order (like anchor slots), then
+        // looked up per slot of the cell order.
+        let mut member = vec![u32::MAX; pts.len()];
+        let mut subset = Vec::new();
+        for i in (0..pts.len()).step_by(4) {
+            member[i] = subset.len() as u32;
+            subset.push(pts[i]);
+        }
+        let member: Vec<u32> = grid
+            .cell_order()
+            .iter()
+            .map(|&i| member[i as usize])
+            .collect();
+        let mut plain = KnnGrid::with_occupancy(subset.len(), 2.0);
+        plain.build(&subset).unwrap();
         let mut cache = NearestCache::new(64);
         // Queries in the point grid's order (the runtime's case), then random ones,
         // far outside ones and exact duplicates of points.
@@ -175,23 +182,17 @@ fn block_cached_nearest_in_shared_geometry_is_exact() {
             grid.cell_order().iter().map(|&i| pts[i as usize]).collect();
         queries.extend(uniform(&mut rng, 500, -1.5, 1.5));
         queries.extend([[5000.0, 0.0, 0.0], [0.3, -0.2, 1.0]]);
+        let mut answered = 0;
         for q in &queries {
-            assert_eq!(
-                like.nearest_cached(*q, &mut cache),
-                plain.nearest(*q),
-                "cloud {c} query {q:?}"
-            );
+            if let Some(got) = grid.nearest_member_cached(*q, &member, &mut cache) {
+                assert_eq!(Some(got), plain.nearest(*q), "cloud {c} query {q:?}");
+                answered += 1;
+            }
         }
-        // Rebuilt on moved points: after a reset the cache is exact again.
-        let moved: Vec<[f32; 3]> = anchors.iter().map(|p| [p[0] + 0.01, p[1], p[2]]).collect();
-        plain.build(&moved).unwrap();
-        like.build_like(&moved, &grid).unwrap();
-        cache.reset();
-        for q in queries.iter().take(400) {
-            assert_eq!(
-                like.nearest_cached(*q, &mut cache),
-                plain.nearest(*q),
-                "cloud {c} moved"
+        if c < 2 {
+            assert!(
+                answered * 2 > queries.len(),
+                "cloud {c}: blocks answered {answered}"
             );
         }
     }

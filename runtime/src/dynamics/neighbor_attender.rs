@@ -63,6 +63,8 @@ pub struct NaBuffers {
     pub nearest: Vec<u32>,
     /// Anchor-list position of each point, or `u32::MAX` (marker for `order`).
     anchor_slot: Vec<u32>,
+    /// The same per slot of the point grid's cell order (blocks read it in order).
+    slot_anchor: Vec<u32>,
     /// Anchor-list positions in grid cell order: the edge stage walks anchors in
     /// space, so the rows its neighbours gather are still in cache.
     order: Vec<u32>,
@@ -72,13 +74,13 @@ impl NaBuffers {
     pub fn new(capacity: usize, max_anchors: usize, width: usize) -> Self {
         NaBuffers {
             grid: KnnGrid::with_capacity(capacity),
-            // In the point grid's cell geometry: its cell budget.
-            anchor_grid: KnnGrid::with_cells(max_anchors, 2.0, 8 * capacity),
+            anchor_grid: KnnGrid::with_occupancy(max_anchors, 2.0),
             anchor_pos: vec![[0.0; 3]; max_anchors],
             point_term: vec![0.0; capacity * width],
             anchor_term: vec![0.0; max_anchors * width],
             nearest: vec![0; capacity],
             anchor_slot: vec![u32::MAX; capacity],
+            slot_anchor: vec![u32::MAX; capacity],
             order: vec![0; max_anchors],
         }
     }
@@ -190,13 +192,14 @@ impl NeighborAttender {
         for (slot, &a) in bufs.anchor_pos[..r].iter_mut().zip(anchors) {
             *slot = x[a as usize];
         }
-        bufs.anchor_grid.build_like(&bufs.anchor_pos[..r], grid)?;
+        bufs.anchor_grid.build(&bufs.anchor_pos[..r])?;
         for (slot, &a) in anchors.iter().enumerate() {
             bufs.anchor_slot[a as usize] = slot as u32;
         }
         let mut next = 0;
-        for &pt in grid.cell_order() {
+        for (s, &pt) in grid.cell_order().iter().enumerate() {
             let slot = std::mem::replace(&mut bufs.anchor_slot[pt as usize], u32::MAX);
+            bufs.slot_anchor[s] = slot;
             if slot != u32::MAX {
                 bufs.order[next] = slot;
                 next += 1;
@@ -252,19 +255,22 @@ impl NeighborAttender {
             });
         }
 
-        // Stage 2b: every point's nearest anchor, queried in the point grid's cell
-        // order so that the points of a cell share one gathered block of anchors.
+        // Stage 2b: every point's nearest anchor, in the point grid's cell order so
+        // that the points of a cell share one gathered block of anchors (the anchor
+        // grid answers what a block cannot prove).
         {
             let near = SharedMut::new(&mut bufs.nearest[..p]);
-            let (agrid, cells) = (&bufs.anchor_grid, grid.cell_order());
+            let (agrid, cells, member) =
+                (&bufs.anchor_grid, grid.cell_order(), &bufs.slot_anchor[..p]);
             pool.run(p.div_ceil(TILE), &|t, thread| {
                 let s = unsafe { scratch.get(thread) };
-                // The anchor grid was rebuilt for this call: no stale block.
+                // The grids were rebuilt for this call: no stale block.
                 s.nearest.reset();
                 for &pt in &cells[t * TILE..((t + 1) * TILE).min(p)] {
                     let pt = pt as usize;
-                    let (a, _) = agrid
-                        .nearest_cached(x[pt], &mut s.nearest)
+                    let (a, _) = grid
+                        .nearest_member_cached(x[pt], member, &mut s.nearest)
+                        .or_else(|| agrid.nearest(x[pt]))
                         .expect("anchors are non-empty");
                     // SAFETY: each point appears once in the cell order.
                     unsafe { near.range(pt, pt + 1)[0] = a };
