@@ -6,6 +6,9 @@ use std::time::Instant;
 fn main() {
     println!("amx available: {}", amx::available());
     for &(rows, k, n) in &[
+        (16, 32, 32),
+        (16, 64, 64),
+        (16, 256, 256),
         (256, 64, 128),
         (256, 128, 64),
         (256, 64, 32),

@@ -163,11 +163,9 @@ pub fn matmul(x: &[f32], w: &PackedBf16, out: &mut [f32], add: bool) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
 unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, add: bool) {
-    use std::arch::asm;
     let (k, n, kp) = (w.k, w.n, w.kp);
     let ksteps = kp / 32;
-    let cfg = TileConfig::full();
-    asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack));
+    configure_tiles();
     // 32 rows of x in bf16, k padded with zeros; rows past the end stay zero.
     let mut a_buf = std::mem::MaybeUninit::<[u16; 32 * MAX_K]>::uninit();
     // SAFETY: every element of the first 32·kp is written below before a tile load.
@@ -239,7 +237,26 @@ unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, 
             }
         }
     }
-    asm!("tilerelease", options(nostack, nomem));
+}
+
+thread_local! {
+    /// Whether this thread has loaded the tile configuration.
+    static CONFIGURED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Loads the (one, fixed) tile configuration once per thread. `ldtilecfg` +
+/// `tilerelease` per call cost ~700 cycles — more than a 16×32×32 product (the
+/// encoder's Winograd GEMMs make ~40 k such calls per layer) — so the configuration
+/// stays loaded; the OS saves and restores tile state with the thread's other
+/// registers. Nothing else in the process uses AMX.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn configure_tiles() {
+    if !CONFIGURED.get() {
+        let cfg = TileConfig::full();
+        std::arch::asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack));
+        CONFIGURED.set(true);
+    }
 }
 
 /// C (32 × 32 at `c_ptr`, row stride `c_stride` bytes) {=, +=} A (32 rows at `a`,
