@@ -31,6 +31,10 @@ fn main() {
     let t = Instant::now();
     agrid.build(&anchors).unwrap();
     let build_anchors = ms(t);
+    // A rebuild of the same grid starts from the last cell edge (the runtime's case).
+    let t = Instant::now();
+    grid.build(pts).unwrap();
+    let rebuild_points = ms(t);
     let (mut idx, mut d2) = ([0u32; 16], [0f32; 16]);
     let mut acc = 0u64;
     let t = Instant::now();
@@ -75,7 +79,7 @@ fn main() {
     }
     let cached = ms(t);
     println!(
-        "{n} points (occupancy {occupancy}): build {build_points:.1} + {build_anchors:.1} ms, 16-NN ×{} {knn16:.1} ms (same queries 1-NN {knn1:.1}, 4-NN {knn4:.1}), \
+        "{n} points (occupancy {occupancy}): build {build_points:.1} (rebuild {rebuild_points:.1}) + {build_anchors:.1} ms, 16-NN ×{} {knn16:.1} ms (same queries 1-NN {knn1:.1}, 4-NN {knn4:.1}), \
          nearest ×{n} {plain:.1} ms, block-cached {cached:.1} ms ({acc})",
         anchors.len()
     );

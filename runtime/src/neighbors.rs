@@ -48,6 +48,8 @@ pub struct KnnGrid {
     /// Tie-break key per sorted slot: the point's index, or the caller's id for it.
     sorted_tie: Vec<u32>,
     point_cell: Vec<u32>,
+    /// Cell edge of the last build (the next build's first guess).
+    last_cell: Option<f32>,
 }
 
 impl KnnGrid {
@@ -76,6 +78,7 @@ impl KnnGrid {
             sorted_index: vec![0; max_points],
             sorted_tie: vec![0; max_points],
             point_cell: vec![0; max_points],
+            last_cell: None,
         }
     }
 
@@ -139,21 +142,36 @@ impl KnnGrid {
         let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
         self.origin = lo;
         let budget = (8 * n).min(self.max_cells);
-        let mut cell = smallest_cell(extent, budget);
+        let smallest = smallest_cell(extent, budget);
+        // Start from the last build's cell edge when it is usable: consecutive
+        // builds of one grid see similar clouds (the same scene a step later), and
+        // each adaptation round below is a full counting pass. Exactness does not
+        // depend on the cell size, only speed.
+        let mut cell = match self.last_cell {
+            Some(h) if h > smallest => h,
+            _ => smallest,
+        };
         self.set_cell(cell, extent, budget);
+        let mut occupied = self.count_cells(points);
+        if cell > smallest && (n as f32 / occupied.max(1) as f32) > 2.5 * self.occupancy {
+            // The hint is far too coarse for this cloud: adapt from the bottom.
+            cell = smallest;
+            self.set_cell(cell, extent, budget);
+            occupied = self.count_cells(points);
+        }
         // Grow cells until occupied cells hold ~TARGET points: a 16-NN query then
         // usually ends after the first ring (27 cells). Occupancy grows like h² on
         // surfaces and h³ in volumes; the square root is the cautious step.
         for _ in 0..4 {
-            let occupied = self.count_cells(points);
             let mean = n as f32 / occupied.max(1) as f32;
             if mean >= self.occupancy * 0.6 {
                 break;
             }
             cell = self.cell * (self.occupancy / mean).sqrt();
             self.set_cell(cell, extent, budget);
+            occupied = self.count_cells(points);
         }
-        self.count_cells(points);
+        self.last_cell = Some(self.cell);
         self.scatter(points, ids);
         Ok(())
     }
