@@ -40,6 +40,9 @@ pub struct Winograd3x3 {
 pub struct WinogradScratch {
     v: Vec<f32>,
     m: Vec<f32>,
+    /// One tile's 2×2 output pixels (`cout` ≤ 512 each), reused by every tile: a
+    /// zeroed stack array per task cost a measurable memset.
+    y: [[[f32; 512]; 2]; 2],
 }
 
 impl WinogradScratch {
@@ -47,6 +50,7 @@ impl WinogradScratch {
         WinogradScratch {
             v: vec![0.0; 16 * CHUNK * max_cin],
             m: vec![0.0; 16 * CHUNK * (max_cout.div_ceil(16) * 16)],
+            y: [[[0.0; 512]; 2]; 2],
         }
     }
 }
@@ -258,7 +262,7 @@ impl Winograd3x3 {
         }
         // Output transform Y = Aᵀ M A, bias, ReLU, emit the 2×2 pixels.
         let cout = self.cout;
-        let mut y = [[[0f32; 512]; 2]; 2];
+        let y = &mut s.y;
         assert!(cout <= 512);
         for t in 0..n {
             let mrow: [&[f32]; 16] = std::array::from_fn(|xi| {
@@ -268,7 +272,7 @@ impl Winograd3x3 {
             #[cfg(target_arch = "x86_64")]
             let done = self.simd && {
                 let src: [*const f32; 16] = std::array::from_fn(|xi| mrow[xi].as_ptr());
-                let [[y00, y01], [y10, y11]] = &mut y;
+                let [[y00, y01], [y10, y11]] = &mut *y;
                 let dst = [
                     y00.as_mut_ptr(),
                     y01.as_mut_ptr(),
