@@ -179,18 +179,13 @@ impl Runtime {
     }
 
     /// Chooses the arithmetic of the weight matmuls (default f32, the reference).
-    /// `Bf16` runs them on AMX tiles with bf16 operands and f32 accumulation — about
-    /// 2× faster per step on Sapphire Rapids, within the bf16 tolerance stated in
-    /// docs/model.md — and is an error where the CPU or OS has no AMX. Set-up time:
-    /// packs the bf16 weights once.
+    /// `Bf16` runs them on AMX tiles with bf16 operands and f32 accumulation (the
+    /// matmuls ~3× faster, the whole step ~10 % on Sapphire Rapids: the rest of the
+    /// step is neighbour search and element-wise work), within the bf16 tolerance
+    /// stated in docs/model.md; an error where the CPU or OS has no AMX. Set-up
+    /// time: packs the bf16 weights once.
     pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<(), Error> {
-        if !p.available() {
-            return Err(Error::Unsupported(format!(
-                "{} matmuls need Intel AMX-BF16 (Sapphire Rapids or later, Linux), \
-                 which this machine does not offer; use f32",
-                p.name()
-            )));
-        }
+        p.require()?;
         let ok = match &mut self.network {
             Network::Attention(net) => net.set_precision(p),
             Network::Gnn(net, _) => net.set_precision(p),

@@ -90,13 +90,7 @@ impl Encoder {
     /// layer and the 1×1 output conv stay f32). `Bf16` runs them on AMX tiles and is
     /// an error where the CPU has none. Set-up time only.
     pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<(), Error> {
-        if !p.available() {
-            return Err(Error::Unsupported(format!(
-                "{} matmuls need Intel AMX-BF16 (Sapphire Rapids or later, Linux), \
-                 which this machine does not offer; use f32",
-                p.name()
-            )));
-        }
+        p.require()?;
         let ok = self.unet.set_precision(p);
         debug_assert!(ok, "availability was checked");
         Ok(())

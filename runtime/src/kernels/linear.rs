@@ -8,6 +8,7 @@ use faer::{Accum, MatMut, MatRef, Par};
 
 use super::activation::{bias_activation, Activation};
 use super::amx::{self, PackedBf16};
+use crate::error::Error;
 
 /// Arithmetic of the weight matmuls.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -26,6 +27,18 @@ impl MatmulPrecision {
             MatmulPrecision::F32 => true,
             MatmulPrecision::Bf16 => amx::available(),
         }
+    }
+
+    /// `Ok` where this precision runs here, else the error to show the user.
+    pub fn require(self) -> Result<(), Error> {
+        if self.available() {
+            return Ok(());
+        }
+        Err(Error::Unsupported(format!(
+            "{} matmuls need Intel AMX-BF16 (Sapphire Rapids or later, Linux), which \
+             this machine does not offer; use f32",
+            self.name()
+        )))
     }
 
     pub fn name(self) -> &'static str {
