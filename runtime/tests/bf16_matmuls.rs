@@ -104,3 +104,18 @@ fn bf16_encode_matches_f32_within_bound() {
     // Measured 2.8e-4 (the Winograd GEMMs only; f32 accumulation).
     assert!(e < 2e-3, "encoder features: normalized error {e}");
 }
+
+#[test]
+fn layers_wider_than_the_amx_kernel_stay_f32() {
+    use hdvpd_runtime::kernels::Linear;
+    let mut wide = Linear::new(600, 8, vec![0.1; 600 * 8], vec![0.0; 8]);
+    assert!(!wide.set_precision(MatmulPrecision::Bf16));
+    assert_eq!(wide.precision(), MatmulPrecision::F32);
+    let mut narrow = Linear::new(64, 8, vec![0.1; 64 * 8], vec![0.0; 8]);
+    assert_eq!(
+        narrow.set_precision(MatmulPrecision::Bf16),
+        MatmulPrecision::Bf16.available()
+    );
+    assert!("f16".parse::<MatmulPrecision>().is_err());
+    assert_eq!("bf16".parse::<MatmulPrecision>(), Ok(MatmulPrecision::Bf16));
+}

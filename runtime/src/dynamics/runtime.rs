@@ -4,6 +4,7 @@
 use crate::config::{ModelConfig, Variant, KINEMATIC_INPUT, KINEMATIC_PARTICLES, SKELETON_STEPS};
 use crate::error::{Error, InputError};
 use crate::kernels::activation::fast_tanh;
+use crate::kernels::linear::too_wide;
 use crate::kernels::{Activation, MatmulPrecision, TILE};
 use crate::neighbors::KnnGrid;
 use crate::parallel::{SharedMut, ThreadPool};
@@ -191,7 +192,11 @@ impl Runtime {
             Network::Gnn(net, _) => net.set_precision(p),
         };
         let ok = ok && self.head.linear.set_precision(p);
-        debug_assert!(ok, "availability was checked");
+        if !ok {
+            // All back to the reference rather than a mixed network.
+            self.set_matmul_precision(MatmulPrecision::F32)?;
+            return Err(too_wide());
+        }
         self.precision = p;
         Ok(())
     }

@@ -11,6 +11,7 @@
 use super::observation::{depth_is_valid, Observation};
 use super::unet::UNet;
 use crate::error::{Error, InputError};
+use crate::kernels::linear::too_wide;
 use crate::kernels::MatmulPrecision;
 use crate::parallel::{for_each_chunk, ThreadPool};
 use crate::rng::{sample_without_replacement, SplitMix64};
@@ -91,8 +92,10 @@ impl Encoder {
     /// an error where the CPU has none. Set-up time only.
     pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<(), Error> {
         p.require()?;
-        let ok = self.unet.set_precision(p);
-        debug_assert!(ok, "availability was checked");
+        if !self.unet.set_precision(p) {
+            self.unet.set_precision(MatmulPrecision::F32);
+            return Err(too_wide());
+        }
         Ok(())
     }
 

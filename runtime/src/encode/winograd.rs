@@ -122,7 +122,7 @@ impl Winograd3x3 {
         match p {
             MatmulPrecision::F32 => self.amx = None,
             MatmulPrecision::Bf16 => {
-                if !amx::available() {
+                if !amx::available() || !amx::fits(self.cin) {
                     return false;
                 }
                 let cout_pad: usize = self.blocks.iter().map(|b| b.width).sum();

@@ -21,6 +21,11 @@ use std::sync::OnceLock;
 /// Largest K (after padding to 32) a packed weight may have.
 pub const MAX_K: usize = 512;
 
+/// Whether a matmul with this K fits the kernel (K padded to 32 ≤ [`MAX_K`]).
+pub fn fits(k: usize) -> bool {
+    k.div_ceil(32) * 32 <= MAX_K
+}
+
 /// Whether this CPU and OS run AMX-BF16 (checked once; requests the tile state).
 pub fn available() -> bool {
     static OK: OnceLock<bool> = OnceLock::new();

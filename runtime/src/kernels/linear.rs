@@ -49,6 +49,15 @@ impl MatmulPrecision {
     }
 }
 
+/// The error for a model with a layer wider than the AMX kernel takes.
+pub(crate) fn too_wide() -> Error {
+    Error::Unsupported(format!(
+        "a layer of this model has more than {} inputs, above the AMX kernel's limit; \
+         use f32 matmuls",
+        amx::MAX_K
+    ))
+}
+
 impl std::str::FromStr for MatmulPrecision {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
@@ -100,12 +109,13 @@ impl Linear {
     }
 
     /// Chooses the matmul arithmetic (packs the bf16 copy once; set-up time only).
-    /// `Bf16` on a CPU without AMX is refused: `false`, and the layer stays f32.
+    /// `Bf16` on a CPU without AMX, or with K above the AMX kernel's limit, is
+    /// refused: `false`, and the layer stays f32.
     pub fn set_precision(&mut self, precision: MatmulPrecision) -> bool {
         match precision {
             MatmulPrecision::F32 => self.packed = None,
             MatmulPrecision::Bf16 => {
-                if !amx::available() {
+                if !amx::available() || !amx::fits(self.input) {
                     return false;
                 }
                 if self.packed.is_none() {
