@@ -2,6 +2,7 @@
 //! (SPEC.md §2–3). `network` packs the layers, `runtime` owns the buffers and runs
 //! steps and rollouts.
 
+mod anchor_index;
 pub mod attention;
 pub mod flops;
 pub mod gnn;

@@ -16,6 +16,8 @@ use crate::error::InputError;
 use crate::kernels::activation::{bias_activation, gelu};
 use crate::kernels::{Activation, Linear, MatmulPrecision, TILE};
 use crate::neighbors::KnnGrid;
+
+use super::anchor_index::AnchorIndex;
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
@@ -52,36 +54,22 @@ pub struct NeighborAttender {
 
 /// Buffers of one NA layer for up to `capacity` points.
 pub struct NaBuffers {
-    pub grid: KnnGrid,
-    pub anchor_grid: KnnGrid,
-    anchor_pos: Vec<[f32; 3]>,
+    pub index: AnchorIndex,
     /// Per point: h_j·E + x_j(B−C), `[P, D]`.
     point_term: Vec<f32>,
     /// Per anchor: f'_a·U_f, `[r, D]`.
     anchor_term: Vec<f32>,
     /// Nearest anchor (position in the sorted anchor list) of every point.
     pub nearest: Vec<u32>,
-    /// Anchor-list position of each point, or `u32::MAX` (marker for `order`).
-    anchor_slot: Vec<u32>,
-    /// The same per slot of the point grid's cell order (blocks read it in order).
-    slot_anchor: Vec<u32>,
-    /// Anchor-list positions in grid cell order: the edge stage walks anchors in
-    /// space, so the rows its neighbours gather are still in cache.
-    order: Vec<u32>,
 }
 
 impl NaBuffers {
     pub fn new(capacity: usize, max_anchors: usize, width: usize) -> Self {
         NaBuffers {
-            grid: KnnGrid::with_capacity(capacity),
-            anchor_grid: KnnGrid::with_occupancy(max_anchors, 2.0),
-            anchor_pos: vec![[0.0; 3]; max_anchors],
+            index: AnchorIndex::new(capacity, max_anchors),
             point_term: vec![0.0; capacity * width],
             anchor_term: vec![0.0; max_anchors * width],
             nearest: vec![0; capacity],
-            anchor_slot: vec![u32::MAX; capacity],
-            slot_anchor: vec![u32::MAX; capacity],
-            order: vec![0; max_anchors],
         }
     }
 }
@@ -179,39 +167,26 @@ impl NeighborAttender {
     ) -> Result<(), InputError> {
         let (p, d, din) = (x.len(), self.width, self.din);
         let r = anchors.len();
-        let grid = match grid {
-            Some(g) => {
-                debug_assert_eq!(g.len(), p);
-                g
-            }
-            None => {
-                bufs.grid.build_with_ids(x, Some(ids))?;
-                &bufs.grid
-            }
-        };
-        for (slot, &a) in bufs.anchor_pos[..r].iter_mut().zip(anchors) {
-            *slot = x[a as usize];
-        }
-        bufs.anchor_grid.build(&bufs.anchor_pos[..r])?;
-        for (slot, &a) in anchors.iter().enumerate() {
-            bufs.anchor_slot[a as usize] = slot as u32;
-        }
-        let mut next = 0;
-        for (s, &pt) in grid.cell_order().iter().enumerate() {
-            let slot = std::mem::replace(&mut bufs.anchor_slot[pt as usize], u32::MAX);
-            bufs.slot_anchor[s] = slot;
-            if slot != u32::MAX {
-                bufs.order[next] = slot;
-                next += 1;
-            }
-        }
-        debug_assert_eq!(next, r);
 
-        // Stage 1: per-point edge term h_j·E + x_j(B−C).
+        // Task 0: the spatial index (grids, anchors in cell order), serial by
+        // nature; the other tasks meanwhile: stage 1, the per-point edge term
+        // h_j·E + x_j(B−C), which does not need the index.
         {
+            let mut failed: Option<InputError> = None;
+            let index = SharedMut::new(std::slice::from_mut(&mut bufs.index));
+            let fail = SharedMut::new(std::slice::from_mut(&mut failed));
             let pt = SharedMut::new(&mut bufs.point_term[..p * d]);
-            pool.run(p.div_ceil(TILE), &|t, _| {
-                let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(p));
+            pool.run(p.div_ceil(TILE) + 1, &|t, _| {
+                if t == 0 {
+                    // SAFETY: only task 0 touches the index and the error slot.
+                    let ix = unsafe { &mut index.range(0, 1)[0] };
+                    if let Err(e) = ix.prepare(x, ids, anchors, grid) {
+                        unsafe { fail.range(0, 1)[0] = Some(e) };
+                    }
+                    return;
+                }
+                let (r0, r1) = ((t - 1) * TILE, (t * TILE).min(p));
+                // SAFETY: tile t − 1 owns these rows of the edge term.
                 let o = unsafe { pt.range(r0 * d, r1 * d) };
                 self.edge_h
                     .matmul(&h[r0 * din..r1 * din], o, Accum::Replace);
@@ -219,7 +194,12 @@ impl NeighborAttender {
                     add_xw(row, xp, &self.edge_xj);
                 }
             });
+            if let Some(e) = failed {
+                return Err(e);
+            }
         }
+        let ix = &bufs.index;
+        let grid = grid.unwrap_or(&ix.grid);
 
         // Stage 2: per tile of anchors (in cell order) — kNN, logits, softmax, f'_i,
         // then f'_i·U_f, scattered to the anchors' rows.
@@ -227,7 +207,7 @@ impl NeighborAttender {
         let ew = EDGE_GEOMETRY + din;
         {
             let at = SharedMut::new(&mut bufs.anchor_term[..r * d]);
-            let (point_term, order) = (&bufs.point_term, &bufs.order);
+            let (point_term, order) = (&bufs.point_term, &ix.order);
             pool.run(r.div_ceil(ANCHOR_TILE), &|t, thread| {
                 let (a0, a1) = (t * ANCHOR_TILE, ((t + 1) * ANCHOR_TILE).min(r));
                 let s = unsafe { scratch.get(thread) };
@@ -260,8 +240,7 @@ impl NeighborAttender {
         // grid answers what a block cannot prove).
         {
             let near = SharedMut::new(&mut bufs.nearest[..p]);
-            let (agrid, cells, member) =
-                (&bufs.anchor_grid, grid.cell_order(), &bufs.slot_anchor[..p]);
+            let (agrid, cells, member) = (&ix.anchor_grid, grid.cell_order(), &ix.slot_anchor[..p]);
             pool.run(p.div_ceil(TILE), &|t, thread| {
                 let s = unsafe { scratch.get(thread) };
                 // The grids were rebuilt for this call: no stale block.
