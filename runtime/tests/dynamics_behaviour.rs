@@ -3,6 +3,7 @@
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
 use hdvpd_runtime::error::{Error, InputError};
+use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::synthetic::{table_scene, Scene};
 use hdvpd_runtime::Weights;
 
@@ -221,4 +222,43 @@ fn bad_inputs_are_typed_errors() {
         trunk: &t[1..],
     };
     expect_input_error(rt.step(&input(&s), c, &mut x, &mut fe), "anchors_trunk");
+}
+
+#[test]
+fn earlier_steps_on_other_clouds_do_not_change_the_bits() {
+    // The runtime keeps buffers (and its grids their last cell size) between steps;
+    // none of that may leak into the results: a warm runtime that has just stepped
+    // a denser and a sparser cloud gives the fresh runtime's bits.
+    let (w, s) = setup(1200);
+    let c = ModelConfig::preset(Preset::Small, Variant::Interlacer);
+    let dense = table_scene(1200, c.feature_dim, 5);
+    let mut sparse = table_scene(600, c.feature_dim, 6);
+    for p in sparse.x_prev.iter_mut().chain(sparse.x_last.iter_mut()) {
+        *p = [p[0] * 3.0, p[1] * 3.0, p[2]];
+    }
+    let squeeze = |v: &mut Vec<[f32; 3]>| {
+        v.iter_mut()
+            .for_each(|p| *p = [p[0] * 0.2, p[1] * 0.2, p[2]])
+    };
+    let mut dense = dense;
+    squeeze(&mut dense.x_prev);
+    squeeze(&mut dense.x_last);
+    for precision in [MatmulPrecision::F32, MatmulPrecision::Bf16] {
+        if !precision.available() {
+            continue;
+        }
+        let mut fresh = Runtime::new(&w, 1200, 2).unwrap();
+        fresh.set_matmul_precision(precision).unwrap();
+        let want = run(&mut fresh, &s, AnchorChoice::Seeded(9));
+        let mut warm = Runtime::new(&w, 1200, 2).unwrap();
+        warm.set_matmul_precision(precision).unwrap();
+        run(&mut warm, &dense, AnchorChoice::Seeded(1));
+        run(&mut warm, &sparse, AnchorChoice::Seeded(2));
+        let got = run(&mut warm, &s, AnchorChoice::Seeded(9));
+        assert_eq!(
+            bits(&got.0, &got.1),
+            bits(&want.0, &want.1),
+            "{precision:?}"
+        );
+    }
 }
