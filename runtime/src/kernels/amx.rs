@@ -281,65 +281,63 @@ unsafe fn block_32x32(
 ) {
     use std::arch::asm;
     let kp = w.kp;
-    {
-        let c_lo = c_ptr.add(16 * c_stride / 4);
-        if load_c {
-            asm!(
-                "tileloadd tmm0, [{p} + {s}*1]",
-                "tileloadd tmm1, [{q} + {s}*1]",
-                "tileloadd tmm2, [{r} + {s}*1]",
-                "tileloadd tmm3, [{t} + {s}*1]",
-                p = in(reg) c_ptr,
-                q = in(reg) c_ptr.add(16),
-                r = in(reg) c_lo,
-                t = in(reg) c_lo.add(16),
-                s = in(reg) c_stride,
-                options(nostack, readonly)
-            );
-        } else {
-            asm!(
-                "tilezero tmm0",
-                "tilezero tmm1",
-                "tilezero tmm2",
-                "tilezero tmm3",
-                options(nostack, nomem)
-            );
-        }
-        let (ct0, ct1) = (c0 / 16, c0 / 16 + 1);
-        for ks in 0..ksteps {
-            let a0 = a.add(ks * 32);
-            let a1 = a0.add(16 * kp);
-            asm!(
-                "tileloadd tmm4, [{a0} + {sa}*1]",
-                "tileloadd tmm5, [{a1} + {sa}*1]",
-                "tileloadd tmm6, [{b0} + {sb}*1]",
-                "tileloadd tmm7, [{b1} + {sb}*1]",
-                "tdpbf16ps tmm0, tmm4, tmm6",
-                "tdpbf16ps tmm1, tmm4, tmm7",
-                "tdpbf16ps tmm2, tmm5, tmm6",
-                "tdpbf16ps tmm3, tmm5, tmm7",
-                a0 = in(reg) a0,
-                a1 = in(reg) a1,
-                b0 = in(reg) w.tile(ct0, ks),
-                b1 = in(reg) w.tile(ct1, ks),
-                sa = in(reg) a_stride,
-                sb = in(reg) 64usize,
-                options(nostack, readonly)
-            );
-        }
+    let c_lo = c_ptr.add(16 * c_stride / 4);
+    if load_c {
         asm!(
-            "tilestored [{p} + {s}*1], tmm0",
-            "tilestored [{q} + {s}*1], tmm1",
-            "tilestored [{r} + {s}*1], tmm2",
-            "tilestored [{t} + {s}*1], tmm3",
+            "tileloadd tmm0, [{p} + {s}*1]",
+            "tileloadd tmm1, [{q} + {s}*1]",
+            "tileloadd tmm2, [{r} + {s}*1]",
+            "tileloadd tmm3, [{t} + {s}*1]",
             p = in(reg) c_ptr,
             q = in(reg) c_ptr.add(16),
             r = in(reg) c_lo,
             t = in(reg) c_lo.add(16),
             s = in(reg) c_stride,
-            options(nostack)
+            options(nostack, readonly)
+        );
+    } else {
+        asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack, nomem)
         );
     }
+    let (ct0, ct1) = (c0 / 16, c0 / 16 + 1);
+    for ks in 0..ksteps {
+        let a0 = a.add(ks * 32);
+        let a1 = a0.add(16 * kp);
+        asm!(
+            "tileloadd tmm4, [{a0} + {sa}*1]",
+            "tileloadd tmm5, [{a1} + {sa}*1]",
+            "tileloadd tmm6, [{b0} + {sb}*1]",
+            "tileloadd tmm7, [{b1} + {sb}*1]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            a0 = in(reg) a0,
+            a1 = in(reg) a1,
+            b0 = in(reg) w.tile(ct0, ks),
+            b1 = in(reg) w.tile(ct1, ks),
+            sa = in(reg) a_stride,
+            sb = in(reg) 64usize,
+            options(nostack, readonly)
+        );
+    }
+    asm!(
+        "tilestored [{p} + {s}*1], tmm0",
+        "tilestored [{q} + {s}*1], tmm1",
+        "tilestored [{r} + {s}*1], tmm2",
+        "tilestored [{t} + {s}*1], tmm3",
+        p = in(reg) c_ptr,
+        q = in(reg) c_ptr.add(16),
+        r = in(reg) c_lo,
+        t = in(reg) c_lo.add(16),
+        s = in(reg) c_stride,
+        options(nostack)
+    );
 }
 
 /// As [`block_32x32`] for 16 rows (tiles 0, 1 = C, 4 = A, 6, 7 = B).

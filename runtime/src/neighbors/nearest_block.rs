@@ -18,8 +18,8 @@ pub struct NearestCache {
     x: Vec<f32>,
     y: Vec<f32>,
     z: Vec<f32>,
-    index: Vec<u32>,
-    tie: Vec<u32>,
+    /// Member ids: the answer and the tie-break key.
+    id: Vec<u32>,
     /// Faces of the block per axis (±∞ where no cells lie beyond).
     lo: [f32; 3],
     hi: [f32; 3],
@@ -35,8 +35,7 @@ impl NearestCache {
             x: vec![0.0; capacity],
             y: vec![0.0; capacity],
             z: vec![0.0; capacity],
-            index: vec![0; capacity],
-            tie: vec![0; capacity],
+            id: vec![0; capacity],
             lo: [0.0; 3],
             hi: [0.0; 3],
         }
@@ -79,11 +78,11 @@ impl KnnGrid {
             bound = bound.min(q[a] - cache.lo[a]).min(cache.hi[a] - q[a]);
         }
         let bound = (bound - 1e-4 * self.cell).max(0.0);
-        (d < bound * bound).then_some((cache.index[best], d))
+        (d < bound * bound).then_some((cache.id[best], d))
     }
 
     /// Copies the members among the points of the 3×3×3 cells around cell `c` into
-    /// `cache` (index and tie key = member id).
+    /// `cache`.
     fn fill_block(&self, c: [usize; 3], member: &[u32], cache: &mut NearestCache) {
         let cap = cache.x.len();
         let lo_c = c.map(|v| v.saturating_sub(1));
@@ -101,7 +100,7 @@ impl KnnGrid {
                 for s in a..b {
                     let id = member[s];
                     (cache.x[n], cache.y[n], cache.z[n]) = (self.sx[s], self.sy[s], self.sz[s]);
-                    (cache.index[n], cache.tie[n]) = (id, id);
+                    cache.id[n] = id;
                     n += (id != u32::MAX) as usize;
                 }
             }
@@ -115,7 +114,7 @@ impl KnnGrid {
         cache.x[n..padded].fill(f32::INFINITY);
         cache.y[n..padded].fill(f32::INFINITY);
         cache.z[n..padded].fill(f32::INFINITY);
-        cache.tie[n..padded].fill(u32::MAX);
+        cache.id[n..padded].fill(u32::MAX);
         cache.n = n;
         for a in 0..3 {
             cache.lo[a] = if c[a] >= 1 {
@@ -149,7 +148,7 @@ fn nearest_in(cache: &NearestCache, q: [f32; 3]) -> (usize, f32) {
             &cache.x[r.clone()],
             &cache.y[r.clone()],
             &cache.z[r.clone()],
-            &cache.tie[r],
+            &cache.id[r],
         );
         for l in 0..16 {
             let (dx, dy, dz) = (xs[l] - q[0], ys[l] - q[1], zs[l] - q[2]);
