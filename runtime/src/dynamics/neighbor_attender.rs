@@ -14,7 +14,8 @@
 use crate::config::EDGE_GEOMETRY;
 use crate::error::InputError;
 use crate::kernels::activation::{bias_activation, gelu};
-use crate::kernels::{Activation, Linear, MatmulPrecision, TILE};
+use crate::kernels::norm::hsum16;
+use crate::kernels::{prefetch, Activation, Linear, MatmulPrecision, TILE};
 use crate::neighbors::KnnGrid;
 
 use super::anchor_index::AnchorIndex;
@@ -22,6 +23,9 @@ use crate::parallel::{SharedMut, ThreadPool};
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
 use faer::Accum;
+
+/// How many rows ahead a gather by index asks for its row.
+const PREFETCH_AHEAD: usize = 4;
 
 /// Anchors handled per task in the edge stage.
 const ANCHOR_TILE: usize = 64;
@@ -324,7 +328,14 @@ fn anchor_aggregate(
     anchor_pre(pre, &xi, &na.edge_xi, &na.edge_bias);
     let mut logits = [0f32; 64];
     for k in 0..m {
+        // Gathers by index: the edge term rows a few edges ahead, and this edge's
+        // feature row for the aggregation below.
+        if k + PREFETCH_AHEAD < m {
+            let ahead = idx[k + PREFETCH_AHEAD] as usize;
+            prefetch(&e.point_term[ahead * d..(ahead + 1) * d]);
+        }
         let j = idx[k] as usize;
+        prefetch(&e.h[j * din..(j + 1) * din]);
         let point = &e.point_term[j * d..(j + 1) * d];
         logits[k] =
             edge_logit(point, pre, d2[k].sqrt(), &na.edge_norm, &na.edge_out) + na.edge_out_bias;
@@ -378,7 +389,11 @@ fn add_anchor_terms(
     nearest: &[u32],
 ) {
     let d = update_offset.len() / 3;
-    for ((row, xp), &a) in hid.chunks_exact_mut(d).zip(tile_x).zip(nearest) {
+    for (i, ((row, xp), &a)) in hid.chunks_exact_mut(d).zip(tile_x).zip(nearest).enumerate() {
+        // The anchor rows are a gather: ask for the one needed a few points ahead.
+        if let Some(&ahead) = nearest.get(i + PREFETCH_AHEAD) {
+            prefetch(&aterm[ahead as usize * d..(ahead as usize + 1) * d]);
+        }
         let xa = x[anchors[a as usize] as usize];
         let off = [xp[0] - xa[0], xp[1] - xa[1], xp[2] - xa[2]];
         let term = &aterm[a as usize * d..(a as usize + 1) * d];
@@ -393,8 +408,9 @@ fn add_xw(row: &mut [f32], v: &[f32; 3], w: &[f32]) {
     let d = row.len();
     let (w0, rest) = w.split_at(d);
     let (w1, w2) = rest.split_at(d);
-    for i in 0..d {
-        row[i] += v[0] * w0[i] + v[1] * w1[i] + v[2] * w2[i];
+    // Zipped iterators: no bounds checks, so the loop vectorizes.
+    for (((o, &a), &b), &c) in row.iter_mut().zip(w0).zip(w1).zip(w2) {
+        *o += v[0] * a + v[1] * b + v[2] * c;
     }
 }
 
@@ -426,7 +442,7 @@ fn edge_logit(point: &[f32], anchor: &[f32], norm: f32, wn: &[f32], wo: &[f32]) 
     for k in d / 16 * 16..d {
         tail += gelu(point[k] + anchor[k] + norm * wn[k]) * wo[k];
     }
-    acc.iter().sum::<f32>() + tail
+    hsum16(acc) + tail
 }
 
 #[inline(always)]

@@ -18,3 +18,21 @@ pub use norm::{layer_norm_rows, LayerNorm};
 /// Rows per tile: a tile's activations (≤ 256 × 128 f32 = 128 KiB) stay in L2
 /// between the fused stages of a layer.
 pub const TILE: usize = 256;
+
+/// Hint the CPU to fetch `data` into L1 (one request per 64-byte line); for rows
+/// whose address is known a few iterations before they are read (gathers by index,
+/// which the hardware prefetcher cannot predict). A no-op where there is no hint.
+#[inline(always)]
+pub fn prefetch(data: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    for line in data.chunks(16) {
+        // SAFETY: a prefetch never faults and does not change memory.
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                line.as_ptr().cast(),
+            )
+        };
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = data;
+}

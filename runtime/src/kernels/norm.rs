@@ -43,7 +43,22 @@ pub fn lane_sum(x: &[f32], mut f: impl FnMut(f32) -> f32) -> f32 {
     for &v in chunks.remainder() {
         tail += f(v);
     }
-    acc.iter().sum::<f32>() + tail
+    hsum16(acc) + tail
+}
+
+/// Pairwise sum of 16 lanes: four dependent adds instead of fifteen (the lanes of
+/// an accumulator would otherwise be summed one after another).
+#[inline(always)]
+pub fn hsum16(a: [f32; 16]) -> f32 {
+    let mut b = [0f32; 8];
+    for i in 0..8 {
+        b[i] = a[i] + a[i + 8];
+    }
+    let mut c = [0f32; 4];
+    for i in 0..4 {
+        c[i] = b[i] + b[i + 4];
+    }
+    (c[0] + c[2]) + (c[1] + c[3])
 }
 
 /// Dot product with lane-parallel accumulation.
@@ -62,25 +77,38 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     for i in full..n {
         tail += a[i] * b[i];
     }
-    acc.iter().sum::<f32>() + tail
+    hsum16(acc) + tail
 }
 
-/// Two-pass (mean, then centred variance) per row: stable for large offsets.
+/// Two-pass (mean, then centred variance) per row: stable for large offsets. Rows
+/// go in groups of 16: the statistics of a group first, then its 16 inverse standard
+/// deviations as one vector (a square root and a divide per row would otherwise be
+/// a latency chain per row), then the normalized rows.
 #[multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512vl+fma",
     "x86_64+avx2+fma",
     "aarch64+neon"
 ))]
 pub fn layer_norm_rows(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32]) {
+    const GROUP: usize = 16;
     let d = gamma.len();
     let inv_d = 1.0 / d as f32;
-    for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
-        let mean = lane_sum(xr, |v| v) * inv_d;
-        let var = lane_sum(xr, |v| (v - mean) * (v - mean)) * inv_d;
-        let inv = 1.0 / (var + LN_EPS).sqrt();
-        // Zipped iterators: no bounds checks, so the loop vectorizes.
-        for (((o, &x), &g), &b) in or.iter_mut().zip(xr).zip(gamma).zip(beta) {
-            *o = (x - mean) * inv * g + b;
+    for (xg, og) in x.chunks(GROUP * d).zip(out.chunks_mut(GROUP * d)) {
+        let (mut mean, mut inv) = ([0f32; GROUP], [0f32; GROUP]);
+        for (r, xr) in xg.chunks_exact(d).enumerate() {
+            let m = lane_sum(xr, |v| v) * inv_d;
+            mean[r] = m;
+            inv[r] = lane_sum(xr, |v| (v - m) * (v - m)) * inv_d;
+        }
+        for v in &mut inv {
+            *v = 1.0 / (*v + LN_EPS).sqrt();
+        }
+        let rows = xg.chunks_exact(d).zip(og.chunks_exact_mut(d));
+        for ((xr, or), (&mean, &inv)) in rows.zip(mean.iter().zip(&inv)) {
+            // Zipped iterators: no bounds checks, so the loop vectorizes.
+            for (((o, &x), &g), &b) in or.iter_mut().zip(xr).zip(gamma).zip(beta) {
+                *o = (x - mean) * inv * g + b;
+            }
         }
     }
 }
