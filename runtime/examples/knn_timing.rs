@@ -44,6 +44,11 @@ fn main() {
     let knn16 = ms(t);
     let t = Instant::now();
     for q in grid.cell_order().iter().step_by(4) {
+        acc += grid.knn_portable(pts[*q as usize], 16, &mut idx, &mut d2) as u64 + idx[15] as u64;
+    }
+    let knn16_portable = ms(t);
+    let t = Instant::now();
+    for q in grid.cell_order().iter().step_by(4) {
         acc += grid.knn(pts[*q as usize], 1, &mut idx, &mut d2) as u64 + idx[0] as u64;
     }
     let knn1 = ms(t);
@@ -79,7 +84,7 @@ fn main() {
     }
     let cached = ms(t);
     println!(
-        "{n} points (occupancy {occupancy}): build {build_points:.1} (rebuild {rebuild_points:.1}) + {build_anchors:.1} ms, 16-NN ×{} {knn16:.1} ms (same queries 1-NN {knn1:.1}, 4-NN {knn4:.1}), \
+        "{n} points (occupancy {occupancy}): build {build_points:.1} (rebuild {rebuild_points:.1}) + {build_anchors:.1} ms, 16-NN ×{} {knn16:.1} ms (portable selection {knn16_portable:.1}; same queries 1-NN {knn1:.1}, 4-NN {knn4:.1}), \
          nearest ×{n} {plain:.1} ms, block-cached {cached:.1} ms ({acc})",
         anchors.len()
     );

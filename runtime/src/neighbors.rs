@@ -14,6 +14,8 @@
 use crate::error::InputError;
 
 mod nearest_block;
+#[cfg(target_arch = "x86_64")]
+mod top16_avx512;
 pub use nearest_block::NearestCache;
 
 /// Mean points per occupied cell the build aims for, by default (16-NN queries;
@@ -50,6 +52,8 @@ pub struct KnnGrid {
     point_cell: Vec<u32>,
     /// Cell edge of the last build (the next build's first guess).
     last_cell: Option<f32>,
+    /// Queries with k ≤ 16 keep their selection in AVX-512 registers.
+    avx512: bool,
 }
 
 impl KnnGrid {
@@ -79,6 +83,7 @@ impl KnnGrid {
             sorted_tie: vec![0; max_points],
             point_cell: vec![0; max_points],
             last_cell: None,
+            avx512: crate::kernels::avx512_available(),
         }
     }
 
@@ -272,6 +277,27 @@ impl KnnGrid {
     /// The `k` nearest indexed points to `q` (exact; sorted by distance², then index),
     /// written to `index[..m]`, `dist2[..m]` with m = min(k, len()), returned.
     pub fn knn(&self, q: [f32; 3], k: usize, index: &mut [u32], dist2: &mut [f32]) -> usize {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let k = k.min(self.n).min(index.len()).min(dist2.len());
+            if (1..=16).contains(&k) && self.avx512 {
+                // SAFETY: the features were detected at construction; 1 ≤ k ≤ 16
+                // and both outputs hold k.
+                return unsafe { top16_avx512::knn16(self, q, k, index, dist2) };
+            }
+        }
+        knn_dispatch(self, q, k, index, dist2)
+    }
+
+    /// [`KnnGrid::knn`] without the AVX-512 selection (the portable code, compiled
+    /// for the CPU by `multiversion`): for tests comparing the two.
+    pub fn knn_portable(
+        &self,
+        q: [f32; 3],
+        k: usize,
+        index: &mut [u32],
+        dist2: &mut [f32],
+    ) -> usize {
         knn_dispatch(self, q, k, index, dist2)
     }
 

@@ -197,3 +197,42 @@ fn block_cached_nearest_member_is_exact() {
         }
     }
 }
+
+/// The AVX-512 selection (k ≤ 16) gives the portable selection's answers bit for
+/// bit — indices and distances — on random, clustered, duplicated and degenerate
+/// clouds, for every k it handles.
+#[test]
+fn simd_selection_gives_the_portable_answers() {
+    if !hdvpd_runtime::kernels::avx512_available() {
+        eprintln!("skipped: no AVX-512 here");
+        return;
+    }
+    let mut rng = SplitMix64::new(9);
+    let mut clouds = vec![uniform(&mut rng, 3000, -1.0, 1.0)];
+    // A thin surface with many exact duplicates (ties broken by index).
+    let mut surface = uniform(&mut rng, 2000, 0.0, 0.5);
+    surface
+        .iter_mut()
+        .for_each(|p| p[2] = (p[2] * 8.0).round() * 1e-3);
+    surface.extend_from_within(..700);
+    clouds.push(surface);
+    clouds.push(vec![[0.25; 3]; 40]);
+    clouds.push(uniform(&mut rng, 5, -1.0, 1.0));
+    for pts in &clouds {
+        let mut grid = KnnGrid::with_capacity(pts.len());
+        grid.build(pts).unwrap();
+        let mut queries: Vec<_> = pts.iter().step_by(5).copied().collect();
+        queries.extend(uniform(&mut rng, 50, -3.0, 3.0));
+        for k in [1, 2, 7, 15, 16] {
+            let (mut ia, mut da) = ([0u32; 16], [0f32; 16]);
+            let (mut ib, mut db) = ([0u32; 16], [0f32; 16]);
+            for q in &queries {
+                let m = grid.knn(*q, k, &mut ia, &mut da);
+                assert_eq!(m, grid.knn_portable(*q, k, &mut ib, &mut db));
+                assert_eq!(ia[..m], ib[..m], "k {k}, query {q:?}: indices");
+                let bits = |d: &[f32]| d.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&da[..m]), bits(&db[..m]), "k {k}, query {q:?}");
+            }
+        }
+    }
+}

@@ -35,6 +35,8 @@ pub fn lane_sum(x: &[f32], mut f: impl FnMut(f32) -> f32) -> f32 {
     let mut acc = [0f32; 16];
     let mut chunks = x.chunks_exact(16);
     for c in &mut chunks {
+        // A fixed-length view: the lanes become one vector register.
+        let c = &c[..16];
         for i in 0..16 {
             acc[i] += f(c[i]);
         }
@@ -67,17 +69,34 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
     let mut acc = [0f32; 16];
-    let full = n / 16 * 16;
-    for i in (0..full).step_by(16) {
+    for (x, y) in a.chunks_exact(16).zip(b.chunks_exact(16)) {
+        let (x, y) = (&x[..16], &y[..16]);
         for l in 0..16 {
-            acc[l] += a[i + l] * b[i + l];
+            acc[l] += x[l] * y[l];
         }
     }
     let mut tail = 0.0;
-    for i in full..n {
+    for i in n / 16 * 16..n {
         tail += a[i] * b[i];
     }
     hsum16(acc) + tail
+}
+
+/// Rows whose statistics are finished together.
+const LN_GROUP: usize = 16;
+
+/// `out` rows = LN(`x` rows), `gamma.len()` columns. Where AVX-512 is present and
+/// the width is a multiple of 16, an intrinsics version with the same arithmetic in
+/// the same order (the same bits; tested): the compiler turns the portable version's
+/// 16-lane sums into pairs of 2-lane adds.
+pub fn layer_norm_rows(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if gamma.len().is_multiple_of(16) && super::avx512_available() {
+        // SAFETY: AVX-512F is present (checked above).
+        unsafe { avx512::layer_norm_rows(x, out, gamma, beta) };
+        return;
+    }
+    layer_norm_portable(x, out, gamma, beta);
 }
 
 /// Two-pass (mean, then centred variance) per row: stable for large offsets. Rows
@@ -89,12 +108,11 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     "x86_64+avx2+fma",
     "aarch64+neon"
 ))]
-pub fn layer_norm_rows(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32]) {
-    const GROUP: usize = 16;
+fn layer_norm_portable(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32]) {
     let d = gamma.len();
     let inv_d = 1.0 / d as f32;
-    for (xg, og) in x.chunks(GROUP * d).zip(out.chunks_mut(GROUP * d)) {
-        let (mut mean, mut inv) = ([0f32; GROUP], [0f32; GROUP]);
+    for (xg, og) in x.chunks(LN_GROUP * d).zip(out.chunks_mut(LN_GROUP * d)) {
+        let (mut mean, mut inv) = ([0f32; LN_GROUP], [0f32; LN_GROUP]);
         for (r, xr) in xg.chunks_exact(d).enumerate() {
             let m = lane_sum(xr, |v| v) * inv_d;
             mean[r] = m;
@@ -109,6 +127,97 @@ pub fn layer_norm_rows(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32]) 
             for (((o, &x), &g), &b) in or.iter_mut().zip(xr).zip(gamma).zip(beta) {
                 *o = (x - mean) * inv * g + b;
             }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{LN_EPS, LN_GROUP};
+    use std::arch::x86_64::*;
+
+    /// `hsum16`'s pairwise order: lanes i + 8, then i + 4, then (0 + 2) + (1 + 3).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn hsum(v: __m512) -> f32 {
+        let b = _mm512_add_ps(v, _mm512_shuffle_f32x4::<0b11_10_11_10>(v, v));
+        let b = _mm512_castps512_ps256(b);
+        let c = _mm_add_ps(_mm256_castps256_ps128(b), _mm256_extractf128_ps::<1>(b));
+        let e = _mm_add_ps(c, _mm_movehl_ps(c, c)); // [c0 + c2, c1 + c3, ..]
+        _mm_cvtss_f32(_mm_add_ss(e, _mm_movehdup_ps(e)))
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F; `gamma.len()` is a multiple of 16.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn layer_norm_rows(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32]) {
+        let d = gamma.len();
+        let inv_d = 1.0 / d as f32;
+        let rows = x.len().min(out.len()) / d;
+        let load = |s: &[f32], i: usize| _mm512_loadu_ps(s[i..i + 16].as_ptr());
+        for g0 in (0..rows).step_by(LN_GROUP) {
+            let n = LN_GROUP.min(rows - g0);
+            let (mut mean, mut inv) = ([0f32; LN_GROUP], [0f32; LN_GROUP]);
+            for r in 0..n {
+                let xr = &x[(g0 + r) * d..(g0 + r + 1) * d];
+                let mut acc = _mm512_setzero_ps();
+                for c in (0..d).step_by(16) {
+                    acc = _mm512_add_ps(acc, load(xr, c));
+                }
+                let m = (hsum(acc) + 0.0) * inv_d;
+                let mv = _mm512_set1_ps(m);
+                let mut acc = _mm512_setzero_ps();
+                for c in (0..d).step_by(16) {
+                    let t = _mm512_sub_ps(load(xr, c), mv);
+                    acc = _mm512_add_ps(acc, _mm512_mul_ps(t, t));
+                }
+                mean[r] = m;
+                inv[r] = (hsum(acc) + 0.0) * inv_d;
+            }
+            for v in &mut inv {
+                *v = 1.0 / (*v + LN_EPS).sqrt();
+            }
+            for r in 0..n {
+                let (xr, or) = (
+                    &x[(g0 + r) * d..(g0 + r + 1) * d],
+                    &mut out[(g0 + r) * d..(g0 + r + 1) * d],
+                );
+                let (mv, iv) = (_mm512_set1_ps(mean[r]), _mm512_set1_ps(inv[r]));
+                for c in (0..d).step_by(16) {
+                    let t = _mm512_mul_ps(_mm512_sub_ps(load(xr, c), mv), iv);
+                    let y = _mm512_add_ps(_mm512_mul_ps(t, load(gamma, c)), load(beta, c));
+                    _mm512_storeu_ps(or[c..c + 16].as_mut_ptr(), y);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The AVX-512 version computes the portable version's bits.
+    #[test]
+    fn simd_layer_norm_gives_the_portable_bits() {
+        if !crate::kernels::avx512_available() {
+            eprintln!("skipped: no AVX-512 here");
+            return;
+        }
+        let mut rng = crate::rng::SplitMix64::new(7);
+        let mut normal = || (rng.next_f64() * 2.0 - 1.0) as f32 * 1.7;
+        for (d, rows) in [(16, 3), (64, 37), (48, 16), (128, 1)] {
+            let x: Vec<f32> = (0..rows * d).map(|_| normal() * 3.0 + 5.0).collect();
+            let g: Vec<f32> = (0..d).map(|_| normal()).collect();
+            let b: Vec<f32> = (0..d).map(|_| normal()).collect();
+            let (mut fast, mut slow) = (vec![0f32; rows * d], vec![0f32; rows * d]);
+            layer_norm_rows(&x, &mut fast, &g, &b);
+            layer_norm_portable(&x, &mut slow, &g, &b);
+            let same = fast
+                .iter()
+                .zip(&slow)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "d {d}: AVX-512 and portable LayerNorm differ");
         }
     }
 }
