@@ -13,9 +13,9 @@
 
 use crate::config::EDGE_GEOMETRY;
 use crate::error::InputError;
-use crate::kernels::activation::{bias_activation, gelu};
+use crate::kernels::activation::{bias_activation, fast_exp, gelu};
 use crate::kernels::norm::hsum16;
-use crate::kernels::{prefetch, Activation, Linear, MatmulPrecision, TILE};
+use crate::kernels::{avx512_available, prefetch, Activation, Linear, MatmulPrecision, TILE};
 use crate::neighbors::KnnGrid;
 
 use super::anchor_index::AnchorIndex;
@@ -224,6 +224,7 @@ impl NeighborAttender {
                     grid,
                     point_term,
                     neighbors: s_nb,
+                    simd: d.is_multiple_of(16) && avx512_available(),
                 };
                 for (&ai, frow) in order[a0..a1].iter().zip(fagg.chunks_exact_mut(ew)) {
                     let xi = x[anchors[ai as usize] as usize];
@@ -304,6 +305,8 @@ struct EdgeInputs<'a> {
     grid: &'a KnnGrid,
     point_term: &'a [f32],
     neighbors: usize,
+    /// The edge logits in AVX-512 intrinsics (the CPU has it, D is a multiple of 16).
+    simd: bool,
 }
 
 /// One anchor's edges: kNN, logits `w₂·GELU(point_j + anchor_i + ‖x_i−x_j‖·w_n) + b₂`,
@@ -337,13 +340,14 @@ fn anchor_aggregate(
         let j = idx[k] as usize;
         prefetch(&e.h[j * din..(j + 1) * din]);
         let point = &e.point_term[j * d..(j + 1) * d];
-        logits[k] =
-            edge_logit(point, pre, d2[k].sqrt(), &na.edge_norm, &na.edge_out) + na.edge_out_bias;
+        let norm = d2[k].sqrt();
+        logits[k] = logit(e.simd, point, pre, norm, &na.edge_norm, &na.edge_out) + na.edge_out_bias;
     }
     let max = logits[..m].iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
     let mut sum = 0.0;
     for l in &mut logits[..m] {
-        *l = (*l - max).exp();
+        // Branch-free exp (vectorizes; the library call would be made 16 times).
+        *l = fast_exp(*l - max);
         sum += *l;
     }
     frow.fill(0.0);
@@ -419,6 +423,47 @@ fn add_xw(row: &mut [f32], v: &[f32; 3], w: &[f32]) {
 fn anchor_pre(pre: &mut [f32], xi: &[f32; 3], wxi: &[f32], b: &[f32]) {
     pre.copy_from_slice(b);
     add_xw(pre, xi, wxi);
+}
+
+/// [`edge_logit`], by the AVX-512 kernel where `simd` (see [`EdgeInputs::simd`]).
+#[inline(always)]
+fn logit(simd: bool, point: &[f32], anchor: &[f32], norm: f32, wn: &[f32], wo: &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if simd {
+        // SAFETY: `simd` says the CPU has AVX-512 and D is a multiple of 16.
+        return unsafe { avx512::edge_logit(point, anchor, norm, wn, wo) };
+    }
+    let _ = simd;
+    edge_logit(point, anchor, norm, wn, wo)
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use crate::kernels::activation::avx512::gelu_ps;
+    use crate::kernels::norm::avx512::hsum;
+    use std::arch::x86_64::*;
+
+    /// [`super::edge_logit`] on 16-lane vectors with the division-free GELU.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F; all slices hold at least `point.len()`, a multiple of 16.
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    pub unsafe fn edge_logit(
+        point: &[f32],
+        anchor: &[f32],
+        norm: f32,
+        wn: &[f32],
+        wo: &[f32],
+    ) -> f32 {
+        let (nv, mut acc) = (_mm512_set1_ps(norm), _mm512_setzero_ps());
+        for c in (0..point.len()).step_by(16) {
+            let ld = |s: &[f32]| _mm512_loadu_ps(s[c..c + 16].as_ptr());
+            let z = _mm512_fmadd_ps(nv, ld(wn), _mm512_add_ps(ld(point), ld(anchor)));
+            acc = _mm512_fmadd_ps(gelu_ps(z), ld(wo), acc);
+        }
+        hsum(acc)
+    }
 }
 
 /// Edge logit without its bias: `w₂·GELU(point + anchor + norm·w_n)`, one pass with

@@ -47,12 +47,23 @@ pub fn gelu(x: f32) -> f32 {
 }
 
 /// `out[i] = act(out[i] + bias[i % bias.len()])` over rows of `bias.len()` values.
+/// GELU rows of a multiple of 16 go to the AVX-512 kernel where the CPU has it.
+pub fn bias_activation(out: &mut [f32], bias: &[f32], act: Activation) {
+    #[cfg(target_arch = "x86_64")]
+    if act == Activation::Gelu && bias.len().is_multiple_of(16) && super::avx512_available() {
+        // SAFETY: the CPU has AVX-512 (checked).
+        unsafe { avx512::bias_gelu(out, bias) };
+        return;
+    }
+    bias_activation_portable(out, bias, act);
+}
+
 #[multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512vl+fma",
     "x86_64+avx2+fma",
     "aarch64+neon"
 ))]
-pub fn bias_activation(out: &mut [f32], bias: &[f32], act: Activation) {
+fn bias_activation_portable(out: &mut [f32], bias: &[f32], act: Activation) {
     let n = bias.len();
     for row in out.chunks_exact_mut(n) {
         match act {
@@ -79,6 +90,72 @@ pub fn gelu_in_place(out: &mut [f32]) {
     out.iter_mut().for_each(|o| *o = gelu(*o));
 }
 
+/// GELU on 16 lanes: the tanh form as `x·σ(2y)`, e^x by the same reduction and
+/// polynomial as [`fast_exp`] (fused multiply-adds), and 1/(1 + e) by `vrcp14ps`
+/// and one Newton step instead of a divide (a vector divide costs about as much as
+/// the rest of the function). Within 5e-7 of the f64 reference like [`gelu`]
+/// (tested), not bit-equal to it.
+#[cfg(target_arch = "x86_64")]
+pub mod avx512 {
+    use std::arch::x86_64::*;
+
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    pub fn exp_ps(x: __m512) -> __m512 {
+        const SHIFT: f32 = 12_582_912.0;
+        let x = _mm512_min_ps(
+            _mm512_set1_ps(88.0),
+            _mm512_max_ps(_mm512_set1_ps(-87.0), x),
+        );
+        let t = _mm512_fmadd_ps(
+            x,
+            _mm512_set1_ps(std::f32::consts::LOG2_E),
+            _mm512_set1_ps(SHIFT),
+        );
+        let n = _mm512_sub_ps(t, _mm512_set1_ps(SHIFT));
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), x);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428_606_8e-6), r);
+        let mut p = _mm512_set1_ps(0.001_388_889);
+        for c in [0.008_333_334, 0.041_666_668, 0.166_666_67, 0.5, 1.0, 1.0] {
+            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+        }
+        let bits = _mm512_slli_epi32::<23>(_mm512_add_epi32(
+            _mm512_castps_si512(t),
+            _mm512_set1_epi32(127 - 0x4B40_0000),
+        ));
+        _mm512_mul_ps(p, _mm512_castsi512_ps(bits))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    pub fn gelu_ps(x: __m512) -> __m512 {
+        const C2: f32 = 2.0 * 0.797_884_6;
+        let x3 = _mm512_mul_ps(_mm512_mul_ps(x, x), x);
+        let inner = _mm512_fmadd_ps(_mm512_set1_ps(0.044_715), x3, x);
+        let e = exp_ps(_mm512_mul_ps(_mm512_set1_ps(-C2), inner));
+        let den = _mm512_add_ps(_mm512_set1_ps(1.0), e);
+        let r = _mm512_rcp14_ps(den);
+        let r = _mm512_fmadd_ps(r, _mm512_fnmadd_ps(den, r, _mm512_set1_ps(1.0)), r);
+        _mm512_mul_ps(x, r)
+    }
+
+    /// `out[i] = gelu(out[i] + bias[i % bias.len()])`.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F; `bias.len()` is a multiple of 16.
+    #[target_feature(enable = "avx512f,fma")]
+    pub unsafe fn bias_gelu(out: &mut [f32], bias: &[f32]) {
+        let d = bias.len();
+        for row in out.chunks_exact_mut(d) {
+            for c in (0..d).step_by(16) {
+                let o = row[c..c + 16].as_mut_ptr();
+                let v = _mm512_add_ps(_mm512_loadu_ps(o), _mm512_loadu_ps(bias[c..].as_ptr()));
+                _mm512_storeu_ps(o, gelu_ps(v));
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -100,6 +177,38 @@ mod tests {
         }
         assert!(worst_exp < 5e-7, "exp rel err {worst_exp}");
         assert!(worst_gelu < 5e-7, "gelu err {worst_gelu}");
+        #[cfg(target_arch = "x86_64")]
+        if crate::kernels::avx512_available() {
+            let mut worst = 0f64;
+            for i in -25000..25000 {
+                let x = [0; 16].map(|l: i32| (i * 16 + l) as f32 * 2.5e-4);
+                let mut g = [0f32; 16];
+                // SAFETY: AVX-512 is present (checked).
+                unsafe {
+                    use std::arch::x86_64::*;
+                    let v = avx512::gelu_ps(_mm512_loadu_ps(x.as_ptr()));
+                    _mm512_storeu_ps(g.as_mut_ptr(), v);
+                }
+                for (x, g) in x.iter().zip(g) {
+                    let want = crate::reference::gelu(*x as f64);
+                    worst = worst.max((g as f64 - want).abs() / (1.0 + want.abs()));
+                }
+            }
+            assert!(worst < 5e-7, "AVX-512 gelu err {worst}");
+            let big = [f32::MAX, -f32::MAX, 1e30, -1e30, 0.0, -0.0, 100.0, -100.0];
+            let mut g = [0f32; 16];
+            let mut x = [0f32; 16];
+            x[..8].copy_from_slice(&big);
+            unsafe {
+                use std::arch::x86_64::*;
+                let v = avx512::gelu_ps(_mm512_loadu_ps(x.as_ptr()));
+                _mm512_storeu_ps(g.as_mut_ptr(), v);
+            }
+            assert!(g.iter().all(|v| v.is_finite()), "{g:?}");
+            assert_eq!(g[2], 1e30);
+            // Far below zero both versions give x/e^88: tiny, like the true value.
+            assert!(g[3].abs() < 1e-8 && g[7].abs() < 1e-30, "{g:?}");
+        }
         assert_eq!(fast_tanh(100.0), 1.0);
         assert_eq!(fast_tanh(-100.0), -1.0);
         assert!(fast_exp(-200.0) < 1e-37 && fast_exp(200.0).is_finite());

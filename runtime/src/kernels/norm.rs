@@ -132,14 +132,14 @@ fn layer_norm_portable(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32]) 
 }
 
 #[cfg(target_arch = "x86_64")]
-mod avx512 {
+pub mod avx512 {
     use super::{LN_EPS, LN_GROUP};
     use std::arch::x86_64::*;
 
     /// `hsum16`'s pairwise order: lanes i + 8, then i + 4, then (0 + 2) + (1 + 3).
     #[inline]
     #[target_feature(enable = "avx512f")]
-    fn hsum(v: __m512) -> f32 {
+    pub fn hsum(v: __m512) -> f32 {
         let b = _mm512_add_ps(v, _mm512_shuffle_f32x4::<0b11_10_11_10>(v, v));
         let b = _mm512_castps512_ps256(b);
         let c = _mm_add_ps(_mm256_castps256_ps128(b), _mm256_extractf128_ps::<1>(b));
