@@ -99,6 +99,8 @@ pub fn gelu_in_place(out: &mut [f32]) {
 pub mod avx512 {
     use std::arch::x86_64::*;
 
+    /// # Safety
+    /// The CPU has AVX-512F and FMA.
     #[inline]
     #[target_feature(enable = "avx512f,fma")]
     pub fn exp_ps(x: __m512) -> __m512 {
@@ -126,6 +128,8 @@ pub mod avx512 {
         _mm512_mul_ps(p, _mm512_castsi512_ps(bits))
     }
 
+    /// # Safety
+    /// The CPU has AVX-512F and FMA.
     #[inline]
     #[target_feature(enable = "avx512f,fma")]
     pub fn gelu_ps(x: __m512) -> __m512 {

@@ -137,6 +137,9 @@ pub mod avx512 {
     use std::arch::x86_64::*;
 
     /// `hsum16`'s pairwise order: lanes i + 8, then i + 4, then (0 + 2) + (1 + 3).
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F.
     #[inline]
     #[target_feature(enable = "avx512f")]
     pub fn hsum(v: __m512) -> f32 {
