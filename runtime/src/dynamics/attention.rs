@@ -175,13 +175,10 @@ impl AttentionBlock {
                 let (u, qk) = (&mut s.a[..rows * d], &mut s.b[..rows * 2 * k]);
                 self.ln_attn.forward(&h[r0 * d..r1 * d], u);
                 self.qk.forward(u, qk, Activation::None);
-                qk.iter_mut().for_each(|z| *z = z.max(0.0) + PHI_EPS);
                 let q_out = unsafe { phi_q.range(r0 * k, r1 * k) };
-                for r in 0..rows {
-                    q_out[r * k..(r + 1) * k].copy_from_slice(&qk[r * 2 * k..r * 2 * k + k]);
-                }
                 let out = unsafe { partials.range(t * part, (t + 1) * part) };
                 let (ku_part, z_part) = out.split_at_mut(k * d);
+                feature_maps(qk, q_out, z_part);
                 // Σ_rows φ(k)ᵀ u: φ(k) seen as K × rows with column stride 2K.
                 let phi_k = MatRef::from_column_major_slice_with_stride(
                     &qk[k..(rows - 1) * 2 * k + 2 * k],
@@ -192,12 +189,6 @@ impl AttentionBlock {
                 let us = MatRef::from_row_major_slice(&u[..], rows, d);
                 let dst = MatMut::from_row_major_slice_mut(ku_part, k, d);
                 matmul(dst, Accum::Replace, phi_k, us, 1.0, Par::Seq);
-                z_part.fill(0.0);
-                for r in 0..rows {
-                    for (z, &x) in z_part.iter_mut().zip(&qk[r * 2 * k + k..(r + 1) * 2 * k]) {
-                        *z += x;
-                    }
-                }
             });
         }
         // Reduce in tile order: deterministic for any thread count.
@@ -240,14 +231,7 @@ impl AttentionBlock {
             let num = &mut s.a[..rows * d];
             let q = &phi_q[r0 * k..r1 * k];
             gemm(q, k, kvo, num, Accum::Replace);
-            for r in 0..rows {
-                let inv = 1.0 / dot(&q[r * k..(r + 1) * k], z);
-                let hrow = &mut hr[r * d..(r + 1) * d];
-                let nrow = &num[r * d..(r + 1) * d];
-                for c in 0..d {
-                    hrow[c] += nrow[c] * inv + self.o.b[c];
-                }
-            }
+            add_attention(hr, num, q, z, &self.o.b);
             self.feed_forward(hr, s);
         });
     }
@@ -300,5 +284,41 @@ impl AttentionBlock {
         self.o.forward_add(att, h);
         // feed_forward uses s.b and s.c; att is consumed.
         self.feed_forward(h, s);
+    }
+}
+
+/// Performer feature maps of a tile: `qk` rows `[q | k]` become φ(·) = ReLU(·) + ε
+/// in place, the φ(q) halves are copied to `q_out` (`[rows, K]`), and `z` = Σ_rows φ(k).
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+fn feature_maps(qk: &mut [f32], q_out: &mut [f32], z: &mut [f32]) {
+    let k = z.len();
+    z.fill(0.0);
+    for (row, q) in qk.chunks_exact_mut(2 * k).zip(q_out.chunks_exact_mut(k)) {
+        row.iter_mut().for_each(|v| *v = v.max(0.0) + PHI_EPS);
+        let (phi_q, phi_k) = row.split_at(k);
+        q.copy_from_slice(phi_q);
+        z.iter_mut().zip(phi_k).for_each(|(z, &x)| *z += x);
+    }
+}
+
+/// `h += num / (φ(q)·z) + b_o` per row of a tile: the Performer's normalization and
+/// output bias (`num` = φ(q)·KVO).
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+fn add_attention(h: &mut [f32], num: &[f32], q: &[f32], z: &[f32], bias: &[f32]) {
+    let (d, k) = (bias.len(), z.len());
+    let rows = h.chunks_exact_mut(d).zip(num.chunks_exact(d));
+    for ((hrow, nrow), qrow) in rows.zip(q.chunks_exact(k)) {
+        let inv = 1.0 / dot(qrow, z);
+        for ((h, &n), &b) in hrow.iter_mut().zip(nrow).zip(bias) {
+            *h += n * inv + b;
+        }
     }
 }
