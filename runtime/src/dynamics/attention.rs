@@ -300,7 +300,9 @@ fn feature_maps(qk: &mut [f32], q_out: &mut [f32], z: &mut [f32]) {
     for (row, q) in qk.chunks_exact_mut(2 * k).zip(q_out.chunks_exact_mut(k)) {
         row.iter_mut().for_each(|v| *v = v.max(0.0) + PHI_EPS);
         let (phi_q, phi_k) = row.split_at(k);
-        q.copy_from_slice(phi_q);
+        // An element loop, not `copy_from_slice`: a 64-byte library memmove per row
+        // cost more than the rest of the loop.
+        q.iter_mut().zip(phi_q).for_each(|(q, &p)| *q = p);
         z.iter_mut().zip(phi_k).for_each(|(z, &x)| *z += x);
     }
 }

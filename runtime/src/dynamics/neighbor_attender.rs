@@ -194,9 +194,7 @@ impl NeighborAttender {
                 let o = unsafe { pt.range(r0 * d, r1 * d) };
                 self.edge_h
                     .matmul(&h[r0 * din..r1 * din], o, Accum::Replace);
-                for (row, xp) in o.chunks_exact_mut(d).zip(&x[r0..r1]) {
-                    add_xw(row, xp, &self.edge_xj);
-                }
+                add_xw_rows(o, &x[r0..r1], &self.edge_xj);
             });
             if let Some(e) = failed {
                 return Err(e);
@@ -403,6 +401,19 @@ fn add_anchor_terms(
         let term = &aterm[a as usize * d..(a as usize + 1) * d];
         row.iter_mut().zip(term).for_each(|(o, t)| *o += t);
         add_xw(row, &off, update_offset);
+    }
+}
+
+/// `row_i += x_i·W` for each row of a tile (`W` `[3, D]`).
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+fn add_xw_rows(rows: &mut [f32], x: &[[f32; 3]], w: &[f32]) {
+    let d = w.len() / 3;
+    for (row, xp) in rows.chunks_exact_mut(d).zip(x) {
+        add_xw(row, xp, w);
     }
 }
 

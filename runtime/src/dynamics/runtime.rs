@@ -419,7 +419,9 @@ impl Runtime {
                 let o = o as usize;
                 self.inverse[t * n + o] = i as u32;
                 self.sorted_x[t][i] = x[o];
-                self.sorted_f[t][i * f..(i + 1) * f].copy_from_slice(&feats[o * f..(o + 1) * f]);
+                // An element loop: `copy_from_slice` calls memmove per short row.
+                let (dst, src) = (&mut self.sorted_f[t][i * f..(i + 1) * f], &feats[o * f..]);
+                dst.iter_mut().zip(src).for_each(|(d, &s)| *d = s);
             }
             for (dst, &a) in self.internal_anchors[t]
                 .iter_mut()
