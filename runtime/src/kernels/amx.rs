@@ -40,7 +40,13 @@ fn detect() -> bool {
     if !(amx_bf16 && amx_tile) {
         return false;
     }
-    request_tile_state()
+    // The conversion and staging loops use AVX-512 (with BF16): present on every
+    // AMX CPU so far, checked all the same.
+    let avx512 = std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512bw")
+        && std::arch::is_x86_feature_detected!("avx512vl")
+        && std::arch::is_x86_feature_detected!("avx512bf16");
+    avx512 && request_tile_state()
 }
 
 #[cfg(not(target_arch = "x86_64"))]
@@ -164,9 +170,9 @@ pub fn matmul(x: &[f32], w: &PackedBf16, out: &mut [f32], add: bool) {
     }
 }
 
-// AVX-512 is on every AMX CPU: the conversion and staging loops use it.
+// `detect` checked the AVX-512 subsets the conversion and staging loops use.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
 unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, add: bool) {
     let (k, n, kp) = (w.k, w.n, w.kp);
     let ksteps = kp / 32;
@@ -182,11 +188,7 @@ unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, 
         for r in 0..if rb <= 16 { 16 } else { 32 } {
             let dst = &mut a[r * kp..(r + 1) * kp];
             if r < rb {
-                let src = &x[(r0 + r) * k..(r0 + r + 1) * k];
-                for (d, s) in dst.iter_mut().zip(src) {
-                    *d = to_bf16(*s);
-                }
-                dst[k..].fill(0);
+                row_to_bf16(&x[(r0 + r) * k..(r0 + r + 1) * k], dst);
             } else {
                 dst.fill(0);
             }
@@ -240,6 +242,30 @@ unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, 
                     }
                 }
             }
+        }
+    }
+}
+
+/// `dst` (a multiple of 32 long) ← bf16(`src`), zero past `src`'s end: one
+/// `vcvtne2ps2bf16` per 32 values (round to nearest even, as [`to_bf16`]; it also
+/// flushes subnormal inputs to zero).
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
+fn row_to_bf16(src: &[f32], dst: &mut [u16]) {
+    use std::arch::x86_64::*;
+    let k = src.len();
+    for c in (0..dst.len()).step_by(32) {
+        let lanes = |from: usize| {
+            let n = k.saturating_sub(from).min(16);
+            ((1u32 << n) - 1) as u16
+        };
+        // SAFETY: masked loads read only src[c..k]; the store writes dst[c..c + 32].
+        unsafe {
+            let lo = _mm512_maskz_loadu_ps(lanes(c), src.as_ptr().wrapping_add(c));
+            let hi = _mm512_maskz_loadu_ps(lanes(c + 16), src.as_ptr().wrapping_add(c + 16));
+            let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+            _mm512_storeu_si512(dst[c..c + 32].as_mut_ptr().cast(), v);
         }
     }
 }
