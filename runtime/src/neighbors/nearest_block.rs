@@ -29,13 +29,15 @@ const OVERFLOW: usize = usize::MAX;
 
 impl NearestCache {
     pub fn new(capacity: usize) -> Self {
+        // 16 slots of slack: the vector compaction stores whole 16-lane chunks.
+        let len = capacity + 16;
         NearestCache {
             cell: usize::MAX,
             n: 0,
-            x: vec![0.0; capacity],
-            y: vec![0.0; capacity],
-            z: vec![0.0; capacity],
-            id: vec![0; capacity],
+            x: vec![0.0; len],
+            y: vec![0.0; len],
+            z: vec![0.0; len],
+            id: vec![0; len],
             lo: [0.0; 3],
             hi: [0.0; 3],
         }
@@ -84,7 +86,7 @@ impl KnnGrid {
     /// Copies the members among the points of the 3×3×3 cells around cell `c` into
     /// `cache`.
     fn fill_block(&self, c: [usize; 3], member: &[u32], cache: &mut NearestCache) {
-        let cap = cache.x.len();
+        let cap = cache.x.len() - 16;
         let lo_c = c.map(|v| v.saturating_sub(1));
         let hi_c = [0, 1, 2].map(|a| (c[a] + 1).min(self.dims[a] - 1));
         let mut n = 0;
@@ -94,6 +96,13 @@ impl KnnGrid {
                 if n + (b - a) > cap {
                     cache.n = OVERFLOW;
                     return;
+                }
+                #[cfg(target_arch = "x86_64")]
+                if self.avx512 {
+                    // SAFETY: AVX-512 was detected; n + (b − a) ≤ cap leaves the 16
+                    // slots of slack the chunked stores need.
+                    n = unsafe { compact_members(self, a..b, member, cache, n) };
+                    continue;
                 }
                 // Branch-free compaction: write every point, advance past members only
                 // (membership is unpredictable, ~1 in 4).
@@ -129,6 +138,44 @@ impl KnnGrid {
             };
         }
     }
+}
+
+/// Appends the members among grid slots `slots` to the cache from position `n`, 16
+/// slots at a time (masked loads, register compress, whole-chunk stores); returns
+/// the new count. The same result as the scalar loop in `fill_block`.
+///
+/// # Safety
+/// The CPU has AVX-512F; the cache has 16 slots beyond `n + slots.len()`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn compact_members(
+    grid: &KnnGrid,
+    slots: std::ops::Range<usize>,
+    member: &[u32],
+    cache: &mut NearestCache,
+    mut n: usize,
+) -> usize {
+    use std::arch::x86_64::*;
+    let mut s = slots.start;
+    while s < slots.end {
+        let len = (slots.end - s).min(16);
+        let lanes = ((1u32 << len) - 1) as u16;
+        let ids = _mm512_maskz_loadu_epi32(lanes, member.as_ptr().add(s).cast());
+        let keep = _mm512_mask_cmpneq_epi32_mask(lanes, ids, _mm512_set1_epi32(-1));
+        let ids = _mm512_maskz_compress_epi32(keep, ids);
+        _mm512_storeu_si512(cache.id.as_mut_ptr().add(n).cast(), ids);
+        for (src, dst) in [
+            (&grid.sx, &mut cache.x),
+            (&grid.sy, &mut cache.y),
+            (&grid.sz, &mut cache.z),
+        ] {
+            let v = _mm512_maskz_loadu_ps(lanes, src.as_ptr().add(s));
+            _mm512_storeu_ps(dst.as_mut_ptr().add(n), _mm512_maskz_compress_ps(keep, v));
+        }
+        n += keep.count_ones() as usize;
+        s += len;
+    }
+    n
 }
 
 /// Nearest cached candidate by (distance², tie key): its slot and distance².
