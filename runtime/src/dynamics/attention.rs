@@ -316,8 +316,14 @@ fn feature_maps(qk: &mut [f32], q_out: &mut [f32], z: &mut [f32]) {
 ))]
 fn add_attention(h: &mut [f32], num: &[f32], q: &[f32], z: &[f32], bias: &[f32]) {
     let (d, k) = (bias.len(), z.len());
+    let (base, len) = (h.as_ptr(), h.len());
     let rows = h.chunks_exact_mut(d).zip(num.chunks_exact(d));
-    for ((hrow, nrow), qrow) in rows.zip(q.chunks_exact(k)) {
+    for (r, ((hrow, nrow), qrow)) in rows.zip(q.chunks_exact(k)).enumerate() {
+        // The token rows come from memory (first touch in this pass): ask early.
+        let ahead = (r + 8) * d;
+        if ahead + d <= len {
+            crate::kernels::prefetch_raw(base.wrapping_add(ahead), d);
+        }
         let inv = 1.0 / dot(qrow, z);
         for ((h, &n), &b) in hrow.iter_mut().zip(nrow).zip(bias) {
             *h += n * inv + b;

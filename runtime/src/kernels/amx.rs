@@ -185,6 +185,9 @@ unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, 
     let mut stage = Staging([0f32; 32 * 32]); // 4 KiB: only partial blocks use it
     for r0 in (0..rows).step_by(32) {
         let rb = (rows - r0).min(32);
+        // The next block's input rows (often token rows on their way from memory).
+        let next = ((r0 + 32) * k).min(x.len());
+        super::prefetch(&x[next..((r0 + 64) * k).min(x.len())]);
         for r in 0..if rb <= 16 { 16 } else { 32 } {
             let dst = &mut a[r * kp..(r + 1) * kp];
             if r < rb {

@@ -24,17 +24,25 @@ pub const TILE: usize = 256;
 /// which the hardware prefetcher cannot predict). A no-op where there is no hint.
 #[inline(always)]
 pub fn prefetch(data: &[f32]) {
+    prefetch_raw(data.as_ptr(), data.len());
+}
+
+/// [`prefetch`] of `floats` values from `p`, for memory the caller also holds
+/// mutably (a prefetch reads nothing the program can observe; `p` need not even be
+/// valid).
+#[inline(always)]
+pub fn prefetch_raw(p: *const f32, floats: usize) {
     #[cfg(target_arch = "x86_64")]
-    for line in data.chunks(16) {
+    for i in (0..floats).step_by(16) {
         // SAFETY: a prefetch never faults and does not change memory.
         unsafe {
             std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
-                line.as_ptr().cast(),
+                p.wrapping_add(i).cast(),
             )
         };
     }
     #[cfg(not(target_arch = "x86_64"))]
-    let _ = data;
+    let _ = (p, floats);
 }
 
 /// Whether the CPU has the AVX-512 subsets the intrinsics kernels use (F, BW, VL,

@@ -85,6 +85,9 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// Rows whose statistics are finished together.
 const LN_GROUP: usize = 16;
 
+/// Rows ahead the AVX-512 version prefetches.
+const LN_PREFETCH: usize = 8;
+
 /// `out` rows = LN(`x` rows), `gamma.len()` columns. Where AVX-512 is present and
 /// the width is a multiple of 16, an intrinsics version with the same arithmetic in
 /// the same order (the same bits; tested): the compiler turns the portable version's
@@ -133,7 +136,7 @@ fn layer_norm_portable(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32]) 
 
 #[cfg(target_arch = "x86_64")]
 pub mod avx512 {
-    use super::{LN_EPS, LN_GROUP};
+    use super::{LN_EPS, LN_GROUP, LN_PREFETCH};
     use std::arch::x86_64::*;
 
     /// `hsum16`'s pairwise order: lanes i + 8, then i + 4, then (0 + 2) + (1 + 3).
@@ -163,6 +166,12 @@ pub mod avx512 {
             let (mut mean, mut inv) = ([0f32; LN_GROUP], [0f32; LN_GROUP]);
             for r in 0..n {
                 let xr = &x[(g0 + r) * d..(g0 + r + 1) * d];
+                // Rows arrive from memory (first touch of a token tile): ask early.
+                if let Some(ahead) =
+                    x.get((g0 + r + LN_PREFETCH) * d..(g0 + r + LN_PREFETCH + 1) * d)
+                {
+                    crate::kernels::prefetch(ahead);
+                }
                 let mut acc = _mm512_setzero_ps();
                 for c in (0..d).step_by(16) {
                     acc = _mm512_add_ps(acc, load(xr, c));
