@@ -701,18 +701,39 @@ fn check_len(what: &'static str, found: usize, expected: usize) -> Result<(), In
 }
 
 fn check_finite_points(what: &'static str, pts: &[[f32; 3]]) -> Result<(), InputError> {
-    match pts.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
-        Some(index) => Err(InputError::NonFinite { what, index }),
-        None => Ok(()),
-    }
+    check_finite(what, pts.as_flattened(), 3)
 }
 
 fn check_finite(what: &'static str, v: &[f32], width: usize) -> Result<(), InputError> {
-    match v.iter().position(|x| !x.is_finite()) {
+    match first_non_finite(v) {
         Some(i) => Err(InputError::NonFinite {
             what,
             index: i / width,
         }),
         None => Ok(()),
     }
+}
+
+/// Index of the first NaN or infinity. Chunks are checked branch-free (the plain
+/// `position` search is a scalar loop with a branch per value: ~2 ms per step at
+/// 131072 particles); only a failing chunk is searched.
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+fn first_non_finite(v: &[f32]) -> Option<usize> {
+    const CHUNK: usize = 256;
+    for (c, chunk) in v.chunks(CHUNK).enumerate() {
+        let bad = chunk.iter().fold(false, |bad, x| {
+            bad | (x.to_bits() & 0x7F80_0000 == 0x7F80_0000)
+        });
+        if bad {
+            return chunk
+                .iter()
+                .position(|x| !x.is_finite())
+                .map(|i| c * CHUNK + i);
+        }
+    }
+    None
 }
