@@ -349,8 +349,9 @@ fn anchor_aggregate(
         sum += *l;
     }
     frow.fill(0.0);
+    let inv_sum = 1.0 / sum;
     for k in 0..m {
-        let w = logits[k] / sum;
+        let w = logits[k] * inv_sum;
         let j = idx[k] as usize;
         let xj = e.x[j];
         let diff = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
