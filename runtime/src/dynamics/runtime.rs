@@ -395,39 +395,61 @@ impl Runtime {
     fn sort_spatially(&mut self, input: &StepInput<'_>, n: usize) -> Result<(), InputError> {
         let f = self.config.feature_dim;
         let states = [(input.x_prev, input.f_prev), (input.x_last, input.f_last)];
-        // Both grids at once (one per thread); each is then re-indexed for the sorted
-        // points and serves as its step's Neighbor-Attender grid (no second build).
+        // One task per state (both grids at once): build its grid, re-index it for
+        // the sorted points (it then serves as the step's Neighbor-Attender grid —
+        // no second build), gather the state in cell order, map its anchors.
         {
             let grids = SharedMut::new(&mut self.sort_grids[..]);
+            let perms = SharedMut::new(&mut self.perm[..]);
+            let sorted_x = SharedMut::new(&mut self.sorted_x[..]);
+            let sorted_f = SharedMut::new(&mut self.sorted_f[..]);
+            let inverse = SharedMut::new(&mut self.inverse[..2 * n]);
+            let internal = SharedMut::new(&mut self.internal_anchors[..2]);
+            let positions = SharedMut::new(&mut self.positions[..2 * n]);
+            let trunk_ids = SharedMut::new(&mut self.trunk_ids[..2 * n]);
+            let (anchors, counts) = (&self.anchors, &self.anchor_counts);
             let mut errors: [Option<InputError>; 2] = [None, None];
             let errs = SharedMut::new(&mut errors[..]);
             self.pool.run(2, &|t, _| {
-                // SAFETY: task t owns grid t and error slot t.
-                let g = unsafe { &mut grids.range(t, t + 1)[0] };
-                if let Err(e) = g.build(states[t].0) {
+                // SAFETY: task t owns slot t of every per-state buffer, its half of
+                // `inverse` and error slot t.
+                let (grid, perm) =
+                    unsafe { (&mut grids.range(t, t + 1)[0], &mut perms.range(t, t + 1)[0]) };
+                let (sx, sf) = unsafe {
+                    (
+                        &mut sorted_x.range(t, t + 1)[0],
+                        &mut sorted_f.range(t, t + 1)[0],
+                    )
+                };
+                let inv = unsafe { inverse.range(t * n, (t + 1) * n) };
+                let (x, feats) = states[t];
+                if let Err(e) = grid.build(x) {
                     unsafe { errs.range(t, t + 1)[0] = Some(e) };
+                    return;
+                }
+                perm[..n].copy_from_slice(grid.cell_order());
+                grid.renumber_in_cell_order();
+                for (i, &o) in perm[..n].iter().enumerate() {
+                    let o = o as usize;
+                    inv[o] = i as u32;
+                    sx[i] = x[o];
+                    // An element loop: `copy_from_slice` calls memmove per short row.
+                    let (dst, src) = (&mut sf[i * f..(i + 1) * f], &feats[o * f..]);
+                    dst.iter_mut().zip(src).for_each(|(d, &s)| *d = s);
+                }
+                let out = unsafe { &mut internal.range(t, t + 1)[0] };
+                for (dst, &a) in out.iter_mut().zip(&anchors[t][..counts[t]]) {
+                    *dst = inv[a as usize];
+                }
+                // The trunk's half for this state: positions and tie-break ids.
+                unsafe { positions.range(t * n, (t + 1) * n) }.copy_from_slice(&sx[..n]);
+                let ids = unsafe { trunk_ids.range(t * n, (t + 1) * n) };
+                for (dst, &o) in ids.iter_mut().zip(&perm[..n]) {
+                    *dst = (t * n) as u32 + o;
                 }
             });
             if let Some(e) = errors.into_iter().flatten().next() {
                 return Err(e);
-            }
-        }
-        for (t, (x, feats)) in states.into_iter().enumerate() {
-            self.perm[t][..n].copy_from_slice(self.sort_grids[t].cell_order());
-            self.sort_grids[t].renumber_in_cell_order();
-            for (i, &o) in self.perm[t][..n].iter().enumerate() {
-                let o = o as usize;
-                self.inverse[t * n + o] = i as u32;
-                self.sorted_x[t][i] = x[o];
-                // An element loop: `copy_from_slice` calls memmove per short row.
-                let (dst, src) = (&mut self.sorted_f[t][i * f..(i + 1) * f], &feats[o * f..]);
-                dst.iter_mut().zip(src).for_each(|(d, &s)| *d = s);
-            }
-            for (dst, &a) in self.internal_anchors[t]
-                .iter_mut()
-                .zip(&self.anchors[t][..self.anchor_counts[t]])
-            {
-                *dst = self.inverse[t * n + a as usize];
             }
         }
         let m = 2 * n + KINEMATIC_PARTICLES;
@@ -441,15 +463,6 @@ impl Runtime {
             } else {
                 a as u32
             };
-        }
-        for t in 0..2 {
-            self.positions[t * n..(t + 1) * n].copy_from_slice(&self.sorted_x[t][..n]);
-            for (dst, &o) in self.trunk_ids[t * n..(t + 1) * n]
-                .iter_mut()
-                .zip(&self.perm[t][..n])
-            {
-                *dst = (t * n) as u32 + o;
-            }
         }
         for (i, id) in self.trunk_ids[2 * n..m].iter_mut().enumerate() {
             *id = (2 * n + i) as u32;
