@@ -164,27 +164,39 @@ pub mod avx512 {
         for g0 in (0..rows).step_by(LN_GROUP) {
             let n = LN_GROUP.min(rows - g0);
             let (mut mean, mut inv) = ([0f32; LN_GROUP], [0f32; LN_GROUP]);
-            for r in 0..n {
-                let xr = &x[(g0 + r) * d..(g0 + r + 1) * d];
+            // Four rows at a time: their sums are independent chains, interleaved
+            // here so that they overlap (one row's chain is ~90 cycles of latency).
+            let mut r = 0;
+            while r < n {
+                let w = 4.min(n - r);
                 // Rows arrive from memory (first touch of a token tile): ask early.
-                if let Some(ahead) =
-                    x.get((g0 + r + LN_PREFETCH) * d..(g0 + r + LN_PREFETCH + 1) * d)
-                {
-                    crate::kernels::prefetch(ahead);
+                let ahead = (g0 + r + LN_PREFETCH) * d;
+                if let Some(next) = x.get(ahead..(ahead + 4 * d).min(x.len())) {
+                    crate::kernels::prefetch(next);
                 }
-                let mut acc = _mm512_setzero_ps();
+                let row = |i: usize| &x[(g0 + r + i) * d..(g0 + r + i + 1) * d];
+                let mut acc = [_mm512_setzero_ps(); 4];
                 for c in (0..d).step_by(16) {
-                    acc = _mm512_add_ps(acc, load(xr, c));
+                    for i in 0..w {
+                        acc[i] = _mm512_add_ps(acc[i], load(row(i), c));
+                    }
                 }
-                let m = (hsum(acc) + 0.0) * inv_d;
-                let mv = _mm512_set1_ps(m);
-                let mut acc = _mm512_setzero_ps();
+                let mut mv = [_mm512_setzero_ps(); 4];
+                for i in 0..w {
+                    mean[r + i] = (hsum(acc[i]) + 0.0) * inv_d;
+                    mv[i] = _mm512_set1_ps(mean[r + i]);
+                    acc[i] = _mm512_setzero_ps();
+                }
                 for c in (0..d).step_by(16) {
-                    let t = _mm512_sub_ps(load(xr, c), mv);
-                    acc = _mm512_add_ps(acc, _mm512_mul_ps(t, t));
+                    for i in 0..w {
+                        let t = _mm512_sub_ps(load(row(i), c), mv[i]);
+                        acc[i] = _mm512_add_ps(acc[i], _mm512_mul_ps(t, t));
+                    }
                 }
-                mean[r] = m;
-                inv[r] = (hsum(acc) + 0.0) * inv_d;
+                for i in 0..w {
+                    inv[r + i] = (hsum(acc[i]) + 0.0) * inv_d;
+                }
+                r += w;
             }
             for v in &mut inv {
                 *v = 1.0 / (*v + LN_EPS).sqrt();
