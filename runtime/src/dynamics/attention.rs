@@ -159,39 +159,47 @@ impl AttentionBlock {
         bufs: &mut PerformerBuffers,
         scratch: &PerThread<Scratch>,
     ) {
+        performer_chain(std::slice::from_ref(self), pool, h, update, bufs, scratch);
+    }
+
+    /// Pass 1 on tile `t` of `h` (rows from `t·TILE`): LN → q, k → φ, writing the
+    /// tile's φ(q) rows and its partial sums Σφ(k)ᵀu, Σφ(k).
+    fn keys_tile(
+        &self,
+        tile: &[f32],
+        t: usize,
+        phi_q: &SharedMut<'_, f32>,
+        partials: &SharedMut<'_, f32>,
+        s: &mut Scratch,
+    ) {
         let (d, k) = (self.width, self.key_dim);
-        let p = h.len() / d;
-        let tiles = p.div_ceil(TILE);
+        let rows = tile.len() / d;
+        let (r0, part) = (t * TILE, k * d + k);
+        let (u, qk) = (&mut s.a[..rows * d], &mut s.b[..rows * 2 * k]);
+        self.ln_attn.forward(tile, u);
+        self.qk.forward(u, qk, Activation::None);
+        // SAFETY: tile t owns its φ(q) rows and partial t.
+        let q_out = unsafe { phi_q.range(r0 * k, (r0 + rows) * k) };
+        let out = unsafe { partials.range(t * part, (t + 1) * part) };
+        let (ku_part, z_part) = out.split_at_mut(k * d);
+        feature_maps(qk, q_out, z_part);
+        // Σ_rows φ(k)ᵀ u: φ(k) seen as K × rows with column stride 2K.
+        let phi_k = MatRef::from_column_major_slice_with_stride(
+            &qk[k..(rows - 1) * 2 * k + 2 * k],
+            k,
+            rows,
+            2 * k,
+        );
+        let us = MatRef::from_row_major_slice(&u[..], rows, d);
+        let dst = MatMut::from_row_major_slice_mut(ku_part, k, d);
+        matmul(dst, Accum::Replace, phi_k, us, 1.0, Par::Seq);
+    }
+
+    /// Reduces the tiles' partial sums in tile order (deterministic for any thread
+    /// count) into `ku` = [S_u | z] and `kvo` = S_u·Wvo + zᵀ·bvo (K×D).
+    fn reduce(&self, bufs: &mut PerformerBuffers, tiles: usize) {
+        let (d, k) = (self.width, self.key_dim);
         let part = k * d + k;
-        {
-            let phi_q = SharedMut::new(&mut bufs.phi_q[..p * k]);
-            let partials = SharedMut::new(&mut bufs.partials[..tiles * part]);
-            let h: &[f32] = h;
-            pool.run(tiles, &|t, thread| {
-                let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(p));
-                let rows = r1 - r0;
-                // SAFETY: per-thread slot; tile t owns rows r0..r1 and partial t.
-                let s = unsafe { scratch.get(thread) };
-                let (u, qk) = (&mut s.a[..rows * d], &mut s.b[..rows * 2 * k]);
-                self.ln_attn.forward(&h[r0 * d..r1 * d], u);
-                self.qk.forward(u, qk, Activation::None);
-                let q_out = unsafe { phi_q.range(r0 * k, r1 * k) };
-                let out = unsafe { partials.range(t * part, (t + 1) * part) };
-                let (ku_part, z_part) = out.split_at_mut(k * d);
-                feature_maps(qk, q_out, z_part);
-                // Σ_rows φ(k)ᵀ u: φ(k) seen as K × rows with column stride 2K.
-                let phi_k = MatRef::from_column_major_slice_with_stride(
-                    &qk[k..(rows - 1) * 2 * k + 2 * k],
-                    k,
-                    rows,
-                    2 * k,
-                );
-                let us = MatRef::from_row_major_slice(&u[..], rows, d);
-                let dst = MatMut::from_row_major_slice_mut(ku_part, k, d);
-                matmul(dst, Accum::Replace, phi_k, us, 1.0, Par::Seq);
-            });
-        }
-        // Reduce in tile order: deterministic for any thread count.
         let ku = &mut bufs.ku;
         ku.copy_from_slice(&bufs.partials[..part]);
         for t in 1..tiles {
@@ -200,7 +208,6 @@ impl AttentionBlock {
             }
         }
         let (s_u, z) = ku.split_at(k * d);
-        // kvo = S_u·Wvo + zᵀ·bvo  (K×D).
         gemm(
             s_u,
             d,
@@ -213,29 +220,7 @@ impl AttentionBlock {
                 .zip(&self.bvo)
                 .for_each(|(o, b)| *o += z[c] * b);
         }
-        let kvo = MatRef::from_row_major_slice(&bufs.kvo, k, d);
-        let phi_q = &bufs.phi_q;
-        let first = update.start / TILE;
-        let last = update.end.div_ceil(TILE);
-        let hs = SharedMut::new(h);
-        pool.run(last - first, &|i, thread| {
-            let t = first + i;
-            let (r0, r1) = (
-                (t * TILE).max(update.start),
-                ((t + 1) * TILE).min(update.end),
-            );
-            let rows = r1 - r0;
-            let s = unsafe { scratch.get(thread) };
-            // SAFETY: tile rows are disjoint across tasks.
-            let hr = unsafe { hs.range(r0 * d, r1 * d) };
-            let num = &mut s.a[..rows * d];
-            let q = &phi_q[r0 * k..r1 * k];
-            gemm(q, k, kvo, num, Accum::Replace);
-            add_attention(hr, num, q, z, &self.o.b);
-            self.feed_forward(hr, s);
-        });
     }
-
     /// `h += FFN(LN(h))` on a tile.
     fn feed_forward(&self, hr: &mut [f32], s: &mut Scratch) {
         let rows = hr.len() / self.width;
@@ -284,6 +269,75 @@ impl AttentionBlock {
         self.o.forward_add(att, h);
         // feed_forward uses s.b and s.c; att is consumed.
         self.feed_forward(h, s);
+    }
+}
+
+/// A chain of Performer blocks over the same tokens `h` (`[P, D]`, in place); the
+/// last block writes only the rows in `last_update`. Each block's update pass also
+/// runs the next block's pass 1 on the tile it has just written, while the tile is
+/// in cache: one sweep of the token buffer per block instead of two. The same
+/// arithmetic as running the blocks one by one.
+pub fn performer_chain(
+    blocks: &[AttentionBlock],
+    pool: &ThreadPool,
+    h: &mut [f32],
+    last_update: Range<usize>,
+    bufs: &mut PerformerBuffers,
+    scratch: &PerThread<Scratch>,
+) {
+    let Some(first) = blocks.first() else {
+        return;
+    };
+    let (d, k) = (first.width, first.key_dim);
+    let p = h.len() / d;
+    let tiles = p.div_ceil(TILE);
+    {
+        let phi_q = SharedMut::new(&mut bufs.phi_q[..p * k]);
+        let partials = SharedMut::new(&mut bufs.partials[..tiles * (k * d + k)]);
+        let h: &[f32] = h;
+        pool.run(tiles, &|t, thread| {
+            let tile = &h[t * TILE * d..((t + 1) * TILE).min(p) * d];
+            // SAFETY: per-thread scratch slot.
+            first.keys_tile(tile, t, &phi_q, &partials, unsafe { scratch.get(thread) });
+        });
+    }
+    for (i, block) in blocks.iter().enumerate() {
+        block.reduce(bufs, tiles);
+        let next = blocks.get(i + 1);
+        // Pass 2 of every block but the last covers all rows (the next block's
+        // pass 1 needs them all).
+        let update = if next.is_some() {
+            0..p
+        } else {
+            last_update.clone()
+        };
+        let kvo = MatRef::from_row_major_slice(&bufs.kvo, k, d);
+        let z = &bufs.ku[k * d..];
+        let phi_q = SharedMut::new(&mut bufs.phi_q[..p * k]);
+        let partials = SharedMut::new(&mut bufs.partials[..tiles * (k * d + k)]);
+        let (t0, t1) = (update.start / TILE, update.end.div_ceil(TILE));
+        let hs = SharedMut::new(&mut *h);
+        pool.run(t1 - t0, &|i, thread| {
+            let t = t0 + i;
+            let (r0, r1) = (
+                (t * TILE).max(update.start),
+                ((t + 1) * TILE).min(update.end),
+            );
+            let rows = r1 - r0;
+            let s = unsafe { scratch.get(thread) };
+            // SAFETY: tile rows (and their φ(q) rows) are disjoint across tasks.
+            let hr = unsafe { hs.range(r0 * d, r1 * d) };
+            let q = unsafe { phi_q.range(r0 * k, r1 * k) };
+            let num = &mut s.a[..rows * d];
+            gemm(q, k, kvo, num, Accum::Replace);
+            add_attention(hr, num, q, z, &block.o.b);
+            block.feed_forward(hr, s);
+            if let Some(next) = next {
+                // Whole tiles here (update is 0..p): this tile's φ(q) rows of
+                // `block` are consumed above, so `next` may overwrite them.
+                next.keys_tile(hr, t, &phi_q, &partials, s);
+            }
+        });
     }
 }
 

@@ -12,7 +12,7 @@ use crate::rng::{sample_without_replacement, SplitMix64};
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
 
-use super::attention::PerformerBuffers;
+use super::attention::{performer_chain, PerformerBuffers};
 use super::gnn::{GnnBuffers, GnnNetwork};
 use super::kinematic::{kinematic_particles, Skeleton};
 use super::neighbor_attender::NaBuffers;
@@ -557,12 +557,15 @@ impl Runtime {
         };
         let t4 = std::time::Instant::now();
         self.stage_seconds[4] = (t4 - t3).as_secs_f64();
-        let blocks = net.trunk.len();
-        for (i, block) in net.trunk.iter().enumerate() {
-            // The last block's outputs are needed only for the T−1 tokens.
-            let update = if i + 1 == blocks { n..2 * n } else { 0..m };
-            block.performer(&self.pool, cur, update, &mut self.performer, &self.scratch);
-        }
+        // The last block's outputs are needed only for the T−1 tokens.
+        performer_chain(
+            &net.trunk,
+            &self.pool,
+            cur,
+            n..2 * n,
+            &mut self.performer,
+            &self.scratch,
+        );
         self.stage_seconds[5] = t4.elapsed().as_secs_f64();
         Ok(net.trunk_na.is_some())
     }
