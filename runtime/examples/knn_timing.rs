@@ -42,11 +42,13 @@ fn main() {
         acc += grid.knn(pts[*q as usize], 16, &mut idx, &mut d2) as u64 + idx[15] as u64;
     }
     let knn16 = ms(t);
+    grid.set_portable(true);
     let t = Instant::now();
     for q in grid.cell_order().iter().step_by(4) {
-        acc += grid.knn_portable(pts[*q as usize], 16, &mut idx, &mut d2) as u64 + idx[15] as u64;
+        acc += grid.knn(pts[*q as usize], 16, &mut idx, &mut d2) as u64 + idx[15] as u64;
     }
     let knn16_portable = ms(t);
+    grid.set_portable(false);
     let t = Instant::now();
     for q in grid.cell_order().iter().step_by(4) {
         acc += grid.knn(pts[*q as usize], 1, &mut idx, &mut d2) as u64 + idx[0] as u64;

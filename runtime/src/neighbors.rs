@@ -289,16 +289,12 @@ impl KnnGrid {
         knn_dispatch(self, q, k, index, dist2)
     }
 
-    /// [`KnnGrid::knn`] without the AVX-512 selection (the portable code, compiled
-    /// for the CPU by `multiversion`): for tests comparing the two.
-    pub fn knn_portable(
-        &self,
-        q: [f32; 3],
-        k: usize,
-        index: &mut [u32],
-        dist2: &mut [f32],
-    ) -> usize {
-        knn_dispatch(self, q, k, index, dist2)
+    /// Turns the AVX-512 kernels (k ≤ 16 selection, nearest-member blocks) off or
+    /// back on (they are on where the CPU has them): the portable code, compiled for
+    /// the CPU by `multiversion`, gives the same answers; tests and benchmarks
+    /// compare the two.
+    pub fn set_portable(&mut self, portable: bool) {
+        self.avx512 = !portable && crate::kernels::avx512_available();
     }
 
     #[inline(always)]

@@ -16,7 +16,9 @@ fn check(points: &[[f32; 3]], queries: &[[f32; 3]], k: usize) {
     grid.build(points).unwrap();
     let mut idx = vec![0u32; k];
     let mut d2 = vec![0f32; k];
-    for q in queries {
+    // Both kernel sets (AVX-512 where present, and the portable code).
+    for (q, portable) in queries.iter().flat_map(|q| [(q, false), (q, true)]) {
+        grid.set_portable(portable);
         let m = grid.knn(*q, k, &mut idx, &mut d2);
         let want = brute_force_knn(points, *q, k);
         assert_eq!(m, want.len());
@@ -182,25 +184,32 @@ fn block_cached_nearest_member_is_exact() {
             grid.cell_order().iter().map(|&i| pts[i as usize]).collect();
         queries.extend(uniform(&mut rng, 500, -1.5, 1.5));
         queries.extend([[5000.0, 0.0, 0.0], [0.3, -0.2, 1.0]]);
-        let mut answered = 0;
-        for q in &queries {
-            if let Some(got) = grid.nearest_member_cached(*q, &member, &mut cache) {
-                assert_eq!(Some(got), plain.nearest(*q), "cloud {c} query {q:?}");
-                answered += 1;
+        // Both kernel sets (AVX-512 where present, and the portable code).
+        for portable in [false, true] {
+            grid.set_portable(portable);
+            plain.set_portable(portable);
+            cache.reset();
+            let mut answered = 0;
+            for q in &queries {
+                if let Some(got) = grid.nearest_member_cached(*q, &member, &mut cache) {
+                    let want = plain.nearest(*q);
+                    assert_eq!(Some(got), want, "cloud {c} query {q:?} portable {portable}");
+                    answered += 1;
+                }
             }
-        }
-        if c < 2 {
-            assert!(
-                answered * 2 > queries.len(),
-                "cloud {c}: blocks answered {answered}"
-            );
+            if c < 2 {
+                assert!(
+                    answered * 2 > queries.len(),
+                    "cloud {c}: blocks answered {answered}"
+                );
+            }
         }
     }
 }
 
-/// The AVX-512 selection (k ≤ 16) gives the portable selection's answers bit for
-/// bit — indices and distances — on random, clustered, duplicated and degenerate
-/// clouds, for every k it handles.
+/// The AVX-512 kernels give the portable kernels' answers bit for bit — indices
+/// and distances — on random, clustered, duplicated and degenerate clouds, for
+/// every k the vector selection handles.
 #[test]
 fn simd_selection_gives_the_portable_answers() {
     if !hdvpd_runtime::kernels::avx512_available() {
@@ -227,8 +236,10 @@ fn simd_selection_gives_the_portable_answers() {
             let (mut ia, mut da) = ([0u32; 16], [0f32; 16]);
             let (mut ib, mut db) = ([0u32; 16], [0f32; 16]);
             for q in &queries {
+                grid.set_portable(false);
                 let m = grid.knn(*q, k, &mut ia, &mut da);
-                assert_eq!(m, grid.knn_portable(*q, k, &mut ib, &mut db));
+                grid.set_portable(true);
+                assert_eq!(m, grid.knn(*q, k, &mut ib, &mut db));
                 assert_eq!(ia[..m], ib[..m], "k {k}, query {q:?}: indices");
                 let bits = |d: &[f32]| d.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
                 assert_eq!(bits(&da[..m]), bits(&db[..m]), "k {k}, query {q:?}");

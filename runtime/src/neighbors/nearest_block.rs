@@ -74,13 +74,25 @@ impl KnnGrid {
         if cache.n == OVERFLOW || cache.n == 0 {
             return None;
         }
-        let (best, d) = nearest_in(cache, q);
+        #[cfg(target_arch = "x86_64")]
+        let (id, d) = if self.avx512 {
+            // SAFETY: AVX-512 was detected when the grid was made.
+            unsafe { nearest_in_avx512(cache, q) }
+        } else {
+            let (best, d) = nearest_in(cache, q);
+            (cache.id[best], d)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let (id, d) = {
+            let (best, d) = nearest_in(cache, q);
+            (cache.id[best], d)
+        };
         let mut bound = f32::INFINITY;
         for a in 0..3 {
             bound = bound.min(q[a] - cache.lo[a]).min(cache.hi[a] - q[a]);
         }
         let bound = (bound - 1e-4 * self.cell).max(0.0);
-        (d < bound * bound).then_some((cache.id[best], d))
+        (d < bound * bound).then_some((id, d))
     }
 
     /// Copies the members among the points of the 3×3×3 cells around cell `c` into
@@ -176,6 +188,45 @@ unsafe fn compact_members(
         s += len;
     }
     n
+}
+
+/// [`nearest_in`] in AVX-512 registers, returning the member id: lane-wise minima by
+/// (distance², id), then the smallest distance over the lanes and the smallest id
+/// among the lanes that hold it (the order is total: the same answer, and the same
+/// distance arithmetic).
+///
+/// # Safety
+/// The CPU has AVX-512F; the cache holds `n ≥ 1` candidates padded to 16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn nearest_in_avx512(cache: &NearestCache, q: [f32; 3]) -> (u32, f32) {
+    use std::arch::x86_64::*;
+    let (qx, qy, qz) = (
+        _mm512_set1_ps(q[0]),
+        _mm512_set1_ps(q[1]),
+        _mm512_set1_ps(q[2]),
+    );
+    let (mut best_d, mut best_id) = (_mm512_set1_ps(f32::INFINITY), _mm512_set1_epi32(-1));
+    for c in (0..cache.n).step_by(16) {
+        let dx = _mm512_sub_ps(_mm512_loadu_ps(cache.x.as_ptr().add(c)), qx);
+        let dy = _mm512_sub_ps(_mm512_loadu_ps(cache.y.as_ptr().add(c)), qy);
+        let dz = _mm512_sub_ps(_mm512_loadu_ps(cache.z.as_ptr().add(c)), qz);
+        // (dx² + dy²) + dz², unfused: `nearest_in`'s arithmetic.
+        let d = _mm512_add_ps(
+            _mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)),
+            _mm512_mul_ps(dz, dz),
+        );
+        let id = _mm512_loadu_si512(cache.id.as_ptr().add(c).cast());
+        let closer = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(d, best_d);
+        let tie =
+            _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(d, best_d) & _mm512_cmplt_epu32_mask(id, best_id);
+        let better = closer | tie;
+        best_d = _mm512_mask_blend_ps(better, best_d, d);
+        best_id = _mm512_mask_blend_epi32(better, best_id, id);
+    }
+    let d = _mm512_reduce_min_ps(best_d);
+    let at = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(best_d, _mm512_set1_ps(d));
+    (_mm512_mask_reduce_min_epu32(at, best_id), d)
 }
 
 /// Nearest cached candidate by (distance², tie key): its slot and distance².
