@@ -341,17 +341,10 @@ fn anchor_aggregate(
         let norm = d2[k].sqrt();
         logits[k] = logit(e.simd, point, pre, norm, &na.edge_norm, &na.edge_out) + na.edge_out_bias;
     }
-    let max = logits[..m].iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-    let mut sum = 0.0;
-    for l in &mut logits[..m] {
-        // Branch-free exp (vectorizes; the library call would be made 16 times).
-        *l = fast_exp(*l - max);
-        sum += *l;
-    }
+    softmax_weights(e.simd, &mut logits[..m]);
     frow.fill(0.0);
-    let inv_sum = 1.0 / sum;
     for k in 0..m {
-        let w = logits[k] * inv_sum;
+        let w = logits[k];
         let j = idx[k] as usize;
         let xj = e.x[j];
         let diff = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
@@ -372,6 +365,27 @@ fn anchor_aggregate(
         }
         axpy(&mut frow[EDGE_GEOMETRY..], w, &e.h[j * din..(j + 1) * din]);
     }
+}
+
+/// Logits → softmax weights in place (by the AVX-512 kernel for ≤ 16 where `simd`).
+#[inline(always)]
+fn softmax_weights(simd: bool, logits: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if simd && logits.len() <= 16 {
+        // SAFETY: `simd` says the CPU has AVX-512.
+        unsafe { avx512::softmax16(logits) };
+        return;
+    }
+    let _ = simd;
+    let max = logits.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    let mut sum = 0.0;
+    for l in logits.iter_mut() {
+        // Branch-free exp (vectorizes; the library call would be made 16 times).
+        *l = fast_exp(*l - max);
+        sum += *l;
+    }
+    let inv_sum = 1.0 / sum;
+    logits.iter_mut().for_each(|l| *l *= inv_sum);
 }
 
 /// Stage 3's per-point part: `row += f'_a·U_f + (x_p − x_a)·U_r` with a = a(p),
@@ -451,9 +465,25 @@ fn logit(simd: bool, point: &[f32], anchor: &[f32], norm: f32, wn: &[f32], wo: &
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use crate::kernels::activation::avx512::gelu_ps;
+    use crate::kernels::activation::avx512::{exp_ps, gelu_ps};
     use crate::kernels::norm::avx512::hsum;
     use std::arch::x86_64::*;
+
+    /// Softmax of up to 16 logits in one vector (masked lanes stay out of the max
+    /// and the sum).
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F; `logits.len() ≤ 16`.
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    pub unsafe fn softmax16(logits: &mut [f32]) {
+        let lanes = ((1u32 << logits.len()) - 1) as u16;
+        let l = _mm512_maskz_loadu_ps(lanes, logits.as_ptr());
+        let max = _mm512_mask_reduce_max_ps(lanes, l);
+        let e = _mm512_maskz_mov_ps(lanes, exp_ps(_mm512_sub_ps(l, _mm512_set1_ps(max))));
+        let w = _mm512_mul_ps(e, _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(e)));
+        _mm512_mask_storeu_ps(logits.as_mut_ptr(), lanes, w);
+    }
 
     /// [`super::edge_logit`] on 16-lane vectors with the division-free GELU.
     ///
