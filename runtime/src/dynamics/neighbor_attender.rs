@@ -342,6 +342,12 @@ fn anchor_aggregate(
         logits[k] = logit(e.simd, point, pre, norm, &na.edge_norm, &na.edge_out) + na.edge_out_bias;
     }
     softmax_weights(e.simd, &mut logits[..m]);
+    #[cfg(target_arch = "x86_64")]
+    if e.simd && din <= 64 {
+        // SAFETY: `simd` says the CPU has AVX-512; din ≤ 64 as the kernel needs.
+        unsafe { avx512::aggregate(xi, e.x, e.h, din, &idx[..m], &d2[..m], &logits[..m], frow) };
+        return;
+    }
     frow.fill(0.0);
     for k in 0..m {
         let w = logits[k];
@@ -468,6 +474,58 @@ mod avx512 {
     use crate::kernels::activation::avx512::{exp_ps, gelu_ps};
     use crate::kernels::norm::avx512::hsum;
     use std::arch::x86_64::*;
+
+    /// `frow = Σ_k w_k · [x_i, x_j, x_i − x_j, ‖x_i − x_j‖, h_j]` (`super::anchor_aggregate`'s
+    /// aggregation) with the sums in registers: the 10 geometry terms as lanes of
+    /// one vector, the feature row in up to four.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F; `din ≤ 64`; `frow` holds 10 + din; `idx`, `d2` and
+    /// `w` have the same length and index rows of `x` and `h`.
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    pub unsafe fn aggregate(
+        xi: [f32; 3],
+        x: &[[f32; 3]],
+        h: &[f32],
+        din: usize,
+        idx: &[u32],
+        d2: &[f32],
+        w: &[f32],
+        frow: &mut [f32],
+    ) {
+        // Lanes 0–2: x_i; 3–5: +x_j; 6–8: x_i − x_j; 9: the norm.
+        let base = _mm512_setr_ps(
+            xi[0], xi[1], xi[2], 0.0, 0.0, 0.0, xi[0], xi[1], xi[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            0.0,
+        );
+        let sign = _mm512_setr_ps(
+            0.0, 0.0, 0.0, 1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        );
+        let spread = _mm512_setr_epi32(0, 0, 0, 0, 1, 2, 0, 1, 2, 0, 0, 0, 0, 0, 0, 0);
+        let vectors = din.div_ceil(16);
+        let lanes = |v: usize| ((1u32 << (din - 16 * v).min(16)) - 1) as u16;
+        let (mut geo, mut acc) = (_mm512_setzero_ps(), [_mm512_setzero_ps(); 4]);
+        for ((&j, &dd), &wk) in idx.iter().zip(d2).zip(w) {
+            let j = j as usize;
+            let wv = _mm512_set1_ps(wk);
+            let xj = _mm512_maskz_loadu_ps(0b111, x[j].as_ptr());
+            let g = _mm512_fmadd_ps(sign, _mm512_permutexvar_ps(spread, xj), base);
+            let g = _mm512_mask_mov_ps(g, 1 << 9, _mm512_set1_ps(dd.sqrt()));
+            geo = _mm512_fmadd_ps(wv, g, geo);
+            let row = h[j * din..(j + 1) * din].as_ptr();
+            for (v, a) in acc.iter_mut().enumerate().take(vectors) {
+                let hv = _mm512_maskz_loadu_ps(lanes(v), row.add(16 * v));
+                *a = _mm512_fmadd_ps(wv, hv, *a);
+            }
+        }
+        _mm512_mask_storeu_ps(frow.as_mut_ptr(), 0x3FF, geo);
+        let out = frow[10..10 + din].as_mut_ptr();
+        for (v, a) in acc.iter().enumerate().take(vectors) {
+            _mm512_mask_storeu_ps(out.add(16 * v), lanes(v), *a);
+        }
+    }
 
     /// Softmax of up to 16 logits in one vector (masked lanes stay out of the max
     /// and the sum).
