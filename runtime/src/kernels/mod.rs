@@ -45,18 +45,36 @@ pub fn prefetch_raw(p: *const f32, floats: usize) {
     let _ = (p, floats);
 }
 
-/// Whether the CPU has the AVX-512 subsets the intrinsics kernels use (F, BW, VL,
-/// DQ); those kernels compute the same bits as their portable versions (tested).
+static PORTABLE_ONLY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Whether the AVX-512 intrinsics kernels run: the CPU has the subsets they use
+/// (F, BW, VL, DQ) and [`set_portable_kernels`] has not turned them off. Some give
+/// their portable versions' bits (LayerNorm, kNN), the rest agree within stated
+/// bounds (GELU, exp; see docs/model.md); all are tested against the references.
 pub fn avx512_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512bw")
-            && std::arch::is_x86_feature_detected!("avx512vl")
-            && std::arch::is_x86_feature_detected!("avx512dq")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    !PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed) && avx512_detected()
+}
+
+fn avx512_detected() -> bool {
+    static DETECTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *DETECTED.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512bw")
+                && std::arch::is_x86_feature_detected!("avx512vl")
+                && std::arch::is_x86_feature_detected!("avx512dq")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    })
+}
+
+/// Process-wide: run the portable kernels even where AVX-512 is present (for tests
+/// of the code other CPUs run, and comparisons). Affects kernels chosen after the
+/// call; grids made earlier keep their choice (see `KnnGrid::set_portable`).
+pub fn set_portable_kernels(portable: bool) {
+    PORTABLE_ONLY.store(portable, std::sync::atomic::Ordering::Relaxed);
 }
