@@ -104,28 +104,22 @@ pub mod avx512 {
     #[inline]
     #[target_feature(enable = "avx512f,fma")]
     pub fn exp_ps(x: __m512) -> __m512 {
-        const SHIFT: f32 = 12_582_912.0;
         let x = _mm512_min_ps(
             _mm512_set1_ps(88.0),
             _mm512_max_ps(_mm512_set1_ps(-87.0), x),
         );
-        let t = _mm512_fmadd_ps(
-            x,
-            _mm512_set1_ps(std::f32::consts::LOG2_E),
-            _mm512_set1_ps(SHIFT),
+        // n = round(x·log₂e) and p·2ⁿ by `vrndscaleps` and `vscalefps`: two
+        // instructions where the bit tricks of `fast_exp` take five.
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)),
         );
-        let n = _mm512_sub_ps(t, _mm512_set1_ps(SHIFT));
         let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_145_75), x);
         let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428_606_8e-6), r);
         let mut p = _mm512_set1_ps(0.001_388_889);
         for c in [0.008_333_334, 0.041_666_668, 0.166_666_67, 0.5, 1.0, 1.0] {
             p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
         }
-        let bits = _mm512_slli_epi32::<23>(_mm512_add_epi32(
-            _mm512_castps_si512(t),
-            _mm512_set1_epi32(127 - 0x4B40_0000),
-        ));
-        _mm512_mul_ps(p, _mm512_castsi512_ps(bits))
+        _mm512_scalef_ps(p, n)
     }
 
     /// # Safety
