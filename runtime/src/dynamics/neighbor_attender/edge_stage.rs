@@ -1,0 +1,257 @@
+//! The Neighbor-Attender's edge stage for one anchor: logits of its k edges, their
+//! softmax and the weighted edge features (SPEC.md §3), as portable code compiled per
+//! instruction set, with AVX-512 kernels for the logits, the softmax and the
+//! aggregation where the CPU has them.
+
+use crate::config::EDGE_GEOMETRY;
+use crate::kernels::activation::{fast_exp, gelu};
+use crate::kernels::norm::hsum16;
+use crate::kernels::prefetch;
+use crate::neighbors::KnnGrid;
+
+use super::{add_xw, NeighborAttender, PREFETCH_AHEAD};
+
+/// What the edge stage reads for every anchor.
+pub(super) struct EdgeInputs<'a> {
+    pub x: &'a [[f32; 3]],
+    pub h: &'a [f32],
+    pub din: usize,
+    pub grid: &'a KnnGrid,
+    pub point_term: &'a [f32],
+    pub neighbors: usize,
+    /// The AVX-512 kernels for logits, softmax and aggregation (the CPU has them,
+    /// D is a multiple of 16).
+    pub simd: bool,
+}
+
+/// One anchor's edges: kNN, logits `w₂·GELU(point_j + anchor_i + ‖x_i−x_j‖·w_n) + b₂`,
+/// softmax, and the weighted edge features `f'_i = Σ_j softmax_j · e_ij` into `frow`.
+/// Compiled per instruction set as a whole, so the fused loops inline at full width.
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+pub(super) fn anchor_aggregate(
+    na: &NeighborAttender,
+    e: &EdgeInputs<'_>,
+    xi: [f32; 3],
+    pre: &mut [f32],
+    frow: &mut [f32],
+    idx: &mut [u32],
+    d2: &mut [f32],
+) {
+    let (d, din) = (na.width, e.din);
+    let m = e.grid.knn(xi, e.neighbors, idx, d2);
+    anchor_pre(pre, &xi, &na.edge_xi, &na.edge_bias);
+    let mut logits = [0f32; 64];
+    for k in 0..m {
+        // Gathers by index: the edge term rows a few edges ahead, and this edge's
+        // feature row for the aggregation below.
+        if k + PREFETCH_AHEAD < m {
+            let ahead = idx[k + PREFETCH_AHEAD] as usize;
+            prefetch(&e.point_term[ahead * d..(ahead + 1) * d]);
+        }
+        let j = idx[k] as usize;
+        prefetch(&e.h[j * din..(j + 1) * din]);
+        let point = &e.point_term[j * d..(j + 1) * d];
+        let norm = d2[k].sqrt();
+        logits[k] = logit(e.simd, point, pre, norm, &na.edge_norm, &na.edge_out) + na.edge_out_bias;
+    }
+    softmax_weights(e.simd, &mut logits[..m]);
+    #[cfg(target_arch = "x86_64")]
+    if e.simd && din <= 64 {
+        // SAFETY: `simd` says the CPU has AVX-512; din ≤ 64 as the kernel needs.
+        unsafe { avx512::aggregate(xi, e.x, e.h, din, &idx[..m], &d2[..m], &logits[..m], frow) };
+        return;
+    }
+    frow.fill(0.0);
+    for k in 0..m {
+        let w = logits[k];
+        let j = idx[k] as usize;
+        let xj = e.x[j];
+        let diff = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
+        let geo = [
+            xi[0],
+            xi[1],
+            xi[2],
+            xj[0],
+            xj[1],
+            xj[2],
+            diff[0],
+            diff[1],
+            diff[2],
+            d2[k].sqrt(),
+        ];
+        for (f, g) in frow[..EDGE_GEOMETRY].iter_mut().zip(geo) {
+            *f += w * g;
+        }
+        axpy(&mut frow[EDGE_GEOMETRY..], w, &e.h[j * din..(j + 1) * din]);
+    }
+}
+
+/// Logits → softmax weights in place (by the AVX-512 kernel for ≤ 16 where `simd`).
+#[inline(always)]
+fn softmax_weights(simd: bool, logits: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if simd && logits.len() <= 16 {
+        // SAFETY: `simd` says the CPU has AVX-512.
+        unsafe { avx512::softmax16(logits) };
+        return;
+    }
+    let _ = simd;
+    let max = logits.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    let mut sum = 0.0;
+    for l in logits.iter_mut() {
+        // Branch-free exp (vectorizes; the library call would be made 16 times).
+        *l = fast_exp(*l - max);
+        sum += *l;
+    }
+    let inv_sum = 1.0 / sum;
+    logits.iter_mut().for_each(|l| *l *= inv_sum);
+}
+
+/// The anchor's share of the edge pre-activation: `x_i(A+C) + b`.
+#[inline(always)]
+fn anchor_pre(pre: &mut [f32], xi: &[f32; 3], wxi: &[f32], b: &[f32]) {
+    pre.copy_from_slice(b);
+    add_xw(pre, xi, wxi);
+}
+
+/// [`edge_logit`], by the AVX-512 kernel where `simd` (see [`EdgeInputs::simd`]).
+#[inline(always)]
+fn logit(simd: bool, point: &[f32], anchor: &[f32], norm: f32, wn: &[f32], wo: &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if simd {
+        // SAFETY: `simd` says the CPU has AVX-512 and D is a multiple of 16.
+        return unsafe { avx512::edge_logit(point, anchor, norm, wn, wo) };
+    }
+    let _ = simd;
+    edge_logit(point, anchor, norm, wn, wo)
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use crate::kernels::activation::avx512::{exp_ps, gelu_ps};
+    use crate::kernels::norm::avx512::hsum;
+    use std::arch::x86_64::*;
+
+    /// `frow = Σ_k w_k · [x_i, x_j, x_i − x_j, ‖x_i − x_j‖, h_j]` (`super::anchor_aggregate`'s
+    /// aggregation) with the sums in registers: the 10 geometry terms as lanes of
+    /// one vector, the feature row in up to four.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F; `din ≤ 64`; `frow` holds 10 + din; `idx`, `d2` and
+    /// `w` have the same length and index rows of `x` and `h`.
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    pub unsafe fn aggregate(
+        xi: [f32; 3],
+        x: &[[f32; 3]],
+        h: &[f32],
+        din: usize,
+        idx: &[u32],
+        d2: &[f32],
+        w: &[f32],
+        frow: &mut [f32],
+    ) {
+        // Lanes 0–2: x_i; 3–5: +x_j; 6–8: x_i − x_j; 9: the norm.
+        let base = _mm512_setr_ps(
+            xi[0], xi[1], xi[2], 0.0, 0.0, 0.0, xi[0], xi[1], xi[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            0.0,
+        );
+        let sign = _mm512_setr_ps(
+            0.0, 0.0, 0.0, 1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        );
+        let spread = _mm512_setr_epi32(0, 0, 0, 0, 1, 2, 0, 1, 2, 0, 0, 0, 0, 0, 0, 0);
+        let vectors = din.div_ceil(16);
+        let lanes = |v: usize| ((1u32 << (din - 16 * v).min(16)) - 1) as u16;
+        let (mut geo, mut acc) = (_mm512_setzero_ps(), [_mm512_setzero_ps(); 4]);
+        for ((&j, &dd), &wk) in idx.iter().zip(d2).zip(w) {
+            let j = j as usize;
+            let wv = _mm512_set1_ps(wk);
+            let xj = _mm512_maskz_loadu_ps(0b111, x[j].as_ptr());
+            let g = _mm512_fmadd_ps(sign, _mm512_permutexvar_ps(spread, xj), base);
+            let g = _mm512_mask_mov_ps(g, 1 << 9, _mm512_set1_ps(dd.sqrt()));
+            geo = _mm512_fmadd_ps(wv, g, geo);
+            let row = h[j * din..(j + 1) * din].as_ptr();
+            for (v, a) in acc.iter_mut().enumerate().take(vectors) {
+                let hv = _mm512_maskz_loadu_ps(lanes(v), row.add(16 * v));
+                *a = _mm512_fmadd_ps(wv, hv, *a);
+            }
+        }
+        _mm512_mask_storeu_ps(frow.as_mut_ptr(), 0x3FF, geo);
+        let out = frow[10..10 + din].as_mut_ptr();
+        for (v, a) in acc.iter().enumerate().take(vectors) {
+            _mm512_mask_storeu_ps(out.add(16 * v), lanes(v), *a);
+        }
+    }
+
+    /// Softmax of up to 16 logits in one vector (masked lanes stay out of the max
+    /// and the sum).
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F; `logits.len() ≤ 16`.
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    pub unsafe fn softmax16(logits: &mut [f32]) {
+        let lanes = ((1u32 << logits.len()) - 1) as u16;
+        let l = _mm512_maskz_loadu_ps(lanes, logits.as_ptr());
+        let max = _mm512_mask_reduce_max_ps(lanes, l);
+        let e = _mm512_maskz_mov_ps(lanes, exp_ps(_mm512_sub_ps(l, _mm512_set1_ps(max))));
+        let w = _mm512_mul_ps(e, _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(e)));
+        _mm512_mask_storeu_ps(logits.as_mut_ptr(), lanes, w);
+    }
+
+    /// [`super::edge_logit`] on 16-lane vectors with the division-free GELU.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F; all slices hold at least `point.len()`, a multiple of 16.
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    pub unsafe fn edge_logit(
+        point: &[f32],
+        anchor: &[f32],
+        norm: f32,
+        wn: &[f32],
+        wo: &[f32],
+    ) -> f32 {
+        let (nv, mut acc) = (_mm512_set1_ps(norm), _mm512_setzero_ps());
+        for c in (0..point.len()).step_by(16) {
+            let ld = |s: &[f32]| _mm512_loadu_ps(s[c..c + 16].as_ptr());
+            let z = _mm512_fmadd_ps(nv, ld(wn), _mm512_add_ps(ld(point), ld(anchor)));
+            acc = _mm512_fmadd_ps(gelu_ps(z), ld(wo), acc);
+        }
+        hsum(acc)
+    }
+}
+
+/// Edge logit without its bias: `w₂·GELU(point + anchor + norm·w_n)`, one pass with
+/// lane-parallel accumulation (the hidden vector is never stored).
+#[inline(always)]
+fn edge_logit(point: &[f32], anchor: &[f32], norm: f32, wn: &[f32], wo: &[f32]) -> f32 {
+    let d = point.len();
+    let (anchor, wn, wo) = (&anchor[..d], &wn[..d], &wo[..d]);
+    let mut acc = [0f32; 16];
+    let lanes = point
+        .chunks_exact(16)
+        .zip(anchor.chunks_exact(16))
+        .zip(wn.chunks_exact(16).zip(wo.chunks_exact(16)));
+    for ((p, a), (w, o)) in lanes {
+        let (p, a, w, o) = (&p[..16], &a[..16], &w[..16], &o[..16]);
+        for l in 0..16 {
+            acc[l] += gelu(p[l] + a[l] + norm * w[l]) * o[l];
+        }
+    }
+    let mut tail = 0.0;
+    for k in d / 16 * 16..d {
+        tail += gelu(point[k] + anchor[k] + norm * wn[k]) * wo[k];
+    }
+    hsum16(acc) + tail
+}
+
+#[inline(always)]
+fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
+    y.iter_mut().zip(x).for_each(|(y, x)| *y += a * x);
+}
