@@ -156,7 +156,7 @@ impl Conv3x3 {
             blocks,
             packed,
             bias: bias.to_vec(),
-            simd: simd_available(),
+            simd: crate::kernels::avx512_available(),
         }
     }
 
@@ -371,17 +371,6 @@ impl Sink {
             let first = y.is_multiple_of(2) && x.is_multiple_of(2);
             p.write(y / 2, x / 2, c0, v, Some(first));
         }
-    }
-}
-
-pub(crate) fn simd_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
     }
 }
 

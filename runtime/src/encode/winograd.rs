@@ -112,7 +112,7 @@ impl Winograd3x3 {
             blocks,
             packed,
             bias: bias.to_vec(),
-            simd: super::conv::simd_available(),
+            simd: crate::kernels::avx512_available(),
             amx: None,
         }
     }

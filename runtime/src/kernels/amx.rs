@@ -42,10 +42,7 @@ fn detect() -> bool {
     }
     // The conversion and staging loops use AVX-512 (with BF16): present on every
     // AMX CPU so far, checked all the same.
-    let avx512 = std::arch::is_x86_feature_detected!("avx512f")
-        && std::arch::is_x86_feature_detected!("avx512bw")
-        && std::arch::is_x86_feature_detected!("avx512vl")
-        && std::arch::is_x86_feature_detected!("avx512bf16");
+    let avx512 = super::avx512_detected() && std::arch::is_x86_feature_detected!("avx512bf16");
     avx512 && request_tile_state()
 }
 

@@ -55,7 +55,8 @@ pub fn avx512_available() -> bool {
     !PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed) && avx512_detected()
 }
 
-fn avx512_detected() -> bool {
+/// The CPU has AVX-512 F, BW, VL and DQ (checked once), whatever the switch says.
+pub(crate) fn avx512_detected() -> bool {
     static DETECTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *DETECTED.get_or_init(|| {
         #[cfg(target_arch = "x86_64")]

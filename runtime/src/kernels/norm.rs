@@ -35,7 +35,7 @@ pub fn lane_sum(x: &[f32], mut f: impl FnMut(f32) -> f32) -> f32 {
     let mut acc = [0f32; 16];
     let mut chunks = x.chunks_exact(16);
     for c in &mut chunks {
-        // A fixed-length view: the lanes become one vector register.
+        // A fixed-length view: no bounds checks in the lane loop.
         let c = &c[..16];
         for i in 0..16 {
             acc[i] += f(c[i]);

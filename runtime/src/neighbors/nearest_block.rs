@@ -74,25 +74,24 @@ impl KnnGrid {
         if cache.n == OVERFLOW || cache.n == 0 {
             return None;
         }
-        #[cfg(target_arch = "x86_64")]
-        let (id, d) = if self.avx512 {
-            // SAFETY: AVX-512 was detected when the grid was made.
-            unsafe { nearest_in_avx512(cache, q) }
-        } else {
-            let (best, d) = nearest_in(cache, q);
-            (cache.id[best], d)
-        };
-        #[cfg(not(target_arch = "x86_64"))]
-        let (id, d) = {
-            let (best, d) = nearest_in(cache, q);
-            (cache.id[best], d)
-        };
+        let (id, d) = self.nearest_cached(cache, q);
         let mut bound = f32::INFINITY;
         for a in 0..3 {
             bound = bound.min(q[a] - cache.lo[a]).min(cache.hi[a] - q[a]);
         }
         let bound = (bound - 1e-4 * self.cell).max(0.0);
         (d < bound * bound).then_some((id, d))
+    }
+
+    /// The cache's nearest candidate (member id, distance²).
+    fn nearest_cached(&self, cache: &NearestCache, q: [f32; 3]) -> (u32, f32) {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx512 {
+            // SAFETY: AVX-512 was detected when the grid was made.
+            return unsafe { nearest_in_avx512(cache, q) };
+        }
+        let (best, d) = nearest_in(cache, q);
+        (cache.id[best], d)
     }
 
     /// Copies the members among the points of the 3×3×3 cells around cell `c` into
