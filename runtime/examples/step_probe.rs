@@ -1,7 +1,10 @@
 //! Fixed workload for profiles and instruction-count comparisons of the dynamics
 //! step (`perf record`, `valgrind --tool=callgrind`): paper-preset Interlacer steps
 //! and nothing else (no matmul-peak measurement as in `hdvpd bench`).
-//! Args: `[N=16384] [threads=1] [steps=1] [f32|bf16]`.
+//! Args: `[N=16384] [threads=1] [steps=1] [f32|bf16] [ab:half|ab:portable]`.
+//! With `ab:SWITCH` steps alternate between the switch off (A) and on (B) in one
+//! process, so a busy host's slow phases hit both arms alike; the summary gives each
+//! arm's median and the median of the paired differences B − A.
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
 use hdvpd_runtime::kernels::MatmulPrecision;
@@ -20,11 +23,43 @@ fn main() {
     rt.set_matmul_precision(precision).unwrap();
     let input = s.step_input();
     let (mut x, mut f) = (vec![[0f32; 3]; n], vec![0f32; n * c.feature_dim]);
-    for _ in 0..steps {
+    let switch = args
+        .get(4)
+        .and_then(|s| s.strip_prefix("ab:"))
+        .map(str::to_owned);
+    let set = |on: bool| match switch.as_deref() {
+        Some("half") => hdvpd_runtime::kernels::half::set_enabled(on),
+        Some("portable") => hdvpd_runtime::kernels::set_portable_kernels(on),
+        Some(other) => panic!("unknown switch {other}"),
+        None => {}
+    };
+    let mut times = [Vec::new(), Vec::new()];
+    for i in 0..steps {
+        let arm = i % 2;
+        set(switch.is_some() && arm == 1);
         let t = std::time::Instant::now();
         rt.step(&input, AnchorChoice::Seeded(1), &mut x, &mut f)
             .unwrap();
-        eprintln!("step {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        eprintln!("step {ms:.1} ms{}", if arm == 1 { " (B)" } else { "" });
+        if i >= 2 {
+            times[arm].push(ms);
+        }
+    }
+    if switch.is_some() {
+        let diffs: Vec<f64> = times[1].iter().zip(&times[0]).map(|(b, a)| b - a).collect();
+        let med = |v: &[f64]| {
+            let mut v = v.to_vec();
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+        };
+        eprintln!(
+            "A median {:.1} ms, B median {:.1} ms, paired B − A median {:+.1} ms ({} pairs)",
+            med(&times[0]),
+            med(&times[1]),
+            med(&diffs),
+            diffs.len()
+        );
     }
     println!("{}", x[0][0]);
 }

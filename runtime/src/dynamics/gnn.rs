@@ -205,7 +205,7 @@ impl GnnNetwork {
                     let xa = apos[ai as usize];
                     add_xw(row, &[xp[0] - xa[0], xp[1] - xa[1], xp[2] - xa[2]], wr);
                 }
-                bias_activation(g, &self.to_abstract.l0.b, Activation::Gelu);
+                self.to_abstract.l0.bias_activation(g, Activation::Gelu);
             });
         }
         // Group particles by abstract node (counting sort, stable in particle index).
@@ -310,7 +310,7 @@ impl GnnNetwork {
                 let xp = x[p];
                 add_xw(row, &[xp[0] - xa[0], xp[1] - xa[1], xp[2] - xa[2]], wr);
             }
-            bias_activation(hid, &self.from_abstract.l0.b, Activation::Gelu);
+            self.from_abstract.l0.bias_activation(hid, Activation::Gelu);
             self.from_abstract.l1.forward_add(hid, hr);
         });
         Ok(())

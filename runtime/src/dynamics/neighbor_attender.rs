@@ -13,7 +13,6 @@
 
 use crate::config::EDGE_GEOMETRY;
 use crate::error::InputError;
-use crate::kernels::activation::bias_activation;
 use crate::kernels::{avx512_available, prefetch, Activation, Linear, MatmulPrecision, TILE};
 use crate::neighbors::KnnGrid;
 
@@ -23,7 +22,7 @@ use super::anchor_index::AnchorIndex;
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
-use edge_stage::{anchor_aggregate, EdgeInputs};
+use edge_stage::{anchor_aggregate, EdgeHalf, EdgeInputs};
 use faer::Accum;
 
 /// How many rows ahead a gather by index asks for its row.
@@ -49,6 +48,8 @@ pub struct NeighborAttender {
     /// Second edge layer `D → 1`.
     edge_out: Vec<f32>,
     edge_out_bias: f32,
+    /// fp16 copies of `edge_norm` and `edge_out` for the fp16 edge logits.
+    edge_half: EdgeHalf,
     /// Update MLP first layer, h_p block (with the layer's bias).
     update_h: Linear,
     /// Update MLP first layer, f'_a block `[10 + Din, D]` (no bias).
@@ -63,6 +64,8 @@ pub struct NaBuffers {
     pub index: AnchorIndex,
     /// Per point: h_j·E + x_j(B−C), `[P, D]`.
     point_term: Vec<f32>,
+    /// `point_term` in fp16, where the edge logits run in fp16.
+    point_half: Vec<u16>,
     /// Per anchor: f'_a·U_f, `[r, D]`.
     anchor_term: Vec<f32>,
     /// Nearest anchor (position in the sorted anchor list) of every point.
@@ -74,6 +77,7 @@ impl NaBuffers {
         NaBuffers {
             index: AnchorIndex::new(capacity, max_anchors),
             point_term: vec![0.0; capacity * width],
+            point_half: vec![0; capacity * width],
             anchor_term: vec![0.0; max_anchors * width],
             nearest: vec![0; capacity],
         }
@@ -104,6 +108,8 @@ impl NeighborAttender {
         let edge_xi = a.iter().zip(&cc).map(|(x, y)| x + y).collect();
         let edge_xj = b.iter().zip(&cc).map(|(x, y)| x - y).collect();
         let zeros_d = vec![0.0; d];
+        let edge_norm = block(e0, d, ein, 9..10);
+        let edge_out = w.get(&format!("{prefix}.edge_mlp.1.weight")).to_vec();
         let u0 = w.get(&format!("{prefix}.update_mlp.0.weight"));
         let as_linear =
             |wt: Vec<f32>, bias: &[f32], rows: usize| Linear::new(rows, d, wt, bias.to_vec());
@@ -115,9 +121,10 @@ impl NeighborAttender {
             edge_h: as_linear(block(e0, d, ein, g..ein), &zeros_d, din),
             edge_xj,
             edge_xi,
-            edge_norm: block(e0, d, ein, 9..10),
+            edge_half: EdgeHalf::new(&edge_norm, &edge_out),
+            edge_norm,
             edge_bias: w.get(&format!("{prefix}.edge_mlp.0.bias")).to_vec(),
-            edge_out: w.get(&format!("{prefix}.edge_mlp.1.weight")).to_vec(),
+            edge_out,
             edge_out_bias: w.get(&format!("{prefix}.edge_mlp.1.bias"))[0],
             update_h: as_linear(
                 block(u0, d, uin, 0..din),
@@ -147,6 +154,16 @@ impl NeighborAttender {
         .all(|l| l.set_precision(p))
     }
 
+    /// Whether the edge logits run in fp16: beside bf16 matmuls, on a CPU with
+    /// AVX512-FP16, for D a multiple of 32 up to 128.
+    fn half_logits(&self) -> bool {
+        self.edge_h.precision() == MatmulPrecision::Bf16
+            && crate::kernels::half::available()
+            && self.width.is_multiple_of(32)
+            && self.width <= 128
+            && cfg!(target_arch = "x86_64")
+    }
+
     pub fn scratch_floats(&self) -> usize {
         let edge = ANCHOR_TILE * (EDGE_GEOMETRY + self.din) + self.width;
         edge.max(TILE * self.width.max(self.dout))
@@ -173,6 +190,7 @@ impl NeighborAttender {
     ) -> Result<(), InputError> {
         let (p, d, din) = (x.len(), self.width, self.din);
         let r = anchors.len();
+        let half_logits = self.half_logits();
 
         // Task 0: the spatial index (grids, anchors in cell order), serial by
         // nature; the other tasks meanwhile: stage 1, the per-point edge term
@@ -182,6 +200,7 @@ impl NeighborAttender {
             let index = SharedMut::new(std::slice::from_mut(&mut bufs.index));
             let fail = SharedMut::new(std::slice::from_mut(&mut failed));
             let pt = SharedMut::new(&mut bufs.point_term[..p * d]);
+            let ph = SharedMut::new(&mut bufs.point_half[..p * d]);
             pool.run(p.div_ceil(TILE) + 1, &|t, _| {
                 if t == 0 {
                     // SAFETY: only task 0 touches the index and the error slot.
@@ -197,6 +216,10 @@ impl NeighborAttender {
                 self.edge_h
                     .matmul(&h[r0 * din..r1 * din], o, Accum::Replace);
                 add_xw_rows(o, &x[r0..r1], &self.edge_xj);
+                if half_logits {
+                    // SAFETY: as above; `half_logits` says the CPU has AVX512-FP16.
+                    unsafe { to_half(o, ph.range(r0 * d, r1 * d)) };
+                }
             });
             if let Some(e) = failed {
                 return Err(e);
@@ -212,6 +235,7 @@ impl NeighborAttender {
         {
             let at = SharedMut::new(&mut bufs.anchor_term[..r * d]);
             let (point_term, order) = (&bufs.point_term, &ix.order);
+            let point_half = half_logits.then_some(&bufs.point_half[..p * d]);
             pool.run(r.div_ceil(ANCHOR_TILE), &|t, thread| {
                 let (a0, a1) = (t * ANCHOR_TILE, ((t + 1) * ANCHOR_TILE).min(r));
                 let s = unsafe { scratch.get(thread) };
@@ -224,6 +248,7 @@ impl NeighborAttender {
                     grid,
                     point_term,
                     neighbors: s_nb,
+                    point_half,
                     simd: d.is_multiple_of(16) && avx512_available(),
                 };
                 for (&ai, frow) in order[a0..a1].iter().zip(fagg.chunks_exact_mut(ew)) {
@@ -283,7 +308,7 @@ impl NeighborAttender {
                     &self.update_offset,
                     &near[r0..r1],
                 );
-                bias_activation(hid, &self.update_h.b, Activation::Gelu);
+                self.update_h.bias_activation(hid, Activation::Gelu);
                 let o = unsafe { outs.range(r0 * dout, r1 * dout) };
                 if residual {
                     o.copy_from_slice(&h[r0 * din..r1 * din]);
@@ -326,6 +351,17 @@ fn add_anchor_terms(
         row.iter_mut().zip(term).for_each(|(o, t)| *o += t);
         add_xw(row, &off, update_offset);
     }
+}
+
+/// `out = fp16(src)`, nearest even.
+///
+/// # Safety
+/// The CPU has AVX512-FP16 (without it, on other architectures, a no-op).
+unsafe fn to_half(src: &[f32], out: &mut [u16]) {
+    #[cfg(target_arch = "x86_64")]
+    crate::kernels::half::avx512fp16::to_bits_slice(src, out);
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (src, out);
 }
 
 /// `row_i += x_i·W` for each row of a tile (`W` `[3, D]`).

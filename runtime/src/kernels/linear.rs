@@ -163,6 +163,17 @@ impl Linear {
         let rows = x.len() / self.input;
         debug_assert_eq!(out.len(), rows * self.output);
         self.matmul(x, out, Accum::Replace);
+        self.bias_activation(out, act);
+    }
+
+    /// `out[r, :] = act(out[r, :] + b)`. Beside bf16 matmuls the GELU runs in fp16
+    /// where the CPU has AVX512-FP16 (its output feeds the next bf16 matmul; bound in
+    /// docs/model.md); on the f32 path always in f32.
+    pub fn bias_activation(&self, out: &mut [f32], act: Activation) {
+        if act == Activation::Gelu && self.packed.is_some() && super::half::bias_gelu(out, &self.b)
+        {
+            return;
+        }
         bias_activation(out, &self.b, act);
     }
 

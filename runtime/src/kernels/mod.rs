@@ -7,6 +7,7 @@
 
 pub mod activation;
 pub mod amx;
+pub mod half;
 pub mod linear;
 pub mod norm;
 pub mod peak;

@@ -19,6 +19,9 @@ pub(super) struct EdgeInputs<'a> {
     pub grid: &'a KnnGrid,
     pub point_term: &'a [f32],
     pub neighbors: usize,
+    /// The point terms in fp16 (`[P, D]`, D a multiple of 32, at most 128) where the
+    /// logits run in fp16 (bf16 matmuls on a CPU with AVX512-FP16).
+    pub point_half: Option<&'a [u16]>,
     /// The AVX-512 kernels for logits, softmax and aggregation (the CPU has them,
     /// D is a multiple of 16).
     pub simd: bool,
@@ -45,6 +48,23 @@ pub(super) fn anchor_aggregate(
     let m = e.grid.knn(xi, e.neighbors, idx, d2);
     anchor_pre(pre, &xi, &na.edge_xi, &na.edge_bias);
     let mut logits = [0f32; 64];
+    #[cfg(target_arch = "x86_64")]
+    if let (Some(point), true) = (e.point_half, m <= 16) {
+        let logits = &mut logits[..m];
+        // SAFETY: `point_half` is set only where the CPU has AVX512-FP16 and D is a
+        // multiple of 32 up to 128; rows of `point` index as the f32 terms do.
+        unsafe {
+            half::edge_logits(point, &idx[..m], &d2[..m], pre, &na.edge_half, logits);
+            let m = logits.len();
+            for &j in &idx[..m] {
+                prefetch(&e.h[j as usize * din..(j as usize + 1) * din]);
+            }
+            logits.iter_mut().for_each(|l| *l += na.edge_out_bias);
+            softmax_weights(e.simd, logits);
+            avx512::aggregate(xi, e.x, e.h, din, &idx[..m], &d2[..m], logits, frow);
+        }
+        return;
+    }
     for k in 0..m {
         // Gathers by index: the edge term rows a few edges ahead, and this edge's
         // feature row for the aggregation below.
@@ -128,6 +148,107 @@ fn logit(simd: bool, point: &[f32], anchor: &[f32], norm: f32, wn: &[f32], wo: &
     }
     let _ = simd;
     edge_logit(point, anchor, norm, wn, wo)
+}
+
+/// fp16 copies of the edge MLP's per-edge weights for [`half::edge_logits`].
+pub(super) struct EdgeHalf {
+    /// w_n, `[D]`.
+    pub norm: Vec<u16>,
+    /// The second layer's weights, `[D]`.
+    pub out: Vec<u16>,
+}
+
+impl EdgeHalf {
+    pub fn new(norm: &[f32], out: &[f32]) -> Self {
+        let bits = |v: &[f32]| {
+            v.iter()
+                .map(|&x| crate::kernels::half::to_bits(x))
+                .collect()
+        };
+        EdgeHalf {
+            norm: bits(norm),
+            out: bits(out),
+        }
+    }
+}
+
+/// The edge logits in fp16 (32 lanes): pre-activation, GELU and the products with
+/// w₂ in fp16, their sum over lanes in f32.
+#[cfg(target_arch = "x86_64")]
+pub(super) mod half {
+    use super::{EdgeHalf, PREFETCH_AHEAD};
+    use crate::kernels::half::avx512fp16::{gelu_ph, halves, load_f32x32};
+    use crate::kernels::norm::avx512::hsum;
+    use std::arch::x86_64::*;
+
+    /// `logits[k] = w₂·GELU(point_{idx_k} + pre + ‖x_i − x_j‖·w_n)` (no bias) for
+    /// m ≤ 16 edges.
+    ///
+    /// # Safety
+    /// The CPU has AVX512-FP16; D = `pre.len()` is a multiple of 32, at most 128;
+    /// `point` holds rows of D for every index in `idx`; `d2` and `logits` have
+    /// `idx`'s length, at most 16.
+    pub unsafe fn edge_logits(
+        point: &[u16],
+        idx: &[u32],
+        d2: &[f32],
+        pre: &[f32],
+        w: &EdgeHalf,
+        logits: &mut [f32],
+    ) {
+        debug_assert!(pre.len().is_multiple_of(32) && idx.len() <= 16);
+        match pre.len() / 32 {
+            1 => edge_logits_n::<1>(point, idx, d2, pre, w, logits),
+            2 => edge_logits_n::<2>(point, idx, d2, pre, w, logits),
+            3 => edge_logits_n::<3>(point, idx, d2, pre, w, logits),
+            4 => edge_logits_n::<4>(point, idx, d2, pre, w, logits),
+            _ => unreachable!("D ≤ 128 is checked by the caller"),
+        }
+    }
+
+    /// [`edge_logits`] for D = 32·V, the anchor's and the weights' vectors in
+    /// registers.
+    #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq,avx512vl")]
+    unsafe fn edge_logits_n<const V: usize>(
+        point: &[u16],
+        idx: &[u32],
+        d2: &[f32],
+        pre: &[f32],
+        w: &EdgeHalf,
+        logits: &mut [f32],
+    ) {
+        let d = 32 * V;
+        let ld = |p: *const u16| _mm512_castsi512_ph(_mm512_loadu_si512(p.cast()));
+        let a: [__m512h; V] = std::array::from_fn(|v| load_f32x32(pre.as_ptr().add(32 * v)));
+        let wn: [__m512h; V] = std::array::from_fn(|v| ld(w.norm.as_ptr().add(32 * v)));
+        let wo: [__m512h; V] = std::array::from_fn(|v| ld(w.out.as_ptr().add(32 * v)));
+        // The edges' norms in fp16, one lane each, broadcast per edge below.
+        let lanes = ((1u32 << idx.len()) - 1) as u16;
+        let norms = _mm512_sqrt_ps(_mm512_maskz_loadu_ps(lanes, d2.as_ptr()));
+        let mut norm_bits = [0u16; 16];
+        let norms_h = _mm256_castph_si256(_mm512_cvtxps_ph(norms));
+        _mm256_storeu_si256(norm_bits.as_mut_ptr().cast(), norms_h);
+        let rows = point.as_ptr();
+        for (k, (&j, l)) in idx.iter().zip(logits.iter_mut()).enumerate() {
+            if let Some(&ahead) = idx.get(k + PREFETCH_AHEAD) {
+                prefetch_half(rows.add(ahead as usize * d), d);
+            }
+            let row = rows.add(j as usize * d);
+            let nb = _mm512_castsi512_ph(_mm512_set1_epi16(norm_bits[k] as i16));
+            let mut acc = _mm512_setzero_ph();
+            for v in 0..V {
+                let z = _mm512_fmadd_ph(nb, wn[v], _mm512_add_ph(ld(row.add(32 * v)), a[v]));
+                acc = _mm512_fmadd_ph(gelu_ph(z), wo[v], acc);
+            }
+            let (lo, hi) = halves(acc);
+            *l = hsum(_mm512_add_ps(lo, hi));
+        }
+    }
+
+    #[inline(always)]
+    fn prefetch_half(p: *const u16, len: usize) {
+        crate::kernels::prefetch_raw(p.cast(), len / 2);
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -254,4 +375,58 @@ fn edge_logit(point: &[f32], anchor: &[f32], norm: f32, wn: &[f32], wo: &[f32]) 
 #[inline(always)]
 fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
     y.iter_mut().zip(x).for_each(|(y, x)| *y += a * x);
+}
+
+#[cfg(all(test, target_arch = "x86_64"))]
+mod tests {
+    use super::*;
+    use crate::rng::SplitMix64;
+
+    /// fp16 edge logits vs the f64 reference on the f32 inputs, error normalized by
+    /// `1 + Σ_c |w₂,c · GELU(z_c)|` (the logit's scale): stated bound 1.5e-3, ≈ 3× the measured 5e-4 (each of
+    /// z, GELU and the products carries fp16's 2⁻¹¹ relative rounding).
+    #[test]
+    fn fp16_edge_logits_within_bound() {
+        if !crate::kernels::half::available() {
+            eprintln!("skipped: no AVX512-FP16");
+            return;
+        }
+        let mut rng = SplitMix64::new(11);
+        let mut uni = |s: f32| (rng.next_f64() as f32 * 2.0 - 1.0) * s;
+        let mut worst = 0f64;
+        for d in [32, 64, 96, 128] {
+            for trial in 0..50 {
+                let m = 1 + trial % 16;
+                let p = 40;
+                let point: Vec<f32> = (0..p * d).map(|_| uni(2.0)).collect();
+                let pre: Vec<f32> = (0..d).map(|_| uni(2.0)).collect();
+                let wn: Vec<f32> = (0..d).map(|_| uni(1.0)).collect();
+                let wo: Vec<f32> = (0..d).map(|_| uni(0.5)).collect();
+                let idx: Vec<u32> = (0..m).map(|i| ((i * 7 + trial) % p) as u32).collect();
+                let d2: Vec<f32> = (0..m).map(|_| uni(1.0).abs()).collect();
+                let point_h: Vec<u16> = point
+                    .iter()
+                    .map(|&v| crate::kernels::half::to_bits(v))
+                    .collect();
+                let w = EdgeHalf::new(&wn, &wo);
+                let mut logits = vec![0f32; m];
+                // SAFETY: AVX512-FP16 is present (checked); D is a multiple of 32 ≤ 128.
+                unsafe { half::edge_logits(&point_h, &idx, &d2, &pre, &w, &mut logits) };
+                for (k, &j) in idx.iter().enumerate() {
+                    let norm = (d2[k] as f64).sqrt();
+                    let (mut want, mut scale) = (0f64, 1f64);
+                    for c in 0..d {
+                        let z =
+                            point[j as usize * d + c] as f64 + pre[c] as f64 + norm * wn[c] as f64;
+                        let t = wo[c] as f64 * crate::reference::gelu(z);
+                        want += t;
+                        scale += t.abs();
+                    }
+                    worst = worst.max((logits[k] as f64 - want).abs() / scale);
+                }
+            }
+        }
+        eprintln!("fp16 edge logits worst normalized error {worst:.2e}");
+        assert!(worst < 1.5e-3, "fp16 edge logit error {worst}");
+    }
 }
