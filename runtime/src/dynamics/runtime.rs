@@ -484,6 +484,7 @@ impl Runtime {
         };
         for t in 0..2 {
             fill_tokens(
+                &self.pool,
                 &self.sorted_x[t][..n],
                 &self.sorted_f[t],
                 f,
@@ -600,6 +601,7 @@ impl Runtime {
         let t0 = std::time::Instant::now();
         for t in 0..2 {
             fill_tokens(
+                &self.pool,
                 &self.sorted_x[t][..n],
                 &self.sorted_f[t],
                 f,
@@ -641,11 +643,20 @@ impl Runtime {
 }
 
 /// Scene tokens h⁰ = f ⊕ x of `n` particles into `out` `[n, F+3]`.
-fn fill_tokens(x: &[[f32; 3]], feats: &[f32], f: usize, out: &mut [f32]) {
-    for (i, row) in out.chunks_exact_mut(f + 3).enumerate().take(x.len()) {
-        row[..f].copy_from_slice(&feats[i * f..(i + 1) * f]);
-        row[f..].copy_from_slice(&x[i]);
-    }
+fn fill_tokens(pool: &ThreadPool, x: &[[f32; 3]], feats: &[f32], f: usize, out: &mut [f32]) {
+    // In tiles on the pool (a serial pass here left the other thread idle), element
+    // loops instead of a `memcpy` call per 16-value row.
+    crate::parallel::for_each_chunk(pool, out, TILE * (f + 3), &|c, o, _| {
+        let r0 = c * TILE;
+        for (i, row) in o.chunks_exact_mut(f + 3).enumerate() {
+            let p = r0 + i;
+            let (fr, xr) = row.split_at_mut(f);
+            fr.iter_mut()
+                .zip(&feats[p * f..(p + 1) * f])
+                .for_each(|(o, v)| *o = *v);
+            xr.iter_mut().zip(&x[p]).for_each(|(o, v)| *o = *v);
+        }
+    });
 }
 
 /// Anchor divisor of the trunk set: abstract nodes for `gnn`.
