@@ -201,7 +201,7 @@ impl NeighborAttender {
             let fail = SharedMut::new(std::slice::from_mut(&mut failed));
             let pt = SharedMut::new(&mut bufs.point_term[..p * d]);
             let ph = SharedMut::new(&mut bufs.point_half[..p * d]);
-            pool.run(p.div_ceil(TILE) + 1, &|t, _| {
+            pool.run(p.div_ceil(TILE) + 1, &|t, thread| {
                 if t == 0 {
                     // SAFETY: only task 0 touches the index and the error slot.
                     let ix = unsafe { &mut index.range(0, 1)[0] };
@@ -211,8 +211,14 @@ impl NeighborAttender {
                     return;
                 }
                 let (r0, r1) = ((t - 1) * TILE, (t * TILE).min(p));
-                // SAFETY: tile t − 1 owns these rows of the edge term.
-                let o = unsafe { pt.range(r0 * d, r1 * d) };
+                // With fp16 logits the f32 terms live only in this thread's scratch
+                // (the f32 buffer is never touched); else in the buffer.
+                let o = if half_logits {
+                    &mut unsafe { scratch.get(thread) }.a[..(r1 - r0) * d]
+                } else {
+                    // SAFETY: tile t − 1 owns these rows of the edge term.
+                    unsafe { pt.range(r0 * d, r1 * d) }
+                };
                 self.edge_h
                     .matmul(&h[r0 * din..r1 * din], o, Accum::Replace);
                 add_xw_rows(o, &x[r0..r1], &self.edge_xj);
