@@ -41,7 +41,12 @@ fn main() {
         rt.step(&input, AnchorChoice::Seeded(1), &mut x, &mut f)
             .unwrap();
         let ms = t.elapsed().as_secs_f64() * 1e3;
-        eprintln!("step {ms:.1} ms{}", if arm == 1 { " (B)" } else { "" });
+        let tag = if switch.is_some() && arm == 1 {
+            " (B)"
+        } else {
+            ""
+        };
+        eprintln!("step {ms:.1} ms{tag}");
         if i >= 2 {
             times[arm].push(ms);
         }

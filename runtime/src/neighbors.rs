@@ -13,6 +13,8 @@
 
 use crate::error::InputError;
 
+#[cfg(target_arch = "x86_64")]
+mod knn_block_avx512;
 mod nearest_block;
 #[cfg(target_arch = "x86_64")]
 mod top16_avx512;
@@ -283,7 +285,16 @@ impl KnnGrid {
             if (1..=16).contains(&k) && self.avx512 {
                 // SAFETY: the features were detected at construction; 1 ≤ k ≤ 16
                 // and both outputs hold k.
-                return unsafe { top16_avx512::knn16(self, q, k, index, dist2) };
+                unsafe {
+                    // The batch over the query's block where it proves the answer
+                    // (k ≥ 8: below that the ring search inserts little).
+                    if k >= 8 {
+                        if let Some(m) = knn_block_avx512::knn_block(self, q, k, index, dist2) {
+                            return m;
+                        }
+                    }
+                    return top16_avx512::knn16(self, q, k, index, dist2);
+                }
             }
         }
         knn_dispatch(self, q, k, index, dist2)
@@ -329,24 +340,10 @@ impl KnnGrid {
     #[inline(always)]
     fn search<S: Selection>(&self, q: [f32; 3], top: &mut S) {
         let c = [self.coord(&q, 0), self.coord(&q, 1), self.coord(&q, 2)];
-        let [nx, ny, nz] = self.dims.map(|d| d as isize);
-        let (cx, cy, cz) = (c[0] as isize, c[1] as isize, c[2] as isize);
-        let max_ring = nx.max(ny).max(nz);
+        let max_ring = self.dims.into_iter().max().unwrap_or(0) as isize;
         for r in 0..=max_ring {
-            for z in (cz - r).max(0)..=(cz + r).min(nz - 1) {
-                for y in (cy - r).max(0)..=(cy + r).min(ny - 1) {
-                    let (x0, x1) = ((cx - r).max(0), (cx + r).min(nx - 1));
-                    if (z - cz).abs() == r || (y - cy).abs() == r {
-                        self.scan_row(x0, x1, y, z, q, top);
-                    } else {
-                        if cx - r >= 0 {
-                            self.scan_row(cx - r, cx - r, y, z, q, top);
-                        }
-                        if cx + r < nx && r > 0 {
-                            self.scan_row(cx + r, cx + r, y, z, q, top);
-                        }
-                    }
-                }
+            for (x0, x1, y, z) in self.ring_rows(c, r) {
+                self.scan_row(x0, x1, y, z, q, top);
             }
             if top.full() {
                 match self.unvisited_bound(q, c, r as usize) {
@@ -366,9 +363,28 @@ impl KnnGrid {
         (g - 1e-4 * self.cell).max(0.0)
     }
 
+    /// The cell runs of Chebyshev ring `r` around cell `c` (ring 0: the cell
+    /// itself), clipped to the grid, as `(x0, x1, y, z)`: whole rows on the ring's
+    /// y/z faces, else the two end cells. An iterator, not a callback, so the
+    /// caller's loop body stays in the caller's (instruction-set) context.
+    #[inline(always)]
+    fn ring_rows(&self, c: [usize; 3], r: isize) -> RingRows {
+        let [nx, ny, nz] = self.dims.map(|d| d as isize);
+        let (cx, cy, cz) = (c[0] as isize, c[1] as isize, c[2] as isize);
+        RingRows {
+            c: [cx, cy, cz],
+            r,
+            nx,
+            y_range: ((cy - r).max(0), (cy + r).min(ny - 1)),
+            z_end: (cz + r).min(nz - 1),
+            z: (cz - r).max(0),
+            y: (cy - r).max(0),
+            right: false,
+        }
+    }
+
     /// Scans cells x0..=x1 of row (y, z), skipping what cannot beat the current
-    /// k-th distance: the whole row when its (y, z) gap is too far, else the x cells
-    /// outside the reachable interval. Exact: skipped points are strictly farther.
+    /// k-th distance (see [`KnnGrid::pruned_row`]).
     #[inline(always)]
     fn scan_row<S: Selection>(
         &self,
@@ -379,13 +395,37 @@ impl KnnGrid {
         q: [f32; 3],
         top: &mut S,
     ) {
+        let worst = if top.full() {
+            top.worst()
+        } else {
+            f32::INFINITY
+        };
+        if let Some((x0, x1)) = self.pruned_row(x0, x1, y, z, q, worst) {
+            let run = self.run(x0, x1, y, z);
+            top.offer(self, run, q);
+        }
+    }
+
+    /// The cells of x0..=x1 in row (y, z) that may hold a point within distance²
+    /// `worst` of `q` (all of them for ∞): none when the row's (y, z) gap is too
+    /// far, else those inside the reachable x interval. Exact: the cells left out
+    /// hold only points strictly farther.
+    #[inline(always)]
+    fn pruned_row(
+        &self,
+        x0: isize,
+        x1: isize,
+        y: isize,
+        z: isize,
+        q: [f32; 3],
+        worst: f32,
+    ) -> Option<(isize, isize)> {
         let (mut x0, mut x1) = (x0, x1);
-        if top.full() {
-            let worst = top.worst();
+        if worst < f32::INFINITY {
             let (gy, gz) = (self.gap(1, y, q[1]), self.gap(2, z, q[2]));
             let g = gy * gy + gz * gz;
             if g > worst {
-                return;
+                return None;
             }
             let reach = (worst - g).sqrt() * (1.0 + 1e-5) + 1e-4 * self.cell;
             let lo = ((q[0] - reach - self.origin[0]) * self.inv_cell).floor();
@@ -393,11 +433,10 @@ impl KnnGrid {
             x0 = x0.max(lo.max(-1.0) as isize);
             x1 = x1.min(hi.min(self.dims[0] as f32) as isize);
             if x0 > x1 {
-                return;
+                return None;
             }
         }
-        let run = self.run(x0, x1, y, z);
-        top.offer(self, run, q);
+        Some((x0, x1))
     }
 
     /// The sorted-array range of the cells x0..=x1 of row (y, z): contiguous.
@@ -435,6 +474,54 @@ impl KnnGrid {
     pub fn nearest(&self, q: [f32; 3]) -> Option<(u32, f32)> {
         let (mut i, mut d) = ([0u32], [0f32]);
         (self.knn(q, 1, &mut i, &mut d) == 1).then_some((i[0], d[0]))
+    }
+}
+
+/// See [`KnnGrid::ring_rows`].
+struct RingRows {
+    c: [isize; 3],
+    r: isize,
+    nx: isize,
+    y_range: (isize, isize),
+    z_end: isize,
+    z: isize,
+    y: isize,
+    /// In a row off the faces: the left end cell was handled.
+    right: bool,
+}
+
+impl Iterator for RingRows {
+    type Item = (isize, isize, isize, isize);
+
+    #[inline(always)]
+    fn next(&mut self) -> Option<Self::Item> {
+        let [cx, cy, cz] = self.c;
+        let r = self.r;
+        loop {
+            if self.y > self.y_range.1 {
+                self.z += 1;
+                self.y = self.y_range.0;
+            }
+            if self.z > self.z_end {
+                return None;
+            }
+            let (y, z) = (self.y, self.z);
+            if (z - cz).abs() == r || (y - cy).abs() == r {
+                self.y += 1;
+                return Some(((cx - r).max(0), (cx + r).min(self.nx - 1), y, z));
+            }
+            if !self.right {
+                self.right = true;
+                if cx - r >= 0 {
+                    return Some((cx - r, cx - r, y, z));
+                }
+            }
+            self.right = false;
+            self.y += 1;
+            if cx + r < self.nx && r > 0 {
+                return Some((cx + r, cx + r, y, z));
+            }
+        }
     }
 }
 

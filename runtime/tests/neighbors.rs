@@ -207,9 +207,9 @@ fn block_cached_nearest_member_is_exact() {
     }
 }
 
-/// The AVX-512 kernels give the portable kernels' answers bit for bit — indices
-/// and distances — on random, clustered, duplicated and degenerate clouds, for
-/// every k the vector selection handles.
+/// The AVX-512 kernels (the ring search's vector selection, and for k ≥ 8 the batch
+/// selection over blocks) give the portable kernels' answers bit for bit — indices
+/// and distances — on random, clustered, duplicated, dense and degenerate clouds.
 #[test]
 fn simd_selection_gives_the_portable_answers() {
     if !hdvpd_runtime::kernels::avx512_available() {
@@ -227,12 +227,27 @@ fn simd_selection_gives_the_portable_answers() {
     clouds.push(surface);
     clouds.push(vec![[0.25; 3]; 40]);
     clouds.push(uniform(&mut rng, 5, -1.0, 1.0));
+    // A dense knot (more points in one block than the batch selection holds) in a
+    // sparse cloud, and a grid of exactly equal distances (many ties at the k-th).
+    let mut knot = uniform(&mut rng, 1500, -1.0, 1.0);
+    knot.extend(uniform(&mut rng, 1500, 0.1, 0.1005));
+    clouds.push(knot);
+    let lattice: Vec<[f32; 3]> = (0..1000)
+        .map(|i| {
+            [
+                (i % 10) as f32 * 0.125,
+                (i / 10 % 10) as f32 * 0.125,
+                (i / 100) as f32 * 0.125,
+            ]
+        })
+        .collect();
+    clouds.push(lattice);
     for pts in &clouds {
         let mut grid = KnnGrid::with_capacity(pts.len());
         grid.build(pts).unwrap();
         let mut queries: Vec<_> = pts.iter().step_by(5).copied().collect();
         queries.extend(uniform(&mut rng, 50, -3.0, 3.0));
-        for k in [1, 2, 7, 15, 16] {
+        for k in [1, 2, 7, 8, 12, 15, 16] {
             let (mut ia, mut da) = ([0u32; 16], [0f32; 16]);
             let (mut ib, mut db) = ([0u32; 16], [0f32; 16]);
             for q in &queries {
