@@ -45,6 +45,7 @@ pub struct Scratch {
 }
 
 impl Scratch {
+    /// `neighbors`: room for that many (index, distance²) pairs.
     pub fn new(floats: usize, neighbors: usize) -> Self {
         Scratch {
             a: vec![0.0; floats],

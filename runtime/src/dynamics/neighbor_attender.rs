@@ -28,8 +28,8 @@ use faer::Accum;
 /// How many rows ahead a gather by index asks for its row.
 pub(super) const PREFETCH_AHEAD: usize = 4;
 
-/// Anchors handled per task in the edge stage.
-const ANCHOR_TILE: usize = 64;
+/// Anchors handled per task in the edge stage (the scratch holds their kNN).
+pub(crate) const ANCHOR_TILE: usize = 64;
 
 pub struct NeighborAttender {
     pub din: usize,
@@ -251,15 +251,34 @@ impl NeighborAttender {
                     x,
                     h,
                     din,
-                    grid,
+                    width: d,
                     point_term,
-                    neighbors: s_nb,
                     point_half,
                     simd: d.is_multiple_of(16) && avx512_available(),
                 };
-                for (&ai, frow) in order[a0..a1].iter().zip(fagg.chunks_exact_mut(ew)) {
+                // The tile's kNN first, so that each anchor's edge rows can be
+                // requested while the previous anchor's edges are computed.
+                let (idx, d2) = (&mut s.idx[..], &mut s.d2[..]);
+                let mut found = [0usize; ANCHOR_TILE];
+                for ((&ai, f), (i, d)) in order[a0..a1]
+                    .iter()
+                    .zip(&mut found)
+                    .zip(idx.chunks_exact_mut(s_nb).zip(d2.chunks_exact_mut(s_nb)))
+                {
+                    *f = grid.knn(x[anchors[ai as usize] as usize], s_nb, i, d);
+                }
+                for (a, (&ai, frow)) in order[a0..a1]
+                    .iter()
+                    .zip(fagg.chunks_exact_mut(ew))
+                    .enumerate()
+                {
+                    if a + 1 < a1 - a0 {
+                        let next = &idx[(a + 1) * s_nb..][..found[a + 1]];
+                        edges.prefetch_rows(next);
+                    }
                     let xi = x[anchors[ai as usize] as usize];
-                    anchor_aggregate(self, &edges, xi, pre, frow, &mut s.idx, &mut s.d2);
+                    let (i, d) = (&idx[a * s_nb..][..found[a]], &d2[a * s_nb..][..found[a]]);
+                    anchor_aggregate(self, &edges, xi, i, d, pre, frow);
                 }
                 let terms = &mut s.c[..(a1 - a0) * d];
                 self.update_f.matmul(fagg, terms, Accum::Replace);

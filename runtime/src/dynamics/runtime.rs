@@ -144,7 +144,9 @@ impl Runtime {
             head,
             pool: ThreadPool::new(threads),
             capacity,
-            scratch: PerThread::new(threads.max(1), || Scratch::new(floats, k)),
+            scratch: PerThread::new(threads.max(1), || {
+                Scratch::new(floats, k * super::neighbor_attender::ANCHOR_TILE)
+            }),
             token_in: vec![0.0; capacity * (f + 3)],
             tokens: vec![0.0; m * width],
             tokens_alt: vec![0.0; alt_len],

@@ -33,14 +33,18 @@ pub fn prefetch(data: &[f32]) {
 /// valid).
 #[inline(always)]
 pub fn prefetch_raw(p: *const f32, floats: usize) {
+    // Every line the range touches (a row need not start on a line).
     #[cfg(target_arch = "x86_64")]
-    for i in (0..floats).step_by(16) {
-        // SAFETY: a prefetch never faults and does not change memory.
-        unsafe {
-            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
-                p.wrapping_add(i).cast(),
-            )
-        };
+    {
+        let (start, end) = (p as usize & !63, p as usize + 4 * floats);
+        for line in (start..end).step_by(64) {
+            // SAFETY: a prefetch never faults and does not change memory.
+            unsafe {
+                std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                    line as *const i8,
+                )
+            };
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
     let _ = (p, floats);

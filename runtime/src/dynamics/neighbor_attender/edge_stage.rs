@@ -7,7 +7,6 @@ use crate::config::EDGE_GEOMETRY;
 use crate::kernels::activation::{fast_exp, gelu};
 use crate::kernels::norm::hsum16;
 use crate::kernels::prefetch;
-use crate::neighbors::KnnGrid;
 
 use super::{add_xw, NeighborAttender, PREFETCH_AHEAD};
 
@@ -16,9 +15,9 @@ pub(super) struct EdgeInputs<'a> {
     pub x: &'a [[f32; 3]],
     pub h: &'a [f32],
     pub din: usize,
-    pub grid: &'a KnnGrid,
+    /// D, the width of an edge-term row.
+    pub width: usize,
     pub point_term: &'a [f32],
-    pub neighbors: usize,
     /// The point terms in fp16 (`[P, D]`, D a multiple of 32, at most 128) where the
     /// logits run in fp16 (bf16 matmuls on a CPU with AVX512-FP16).
     pub point_half: Option<&'a [u16]>,
@@ -27,7 +26,22 @@ pub(super) struct EdgeInputs<'a> {
     pub simd: bool,
 }
 
-/// One anchor's edges: kNN, logits `w₂·GELU(point_j + anchor_i + ‖x_i−x_j‖·w_n) + b₂`,
+impl EdgeInputs<'_> {
+    /// Asks for the edge-term rows of these neighbours (an anchor ahead).
+    #[inline(always)]
+    pub fn prefetch_rows(&self, idx: &[u32]) {
+        let d = self.width;
+        for &j in idx {
+            let j = j as usize;
+            match self.point_half {
+                Some(ph) => crate::kernels::prefetch_raw(ph[j * d..].as_ptr().cast(), d / 2),
+                None => prefetch(&self.point_term[j * d..(j + 1) * d]),
+            }
+        }
+    }
+}
+
+/// One anchor's edges (its kNN given): logits `w₂·GELU(point_j + anchor_i + ‖x_i−x_j‖·w_n) + b₂`,
 /// softmax, and the weighted edge features `f'_i = Σ_j softmax_j · e_ij` into `frow`.
 /// Compiled per instruction set as a whole, so the fused loops inline at full width.
 #[multiversion::multiversion(targets(
@@ -39,13 +53,13 @@ pub(super) fn anchor_aggregate(
     na: &NeighborAttender,
     e: &EdgeInputs<'_>,
     xi: [f32; 3],
+    idx: &[u32],
+    d2: &[f32],
     pre: &mut [f32],
     frow: &mut [f32],
-    idx: &mut [u32],
-    d2: &mut [f32],
 ) {
     let (d, din) = (na.width, e.din);
-    let m = e.grid.knn(xi, e.neighbors, idx, d2);
+    let m = idx.len();
     anchor_pre(pre, &xi, &na.edge_xi, &na.edge_bias);
     let mut logits = [0f32; 64];
     #[cfg(target_arch = "x86_64")]
