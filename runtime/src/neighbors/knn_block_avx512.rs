@@ -18,6 +18,8 @@ use super::KnnGrid;
 const MAX_CANDIDATES: usize = 512;
 /// Most candidates ranked by counting.
 const MAX_RANKED: usize = 32;
+/// The bisection stops at this many candidates or fewer.
+const STOP: usize = 20;
 
 /// Squared distances and sorted-array slots of the candidates, packed, with room
 /// for a 16-lane padding vector.
@@ -103,23 +105,26 @@ impl Candidates {
             max = _mm512_mask_max_ps(max, lanes, max, vec_d2(v));
         }
         let mut hi = _mm512_reduce_max_ps(max);
-        if n > MAX_RANKED {
+        if n > STOP {
             let (mut lo, mut found) = (-1f32, false);
+            // First guess: counts grow about as t^1.5 (points spread in volume).
+            let aim = (k + STOP) as f32 * 0.5 / n as f32;
+            let mut mid = hi * (aim * aim).cbrt();
             for _ in 0..40 {
-                let mid = if lo < 0.0 { hi * 0.5 } else { 0.5 * (lo + hi) };
                 if mid <= lo || mid >= hi {
                     break;
                 }
                 let c = count_le(_mm512_set1_ps(mid));
                 if c >= k {
                     hi = mid;
-                    if c <= MAX_RANKED {
+                    if c <= STOP {
                         found = true;
                         break;
                     }
                 } else {
                     lo = mid;
                 }
+                mid = if lo < 0.0 { hi * 0.5 } else { 0.5 * (lo + hi) };
             }
             if !found && count_le(_mm512_set1_ps(hi)) > MAX_RANKED {
                 return false;
