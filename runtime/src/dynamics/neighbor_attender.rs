@@ -284,8 +284,10 @@ impl NeighborAttender {
                 self.update_f.matmul(fagg, terms, Accum::Replace);
                 for (&ai, row) in order[a0..a1].iter().zip(terms.chunks_exact(d)) {
                     let ai = ai as usize;
-                    // SAFETY: each anchor appears once in `order`.
-                    unsafe { at.range(ai * d, (ai + 1) * d) }.copy_from_slice(row);
+                    // SAFETY: each anchor appears once in `order`. An element loop:
+                    // `copy_from_slice` is a memmove call per 64-value row.
+                    let dst = unsafe { at.range(ai * d, (ai + 1) * d) };
+                    dst.iter_mut().zip(row).for_each(|(o, v)| *o = *v);
                 }
             });
         }
@@ -336,8 +338,7 @@ impl NeighborAttender {
                 self.update_h.bias_activation(hid, Activation::Gelu);
                 let o = unsafe { outs.range(r0 * dout, r1 * dout) };
                 if residual {
-                    o.copy_from_slice(&h[r0 * din..r1 * din]);
-                    self.update_out.forward_add(hid, o);
+                    self.update_out.forward_onto(hid, &h[r0 * din..r1 * din], o);
                 } else {
                     self.update_out.forward(hid, o, Activation::None);
                 }

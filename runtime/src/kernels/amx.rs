@@ -151,6 +151,25 @@ impl TileConfig {
 /// `out (rows × n) {=, +=} bf16(x) (rows × k) · W`; `add` selects `+=`.
 /// Panics unless [`available`] (callers check it when choosing the path).
 pub fn matmul(x: &[f32], w: &PackedBf16, out: &mut [f32], add: bool) {
+    matmul_with(x, w, out, if add { Start::Out } else { Start::Zero });
+}
+
+/// `out (rows × n) = base + bf16(x) (rows × k) · W`: the residual form without a
+/// copy of `base` into `out` first (the C tiles load from `base`).
+pub fn matmul_onto(x: &[f32], w: &PackedBf16, base: &[f32], out: &mut [f32]) {
+    assert!(base.len() >= x.len() / w.k * w.n);
+    matmul_with(x, w, out, Start::Base(base));
+}
+
+/// What the accumulators start from.
+#[derive(Clone, Copy)]
+enum Start<'a> {
+    Zero,
+    Out,
+    Base(&'a [f32]),
+}
+
+fn matmul_with(x: &[f32], w: &PackedBf16, out: &mut [f32], start: Start<'_>) {
     assert!(available(), "AMX matmul called on a CPU/OS without AMX");
     let (k, n) = (w.k, w.n);
     let rows = x.len() / k;
@@ -160,18 +179,26 @@ pub fn matmul(x: &[f32], w: &PackedBf16, out: &mut [f32], add: bool) {
     }
     #[cfg(target_arch = "x86_64")]
     // SAFETY: AMX is available (checked above); every tile access stays inside the
-    // stack buffers, the packed weight, or the `rows × n` range of `out` (partial
-    // blocks go through the staging buffer).
+    // stack buffers, the packed weight, or the `rows × n` ranges of `out` and
+    // `base` (partial blocks go through the staging buffer).
     unsafe {
-        matmul_tiles(x, w, out, rows, add)
+        matmul_tiles(x, w, out, rows, start)
     }
 }
 
 // `detect` checked the AVX-512 subsets the conversion and staging loops use.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
-unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, add: bool) {
+unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, start: Start<'_>) {
     let (k, n, kp) = (w.k, w.n, w.kp);
+    let add = !matches!(start, Start::Zero);
+    // One pointer into `out` for every access below; the accumulators load from
+    // `out` itself or from `base` (when `add`).
+    let out_ptr = out.as_mut_ptr();
+    let c_src_ptr: *const f32 = match start {
+        Start::Base(b) => b.as_ptr(),
+        _ => out_ptr,
+    };
     let ksteps = kp / 32;
     configure_tiles();
     // 32 rows of x in bf16, k padded with zeros; rows past the end stay zero.
@@ -195,25 +222,27 @@ unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, 
         }
         for c0 in (0..w.np).step_by(32) {
             let direct = (rb == 32 || rb == 16) && c0 + 32 <= n;
-            let (c_ptr, c_stride) = if direct {
-                (out.as_mut_ptr().add(r0 * n + c0), n * 4)
+            let (c_ptr, c_load, c_stride) = if direct {
+                let at = r0 * n + c0;
+                (out_ptr.add(at), c_src_ptr.add(at), n * 4)
             } else {
                 let s = &mut stage.0;
                 for r in 0..32 {
                     for c in 0..32 {
                         s[r * 32 + c] = if add && r < rb && c0 + c < n {
-                            out[(r0 + r) * n + c0 + c]
+                            *c_src_ptr.add((r0 + r) * n + c0 + c)
                         } else {
                             0.0
                         };
                     }
                 }
-                (s.as_mut_ptr(), 32 * 4)
+                (s.as_mut_ptr(), s.as_ptr(), 32 * 4)
             };
             if rb <= 16 {
                 // One row tile: half the tiles, no work on padding rows.
                 block_16x32(
                     c_ptr,
+                    c_load,
                     c_stride,
                     add || !direct,
                     a.as_ptr(),
@@ -225,6 +254,7 @@ unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, 
             } else {
                 block_32x32(
                     c_ptr,
+                    c_load,
                     c_stride,
                     add || !direct,
                     a.as_ptr(),
@@ -238,7 +268,7 @@ unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, 
                 let s = &stage.0;
                 for r in 0..rb {
                     for c in 0..32.min(n.saturating_sub(c0)) {
-                        out[(r0 + r) * n + c0 + c] = s[r * 32 + c];
+                        *out_ptr.add((r0 + r) * n + c0 + c) = s[r * 32 + c];
                     }
                 }
             }
@@ -290,13 +320,15 @@ unsafe fn configure_tiles() {
     }
 }
 
-/// C (32 × 32 at `c_ptr`, row stride `c_stride` bytes) {=, +=} A (32 rows at `a`,
-/// stride `a_stride` bytes) · W columns c0..c0+32.
+/// C (32 × 32 at `c_ptr`, row stride `c_stride` bytes) = (0 or the C block at
+/// `c_load`, same stride) + A (32 rows at `a`, stride `a_stride` bytes) · W columns
+/// c0..c0+32.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 unsafe fn block_32x32(
     c_ptr: *mut f32,
+    c_load: *const f32,
     c_stride: usize,
     load_c: bool,
     a: *const u16,
@@ -309,15 +341,16 @@ unsafe fn block_32x32(
     let kp = w.kp;
     let c_lo = c_ptr.add(16 * c_stride / 4);
     if load_c {
+        let l_lo = c_load.add(16 * c_stride / 4);
         asm!(
             "tileloadd tmm0, [{p} + {s}*1]",
             "tileloadd tmm1, [{q} + {s}*1]",
             "tileloadd tmm2, [{r} + {s}*1]",
             "tileloadd tmm3, [{t} + {s}*1]",
-            p = in(reg) c_ptr,
-            q = in(reg) c_ptr.add(16),
-            r = in(reg) c_lo,
-            t = in(reg) c_lo.add(16),
+            p = in(reg) c_load,
+            q = in(reg) c_load.add(16),
+            r = in(reg) l_lo,
+            t = in(reg) l_lo.add(16),
             s = in(reg) c_stride,
             options(nostack, readonly)
         );
@@ -372,6 +405,7 @@ unsafe fn block_32x32(
 #[allow(clippy::too_many_arguments)]
 unsafe fn block_16x32(
     c_ptr: *mut f32,
+    c_load: *const f32,
     c_stride: usize,
     load_c: bool,
     a: *const u16,
@@ -385,8 +419,8 @@ unsafe fn block_16x32(
         asm!(
             "tileloadd tmm0, [{p} + {s}*1]",
             "tileloadd tmm1, [{q} + {s}*1]",
-            p = in(reg) c_ptr,
-            q = in(reg) c_ptr.add(16),
+            p = in(reg) c_load,
+            q = in(reg) c_load.add(16),
             s = in(reg) c_stride,
             options(nostack, readonly)
         );
@@ -501,6 +535,13 @@ mod tests {
                     err < 1e-5,
                     "{rows}×{k}×{n} add={add}: normalized error {err}"
                 );
+                if add {
+                    // From a separate base: the same bits as `+=` onto a copy of it.
+                    let mut onto = vec![f32::NAN; rows * n];
+                    matmul_onto(&x, &packed, &init, &mut onto);
+                    let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&onto), bits(&out), "{rows}×{k}×{n} onto");
+                }
             }
         }
     }

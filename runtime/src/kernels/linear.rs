@@ -177,6 +177,21 @@ impl Linear {
         bias_activation(out, &self.b, act);
     }
 
+    /// Residual form into a separate output: `out[r, :] = base[r, :] + x[r, :]·W + b`
+    /// (on AMX the accumulators start from `base`: no copy first).
+    pub fn forward_onto(&self, x: &[f32], base: &[f32], out: &mut [f32]) {
+        let rows = x.len() / self.input;
+        let out = &mut out[..rows * self.output];
+        match &self.packed {
+            Some(p) => amx::matmul_onto(x, p, &base[..rows * self.output], out),
+            None => {
+                out.copy_from_slice(&base[..rows * self.output]);
+                gemm(x, self.input, self.weight(), out, Accum::Add);
+            }
+        }
+        bias_activation(out, &self.b, Activation::None);
+    }
+
     /// Residual form: `out[r, :] += x[r, :]·W + b`.
     pub fn forward_add(&self, x: &[f32], out: &mut [f32]) {
         self.matmul(x, out, Accum::Add);
