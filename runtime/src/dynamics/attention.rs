@@ -6,6 +6,7 @@ use std::ops::Range;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
+use crate::kernels::amx::Start;
 use crate::kernels::linear::gemm;
 use crate::kernels::norm::dot;
 use crate::kernels::{Activation, LayerNorm, Linear, MatmulPrecision, TILE};
@@ -227,7 +228,18 @@ impl AttentionBlock {
         let u = &mut s.b[..rows * self.width];
         self.ln_ffn.forward(hr, u);
         let m = &mut s.c[..rows * self.ffn_dim];
-        self.ffn0.forward(u, m, Activation::Gelu);
+        if self.ffn1.takes_bf16_rows() {
+            // bf16 + fp16: the hidden layer goes from the GELU straight to bf16.
+            self.ffn0.matmul(u, m, Accum::Replace);
+            let m16 = &mut s.h16[..rows * self.ffn_dim];
+            if self.ffn0.bias_gelu_to_bf16(m, m16) {
+                self.ffn1.forward_bf16_input(m16, Start::Out, hr);
+                return;
+            }
+            self.ffn0.bias_activation(m, Activation::Gelu);
+        } else {
+            self.ffn0.forward(u, m, Activation::Gelu);
+        }
         self.ffn1.forward_add(m, hr);
     }
 

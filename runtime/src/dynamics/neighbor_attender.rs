@@ -13,6 +13,7 @@
 
 use crate::config::EDGE_GEOMETRY;
 use crate::error::InputError;
+use crate::kernels::amx::Start;
 use crate::kernels::{avx512_available, prefetch, Activation, Linear, MatmulPrecision, TILE};
 use crate::neighbors::KnnGrid;
 
@@ -335,8 +336,19 @@ impl NeighborAttender {
                     &self.update_offset,
                     &near[r0..r1],
                 );
-                self.update_h.bias_activation(hid, Activation::Gelu);
                 let o = unsafe { outs.range(r0 * dout, r1 * dout) };
+                // bf16 + fp16: the hidden layer goes from the GELU straight to bf16.
+                let h16 = &mut s.h16[..(r1 - r0) * d];
+                if self.update_out.takes_bf16_rows() && self.update_h.bias_gelu_to_bf16(hid, h16) {
+                    let start = if residual {
+                        Start::Base(&h[r0 * din..r1 * din])
+                    } else {
+                        Start::Zero
+                    };
+                    self.update_out.forward_bf16_input(h16, start, o);
+                    return;
+                }
+                self.update_h.bias_activation(hid, Activation::Gelu);
                 if residual {
                     self.update_out.forward_onto(hid, &h[r0 * din..r1 * din], o);
                 } else {

@@ -126,6 +126,12 @@ impl PackedBf16 {
         PackedBf16 { k, n, kp, np, data }
     }
 
+    /// K padded to a multiple of 32: the row length of bf16 activations for
+    /// [`matmul_bf16_input`].
+    pub fn padded_k(&self) -> usize {
+        self.kp
+    }
+
     fn tile(&self, ct: usize, ks: usize) -> *const u16 {
         let ksteps = self.kp / 32;
         self.data[(ct * ksteps + ks) * 16 * 32..].as_ptr()
@@ -161,12 +167,41 @@ pub fn matmul_onto(x: &[f32], w: &PackedBf16, base: &[f32], out: &mut [f32]) {
     matmul_with(x, w, out, Start::Base(base));
 }
 
-/// What the accumulators start from.
+/// What the accumulators start from: zero, `out`'s values, or a separate base.
 #[derive(Clone, Copy)]
-enum Start<'a> {
+pub enum Start<'a> {
     Zero,
     Out,
     Base(&'a [f32]),
+}
+
+/// `out (rows × n) = start + a · W` for `a` already in bf16: rows of `w.k` padded
+/// with zeros to a multiple of 32 (see [`PackedBf16::padded_k`]).
+/// Skips the conversion (and an f32 pass over `a`) where the producer of the
+/// activations can write bf16 directly.
+pub fn matmul_bf16_input(a: &[u16], w: &PackedBf16, out: &mut [f32], start: Start<'_>) {
+    assert!(available(), "AMX matmul called on a CPU/OS without AMX");
+    let rows = a.len() / w.kp;
+    assert!(out.len() >= rows * w.n);
+    if let Start::Base(b) = start {
+        assert!(b.len() >= rows * w.n);
+    }
+    if rows == 0 {
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: as in `matmul_with`; `a` holds `rows` rows of kp.
+    unsafe {
+        matmul_tiles(Input::Bf16(&a[..rows * w.kp]), w, out, rows, start)
+    }
+}
+
+/// The activations of a matmul: f32 (converted 32 rows at a time) or bf16 rows
+/// padded to kp.
+#[derive(Clone, Copy)]
+enum Input<'a> {
+    F32(&'a [f32]),
+    Bf16(&'a [u16]),
 }
 
 fn matmul_with(x: &[f32], w: &PackedBf16, out: &mut [f32], start: Start<'_>) {
@@ -182,14 +217,20 @@ fn matmul_with(x: &[f32], w: &PackedBf16, out: &mut [f32], start: Start<'_>) {
     // stack buffers, the packed weight, or the `rows × n` ranges of `out` and
     // `base` (partial blocks go through the staging buffer).
     unsafe {
-        matmul_tiles(x, w, out, rows, start)
+        matmul_tiles(Input::F32(x), w, out, rows, start)
     }
 }
 
 // `detect` checked the AVX-512 subsets the conversion and staging loops use.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
-unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, start: Start<'_>) {
+unsafe fn matmul_tiles(
+    input: Input<'_>,
+    w: &PackedBf16,
+    out: &mut [f32],
+    rows: usize,
+    start: Start<'_>,
+) {
     let (k, n, kp) = (w.k, w.n, w.kp);
     let add = !matches!(start, Start::Zero);
     // One pointer into `out` for every access below; the accumulators load from
@@ -209,17 +250,37 @@ unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, 
     let mut stage = Staging([0f32; 32 * 32]); // 4 KiB: only partial blocks use it
     for r0 in (0..rows).step_by(32) {
         let rb = (rows - r0).min(32);
-        // The next block's input rows (often token rows on their way from memory).
-        let next = ((r0 + 32) * k).min(x.len());
-        super::prefetch(&x[next..((r0 + 64) * k).min(x.len())]);
-        for r in 0..if rb <= 16 { 16 } else { 32 } {
-            let dst = &mut a[r * kp..(r + 1) * kp];
-            if r < rb {
-                row_to_bf16(&x[(r0 + r) * k..(r0 + r + 1) * k], dst);
-            } else {
-                dst.fill(0);
+        let tile_rows = if rb <= 16 { 16 } else { 32 };
+        let a_ptr: *const u16 = match input {
+            // bf16 rows that fill their tiles are read in place.
+            Input::Bf16(xb) if rb == tile_rows => xb.as_ptr().add(r0 * kp),
+            Input::Bf16(xb) => {
+                for r in 0..tile_rows {
+                    let dst = &mut a[r * kp..(r + 1) * kp];
+                    if r < rb {
+                        dst.copy_from_slice(&xb[(r0 + r) * kp..(r0 + r + 1) * kp]);
+                    } else {
+                        dst.fill(0);
+                    }
+                }
+                a.as_ptr()
             }
-        }
+            Input::F32(x) => {
+                // The next block's input rows (often token rows on their way from
+                // memory).
+                let next = ((r0 + 32) * k).min(x.len());
+                super::prefetch(&x[next..((r0 + 64) * k).min(x.len())]);
+                for r in 0..tile_rows {
+                    let dst = &mut a[r * kp..(r + 1) * kp];
+                    if r < rb {
+                        row_to_bf16(&x[(r0 + r) * k..(r0 + r + 1) * k], dst);
+                    } else {
+                        dst.fill(0);
+                    }
+                }
+                a.as_ptr()
+            }
+        };
         for c0 in (0..w.np).step_by(32) {
             let direct = (rb == 32 || rb == 16) && c0 + 32 <= n;
             let (c_ptr, c_load, c_stride) = if direct {
@@ -245,7 +306,7 @@ unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, 
                     c_load,
                     c_stride,
                     add || !direct,
-                    a.as_ptr(),
+                    a_ptr,
                     a_stride,
                     w,
                     c0,
@@ -257,7 +318,7 @@ unsafe fn matmul_tiles(x: &[f32], w: &PackedBf16, out: &mut [f32], rows: usize, 
                     c_load,
                     c_stride,
                     add || !direct,
-                    a.as_ptr(),
+                    a_ptr,
                     a_stride,
                     w,
                     c0,
@@ -535,11 +596,31 @@ mod tests {
                     err < 1e-5,
                     "{rows}×{k}×{n} add={add}: normalized error {err}"
                 );
+                // From bf16 rows (k padded to 32 with zeros): the bits of the f32 input.
+                let kp = packed.padded_k();
+                let mut xb = vec![0u16; rows * kp];
+                for r in 0..rows {
+                    for i in 0..k {
+                        xb[r * kp + i] = to_bf16(x[r * k + i]);
+                    }
+                }
+                let mut from_bf16_rows = if add {
+                    init.clone()
+                } else {
+                    vec![f32::NAN; rows * n]
+                };
+                let start = if add { Start::Out } else { Start::Zero };
+                matmul_bf16_input(&xb, &packed, &mut from_bf16_rows, start);
+                let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                assert_eq!(
+                    bits(&from_bf16_rows),
+                    bits(&out),
+                    "{rows}×{k}×{n} bf16 rows"
+                );
                 if add {
                     // From a separate base: the same bits as `+=` onto a copy of it.
                     let mut onto = vec![f32::NAN; rows * n];
                     matmul_onto(&x, &packed, &init, &mut onto);
-                    let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
                     assert_eq!(bits(&onto), bits(&out), "{rows}×{k}×{n} onto");
                 }
             }

@@ -58,6 +58,29 @@ pub fn bias_gelu(out: &mut [f32], bias: &[f32]) -> bool {
     false
 }
 
+/// `dst[r, c] = bf16(gelu(src[r, c] + bias[c]))`, the GELU in fp16, for the next
+/// bf16 matmul's input rows (`bias.len()` wide, a multiple of 32): the same bits as
+/// [`bias_gelu`] followed by the matmul's own f32 → bf16 rounding (nearest even),
+/// without the f32 round trip. False (nothing done) where the kernel does not run
+/// here (needs AVX512-BF16 too) or the width is not a multiple of 32.
+pub fn bias_gelu_to_bf16(src: &[f32], bias: &[f32], dst: &mut [u16]) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if available() && bias.len().is_multiple_of(32) && bf16_detected() {
+        assert!(dst.len() >= src.len());
+        // SAFETY: the CPU has AVX512-FP16 and AVX512-BF16 (checked); widths as above.
+        unsafe { avx512fp16::bias_gelu_to_bf16(src, bias, dst) };
+        return true;
+    }
+    let _ = (src, bias, dst);
+    false
+}
+
+#[cfg(target_arch = "x86_64")]
+fn bf16_detected() -> bool {
+    static DETECTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *DETECTED.get_or_init(|| std::arch::is_x86_feature_detected!("avx512bf16"))
+}
+
 #[cfg(target_arch = "x86_64")]
 pub mod avx512fp16 {
     use std::arch::x86_64::*;
@@ -178,6 +201,30 @@ pub mod avx512fp16 {
         _mm512_mask_mul_ph(g, negative, g, e)
     }
 
+    /// [`super::bias_gelu_to_bf16`].
+    ///
+    /// # Safety
+    /// The CPU has AVX512-FP16 and AVX512-BF16; `bias.len()` is a multiple of 32;
+    /// `dst` is at least as long as `src`.
+    #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq,avx512bf16")]
+    pub unsafe fn bias_gelu_to_bf16(src: &[f32], bias: &[f32], dst: &mut [u16]) {
+        let d = bias.len();
+        for (row, out) in src.chunks_exact(d).zip(dst.chunks_exact_mut(d)) {
+            for c in (0..d).step_by(32) {
+                let o = row[c..c + 32].as_ptr();
+                let b = bias[c..c + 32].as_ptr();
+                let lo = _mm512_add_ps(_mm512_loadu_ps(o), _mm512_loadu_ps(b));
+                let hi = _mm512_add_ps(_mm512_loadu_ps(o.add(16)), _mm512_loadu_ps(b.add(16)));
+                let lo = _mm512_castsi256_si512(_mm256_castph_si256(_mm512_cvtxps_ph(lo)));
+                let hi = _mm256_castph_si256(_mm512_cvtxps_ph(hi));
+                let v = _mm512_castsi512_ph(_mm512_inserti64x4::<1>(lo, hi));
+                let (glo, ghi) = halves(gelu_ph(v));
+                let packed: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(ghi, glo));
+                _mm512_storeu_si512(out[c..c + 32].as_mut_ptr().cast(), packed);
+            }
+        }
+    }
+
     /// `out[i] = gelu(out[i] + bias[i % bias.len()])`, the GELU in fp16.
     ///
     /// # Safety
@@ -233,6 +280,27 @@ mod tests {
         assert_eq!(inf[0], f32::INFINITY);
         assert_eq!(inf[1], 0.0);
         assert!(inf[2].is_nan());
+    }
+
+    /// Straight to bf16 = the f32 round trip then the AMX input rounding, bit for bit.
+    #[test]
+    fn bias_gelu_to_bf16_gives_the_round_trip_bits() {
+        if !available() || !bf16_detected() {
+            return;
+        }
+        let bias: Vec<f32> = (0..64).map(|i| (i as f32 - 20.0) * 0.07).collect();
+        let x: Vec<f32> = (0..64 * 9)
+            .map(|i| ((i * 53) % 211) as f32 * 0.04 - 4.0)
+            .collect();
+        let mut f32_path = x.clone();
+        assert!(bias_gelu(&mut f32_path, &bias));
+        let want: Vec<u16> = f32_path
+            .iter()
+            .map(|&v| crate::kernels::amx::to_bf16(v))
+            .collect();
+        let mut got = vec![0u16; x.len()];
+        assert!(bias_gelu_to_bf16(&x, &bias, &mut got));
+        assert_eq!(got, want);
     }
 
     #[test]

@@ -177,6 +177,31 @@ impl Linear {
         bias_activation(out, &self.b, act);
     }
 
+    /// `hidden16 = bf16(GELU(hidden + b))` row by row, for a following layer that
+    /// takes bf16 input ([`Linear::matmul_bf16_input`]): beside bf16 matmuls, with
+    /// the GELU in fp16 where the CPU has AVX512-FP16 (the bits the f32 round trip
+    /// would give). False (nothing done) where that path does not run here.
+    pub fn bias_gelu_to_bf16(&self, hidden: &[f32], hidden16: &mut [u16]) -> bool {
+        self.packed.is_some() && super::half::bias_gelu_to_bf16(hidden, &self.b, hidden16)
+    }
+
+    /// Whether this layer takes bf16 rows of exactly `input` values (its input width
+    /// is a multiple of 32 and it runs in bf16).
+    pub fn takes_bf16_rows(&self) -> bool {
+        self.packed
+            .as_ref()
+            .is_some_and(|p| p.padded_k() == self.input)
+    }
+
+    /// `out = start + a·W + b` for bf16 rows `a` (see [`Linear::takes_bf16_rows`]).
+    pub fn forward_bf16_input(&self, a: &[u16], start: amx::Start<'_>, out: &mut [f32]) {
+        let p = self.packed.as_ref().expect("a bf16 layer");
+        let rows = a.len() / self.input;
+        let out = &mut out[..rows * self.output];
+        amx::matmul_bf16_input(a, p, out, start);
+        bias_activation(out, &self.b, Activation::None);
+    }
+
     /// Residual form into a separate output: `out[r, :] = base[r, :] + x[r, :]·W + b`
     /// (on AMX the accumulators start from `base`: no copy first).
     pub fn forward_onto(&self, x: &[f32], base: &[f32], out: &mut [f32]) {
