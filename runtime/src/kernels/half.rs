@@ -118,10 +118,28 @@ pub mod avx512fp16 {
     #[inline]
     #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq")]
     pub unsafe fn load_f32x32(p: *const f32) -> __m512h {
-        let lo = _mm512_cvtxps_ph(_mm512_loadu_ps(p));
-        let hi = _mm512_cvtxps_ph(_mm512_loadu_ps(p.add(16)));
-        let lo = _mm512_castsi256_si512(_mm256_castph_si256(lo));
-        _mm512_castsi512_ph(_mm512_inserti64x4::<1>(lo, _mm256_castph_si256(hi)))
+        pack_ph(_mm512_loadu_ps(p), _mm512_loadu_ps(p.add(16)))
+    }
+
+    /// 32 fp16 lanes of `a[i] + b[i]` (sums in f32, then nearest even).
+    ///
+    /// # Safety
+    /// The CPU has AVX512-FP16; `a` and `b` point to 32 readable f32.
+    #[inline]
+    #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq")]
+    unsafe fn sum_to_ph(a: *const f32, b: *const f32) -> __m512h {
+        let lo = _mm512_add_ps(_mm512_loadu_ps(a), _mm512_loadu_ps(b));
+        let hi = _mm512_add_ps(_mm512_loadu_ps(a.add(16)), _mm512_loadu_ps(b.add(16)));
+        pack_ph(lo, hi)
+    }
+
+    /// Lanes 0–15 from `lo`, 16–31 from `hi`, in fp16 (nearest even).
+    #[inline]
+    #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq")]
+    fn pack_ph(lo: __m512, hi: __m512) -> __m512h {
+        let lo = _mm512_castsi256_si512(_mm256_castph_si256(_mm512_cvtxps_ph(lo)));
+        let hi = _mm256_castph_si256(_mm512_cvtxps_ph(hi));
+        _mm512_castsi512_ph(_mm512_inserti64x4::<1>(lo, hi))
     }
 
     /// The 32 lanes of `v` as f32 at `p`.
@@ -211,13 +229,7 @@ pub mod avx512fp16 {
         let d = bias.len();
         for (row, out) in src.chunks_exact(d).zip(dst.chunks_exact_mut(d)) {
             for c in (0..d).step_by(32) {
-                let o = row[c..c + 32].as_ptr();
-                let b = bias[c..c + 32].as_ptr();
-                let lo = _mm512_add_ps(_mm512_loadu_ps(o), _mm512_loadu_ps(b));
-                let hi = _mm512_add_ps(_mm512_loadu_ps(o.add(16)), _mm512_loadu_ps(b.add(16)));
-                let lo = _mm512_castsi256_si512(_mm256_castph_si256(_mm512_cvtxps_ph(lo)));
-                let hi = _mm256_castph_si256(_mm512_cvtxps_ph(hi));
-                let v = _mm512_castsi512_ph(_mm512_inserti64x4::<1>(lo, hi));
+                let v = sum_to_ph(row[c..c + 32].as_ptr(), bias[c..c + 32].as_ptr());
                 let (glo, ghi) = halves(gelu_ph(v));
                 let packed: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(ghi, glo));
                 _mm512_storeu_si512(out[c..c + 32].as_mut_ptr().cast(), packed);
@@ -235,13 +247,7 @@ pub mod avx512fp16 {
         for row in out.chunks_exact_mut(d) {
             for c in (0..d).step_by(32) {
                 let o = row[c..c + 32].as_mut_ptr();
-                let b = bias[c..c + 32].as_ptr();
-                let lo = _mm512_add_ps(_mm512_loadu_ps(o), _mm512_loadu_ps(b));
-                let hi = _mm512_add_ps(_mm512_loadu_ps(o.add(16)), _mm512_loadu_ps(b.add(16)));
-                let lo = _mm512_castsi256_si512(_mm256_castph_si256(_mm512_cvtxps_ph(lo)));
-                let hi = _mm256_castph_si256(_mm512_cvtxps_ph(hi));
-                let v = _mm512_castsi512_ph(_mm512_inserti64x4::<1>(lo, hi));
-                store_f32x32(o, gelu_ph(v));
+                store_f32x32(o, gelu_ph(sum_to_ph(o, bias[c..c + 32].as_ptr())));
             }
         }
     }
