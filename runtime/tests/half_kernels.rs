@@ -25,8 +25,15 @@ fn fp16_elementwise_stays_within_bound_of_f32_elementwise() {
         eprintln!("skipped: this CPU/OS lacks AMX-BF16 or AVX512-FP16");
         return;
     }
-    for variant in [Variant::Interlacer, Variant::PerformerPct, Variant::Gnn] {
-        let c = ModelConfig::preset(Preset::Paper, variant);
+    let cases = [
+        (Preset::Paper, Variant::Interlacer),
+        (Preset::Paper, Variant::PerformerPct),
+        (Preset::Paper, Variant::Gnn),
+        // D = 32: one fp16 vector per edge-logit row.
+        (Preset::Small, Variant::Interlacer),
+    ];
+    for (preset, variant) in cases {
+        let c = ModelConfig::preset(preset, variant);
         let w = Weights::init(&c, 8, false);
         let (n, f) = (3000, c.feature_dim);
         let s = table_scene(n, f, 4);
@@ -51,7 +58,9 @@ fn fp16_elementwise_stays_within_bound_of_f32_elementwise() {
         let fp16 = run();
         assert_eq!(fp16, run(), "{variant:?}: fp16 path not deterministic");
         let err = normalized_error(&fp16, &elementwise_f32);
-        eprintln!("{variant:?}: fp16 vs f32 elementwise (both bf16 matmuls): Δ {err:.2e}");
+        eprintln!(
+            "{preset:?} {variant:?}: fp16 vs f32 elementwise (both bf16 matmuls): Δ {err:.2e}"
+        );
         // Measured 2.4e-3 … 3.2e-3 (paper preset, random weights; the bf16 matmuls
         // vs f32 are 4e-3 … 4.6e-3 with or without fp16); bound ≈ 3×.
         assert!(err < 1e-2, "{variant:?}: {err}");
