@@ -38,7 +38,8 @@ pub struct Scratch {
     pub a: Vec<f32>,
     pub b: Vec<f32>,
     pub c: Vec<f32>,
-    /// bf16 activations between two bf16 matmuls (as many values as `a`).
+    /// bf16 activations between bf16 matmuls (twice as many values as `a`: an
+    /// MLP's input and hidden rows).
     pub h16: Vec<u16>,
     pub idx: Vec<u32>,
     pub d2: Vec<f32>,
@@ -53,7 +54,7 @@ impl Scratch {
             a: vec![0.0; floats],
             b: vec![0.0; floats],
             c: vec![0.0; floats],
-            h16: vec![0; floats],
+            h16: vec![0; 2 * floats],
             idx: vec![0; neighbors],
             d2: vec![0.0; neighbors],
             nearest: NearestCache::new(NEAREST_BLOCK),

@@ -226,18 +226,25 @@ impl AttentionBlock {
     fn feed_forward(&self, hr: &mut [f32], s: &mut Scratch) {
         let rows = hr.len() / self.width;
         let u = &mut s.b[..rows * self.width];
-        self.ln_ffn.forward(hr, u);
         let m = &mut s.c[..rows * self.ffn_dim];
         if self.ffn1.takes_bf16_rows() {
-            // bf16 + fp16: the hidden layer goes from the GELU straight to bf16.
-            self.ffn0.matmul(u, m, Accum::Replace);
-            let m16 = &mut s.h16[..rows * self.ffn_dim];
+            // bf16 + fp16: the normalized rows and the hidden layer go straight to
+            // the bf16 rows the AMX matmuls read (the bits of the f32 round trips).
+            let (u16, m16) = s.h16.split_at_mut(rows * self.width);
+            let m16 = &mut m16[..rows * self.ffn_dim];
+            if self.ffn0.takes_bf16_rows() && self.ln_ffn.forward_bf16(hr, u16) {
+                self.ffn0.matmul_bf16_input(u16, Start::Zero, m);
+            } else {
+                self.ln_ffn.forward(hr, u);
+                self.ffn0.matmul(u, m, Accum::Replace);
+            }
             if self.ffn0.bias_gelu_to_bf16(m, m16) {
                 self.ffn1.forward_bf16_input(m16, Start::Out, hr);
                 return;
             }
             self.ffn0.bias_activation(m, Activation::Gelu);
         } else {
+            self.ln_ffn.forward(hr, u);
             self.ffn0.forward(u, m, Activation::Gelu);
         }
         self.ffn1.forward_add(m, hr);

@@ -215,6 +215,7 @@ impl NeighborAttender {
                 // With fp16 logits the f32 terms live only in this thread's scratch
                 // (the f32 buffer is never touched); else in the buffer.
                 let o = if half_logits {
+                    // SAFETY: `thread` is this task's slot (the pool's contract).
                     &mut unsafe { scratch.get(thread) }.a[..(r1 - r0) * d]
                 } else {
                     // SAFETY: tile t − 1 owns these rows of the edge term.

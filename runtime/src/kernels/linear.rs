@@ -195,11 +195,16 @@ impl Linear {
 
     /// `out = start + a·W + b` for bf16 rows `a` (see [`Linear::takes_bf16_rows`]).
     pub fn forward_bf16_input(&self, a: &[u16], start: amx::Start<'_>, out: &mut [f32]) {
+        let rows = a.len() / self.input;
+        self.matmul_bf16_input(a, start, out);
+        bias_activation(&mut out[..rows * self.output], &self.b, Activation::None);
+    }
+
+    /// `out = start + a·W` (no bias) for bf16 rows `a`.
+    pub fn matmul_bf16_input(&self, a: &[u16], start: amx::Start<'_>, out: &mut [f32]) {
         let p = self.packed.as_ref().expect("a bf16 layer");
         let rows = a.len() / self.input;
-        let out = &mut out[..rows * self.output];
-        amx::matmul_bf16_input(a, p, out, start);
-        bias_activation(out, &self.b, Activation::None);
+        amx::matmul_bf16_input(a, p, &mut out[..rows * self.output], start);
     }
 
     /// Residual form into a separate output: `out[r, :] = base[r, :] + x[r, :]·W + b`

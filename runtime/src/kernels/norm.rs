@@ -26,6 +26,20 @@ impl LayerNorm {
     pub fn forward(&self, x: &[f32], out: &mut [f32]) {
         layer_norm_rows(x, out, &self.gamma, &self.beta);
     }
+
+    /// [`LayerNorm::forward`] into bf16 rows (nearest even) for a bf16 matmul: the
+    /// same bits as the f32 rows rounded by the matmul. False (nothing done) where
+    /// it does not run here (AVX-512 with BF16, a width that is a multiple of 32).
+    pub fn forward_bf16(&self, x: &[f32], out: &mut [u16]) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if self.width().is_multiple_of(32) && super::avx512_available() && super::amx::available() {
+            // SAFETY: AMX detection checked AVX-512 F and BF16.
+            unsafe { avx512::layer_norm_rows_bf16(x, out, &self.gamma, &self.beta) };
+            return true;
+        }
+        let _ = (x, out);
+        false
+    }
 }
 
 /// Sum with 16 independent lanes, so that the reduction vectorizes (a plain float
@@ -153,54 +167,85 @@ pub mod avx512 {
         _mm_cvtss_f32(_mm_add_ss(e, _mm_movehdup_ps(e)))
     }
 
+    /// Means and inverse standard deviations of rows g0..g0 + n (n ≤ 16).
+    ///
+    /// # Safety
+    /// Called from code compiled with AVX-512F; `x` holds rows g0..g0 + n of
+    /// `d` (a multiple of 16) values.
+    #[inline(always)]
+    unsafe fn group_stats(
+        x: &[f32],
+        g0: usize,
+        n: usize,
+        d: usize,
+    ) -> ([f32; LN_GROUP], [f32; LN_GROUP]) {
+        let inv_d = 1.0 / d as f32;
+        let load = |s: &[f32], i: usize| _mm512_loadu_ps(s[i..i + 16].as_ptr());
+        let (mut mean, mut inv) = ([0f32; LN_GROUP], [0f32; LN_GROUP]);
+        // Four rows at a time: their sums are independent chains, interleaved
+        // here so that they overlap (one row's chain is ~90 cycles of latency).
+        let mut r = 0;
+        while r < n {
+            let w = 4.min(n - r);
+            // Rows arrive from memory (first touch of a token tile): ask early.
+            let ahead = (g0 + r + LN_PREFETCH) * d;
+            if let Some(next) = x.get(ahead..(ahead + 4 * d).min(x.len())) {
+                crate::kernels::prefetch(next);
+            }
+            let row = |i: usize| &x[(g0 + r + i) * d..(g0 + r + i + 1) * d];
+            let mut acc = [_mm512_setzero_ps(); 4];
+            for c in (0..d).step_by(16) {
+                for i in 0..w {
+                    acc[i] = _mm512_add_ps(acc[i], load(row(i), c));
+                }
+            }
+            let mut mv = [_mm512_setzero_ps(); 4];
+            for i in 0..w {
+                mean[r + i] = (hsum(acc[i]) + 0.0) * inv_d;
+                mv[i] = _mm512_set1_ps(mean[r + i]);
+                acc[i] = _mm512_setzero_ps();
+            }
+            for c in (0..d).step_by(16) {
+                for i in 0..w {
+                    let t = _mm512_sub_ps(load(row(i), c), mv[i]);
+                    acc[i] = _mm512_add_ps(acc[i], _mm512_mul_ps(t, t));
+                }
+            }
+            for i in 0..w {
+                inv[r + i] = (hsum(acc[i]) + 0.0) * inv_d;
+            }
+            r += w;
+        }
+        for v in &mut inv {
+            *v = 1.0 / (*v + LN_EPS).sqrt();
+        }
+        (mean, inv)
+    }
+
+    /// `(x − mean)·inv·γ + β` for the 16 columns at c of row `xr`.
+    #[inline(always)]
+    unsafe fn normalized(
+        xr: &[f32],
+        c: usize,
+        mv: __m512,
+        iv: __m512,
+        g: &[f32],
+        b: &[f32],
+    ) -> __m512 {
+        let load = |s: &[f32], i: usize| _mm512_loadu_ps(s[i..i + 16].as_ptr());
+        let t = _mm512_mul_ps(_mm512_sub_ps(load(xr, c), mv), iv);
+        _mm512_add_ps(_mm512_mul_ps(t, load(g, c)), load(b, c))
+    }
+
     /// # Safety
     /// The CPU has AVX-512F; `gamma.len()` is a multiple of 16.
     #[target_feature(enable = "avx512f")]
     pub unsafe fn layer_norm_rows(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32]) {
         let d = gamma.len();
-        let inv_d = 1.0 / d as f32;
         let rows = x.len().min(out.len()) / d;
-        let load = |s: &[f32], i: usize| _mm512_loadu_ps(s[i..i + 16].as_ptr());
         for g0 in (0..rows).step_by(LN_GROUP) {
             let n = LN_GROUP.min(rows - g0);
-            let (mut mean, mut inv) = ([0f32; LN_GROUP], [0f32; LN_GROUP]);
-            // Four rows at a time: their sums are independent chains, interleaved
-            // here so that they overlap (one row's chain is ~90 cycles of latency).
-            let mut r = 0;
-            while r < n {
-                let w = 4.min(n - r);
-                // Rows arrive from memory (first touch of a token tile): ask early.
-                let ahead = (g0 + r + LN_PREFETCH) * d;
-                if let Some(next) = x.get(ahead..(ahead + 4 * d).min(x.len())) {
-                    crate::kernels::prefetch(next);
-                }
-                let row = |i: usize| &x[(g0 + r + i) * d..(g0 + r + i + 1) * d];
-                let mut acc = [_mm512_setzero_ps(); 4];
-                for c in (0..d).step_by(16) {
-                    for i in 0..w {
-                        acc[i] = _mm512_add_ps(acc[i], load(row(i), c));
-                    }
-                }
-                let mut mv = [_mm512_setzero_ps(); 4];
-                for i in 0..w {
-                    mean[r + i] = (hsum(acc[i]) + 0.0) * inv_d;
-                    mv[i] = _mm512_set1_ps(mean[r + i]);
-                    acc[i] = _mm512_setzero_ps();
-                }
-                for c in (0..d).step_by(16) {
-                    for i in 0..w {
-                        let t = _mm512_sub_ps(load(row(i), c), mv[i]);
-                        acc[i] = _mm512_add_ps(acc[i], _mm512_mul_ps(t, t));
-                    }
-                }
-                for i in 0..w {
-                    inv[r + i] = (hsum(acc[i]) + 0.0) * inv_d;
-                }
-                r += w;
-            }
-            for v in &mut inv {
-                *v = 1.0 / (*v + LN_EPS).sqrt();
-            }
+            let (mean, inv) = group_stats(x, g0, n, d);
             for r in 0..n {
                 let (xr, or) = (
                     &x[(g0 + r) * d..(g0 + r + 1) * d],
@@ -208,9 +253,36 @@ pub mod avx512 {
                 );
                 let (mv, iv) = (_mm512_set1_ps(mean[r]), _mm512_set1_ps(inv[r]));
                 for c in (0..d).step_by(16) {
-                    let t = _mm512_mul_ps(_mm512_sub_ps(load(xr, c), mv), iv);
-                    let y = _mm512_add_ps(_mm512_mul_ps(t, load(gamma, c)), load(beta, c));
+                    let y = normalized(xr, c, mv, iv, gamma, beta);
                     _mm512_storeu_ps(or[c..c + 16].as_mut_ptr(), y);
+                }
+            }
+        }
+    }
+
+    /// [`layer_norm_rows`] with the rows written as bf16 (nearest even), the input
+    /// of a bf16 matmul: the bits of the f32 rows rounded by the matmul.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F and AVX-512 BF16; `gamma.len()` is a multiple of 32.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub unsafe fn layer_norm_rows_bf16(x: &[f32], out: &mut [u16], gamma: &[f32], beta: &[f32]) {
+        let d = gamma.len();
+        let rows = x.len().min(out.len()) / d;
+        for g0 in (0..rows).step_by(LN_GROUP) {
+            let n = LN_GROUP.min(rows - g0);
+            let (mean, inv) = group_stats(x, g0, n, d);
+            for r in 0..n {
+                let (xr, or) = (
+                    &x[(g0 + r) * d..(g0 + r + 1) * d],
+                    &mut out[(g0 + r) * d..(g0 + r + 1) * d],
+                );
+                let (mv, iv) = (_mm512_set1_ps(mean[r]), _mm512_set1_ps(inv[r]));
+                for c in (0..d).step_by(32) {
+                    let lo = normalized(xr, c, mv, iv, gamma, beta);
+                    let hi = normalized(xr, c + 16, mv, iv, gamma, beta);
+                    let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+                    _mm512_storeu_si512(or[c..c + 32].as_mut_ptr().cast(), v);
                 }
             }
         }
@@ -242,6 +314,28 @@ mod tests {
                 .zip(&slow)
                 .all(|(a, b)| a.to_bits() == b.to_bits());
             assert!(same, "d {d}: AVX-512 and portable LayerNorm differ");
+        }
+    }
+
+    /// Straight to bf16 = the f32 rows rounded as the AMX matmul rounds its input.
+    #[test]
+    fn layer_norm_to_bf16_gives_the_rounded_f32_bits() {
+        let mut rng = crate::rng::SplitMix64::new(8);
+        let mut normal = || (rng.next_f64() * 2.0 - 1.0) as f32 * 1.3;
+        for (d, rows) in [(32, 5), (64, 37), (128, 17)] {
+            let x: Vec<f32> = (0..rows * d).map(|_| normal() * 2.0 - 1.0).collect();
+            let g: Vec<f32> = (0..d).map(|_| normal()).collect();
+            let b: Vec<f32> = (0..d).map(|_| normal()).collect();
+            let ln = LayerNorm::new(&g, &b);
+            let mut rows16 = vec![0u16; rows * d];
+            if !ln.forward_bf16(&x, &mut rows16) {
+                eprintln!("skipped: no AVX-512 BF16 here");
+                return;
+            }
+            let mut f = vec![0f32; rows * d];
+            ln.forward(&x, &mut f);
+            let want: Vec<u16> = f.iter().map(|&v| crate::kernels::amx::to_bf16(v)).collect();
+            assert_eq!(rows16, want, "d {d}");
         }
     }
 }
