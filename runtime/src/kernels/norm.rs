@@ -237,10 +237,69 @@ pub mod avx512 {
         _mm512_add_ps(_mm512_mul_ps(t, load(g, c)), load(b, c))
     }
 
-    /// # Safety
-    /// The CPU has AVX-512F; `gamma.len()` is a multiple of 16.
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn layer_norm_rows(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32]) {
+    /// An output row type of the LayerNorm kernels.
+    trait NormalizedRow: Sized {
+        /// Columns written per step.
+        const STEP: usize;
+        /// Writes columns c..c + STEP of `or` from row `xr`.
+        ///
+        /// # Safety
+        /// Called from code compiled with the instruction sets the type needs.
+        unsafe fn write(
+            or: &mut [Self],
+            xr: &[f32],
+            c: usize,
+            m: __m512,
+            i: __m512,
+            g: &[f32],
+            b: &[f32],
+        );
+    }
+
+    impl NormalizedRow for f32 {
+        const STEP: usize = 16;
+        #[inline(always)]
+        unsafe fn write(
+            or: &mut [f32],
+            xr: &[f32],
+            c: usize,
+            m: __m512,
+            i: __m512,
+            g: &[f32],
+            b: &[f32],
+        ) {
+            _mm512_storeu_ps(or[c..c + 16].as_mut_ptr(), normalized(xr, c, m, i, g, b));
+        }
+    }
+
+    /// bf16 bits (nearest even), the input of a bf16 matmul.
+    impl NormalizedRow for u16 {
+        const STEP: usize = 32;
+        #[inline(always)]
+        unsafe fn write(
+            or: &mut [u16],
+            xr: &[f32],
+            c: usize,
+            m: __m512,
+            i: __m512,
+            g: &[f32],
+            b: &[f32],
+        ) {
+            let lo = normalized(xr, c, m, i, g, b);
+            let hi = normalized(xr, c + 16, m, i, g, b);
+            let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+            _mm512_storeu_si512(or[c..c + 32].as_mut_ptr().cast(), v);
+        }
+    }
+
+    /// Groups of 16 rows: statistics, then the normalized rows.
+    #[inline(always)]
+    unsafe fn layer_norm_into<T: NormalizedRow>(
+        x: &[f32],
+        out: &mut [T],
+        gamma: &[f32],
+        beta: &[f32],
+    ) {
         let d = gamma.len();
         let rows = x.len().min(out.len()) / d;
         for g0 in (0..rows).step_by(LN_GROUP) {
@@ -252,12 +311,18 @@ pub mod avx512 {
                     &mut out[(g0 + r) * d..(g0 + r + 1) * d],
                 );
                 let (mv, iv) = (_mm512_set1_ps(mean[r]), _mm512_set1_ps(inv[r]));
-                for c in (0..d).step_by(16) {
-                    let y = normalized(xr, c, mv, iv, gamma, beta);
-                    _mm512_storeu_ps(or[c..c + 16].as_mut_ptr(), y);
+                for c in (0..d).step_by(T::STEP) {
+                    T::write(or, xr, c, mv, iv, gamma, beta);
                 }
             }
         }
+    }
+
+    /// # Safety
+    /// The CPU has AVX-512F; `gamma.len()` is a multiple of 16.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn layer_norm_rows(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32]) {
+        layer_norm_into(x, out, gamma, beta);
     }
 
     /// [`layer_norm_rows`] with the rows written as bf16 (nearest even), the input
@@ -267,25 +332,7 @@ pub mod avx512 {
     /// The CPU has AVX-512F and AVX-512 BF16; `gamma.len()` is a multiple of 32.
     #[target_feature(enable = "avx512f,avx512bf16")]
     pub unsafe fn layer_norm_rows_bf16(x: &[f32], out: &mut [u16], gamma: &[f32], beta: &[f32]) {
-        let d = gamma.len();
-        let rows = x.len().min(out.len()) / d;
-        for g0 in (0..rows).step_by(LN_GROUP) {
-            let n = LN_GROUP.min(rows - g0);
-            let (mean, inv) = group_stats(x, g0, n, d);
-            for r in 0..n {
-                let (xr, or) = (
-                    &x[(g0 + r) * d..(g0 + r + 1) * d],
-                    &mut out[(g0 + r) * d..(g0 + r + 1) * d],
-                );
-                let (mv, iv) = (_mm512_set1_ps(mean[r]), _mm512_set1_ps(inv[r]));
-                for c in (0..d).step_by(32) {
-                    let lo = normalized(xr, c, mv, iv, gamma, beta);
-                    let hi = normalized(xr, c + 16, mv, iv, gamma, beta);
-                    let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
-                    _mm512_storeu_si512(or[c..c + 32].as_mut_ptr().cast(), v);
-                }
-            }
-        }
+        layer_norm_into(x, out, gamma, beta);
     }
 }
 
