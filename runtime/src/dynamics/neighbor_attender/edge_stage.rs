@@ -1,7 +1,9 @@
-//! The Neighbor-Attender's edge stage for one anchor: logits of its k edges, their
+//! The Neighbor-Attender's edge stage for one anchor (its kNN found by the caller,
+//! which requests the next anchor's rows meanwhile): logits of its k edges, their
 //! softmax and the weighted edge features (SPEC.md §3), as portable code compiled per
 //! instruction set, with AVX-512 kernels for the logits, the softmax and the
-//! aggregation where the CPU has them.
+//! aggregation where the CPU has them, and fp16 logits (AVX512-FP16) beside bf16
+//! matmuls.
 
 use crate::config::EDGE_GEOMETRY;
 use crate::kernels::activation::{fast_exp, gelu};
