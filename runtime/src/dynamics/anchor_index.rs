@@ -17,6 +17,12 @@ pub struct AnchorIndex {
     /// Anchor-list positions in grid cell order: the edge stage walks anchors in
     /// space, so the rows its neighbours gather are still in cache.
     pub order: Vec<u32>,
+    /// Inverse of `order`: the cell-order slot of each anchor-list position.
+    /// Per-anchor rows are stored by slot, so that points (stored in space order)
+    /// read their nearest anchor's rows from nearby memory, not at random.
+    pub slot_of: Vec<u32>,
+    /// Anchor positions by slot.
+    pub slot_pos: Vec<[f32; 3]>,
 }
 
 impl AnchorIndex {
@@ -28,6 +34,8 @@ impl AnchorIndex {
             anchor_slot: vec![u32::MAX; capacity],
             slot_anchor: vec![u32::MAX; capacity],
             order: vec![0; max_anchors],
+            slot_of: vec![0; max_anchors],
+            slot_pos: vec![[0.0; 3]; max_anchors],
         }
     }
 
@@ -69,6 +77,10 @@ impl AnchorIndex {
             }
         }
         debug_assert_eq!(next, r);
+        for (t, &a) in self.order[..r].iter().enumerate() {
+            self.slot_of[a as usize] = t as u32;
+            self.slot_pos[t] = self.anchor_pos[a as usize];
+        }
         Ok(())
     }
 }

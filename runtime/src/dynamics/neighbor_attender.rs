@@ -67,9 +67,9 @@ pub struct NaBuffers {
     point_term: Vec<f32>,
     /// `point_term` in fp16, where the edge logits run in fp16.
     point_half: Vec<u16>,
-    /// Per anchor: f'_a·U_f, `[r, D]`.
+    /// Per anchor: f'_a·U_f, `[r, D]`, rows by cell-order slot.
     anchor_term: Vec<f32>,
-    /// Nearest anchor (position in the sorted anchor list) of every point.
+    /// Nearest anchor (its cell-order slot) of every point.
     pub nearest: Vec<u32>,
 }
 
@@ -282,15 +282,10 @@ impl NeighborAttender {
                     let (i, d) = (&idx[a * s_nb..][..found[a]], &d2[a * s_nb..][..found[a]]);
                     anchor_aggregate(self, &edges, xi, i, d, pre, frow);
                 }
-                let terms = &mut s.c[..(a1 - a0) * d];
+                // Rows by cell-order slot: the tile's rows are contiguous.
+                // SAFETY: tile t owns slots a0..a1.
+                let terms = unsafe { at.range(a0 * d, a1 * d) };
                 self.update_f.matmul(fagg, terms, Accum::Replace);
-                for (&ai, row) in order[a0..a1].iter().zip(terms.chunks_exact(d)) {
-                    let ai = ai as usize;
-                    // SAFETY: each anchor appears once in `order`. An element loop:
-                    // `copy_from_slice` is a memmove call per 64-value row.
-                    let dst = unsafe { at.range(ai * d, (ai + 1) * d) };
-                    dst.iter_mut().zip(row).for_each(|(o, v)| *o = *v);
-                }
             });
         }
 
@@ -300,6 +295,7 @@ impl NeighborAttender {
         {
             let near = SharedMut::new(&mut bufs.nearest[..p]);
             let (agrid, cells, member) = (&ix.anchor_grid, grid.cell_order(), &ix.slot_anchor[..p]);
+            let slot_of = &ix.slot_of[..r];
             pool.run(p.div_ceil(TILE), &|t, thread| {
                 let s = unsafe { scratch.get(thread) };
                 // The grids were rebuilt for this call: no stale block.
@@ -311,7 +307,7 @@ impl NeighborAttender {
                         .or_else(|| agrid.nearest(x[pt]))
                         .expect("anchors are non-empty");
                     // SAFETY: each point appears once in the cell order.
-                    unsafe { near.range(pt, pt + 1)[0] = a };
+                    unsafe { near.range(pt, pt + 1)[0] = slot_of[a as usize] };
                 }
             });
         }
@@ -321,7 +317,7 @@ impl NeighborAttender {
         let dout = self.dout;
         {
             let outs = SharedMut::new(&mut out[..p * dout]);
-            let (near, aterm) = (&bufs.nearest[..p], &bufs.anchor_term);
+            let (near, aterm, apos) = (&bufs.nearest[..p], &bufs.anchor_term, &ix.slot_pos[..r]);
             pool.run(p.div_ceil(TILE), &|t, thread| {
                 let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(p));
                 let s = unsafe { scratch.get(thread) };
@@ -331,8 +327,7 @@ impl NeighborAttender {
                 add_anchor_terms(
                     hid,
                     &x[r0..r1],
-                    x,
-                    anchors,
+                    apos,
                     aterm,
                     &self.update_offset,
                     &near[r0..r1],
@@ -362,7 +357,8 @@ impl NeighborAttender {
 }
 
 /// Stage 3's per-point part: `row += f'_a·U_f + (x_p − x_a)·U_r` with a = a(p),
-/// the point's nearest anchor, for each row of a point tile.
+/// the point's nearest anchor (a cell-order slot: `aterm` and `apos` by slot), for
+/// each row of a point tile.
 #[multiversion::multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512vl+fma",
     "x86_64+avx2+fma",
@@ -372,8 +368,7 @@ impl NeighborAttender {
 fn add_anchor_terms(
     hid: &mut [f32],
     tile_x: &[[f32; 3]],
-    x: &[[f32; 3]],
-    anchors: &[u32],
+    apos: &[[f32; 3]],
     aterm: &[f32],
     update_offset: &[f32],
     nearest: &[u32],
@@ -384,7 +379,7 @@ fn add_anchor_terms(
         if let Some(&ahead) = nearest.get(i + PREFETCH_AHEAD) {
             prefetch(&aterm[ahead as usize * d..(ahead as usize + 1) * d]);
         }
-        let xa = x[anchors[a as usize] as usize];
+        let xa = apos[a as usize];
         let off = [xp[0] - xa[0], xp[1] - xa[1], xp[2] - xa[2]];
         let term = &aterm[a as usize * d..(a as usize + 1) * d];
         row.iter_mut().zip(term).for_each(|(o, t)| *o += t);
