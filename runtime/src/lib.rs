@@ -8,6 +8,7 @@
 // Index loops mirror the SPEC formulas in kernels and the f64 reference.
 #![allow(clippy::needless_range_loop)]
 
+pub mod aligned;
 pub mod config;
 pub mod dynamics;
 pub mod encode;

@@ -1,8 +1,9 @@
-//! Per-thread scratch, sized once. A pool task gets its thread index, unique among
+//! Per-thread scratch, sized once, on cache lines (tile rows; see `crate::aligned`). A pool task gets its thread index, unique among
 //! concurrently running tasks, and uses that slot.
 
 use std::cell::UnsafeCell;
 
+use crate::aligned::AlignedVec;
 use crate::neighbors::NearestCache;
 
 /// Points a nearest-anchor block may scan (27 cells of ~4 points, with room for
@@ -35,12 +36,12 @@ impl<T> PerThread<T> {
 
 /// Float scratch vectors of one thread.
 pub struct Scratch {
-    pub a: Vec<f32>,
-    pub b: Vec<f32>,
-    pub c: Vec<f32>,
+    pub a: AlignedVec<f32>,
+    pub b: AlignedVec<f32>,
+    pub c: AlignedVec<f32>,
     /// bf16 activations between bf16 matmuls (twice as many values as `a`: an
     /// MLP's input and hidden rows).
-    pub h16: Vec<u16>,
+    pub h16: AlignedVec<u16>,
     pub idx: Vec<u32>,
     pub d2: Vec<f32>,
     /// The last nearest-anchor block (reset per task).
@@ -51,10 +52,10 @@ impl Scratch {
     /// `neighbors`: room for that many (index, distance²) pairs.
     pub fn new(floats: usize, neighbors: usize) -> Self {
         Scratch {
-            a: vec![0.0; floats],
-            b: vec![0.0; floats],
-            c: vec![0.0; floats],
-            h16: vec![0; 2 * floats],
+            a: AlignedVec::zeroed(floats),
+            b: AlignedVec::zeroed(floats),
+            c: AlignedVec::zeroed(floats),
+            h16: AlignedVec::zeroed(2 * floats),
             idx: vec![0; neighbors],
             d2: vec![0.0; neighbors],
             nearest: NearestCache::new(NEAREST_BLOCK),

@@ -11,6 +11,7 @@
 //! The kNN of an anchor tile, its edge logits, softmax, aggregation and the anchor
 //! term are fused in one task; the update of a point tile in another.
 
+use crate::aligned::AlignedVec;
 use crate::config::EDGE_GEOMETRY;
 use crate::error::InputError;
 use crate::kernels::amx::Start;
@@ -64,11 +65,11 @@ pub struct NeighborAttender {
 pub struct NaBuffers {
     pub index: AnchorIndex,
     /// Per point: h_j·E + x_j(B−C), `[P, D]`.
-    point_term: Vec<f32>,
+    point_term: AlignedVec<f32>,
     /// `point_term` in fp16, where the edge logits run in fp16.
     point_half: Vec<u16>,
     /// Per anchor: f'_a·U_f, `[r, D]`, rows by cell-order slot.
-    anchor_term: Vec<f32>,
+    anchor_term: AlignedVec<f32>,
     /// Nearest anchor (its cell-order slot) of every point.
     pub nearest: Vec<u32>,
 }
@@ -77,9 +78,9 @@ impl NaBuffers {
     pub fn new(capacity: usize, max_anchors: usize, width: usize) -> Self {
         NaBuffers {
             index: AnchorIndex::new(capacity, max_anchors),
-            point_term: vec![0.0; capacity * width],
+            point_term: AlignedVec::zeroed(capacity * width),
             point_half: vec![0; capacity * width],
-            anchor_term: vec![0.0; max_anchors * width],
+            anchor_term: AlignedVec::zeroed(max_anchors * width),
             nearest: vec![0; capacity],
         }
     }

@@ -1,6 +1,7 @@
 //! The dynamics runtime: buffers planned for a particle capacity at construction, one
 //! step or an H-step rollout per call, no heap allocation after construction.
 
+use crate::aligned::AlignedVec;
 use crate::config::{ModelConfig, Variant, KINEMATIC_INPUT, KINEMATIC_PARTICLES, SKELETON_STEPS};
 use crate::error::{Error, InputError};
 use crate::kernels::activation::fast_tanh;
@@ -73,8 +74,8 @@ pub struct Runtime {
     capacity: usize,
     scratch: PerThread<Scratch>,
     token_in: Vec<f32>,
-    tokens: Vec<f32>,
-    tokens_alt: Vec<f32>,
+    tokens: AlignedVec<f32>,
+    tokens_alt: AlignedVec<f32>,
     positions: Vec<[f32; 3]>,
     kin_in: Vec<f32>,
     na: NaBuffers,
@@ -148,8 +149,8 @@ impl Runtime {
                 Scratch::new(floats, k * super::neighbor_attender::ANCHOR_TILE)
             }),
             token_in: vec![0.0; capacity * (f + 3)],
-            tokens: vec![0.0; m * width],
-            tokens_alt: vec![0.0; alt_len],
+            tokens: AlignedVec::zeroed(m * width),
+            tokens_alt: AlignedVec::zeroed(alt_len),
             positions: vec![[0.0; 3]; m],
             kin_in: vec![0.0; KINEMATIC_PARTICLES * KINEMATIC_INPUT],
             na: NaBuffers::new(m, anchor_count(m, div), d),

@@ -10,6 +10,7 @@
 //! the f64 direct convolution with the same tolerance as the direct kernel).
 
 use super::conv::{FeatureMap, Output, Sink};
+use crate::aligned::AlignedVec;
 use crate::kernels::amx::{self, PackedBf16};
 use crate::kernels::MatmulPrecision;
 use crate::parallel::ThreadPool;
@@ -38,8 +39,9 @@ pub struct Winograd3x3 {
 
 /// Per-thread scratch: transformed inputs and products for one chunk.
 pub struct WinogradScratch {
-    v: Vec<f32>,
-    m: Vec<f32>,
+    v: AlignedVec<f32>,
+    /// The AMX products' rows (on cache lines: see `crate::aligned`).
+    m: AlignedVec<f32>,
     /// One tile's 2×2 output pixels (`cout` ≤ 512 each), reused by every tile: a
     /// zeroed stack array per task cost a measurable memset.
     y: [[[f32; 512]; 2]; 2],
@@ -48,8 +50,8 @@ pub struct WinogradScratch {
 impl WinogradScratch {
     pub fn new(max_cin: usize, max_cout: usize) -> Self {
         WinogradScratch {
-            v: vec![0.0; 16 * CHUNK * max_cin],
-            m: vec![0.0; 16 * CHUNK * (max_cout.div_ceil(16) * 16)],
+            v: AlignedVec::zeroed(16 * CHUNK * max_cin),
+            m: AlignedVec::zeroed(16 * CHUNK * (max_cout.div_ceil(16) * 16)),
             y: [[[0.0; 512]; 2]; 2],
         }
     }

@@ -18,6 +18,8 @@
 
 use std::sync::OnceLock;
 
+use crate::aligned::AlignedVec;
+
 /// Largest K (after padding to 32) a packed weight may have.
 pub const MAX_K: usize = 512;
 
@@ -96,8 +98,9 @@ pub struct PackedBf16 {
     pub n: usize,
     kp: usize,
     np: usize,
-    /// Tile (column tile ct, k step ks) at `((ct·ksteps + ks)·16)·32` u16, 64-byte rows.
-    data: Vec<u16>,
+    /// Tile (column tile ct, k step ks) at `((ct·ksteps + ks)·16)·32` u16, 64-byte
+    /// rows, each on a cache line.
+    data: AlignedVec<u16>,
 }
 
 impl PackedBf16 {
@@ -107,7 +110,7 @@ impl PackedBf16 {
         let (kp, np) = (k.div_ceil(32) * 32, n.div_ceil(32) * 32);
         assert!(kp <= MAX_K, "K {k} above the AMX kernel's {MAX_K}");
         let ksteps = kp / 32;
-        let mut data = vec![0u16; kp * np];
+        let mut data = AlignedVec::zeroed(kp * np);
         for ct in 0..np / 16 {
             for ks in 0..ksteps {
                 let tile = (ct * ksteps + ks) * 16 * 32;
@@ -242,10 +245,13 @@ unsafe fn matmul_tiles(
     };
     let ksteps = kp / 32;
     configure_tiles();
-    // 32 rows of x in bf16, k padded with zeros; rows past the end stay zero.
-    let mut a_buf = std::mem::MaybeUninit::<[u16; 32 * MAX_K]>::uninit();
+    // 32 rows of x in bf16, k padded with zeros; rows past the end stay zero. On a
+    // cache line, as the tile loads need (see `crate::aligned`).
+    #[repr(C, align(64))]
+    struct Rows([u16; 32 * MAX_K]);
+    let mut a_buf = std::mem::MaybeUninit::<Rows>::uninit();
     // SAFETY: every element of the first 32·kp is written below before a tile load.
-    let a = &mut *a_buf.as_mut_ptr();
+    let a = &mut (*a_buf.as_mut_ptr()).0;
     let a_stride = kp * 2;
     let mut stage = Staging([0f32; 32 * 32]); // 4 KiB: only partial blocks use it
     for r0 in (0..rows).step_by(32) {
