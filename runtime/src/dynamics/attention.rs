@@ -6,6 +6,7 @@ use std::ops::Range;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
+use crate::aligned::AlignedVec;
 use crate::kernels::amx::Start;
 use crate::kernels::linear::gemm;
 use crate::kernels::norm::dot;
@@ -40,7 +41,7 @@ pub struct AttentionBlock {
 /// Buffers for one Performer block call, sized for `capacity` tokens.
 pub struct PerformerBuffers {
     /// φ(q) per token, `[capacity, K]`.
-    phi_q: Vec<f32>,
+    phi_q: AlignedVec<f32>,
     /// Per-tile partial Σφ(k)ᵀu (K×D) and Σφ(k) (K), reduced in tile order.
     partials: Vec<f32>,
     ku: Vec<f32>,
@@ -52,7 +53,7 @@ impl PerformerBuffers {
     pub fn new(capacity: usize, key_dim: usize, width: usize) -> Self {
         let tiles = capacity.div_ceil(TILE).max(1);
         PerformerBuffers {
-            phi_q: vec![0.0; capacity * key_dim],
+            phi_q: AlignedVec::zeroed(capacity * key_dim),
             partials: vec![0.0; tiles * (key_dim * width + key_dim)],
             ku: vec![0.0; key_dim * width + key_dim],
             kvo: vec![0.0; key_dim * width],
@@ -373,11 +374,12 @@ fn feature_maps(qk: &mut [f32], q_out: &mut [f32], z: &mut [f32]) {
     for (row, q) in qk.chunks_exact_mut(2 * k).zip(q_out.chunks_exact_mut(k)) {
         row.iter_mut().for_each(|v| *v = v.max(0.0) + PHI_EPS);
         let (phi_q, phi_k) = row.split_at(k);
-        // An element loop, not `copy_from_slice`: a 64-byte library memmove per row
-        // cost more than the rest of the loop.
-        q.iter_mut().zip(phi_q).for_each(|(q, &p)| *q = p);
+        // φ(q) is read back only after every tile's pass 1 (16 MiB at 262144
+        // tokens): stored past the cache, without first reading the lines in.
+        crate::kernels::stream_row(q, phi_q);
         z.iter_mut().zip(phi_k).for_each(|(z, &x)| *z += x);
     }
+    crate::kernels::stream_fence();
 }
 
 /// `h += num / (φ(q)·z) + b_o` per row of a tile: the Performer's normalization and

@@ -67,7 +67,7 @@ pub struct NaBuffers {
     /// Per point: h_j·E + x_j(B−C), `[P, D]`.
     point_term: AlignedVec<f32>,
     /// `point_term` in fp16, where the edge logits run in fp16.
-    point_half: Vec<u16>,
+    point_half: AlignedVec<u16>,
     /// Per anchor: f'_a·U_f, `[r, D]`, rows by cell-order slot.
     anchor_term: AlignedVec<f32>,
     /// Nearest anchor (its cell-order slot) of every point.
@@ -79,7 +79,7 @@ impl NaBuffers {
         NaBuffers {
             index: AnchorIndex::new(capacity, max_anchors),
             point_term: AlignedVec::zeroed(capacity * width),
-            point_half: vec![0; capacity * width],
+            point_half: AlignedVec::zeroed(capacity * width),
             anchor_term: AlignedVec::zeroed(max_anchors * width),
             nearest: vec![0; capacity],
         }

@@ -6,7 +6,7 @@ use crate::config::{ModelConfig, Variant, KINEMATIC_INPUT, KINEMATIC_PARTICLES, 
 use crate::error::{Error, InputError};
 use crate::kernels::activation::fast_tanh;
 use crate::kernels::linear::too_wide;
-use crate::kernels::{Activation, MatmulPrecision, TILE};
+use crate::kernels::{copy_row, Activation, MatmulPrecision, TILE};
 use crate::neighbors::KnnGrid;
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::rng::{sample_without_replacement, SplitMix64};
@@ -436,9 +436,8 @@ impl Runtime {
                     let o = o as usize;
                     inv[o] = i as u32;
                     sx[i] = x[o];
-                    // An element loop: `copy_from_slice` calls memmove per short row.
-                    let (dst, src) = (&mut sf[i * f..(i + 1) * f], &feats[o * f..]);
-                    dst.iter_mut().zip(src).for_each(|(d, &s)| *d = s);
+                    // Not `copy_from_slice`: a memmove call per short row.
+                    copy_row(&mut sf[i * f..(i + 1) * f], &feats[o * f..(o + 1) * f]);
                 }
                 let out = unsafe { &mut internal.range(t, t + 1)[0] };
                 for (dst, &a) in out.iter_mut().zip(&anchors[t][..counts[t]]) {
@@ -647,16 +646,14 @@ impl Runtime {
 
 /// Scene tokens h⁰ = f ⊕ x of `n` particles into `out` `[n, F+3]`.
 fn fill_tokens(pool: &ThreadPool, x: &[[f32; 3]], feats: &[f32], f: usize, out: &mut [f32]) {
-    // In tiles on the pool (a serial pass here left the other thread idle), element
-    // loops instead of a `memcpy` call per 16-value row.
+    // In tiles on the pool (a serial pass here left the other thread idle), rows
+    // copied inline instead of a `memcpy` call per 16-value row.
     crate::parallel::for_each_chunk(pool, out, TILE * (f + 3), &|c, o, _| {
         let r0 = c * TILE;
         for (i, row) in o.chunks_exact_mut(f + 3).enumerate() {
             let p = r0 + i;
             let (fr, xr) = row.split_at_mut(f);
-            fr.iter_mut()
-                .zip(&feats[p * f..(p + 1) * f])
-                .for_each(|(o, v)| *o = *v);
+            copy_row(fr, &feats[p * f..(p + 1) * f]);
             xr.iter_mut().zip(&x[p]).for_each(|(o, v)| *o = *v);
         }
     });

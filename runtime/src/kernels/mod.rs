@@ -20,6 +20,81 @@ pub use norm::{layer_norm_rows, LayerNorm};
 /// between the fused stages of a layer.
 pub const TILE: usize = 256;
 
+/// `dst ← src` (equal lengths) for short rows, without a library call. Neither
+/// `copy_from_slice` nor an element loop will do: LLVM turns both into a `memcpy`
+/// call per row (seen in profiles: 2 % of the step for 16-value rows), so the copy
+/// is written as masked AVX-512 moves, or as volatile element stores (which the
+/// compiler may not merge into a call) where there is no AVX-512.
+#[inline(always)]
+pub fn copy_row(dst: &mut [f32], src: &[f32]) {
+    let n = dst.len().min(src.len());
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512 F; both slices hold n values.
+        unsafe { copy_row_avx512(&mut dst[..n], &src[..n]) };
+        return;
+    }
+    for (a, b) in dst[..n].iter_mut().zip(&src[..n]) {
+        // SAFETY: `a` is a valid, exclusive reference.
+        unsafe { std::ptr::write_volatile(a, *b) };
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn copy_row_avx512(dst: &mut [f32], src: &[f32]) {
+    use std::arch::x86_64::*;
+    let n = dst.len();
+    for c in (0..n).step_by(16) {
+        let m = ((1u32 << (n - c).min(16)) - 1) as u16;
+        // SAFETY: the masks keep the loads and stores inside both slices.
+        unsafe {
+            let v = _mm512_maskz_loadu_ps(m, src.as_ptr().add(c));
+            _mm512_mask_storeu_ps(dst.as_mut_ptr().add(c), m, v);
+        }
+    }
+}
+
+/// [`copy_row`] for rows that will not be read again soon: where the CPU has
+/// AVX-512 and the row is one aligned 64-byte line, a non-temporal store (no read
+/// of the line before the write, no eviction of the working set). Call
+/// [`stream_fence`] before other threads read the rows.
+#[inline(always)]
+pub fn stream_row(dst: &mut [f32], src: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if dst.len() == 16
+        && src.len() == 16
+        && (dst.as_ptr() as usize).is_multiple_of(64)
+        && std::arch::is_x86_feature_detected!("avx512f")
+    {
+        // SAFETY: the CPU has AVX-512 F; `dst` is one aligned 16-value line.
+        unsafe { stream_line_avx512(dst, src) };
+        return;
+    }
+    copy_row(dst, src);
+}
+
+/// Orders earlier non-temporal stores before later stores (so that a thread that
+/// sees the pool's completion sees the rows).
+#[inline(always)]
+pub fn stream_fence() {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: `sfence` has no preconditions (SSE, part of x86-64).
+    unsafe {
+        std::arch::x86_64::_mm_sfence()
+    };
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn stream_line_avx512(dst: &mut [f32], src: &[f32]) {
+    use std::arch::x86_64::*;
+    // SAFETY: 16 values each; `dst` is 64-byte aligned (checked by the caller).
+    unsafe { _mm512_stream_ps(dst.as_mut_ptr(), _mm512_loadu_ps(src.as_ptr())) };
+}
+
 /// Hint the CPU to fetch `data` into L1 (one request per 64-byte line); for rows
 /// whose address is known a few iterations before they are read (gathers by index,
 /// which the hardware prefetcher cannot predict). A no-op where there is no hint.
@@ -83,4 +158,18 @@ pub(crate) fn avx512_detected() -> bool {
 /// call; grids made earlier keep their choice (see `KnnGrid::set_portable`).
 pub fn set_portable_kernels(portable: bool) {
     PORTABLE_ONLY.store(portable, std::sync::atomic::Ordering::Relaxed);
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn copy_row_copies_every_length_and_nothing_else() {
+        for n in 0..40 {
+            let src: Vec<f32> = (0..n).map(|i| i as f32 + 0.5).collect();
+            let mut dst = vec![-1f32; n + 3];
+            super::copy_row(&mut dst[1..n + 1], &src);
+            assert_eq!(&dst[1..n + 1], &src[..], "n = {n}");
+            assert_eq!([dst[0], dst[n + 1], dst[n + 2]], [-1.0; 3], "n = {n}");
+        }
+    }
 }
