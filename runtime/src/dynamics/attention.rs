@@ -10,10 +10,13 @@ use crate::aligned::AlignedVec;
 use crate::kernels::amx::Start;
 use crate::kernels::linear::gemm;
 use crate::kernels::norm::dot;
-use crate::kernels::{Activation, LayerNorm, Linear, MatmulPrecision, TILE};
+use crate::kernels::{avx512_available, Activation, LayerNorm, Linear, MatmulPrecision, TILE};
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
+
+#[cfg(target_arch = "x86_64")]
+mod key_products;
 
 /// Performer's stabiliser in φ(z) = ReLU(z) + 1e-3.
 pub const PHI_EPS: f32 = 1e-3;
@@ -185,6 +188,12 @@ impl AttentionBlock {
         let out = unsafe { partials.range(t * part, (t + 1) * part) };
         let (ku_part, z_part) = out.split_at_mut(k * d);
         feature_maps(qk, q_out, z_part);
+        #[cfg(target_arch = "x86_64")]
+        if key_kernels(k, d) {
+            // SAFETY: the CPU has AVX-512 (checked) and the shape fits the kernel.
+            unsafe { key_products::key_value_sum(qk, u, d, ku_part) };
+            return;
+        }
         // Σ_rows φ(k)ᵀ u: φ(k) seen as K × rows with column stride 2K.
         let phi_k = MatRef::from_column_major_slice_with_stride(
             &qk[k..(rows - 1) * 2 * k + 2 * k],
@@ -332,6 +341,8 @@ pub fn performer_chain(
             last_update.clone()
         };
         let kvo = MatRef::from_row_major_slice(&bufs.kvo, k, d);
+        let bufs_kvo = &bufs.kvo;
+        let fused_attention = key_kernels(k, d);
         let z = &bufs.ku[k * d..];
         let phi_q = SharedMut::new(&mut bufs.phi_q[..p * k]);
         let partials = SharedMut::new(&mut bufs.partials[..tiles * (k * d + k)]);
@@ -348,9 +359,17 @@ pub fn performer_chain(
             // SAFETY: tile rows (and their φ(q) rows) are disjoint across tasks.
             let hr = unsafe { hs.range(r0 * d, r1 * d) };
             let q = unsafe { phi_q.range(r0 * k, r1 * k) };
-            let num = &mut s.a[..rows * d];
-            gemm(q, k, kvo, num, Accum::Replace);
-            add_attention(hr, num, q, z, &block.o.b);
+            if fused_attention {
+                // SAFETY: `fused_attention` checked the CPU and the shape.
+                #[cfg(target_arch = "x86_64")]
+                unsafe {
+                    key_products::add_attention_rows(hr, q, &bufs_kvo[..k * d], z, &block.o.b)
+                };
+            } else {
+                let num = &mut s.a[..rows * d];
+                gemm(q, k, kvo, num, Accum::Replace);
+                add_attention(hr, num, q, z, &block.o.b);
+            }
             block.feed_forward(hr, s);
             if let Some(next) = next {
                 // Whole tiles here (update is 0..p): this tile's φ(q) rows of
@@ -358,6 +377,18 @@ pub fn performer_chain(
                 next.keys_tile(hr, t, &phi_q, &partials, s);
             }
         });
+    }
+}
+
+/// Whether the Performer's K × D products run on the AVX-512 kernels of
+/// `key_products` (else faer and the portable normalization pass).
+fn key_kernels(key_dim: usize, width: usize) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return avx512_available() && key_products::fits(key_dim, width);
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (key_dim, width);
+        false
     }
 }
 

@@ -433,6 +433,12 @@ impl Runtime {
                 perm[..n].copy_from_slice(grid.cell_order());
                 grid.renumber_in_cell_order();
                 for (i, &o) in perm[..n].iter().enumerate() {
+                    // A gather in the caller's order: ask for the rows ahead.
+                    if let Some(&a) = perm[..n].get(i + 8) {
+                        let a = a as usize;
+                        crate::kernels::prefetch(&feats[a * f..(a + 1) * f]);
+                        crate::kernels::prefetch(&x[a]);
+                    }
                     let o = o as usize;
                     inv[o] = i as u32;
                     sx[i] = x[o];
