@@ -199,6 +199,11 @@ impl<'a, T> SharedMut<'a, T> {
         self.len
     }
 
+    /// The start of the slice, for prefetch hints (which read nothing).
+    pub fn as_ptr(&self) -> *const T {
+        self.ptr
+    }
+
     pub fn is_empty(&self) -> bool {
         self.len == 0
     }

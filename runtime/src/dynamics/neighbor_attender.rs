@@ -224,10 +224,14 @@ impl NeighborAttender {
                 };
                 self.edge_h
                     .matmul(&h[r0 * din..r1 * din], o, Accum::Replace);
-                add_xw_rows(o, &x[r0..r1], &self.edge_xj);
                 if half_logits {
-                    // SAFETY: as above; `half_logits` says the CPU has AVX512-FP16.
-                    unsafe { to_half(o, ph.range(r0 * d, r1 * d)) };
+                    // SAFETY: as above; `half_logits` says the CPU has AVX512-FP16
+                    // and D is a multiple of 32.
+                    unsafe {
+                        add_xw_to_half(o, &x[r0..r1], &self.edge_xj, ph.range(r0 * d, r1 * d))
+                    };
+                } else {
+                    add_xw_rows(o, &x[r0..r1], &self.edge_xj);
                 }
             });
             if let Some(e) = failed {
@@ -388,15 +392,22 @@ fn add_anchor_terms(
     }
 }
 
-/// `out = fp16(src)`, nearest even.
+/// `out = fp16(rows + x·W)` row by row, nearest even (see
+/// `half::avx512fp16::add_xw_to_bits`).
 ///
 /// # Safety
-/// The CPU has AVX512-FP16 (without it, on other architectures, a no-op).
-unsafe fn to_half(src: &[f32], out: &mut [u16]) {
+/// The CPU has AVX512-FP16 and D is a multiple of 32 (without it, on other
+/// architectures, a no-op).
+unsafe fn add_xw_to_half(rows: &[f32], x: &[[f32; 3]], w: &[f32], out: &mut [u16]) {
     #[cfg(target_arch = "x86_64")]
-    crate::kernels::half::avx512fp16::to_bits_slice(src, out);
+    {
+        let stream = crate::kernels::streaming_stores();
+        crate::kernels::half::avx512fp16::add_xw_to_bits(rows, x, w, out, stream);
+        // The rows were stored non-temporally; other tasks gather them next.
+        crate::kernels::stream_fence();
+    }
     #[cfg(not(target_arch = "x86_64"))]
-    let _ = (src, out);
+    let _ = (rows, x, w, out);
 }
 
 /// `row_i += x_i·W` for each row of a tile (`W` `[3, D]`).
@@ -421,5 +432,49 @@ pub(super) fn add_xw(row: &mut [f32], v: &[f32; 3], w: &[f32]) {
     // Zipped iterators: no bounds checks, so the loop vectorizes.
     for (((o, &a), &b), &c) in row.iter_mut().zip(w0).zip(w1).zip(w2) {
         *o += v[0] * a + v[1] * b + v[2] * c;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::SplitMix64;
+
+    /// The fused edge-term conversion gives the bits of the two passes it replaces,
+    /// on lines and off them.
+    #[test]
+    fn fused_edge_term_conversion_matches_two_passes() {
+        if !crate::kernels::half::available() {
+            eprintln!("skipped: no AVX512-FP16 on this machine");
+            return;
+        }
+        let mut rng = SplitMix64::new(3);
+        for d in [32, 64, 128] {
+            for (rows, offset) in [(1, 0), (37, 0), (37, 16)] {
+                let mut rand = |n: usize| -> Vec<f32> {
+                    (0..n)
+                        .map(|_| (rng.next_f64() * 4.0 - 2.0) as f32)
+                        .collect()
+                };
+                let base = rand(rows * d);
+                let w = rand(3 * d);
+                let x: Vec<[f32; 3]> = rand(rows * 3)
+                    .chunks(3)
+                    .map(|c| [c[0], c[1], c[2]])
+                    .collect();
+                let mut two = base.clone();
+                add_xw_rows(&mut two, &x, &w);
+                let mut want = vec![0u16; rows * d];
+                unsafe { crate::kernels::half::avx512fp16::to_bits_slice(&two, &mut want) };
+                let mut buf = AlignedVec::<u16>::zeroed(rows * d + offset);
+                let got = &mut buf[offset..];
+                unsafe { add_xw_to_half(&base, &x, &w, got) };
+                assert_eq!(
+                    &got[..],
+                    &want[..],
+                    "D = {d}, rows = {rows}, offset {offset}"
+                );
+            }
+        }
     }
 }

@@ -704,6 +704,13 @@ impl HeadContext<'_> {
             head.linear.forward(u, y, Activation::None);
             for r in 0..rows {
                 let i = r0 + r;
+                // Rows are written in the caller's order (a scatter): ask for the
+                // lines a few rows ahead.
+                if let Some(&a) = self.perm[..n].get(i + 8) {
+                    let a = a as usize;
+                    crate::kernels::prefetch_raw(fs.as_ptr().wrapping_add(a * f), f);
+                    crate::kernels::prefetch_raw(xs.as_ptr().wrapping_add(a).cast(), 3);
+                }
                 let o = self.perm[i] as usize;
                 let yr = &y[r * (3 + f)..(r + 1) * (3 + f)];
                 // SAFETY: `perm` is a permutation: each output row is written once.

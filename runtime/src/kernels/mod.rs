@@ -56,6 +56,22 @@ unsafe fn copy_row_avx512(dst: &mut [f32], src: &[f32]) {
     }
 }
 
+static STREAMING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Turns non-temporal stores of write-once rows ([`stream_row`], the NA's fp16 edge
+/// terms) off or back on (on by default); the results are the same bits either way.
+/// For measurement on a given machine: with a large shared L3 a normal store may
+/// leave rows there for the next pass to find.
+pub fn set_streaming_stores(on: bool) {
+    STREAMING.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Whether [`set_streaming_stores`] left them on.
+#[inline(always)]
+pub fn streaming_stores() -> bool {
+    STREAMING.load(std::sync::atomic::Ordering::Relaxed)
+}
+
 /// [`copy_row`] for rows that will not be read again soon: where the CPU has
 /// AVX-512 and the row is one aligned 64-byte line, a non-temporal store (no read
 /// of the line before the write, no eviction of the working set). Call
@@ -65,6 +81,7 @@ pub fn stream_row(dst: &mut [f32], src: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     if dst.len() == 16
         && src.len() == 16
+        && streaming_stores()
         && (dst.as_ptr() as usize).is_multiple_of(64)
         && std::arch::is_x86_feature_detected!("avx512f")
     {
