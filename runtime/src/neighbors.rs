@@ -44,6 +44,10 @@ pub struct KnnGrid {
     dims: [usize; 3],
     /// Prefix sums of cell counts: points of cell c are `sorted[start[c]..start[c+1]]`.
     start: Vec<u32>,
+    /// One bit per (y, z) row of cells: whether the row holds any point. Rings far
+    /// out (sparse regions, isolated points) cross mostly empty rows; the bitmap
+    /// stays in cache where `start` (up to 8 cells per point) does not.
+    row_occupied: Vec<u64>,
     /// Sorted positions, structure of arrays (distance loops vectorize).
     sx: Vec<f32>,
     sy: Vec<f32>,
@@ -78,6 +82,7 @@ impl KnnGrid {
             inv_cell: 1.0,
             dims: [1; 3],
             start: vec![0; max_cells + 1],
+            row_occupied: vec![0; max_cells.div_ceil(64)],
             sx: vec![0.0; max_points],
             sy: vec![0.0; max_points],
             sz: vec![0.0; max_points],
@@ -144,6 +149,7 @@ impl KnnGrid {
             self.dims = [1; 3];
             self.start[0] = 0;
             self.start[1] = 0;
+            self.row_occupied[0] = 0;
             return Ok(());
         }
         let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
@@ -207,6 +213,12 @@ impl KnnGrid {
             self.start[c] = self.start[c - 1];
         }
         self.start[0] = 0;
+        let (nx, rows) = (self.dims[0], self.dims[1] * self.dims[2]);
+        self.row_occupied[..rows.div_ceil(64)].fill(0);
+        for row in 0..rows {
+            let occupied = self.start[row * nx] < self.start[(row + 1) * nx];
+            self.row_occupied[row / 64] |= (occupied as u64) << (row % 64);
+        }
     }
 
     fn cells(&self) -> usize {
@@ -442,7 +454,11 @@ impl KnnGrid {
     /// The sorted-array range of the cells x0..=x1 of row (y, z): contiguous.
     #[inline(always)]
     fn run(&self, x0: isize, x1: isize, y: isize, z: isize) -> (usize, usize) {
-        let row = (z as usize * self.dims[1] + y as usize) * self.dims[0];
+        let yz = z as usize * self.dims[1] + y as usize;
+        if self.row_occupied[yz / 64] >> (yz % 64) & 1 == 0 {
+            return (0, 0);
+        }
+        let row = yz * self.dims[0];
         (
             self.start[row + x0 as usize] as usize,
             self.start[row + x1 as usize + 1] as usize,

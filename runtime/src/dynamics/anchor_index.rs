@@ -29,7 +29,10 @@ impl AnchorIndex {
     pub fn new(capacity: usize, max_anchors: usize) -> Self {
         AnchorIndex {
             grid: KnnGrid::with_capacity(capacity),
-            anchor_grid: KnnGrid::with_occupancy(max_anchors, 2.0),
+            // Coarse: it answers only the points whose own block could not prove
+            // their nearest anchor (sparse regions), where a fine grid walks many
+            // empty rings (24 vs 2 per cell: the fallbacks' share 4.0 → 2.5 %).
+            anchor_grid: KnnGrid::with_occupancy(max_anchors, 24.0),
             anchor_pos: vec![[0.0; 3]; max_anchors],
             anchor_slot: vec![u32::MAX; capacity],
             slot_anchor: vec![u32::MAX; capacity],
