@@ -247,7 +247,7 @@ impl NeighborAttender {
         let ew = EDGE_GEOMETRY + din;
         {
             let at = SharedMut::new(&mut bufs.anchor_term[..r * d]);
-            let (point_term, order) = (&bufs.point_term, &ix.order);
+            let (point_term, slot_pos) = (&bufs.point_term, &ix.slot_pos[..r]);
             let point_half = half_logits.then_some(&bufs.point_half[..p * d]);
             pool.run(r.div_ceil(ANCHOR_TILE), &|t, thread| {
                 let (a0, a1) = (t * ANCHOR_TILE, ((t + 1) * ANCHOR_TILE).min(r));
@@ -267,23 +267,20 @@ impl NeighborAttender {
                 // requested while the previous anchor's edges are computed.
                 let (idx, d2) = (&mut s.idx[..], &mut s.d2[..]);
                 let mut found = [0usize; ANCHOR_TILE];
-                for ((&ai, f), (i, d)) in order[a0..a1]
+                // Anchor positions by slot: contiguous for the tile.
+                let tile_pos = &slot_pos[a0..a1];
+                for ((&xi, f), (i, d)) in tile_pos
                     .iter()
                     .zip(&mut found)
                     .zip(idx.chunks_exact_mut(s_nb).zip(d2.chunks_exact_mut(s_nb)))
                 {
-                    *f = grid.knn(x[anchors[ai as usize] as usize], s_nb, i, d);
+                    *f = grid.knn(xi, s_nb, i, d);
                 }
-                for (a, (&ai, frow)) in order[a0..a1]
-                    .iter()
-                    .zip(fagg.chunks_exact_mut(ew))
-                    .enumerate()
-                {
+                for (a, (&xi, frow)) in tile_pos.iter().zip(fagg.chunks_exact_mut(ew)).enumerate() {
                     if a + 1 < a1 - a0 {
                         let next = &idx[(a + 1) * s_nb..][..found[a + 1]];
                         edges.prefetch_rows(next);
                     }
-                    let xi = x[anchors[ai as usize] as usize];
                     let (i, d) = (&idx[a * s_nb..][..found[a]], &d2[a * s_nb..][..found[a]]);
                     anchor_aggregate(self, &edges, xi, i, d, pre, frow);
                 }
