@@ -20,9 +20,11 @@ mod nearest_block;
 mod top16_avx512;
 pub use nearest_block::NearestCache;
 
-/// Mean points per occupied cell the build aims for, by default (16-NN queries;
-/// measured on a table-top cloud: 4 beat 2.5, 5, 8 and 12).
-pub const DEFAULT_OCCUPANCY: f32 = 4.0;
+/// Mean points per occupied cell the build aims for, by default (16-NN queries).
+/// Measured on a table-top cloud: 4 beat 2.5, 5, 8 and 12 with the ring search;
+/// with the batched search (`knn_block_avx512`) 8 beats 3, 4 and 6 (fewer
+/// queries need a second ring, a smaller cell table to build and to miss in).
+pub const DEFAULT_OCCUPANCY: f32 = 8.0;
 
 /// Largest k a query supports.
 pub const MAX_K: usize = 64;

@@ -14,8 +14,8 @@ use std::mem::MaybeUninit;
 
 use super::KnnGrid;
 
-/// Candidates a batch may hold (27 cells of ~4 points, with room for dense ones).
-const MAX_CANDIDATES: usize = 512;
+/// Candidates a batch may hold (27 cells of ~8 points, with room for dense ones).
+const MAX_CANDIDATES: usize = 1024;
 /// Most candidates ranked by counting.
 const MAX_RANKED: usize = 32;
 /// The bisection stops at this many candidates or fewer.
