@@ -6,7 +6,7 @@ use std::cell::UnsafeCell;
 use crate::aligned::AlignedVec;
 use crate::neighbors::NearestCache;
 
-/// Points a nearest-anchor block may scan (27 cells of ~4 points, with room for
+/// Points a nearest-anchor block may scan (27 cells of ~8 points, with room for
 /// dense regions; larger blocks take the plain query).
 const NEAREST_BLOCK: usize = 1024;
 

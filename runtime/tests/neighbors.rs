@@ -177,7 +177,8 @@ fn block_cached_nearest_member_is_exact() {
             .collect();
         let mut plain = KnnGrid::with_occupancy(subset.len(), 2.0);
         plain.build(&subset).unwrap();
-        let mut cache = NearestCache::new(64);
+        // The runtime's capacity (scratch.rs NEAREST_BLOCK): 3×3×3 cells of ~8 points.
+        let mut cache = NearestCache::new(1024);
         // Queries in the point grid's order (the runtime's case), then random ones,
         // far outside ones and exact duplicates of points.
         let mut queries: Vec<[f32; 3]> =
