@@ -14,26 +14,43 @@ impl Zeroable for f32 {}
 impl Zeroable for u16 {}
 impl Zeroable for u32 {}
 
-#[derive(Clone, Copy)]
-#[repr(C, align(64))]
-struct Line([u8; 64]);
+/// Alignment of every [`AlignedVec`].
+const ALIGN: usize = 64;
 
-/// A fixed-length, zero-initialized, 64-byte aligned slice of `T`.
+/// A fixed-length, zero-initialized, 64-byte aligned slice of `T`. Allocated
+/// zeroed (pages the program never touches cost no memory, as with `vec![0; n]`).
 pub struct AlignedVec<T: Zeroable> {
-    lines: Vec<Line>,
+    /// The allocation (16-byte aligned, `ALIGN` bytes longer than the data).
+    raw: std::ptr::NonNull<u8>,
+    /// The first line-aligned address in it.
+    ptr: std::ptr::NonNull<T>,
     len: usize,
-    _t: std::marker::PhantomData<T>,
 }
 
+// SAFETY: an owned buffer of plain values, like `Vec<T>`.
+unsafe impl<T: Zeroable + Send> Send for AlignedVec<T> {}
+unsafe impl<T: Zeroable + Sync> Sync for AlignedVec<T> {}
+
 impl<T: Zeroable> AlignedVec<T> {
+    /// The allocation's layout: 16-byte alignment, so that `alloc_zeroed` is a
+    /// `calloc` (fresh zero pages, untouched until used); a 64-byte alignment would
+    /// make the system allocator write every byte. The data start is rounded up.
+    fn layout(len: usize) -> std::alloc::Layout {
+        const { assert!(ALIGN % std::mem::align_of::<T>() == 0) };
+        let bytes = len * std::mem::size_of::<T>() + ALIGN;
+        std::alloc::Layout::from_size_align(bytes, 16).expect("buffer size overflow")
+    }
+
     pub fn zeroed(len: usize) -> Self {
-        const { assert!(64 % std::mem::align_of::<T>() == 0) };
-        let bytes = len * std::mem::size_of::<T>();
-        AlignedVec {
-            lines: vec![Line([0; 64]); bytes.div_ceil(64)],
-            len,
-            _t: std::marker::PhantomData,
-        }
+        let layout = Self::layout(len);
+        // SAFETY: the layout has a non-zero size.
+        let Some(raw) = std::ptr::NonNull::new(unsafe { std::alloc::alloc_zeroed(layout) }) else {
+            std::alloc::handle_alloc_error(layout)
+        };
+        let skip = raw.as_ptr().align_offset(ALIGN);
+        // SAFETY: skip < ALIGN, inside the allocation (ALIGN bytes of slack).
+        let ptr = unsafe { raw.add(skip) }.cast::<T>();
+        AlignedVec { raw, ptr, len }
     }
 
     /// From a slice (copied).
@@ -44,29 +61,31 @@ impl<T: Zeroable> AlignedVec<T> {
     }
 }
 
+impl<T: Zeroable> Drop for AlignedVec<T> {
+    fn drop(&mut self) {
+        // SAFETY: allocated in `zeroed` with this layout.
+        unsafe { std::alloc::dealloc(self.raw.as_ptr(), Self::layout(self.len)) };
+    }
+}
+
 impl<T: Zeroable> Deref for AlignedVec<T> {
     type Target = [T];
     fn deref(&self) -> &[T] {
-        // SAFETY: `lines` holds at least len·size_of::<T>() bytes, aligned for T
-        // (64 is a multiple of T's alignment), initialized (zero is a valid T).
-        unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast(), self.len) }
+        // SAFETY: `ptr` holds `len` initialized values (zero is a valid T).
+        unsafe { std::slice::from_raw_parts(self.ptr.as_ptr(), self.len) }
     }
 }
 
 impl<T: Zeroable> DerefMut for AlignedVec<T> {
     fn deref_mut(&mut self) -> &mut [T] {
         // SAFETY: as in `deref`; `&mut self` gives exclusive access.
-        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast(), self.len) }
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.as_ptr(), self.len) }
     }
 }
 
 impl<T: Zeroable> Clone for AlignedVec<T> {
     fn clone(&self) -> Self {
-        AlignedVec {
-            lines: self.lines.clone(),
-            len: self.len,
-            _t: std::marker::PhantomData,
-        }
+        Self::from_slice(self)
     }
 }
 
