@@ -36,7 +36,7 @@ impl<T: Zeroable> AlignedVec<T> {
     /// `calloc` (fresh zero pages, untouched until used); a 64-byte alignment would
     /// make the system allocator write every byte. The data start is rounded up.
     fn layout(len: usize) -> std::alloc::Layout {
-        const { assert!(ALIGN % std::mem::align_of::<T>() == 0) };
+        const { assert!(ALIGN.is_multiple_of(std::mem::align_of::<T>())) };
         let bytes = len * std::mem::size_of::<T>() + ALIGN;
         std::alloc::Layout::from_size_align(bytes, 16).expect("buffer size overflow")
     }
