@@ -317,19 +317,64 @@ pub fn performer_chain(
     let Some(first) = blocks.first() else {
         return;
     };
+    let p = h.len() / first.width;
+    {
+        let keys = KeysPass::new(first, bufs, p);
+        let h: &[f32] = h;
+        let d = first.width;
+        pool.run(p.div_ceil(TILE), &|t, thread| {
+            let tile = &h[t * TILE * d..((t + 1) * TILE).min(p) * d];
+            // SAFETY: per-thread scratch slot.
+            keys.tile(t, tile, unsafe { scratch.get(thread) });
+        });
+    }
+    performer_chain_after_keys(blocks, pool, h, last_update, bufs, scratch);
+}
+
+/// The first block's pass 1 (LN → q, k → φ, the tile's key sums), tile by tile, for
+/// the producer of the tokens to run on each tile it has just written (the NA's
+/// update pass: see `NeighborAttender::forward`), while the tile is in cache; then
+/// [`performer_chain_after_keys`]. Tiles are `TILE` rows from row 0.
+pub struct KeysPass<'a> {
+    block: &'a AttentionBlock,
+    phi_q: SharedMut<'a, f32>,
+    partials: SharedMut<'a, f32>,
+}
+
+impl<'a> KeysPass<'a> {
+    pub fn new(block: &'a AttentionBlock, bufs: &'a mut PerformerBuffers, tokens: usize) -> Self {
+        let (d, k) = (block.width, block.key_dim);
+        let tiles = tokens.div_ceil(TILE);
+        KeysPass {
+            block,
+            phi_q: SharedMut::new(&mut bufs.phi_q[..tokens * k]),
+            partials: SharedMut::new(&mut bufs.partials[..tiles * (k * d + k)]),
+        }
+    }
+
+    /// Tile `t`'s rows (`[rows, D]`, rows from `t·TILE`). Each tile once.
+    pub fn tile(&self, t: usize, rows: &[f32], s: &mut Scratch) {
+        self.block
+            .keys_tile(rows, t, &self.phi_q, &self.partials, s);
+    }
+}
+
+/// [`performer_chain`] after the first block's pass 1 ran on every tile of `h`
+/// ([`KeysPass`]).
+pub fn performer_chain_after_keys(
+    blocks: &[AttentionBlock],
+    pool: &ThreadPool,
+    h: &mut [f32],
+    last_update: Range<usize>,
+    bufs: &mut PerformerBuffers,
+    scratch: &PerThread<Scratch>,
+) {
+    let Some(first) = blocks.first() else {
+        return;
+    };
     let (d, k) = (first.width, first.key_dim);
     let p = h.len() / d;
     let tiles = p.div_ceil(TILE);
-    {
-        let phi_q = SharedMut::new(&mut bufs.phi_q[..p * k]);
-        let partials = SharedMut::new(&mut bufs.partials[..tiles * (k * d + k)]);
-        let h: &[f32] = h;
-        pool.run(tiles, &|t, thread| {
-            let tile = &h[t * TILE * d..((t + 1) * TILE).min(p) * d];
-            // SAFETY: per-thread scratch slot.
-            first.keys_tile(tile, t, &phi_q, &partials, unsafe { scratch.get(thread) });
-        });
-    }
     for (i, block) in blocks.iter().enumerate() {
         block.reduce(bufs, tiles);
         let next = blocks.get(i + 1);

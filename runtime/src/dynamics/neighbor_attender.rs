@@ -177,6 +177,9 @@ impl NeighborAttender {
     /// broken by index") when points are stored permuted. `grid`: a grid over `x`
     /// with these ids if the caller has one (see
     /// [`KnnGrid::renumber_in_cell_order`]); else the layer builds its own.
+    /// `after_tile(t, rows, scratch)`: run on each finished output tile (`TILE`
+    /// rows from `t·TILE`) while it is in cache, by the task that wrote it (the
+    /// next Performer block's pass 1: [`super::attention::KeysPass`]).
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
@@ -189,6 +192,7 @@ impl NeighborAttender {
         bufs: &mut NaBuffers,
         scratch: &PerThread<Scratch>,
         grid: Option<&KnnGrid>,
+        after_tile: Option<&AfterTile<'_>>,
     ) -> Result<(), InputError> {
         let (p, d, din) = (x.len(), self.width, self.din);
         let r = anchors.len();
@@ -344,19 +348,25 @@ impl NeighborAttender {
                         Start::Zero
                     };
                     self.update_out.forward_bf16_input(h16, start, o);
-                    return;
-                }
-                self.update_h.bias_activation(hid, Activation::Gelu);
-                if residual {
-                    self.update_out.forward_onto(hid, &h[r0 * din..r1 * din], o);
                 } else {
-                    self.update_out.forward(hid, o, Activation::None);
+                    self.update_h.bias_activation(hid, Activation::Gelu);
+                    if residual {
+                        self.update_out.forward_onto(hid, &h[r0 * din..r1 * din], o);
+                    } else {
+                        self.update_out.forward(hid, o, Activation::None);
+                    }
+                }
+                if let Some(f) = after_tile {
+                    f(t, o, s);
                 }
             });
         }
         Ok(())
     }
 }
+
+/// A consumer of the NA's finished output tiles: `(tile, rows, scratch)`.
+pub type AfterTile<'a> = dyn Fn(usize, &[f32], &mut Scratch) + Sync + 'a;
 
 /// Stage 3's per-point part: `row += f'_a·U_f + (x_p − x_a)·U_r` with a = a(p),
 /// the point's nearest anchor (a cell-order slot: `aterm` and `apos` by slot), for

@@ -13,7 +13,7 @@ use crate::rng::{sample_without_replacement, SplitMix64};
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
 
-use super::attention::{performer_chain, PerformerBuffers};
+use super::attention::{performer_chain, performer_chain_after_keys, KeysPass, PerformerBuffers};
 use super::gnn::{GnnBuffers, GnnNetwork};
 use super::kinematic::{kinematic_particles, Skeleton};
 use super::neighbor_attender::NaBuffers;
@@ -502,18 +502,25 @@ impl Runtime {
             let t0 = std::time::Instant::now();
             let stage = &net.steps[t];
             let out = &mut self.tokens[t * n * d..(t + 1) * n * d];
+            // With an NA, the block's pass 1 runs inside the NA's update pass.
+            let mut keys_done = false;
             match &stage.encoder {
-                StepEncoder::NeighborAttender(na) => na.forward(
-                    &self.pool,
-                    x,
-                    &self.perm[t][..n],
-                    &self.token_in[..n * tf],
-                    &self.internal_anchors[t][..self.anchor_counts[t]],
-                    out,
-                    &mut self.na,
-                    &self.scratch,
-                    Some(&self.sort_grids[t]),
-                )?,
+                StepEncoder::NeighborAttender(na) => {
+                    let keys = KeysPass::new(&stage.block, &mut self.performer, n);
+                    na.forward(
+                        &self.pool,
+                        x,
+                        &self.perm[t][..n],
+                        &self.token_in[..n * tf],
+                        &self.internal_anchors[t][..self.anchor_counts[t]],
+                        out,
+                        &mut self.na,
+                        &self.scratch,
+                        Some(&self.sort_grids[t]),
+                        Some(&|tile, rows, s| keys.tile(tile, rows, s)),
+                    )?;
+                    keys_done = true;
+                }
                 StepEncoder::Embed(lin) => {
                     let tokens_in = &self.token_in[..n * tf];
                     crate::parallel::for_each_chunk(&self.pool, out, TILE * d, &|c, o, _| {
@@ -524,9 +531,13 @@ impl Runtime {
                 }
             }
             let t1 = std::time::Instant::now();
-            stage
-                .block
-                .performer(&self.pool, out, 0..n, &mut self.performer, &self.scratch);
+            let block = std::slice::from_ref(&stage.block);
+            let (pool, bufs, scratch) = (&self.pool, &mut self.performer, &self.scratch);
+            if keys_done {
+                performer_chain_after_keys(block, pool, out, 0..n, bufs, scratch);
+            } else {
+                performer_chain(block, pool, out, 0..n, bufs, scratch);
+            }
             self.stage_seconds[1] += (t1 - t0).as_secs_f64();
             self.stage_seconds[2] += t1.elapsed().as_secs_f64();
         }
@@ -548,26 +559,40 @@ impl Runtime {
         let t3 = std::time::Instant::now();
         self.stage_seconds[3] = (t3 - t2).as_secs_f64();
         // Trunk: NA over the merged set (ping-pong into tokens_alt), then blocks.
-        let cur = if let Some(na) = &net.trunk_na {
-            na.forward(
-                &self.pool,
-                &self.positions[..m],
-                &self.trunk_ids[..m],
-                &self.tokens[..m * d],
-                &self.internal_anchors[2][..self.anchor_counts[2]],
-                &mut self.tokens_alt[..m * d],
-                &mut self.na,
-                &self.scratch,
-                None,
-            )?;
-            &mut self.tokens_alt[..m * d]
-        } else {
-            &mut self.tokens[..m * d]
+        let (cur, keys_done) = match (&net.trunk_na, net.trunk.first()) {
+            (Some(na), first) => {
+                // The first trunk block's pass 1 inside the NA's update pass.
+                let keys = first.map(|b| KeysPass::new(b, &mut self.performer, m));
+                let after = |tile: usize, rows: &[f32], s: &mut Scratch| {
+                    if let Some(k) = &keys {
+                        k.tile(tile, rows, s);
+                    }
+                };
+                na.forward(
+                    &self.pool,
+                    &self.positions[..m],
+                    &self.trunk_ids[..m],
+                    &self.tokens[..m * d],
+                    &self.internal_anchors[2][..self.anchor_counts[2]],
+                    &mut self.tokens_alt[..m * d],
+                    &mut self.na,
+                    &self.scratch,
+                    None,
+                    Some(&after),
+                )?;
+                (&mut self.tokens_alt[..m * d], true)
+            }
+            (None, _) => (&mut self.tokens[..m * d], false),
         };
         let t4 = std::time::Instant::now();
         self.stage_seconds[4] = (t4 - t3).as_secs_f64();
         // The last block's outputs are needed only for the T−1 tokens.
-        performer_chain(
+        let chain = if keys_done {
+            performer_chain_after_keys
+        } else {
+            performer_chain
+        };
+        chain(
             &net.trunk,
             &self.pool,
             cur,
