@@ -210,60 +210,44 @@ unsafe fn micro() {
     zero!(1);
     zero!(2);
     zero!(3);
-    let t = Instant::now();
-    for _ in 0..iters {
+    // Cycles per `per` of `iters` runs of `body` (2.6 GHz nominal).
+    let time = |what: &str, per: usize, body: &mut dyn FnMut()| {
+        let t = Instant::now();
+        for _ in 0..iters {
+            body();
+        }
+        let c = t.elapsed().as_secs_f64() * 2.6e9 / (per * iters) as f64;
+        println!("{what}: {c:.1} cycles");
+    };
+    let o = outb.0.as_mut_ptr().wrapping_add(off / 2);
+    time("tdp only, per tdp", 4, &mut || {
         dp!(0, 4, 6);
         dp!(1, 4, 7);
         dp!(2, 5, 6);
         dp!(3, 5, 7);
-    }
-    println!(
-        "tdp only: {:.1} cycles per tdp",
-        t.elapsed().as_secs_f64() * 2.6e9 / (4 * iters) as f64
-    );
-    let t = Instant::now();
-    for _ in 0..iters {
+    });
+    time("tileloadd only, each", 4, &mut || {
         ld!(4, p, 64usize);
         ld!(5, p.add(512), 64usize);
         ld!(6, p.add(1024), 64usize);
         ld!(7, p.add(1536), 64usize);
-    }
-    println!(
-        "tileloadd only: {:.1} cycles each",
-        t.elapsed().as_secs_f64() * 2.6e9 / (4 * iters) as f64
-    );
-    let o = outb.0.as_mut_ptr().wrapping_add(off / 2);
-    let t = Instant::now();
-    for _ in 0..iters {
+    });
+    time("tilestored only, each", 4, &mut || {
         st!(0, o, 64usize);
         st!(1, o.add(256), 64usize);
         st!(2, o.add(512), 64usize);
         st!(3, o.add(768), 64usize);
-    }
-    println!(
-        "tilestored only: {:.1} cycles each",
-        t.elapsed().as_secs_f64() * 2.6e9 / (4 * iters) as f64
-    );
-    let t = Instant::now();
-    for _ in 0..iters {
+    });
+    time("load A, B + 1 tdp chain, per iteration", 1, &mut || {
         ld!(4, p, 64usize);
         ld!(6, p.add(1024), 64usize);
         dp!(0, 4, 6);
-    }
-    println!(
-        "load A,B + 1 tdp chain: {:.1} cycles per iter",
-        t.elapsed().as_secs_f64() * 2.6e9 / iters as f64
-    );
-    let t = Instant::now();
-    for _ in 0..iters {
+    });
+    time("zero, tdp, store, per iteration", 1, &mut || {
         zero!(0);
         dp!(0, 4, 6);
         st!(0, o, 64usize);
-    }
-    println!(
-        "zero, tdp, store: {:.1} cycles per iter",
-        t.elapsed().as_secs_f64() * 2.6e9 / iters as f64
-    );
+    });
     std::hint::black_box(&outb);
 }
 
