@@ -24,12 +24,13 @@ pub const TILE: usize = 256;
 /// `copy_from_slice` nor an element loop will do: LLVM turns both into a `memcpy`
 /// call per row (seen in profiles: 2 % of the step for 16-value rows), so the copy
 /// is written as masked AVX-512 moves, or as volatile element stores (which the
-/// compiler may not merge into a call) where there is no AVX-512.
+/// compiler may not merge into a call) without AVX-512 or with the portable kernels
+/// selected (`set_portable_kernels`).
 #[inline(always)]
 pub fn copy_row(dst: &mut [f32], src: &[f32]) {
     let n = dst.len().min(src.len());
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
+    if avx512_available() {
         // SAFETY: the CPU has AVX-512 F; both slices hold n values.
         unsafe { copy_row_avx512(&mut dst[..n], &src[..n]) };
         return;
@@ -83,7 +84,7 @@ pub fn stream_row(dst: &mut [f32], src: &[f32]) {
         && src.len() == 16
         && streaming_stores()
         && (dst.as_ptr() as usize).is_multiple_of(64)
-        && std::arch::is_x86_feature_detected!("avx512f")
+        && avx512_available()
     {
         // SAFETY: the CPU has AVX-512 F; `dst` is one aligned 16-value line.
         unsafe { stream_line_avx512(dst, src) };
