@@ -14,9 +14,9 @@ pub struct AnchorIndex {
     anchor_slot: Vec<u32>,
     /// The same per slot of the point grid's cell order (blocks read it in order).
     pub slot_anchor: Vec<u32>,
-    /// Anchor-list positions in grid cell order: the edge stage walks anchors in
-    /// space, so the rows its neighbours gather are still in cache.
-    pub order: Vec<u32>,
+    /// Anchor-list positions in grid cell order (slot → anchor): the edge stage
+    /// walks anchors in space, so the rows its neighbours gather are still in cache.
+    order: Vec<u32>,
     /// Inverse of `order`: the cell-order slot of each anchor-list position.
     /// Per-anchor rows are stored by slot, so that points (stored in space order)
     /// read their nearest anchor's rows from nearby memory, not at random.

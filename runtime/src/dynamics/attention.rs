@@ -147,26 +147,6 @@ impl AttentionBlock {
             .max(self.ffn_dim))
     }
 
-    /// Performer block over all tokens `h` (`[P, D]`, updated in place). Every token
-    /// contributes keys and values; only rows in `update` are written (the rest of
-    /// the output is not needed downstream).
-    ///
-    /// Exact rewrite of `a_i·Wo` with `a_i = φ(q_i)ᵀS / φ(q_i)·z`, `S = Σ φ(k_j)v_jᵀ`,
-    /// `v_j = u_j Wv + bv`: `S·Wo = (Σ φ(k_j)ᵀu_j)·(Wv Wo) + zᵀ(bv Wo)`, so values are
-    /// never materialized and the output projection runs once per block (K×D×D)
-    /// instead of once per token: 4K·D instead of 2K·D + 2D·V + 2K·V multiply-adds
-    /// per token.
-    pub fn performer(
-        &self,
-        pool: &ThreadPool,
-        h: &mut [f32],
-        update: Range<usize>,
-        bufs: &mut PerformerBuffers,
-        scratch: &PerThread<Scratch>,
-    ) {
-        performer_chain(std::slice::from_ref(self), pool, h, update, bufs, scratch);
-    }
-
     /// Pass 1 on tile `t` of `h` (rows from `t·TILE`): LN → q, k → φ, writing the
     /// tile's φ(q) rows and its partial sums Σφ(k)ᵀu, Σφ(k).
     fn keys_tile(
@@ -301,11 +281,18 @@ impl AttentionBlock {
     }
 }
 
-/// A chain of Performer blocks over the same tokens `h` (`[P, D]`, in place); the
-/// last block writes only the rows in `last_update`. Each block's update pass also
-/// runs the next block's pass 1 on the tile it has just written, while the tile is
-/// in cache: one sweep of the token buffer per block instead of two. The same
-/// arithmetic as running the blocks one by one.
+/// A chain of Performer blocks over the same tokens `h` (`[P, D]`, in place). Every
+/// token contributes keys and values; the last block writes only the rows in
+/// `last_update` (the rest of its output is not needed downstream). Each block's
+/// update pass also runs the next block's pass 1 on the tile it has just written,
+/// while the tile is in cache: one sweep of the token buffer per block instead of
+/// two. The same arithmetic as running the blocks one by one.
+///
+/// Exact rewrite of `a_i·Wo` with `a_i = φ(q_i)ᵀS / φ(q_i)·z`, `S = Σ φ(k_j)v_jᵀ`,
+/// `v_j = u_j Wv + bv`: `S·Wo = (Σ φ(k_j)ᵀu_j)·(Wv Wo) + zᵀ(bv Wo)`, so values are
+/// never materialized and the output projection runs once per block (K×D×D)
+/// instead of once per token: 4K·D instead of 2K·D + 2D·V + 2K·V multiply-adds
+/// per token.
 pub fn performer_chain(
     blocks: &[AttentionBlock],
     pool: &ThreadPool,

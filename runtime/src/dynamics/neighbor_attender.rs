@@ -471,8 +471,10 @@ mod tests {
                     .collect();
                 let mut two = base.clone();
                 add_xw_rows(&mut two, &x, &w);
-                let mut want = vec![0u16; rows * d];
-                unsafe { crate::kernels::half::avx512fp16::to_bits_slice(&two, &mut want) };
+                let want: Vec<u16> = two
+                    .iter()
+                    .map(|&v| crate::kernels::half::to_bits(v))
+                    .collect();
                 let mut buf = AlignedVec::<u16>::zeroed(rows * d + offset);
                 let got = &mut buf[offset..];
                 unsafe { add_xw_to_half(&base, &x, &w, got) };

@@ -16,7 +16,7 @@ use crate::weights::Weights;
 use super::attention::{performer_chain, performer_chain_after_keys, KeysPass, PerformerBuffers};
 use super::gnn::{GnnBuffers, GnnNetwork};
 use super::kinematic::{kinematic_particles, Skeleton};
-use super::neighbor_attender::NaBuffers;
+use super::neighbor_attender::{AfterTile, NaBuffers};
 use super::network::{AttentionNetwork, Head, StepEncoder};
 
 /// The packed dynamics network of a weights file.
@@ -559,30 +559,30 @@ impl Runtime {
         let t3 = std::time::Instant::now();
         self.stage_seconds[3] = (t3 - t2).as_secs_f64();
         // Trunk: NA over the merged set (ping-pong into tokens_alt), then blocks.
-        let (cur, keys_done) = match (&net.trunk_na, net.trunk.first()) {
-            (Some(na), first) => {
-                // The first trunk block's pass 1 inside the NA's update pass.
-                let keys = first.map(|b| KeysPass::new(b, &mut self.performer, m));
-                let after = |tile: usize, rows: &[f32], s: &mut Scratch| {
-                    if let Some(k) = &keys {
-                        k.tile(tile, rows, s);
-                    }
-                };
-                na.forward(
-                    &self.pool,
-                    &self.positions[..m],
-                    &self.trunk_ids[..m],
-                    &self.tokens[..m * d],
-                    &self.internal_anchors[2][..self.anchor_counts[2]],
-                    &mut self.tokens_alt[..m * d],
-                    &mut self.na,
-                    &self.scratch,
-                    None,
-                    Some(&after),
-                )?;
-                (&mut self.tokens_alt[..m * d], true)
-            }
-            (None, _) => (&mut self.tokens[..m * d], false),
+        let (cur, keys_done) = if let Some(na) = &net.trunk_na {
+            // The first trunk block's pass 1 inside the NA's update pass.
+            let keys = net
+                .trunk
+                .first()
+                .map(|b| KeysPass::new(b, &mut self.performer, m));
+            let after = keys
+                .as_ref()
+                .map(|k| move |tile: usize, rows: &[f32], s: &mut Scratch| k.tile(tile, rows, s));
+            na.forward(
+                &self.pool,
+                &self.positions[..m],
+                &self.trunk_ids[..m],
+                &self.tokens[..m * d],
+                &self.internal_anchors[2][..self.anchor_counts[2]],
+                &mut self.tokens_alt[..m * d],
+                &mut self.na,
+                &self.scratch,
+                None,
+                after.as_ref().map(|f| f as &AfterTile<'_>),
+            )?;
+            (&mut self.tokens_alt[..m * d], keys.is_some())
+        } else {
+            (&mut self.tokens[..m * d], false)
         };
         let t4 = std::time::Instant::now();
         self.stage_seconds[4] = (t4 - t3).as_secs_f64();

@@ -154,30 +154,12 @@ pub mod avx512fp16 {
         _mm512_storeu_ps(p.add(16), hi);
     }
 
-    /// `out[i] = fp16 bits of src[i]` (nearest even).
-    ///
-    /// # Safety
-    /// The CPU has AVX512-FP16; `out` is at least as long as `src`.
-    #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq,avx512vl")]
-    pub unsafe fn to_bits_slice(src: &[f32], out: &mut [u16]) {
-        let out = &mut out[..src.len()];
-        let mut chunks = src.chunks_exact(16);
-        for (c, o) in chunks.by_ref().zip(out.chunks_exact_mut(16)) {
-            let h = _mm512_cvtxps_ph(_mm512_loadu_ps(c.as_ptr()));
-            _mm256_storeu_si256(o.as_mut_ptr().cast(), _mm256_castph_si256(h));
-        }
-        let done = src.len() / 16 * 16;
-        for (s, o) in src[done..].iter().zip(&mut out[done..]) {
-            *o = super::to_bits(*s);
-        }
-    }
-
     /// `out_r = fp16 bits of (rows_r + x_r·W)` for each row (`W` `[3, D]`, D a
     /// multiple of 32): the NA's per-point edge term, finished and converted in one
     /// pass. With `stream`, rows of `out` on a cache line are stored non-temporally (they are
     /// gathered only after the whole pass; a normal store first reads each line in);
     /// the caller fences ([`crate::kernels::stream_fence`]) before others read them.
-    /// Same bits as `add_xw_rows` then [`to_bits_slice`].
+    /// Same bits as `add_xw_rows` then [`super::to_bits`] of each value.
     ///
     /// # Safety
     /// The CPU has AVX512-FP16; `out` holds `rows.len()` values, `x` one position
