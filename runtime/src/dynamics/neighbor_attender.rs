@@ -66,8 +66,10 @@ pub struct NaBuffers {
     pub index: AnchorIndex,
     /// Per point: h_j·E + x_j(B−C), `[P, D]`.
     point_term: AlignedVec<f32>,
-    /// `point_term` in fp16, where the edge logits run in fp16.
-    point_half: AlignedVec<u16>,
+    /// Where the edge logits run in fp16: per point, one gathered row of
+    /// `point_term` in fp16 (D values) and h_j in fp16 (Din padded to 32), so an edge
+    /// reads 2 + ⌈Din/32⌉ cache lines instead of 2 + Din/16 (`NeighborAttender::half_row`).
+    half_rows: AlignedVec<u16>,
     /// Per anchor: f'_a·U_f, `[r, D]`, rows by cell-order slot.
     anchor_term: AlignedVec<f32>,
     /// Nearest anchor (its cell-order slot) of every point.
@@ -75,15 +77,21 @@ pub struct NaBuffers {
 }
 
 impl NaBuffers {
-    pub fn new(capacity: usize, max_anchors: usize, width: usize) -> Self {
+    /// For layers of width `width` and inputs up to `max_din` wide.
+    pub fn new(capacity: usize, max_anchors: usize, width: usize, max_din: usize) -> Self {
         NaBuffers {
             index: AnchorIndex::new(capacity, max_anchors),
             point_term: AlignedVec::zeroed(capacity * width),
-            point_half: AlignedVec::zeroed(capacity * width),
+            half_rows: AlignedVec::zeroed(capacity * half_row(width, max_din)),
             anchor_term: AlignedVec::zeroed(max_anchors * width),
             nearest: vec![0; capacity],
         }
     }
+}
+
+/// A gathered fp16 row: the edge term (D, a multiple of 32) and h (Din padded to 32).
+fn half_row(width: usize, din: usize) -> usize {
+    width + din.div_ceil(32) * 32
 }
 
 /// Rows `r` of a `[rows, cols]` file-layout weight, transposed to `[len, out]`.
@@ -166,6 +174,11 @@ impl NeighborAttender {
             && cfg!(target_arch = "x86_64")
     }
 
+    /// The length of a point's row in `NaBuffers::half_rows` (u16 values).
+    fn half_row(&self) -> usize {
+        half_row(self.width, self.din)
+    }
+
     pub fn scratch_floats(&self) -> usize {
         let edge = ANCHOR_TILE * (EDGE_GEOMETRY + self.din) + self.width;
         edge.max(TILE * self.width.max(self.dout))
@@ -206,7 +219,8 @@ impl NeighborAttender {
             let index = SharedMut::new(std::slice::from_mut(&mut bufs.index));
             let fail = SharedMut::new(std::slice::from_mut(&mut failed));
             let pt = SharedMut::new(&mut bufs.point_term[..p * d]);
-            let ph = SharedMut::new(&mut bufs.point_half[..p * d]);
+            let hr = self.half_row();
+            let ph = SharedMut::new(&mut bufs.half_rows[..p * hr]);
             pool.run(p.div_ceil(TILE) + 1, &|t, thread| {
                 if t == 0 {
                     // SAFETY: only task 0 touches the index and the error slot.
@@ -230,9 +244,11 @@ impl NeighborAttender {
                     .matmul(&h[r0 * din..r1 * din], o, Accum::Replace);
                 if half_logits {
                     // SAFETY: as above; `half_logits` says the CPU has AVX512-FP16
-                    // and D is a multiple of 32.
+                    // and D is a multiple of 32; tile t − 1 owns these rows.
                     unsafe {
-                        add_xw_to_half(o, &x[r0..r1], &self.edge_xj, ph.range(r0 * d, r1 * d))
+                        let rows = ph.range(r0 * hr, r1 * hr);
+                        let h = &h[r0 * din..r1 * din];
+                        half_edge_rows(o, &x[r0..r1], &self.edge_xj, h, din, rows, hr)
                     };
                 } else {
                     add_xw_rows(o, &x[r0..r1], &self.edge_xj);
@@ -252,7 +268,7 @@ impl NeighborAttender {
         {
             let at = SharedMut::new(&mut bufs.anchor_term[..r * d]);
             let (point_term, slot_pos) = (&bufs.point_term, &ix.slot_pos[..r]);
-            let point_half = half_logits.then_some(&bufs.point_half[..p * d]);
+            let half_rows = half_logits.then_some(&bufs.half_rows[..p * self.half_row()]);
             pool.run(r.div_ceil(ANCHOR_TILE), &|t, thread| {
                 let (a0, a1) = (t * ANCHOR_TILE, ((t + 1) * ANCHOR_TILE).min(r));
                 let s = unsafe { scratch.get(thread) };
@@ -264,7 +280,8 @@ impl NeighborAttender {
                     din,
                     width: d,
                     point_term,
-                    point_half,
+                    half_rows,
+                    half_row: self.half_row(),
                     simd: d.is_multiple_of(16) && avx512_available(),
                 };
                 // The tile's kNN first, so that each anchor's edge rows can be
@@ -399,22 +416,34 @@ fn add_anchor_terms(
     }
 }
 
-/// `out = fp16(rows + x·W)` row by row, nearest even (see
-/// `half::avx512fp16::add_xw_to_bits`).
+/// The gathered fp16 rows of a tile, nearest even: `out_r = [fp16(rows_r + x_r·W) |
+/// fp16(h_r), zero-padded]`, `stride` apart (see `half::avx512fp16::add_xw_to_bits`
+/// and `rows_to_bits`).
 ///
 /// # Safety
-/// The CPU has AVX512-FP16 and D is a multiple of 32 (without it, on other
-/// architectures, a no-op).
-unsafe fn add_xw_to_half(rows: &[f32], x: &[[f32; 3]], w: &[f32], out: &mut [u16]) {
+/// The CPU has AVX512-FP16, D is a multiple of 32 and `stride` is
+/// [`half_row`]`(D, din)` (without it, on other architectures, a no-op).
+unsafe fn half_edge_rows(
+    rows: &[f32],
+    x: &[[f32; 3]],
+    w: &[f32],
+    h: &[f32],
+    din: usize,
+    out: &mut [u16],
+    stride: usize,
+) {
     #[cfg(target_arch = "x86_64")]
     {
+        use crate::kernels::half::avx512fp16::{add_xw_to_bits, rows_to_bits};
         let stream = crate::kernels::streaming_stores();
-        crate::kernels::half::avx512fp16::add_xw_to_bits(rows, x, w, out, stream);
+        let d = w.len() / 3;
+        add_xw_to_bits(rows, x, w, out, stride, stream);
+        rows_to_bits(h, din, &mut out[d..], stride, stream);
         // The rows were stored non-temporally; other tasks gather them next.
         crate::kernels::stream_fence();
     }
     #[cfg(not(target_arch = "x86_64"))]
-    let _ = (rows, x, w, out);
+    let _ = (rows, x, w, h, din, out, stride);
 }
 
 /// `row_i += x_i·W` for each row of a tile (`W` `[3, D]`).
@@ -447,16 +476,17 @@ mod tests {
     use super::*;
     use crate::rng::SplitMix64;
 
-    /// The fused edge-term conversion gives the bits of the two passes it replaces,
-    /// on lines and off them.
+    /// The fp16 gather rows give the bits of the f32 passes they replace — the edge
+    /// term (`add_xw_rows` then fp16), then h in fp16 with zeros to the padded width —
+    /// on lines and off them, for input widths with and without padding.
     #[test]
-    fn fused_edge_term_conversion_matches_two_passes() {
+    fn half_edge_rows_match_the_f32_passes() {
         if !crate::kernels::half::available() {
             eprintln!("skipped: no AVX512-FP16 on this machine");
             return;
         }
         let mut rng = SplitMix64::new(3);
-        for d in [32, 64, 128] {
+        for (d, din) in [(32, 19), (64, 64), (64, 19), (128, 70)] {
             for (rows, offset) in [(1, 0), (37, 0), (37, 16)] {
                 let mut rand = |n: usize| -> Vec<f32> {
                     (0..n)
@@ -465,23 +495,32 @@ mod tests {
                 };
                 let base = rand(rows * d);
                 let w = rand(3 * d);
+                let h = rand(rows * din);
                 let x: Vec<[f32; 3]> = rand(rows * 3)
                     .chunks(3)
                     .map(|c| [c[0], c[1], c[2]])
                     .collect();
                 let mut two = base.clone();
                 add_xw_rows(&mut two, &x, &w);
-                let want: Vec<u16> = two
-                    .iter()
-                    .map(|&v| crate::kernels::half::to_bits(v))
-                    .collect();
-                let mut buf = AlignedVec::<u16>::zeroed(rows * d + offset);
+                let stride = half_row(d, din);
+                let bits = crate::kernels::half::to_bits;
+                let mut want = vec![0u16; rows * stride];
+                for r in 0..rows {
+                    for c in 0..d {
+                        want[r * stride + c] = bits(two[r * d + c]);
+                    }
+                    for c in 0..din {
+                        want[r * stride + d + c] = bits(h[r * din + c]);
+                    }
+                }
+                let mut buf = AlignedVec::<u16>::zeroed(rows * stride + offset);
+                buf.iter_mut().for_each(|v| *v = 0xFFFF);
                 let got = &mut buf[offset..];
-                unsafe { add_xw_to_half(&base, &x, &w, got) };
+                unsafe { half_edge_rows(&base, &x, &w, &h, din, got, stride) };
                 assert_eq!(
                     &got[..],
                     &want[..],
-                    "D = {d}, rows = {rows}, offset {offset}"
+                    "D = {d}, Din = {din}, rows = {rows}, offset {offset}"
                 );
             }
         }

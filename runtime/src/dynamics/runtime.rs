@@ -153,7 +153,7 @@ impl Runtime {
             tokens_alt: AlignedVec::zeroed(alt_len),
             positions: vec![[0.0; 3]; m],
             kin_in: vec![0.0; KINEMATIC_PARTICLES * KINEMATIC_INPUT],
-            na: NaBuffers::new(m, anchor_count(m, div), d),
+            na: NaBuffers::new(m, anchor_count(m, div), d, d.max(f + 3)),
             performer: PerformerBuffers::new(m, config.dynamics.key_dim, d),
             anchors: [
                 vec![0; anchor_count(capacity, div)],

@@ -155,25 +155,29 @@ pub mod avx512fp16 {
     }
 
     /// `out_r = fp16 bits of (rows_r + x_r·W)` for each row (`W` `[3, D]`, D a
-    /// multiple of 32): the NA's per-point edge term, finished and converted in one
-    /// pass. With `stream`, rows of `out` on a cache line are stored non-temporally (they are
-    /// gathered only after the whole pass; a normal store first reads each line in);
-    /// the caller fences ([`crate::kernels::stream_fence`]) before others read them.
-    /// Same bits as `add_xw_rows` then [`super::to_bits`] of each value.
+    /// multiple of 32), row r of `out` at `r·stride`: the NA's per-point edge term,
+    /// finished and converted in one pass. With `stream`, rows of `out` on a cache
+    /// line are stored non-temporally (they are gathered only after the whole pass; a
+    /// normal store first reads each line in); the caller fences
+    /// ([`crate::kernels::stream_fence`]) before others read them. Same bits as
+    /// `add_xw_rows` then [`super::to_bits`] of each value.
     ///
     /// # Safety
-    /// The CPU has AVX512-FP16; `out` holds `rows.len()` values, `x` one position
-    /// per row.
+    /// The CPU has AVX512-FP16; `stride ≥ D`; `out` holds `(rows − 1)·stride + D`
+    /// values, `x` one position per row.
     #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq,avx512vl")]
     pub unsafe fn add_xw_to_bits(
         rows: &[f32],
         x: &[[f32; 3]],
         w: &[f32],
         out: &mut [u16],
+        stride: usize,
         stream: bool,
     ) {
         let d = w.len() / 3;
-        debug_assert!(d.is_multiple_of(32) && out.len() >= rows.len());
+        let n = rows.len() / d;
+        debug_assert!(d.is_multiple_of(32) && stride >= d);
+        debug_assert!(n == 0 || out.len() >= (n - 1) * stride + d);
         let (w0, w1, w2) = (w.as_ptr(), w.as_ptr().add(d), w.as_ptr().add(2 * d));
         for (r, (row, p)) in rows.chunks_exact(d).zip(x).enumerate() {
             let (a, b, c) = (
@@ -181,7 +185,7 @@ pub mod avx512fp16 {
                 _mm512_set1_ps(p[1]),
                 _mm512_set1_ps(p[2]),
             );
-            let dst = out.as_mut_ptr().add(r * d);
+            let dst = out.as_mut_ptr().add(r * stride);
             let aligned = (dst as usize).is_multiple_of(64) && stream;
             for c0 in (0..d).step_by(32) {
                 let half = |o: usize| {
@@ -190,6 +194,44 @@ pub mod avx512fp16 {
                         |s: __m512, w: *const f32| _mm512_mul_ps(s, _mm512_loadu_ps(w.add(o)));
                     let xw = _mm512_add_ps(_mm512_add_ps(term(a, w0), term(b, w1)), term(c, w2));
                     let v = _mm512_add_ps(_mm512_loadu_ps(row.as_ptr().add(o)), xw);
+                    _mm256_castph_si256(_mm512_cvtxps_ph(v))
+                };
+                let v = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(half(c0)), half(c0 + 16));
+                if aligned {
+                    _mm512_stream_si512(dst.add(c0).cast(), v);
+                } else {
+                    _mm512_storeu_si512(dst.add(c0).cast(), v);
+                }
+            }
+        }
+    }
+
+    /// `out_r = fp16 bits of src_r` (rows of `width` values), each row zero-padded to
+    /// a multiple of 32 values, row r of `out` at `r·stride`: a gather copy of the
+    /// NA's input rows (half the lines of f32). `stream` as in [`add_xw_to_bits`].
+    ///
+    /// # Safety
+    /// The CPU has AVX512-FP16; `stride ≥ width` rounded up to 32; `out` holds
+    /// `(rows − 1)·stride` + that many values.
+    #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq,avx512vl")]
+    pub unsafe fn rows_to_bits(
+        src: &[f32],
+        width: usize,
+        out: &mut [u16],
+        stride: usize,
+        stream: bool,
+    ) {
+        let padded = width.div_ceil(32) * 32;
+        let n = src.len() / width;
+        debug_assert!(stride >= padded);
+        debug_assert!(n == 0 || out.len() >= (n - 1) * stride + padded);
+        for (r, row) in src.chunks_exact(width).enumerate() {
+            let dst = out.as_mut_ptr().add(r * stride);
+            let aligned = (dst as usize).is_multiple_of(64) && stream;
+            for c0 in (0..padded).step_by(32) {
+                let half = |o: usize| {
+                    let lanes = ((1u32 << width.saturating_sub(o).min(16)) - 1) as u16;
+                    let v = _mm512_maskz_loadu_ps(lanes, row.as_ptr().wrapping_add(o));
                     _mm256_castph_si256(_mm512_cvtxps_ph(v))
                 };
                 let v = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(half(c0)), half(c0 + 16));

@@ -20,23 +20,29 @@ pub(super) struct EdgeInputs<'a> {
     /// D, the width of an edge-term row.
     pub width: usize,
     pub point_term: &'a [f32],
-    /// The point terms in fp16 (`[P, D]`, D a multiple of 32, at most 128) where the
-    /// logits run in fp16 (bf16 matmuls on a CPU with AVX512-FP16).
-    pub point_half: Option<&'a [u16]>,
+    /// Where the logits run in fp16 (bf16 matmuls on a CPU with AVX512-FP16; D a
+    /// multiple of 32, at most 128): per point a row of `half_row` values, the point
+    /// term in fp16 (D) then h in fp16 (Din, zero-padded to 32).
+    pub half_rows: Option<&'a [u16]>,
+    pub half_row: usize,
     /// The AVX-512 kernels for logits, softmax and aggregation (the CPU has them,
     /// D is a multiple of 16).
     pub simd: bool,
 }
 
 impl EdgeInputs<'_> {
-    /// Asks for the edge-term rows of these neighbours (an anchor ahead).
+    /// Asks for the edge rows of these neighbours (an anchor ahead): the fp16 rows
+    /// whole, else the f32 edge terms.
     #[inline(always)]
     pub fn prefetch_rows(&self, idx: &[u32]) {
         let d = self.width;
         for &j in idx {
             let j = j as usize;
-            match self.point_half {
-                Some(ph) => crate::kernels::prefetch_raw(ph[j * d..].as_ptr().cast(), d / 2),
+            match self.half_rows {
+                Some(rows) => {
+                    let row = &rows[j * self.half_row..(j + 1) * self.half_row];
+                    crate::kernels::prefetch_raw(row.as_ptr().cast(), row.len() / 2)
+                }
                 None => prefetch(&self.point_term[j * d..(j + 1) * d]),
             }
         }
@@ -65,19 +71,22 @@ pub(super) fn anchor_aggregate(
     anchor_pre(pre, &xi, &na.edge_xi, &na.edge_bias);
     let mut logits = [0f32; 64];
     #[cfg(target_arch = "x86_64")]
-    if let (Some(point), true) = (e.point_half, m <= 16) {
+    if let (Some(rows), true) = (e.half_rows, m <= 16) {
         let logits = &mut logits[..m];
-        // SAFETY: `point_half` is set only where the CPU has AVX512-FP16 and D is a
-        // multiple of 32 up to 128; rows of `point` index as the f32 terms do.
+        let (idx, d2) = (&idx[..m], &d2[..m]);
+        // SAFETY: `half_rows` is set only where the CPU has AVX512-FP16 and D is a
+        // multiple of 32 up to 128; its rows are `half_row` long, indexed as points.
         unsafe {
-            half::edge_logits(point, &idx[..m], &d2[..m], pre, &na.edge_half, logits);
-            let m = logits.len();
-            for &j in &idx[..m] {
-                prefetch(&e.h[j as usize * din..(j as usize + 1) * din]);
-            }
+            half::edge_logits(rows, e.half_row, idx, d2, pre, &na.edge_half, logits);
             logits.iter_mut().for_each(|l| *l += na.edge_out_bias);
             softmax_weights(e.simd, logits);
-            avx512::aggregate(xi, e.x, e.h, din, &idx[..m], &d2[..m], logits, frow);
+            let h_rows = half::HalfFeatures {
+                rows,
+                stride: e.half_row,
+                offset: d,
+                din,
+            };
+            half::aggregate(xi, e.x, &h_rows, idx, d2, logits, frow);
         }
         return;
     }
@@ -198,14 +207,15 @@ pub(super) mod half {
     use std::arch::x86_64::*;
 
     /// `logits[k] = w₂·GELU(point_{idx_k} + pre + ‖x_i − x_j‖·w_n)` (no bias) for
-    /// m ≤ 16 edges.
+    /// m ≤ 16 edges; point j's term is the first D values of `point[j·stride..]`.
     ///
     /// # Safety
     /// The CPU has AVX512-FP16; D = `pre.len()` is a multiple of 32, at most 128;
-    /// `point` holds rows of D for every index in `idx`; `d2` and `logits` have
-    /// `idx`'s length, at most 16.
+    /// `stride ≥ D`; `point` holds a row for every index in `idx`; `d2` and `logits`
+    /// have `idx`'s length, at most 16.
     pub unsafe fn edge_logits(
         point: &[u16],
+        stride: usize,
         idx: &[u32],
         d2: &[f32],
         pre: &[f32],
@@ -213,11 +223,14 @@ pub(super) mod half {
         logits: &mut [f32],
     ) {
         debug_assert!(pre.len().is_multiple_of(32) && idx.len() <= 16);
+        debug_assert!(idx
+            .iter()
+            .all(|&j| (j as usize + 1) * stride <= point.len()));
         match pre.len() / 32 {
-            1 => edge_logits_n::<1>(point, idx, d2, pre, w, logits),
-            2 => edge_logits_n::<2>(point, idx, d2, pre, w, logits),
-            3 => edge_logits_n::<3>(point, idx, d2, pre, w, logits),
-            4 => edge_logits_n::<4>(point, idx, d2, pre, w, logits),
+            1 => edge_logits_n::<1>(point, stride, idx, d2, pre, w, logits),
+            2 => edge_logits_n::<2>(point, stride, idx, d2, pre, w, logits),
+            3 => edge_logits_n::<3>(point, stride, idx, d2, pre, w, logits),
+            4 => edge_logits_n::<4>(point, stride, idx, d2, pre, w, logits),
             _ => unreachable!("D ≤ 128 is checked by the caller"),
         }
     }
@@ -227,13 +240,13 @@ pub(super) mod half {
     #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq,avx512vl")]
     unsafe fn edge_logits_n<const V: usize>(
         point: &[u16],
+        stride: usize,
         idx: &[u32],
         d2: &[f32],
         pre: &[f32],
         w: &EdgeHalf,
         logits: &mut [f32],
     ) {
-        let d = 32 * V;
         let ld = |p: *const u16| _mm512_castsi512_ph(_mm512_loadu_si512(p.cast()));
         let a: [__m512h; V] = std::array::from_fn(|v| load_f32x32(pre.as_ptr().add(32 * v)));
         let wn: [__m512h; V] = std::array::from_fn(|v| ld(w.norm.as_ptr().add(32 * v)));
@@ -247,9 +260,9 @@ pub(super) mod half {
         let rows = point.as_ptr();
         for (k, (&j, l)) in idx.iter().zip(logits.iter_mut()).enumerate() {
             if let Some(&ahead) = idx.get(k + PREFETCH_AHEAD) {
-                prefetch_half(rows.add(ahead as usize * d), d);
+                prefetch_half(rows.add(ahead as usize * stride), stride);
             }
-            let row = rows.add(j as usize * d);
+            let row = rows.add(j as usize * stride);
             let nb = _mm512_castsi512_ph(_mm512_set1_epi16(norm_bits[k] as i16));
             let mut acc = _mm512_setzero_ph();
             for v in 0..V {
@@ -265,13 +278,107 @@ pub(super) mod half {
     fn prefetch_half(p: *const u16, len: usize) {
         crate::kernels::prefetch_raw(p.cast(), len / 2);
     }
+
+    /// The fp16 copies of the points' h rows: point j's `din` values at
+    /// `rows[j·stride + offset..]`, zero-padded to a multiple of 32.
+    pub struct HalfFeatures<'a> {
+        pub rows: &'a [u16],
+        pub stride: usize,
+        pub offset: usize,
+        pub din: usize,
+    }
+
+    /// `frow = Σ_k w_k · [x_i, x_j, x_i − x_j, ‖x_i − x_j‖, h_j]` as
+    /// `super::avx512::aggregate`, with h_j read in fp16 (sums in f32), 128 columns
+    /// of h per sweep over the edges.
+    ///
+    /// # Safety
+    /// The CPU has AVX512-FP16; `frow` holds 10 + din; `idx`, `d2` and `w` have the
+    /// same length and index rows of `x` and `h`.
+    #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq,avx512vl,fma")]
+    pub unsafe fn aggregate(
+        xi: [f32; 3],
+        x: &[[f32; 3]],
+        h: &HalfFeatures<'_>,
+        idx: &[u32],
+        d2: &[f32],
+        w: &[f32],
+        frow: &mut [f32],
+    ) {
+        debug_assert!(frow.len() >= 10 + h.din);
+        debug_assert!(idx
+            .iter()
+            .all(|&j| j as usize * h.stride + h.offset + h.din.div_ceil(32) * 32 <= h.rows.len()));
+        let geometry = super::avx512::Geometry::new(xi);
+        let mut geo = _mm512_setzero_ps();
+        let out = frow[10..10 + h.din].as_mut_ptr();
+        for c0 in (0..h.din).step_by(128) {
+            // Whole 16-lane vectors of the padded row; the stores are masked.
+            let vectors = (h.din - c0).min(128).div_ceil(16);
+            let mut acc = [_mm512_setzero_ps(); 8];
+            for ((&j, &dd), &wk) in idx.iter().zip(d2).zip(w) {
+                let wv = _mm512_set1_ps(wk);
+                if c0 == 0 {
+                    geo = _mm512_fmadd_ps(wv, geometry.edge(&x[j as usize], dd), geo);
+                }
+                let row = h.rows.as_ptr().add(j as usize * h.stride + h.offset + c0);
+                for (v, a) in acc.iter_mut().enumerate().take(vectors) {
+                    let bits = _mm256_loadu_si256(row.add(16 * v).cast());
+                    let hv = _mm512_cvtxph_ps(_mm256_castsi256_ph(bits));
+                    *a = _mm512_fmadd_ps(wv, hv, *a);
+                }
+            }
+            for (v, a) in acc.iter().enumerate().take(vectors) {
+                let lanes = ((1u32 << (h.din - c0 - 16 * v).min(16)) - 1) as u16;
+                _mm512_mask_storeu_ps(out.add(c0 + 16 * v), lanes, *a);
+            }
+        }
+        _mm512_mask_storeu_ps(frow.as_mut_ptr(), 0x3FF, geo);
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
-mod avx512 {
+pub(super) mod avx512 {
     use crate::kernels::activation::avx512::{exp_ps, gelu_ps};
     use crate::kernels::norm::avx512::hsum;
     use std::arch::x86_64::*;
+
+    /// An edge's geometry `[x_i, x_j, x_i − x_j, ‖x_i − x_j‖]` as lanes 0–9 of one
+    /// vector, for one anchor x_i.
+    pub struct Geometry {
+        base: __m512,
+        sign: __m512,
+        spread: __m512i,
+    }
+
+    impl Geometry {
+        #[inline]
+        #[target_feature(enable = "avx512f,fma")]
+        pub fn new(xi: [f32; 3]) -> Self {
+            // Lanes 0–2: x_i; 3–5: +x_j; 6–8: x_i − x_j; 9: the norm.
+            Geometry {
+                base: _mm512_setr_ps(
+                    xi[0], xi[1], xi[2], 0.0, 0.0, 0.0, xi[0], xi[1], xi[2], 0.0, 0.0, 0.0, 0.0,
+                    0.0, 0.0, 0.0,
+                ),
+                sign: _mm512_setr_ps(
+                    0.0, 0.0, 0.0, 1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                    0.0,
+                ),
+                spread: _mm512_setr_epi32(0, 0, 0, 0, 1, 2, 0, 1, 2, 0, 0, 0, 0, 0, 0, 0),
+            }
+        }
+
+        /// The lanes for neighbour x_j at squared distance `d2`.
+        #[inline]
+        #[target_feature(enable = "avx512f,fma")]
+        pub fn edge(&self, xj: &[f32; 3], d2: f32) -> __m512 {
+            // SAFETY: the masked load reads xj's 3 values.
+            let xj = unsafe { _mm512_maskz_loadu_ps(0b111, xj.as_ptr()) };
+            let g = _mm512_fmadd_ps(self.sign, _mm512_permutexvar_ps(self.spread, xj), self.base);
+            _mm512_mask_mov_ps(g, 1 << 9, _mm512_set1_ps(d2.sqrt()))
+        }
+    }
 
     /// `frow = Σ_k w_k · [x_i, x_j, x_i − x_j, ‖x_i − x_j‖, h_j]` (`super::anchor_aggregate`'s
     /// aggregation) with the sums in registers: the 10 geometry terms as lanes of
@@ -293,25 +400,14 @@ mod avx512 {
         w: &[f32],
         frow: &mut [f32],
     ) {
-        // Lanes 0–2: x_i; 3–5: +x_j; 6–8: x_i − x_j; 9: the norm.
-        let base = _mm512_setr_ps(
-            xi[0], xi[1], xi[2], 0.0, 0.0, 0.0, xi[0], xi[1], xi[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-            0.0,
-        );
-        let sign = _mm512_setr_ps(
-            0.0, 0.0, 0.0, 1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-        );
-        let spread = _mm512_setr_epi32(0, 0, 0, 0, 1, 2, 0, 1, 2, 0, 0, 0, 0, 0, 0, 0);
+        let geometry = Geometry::new(xi);
         let vectors = din.div_ceil(16);
         let lanes = |v: usize| ((1u32 << (din - 16 * v).min(16)) - 1) as u16;
         let (mut geo, mut acc) = (_mm512_setzero_ps(), [_mm512_setzero_ps(); 4]);
         for ((&j, &dd), &wk) in idx.iter().zip(d2).zip(w) {
             let j = j as usize;
             let wv = _mm512_set1_ps(wk);
-            let xj = _mm512_maskz_loadu_ps(0b111, x[j].as_ptr());
-            let g = _mm512_fmadd_ps(sign, _mm512_permutexvar_ps(spread, xj), base);
-            let g = _mm512_mask_mov_ps(g, 1 << 9, _mm512_set1_ps(dd.sqrt()));
-            geo = _mm512_fmadd_ps(wv, g, geo);
+            geo = _mm512_fmadd_ps(wv, geometry.edge(&x[j], dd), geo);
             let row = h[j * din..(j + 1) * din].as_ptr();
             for (v, a) in acc.iter_mut().enumerate().take(vectors) {
                 let hv = _mm512_maskz_loadu_ps(lanes(v), row.add(16 * v));
@@ -427,7 +523,7 @@ mod tests {
                 let w = EdgeHalf::new(&wn, &wo);
                 let mut logits = vec![0f32; m];
                 // SAFETY: AVX512-FP16 is present (checked); D is a multiple of 32 ≤ 128.
-                unsafe { half::edge_logits(&point_h, &idx, &d2, &pre, &w, &mut logits) };
+                unsafe { half::edge_logits(&point_h, d, &idx, &d2, &pre, &w, &mut logits) };
                 for (k, &j) in idx.iter().enumerate() {
                     let norm = (d2[k] as f64).sqrt();
                     let (mut want, mut scale) = (0f64, 1f64);
@@ -444,5 +540,68 @@ mod tests {
         }
         eprintln!("fp16 edge logits worst normalized error {worst:.2e}");
         assert!(worst < 1.5e-3, "fp16 edge logit error {worst}");
+    }
+
+    /// The fp16-row aggregation vs f64 sums of the same (fp16-decoded) rows: f32
+    /// rounding only (bound 1e-6 normalized), widths with padding, one and two
+    /// 128-column sweeps.
+    #[test]
+    fn fp16_row_aggregation_matches_f64_sums() {
+        if !crate::kernels::half::available() {
+            eprintln!("skipped: no AVX512-FP16");
+            return;
+        }
+        let mut rng = SplitMix64::new(12);
+        let mut uni = |s: f64| (rng.next_f64() * 2.0 - 1.0) * s;
+        for din in [19usize, 64, 130] {
+            let (p, offset) = (50, 32);
+            let stride = offset + din.div_ceil(32) * 32;
+            let x: Vec<[f32; 3]> = (0..p)
+                .map(|_| [uni(1.0) as f32, uni(1.0) as f32, uni(1.0) as f32])
+                .collect();
+            let mut rows = vec![0u16; p * stride];
+            for j in 0..p {
+                for c in 0..din {
+                    rows[j * stride + offset + c] = crate::kernels::half::to_bits(uni(3.0) as f32);
+                }
+            }
+            let value =
+                |j: usize, c: usize| ::half::f16::from_bits(rows[j * stride + offset + c]).to_f64();
+            for m in [1, 7, 16] {
+                let idx: Vec<u32> = (0..m).map(|k| ((k * 13 + din) % p) as u32).collect();
+                let d2: Vec<f32> = (0..m).map(|_| uni(1.0).abs() as f32).collect();
+                let w: Vec<f32> = (0..m).map(|_| uni(1.0) as f32).collect();
+                let xi = [uni(1.0) as f32, uni(1.0) as f32, uni(1.0) as f32];
+                let feats = half::HalfFeatures {
+                    rows: &rows,
+                    stride,
+                    offset,
+                    din,
+                };
+                let mut got = vec![f32::NAN; 10 + din];
+                unsafe { half::aggregate(xi, &x, &feats, &idx, &d2, &w, &mut got) };
+                let mut want = vec![0f64; 10 + din];
+                for (k, &j) in idx.iter().enumerate() {
+                    let (j, wk) = (j as usize, w[k] as f64);
+                    for a in 0..3 {
+                        want[a] += wk * xi[a] as f64;
+                        want[3 + a] += wk * x[j][a] as f64;
+                        want[6 + a] += wk * (xi[a] as f64 - x[j][a] as f64);
+                    }
+                    want[9] += wk * (d2[k] as f64).sqrt();
+                    for c in 0..din {
+                        want[10 + c] += wk * value(j, c);
+                    }
+                }
+                let num: f64 = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(g, w)| (*g as f64 - w).powi(2))
+                    .sum();
+                let den: f64 = want.iter().map(|w| w * w).sum();
+                let e = (num / den).sqrt();
+                assert!(e < 1e-6, "Din {din}, m {m}: {e}");
+            }
+        }
     }
 }
