@@ -203,7 +203,6 @@ impl EdgeHalf {
 pub(super) mod half {
     use super::{EdgeHalf, PREFETCH_AHEAD};
     use crate::kernels::half::avx512fp16::{gelu_ph, halves, load_f32x32};
-    use crate::kernels::norm::avx512::hsum;
     use std::arch::x86_64::*;
 
     /// `logits[k] = w₂·GELU(point_{idx_k} + pre + ‖x_i − x_j‖·w_n)` (no bias) for
@@ -258,7 +257,9 @@ pub(super) mod half {
         let norms_h = _mm256_castph_si256(_mm512_cvtxps_ph(norms));
         _mm256_storeu_si256(norm_bits.as_mut_ptr().cast(), norms_h);
         let rows = point.as_ptr();
-        for (k, (&j, l)) in idx.iter().zip(logits.iter_mut()).enumerate() {
+        // Each edge's 16 f32 lane sums; the 16 horizontal sums at once below.
+        let mut sums = [_mm512_setzero_ps(); 16];
+        for (k, (&j, sum)) in idx.iter().zip(&mut sums).enumerate() {
             if let Some(&ahead) = idx.get(k + PREFETCH_AHEAD) {
                 prefetch_half(rows.add(ahead as usize * stride), stride);
             }
@@ -270,8 +271,38 @@ pub(super) mod half {
                 acc = _mm512_fmadd_ph(gelu_ph(z), wo[v], acc);
             }
             let (lo, hi) = halves(acc);
-            *l = hsum(_mm512_add_ps(lo, hi));
+            *sum = _mm512_add_ps(lo, hi);
         }
+        _mm512_mask_storeu_ps(logits.as_mut_ptr(), lanes, row_sums16(&sums));
+    }
+
+    /// Lane e of the result = the sum of the 16 lanes of `v[e]`: a reduction tree
+    /// of 15 shuffle pairs for all 16 vectors (one horizontal sum costs 4 shuffles
+    /// and a latency chain of 8 operations each).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub fn row_sums16(v: &[__m512; 16]) -> __m512 {
+        // Level 1, pairs (x, y): per 128-bit block [x0+x2, y0+y2, x1+x3, y1+y3].
+        let b: [__m512; 8] = std::array::from_fn(|i| {
+            let (x, y) = (v[2 * i], v[2 * i + 1]);
+            _mm512_add_ps(_mm512_unpacklo_ps(x, y), _mm512_unpackhi_ps(x, y))
+        });
+        // Level 2, pairs as 64-bit lanes: per block, vectors 4i … 4i+3 in lanes 0–3.
+        let c: [__m512; 4] = std::array::from_fn(|i| {
+            let (u, w) = (_mm512_castps_pd(b[2 * i]), _mm512_castps_pd(b[2 * i + 1]));
+            _mm512_add_ps(
+                _mm512_castpd_ps(_mm512_unpacklo_pd(u, w)),
+                _mm512_castpd_ps(_mm512_unpackhi_pd(u, w)),
+            )
+        });
+        // Levels 3 and 4 across blocks: block j ends with vectors 4j … 4j+3.
+        let across = |x: __m512, y: __m512| {
+            _mm512_add_ps(
+                _mm512_shuffle_f32x4::<0x88>(x, y),
+                _mm512_shuffle_f32x4::<0xDD>(x, y),
+            )
+        };
+        across(across(c[0], c[1]), across(c[2], c[3]))
     }
 
     #[inline(always)]
@@ -601,6 +632,33 @@ mod tests {
                 let den: f64 = want.iter().map(|w| w * w).sum();
                 let e = (num / den).sqrt();
                 assert!(e < 1e-6, "Din {din}, m {m}: {e}");
+            }
+        }
+    }
+
+    /// The 16-vector reduction tree puts each vector's lane sum in its lane:
+    /// integer-valued lanes, so every summation order gives the exact sum.
+    #[test]
+    fn row_sums16_sums_each_vector_into_its_lane() {
+        if !crate::kernels::avx512_available() {
+            return;
+        }
+        use std::arch::x86_64::*;
+        let mut rng = SplitMix64::new(21);
+        for _ in 0..20 {
+            let vals: Vec<f32> = (0..256)
+                .map(|_| (rng.next_f64() * 2000.0).floor() as f32 - 1000.0)
+                .collect();
+            let v: [__m512; 16] =
+                std::array::from_fn(|e| unsafe { _mm512_loadu_ps(vals[16 * e..].as_ptr()) });
+            let mut got = [0f32; 16];
+            unsafe { _mm512_storeu_ps(got.as_mut_ptr(), half::row_sums16(&v)) };
+            for e in 0..16 {
+                assert_eq!(
+                    got[e],
+                    vals[16 * e..16 * e + 16].iter().sum::<f32>(),
+                    "vector {e}"
+                );
             }
         }
     }
