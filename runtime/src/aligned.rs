@@ -61,8 +61,22 @@ impl<T: Zeroable> AlignedVec<T> {
     }
 }
 
+/// The empty buffer, without an allocation (for `std::mem::take`).
+impl<T: Zeroable> Default for AlignedVec<T> {
+    fn default() -> Self {
+        AlignedVec {
+            raw: std::ptr::NonNull::dangling(),
+            ptr: std::ptr::NonNull::dangling(),
+            len: 0,
+        }
+    }
+}
+
 impl<T: Zeroable> Drop for AlignedVec<T> {
     fn drop(&mut self) {
+        if self.raw == std::ptr::NonNull::dangling() {
+            return; // `default()`: nothing allocated
+        }
         // SAFETY: allocated in `zeroed` with this layout.
         unsafe { std::alloc::dealloc(self.raw.as_ptr(), Self::layout(self.len)) };
     }
@@ -113,5 +127,17 @@ mod tests {
         }
         let h = AlignedVec::<u16>::from_slice(&[1, 2, 3]);
         assert_eq!(&h[..], &[1, 2, 3]);
+    }
+
+    /// `take` leaves an empty buffer behind and gives the original back intact.
+    #[test]
+    fn take_and_put_back() {
+        let mut slot = AlignedVec::<f32>::from_slice(&[1.0, 2.0]);
+        let taken = std::mem::take(&mut slot);
+        assert!(slot.is_empty());
+        assert_eq!(&taken[..], &[1.0, 2.0]);
+        slot = taken;
+        assert_eq!(slot.len(), 2);
+        drop(AlignedVec::<u16>::default());
     }
 }

@@ -355,7 +355,12 @@ impl NeighborAttender {
                     &self.update_offset,
                     &near[r0..r1],
                 );
-                let o = unsafe { outs.range(r0 * dout, r1 * dout) };
+                // The output tile is built in this thread's staging rows (in cache)
+                // and stored to `out` past the cache at the end: a normal store to
+                // those cold lines would first read each one in (write-allocate), and
+                // the next pass over `out` starts long after this one.
+                let mut stage = std::mem::take(&mut s.c);
+                let o = &mut stage[..(r1 - r0) * dout];
                 // bf16 + fp16: the hidden layer goes from the GELU straight to bf16.
                 let h16 = &mut s.h16[..(r1 - r0) * d];
                 if self.update_out.takes_bf16_rows() && self.update_h.bias_gelu_to_bf16(hid, h16) {
@@ -376,6 +381,10 @@ impl NeighborAttender {
                 if let Some(f) = after_tile {
                     f(t, o, s);
                 }
+                // SAFETY: tile t owns these rows of `out`.
+                crate::kernels::stream_row(unsafe { outs.range(r0 * dout, r1 * dout) }, o);
+                crate::kernels::stream_fence();
+                s.c = stage;
             });
         }
         Ok(())

@@ -74,28 +74,24 @@ pub fn streaming_stores() -> bool {
 }
 
 /// [`copy_row`] for rows that will not be read again soon: where the CPU has
-/// AVX-512 and the row is one aligned 64-byte line, a non-temporal store (no read
-/// of the line before the write, no eviction of the working set). Call
-/// [`stream_fence`] before other threads read the rows.
+/// AVX-512 and `dst` starts on a 64-byte line, non-temporal stores of its whole
+/// lines (no read of each line before the write, no eviction of the working set;
+/// a partial last line is stored normally). Call [`stream_fence`] before other
+/// threads read the rows.
 #[inline(always)]
 pub fn stream_row(dst: &mut [f32], src: &[f32]) {
     #[cfg(target_arch = "x86_64")]
-    if dst.len() == 16
-        && src.len() == 16
-        && streaming_stores()
-        && (dst.as_ptr() as usize).is_multiple_of(64)
-        && avx512_available()
-    {
-        // SAFETY: the CPU has AVX-512 F; `dst` is one aligned 16-value line.
-        unsafe { stream_line_avx512(dst, src) };
+    if streaming_stores() && (dst.as_ptr() as usize).is_multiple_of(64) && avx512_available() {
+        let n = dst.len().min(src.len());
+        // SAFETY: the CPU has AVX-512 F; `dst` starts on a line (checked).
+        unsafe { stream_lines_avx512(&mut dst[..n], &src[..n]) };
         return;
     }
     copy_row(dst, src);
 }
 
-/// Orders earlier non-temporal stores before later stores (so that a thread that
-/// sees the pool's completion sees the rows).
-#[inline(always)]
+/// Orders this thread's non-temporal stores before its later stores (so that a
+/// thread synchronizing with it afterwards sees the rows).
 pub fn stream_fence() {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: `sfence` has no preconditions (SSE, part of x86-64).
@@ -107,10 +103,20 @@ pub fn stream_fence() {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn stream_line_avx512(dst: &mut [f32], src: &[f32]) {
+unsafe fn stream_lines_avx512(dst: &mut [f32], src: &[f32]) {
     use std::arch::x86_64::*;
-    // SAFETY: 16 values each; `dst` is 64-byte aligned (checked by the caller).
-    unsafe { _mm512_stream_ps(dst.as_mut_ptr(), _mm512_loadu_ps(src.as_ptr())) };
+    let whole = dst.len() / 16 * 16;
+    for c in (0..whole).step_by(16) {
+        // SAFETY: 16 values of each slice from c; dst + c is on a line (dst is).
+        unsafe {
+            _mm512_stream_ps(
+                dst.as_mut_ptr().add(c),
+                _mm512_loadu_ps(src.as_ptr().add(c)),
+            )
+        };
+    }
+    // SAFETY: the CPU has AVX-512 F; both tails hold the same length.
+    unsafe { copy_row_avx512(&mut dst[whole..], &src[whole..]) };
 }
 
 /// Hint the CPU to fetch `data` into L1 (one request per 64-byte line); for rows
@@ -189,5 +195,31 @@ mod tests {
             assert_eq!(&dst[1..n + 1], &src[..], "n = {n}");
             assert_eq!([dst[0], dst[n + 1], dst[n + 2]], [-1.0; 3], "n = {n}");
         }
+    }
+
+    /// Non-temporal or not (on a line or off it, streaming on or off), the rows
+    /// arrive whole and nothing past them is written.
+    #[test]
+    fn stream_row_copies_every_length_on_and_off_lines() {
+        for on in [true, false] {
+            super::set_streaming_stores(on);
+            for offset in [0, 1, 16] {
+                for n in 0..70 {
+                    let src: Vec<f32> = (0..n).map(|i| i as f32 - 7.25).collect();
+                    let mut buf = crate::aligned::AlignedVec::<f32>::zeroed(offset + n + 3);
+                    buf.iter_mut().for_each(|v| *v = -1.0);
+                    super::stream_row(&mut buf[offset..offset + n], &src);
+                    super::stream_fence();
+                    assert_eq!(
+                        &buf[offset..offset + n],
+                        &src[..],
+                        "n = {n}, offset {offset}"
+                    );
+                    assert!(buf[..offset].iter().all(|&v| v == -1.0));
+                    assert!(buf[offset + n..].iter().all(|&v| v == -1.0));
+                }
+            }
+        }
+        super::set_streaming_stores(true);
     }
 }
