@@ -305,10 +305,13 @@ impl NeighborAttender {
                     let (i, d) = (&idx[a * s_nb..][..found[a]], &d2[a * s_nb..][..found[a]]);
                     anchor_aggregate(self, &edges, xi, i, d, pre, frow);
                 }
-                // Rows by cell-order slot: the tile's rows are contiguous.
+                // Rows by cell-order slot: the tile's rows are contiguous. Built in
+                // cache, stored past it (read only in stage 3, after every tile).
+                let staged = &mut s.b[..(a1 - a0) * d];
+                self.update_f.matmul(fagg, staged, Accum::Replace);
                 // SAFETY: tile t owns slots a0..a1.
-                let terms = unsafe { at.range(a0 * d, a1 * d) };
-                self.update_f.matmul(fagg, terms, Accum::Replace);
+                crate::kernels::stream_row(unsafe { at.range(a0 * d, a1 * d) }, staged);
+                crate::kernels::stream_fence();
             });
         }
 
