@@ -20,6 +20,8 @@ const MAX_CANDIDATES: usize = 1024;
 const MAX_RANKED: usize = 32;
 /// The bisection stops at this many candidates or fewer.
 const STOP: usize = 20;
+/// A query's cell with at least this many times k points is searched alone first.
+const DENSE_CELL: usize = 2;
 
 /// Squared distances and sorted-array slots of the candidates, packed, with room
 /// for a 16-lane padding vector.
@@ -201,9 +203,17 @@ pub(super) unsafe fn knn_block(
         slot: MaybeUninit::uninit(),
         n: 0,
     };
-    // Rings 0 and 1 (the 3×3×3 block) in one batch.
+    // The first batch: the query's cell alone where it is dense (it then usually
+    // holds the answer, and ring 1 joins pruned to the k-th distance below), else
+    // rings 0 and 1 (the 3×3×3 block).
+    let centre = grid.run(c[0] as isize, c[0] as isize, c[1] as isize, c[2] as isize);
+    let first = if centre.1 - centre.0 >= DENSE_CELL * k {
+        1
+    } else {
+        2
+    };
     let (mut fits, all) = (true, _mm512_set1_ps(f32::INFINITY));
-    for r in 0..2 {
+    for r in 0..first {
         for (x0, x1, y, z) in grid.ring_rows(c, r) {
             fits &= cand.push_run(grid, grid.run(x0, x1, y, z), qv, all);
         }
@@ -214,7 +224,7 @@ pub(super) unsafe fn knn_block(
     // Further rings until nothing unvisited can come before the k-th; only their
     // points within the k-th distance join (rows pruned as the ring search does).
     let max_ring = grid.dims.into_iter().max().unwrap_or(0) as isize;
-    for r in 2..=max_ring + 1 {
+    for r in first..=max_ring + 1 {
         let worst = *cand.d2.as_ptr().cast::<f32>().add(k - 1);
         match grid.unvisited_bound(q, c, r as usize - 1) {
             Some(b) if worst >= b * b => {}
