@@ -1,7 +1,7 @@
 //! Wall time of the Neighbor-Attender's searches on a table-top cloud, one thread:
 //! grid builds, 16-NN of every 4th point, and the nearest anchor of every point
 //! in grid order as the runtime issues them.
-//! `cargo run --release -p hdvpd-runtime --example knn_timing -- 262144`
+//! `cargo run --release -p hdvpd-runtime --example knn_timing -- 262144 [occupancy] [trunk]`
 use hdvpd_runtime::neighbors::{KnnGrid, NearestCache};
 use hdvpd_runtime::synthetic::table_scene;
 use std::time::Instant;
@@ -14,8 +14,15 @@ fn main() {
     let n: usize = std::env::args()
         .nth(1)
         .map_or(262144, |s| s.parse().unwrap());
-    let s = table_scene(n, 1, 2);
-    let pts = &s.x_last;
+    // `trunk` (third argument): both states of an n/2-particle scene, as the
+    // trunk NA indexes them (every point has a near twin a step away).
+    let trunk = std::env::args().nth(3).is_some_and(|m| m == "trunk");
+    let pts = &if trunk {
+        let s = table_scene(n / 2, 1, 1);
+        [s.x_prev, s.x_last].concat()
+    } else {
+        table_scene(n, 1, 2).x_last
+    };
     // Points per occupied cell of the point grid (default: the runtime's).
     let occupancy: f32 = std::env::args()
         .nth(2)
