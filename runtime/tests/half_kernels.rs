@@ -26,14 +26,19 @@ fn fp16_elementwise_stays_within_bound_of_f32_elementwise() {
         return;
     }
     let cases = [
-        (Preset::Paper, Variant::Interlacer),
-        (Preset::Paper, Variant::PerformerPct),
-        (Preset::Paper, Variant::Gnn),
+        (Preset::Paper, Variant::Interlacer, None),
+        (Preset::Paper, Variant::PerformerPct, None),
+        (Preset::Paper, Variant::Gnn, None),
         // D = 32: one fp16 vector per edge-logit row.
-        (Preset::Small, Variant::Interlacer),
+        (Preset::Small, Variant::Interlacer, None),
+        // More neighbours than the fp16 edge kernels take: the NAs keep f32 edges.
+        (Preset::Small, Variant::Interlacer, Some(24)),
     ];
-    for (preset, variant) in cases {
-        let c = ModelConfig::preset(preset, variant);
+    for (preset, variant, neighbors) in cases {
+        let mut c = ModelConfig::preset(preset, variant);
+        if let Some(k) = neighbors {
+            c.dynamics.neighbors = k;
+        }
         let w = Weights::init(&c, 8, false);
         let (n, f) = (3000, c.feature_dim);
         let s = table_scene(n, f, 4);

@@ -165,12 +165,15 @@ impl NeighborAttender {
     }
 
     /// Whether the edge logits run in fp16: beside bf16 matmuls, on a CPU with
-    /// AVX512-FP16, for D a multiple of 32 up to 128.
+    /// AVX512-FP16, for D a multiple of 32 up to 128 and up to 16 neighbours (the
+    /// fp16 kernels' shapes; stage 1 then writes only the fp16 rows, so every anchor
+    /// must take the fp16 path).
     fn half_logits(&self) -> bool {
         self.edge_h.precision() == MatmulPrecision::Bf16
             && crate::kernels::half::available()
             && self.width.is_multiple_of(32)
             && self.width <= 128
+            && self.neighbors <= 16
             && cfg!(target_arch = "x86_64")
     }
 
@@ -394,7 +397,9 @@ impl NeighborAttender {
     }
 }
 
-/// A consumer of the NA's finished output tiles: `(tile, rows, scratch)`.
+/// A consumer of the NA's finished output tiles: `(tile, rows, scratch)`. The rows
+/// are the task's staging rows, taken out of the scratch for the call (its `c` is
+/// empty meanwhile; `a` and `b` are free to use).
 pub type AfterTile<'a> = dyn Fn(usize, &[f32], &mut Scratch) + Sync + 'a;
 
 /// Stage 3's per-point part: `row += f'_a·U_f + (x_p − x_a)·U_r` with a = a(p),
