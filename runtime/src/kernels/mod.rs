@@ -92,6 +92,7 @@ pub fn stream_row(dst: &mut [f32], src: &[f32]) {
 
 /// Orders this thread's non-temporal stores before its later stores (so that a
 /// thread synchronizing with it afterwards sees the rows).
+#[inline(always)]
 pub fn stream_fence() {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: `sfence` has no preconditions (SSE, part of x86-64).
