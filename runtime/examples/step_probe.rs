@@ -1,7 +1,7 @@
 //! Fixed workload for profiles and instruction-count comparisons of the dynamics
 //! step (`perf record`, `valgrind --tool=callgrind`): paper-preset Interlacer steps
 //! and nothing else (no matmul-peak measurement as in `hdvpd bench`).
-//! Args: `[N=16384] [threads=1] [steps=1] [f32|bf16] [ab:half|ab:portable|ab:stream]`.
+//! Args: `[N=16384] [threads=1] [steps=1] [f32|bf16] [ab:half|ab:portable|ab:stream|ab:ahead]`.
 //! With `ab:SWITCH` steps alternate between the switch off (A) and on (B) in one
 //! process, so a busy host's slow phases hit both arms alike; the summary gives each
 //! arm's median and the median of the paired differences B − A.
@@ -31,6 +31,7 @@ fn main() {
         Some("half") => hdvpd_runtime::kernels::half::set_enabled(on),
         Some("portable") => hdvpd_runtime::kernels::set_portable_kernels(on),
         Some("stream") => hdvpd_runtime::kernels::set_streaming_stores(!on),
+        Some("ahead") => hdvpd_runtime::dynamics::runtime::set_trunk_stage1_ahead(on),
         Some(other) => panic!("unknown switch {other}"),
         None => {}
     };

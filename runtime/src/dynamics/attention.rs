@@ -315,7 +315,18 @@ pub fn performer_chain(
             keys.tile(t, tile, unsafe { scratch.get(thread) });
         });
     }
-    performer_chain_after_keys(blocks, pool, h, last_update, bufs, scratch);
+    performer_chain_after_keys(blocks, pool, h, last_update, bufs, scratch, None);
+}
+
+/// Work the last block's pass of a chain carries for the caller (see
+/// [`performer_chain_after_keys`]).
+pub struct LastPass<'a> {
+    /// Run on each finished row range of the last block, `(first row, rows,
+    /// scratch)`, while the rows are in cache (the scratch is free to use).
+    pub after_rows: &'a (dyn Fn(usize, &[f32], &mut Scratch) + Sync),
+    /// Serial work run as one more task of that pass, alongside its tiles (so that
+    /// the other threads have work meanwhile).
+    pub side_task: Option<&'a (dyn Fn(&mut Scratch) + Sync)>,
 }
 
 /// The first block's pass 1 (LN → q, k → φ, the tile's key sums), tile by tile, for
@@ -347,7 +358,7 @@ impl<'a> KeysPass<'a> {
 }
 
 /// [`performer_chain`] after the first block's pass 1 ran on every tile of `h`
-/// ([`KeysPass`]).
+/// ([`KeysPass`]); `last`: work for the last block's pass (see [`LastPass`]).
 pub fn performer_chain_after_keys(
     blocks: &[AttentionBlock],
     pool: &ThreadPool,
@@ -355,6 +366,7 @@ pub fn performer_chain_after_keys(
     last_update: Range<usize>,
     bufs: &mut PerformerBuffers,
     scratch: &PerThread<Scratch>,
+    last: Option<&LastPass<'_>>,
 ) {
     let Some(first) = blocks.first() else {
         return;
@@ -380,8 +392,18 @@ pub fn performer_chain_after_keys(
         let partials = SharedMut::new(&mut bufs.partials[..tiles * (k * d + k)]);
         let (t0, t1) = (update.start / TILE, update.end.div_ceil(TILE));
         let hs = SharedMut::new(&mut *h);
-        pool.run(t1 - t0, &|i, thread| {
-            let t = t0 + i;
+        let last = if next.is_none() { last } else { None };
+        // The side task first (task 0): a long serial task started last would
+        // finish after the tiles.
+        let side = last.and_then(|l| l.side_task);
+        let extra = side.is_some() as usize;
+        pool.run(t1 - t0 + extra, &|i, thread| {
+            if let (Some(f), 0) = (side, i) {
+                // SAFETY: per-thread scratch slot.
+                f(unsafe { scratch.get(thread) });
+                return;
+            }
+            let t = t0 + i - extra;
             let (r0, r1) = (
                 (t * TILE).max(update.start),
                 ((t + 1) * TILE).min(update.end),
@@ -403,6 +425,9 @@ pub fn performer_chain_after_keys(
                 add_attention(hr, num, q, z, &block.o.b);
             }
             block.feed_forward(hr, s);
+            if let Some(l) = last {
+                (l.after_rows)(r0, hr, s);
+            }
             if let Some(next) = next {
                 // Whole tiles here (update is 0..p): this tile's φ(q) rows of
                 // `block` are consumed above, so `next` may overwrite them.

@@ -178,8 +178,50 @@ impl NeighborAttender {
     }
 
     /// The length of a point's row in `NaBuffers::half_rows` (u16 values).
-    fn half_row(&self) -> usize {
+    pub fn half_row(&self) -> usize {
         half_row(self.width, self.din)
+    }
+
+    /// Whether stage 1 can be done ahead ([`Ahead`]): the edge stage reads the
+    /// fp16 gather rows (bf16 matmuls, AVX512-FP16; see `half_logits`).
+    pub fn rows_ahead(&self) -> bool {
+        self.half_logits()
+    }
+
+    /// Stage 1 for points of the caller's choosing: `out` (rows of
+    /// [`NeighborAttender::half_row`]) gets the fp16 gather rows of the points at
+    /// `x` with inputs `h` (`[rows, Din]`); `s.a` is scratch. Only where
+    /// [`NeighborAttender::rows_ahead`].
+    pub fn edge_rows(&self, x: &[[f32; 3]], h: &[f32], out: &mut [u16], s: &mut Scratch) {
+        assert!(self.half_logits(), "fp16 gather rows off on this path");
+        let (rows, d, din) = (x.len(), self.width, self.din);
+        let o = &mut s.a[..rows * d];
+        self.edge_h.matmul(&h[..rows * din], o, Accum::Replace);
+        let hr = self.half_row();
+        // SAFETY: `half_logits` says the CPU has AVX512-FP16 and D is a multiple of
+        // 32; `out` holds a row of `half_row` per point.
+        unsafe {
+            half_edge_rows(
+                o,
+                x,
+                &self.edge_xj,
+                &h[..rows * din],
+                din,
+                &mut out[..rows * hr],
+                hr,
+            )
+        };
+    }
+
+    /// The spatial index of a call, built ahead (see [`Ahead`]): as `forward`'s own.
+    pub fn prepare_index(
+        bufs: &mut NaBuffers,
+        x: &[[f32; 3]],
+        ids: &[u32],
+        anchors: &[u32],
+        grid: Option<&KnnGrid>,
+    ) -> Result<(), InputError> {
+        bufs.index.prepare(x, ids, anchors, grid)
     }
 
     pub fn scratch_floats(&self) -> usize {
@@ -195,7 +237,9 @@ impl NeighborAttender {
     /// [`KnnGrid::renumber_in_cell_order`]); else the layer builds its own.
     /// `after_tile(t, rows, scratch)`: run on each finished output tile (`TILE`
     /// rows from `t·TILE`) while it is in cache, by the task that wrote it (the
-    /// next Performer block's pass 1: [`super::attention::KeysPass`]).
+    /// next Performer block's pass 1: [`super::attention::KeysPass`]). `ahead`:
+    /// stage 1 and the index done ahead by the caller (only where
+    /// [`NeighborAttender::rows_ahead`]).
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
@@ -209,10 +253,20 @@ impl NeighborAttender {
         scratch: &PerThread<Scratch>,
         grid: Option<&KnnGrid>,
         after_tile: Option<&AfterTile<'_>>,
+        ahead: Option<Ahead<'_>>,
     ) -> Result<(), InputError> {
         let (p, d, din) = (x.len(), self.width, self.din);
         let r = anchors.len();
         let half_logits = self.half_logits();
+        assert!(
+            ahead.is_none() || half_logits,
+            "stage 1 ahead needs the fp16 rows"
+        );
+        let hr = self.half_row();
+        let (rows_buf, done) = match ahead {
+            Some(a) => (&mut a.rows[..p * hr], a.done),
+            None => (&mut bufs.half_rows[..p * hr], 0..0),
+        };
 
         // Task 0: the spatial index (grids, anchors in cell order), serial by
         // nature; the other tasks meanwhile: stage 1, the per-point edge term
@@ -222,10 +276,13 @@ impl NeighborAttender {
             let index = SharedMut::new(std::slice::from_mut(&mut bufs.index));
             let fail = SharedMut::new(std::slice::from_mut(&mut failed));
             let pt = SharedMut::new(&mut bufs.point_term[..p * d]);
-            let hr = self.half_row();
-            let ph = SharedMut::new(&mut bufs.half_rows[..p * hr]);
+            let ph = SharedMut::new(&mut *rows_buf);
+            let index_ahead = !done.is_empty();
             pool.run(p.div_ceil(TILE) + 1, &|t, thread| {
                 if t == 0 {
+                    if index_ahead {
+                        return;
+                    }
                     // SAFETY: only task 0 touches the index and the error slot.
                     let ix = unsafe { &mut index.range(0, 1)[0] };
                     if let Err(e) = ix.prepare(x, ids, anchors, grid) {
@@ -234,26 +291,22 @@ impl NeighborAttender {
                     return;
                 }
                 let (r0, r1) = ((t - 1) * TILE, (t * TILE).min(p));
-                // With fp16 logits the f32 terms live only in this thread's scratch
-                // (the f32 buffer is never touched); else in the buffer.
-                let o = if half_logits {
-                    // SAFETY: `thread` is this task's slot (the pool's contract).
-                    &mut unsafe { scratch.get(thread) }.a[..(r1 - r0) * d]
+                // SAFETY: `thread` is this task's slot (the pool's contract).
+                let s = unsafe { scratch.get(thread) };
+                if half_logits {
+                    // The rows not done ahead: below and above `done`.
+                    for (a, b) in [(r0, r1.min(done.start)), (r0.max(done.end), r1)] {
+                        if a < b {
+                            // SAFETY: tile t − 1 owns these rows.
+                            let rows = unsafe { ph.range(a * hr, b * hr) };
+                            self.edge_rows(&x[a..b], &h[a * din..b * din], rows, s);
+                        }
+                    }
                 } else {
                     // SAFETY: tile t − 1 owns these rows of the edge term.
-                    unsafe { pt.range(r0 * d, r1 * d) }
-                };
-                self.edge_h
-                    .matmul(&h[r0 * din..r1 * din], o, Accum::Replace);
-                if half_logits {
-                    // SAFETY: as above; `half_logits` says the CPU has AVX512-FP16
-                    // and D is a multiple of 32; tile t − 1 owns these rows.
-                    unsafe {
-                        let rows = ph.range(r0 * hr, r1 * hr);
-                        let h = &h[r0 * din..r1 * din];
-                        half_edge_rows(o, &x[r0..r1], &self.edge_xj, h, din, rows, hr)
-                    };
-                } else {
+                    let o = unsafe { pt.range(r0 * d, r1 * d) };
+                    self.edge_h
+                        .matmul(&h[r0 * din..r1 * din], o, Accum::Replace);
                     add_xw_rows(o, &x[r0..r1], &self.edge_xj);
                 }
             });
@@ -271,7 +324,7 @@ impl NeighborAttender {
         {
             let at = SharedMut::new(&mut bufs.anchor_term[..r * d]);
             let (point_term, slot_pos) = (&bufs.point_term, &ix.slot_pos[..r]);
-            let half_rows = half_logits.then_some(&bufs.half_rows[..p * self.half_row()]);
+            let half_rows = half_logits.then_some(&rows_buf[..]);
             pool.run(r.div_ceil(ANCHOR_TILE), &|t, thread| {
                 let (a0, a1) = (t * ANCHOR_TILE, ((t + 1) * ANCHOR_TILE).min(r));
                 let s = unsafe { scratch.get(thread) };
@@ -401,6 +454,16 @@ impl NeighborAttender {
 /// are the task's staging rows, taken out of the scratch for the call (its `c` is
 /// empty meanwhile; `a` and `b` are free to use).
 pub type AfterTile<'a> = dyn Fn(usize, &[f32], &mut Scratch) + Sync + 'a;
+
+/// Stage 1 and the spatial index of a call done ahead, by the producer of the
+/// tokens while they were in cache ([`NeighborAttender::edge_rows`],
+/// [`NeighborAttender::prepare_index`] into the same buffers): `rows` holds the
+/// fp16 gather rows of all P points (rows `done` written, the rest written by the
+/// call); a non-empty `done` also says the index is prepared.
+pub struct Ahead<'a> {
+    pub rows: &'a mut [u16],
+    pub done: std::ops::Range<usize>,
+}
 
 /// Stage 3's per-point part: `row += f'_a·U_f + (x_p − x_a)·U_r` with a = a(p),
 /// the point's nearest anchor (a cell-order slot: `aterm` and `apos` by slot), for

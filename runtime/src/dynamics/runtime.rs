@@ -13,10 +13,12 @@ use crate::rng::{sample_without_replacement, SplitMix64};
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
 
-use super::attention::{performer_chain, performer_chain_after_keys, KeysPass, PerformerBuffers};
+use super::attention::{
+    performer_chain, performer_chain_after_keys, KeysPass, LastPass, PerformerBuffers,
+};
 use super::gnn::{GnnBuffers, GnnNetwork};
 use super::kinematic::{kinematic_particles, Skeleton};
-use super::neighbor_attender::{AfterTile, NaBuffers};
+use super::neighbor_attender::{AfterTile, Ahead, NaBuffers, NeighborAttender};
 use super::network::{AttentionNetwork, Head, StepEncoder};
 
 /// The packed dynamics network of a weights file.
@@ -79,6 +81,9 @@ pub struct Runtime {
     positions: Vec<[f32; 3]>,
     kin_in: Vec<f32>,
     na: NaBuffers,
+    /// The trunk NA's fp16 gather rows, written ahead by the step encoders' last
+    /// passes (see `forward`); empty where the trunk does not use them.
+    trunk_rows: AlignedVec<u16>,
     performer: PerformerBuffers,
     /// Anchors in the caller's numbering (sorted) and in internal numbering.
     anchors: [Vec<u32>; 3],
@@ -98,6 +103,19 @@ pub struct Runtime {
     /// Seconds spent per stage in the last step (see [`STAGES`]).
     stage_seconds: [f64; 7],
     precision: MatmulPrecision,
+}
+
+static TRUNK_STAGE1_AHEAD: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Process-wide: let the step encoders' last passes do the trunk NA's stage 1 and
+/// build its index (default), or leave both to the trunk NA; the results are the
+/// same bits either way. For tests and measurement.
+pub fn set_trunk_stage1_ahead(on: bool) {
+    TRUNK_STAGE1_AHEAD.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+fn trunk_stage1_ahead() -> bool {
+    TRUNK_STAGE1_AHEAD.load(std::sync::atomic::Ordering::Relaxed)
 }
 
 /// Number of anchors of a set of `p` points.
@@ -129,6 +147,10 @@ impl Runtime {
             let floats = net.scratch_floats();
             (Network::Attention(Box::new(net)), floats)
         };
+        let trunk_rows = match &network {
+            Network::Attention(net) => net.trunk_na.as_ref().map_or(0, |na| m * na.half_row()),
+            Network::Gnn(..) => 0,
+        };
         let alt_len = if matches!(network, Network::Attention(_)) {
             m * d
         } else {
@@ -154,6 +176,7 @@ impl Runtime {
             positions: vec![[0.0; 3]; m],
             kin_in: vec![0.0; KINEMATIC_PARTICLES * KINEMATIC_INPUT],
             na: NaBuffers::new(m, anchor_count(m, div), d, d.max(f + 3)),
+            trunk_rows: AlignedVec::zeroed(trunk_rows),
             performer: PerformerBuffers::new(m, config.dynamics.key_dim, d),
             anchors: [
                 vec![0; anchor_count(capacity, div)],
@@ -490,6 +513,27 @@ impl Runtime {
             Network::Attention(net) => net,
             Network::Gnn(..) => return self.forward_gnn(input, n).map(|()| false),
         };
+        // Kinematic positions first: the trunk's index may be built during the step
+        // encoders.
+        kinematic_particles(
+            input.skeletons,
+            &mut self.positions[2 * n..m],
+            &mut self.kin_in,
+        );
+        // The trunk NA's stage 1 done ahead, where it reads fp16 gather rows: each
+        // state's rows by the last pass over that state's tokens, while they are in
+        // cache (the trunk's own stage 1 read the 67 MB of tokens cold, at the read
+        // bandwidth), and its spatial index as a side task of state 1's last pass
+        // (it overlapped that stage 1 before).
+        let trunk_ahead = net.trunk_na.as_ref().filter(|na| {
+            na.rows_ahead()
+                && trunk_stage1_ahead()
+                && net
+                    .steps
+                    .iter()
+                    .all(|s| matches!(s.encoder, StepEncoder::NeighborAttender(_)))
+        });
+        let mut side_error: Option<InputError> = None;
         for t in 0..2 {
             fill_tokens(
                 &self.pool,
@@ -518,6 +562,7 @@ impl Runtime {
                         &self.scratch,
                         Some(&self.sort_grids[t]),
                         Some(&|tile, rows, s| keys.tile(tile, rows, s)),
+                        None,
                     )?;
                     keys_done = true;
                 }
@@ -533,21 +578,50 @@ impl Runtime {
             let t1 = std::time::Instant::now();
             let block = std::slice::from_ref(&stage.block);
             let (pool, bufs, scratch) = (&self.pool, &mut self.performer, &self.scratch);
-            if keys_done {
-                performer_chain_after_keys(block, pool, out, 0..n, bufs, scratch);
+            if let (true, Some(trunk)) = (keys_done, trunk_ahead) {
+                let hr = trunk.half_row();
+                let rows = SharedMut::new(&mut self.trunk_rows[..m * hr]);
+                let positions = &self.positions[..m];
+                let after_rows = |r0: usize, tokens: &[f32], s: &mut Scratch| {
+                    let (g0, k) = (t * n + r0, tokens.len() / d);
+                    // SAFETY: row ranges of the pass's tiles are disjoint.
+                    let out = unsafe { rows.range(g0 * hr, (g0 + k) * hr) };
+                    trunk.edge_rows(&positions[g0..g0 + k], tokens, out, s);
+                };
+                let na_bufs = SharedMut::new(std::slice::from_mut(&mut self.na));
+                let failed = SharedMut::new(std::slice::from_mut(&mut side_error));
+                let (ids, anchors) = (
+                    &self.trunk_ids[..m],
+                    &self.internal_anchors[2][..self.anchor_counts[2]],
+                );
+                let index = |_: &mut Scratch| {
+                    // SAFETY: the side task is the only user of the NA buffers and
+                    // of the error slot during this pass.
+                    let bufs = unsafe { &mut na_bufs.range(0, 1)[0] };
+                    if let Err(e) =
+                        NeighborAttender::prepare_index(bufs, positions, ids, anchors, None)
+                    {
+                        unsafe { failed.range(0, 1)[0] = Some(e) };
+                    }
+                };
+                let last = LastPass {
+                    after_rows: &after_rows,
+                    side_task: (t == 1).then_some(&index as &(dyn Fn(&mut Scratch) + Sync)),
+                };
+                performer_chain_after_keys(block, pool, out, 0..n, bufs, scratch, Some(&last));
+            } else if keys_done {
+                performer_chain_after_keys(block, pool, out, 0..n, bufs, scratch, None);
             } else {
                 performer_chain(block, pool, out, 0..n, bufs, scratch);
             }
             self.stage_seconds[1] += (t1 - t0).as_secs_f64();
             self.stage_seconds[2] += t1.elapsed().as_secs_f64();
         }
+        if let Some(e) = side_error {
+            return Err(e.into());
+        }
         let t2 = std::time::Instant::now();
-        // Kinematic particles → embedding → softmax block.
-        kinematic_particles(
-            input.skeletons,
-            &mut self.positions[2 * n..m],
-            &mut self.kin_in,
-        );
+        // Kinematic particles (positions above) → embedding → softmax block.
         {
             let kin = &mut self.tokens[2 * n * d..m * d];
             net.kinematic_embed
@@ -579,6 +653,10 @@ impl Runtime {
                 &self.scratch,
                 None,
                 after.as_ref().map(|f| f as &AfterTile<'_>),
+                trunk_ahead.map(|na| Ahead {
+                    rows: &mut self.trunk_rows[..m * na.half_row()],
+                    done: 0..2 * n,
+                }),
             )?;
             (&mut self.tokens_alt[..m * d], keys.is_some())
         } else {
@@ -587,19 +665,26 @@ impl Runtime {
         let t4 = std::time::Instant::now();
         self.stage_seconds[4] = (t4 - t3).as_secs_f64();
         // The last block's outputs are needed only for the T−1 tokens.
-        let chain = if keys_done {
-            performer_chain_after_keys
+        if keys_done {
+            performer_chain_after_keys(
+                &net.trunk,
+                &self.pool,
+                cur,
+                n..2 * n,
+                &mut self.performer,
+                &self.scratch,
+                None,
+            );
         } else {
-            performer_chain
-        };
-        chain(
-            &net.trunk,
-            &self.pool,
-            cur,
-            n..2 * n,
-            &mut self.performer,
-            &self.scratch,
-        );
+            performer_chain(
+                &net.trunk,
+                &self.pool,
+                cur,
+                n..2 * n,
+                &mut self.performer,
+                &self.scratch,
+            );
+        }
         self.stage_seconds[5] = t4.elapsed().as_secs_f64();
         Ok(net.trunk_na.is_some())
     }

@@ -1,0 +1,47 @@
+//! The trunk NA's stage 1 and spatial index done ahead by the step encoders' last
+//! passes (bf16 matmuls with fp16 gather rows) give the bits of the trunk doing
+//! them itself — with a particle count whose tiles straddle the two states and the
+//! kinematic rows. One test per process: the switch is process-wide.
+
+use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
+use hdvpd_runtime::dynamics::runtime::set_trunk_stage1_ahead;
+use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
+use hdvpd_runtime::kernels::{half, MatmulPrecision};
+use hdvpd_runtime::synthetic::table_scene;
+use hdvpd_runtime::Weights;
+
+#[test]
+fn stage1_ahead_gives_the_same_bits() {
+    if !MatmulPrecision::Bf16.available() || !half::available() {
+        eprintln!("skipped: this CPU/OS lacks AMX-BF16 or AVX512-FP16");
+        return;
+    }
+    for (preset, n) in [(Preset::Paper, 3000), (Preset::Small, 1000)] {
+        let c = ModelConfig::preset(preset, Variant::Interlacer);
+        let w = Weights::init(&c, 5, false);
+        let f = c.feature_dim;
+        let s = table_scene(n, f, 9);
+        let input = s.step_input();
+        // Capacity above the count: buffers are longer than the rows used.
+        let mut rt = Runtime::new(&w, n + 300, 2).unwrap();
+        rt.set_matmul_precision(MatmulPrecision::Bf16).unwrap();
+        let mut run = |ahead: bool| {
+            set_trunk_stage1_ahead(ahead);
+            let (mut x, mut fe) = (vec![[0f32; 3]; n], vec![0f32; n * f]);
+            rt.step(&input, AnchorChoice::Seeded(4), &mut x, &mut fe)
+                .unwrap();
+            (x, fe)
+        };
+        let own = run(false);
+        let ahead = run(true);
+        assert!(own.0.iter().flatten().all(|v| v.is_finite()));
+        assert_eq!(ahead, own, "{preset:?}: stage 1 ahead changed the step");
+        assert_eq!(run(true), ahead, "{preset:?}: not deterministic");
+        assert_eq!(
+            run(false),
+            own,
+            "{preset:?}: switching back changed the step"
+        );
+    }
+    set_trunk_stage1_ahead(true);
+}
