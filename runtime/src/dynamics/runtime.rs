@@ -665,25 +665,12 @@ impl Runtime {
         let t4 = std::time::Instant::now();
         self.stage_seconds[4] = (t4 - t3).as_secs_f64();
         // The last block's outputs are needed only for the T−1 tokens.
+        let (blocks, pool, bufs, scratch) =
+            (&net.trunk, &self.pool, &mut self.performer, &self.scratch);
         if keys_done {
-            performer_chain_after_keys(
-                &net.trunk,
-                &self.pool,
-                cur,
-                n..2 * n,
-                &mut self.performer,
-                &self.scratch,
-                None,
-            );
+            performer_chain_after_keys(blocks, pool, cur, n..2 * n, bufs, scratch, None);
         } else {
-            performer_chain(
-                &net.trunk,
-                &self.pool,
-                cur,
-                n..2 * n,
-                &mut self.performer,
-                &self.scratch,
-            );
+            performer_chain(blocks, pool, cur, n..2 * n, bufs, scratch);
         }
         self.stage_seconds[5] = t4.elapsed().as_secs_f64();
         Ok(net.trunk_na.is_some())
