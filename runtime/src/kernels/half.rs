@@ -196,13 +196,21 @@ pub mod avx512fp16 {
                     let v = _mm512_add_ps(_mm512_loadu_ps(row.as_ptr().add(o)), xw);
                     _mm256_castph_si256(_mm512_cvtxps_ph(v))
                 };
-                let v = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(half(c0)), half(c0 + 16));
-                if aligned {
-                    _mm512_stream_si512(dst.add(c0).cast(), v);
-                } else {
-                    _mm512_storeu_si512(dst.add(c0).cast(), v);
-                }
+                store_halves(dst.add(c0), half(c0), half(c0 + 16), aligned);
             }
+        }
+    }
+
+    /// Stores two 16-lane fp16 halves as 32 values at `dst`, non-temporally where
+    /// `stream` (then `dst` is on a line).
+    #[inline]
+    #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq,avx512vl")]
+    unsafe fn store_halves(dst: *mut u16, lo: __m256i, hi: __m256i, stream: bool) {
+        let v = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(lo), hi);
+        if stream {
+            _mm512_stream_si512(dst.cast(), v);
+        } else {
+            _mm512_storeu_si512(dst.cast(), v);
         }
     }
 
@@ -234,12 +242,7 @@ pub mod avx512fp16 {
                     let v = _mm512_maskz_loadu_ps(lanes, row.as_ptr().wrapping_add(o));
                     _mm256_castph_si256(_mm512_cvtxps_ph(v))
                 };
-                let v = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(half(c0)), half(c0 + 16));
-                if aligned {
-                    _mm512_stream_si512(dst.add(c0).cast(), v);
-                } else {
-                    _mm512_storeu_si512(dst.add(c0).cast(), v);
-                }
+                store_halves(dst.add(c0), half(c0), half(c0 + 16), aligned);
             }
         }
     }
