@@ -213,17 +213,6 @@ impl NeighborAttender {
         };
     }
 
-    /// The spatial index of a call, built ahead (see [`Ahead`]): as `forward`'s own.
-    pub fn prepare_index(
-        bufs: &mut NaBuffers,
-        x: &[[f32; 3]],
-        ids: &[u32],
-        anchors: &[u32],
-        grid: Option<&KnnGrid>,
-    ) -> Result<(), InputError> {
-        bufs.index.prepare(x, ids, anchors, grid)
-    }
-
     pub fn scratch_floats(&self) -> usize {
         let edge = ANCHOR_TILE * (EDGE_GEOMETRY + self.din) + self.width;
         edge.max(TILE * self.width.max(self.dout))
@@ -457,7 +446,7 @@ pub type AfterTile<'a> = dyn Fn(usize, &[f32], &mut Scratch) + Sync + 'a;
 
 /// Stage 1 and the spatial index of a call done ahead, by the producer of the
 /// tokens while they were in cache ([`NeighborAttender::edge_rows`],
-/// [`NeighborAttender::prepare_index`] into the same buffers): `rows` holds the
+/// `NaBuffers::index` prepared for the call): `rows` holds the
 /// fp16 gather rows of all P points (rows `done` written, the rest written by the
 /// call); a non-empty `done` also says the index is prepared.
 pub struct Ahead<'a> {

@@ -18,7 +18,7 @@ use super::attention::{
 };
 use super::gnn::{GnnBuffers, GnnNetwork};
 use super::kinematic::{kinematic_particles, Skeleton};
-use super::neighbor_attender::{AfterTile, Ahead, NaBuffers, NeighborAttender};
+use super::neighbor_attender::{AfterTile, Ahead, NaBuffers};
 use super::network::{AttentionNetwork, Head, StepEncoder};
 
 /// The packed dynamics network of a weights file.
@@ -588,19 +588,17 @@ impl Runtime {
                     let out = unsafe { rows.range(g0 * hr, (g0 + k) * hr) };
                     trunk.edge_rows(&positions[g0..g0 + k], tokens, out, s);
                 };
-                let na_bufs = SharedMut::new(std::slice::from_mut(&mut self.na));
+                let na_index = SharedMut::new(std::slice::from_mut(&mut self.na.index));
                 let failed = SharedMut::new(std::slice::from_mut(&mut side_error));
                 let (ids, anchors) = (
                     &self.trunk_ids[..m],
                     &self.internal_anchors[2][..self.anchor_counts[2]],
                 );
                 let index = |_: &mut Scratch| {
-                    // SAFETY: the side task is the only user of the NA buffers and
-                    // of the error slot during this pass.
-                    let bufs = unsafe { &mut na_bufs.range(0, 1)[0] };
-                    if let Err(e) =
-                        NeighborAttender::prepare_index(bufs, positions, ids, anchors, None)
-                    {
+                    // SAFETY: the side task is the only user of the NA index and of
+                    // the error slot during this pass.
+                    let ix = unsafe { &mut na_index.range(0, 1)[0] };
+                    if let Err(e) = ix.prepare(positions, ids, anchors, None) {
                         unsafe { failed.range(0, 1)[0] = Some(e) };
                     }
                 };
