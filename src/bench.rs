@@ -26,7 +26,7 @@ pub fn run(
 ) -> Result<(), Box<dyn std::error::Error>> {
     let w = Weights::load(weights)?;
     let c = w.config().clone();
-    let peak = matmul_peak_gflops(&ThreadPool::new(threads), 0.5);
+    let peak = matmul_peak_gflops(&ThreadPool::try_new(threads)?, 0.5);
     let variant = c.dynamics.variant.name();
     if !json {
         println!(

@@ -151,7 +151,7 @@ pub fn encode(
     let w = Weights::load(weights)?;
     let views = load_observations(obs)?;
     let (h, wd) = max_size(&views);
-    let pool = ThreadPool::new(threads);
+    let pool = ThreadPool::try_new(threads)?;
     let mut enc = Encoder::new(&w, h, wd, views.len(), particles, pool.threads());
     let t = std::time::Instant::now();
     let s = encode_dir(&mut enc, &pool, &views, particles, seed)?;
@@ -212,7 +212,7 @@ pub fn render(
     let v = views
         .get(camera)
         .ok_or_else(|| format!("camera {camera} not in {} cameras", views.len()))?;
-    let pool = ThreadPool::new(threads);
+    let pool = ThreadPool::try_new(threads)?;
     let mut r = Renderer::new(&w, s.x.len(), threads, DEFAULT_GRID_CELLS);
     let t = std::time::Instant::now();
     let (img, dimg, _) = render_images(&mut r, &pool, &v.camera, &s)?;
@@ -252,7 +252,7 @@ pub fn rollout(
     }
     let (vp, vl) = (load_observations(obs_prev)?, load_observations(obs_last)?);
     let (h, wd) = max_size(&vp);
-    let pool = ThreadPool::new(threads);
+    let pool = ThreadPool::try_new(threads)?;
     let mut enc = Encoder::new(&w, h, wd, vp.len().max(vl.len()), particles, pool.threads());
     let mut prev = encode_dir(&mut enc, &pool, &vp, particles, seed)?;
     let mut last = encode_dir(&mut enc, &pool, &vl, particles, seed + 1)?;
@@ -311,7 +311,7 @@ pub fn bench(
     precision: MatmulPrecision,
 ) -> CliResult {
     let w = Weights::load(weights)?;
-    let pool = ThreadPool::new(threads);
+    let pool = ThreadPool::try_new(threads)?;
     let count = || allocations();
     let mut rows: Vec<BenchRow> = Vec::new();
     match stage {

@@ -31,7 +31,7 @@ pub fn run(
 ) -> CliResult {
     let w = Weights::load(weights)?;
     let f = w.config().feature_dim;
-    let pool = ThreadPool::new(threads);
+    let pool = ThreadPool::try_new(threads)?;
     let views = synthetic_views(2, HEIGHT, WIDTH);
     let obs: Vec<Observation<'_>> = views.iter().map(|v| v.observation()).collect();
     let mut enc = Encoder::new(&w, HEIGHT, WIDTH, 2, PARTICLES, pool.threads());

@@ -97,7 +97,7 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
     let max_depth = config.encoder.max_depth;
     std::fs::create_dir_all(a.out_dir)?;
 
-    let pool = ThreadPool::new(a.threads);
+    let pool = ThreadPool::try_new(a.threads)?;
     let mut enc = Encoder::new(&w, h, wd, cams, n, pool.threads());
     enc.set_matmul_precision(a.precision)?;
     let mut rt = Runtime::new(&w, n, a.threads)?;

@@ -70,6 +70,13 @@ pub enum InputError {
     },
     #[error("{what}: non-finite value at particle {index}")]
     NonFinite { what: &'static str, index: usize },
+    #[error("{what}: point {index} has coordinate {value:e} m, beyond the limit of ±{bound:e} m")]
+    OutOfRange {
+        what: &'static str,
+        index: usize,
+        value: f32,
+        bound: f32,
+    },
     #[error("{what}: index {index} out of range for {count} points")]
     IndexOutOfRange {
         what: &'static str,
@@ -145,6 +152,8 @@ pub enum Error {
     Read { path: String, reason: String },
     #[error("{0}")]
     Unsupported(String),
+    #[error(transparent)]
+    Pool(#[from] crate::parallel::PoolError),
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -14,6 +14,7 @@ pub mod dynamics;
 pub mod encode;
 pub mod error;
 pub mod kernels;
+pub mod limits;
 pub mod measure;
 pub mod neighbors;
 pub mod parallel;

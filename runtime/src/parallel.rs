@@ -11,12 +11,42 @@
 //! Determinism: callers make results depend on the task index only (each task writes
 //! its own output slice; reductions store per-task partials and combine them in task
 //! order), never on which thread ran a task.
+//!
+//! Panics: a panicking task never leaves the pool waiting or a worker inside a closure
+//! that no longer exists. Every thread (caller included) runs its share of tasks under
+//! `catch_unwind`; after a panic the remaining tasks are skipped, every worker still
+//! checks out, and only then does `run` re-raise the first panic on the caller's thread.
+//! The pool stays usable afterwards. Catching costs nothing on the non-panicking path
+//! (no allocation: the payload box exists only once a panic has happened).
 
+use std::any::Any;
+use std::cell::Cell;
+use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 
 type Task<'a> = dyn Fn(usize, usize) + Sync + 'a;
+type PanicPayload = Box<dyn Any + Send + 'static>;
+
+/// The most threads a pool may have (the caller's included): far above any core count
+/// this runtime targets, low enough that a typo (`--threads 1000000`) is an error and
+/// not an attempt to spawn a million threads.
+pub const MAX_THREADS: usize = 1024;
+
+/// Why a pool could not be built.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum PoolError {
+    #[error("thread count {threads} is out of range 1..={MAX_THREADS}")]
+    ThreadCount { threads: usize },
+    #[error("spawning worker thread {id}: {source}")]
+    Spawn {
+        id: usize,
+        #[source]
+        source: std::io::Error,
+    },
+}
 
 /// Erased pointer to the current job; valid only between publish and completion.
 #[derive(Clone, Copy)]
@@ -31,6 +61,8 @@ struct State {
     tasks: usize,
     /// Workers still busy with the current epoch.
     active: usize,
+    /// The first panic a worker caught in the current job.
+    panic: Option<PanicPayload>,
     shutdown: bool,
 }
 
@@ -39,6 +71,22 @@ struct Shared {
     wake: Condvar,
     done: Condvar,
     next: AtomicUsize,
+    /// Held for the whole of a `run`: one job at a time, whichever thread calls.
+    running: Mutex<()>,
+}
+
+impl Shared {
+    /// The state lock. No user code runs while it is held, so a poisoned lock only
+    /// means a panic elsewhere in this module's own bookkeeping; the state is still
+    /// consistent, so go on with it.
+    fn state(&self) -> MutexGuard<'_, State> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+thread_local! {
+    /// The pool whose task this thread is running (its `Shared` address), or 0.
+    static IN_TASK_OF: Cell<usize> = const { Cell::new(0) };
 }
 
 /// A fixed-size pool; `threads` counts the calling thread, so `new(2)` spawns one
@@ -50,7 +98,23 @@ pub struct ThreadPool {
 }
 
 impl ThreadPool {
+    /// A pool of `threads` threads (0 is taken as 1).
+    ///
+    /// # Panics
+    /// If `threads` exceeds [`MAX_THREADS`] or the OS refuses a thread; use
+    /// [`ThreadPool::try_new`] where the count comes from a user.
     pub fn new(threads: usize) -> Self {
+        match Self::try_new(threads) {
+            Ok(pool) => pool,
+            Err(e) => panic!("{e}"),
+        }
+    }
+
+    /// A pool of `threads` threads (0 is taken as 1), or why it cannot be built.
+    pub fn try_new(threads: usize) -> Result<Self, PoolError> {
+        if threads > MAX_THREADS {
+            return Err(PoolError::ThreadCount { threads });
+        }
         let threads = threads.max(1);
         let shared = Arc::new(Shared {
             state: Mutex::new(State {
@@ -58,26 +122,29 @@ impl ThreadPool {
                 job: None,
                 tasks: 0,
                 active: 0,
+                panic: None,
                 shutdown: false,
             }),
             wake: Condvar::new(),
             done: Condvar::new(),
             next: AtomicUsize::new(0),
+            running: Mutex::new(()),
         });
-        let workers = (1..threads)
-            .map(|id| {
-                let s = Arc::clone(&shared);
-                std::thread::Builder::new()
-                    .name(format!("hdvpd-worker-{id}"))
-                    .spawn(move || worker(&s, id))
-                    .expect("spawn worker thread")
-            })
-            .collect();
-        ThreadPool {
+        let mut pool = ThreadPool {
             shared,
-            workers,
+            workers: Vec::with_capacity(threads - 1),
             threads,
+        };
+        for id in 1..threads {
+            let s = Arc::clone(&pool.shared);
+            let handle = std::thread::Builder::new()
+                .name(format!("hdvpd-worker-{id}"))
+                .spawn(move || worker(&s, id))
+                .map_err(|source| PoolError::Spawn { id, source })?;
+            // On an early return, Drop shuts down and joins the workers spawned so far.
+            pool.workers.push(handle);
         }
+        Ok(pool)
     }
 
     /// Number of threads that execute tasks (caller included).
@@ -88,32 +155,93 @@ impl ThreadPool {
     /// Runs `f(task, thread)` for every task in `0..tasks`, in parallel, and returns
     /// when all are done. `thread` is in `0..threads()` and is unique among the tasks
     /// running at one time, so it can index per-thread scratch.
+    ///
+    /// Calls from several threads at once run one after the other. If a task panics,
+    /// tasks not yet started are skipped and the first panic is re-raised here once
+    /// every thread has left `f`.
+    ///
+    /// # Panics
+    /// Re-raises a task's panic; panics if called from inside one of this pool's own
+    /// tasks (that would wait for itself).
     pub fn run(&self, tasks: usize, f: &(dyn Fn(usize, usize) + Sync)) {
         if tasks == 0 {
             return;
         }
+        let me = Arc::as_ptr(&self.shared) as usize;
+        if IN_TASK_OF.with(Cell::get) == me {
+            panic!("ThreadPool::run called from inside one of the same pool's tasks");
+        }
         if self.threads == 1 || tasks == 1 {
+            // Inline: a panic unwinds straight through, no other thread is involved.
+            // Thread index 0 is the caller's; hold `running` so that a concurrent
+            // `run` from another thread cannot hand index 0 out at the same time.
+            let _one = self
+                .shared
+                .running
+                .lock()
+                .unwrap_or_else(|e| e.into_inner());
+            let _mark = TaskMark::enter(me);
             (0..tasks).for_each(|t| f(t, 0));
             return;
         }
-        // SAFETY: lifetime erasure; we do not return before every worker has finished
-        // with this job (active == 0), so the borrow outlives all uses.
+        let _one = self
+            .shared
+            .running
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        // SAFETY: lifetime erasure; we do not return (or unwind) before every worker
+        // has finished with this job (active == 0), so the borrow outlives all uses:
+        // the caller's own share runs under catch_unwind, and the wait below has no
+        // other way out.
         let ptr = JobPtr(unsafe { std::mem::transmute::<&Task<'_>, *const Task<'static>>(f) });
         self.shared.next.store(0, Ordering::Relaxed);
         {
-            let mut st = self.shared.state.lock().unwrap();
+            let mut st = self.shared.state();
             st.epoch += 1;
             st.job = Some(ptr);
             st.tasks = tasks;
             st.active = self.threads - 1;
+            st.panic = None;
         }
         self.shared.wake.notify_all();
-        drain(&self.shared.next, tasks, f, 0);
-        let mut st = self.shared.state.lock().unwrap();
-        while st.active > 0 {
-            st = self.shared.done.wait(st).unwrap();
+        let mine = {
+            let _mark = TaskMark::enter(me);
+            catch_unwind(AssertUnwindSafe(|| drain(&self.shared.next, tasks, f, 0)))
+        };
+        if mine.is_err() {
+            cancel(&self.shared.next, tasks);
         }
-        st.job = None;
+        let worker_panic = {
+            let mut st = self.shared.state();
+            while st.active > 0 {
+                st = self.shared.done.wait(st).unwrap_or_else(|e| e.into_inner());
+            }
+            st.job = None;
+            st.panic.take()
+        };
+        // Every worker has left `f`: unwinding past this frame is now safe.
+        if let Err(payload) = mine {
+            resume_unwind(payload);
+        }
+        if let Some(payload) = worker_panic {
+            resume_unwind(payload);
+        }
+    }
+}
+
+/// Marks the current thread as running one of a pool's tasks, until dropped (also
+/// when a task unwinds).
+struct TaskMark(usize);
+
+impl TaskMark {
+    fn enter(pool: usize) -> Self {
+        TaskMark(IN_TASK_OF.with(|c| c.replace(pool)))
+    }
+}
+
+impl Drop for TaskMark {
+    fn drop(&mut self) {
+        IN_TASK_OF.with(|c| c.set(self.0));
     }
 }
 
@@ -127,24 +255,53 @@ fn drain(next: &AtomicUsize, tasks: usize, f: &Task<'_>, thread: usize) {
     }
 }
 
+/// Makes every thread's next fetch see the job as exhausted (tasks not yet started
+/// are skipped). `tasks` plus one increment per thread and task cannot overflow.
+fn cancel(next: &AtomicUsize, tasks: usize) {
+    next.fetch_max(tasks, Ordering::Relaxed);
+}
+
 fn worker(shared: &Shared, id: usize) {
     let mut seen = 0u64;
+    let me = shared as *const Shared as usize;
     loop {
         let (job, tasks) = {
-            let mut st = shared.state.lock().unwrap();
+            let mut st = shared.state();
             while st.epoch == seen && !st.shutdown {
-                st = shared.wake.wait(st).unwrap();
+                st = shared.wake.wait(st).unwrap_or_else(|e| e.into_inner());
             }
             if st.shutdown {
                 return;
             }
             seen = st.epoch;
-            (st.job.expect("job published with epoch"), st.tasks)
+            match st.job {
+                Some(job) => (job, st.tasks),
+                // Unreachable: `run` publishes the job with the epoch. Check out anyway.
+                None => {
+                    st.active -= 1;
+                    if st.active == 0 {
+                        shared.done.notify_one();
+                    }
+                    continue;
+                }
+            }
         };
-        // SAFETY: see `run`; the job stays alive until we decrement `active`.
+        // SAFETY: see `run`; the job stays alive until we decrement `active`, which
+        // happens below whether or not the task panics.
         let f: &Task<'_> = unsafe { &*job.0 };
-        drain(&shared.next, tasks, f, id);
-        let mut st = shared.state.lock().unwrap();
+        let outcome = {
+            let _mark = TaskMark::enter(me);
+            catch_unwind(AssertUnwindSafe(|| drain(&shared.next, tasks, f, id)))
+        };
+        if outcome.is_err() {
+            cancel(&shared.next, tasks);
+        }
+        let mut st = shared.state();
+        if let Err(payload) = outcome {
+            if st.panic.is_none() {
+                st.panic = Some(payload);
+            }
+        }
         st.active -= 1;
         if st.active == 0 {
             shared.done.notify_one();
@@ -154,7 +311,7 @@ fn worker(shared: &Shared, id: usize) {
 
 impl Drop for ThreadPool {
     fn drop(&mut self) {
-        self.shared.state.lock().unwrap().shutdown = true;
+        self.shared.state().shutdown = true;
         self.shared.wake.notify_all();
         for w in self.workers.drain(..) {
             let _ = w.join();
@@ -245,6 +402,166 @@ mod tests {
                 assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 1));
             }
         }
+    }
+
+    /// Runs `body` on its own thread and fails (instead of hanging the test run) if it
+    /// does not finish within a generous bound.
+    fn within_seconds(secs: u64, body: impl FnOnce() + Send + 'static) {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            body();
+            let _ = tx.send(());
+        });
+        rx.recv_timeout(std::time::Duration::from_secs(secs))
+            .expect("the pool hung (or the test body panicked)");
+    }
+
+    /// Two tasks that each wait until both have started, so that task 0 runs on one
+    /// thread and task 1 on the other; then the one on `panicking_thread` panics and
+    /// the other sleeps before it records that it finished.
+    fn panic_on(panicking_thread: usize) {
+        let pool = ThreadPool::new(2);
+        let started = AtomicUsize::new(0);
+        let finished = AtomicUsize::new(0);
+        let result = catch_unwind(AssertUnwindSafe(|| {
+            pool.run(2, &|_, thread| {
+                started.fetch_add(1, Ordering::SeqCst);
+                let t0 = std::time::Instant::now();
+                while started.load(Ordering::SeqCst) < 2 {
+                    assert!(
+                        t0.elapsed().as_secs() < 10,
+                        "the other thread never started"
+                    );
+                    std::hint::spin_loop();
+                }
+                if thread == panicking_thread {
+                    panic!("task on thread {thread} fails on purpose");
+                }
+                std::thread::sleep(std::time::Duration::from_millis(50));
+                finished.fetch_add(1, Ordering::SeqCst);
+            });
+        }));
+        let payload = result.expect_err("the task's panic reaches the caller");
+        let msg = payload
+            .downcast_ref::<String>()
+            .cloned()
+            .unwrap_or_default();
+        assert!(msg.contains("fails on purpose"), "payload: {msg:?}");
+        // `run` returned only after the other thread had left the closure.
+        assert_eq!(finished.load(Ordering::SeqCst), 1);
+        // The pool is still usable, on both threads.
+        let hits: Vec<AtomicUsize> = (0..64).map(|_| AtomicUsize::new(0)).collect();
+        pool.run(64, &|t, _| {
+            hits[t].fetch_add(1, Ordering::Relaxed);
+        });
+        assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 1));
+    }
+
+    #[test]
+    fn a_panic_on_a_worker_reaches_the_caller_after_all_threads_leave() {
+        within_seconds(60, || panic_on(1));
+    }
+
+    #[test]
+    fn a_panic_on_the_caller_waits_for_the_workers() {
+        within_seconds(60, || panic_on(0));
+    }
+
+    #[test]
+    fn a_panic_skips_the_remaining_tasks() {
+        within_seconds(60, || {
+            let pool = ThreadPool::new(3);
+            let ran = AtomicUsize::new(0);
+            let r = catch_unwind(AssertUnwindSafe(|| {
+                pool.run(100_000, &|t, _| {
+                    ran.fetch_add(1, Ordering::Relaxed);
+                    if t == 10 {
+                        panic!("stop");
+                    }
+                    std::thread::sleep(std::time::Duration::from_micros(20));
+                });
+            }));
+            assert!(r.is_err());
+            assert!(ran.load(Ordering::Relaxed) < 100_000);
+        });
+    }
+
+    #[test]
+    fn a_single_thread_pool_propagates_panics() {
+        let pool = ThreadPool::new(1);
+        let r = catch_unwind(AssertUnwindSafe(|| pool.run(3, &|t, _| assert!(t < 2))));
+        assert!(r.is_err());
+        let n = AtomicUsize::new(0);
+        pool.run(3, &|_, _| {
+            n.fetch_add(1, Ordering::Relaxed);
+        });
+        assert_eq!(n.load(Ordering::Relaxed), 3);
+    }
+
+    #[test]
+    fn a_nested_run_is_a_panic_not_a_deadlock() {
+        within_seconds(60, || {
+            for threads in [1, 2] {
+                let pool = ThreadPool::new(threads);
+                let r = catch_unwind(AssertUnwindSafe(|| {
+                    pool.run(4, &|_, _| pool.run(2, &|_, _| {}));
+                }));
+                let payload = r.expect_err("nested run must panic");
+                let msg = payload.downcast_ref::<&str>().copied().unwrap_or_default();
+                assert!(
+                    msg.contains("inside one of the same pool's tasks"),
+                    "{msg:?}"
+                );
+                // Another pool inside a task is fine.
+                let inner = ThreadPool::new(2);
+                let n = AtomicUsize::new(0);
+                pool.run(2, &|_, _| {
+                    inner.run(3, &|_, _| {
+                        n.fetch_add(1, Ordering::Relaxed);
+                    })
+                });
+                assert_eq!(n.load(Ordering::Relaxed), 6);
+            }
+        });
+    }
+
+    #[test]
+    fn concurrent_runs_from_two_threads_never_share_a_thread_index() {
+        within_seconds(120, || {
+            let pool = Arc::new(ThreadPool::new(2));
+            let busy: Arc<[AtomicUsize; 2]> = Arc::new([AtomicUsize::new(0), AtomicUsize::new(0)]);
+            let callers: Vec<_> = (0..2)
+                .map(|_| {
+                    let (pool, busy) = (Arc::clone(&pool), Arc::clone(&busy));
+                    std::thread::spawn(move || {
+                        let mut total = 0usize;
+                        for _ in 0..200 {
+                            let count = AtomicUsize::new(0);
+                            pool.run(16, &|_, th| {
+                                assert_eq!(busy[th].fetch_add(1, Ordering::SeqCst), 0);
+                                count.fetch_add(1, Ordering::Relaxed);
+                                busy[th].fetch_sub(1, Ordering::SeqCst);
+                            });
+                            total += count.load(Ordering::Relaxed);
+                        }
+                        total
+                    })
+                })
+                .collect();
+            for c in callers {
+                assert_eq!(c.join().expect("caller thread"), 200 * 16);
+            }
+        });
+    }
+
+    #[test]
+    fn thread_counts_are_bounded() {
+        assert!(matches!(
+            ThreadPool::try_new(MAX_THREADS + 1),
+            Err(PoolError::ThreadCount { .. })
+        ));
+        assert!(ThreadPool::try_new(usize::MAX).is_err());
+        assert_eq!(ThreadPool::try_new(0).unwrap().threads(), 1);
     }
 
     #[test]

@@ -7,6 +7,7 @@ use crate::error::{Error, InputError};
 use crate::kernels::activation::fast_tanh;
 use crate::kernels::linear::too_wide;
 use crate::kernels::{copy_row, Activation, MatmulPrecision, TILE};
+use crate::limits::check_positions;
 use crate::neighbors::KnnGrid;
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::rng::{sample_without_replacement, SplitMix64};
@@ -165,7 +166,7 @@ impl Runtime {
         Ok(Runtime {
             network,
             head,
-            pool: ThreadPool::new(threads),
+            pool: ThreadPool::try_new(threads)?,
             capacity,
             scratch: PerThread::new(threads.max(1), || {
                 Scratch::new(floats, k * super::neighbor_attender::ANCHOR_TILE)
@@ -360,12 +361,12 @@ impl Runtime {
         check_len("x_prev", input.x_prev.len(), n)?;
         check_len("f_prev", input.f_prev.len(), n * f)?;
         check_len("f_last", input.f_last.len(), n * f)?;
-        check_finite_points("x_prev", input.x_prev)?;
-        check_finite_points("x_last", input.x_last)?;
+        check_positions("x_prev", input.x_prev)?;
+        check_positions("x_last", input.x_last)?;
         check_finite("f_prev", input.f_prev, f)?;
         check_finite("f_last", input.f_last, f)?;
         for s in input.skeletons {
-            check_finite_points("skeleton", s)?;
+            check_positions("skeleton", s)?;
         }
         Ok(n)
     }
@@ -833,10 +834,6 @@ fn check_len(what: &'static str, found: usize, expected: usize) -> Result<(), In
         });
     }
     Ok(())
-}
-
-fn check_finite_points(what: &'static str, pts: &[[f32; 3]]) -> Result<(), InputError> {
-    check_finite(what, pts.as_flattened(), 3)
 }
 
 fn check_finite(what: &'static str, v: &[f32], width: usize) -> Result<(), InputError> {

@@ -86,20 +86,23 @@ impl SamplePlacement {
         }
         let mut lo = [i64::MAX; 3];
         let mut hi = [i64::MIN; 3];
-        for (i, p) in points.iter().enumerate() {
-            if !p.iter().all(|v| v.is_finite()) {
-                return Err(InputError::NonFinite {
-                    what: "render positions",
-                    index: i,
-                });
-            }
+        // Bounded coordinates keep every cell index (and `lo − 1` below) in range.
+        crate::limits::check_positions("render positions", points)?;
+        for p in points {
             let c = self.cell_of(*p);
             for a in 0..3 {
                 lo[a] = lo[a].min(c[a]);
                 hi[a] = hi[a].max(c[a]);
             }
         }
-        let dims: [usize; 3] = std::array::from_fn(|a| (hi[a] - lo[a] + 3) as usize);
+        // Checked: cell indices of far-away points saturate near i64::MAX.
+        let span = |a: usize| {
+            hi[a]
+                .checked_sub(lo[a])
+                .and_then(|s| s.checked_add(3))
+                .and_then(|s| usize::try_from(s).ok())
+        };
+        let dims: [usize; 3] = std::array::from_fn(|a| span(a).unwrap_or(usize::MAX));
         let cells = dims.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d));
         if cells.is_none_or(|c| c > self.max_cells) {
             return Err(InputError::GridTooLarge {
