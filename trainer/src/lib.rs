@@ -13,6 +13,7 @@ pub mod gnn;
 pub mod gradcheck;
 pub mod knn;
 pub mod model;
+pub mod native;
 pub mod nn;
 pub mod optim;
 pub mod params;

@@ -80,6 +80,19 @@ impl FeatureMap {
         (self.w + 2) * self.cs
     }
 
+    /// The padded `(h+2)×(w+2)` pixels of the current size, `stride()` floats each,
+    /// ring included (for training passes that treat the map as a matrix of pixel
+    /// rows: a 3×3 tap is then a constant row offset).
+    pub fn padded_data(&self) -> &[f32] {
+        &self.data[..(self.h + 2) * self.pitch()]
+    }
+
+    /// As [`FeatureMap::padded_data`], writable; callers keep the ring at zero.
+    pub fn padded_data_mut(&mut self) -> &mut [f32] {
+        let n = (self.h + 2) * self.pitch();
+        &mut self.data[..n]
+    }
+
     /// Offset of interior pixel (y, x).
     #[inline]
     fn offset(&self, y: usize, x: usize) -> usize {

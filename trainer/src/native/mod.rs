@@ -1,0 +1,12 @@
+//! The native training engine: layers whose forward runs the runtime's own kernels and
+//! whose backward is written by hand, joined to the candle graph at tensor boundaries
+//! (a native layer's output enters candle as a leaf; after candle's backward, the
+//! leaf's gradient drives the native backward). Today: the encoder U-Net (the part of
+//! a snippet candle spent most of its time on, in its conv backward). Dynamics and
+//! renderer still run in candle.
+
+pub mod encode;
+pub mod unet;
+
+pub use encode::NativeEncoder;
+pub use unet::{GradMaps, ImageTape, NativeUnet, UnetGrads};
