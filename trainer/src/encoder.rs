@@ -19,8 +19,17 @@ fn conv(p: &Params, prefix: &str, x: &Tensor, padding: usize) -> Result<Tensor> 
 }
 
 fn block(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
-    let h = conv(p, &format!("{prefix}.conv0"), x, 1)?.relu()?;
-    conv(p, &format!("{prefix}.conv1"), &h, 1)?.relu()
+    let h = relu(&conv(p, &format!("{prefix}.conv0"), x, 1)?)?;
+    relu(&conv(p, &format!("{prefix}.conv1"), &h, 1)?)
+}
+
+/// ReLU with derivative 0 at 0 (PyTorch's convention, and the native engine's):
+/// `x · [x > 0]` with the mask a constant. candle's `relu` passes the gradient at 0,
+/// which matters here: He init sets the conv biases to 0, so a window of zero inputs
+/// gives a pre-activation of exactly 0.
+pub fn relu(x: &Tensor) -> Result<Tensor> {
+    let mask = x.gt(0.0)?.to_dtype(x.dtype())?;
+    x * mask
 }
 
 /// 2×2 max pooling, stride 2, with the gradient split evenly among tied maxima.

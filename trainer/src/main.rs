@@ -11,7 +11,7 @@ use hdvpd_trainer::checkpoint::Checkpoint;
 use hdvpd_trainer::dynamics::{dynamics_step, points_of, StepPlan};
 use hdvpd_trainer::eval::evaluate_snippet;
 use hdvpd_trainer::model::{encode_step, render_loss, rollout, snippet_loss};
-use hdvpd_trainer::train::{RunConfig, Trainer};
+use hdvpd_trainer::train::{Engine, RunConfig, Trainer};
 use hdvpd_trainer::{Params, TrainError};
 
 #[derive(Parser)]
@@ -35,6 +35,9 @@ enum Cmd {
         /// No progress bar (the JSONL log is still written).
         #[arg(long)]
         quiet: bool,
+        /// Overrides the run file's engine.
+        #[arg(long, value_enum)]
+        engine: Option<Engine>,
     },
     /// PSNR/SSIM per timestep vs the static baseline on snippets of the run's data
     /// source (indices from --first), written as JSONL to stdout.
@@ -70,12 +73,21 @@ enum Cmd {
         #[arg(short, long)]
         output: PathBuf,
     },
-    /// Times the forward and backward pass of one snippet with the run's settings.
+    /// Times optimizer steps with the run's settings (batch, K, rays, particles) and
+    /// prints one JSON line: engine, sizes, step time (median and min over the steps
+    /// after a warm-up step), snippets/s, peak RSS. `--stages` instead prints the
+    /// candle forward's stage split of one snippet.
     Bench {
         #[arg(long)]
         config: PathBuf,
+        /// Timed optimizer steps (after one warm-up step).
         #[arg(long, default_value_t = 3)]
         reps: usize,
+        /// Overrides the run file's engine.
+        #[arg(long, value_enum)]
+        engine: Option<Engine>,
+        #[arg(long)]
+        stages: bool,
     },
 }
 
@@ -85,8 +97,12 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             config,
             resume,
             quiet,
+            engine,
         } => {
-            let run = RunConfig::load(&config)?;
+            let mut run = RunConfig::load(&config)?;
+            if let Some(e) = engine {
+                run.engine = e;
+            }
             let mut t = match resume {
                 Some(ck) => Trainer::resume(run, &ck)?,
                 None => Trainer::new(run)?,
@@ -170,7 +186,53 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             eprintln!("wrote {}", output.display());
             Ok(())
         }
-        Cmd::Bench { config, reps } => {
+        Cmd::Bench {
+            config,
+            reps,
+            engine,
+            stages: false,
+        } => {
+            let mut run = RunConfig::load(&config)?;
+            if let Some(e) = engine {
+                run.engine = e;
+            }
+            let (h, w) = {
+                let sn = run.source()?.get(0)?;
+                (sn.frames[0][0].height, sn.frames[0][0].width)
+            };
+            let mut t = Trainer::new(run)?;
+            t.train_step()?; // warm-up
+            let mut ms: Vec<f64> = (0..reps.max(1))
+                .map(|_| t.train_step().map(|l| l.seconds * 1e3))
+                .collect::<hdvpd_trainer::Result<_>>()?;
+            ms.sort_by(f64::total_cmp);
+            let r = &t.run;
+            let p50 = ms[ms.len() / 2];
+            println!(
+                "{}",
+                serde_json::json!({
+                    "engine": format!("{:?}", r.engine).to_lowercase(),
+                    "particles": t.params.config().particles,
+                    "batch": r.batch,
+                    "predicted": r.predicted,
+                    "rays": r.rays,
+                    "height": h,
+                    "width": w,
+                    "steps_timed": ms.len(),
+                    "step_ms_p50": p50,
+                    "step_ms_min": ms[0],
+                    "snippets_per_s": r.batch as f64 / (p50 / 1e3),
+                    "peak_rss_mb": peak_rss_mb(),
+                })
+            );
+            Ok(())
+        }
+        Cmd::Bench {
+            config,
+            reps,
+            engine: _,
+            stages: true,
+        } => {
             let run = RunConfig::load(&config)?;
             let c = run.model.resolve()?;
             let p = Params::init_for_training(&c, run.seed, candle_core::DType::F32)?;
@@ -233,6 +295,14 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             Ok(())
         }
     }
+}
+
+/// The process's peak resident set (VmHWM), in MB; None where /proc is missing.
+fn peak_rss_mb() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
 }
 
 /// Per camera three rows (ground truth, model, static), one column per timestep.

@@ -55,14 +55,7 @@ pub fn sample_rays(
 
 /// Encodes timestep `t` of a snippet with the seed rule of the trainer.
 pub fn encode_step(p: &Params, sn: &Snippet, t: usize, seed: u64) -> Result<SceneState> {
-    let c = p.config();
-    let plan = EncodePlan::build(
-        c,
-        &sn.frames[t],
-        c.particles,
-        sub_seed(seed, &format!("encode{t}")),
-    )
-    .map_err(input_err)?;
+    let plan = encode_plan(p, sn, t, seed)?;
     encode(p, &sn.frames[t], &plan)
 }
 
@@ -208,9 +201,38 @@ pub fn snippet_loss_planned(
     jitter: bool,
     plans: &mut Plans,
 ) -> Result<SnippetLoss> {
-    let steps = 2 + predicted;
     let s0 = encode_step(p, sn, 0, seed)?;
     let s1 = encode_step(p, sn, 1, seed)?;
+    snippet_loss_from_states(p, sn, predicted, rays, seed, jitter, plans, s0, s1)
+}
+
+/// The plan of [`encode_step`]: which pixels of timestep `t` become particles.
+pub fn encode_plan(p: &Params, sn: &Snippet, t: usize, seed: u64) -> Result<EncodePlan> {
+    let c = p.config();
+    EncodePlan::build(
+        c,
+        &sn.frames[t],
+        c.particles,
+        sub_seed(seed, &format!("encode{t}")),
+    )
+    .map_err(input_err)
+}
+
+/// [`snippet_loss_planned`] from the two encoded input states (encoded elsewhere, e.g.
+/// by the native engine from [`encode_plan`]'s plans).
+#[allow(clippy::too_many_arguments)]
+pub fn snippet_loss_from_states(
+    p: &Params,
+    sn: &Snippet,
+    predicted: usize,
+    rays: usize,
+    seed: u64,
+    jitter: bool,
+    plans: &mut Plans,
+    s0: SceneState,
+    s1: SceneState,
+) -> Result<SnippetLoss> {
+    let steps = 2 + predicted;
     let kin: Vec<Vec<[f32; 3]>> = (2..steps).map(|t| sn.kinematic_points(t)).collect();
     let states = rollout_planned(p, s0, s1, &kin, sub_seed(seed, "rollout"), plans)?;
     render_loss_planned(p, &states, &sn.frames[..steps], rays, seed, jitter, plans)

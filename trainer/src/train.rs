@@ -16,7 +16,8 @@ use crate::checkpoint::{self, Checkpoint};
 use crate::data::{synthetic_snippet, Snippet, SnippetSource};
 use crate::episodes::EpisodeSource;
 use crate::error::{Result, TrainError};
-use crate::model::snippet_loss;
+use crate::model::{encode_plan, snippet_loss, snippet_loss_from_states, Plans};
+use crate::native::NativeEncoder;
 use crate::optim::{clip_global_norm, AdamW, Schedule};
 use crate::params::Params;
 
@@ -144,8 +145,24 @@ pub struct RunConfig {
     /// 2 threads were no faster and used twice the memory).
     #[serde(default = "default_threads")]
     pub threads: usize,
+    /// How the gradients are computed (docs: trainer/README.md).
+    #[serde(default)]
+    pub engine: Engine,
     pub model: ModelChoice,
     pub data: DataChoice,
+}
+
+/// The training engine.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Engine {
+    /// The encoder U-Net on the runtime's kernels with a hand-written backward
+    /// (`native/`); dynamics and renderer in candle. Same gradients as `candle`
+    /// (tests/native_unet.rs).
+    #[default]
+    Native,
+    /// Everything in candle's autodiff (the reference).
+    Candle,
 }
 
 fn default_batch() -> usize {
@@ -237,14 +254,56 @@ struct SnippetGrads {
     grads: Vec<(String, Tensor)>,
 }
 
-fn snippet_grads(params: &Params, r: &RunConfig, sn: &Snippet, seed: u64) -> Result<SnippetGrads> {
-    let out = snippet_loss(params, sn, r.predicted, r.rays, seed, true)?;
+fn snippet_grads(
+    params: &Params,
+    r: &RunConfig,
+    sn: &Snippet,
+    seed: u64,
+    native_threads: usize,
+) -> Result<SnippetGrads> {
+    let mut native = match r.engine {
+        Engine::Native => Some(NativeEncoder::new(params, native_threads)?),
+        Engine::Candle => None,
+    };
+    let out = match native.as_mut() {
+        Some(enc) => {
+            let mut encode = |t| -> Result<_> {
+                let plan = encode_plan(params, sn, t, seed)?;
+                enc.encode(&sn.frames[t], &plan)
+            };
+            let (s0, s1) = (encode(0)?, encode(1)?);
+            let mut plans = Plans::default();
+            snippet_loss_from_states(
+                params,
+                sn,
+                r.predicted,
+                r.rays,
+                seed,
+                true,
+                &mut plans,
+                s0,
+                s1,
+            )?
+        }
+        None => snippet_loss(params, sn, r.predicted, r.rays, seed, true)?,
+    };
     let scaled = (out.loss / r.batch as f64)?;
     let loss = scaled.to_scalar::<f32>()? as f64;
     let g = scaled.backward()?;
     let mut grads = Vec::new();
+    let mut encoder_grads = match native.as_mut() {
+        Some(enc) => {
+            let ug = enc.backward(&g)?;
+            enc.grad_tensors(&ug)?
+                .into_iter()
+                .collect::<HashMap<_, _>>()
+        }
+        None => HashMap::new(),
+    };
     for n in params.names() {
-        if let Some(gi) = g.get(params.get(n)?) {
+        if let Some(gi) = encoder_grads.remove(n) {
+            grads.push((n.clone(), gi));
+        } else if let Some(gi) = g.get(params.get(n)?) {
             // see AdamW::step: no graph may outlive the step
             grads.push((n.clone(), gi.detach()));
         }
@@ -322,6 +381,9 @@ impl Trainer {
             0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
             n => n,
         };
+        // The native engine's pool: the cores left to each concurrent snippet.
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let native_threads = (cores / threads.clamp(1, r.batch.max(1))).max(1);
         let mut grads: HashMap<String, Tensor> = HashMap::new();
         let mut loss_sum = 0.0;
         let mut per_step = vec![0.0; 2 + r.predicted];
@@ -331,7 +393,7 @@ impl Trainer {
                     .iter()
                     .map(|(sn, seed)| {
                         let params = &self.params;
-                        scope.spawn(move || snippet_grads(params, r, sn, *seed))
+                        scope.spawn(move || snippet_grads(params, r, sn, *seed, native_threads))
                     })
                     .collect();
                 handles

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use hdvpd_runtime::Variant;
 use hdvpd_trainer::checkpoint::Checkpoint;
 use hdvpd_trainer::optim::Schedule;
-use hdvpd_trainer::train::{DataChoice, ModelChoice, RunConfig, Trainer};
+use hdvpd_trainer::train::{DataChoice, Engine, ModelChoice, RunConfig, Trainer};
 
 fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
     let dir = std::env::temp_dir().join(format!("hdvpd-trainer-test-{tag}-{}", std::process::id()));
@@ -40,6 +40,7 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
         grad_clip: 1.0,
         checkpoint_every: every,
         threads: 1,
+        engine: Engine::default(),
         model: ModelChoice {
             preset: "small".into(),
             variant: "interlacer".into(),
@@ -162,5 +163,46 @@ fn parallel_snippets_give_the_same_step_as_sequential() {
         );
         assert_eq!(a.grad_norm.to_bits(), b.grad_norm.to_bits());
     }
+    std::fs::remove_dir_all(&run.out_dir).ok();
+}
+
+/// The native engine (U-Net on the runtime's kernels, hand-written backward) and the
+/// candle reference train the same model: from the same init and data, the losses of
+/// a short run agree within f32 noise at every step (they differ only in rounding:
+/// Winograd vs candle's convolutions, summation order).
+#[test]
+fn native_and_candle_engines_follow_the_same_loss_curve() {
+    let mut run = run_config("engines", 12, 1000, 3e-3);
+    run.batch = 2;
+    run.data = DataChoice::Synthetic {
+        count: 4,
+        width: 32,
+        height: 24,
+        push: 0.01,
+    };
+    run.engine = Engine::Candle;
+    let mut candle = Trainer::new(run.clone()).unwrap();
+    run.engine = Engine::Native;
+    let mut native = Trainer::new(run.clone()).unwrap();
+    let mut worst: f64 = 0.0;
+    for step in 0..12 {
+        let (a, b) = (candle.train_step().unwrap(), native.train_step().unwrap());
+        let rel = (a.loss - b.loss).abs() / a.loss;
+        let rel_g = (a.grad_norm - b.grad_norm).abs() / a.grad_norm;
+        worst = worst.max(rel);
+        assert!(
+            rel < 1e-3,
+            "step {step}: loss {} (candle) vs {} (native)",
+            a.loss,
+            b.loss
+        );
+        assert!(
+            rel_g < 1e-2,
+            "step {step}: grad norm {} vs {}",
+            a.grad_norm,
+            b.grad_norm
+        );
+    }
+    eprintln!("engines: worst relative loss difference over 12 steps {worst:.2e}");
     std::fs::remove_dir_all(&run.out_dir).ok();
 }

@@ -61,6 +61,19 @@ impl NativeEncoder {
     /// leaf (gradients are taken by [`NativeEncoder::backward`]).
     pub fn encode(&mut self, frames: &[CameraFrame], plan: &EncodePlan) -> Result<SceneState> {
         let mut tapes = Vec::with_capacity(frames.len());
+        for (i, fr) in frames.iter().enumerate() {
+            if !(fr.height.is_multiple_of(8) && fr.width.is_multiple_of(8))
+                || fr.height == 0
+                || fr.rgb.len() != fr.height * fr.width * 3
+            {
+                return Err(TrainError::Data(format!(
+                    "camera {i}: a {}×{} image with {} RGB bytes (the U-Net needs sides divisible by 8 and 3 bytes per pixel)",
+                    fr.width,
+                    fr.height,
+                    fr.rgb.len()
+                )));
+            }
+        }
         for fr in frames {
             let mut tape = ImageTape::new(&self.config, fr.height, fr.width);
             self.unet

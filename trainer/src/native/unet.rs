@@ -77,7 +77,7 @@ impl Conv {
         input: &FeatureMap,
         out: Output<'_>,
     ) {
-        let even = input.height() % 2 == 0 && input.width() % 2 == 0;
+        let even = input.height().is_multiple_of(2) && input.width().is_multiple_of(2);
         match &self.winograd {
             Some(w) if even => w.run(pool, scratch, input, out),
             _ => self.direct.run(pool, input, out),
@@ -243,7 +243,7 @@ impl NativeUnet {
 
     /// The forward pass of an `h × w` row-major RGB image into `tape`.
     pub fn forward(&self, pool: &ThreadPool, rgb: &[u8], h: usize, w: usize, t: &mut ImageTape) {
-        assert!(h % 8 == 0 && w % 8 == 0 && rgb.len() == h * w * 3);
+        assert!(h.is_multiple_of(8) && w.is_multiple_of(8) && rgb.len() == h * w * 3);
         assert!(
             pool.threads() <= self.threads,
             "pool larger than the scratch"
