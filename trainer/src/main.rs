@@ -339,6 +339,14 @@ fn write_strip(
 }
 
 fn main() -> ExitCode {
+    // candle's CPU ops run on a pool whose idle workers spin; on 2 cores (loaded by
+    // anything else) the spinning costs more than the parallelism gains. The trainer
+    // parallelizes over the snippets of a batch instead (`threads` in the run file)
+    // and the native engine has its own pool. Measured in trainer/README.md. Set
+    // before the first candle op and before any thread exists.
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -69,6 +69,8 @@ pub struct Plans {
     pub renders: Vec<RenderPlan>,
     /// Reuse the stored plans instead of building new ones.
     pub frozen: bool,
+    /// Render with the native kernel-features op (`native::render_features`).
+    pub native_render: bool,
 }
 
 /// Rolls the dynamics from two states over the kinematic points of each predicted
@@ -167,6 +169,8 @@ pub fn render_loss_planned(
                 p.dtype(),
             )
             .map_err(input_err)?;
+            let mut plan = plan;
+            plan.native = plans.native_render;
             plans.renders.push(plan);
         }
         let rgb = render(p, s, &plans.renders[t])?;

@@ -11,6 +11,7 @@ use hdvpd_runtime::{InputError, ModelConfig};
 
 use crate::dynamics::SceneState;
 use crate::knn::grid;
+use crate::native::render_features::KernelFeatures;
 use crate::nn::{linear, safe_norm, sigmoid, softplus};
 use crate::params::Params;
 
@@ -103,6 +104,8 @@ pub struct RenderPlan {
     pub ray_index: Tensor,
     pub sample_t: Vec<f32>,
     pub k: usize,
+    /// Kernel features by the native fused op (f32) instead of candle's graph.
+    pub native: bool,
 }
 
 impl RenderPlan {
@@ -158,6 +161,7 @@ impl RenderPlan {
             ray_index: u(ray_i),
             sample_t: ts,
             k,
+            native: false,
         })
     }
 }
@@ -170,6 +174,23 @@ pub fn sample_features(
 ) -> Result<(Tensor, Tensor)> {
     let c = p.config();
     let (q, k, fd) = (plan.samples, plan.k, c.feature_dim);
+    if plan.native && p.dtype() == DType::F32 {
+        let positions = plan.sample_pos.to_vec2::<f32>()?;
+        let op = KernelFeatures {
+            kernels: c.renderer.kernels.clone(),
+            neighbors: plan.neighbors.to_vec1()?,
+            positions: positions.iter().map(|r| [r[0], r[1], r[2]]).collect(),
+            k,
+        };
+        let out = state
+            .x
+            .contiguous()?
+            .apply_op2(&state.f.contiguous()?, op)?;
+        let width = c.renderer.kernels.len() * (fd + 1);
+        let feats = out.narrow(1, 0, width)?;
+        let total = out.narrow(1, width, 1)?;
+        return Ok((Tensor::cat(&[&feats, &plan.sample_dir], 1)?, total));
+    }
     let xj = state
         .x
         .index_select(&plan.neighbors, 0)?

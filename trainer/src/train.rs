@@ -139,10 +139,12 @@ pub struct RunConfig {
     pub grad_clip: f64,
     #[serde(default = "default_every")]
     pub checkpoint_every: u64,
-    /// Snippets of a batch computed at once, one thread each (0 = one per core).
-    /// The gradients are summed in batch order, so the result does not depend on it.
-    /// Default 1: candle's CPU kernels already use every core (measured on 2 cores:
-    /// 2 threads were no faster and used twice the memory).
+    /// Snippets of a batch computed at once, one thread each (0 = one per core, the
+    /// default). The gradients are summed in batch order, so the result does not
+    /// depend on it. `hdvpd-train` runs candle's ops single-threaded (unless
+    /// CANDLE_NUM_THREADS says otherwise): on 2 loaded cores, 2 snippet threads with
+    /// single-threaded candle took 3.9 s per step where 1 thread over candle's
+    /// spinning pool took 12 s (trainer/README.md).
     #[serde(default = "default_threads")]
     pub threads: usize,
     /// How the gradients are computed (docs: trainer/README.md).
@@ -181,7 +183,7 @@ fn default_clip() -> f64 {
     0.01
 }
 fn default_threads() -> usize {
-    1
+    0
 }
 fn default_every() -> u64 {
     500
@@ -272,7 +274,10 @@ fn snippet_grads(
                 enc.encode(&sn.frames[t], &plan)
             };
             let (s0, s1) = (encode(0)?, encode(1)?);
-            let mut plans = Plans::default();
+            let mut plans = Plans {
+                native_render: true,
+                ..Plans::default()
+            };
             snippet_loss_from_states(
                 params,
                 sn,

@@ -2,10 +2,12 @@
 //! whose backward is written by hand, joined to the candle graph at tensor boundaries
 //! (a native layer's output enters candle as a leaf; after candle's backward, the
 //! leaf's gradient drives the native backward). Today: the encoder U-Net (the part of
-//! a snippet candle spent most of its time on, in its conv backward). Dynamics and
-//! renderer still run in candle.
+//! a snippet candle spent most of its time on, in its conv backward) and the
+//! renderer's kernel features (a fused candle op). Dynamics, the NeRF MLP and
+//! compositing still run in candle.
 
 pub mod encode;
+pub mod render_features;
 pub mod unet;
 
 pub use encode::NativeEncoder;

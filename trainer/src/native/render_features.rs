@@ -1,0 +1,195 @@
+//! The renderer's per-sample kernel features as one fused candle op with a
+//! hand-written backward (the candle graph materialized `[Q, k, F]` tensors per kernel
+//! and op: ~67 MB each at 32768 samples × 16 neighbours × F 32).
+//!
+//! For sample q with position p_q and neighbours j (k of them), and kernels
+//! m = (r_m, b_m):
+//!   d_j = √(‖p_q − x_j‖² + ε²) − ε (ε = 1e-6, the trainer's safe norm),
+//!   w_jm = exp(−((d_j − r_m)/b_m)²),  s_m = Σ_j w_jm,  A_m = Σ_j w_jm f_j,
+//!   g_m = A_m / (s_m + 1e-6);
+//! output row `⊕_m (g_m ⊕ log(1 + s_m)) ⊕ Σ_m s_m` (the direction is appended by the
+//! caller). Backward, with upstream G_g, G_l, G_t:
+//!   ∂L/∂s_m = −(G_g·g_m)/(s_m + 1e-6) + G_l/(1 + s_m) + G_t,
+//!   ∂L/∂w_jm = (G_g·f_j)/(s_m + 1e-6) + ∂L/∂s_m,
+//!   ∂L/∂f_j += Σ_m w_jm G_g/(s_m + 1e-6),
+//!   ∂L/∂x_j −= Σ_m ∂L/∂w_jm · w_jm · (−2(d_j − r_m)/b_m²) · (p_q − x_j)/√(‖·‖² + ε²).
+//! The scatter to x and f runs in sample order on one thread (deterministic bits).
+//!
+//! This is the trainer's arithmetic (safe norm, exact exp), not the runtime's
+//! `render::features` (exact norm, fast exp): the derivative of the norm at a
+//! coincident particle needs the safe form; the two agree to ~1e-6 (render parity test).
+
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+
+const EPS: f32 = 1e-6;
+
+/// The op over one render plan: `(x [N,3], f [N,F]) → [Q, M·(F+1) + 1]`.
+pub struct KernelFeatures {
+    pub kernels: Vec<[f32; 2]>,
+    /// `Q·k` particle indices, sample after sample.
+    pub neighbors: Vec<u32>,
+    /// `Q` sample positions.
+    pub positions: Vec<[f32; 3]>,
+    pub k: usize,
+}
+
+impl KernelFeatures {
+    fn width(&self, f: usize) -> usize {
+        self.kernels.len() * (f + 1) + 1
+    }
+
+    /// Forward of sample q into `out` (width floats); `w` gets `k·M` kernel weights,
+    /// `d` the k distances; returns s_m.
+    #[allow(clippy::too_many_arguments)]
+    fn sample(
+        &self,
+        q: usize,
+        x: &[f32],
+        feats: &[f32],
+        f: usize,
+        out: &mut [f32],
+        w: &mut [f32],
+        d: &mut [f32],
+    ) -> [f32; 8] {
+        let m_count = self.kernels.len();
+        let p = self.positions[q];
+        let nb = &self.neighbors[q * self.k..(q + 1) * self.k];
+        out.fill(0.0);
+        let mut s = [0.0f32; 8];
+        for (j, &i) in nb.iter().enumerate() {
+            let i = i as usize;
+            let v = [p[0] - x[3 * i], p[1] - x[3 * i + 1], p[2] - x[3 * i + 2]];
+            let dist = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + EPS * EPS).sqrt() - EPS;
+            d[j] = dist;
+            let fj = &feats[i * f..(i + 1) * f];
+            for (m, kr) in self.kernels.iter().enumerate() {
+                let z = (dist - kr[0]) / kr[1];
+                let wt = (-(z * z)).exp();
+                w[j * m_count + m] = wt;
+                s[m] += wt;
+                for (a, &fv) in out[m * (f + 1)..m * (f + 1) + f].iter_mut().zip(fj) {
+                    *a += wt * fv;
+                }
+            }
+        }
+        let mut total = 0.0;
+        for m in 0..m_count {
+            let inv = 1.0 / (s[m] + 1e-6);
+            let row = &mut out[m * (f + 1)..(m + 1) * (f + 1)];
+            for g in row[..f].iter_mut() {
+                *g *= inv;
+            }
+            row[f] = s[m].ln_1p();
+            total += s[m];
+        }
+        out[m_count * (f + 1)] = total;
+        s
+    }
+}
+
+fn f32_data<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        candle_core::bail!("kernel features: f32 tensors only")
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("kernel features: contiguous tensors only"),
+    }
+}
+
+impl CustomOp2 for KernelFeatures {
+    fn name(&self) -> &'static str {
+        "kernel-features"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, feats) = (f32_data(s1, l1)?, f32_data(s2, l2)?);
+        let (n, f) = l2.shape().dims2()?;
+        if l1.shape().dims2()? != (n, 3) || self.kernels.len() > 8 {
+            candle_core::bail!("kernel features: x must be [N,3] beside f [N,F], ≤ 8 kernels");
+        }
+        if self.neighbors.iter().any(|&i| i as usize >= n)
+            || self.neighbors.len() != self.positions.len() * self.k
+        {
+            candle_core::bail!("kernel features: neighbour index out of range");
+        }
+        let q = self.positions.len();
+        let width = self.width(f);
+        let mut out = vec![0.0f32; q * width];
+        let mut w = vec![0.0f32; self.k * self.kernels.len()];
+        let mut d = vec![0.0f32; self.k];
+        for (qi, row) in out.chunks_mut(width).enumerate() {
+            self.sample(qi, x, feats, f, row, &mut w, &mut d);
+        }
+        Ok((CpuStorage::F32(out), Shape::from((q, width))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        feats: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (n, f) = feats.dims2()?;
+        let xv: Vec<f32> = x.flatten_all()?.to_vec1()?;
+        let fv: Vec<f32> = feats.flatten_all()?.to_vec1()?;
+        let gv: Vec<f32> = grad.flatten_all()?.to_vec1()?;
+        let (m_count, k, width) = (self.kernels.len(), self.k, self.width(f));
+        let mut gx = vec![0.0f32; n * 3];
+        let mut gf = vec![0.0f32; n * f];
+        let mut w = vec![0.0f32; k * m_count];
+        let mut d = vec![0.0f32; k];
+        let mut row = vec![0.0f32; width];
+        for q in 0..self.positions.len() {
+            // Recompute the weights (cheaper than storing Q·k·M of them).
+            let sums = self.sample(q, &xv, &fv, f, &mut row, &mut w, &mut d);
+            let out = &row[..];
+            let g = &gv[q * width..(q + 1) * width];
+            let g_total = g[m_count * (f + 1)];
+            let mut inv = [0.0f32; 8];
+            let mut ds = [0.0f32; 8];
+            for m in 0..m_count {
+                let s = sums[m];
+                inv[m] = 1.0 / (s + 1e-6);
+                let gg = &g[m * (f + 1)..m * (f + 1) + f];
+                let gm = &out[m * (f + 1)..m * (f + 1) + f];
+                let dot: f32 = gg.iter().zip(gm).map(|(a, b)| a * b).sum();
+                ds[m] = -dot * inv[m] + g[m * (f + 1) + f] / (1.0 + s) + g_total;
+            }
+            let p = self.positions[q];
+            for (j, &i) in self.neighbors[q * k..(q + 1) * k].iter().enumerate() {
+                let i = i as usize;
+                let fj = &fv[i * f..(i + 1) * f];
+                let mut dd = 0.0f32; // ∂L/∂d_j
+                for (m, kr) in self.kernels.iter().enumerate() {
+                    let wt = w[j * m_count + m];
+                    let gg = &g[m * (f + 1)..m * (f + 1) + f];
+                    let dot: f32 = gg.iter().zip(fj).map(|(a, b)| a * b).sum();
+                    let dw = dot * inv[m] + ds[m];
+                    dd += dw * wt * (-2.0 * (d[j] - kr[0]) / (kr[1] * kr[1]));
+                    let scale = wt * inv[m];
+                    for (o, &gvv) in gf[i * f..(i + 1) * f].iter_mut().zip(gg) {
+                        *o += scale * gvv;
+                    }
+                }
+                let v = [p[0] - xv[3 * i], p[1] - xv[3 * i + 1], p[2] - xv[3 * i + 2]];
+                let norm = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + EPS * EPS).sqrt();
+                for a in 0..3 {
+                    gx[3 * i + a] -= dd * v[a] / norm;
+                }
+            }
+        }
+        let dev = x.device();
+        Ok((
+            Some(Tensor::from_vec(gx, (n, 3), dev)?),
+            Some(Tensor::from_vec(gf, (n, f), dev)?),
+        ))
+    }
+}
