@@ -16,6 +16,9 @@ use hdvpd_runtime::Weights;
 
 use crate::alloc_counter::allocations;
 
+/// Most timed steps per measurement.
+pub const MAX_STEPS: usize = 1_000_000;
+
 pub fn run(
     weights: &Path,
     particles: &[usize],
@@ -26,6 +29,22 @@ pub fn run(
 ) -> Result<(), Box<dyn std::error::Error>> {
     let w = Weights::load(weights)?;
     let c = w.config().clone();
+    if particles.is_empty() {
+        return Err("--particles: give at least one particle count".into());
+    }
+    for &n in particles {
+        if n < c.min_particles() || n > hdvpd_runtime::limits::MAX_PARTICLES {
+            return Err(format!(
+                "--particles {n}: need {}..={} particles",
+                c.min_particles(),
+                hdvpd_runtime::limits::MAX_PARTICLES
+            )
+            .into());
+        }
+    }
+    if steps == 0 {
+        return Err("--steps 0: need at least one timed step".into());
+    }
     let peak = matmul_peak_gflops(&ThreadPool::try_new(threads)?, 0.5);
     let variant = c.dynamics.variant.name();
     if !json {

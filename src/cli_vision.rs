@@ -8,6 +8,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+use hdvpd_runtime::atomic_file::{check_target, Prepared};
 use hdvpd_runtime::config::SKELETON_STEPS;
 use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, Skeleton, StepInput};
 use hdvpd_runtime::encode::bench::{bench_encode, synthetic_views, BenchRow};
@@ -16,9 +17,11 @@ use hdvpd_runtime::encode::files::{
 };
 use hdvpd_runtime::encode::{Camera, Encoder};
 use hdvpd_runtime::kernels::MatmulPrecision;
+use hdvpd_runtime::limits::{check_image_size, MAX_CAMERAS, MAX_PARTICLES};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::bench::{bench_render, encoded_scene};
-use hdvpd_runtime::render::{psnr, write_ply, Renderer, RgbImage, DEFAULT_GRID_CELLS};
+use hdvpd_runtime::render::image::prepare_ply;
+use hdvpd_runtime::render::{psnr, Renderer, RgbImage, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::tensor_file::{self, read_f32, MappedFile, TensorData, TensorOut};
 use hdvpd_runtime::Weights;
 
@@ -58,7 +61,8 @@ impl State {
     }
 }
 
-pub fn save_state(path: &Path, s: &State, feature_dim: usize) -> CliResult {
+/// A state file written and synced beside `path`, not yet renamed over it.
+pub fn prepare_state(path: &Path, s: &State, feature_dim: usize) -> CliResult<Prepared> {
     let flat: Vec<f32> = s.x.iter().flatten().copied().collect();
     let n = s.x.len();
     let tensors = vec![
@@ -73,7 +77,19 @@ pub fn save_state(path: &Path, s: &State, feature_dim: usize) -> CliResult {
             data: TensorData::F32(&s.f),
         },
     ];
-    tensor_file::write_tensors(path, &tensors, &HashMap::new())?;
+    Ok(tensor_file::prepare_tensors(
+        path,
+        &tensors,
+        &HashMap::new(),
+    )?)
+}
+
+/// Refuses a particle count outside `min..=MAX_PARTICLES` before anything is
+/// allocated or written.
+pub fn check_particles(n: usize, min: usize) -> CliResult {
+    if n < min || n > MAX_PARTICLES {
+        return Err(format!("--particles {n}: need {min}..={MAX_PARTICLES} particles").into());
+    }
     Ok(())
 }
 
@@ -125,6 +141,10 @@ fn max_size(views: &[LoadedView]) -> (usize, usize) {
 
 /// `hdvpd synth-obs`: writes synthetic views of the table-top rig.
 pub fn synth_obs(output: &Path, cameras: usize, height: usize, width: usize) -> CliResult {
+    if cameras == 0 || cameras > MAX_CAMERAS {
+        return Err(format!("--cameras {cameras}: need 1..={MAX_CAMERAS}").into());
+    }
+    check_image_size("synth-obs", height, width)?;
     let views = synthetic_views(cameras, height, width);
     let refs: Vec<(Camera, &[u8], &[f32])> = views
         .iter()
@@ -148,18 +168,27 @@ pub fn encode(
     output: &Path,
     ply: Option<&Path>,
 ) -> CliResult {
+    check_particles(particles, 1)?;
+    for p in std::iter::once(output).chain(ply) {
+        check_target(p).map_err(|e| format!("{}: {e}", p.display()))?;
+    }
     let w = Weights::load(weights)?;
     let views = load_observations(obs)?;
     let (h, wd) = max_size(&views);
     let pool = ThreadPool::try_new(threads)?;
-    let mut enc = Encoder::new(&w, h, wd, views.len(), particles, pool.threads());
+    let mut enc = Encoder::try_new(&w, h, wd, views.len(), particles, pool.threads())?;
     let t = std::time::Instant::now();
     let s = encode_dir(&mut enc, &pool, &views, particles, seed)?;
     let ms = t.elapsed().as_secs_f64() * 1e3;
     let fdim = w.config().feature_dim;
-    save_state(output, &s, fdim)?;
-    if let Some(p) = ply {
-        write_ply(p, &s.x, &s.f, fdim, None)?;
+    // Both outputs are written and synced before either replaces an old file.
+    let state = prepare_state(output, &s, fdim)?;
+    let cloud = ply
+        .map(|p| prepare_ply(p, &s.x, &s.f, fdim, None))
+        .transpose()?;
+    state.commit()?;
+    if let Some(c) = cloud {
+        c.commit()?;
     }
     println!(
         "encode: {} cameras -> {particles} particles in {ms:.0} ms (cold) -> {}",
@@ -206,6 +235,7 @@ pub fn render(
     threads: usize,
     output: &Path,
 ) -> CliResult {
+    check_target(output).map_err(|e| format!("{}: {e}", output.display()))?;
     let w = Weights::load(weights)?;
     let s = load_state(state, w.config().feature_dim)?;
     let views = load_observations(obs)?;
@@ -213,7 +243,7 @@ pub fn render(
         .get(camera)
         .ok_or_else(|| format!("camera {camera} not in {} cameras", views.len()))?;
     let pool = ThreadPool::try_new(threads)?;
-    let mut r = Renderer::new(&w, s.x.len(), threads, DEFAULT_GRID_CELLS);
+    let mut r = Renderer::try_new(&w, s.x.len(), pool.threads(), DEFAULT_GRID_CELLS)?;
     let t = std::time::Instant::now();
     let (img, dimg, _) = render_images(&mut r, &pool, &v.camera, &s)?;
     let ms = t.elapsed().as_secs_f64() * 1e3;
@@ -244,20 +274,34 @@ pub fn rollout(
     threads: usize,
     output: &Path,
 ) -> CliResult {
+    let ply: PathBuf = output.with_extension("ply");
+    if ply == output {
+        return Err(format!(
+            "{}: the output PNG needs another extension than .ply (the PLY goes beside it)",
+            output.display()
+        )
+        .into());
+    }
+    for p in [output, &ply] {
+        check_target(p).map_err(|e| format!("{}: {e}", p.display()))?;
+    }
     let w = Weights::load(weights)?;
     let fdim = w.config().feature_dim;
+    check_particles(particles, w.config().min_particles())?;
     let skel = read_skeleton_plan(plan)?;
     if skel.len() < 3 {
         return Err("the plan needs at least 3 skeletons (T−2, T−1, one step)".into());
     }
     let (vp, vl) = (load_observations(obs_prev)?, load_observations(obs_last)?);
     let (h, wd) = max_size(&vp);
+    let (hl, wl) = max_size(&vl);
+    let (h, wd) = (h.max(hl), wd.max(wl));
     let pool = ThreadPool::try_new(threads)?;
-    let mut enc = Encoder::new(&w, h, wd, vp.len().max(vl.len()), particles, pool.threads());
+    let mut enc = Encoder::try_new(&w, h, wd, vp.len().max(vl.len()), particles, pool.threads())?;
+    let mut rt = Runtime::new(&w, particles, pool.threads())?;
+    let mut r = Renderer::try_new(&w, particles, pool.threads(), DEFAULT_GRID_CELLS)?;
     let mut prev = encode_dir(&mut enc, &pool, &vp, particles, seed)?;
-    let mut last = encode_dir(&mut enc, &pool, &vl, particles, seed + 1)?;
-    let mut rt = Runtime::new(&w, particles, threads)?;
-    let mut r = Renderer::new(&w, particles, threads, DEFAULT_GRID_CELLS);
+    let mut last = encode_dir(&mut enc, &pool, &vl, particles, seed.wrapping_add(1))?;
     let cam = vl[0].camera;
     let (gt, gtd) = gt_images(&vl[0])?;
     let mut rows = vec![];
@@ -269,7 +313,7 @@ pub fn rollout(
         let input = State::step_input(&prev, &last, &skeletons);
         rt.step(
             &input,
-            AnchorChoice::Seeded(seed + 100 + step as u64),
+            AnchorChoice::Seeded(seed.wrapping_add(100 + step as u64)),
             &mut next.x,
             &mut next.f,
         )?;
@@ -289,9 +333,10 @@ pub fn rollout(
             }
         })
         .collect();
-    RgbImage::grid(&grid)?.write_png(output)?;
-    let ply: PathBuf = output.with_extension("ply");
-    write_ply(&ply, &last.x, &last.f, fdim, None)?;
+    let png = RgbImage::grid(&grid)?.prepare_png(output)?;
+    let cloud = prepare_ply(&ply, &last.x, &last.f, fdim, None)?;
+    png.commit()?;
+    cloud.commit()?;
     println!(
         "rollout: {} steps of {particles} particles -> {} (+ {})",
         skel.len() - 2,

@@ -5,11 +5,12 @@
 //! static baseline (the last input particles, not moved). Prints per-step latency and
 //! PSNR (of the 8-bit images); writes one PNG strip and a JSONL log.
 
-use std::io::Write;
+use std::fmt::Write as _;
 use std::path::Path;
 use std::time::Instant;
 
 use hdvpd_data::Episode;
+use hdvpd_runtime::atomic_file::{check_target, prepare};
 use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
 use hdvpd_runtime::encode::{target_color, Camera, Depth, Encoder, Intrinsics, Observation};
 use hdvpd_runtime::kernels::MatmulPrecision;
@@ -73,17 +74,18 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
     let config = w.config().clone();
     let ep = Episode::open(a.episode)?;
     let steps = ep.steps();
-    if a.start + 3 > steps {
+    // Checked: --start / --horizon near usize::MAX used to wrap around.
+    if a.start.checked_add(3).is_none_or(|e| e > steps) {
         return Err(format!(
             "{}: {steps} steps; inputs at {} and {} leave nothing to predict",
             a.episode.display(),
             a.start,
-            a.start + 1
+            a.start.saturating_add(1)
         )
         .into());
     }
     let horizon = a.horizon.unwrap_or(steps - a.start - 2);
-    if horizon == 0 || a.start + 2 + horizon > steps {
+    if horizon == 0 || (a.start + 2).checked_add(horizon).is_none_or(|e| e > steps) {
         return Err(format!(
             "horizon {horizon}: the episode has {} steps after the inputs",
             steps - a.start - 2
@@ -91,18 +93,26 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         .into());
     }
     let n = a.particles.unwrap_or(config.particles);
+    crate::cli_vision::check_particles(n, config.min_particles())?;
     let fdim = config.feature_dim;
     let cams = ep.cameras();
     let (h, wd) = (ep.height(), ep.width());
     let max_depth = config.encoder.max_depth;
-    std::fs::create_dir_all(a.out_dir)?;
+    let png = a.out_dir.join("rollout.png");
+    let log_path = a.out_dir.join("rollout.jsonl");
+    if a.out_dir.exists() {
+        for p in [&png, &log_path] {
+            check_target(p).map_err(|e| format!("{}: {e}", p.display()))?;
+        }
+    }
 
+    // Everything is validated and allocated before the output folder is touched.
     let pool = ThreadPool::try_new(a.threads)?;
-    let mut enc = Encoder::new(&w, h, wd, cams, n, pool.threads());
+    let mut enc = Encoder::try_new(&w, h, wd, cams, n, pool.threads())?;
     enc.set_matmul_precision(a.precision)?;
-    let mut rt = Runtime::new(&w, n, a.threads)?;
+    let mut rt = Runtime::new(&w, n, pool.threads())?;
     rt.set_matmul_precision(a.precision)?;
-    let mut renderer = Renderer::new(&w, n, a.threads, DEFAULT_GRID_CELLS);
+    let mut renderer = Renderer::try_new(&w, n, pool.threads(), DEFAULT_GRID_CELLS)?;
     let mut state = |t: usize, seed: u64| -> CliResult<(State, f64)> {
         let frames: Vec<Frame> = (0..cams)
             .map(|c| frame(&ep, t, c))
@@ -121,7 +131,7 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         Ok((s, ms(t0)))
     };
     let (mut prev, enc_a) = state(a.start, a.seed)?;
-    let (mut last, enc_b) = state(a.start + 1, a.seed + 1)?;
+    let (mut last, enc_b) = state(a.start + 1, a.seed.wrapping_add(1))?;
     let static_state = last.clone();
     println!(
         "rollout: {} ({} cameras {h}×{wd}), {} variant, {n} particles, {horizon} steps from t={}",
@@ -146,8 +156,8 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
     let mut next = State::zeros(n, fdim);
     // Per camera: rows ground truth / prediction / static; a column per predicted step.
     let mut rows: Vec<Vec<RgbImage>> = (0..3 * cams).map(|_| Vec::new()).collect();
-    let log_path = a.out_dir.join("rollout.jsonl");
-    let mut log = std::fs::File::create(&log_path)?;
+    // The log is kept in memory and written with the PNG at the end, atomically.
+    let mut log = String::new();
     let (mut sum_model, mut sum_static) = (0.0, 0.0);
     let mut step_ms = Vec::new();
     for k in 0..horizon {
@@ -157,7 +167,7 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         let t0 = Instant::now();
         rt.step(
             &input,
-            AnchorChoice::Seeded(a.seed + 100 + k as u64),
+            AnchorChoice::Seeded(a.seed.wrapping_add(100 + k as u64)),
             &mut next.x,
             &mut next.f,
         )?;
@@ -184,15 +194,20 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
             "  t={t}: dynamics {dyn_ms:.1} ms, render {cams} views {render_ms:.0} ms | PSNR model {p_model:.2} dB, static {p_static:.2} dB"
         );
         writeln!(
-            log,
+            &mut log,
             "{{\"t\":{t},\"dynamics_ms\":{dyn_ms:.3},\"render_ms\":{render_ms:.3},\"psnr\":{p_model:.4},\"static_psnr\":{p_static:.4}}}"
         )?;
         std::mem::swap(&mut prev, &mut last);
         std::mem::swap(&mut last, &mut next);
     }
-    let png = a.out_dir.join("rollout.png");
     let refs: Vec<Vec<&RgbImage>> = rows.iter().map(|r| r.iter().collect()).collect();
-    RgbImage::grid(&refs)?.write_png(&png)?;
+    let grid = RgbImage::grid(&refs)?;
+    std::fs::create_dir_all(a.out_dir).map_err(|e| format!("{}: {e}", a.out_dir.display()))?;
+    let png_out = grid.prepare_png(&png)?;
+    let log_out = prepare(&log_path, |w| w.write_all(log.as_bytes()))
+        .map_err(|e| format!("{}: {e}", log_path.display()))?;
+    png_out.commit()?;
+    log_out.commit()?;
     step_ms.sort_by(f64::total_cmp);
     println!(
         "  mean PSNR over {horizon} predicted steps: model {sum_model:.2} dB, static {sum_static:.2} dB; dynamics step median {:.1} ms",

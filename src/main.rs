@@ -87,6 +87,9 @@ fn main() {
             threads,
             precision,
         } => dynamics_cmd::run(&weights, &input, &output, seed, threads, precision),
+        Command::Bench { steps, .. } if !(1..=bench::MAX_STEPS).contains(&steps) => {
+            Err(format!("--steps {steps}: need 1..={} timed steps", bench::MAX_STEPS).into())
+        }
         Command::Bench {
             weights,
             stage,

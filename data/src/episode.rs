@@ -251,6 +251,25 @@ impl Episode {
                 });
             }
         }
+        for (key, value) in [("height", h), ("width", w)] {
+            if let Some(v) = self.meta.extra.get(key) {
+                if v.as_u64() != Some(value as u64) {
+                    return Err(DataError::Metadata {
+                        path,
+                        reason: format!("metadata says {key} {v}, tensors hold {value}"),
+                    });
+                }
+            }
+        }
+        // docs/data.md: H and W are multiples of 8 (the U-Net pools three times).
+        if h == 0 || w == 0 || !h.is_multiple_of(8) || !w.is_multiple_of(8) {
+            return Err(DataError::Shape {
+                path,
+                name: "rgb".into(),
+                found: vec![t, c, h, w, 3],
+                expected: "[T, C, H, W, 3] with H and W positive multiples of 8".into(),
+            });
+        }
         self.steps = t;
         self.cameras = c;
         self.height = h;
@@ -271,12 +290,17 @@ impl Episode {
             .map(|m| [[m[0], m[1], m[2]], [m[3], m[4], m[5]], [m[6], m[7], m[8]]])
             .collect();
         for (ci, m) in self.intrinsics.iter().enumerate() {
-            if !(m[0][0] > 0.0 && m[1][1] > 0.0 && m[2] == [0.0, 0.0, 1.0]) {
+            if !(m[0][0] > 0.0
+                && m[1][1] > 0.0
+                && m[0][1] == 0.0
+                && m[1][0] == 0.0
+                && m[2] == [0.0, 0.0, 1.0])
+            {
                 return Err(DataError::Invalid {
                     path,
                     name: "intrinsics".into(),
                     reason: format!(
-                        "camera {ci}: not a pinhole K (fx, fy > 0, last row 0 0 1): {m:?}"
+                        "camera {ci}: not a pinhole K (fx, fy > 0, no skew, last row 0 0 1): {m:?}"
                     ),
                 });
             }

@@ -340,3 +340,60 @@ fn unprojected_cloud_has_one_point_per_valid_pixel_and_lies_near_the_table() {
         "mat points off the z = 0 plane"
     );
 }
+
+#[test]
+fn metadata_sizes_must_agree_with_the_tensors() {
+    let e = broken("meta-width", |p| p.meta["width"] = serde_json::json!(161));
+    assert!(
+        matches!(&e, DataError::Metadata { reason, .. } if reason.contains("width 161")),
+        "{e}"
+    );
+    let e = broken("meta-height", |p| {
+        p.meta["height"] = serde_json::json!("120")
+    });
+    assert!(matches!(e, DataError::Metadata { .. }), "{e}");
+}
+
+#[test]
+fn image_sides_must_be_multiples_of_8() {
+    // Crop every per-pixel tensor by 4 columns: W = 156 is not a multiple of 8.
+    let e = broken("width156", |p| {
+        for name in ["rgb", "depth", "object_ids"] {
+            let Some(t) = p.tensors.iter_mut().find(|(n, _, _)| n == name) else {
+                continue;
+            };
+            let w = t.1[3];
+            let inner: usize = t.1[4..].iter().product();
+            let rows = t.1[..3].iter().product::<usize>();
+            fn keep<T: Copy>(v: &mut Vec<T>, rows: usize, w: usize, inner: usize) {
+                let old = std::mem::take(v);
+                for r in 0..rows {
+                    v.extend_from_slice(&old[r * w * inner..(r * w + w - 4) * inner]);
+                }
+            }
+            match &mut t.2 {
+                Owned::U8(v) => keep(v, rows, w, inner),
+                Owned::F32(v) => keep(v, rows, w, inner),
+            }
+            t.1[3] = w - 4;
+        }
+        p.meta.as_object_mut().unwrap().remove("width");
+    });
+    assert!(
+        matches!(&e, DataError::Shape { name, expected, .. } if name == "rgb" && expected.contains("multiples of 8")),
+        "{e}"
+    );
+}
+
+#[test]
+fn skewed_intrinsics_are_rejected() {
+    let e = broken("skew", |p| {
+        if let (_, Owned::F32(k)) = p.get_mut("intrinsics") {
+            k[1] = 0.5; // K[0][1]
+        }
+    });
+    assert!(
+        matches!(&e, DataError::Invalid { name, .. } if name == "intrinsics"),
+        "{e}"
+    );
+}

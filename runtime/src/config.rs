@@ -230,62 +230,162 @@ impl ModelConfig {
         }
     }
 
+    /// The fewest particles a state may have: the neighbour count s (a smaller
+    /// state is an input error of the dynamics).
+    pub fn min_particles(&self) -> usize {
+        self.dynamics.neighbors.max(1)
+    }
+
     /// Scene token input width F + 3.
     pub fn scene_token_dim(&self) -> usize {
         self.feature_dim + 3
     }
 
-    /// Rejects configs the runtime cannot run, with the reason.
+    /// Rejects configs the runtime cannot run, with the reason: every field is
+    /// checked against its documented range (docs/model.md "Limits";
+    /// [`crate::limits`]), every float is finite.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        use crate::limits::*;
         let d = &self.dynamics;
         let bad = |msg: String| Err(ConfigError::Invalid(msg));
-        if self.feature_dim == 0 || self.feature_dim > 256 {
-            return bad(format!("feature_dim {} not in 1..=256", self.feature_dim));
-        }
+        let int = |name: &str, v: usize, lo: usize, hi: usize| -> Result<(), ConfigError> {
+            if v < lo || v > hi {
+                return bad(format!("{name} {v} not in {lo}..={hi}"));
+            }
+            Ok(())
+        };
+        // A float in [lo, hi] (`open_lo`: lo itself excluded); NaN and ±inf fail.
+        let float =
+            |name: &str, v: f32, lo: f32, open_lo: bool, hi: f32| -> Result<(), ConfigError> {
+                let ok = v.is_finite() && v <= hi && if open_lo { v > lo } else { v >= lo };
+                if !ok {
+                    let l = if open_lo { "(" } else { "[" };
+                    return bad(format!("{name} {v} not finite in {l}{lo}, {hi}]"));
+                }
+                Ok(())
+            };
+        int("feature_dim", self.feature_dim, 1, 256)?;
+        int("particles", self.particles, 1, MAX_PARTICLES)?;
         for (name, v) in [
-            ("width", d.width),
-            ("key_dim", d.key_dim),
-            ("value_dim", d.value_dim),
-            ("ffn_dim", d.ffn_dim),
+            ("dynamics.width", d.width),
+            ("dynamics.key_dim", d.key_dim),
+            ("dynamics.value_dim", d.value_dim),
+            ("dynamics.ffn_dim", d.ffn_dim),
         ] {
-            if v == 0 || v > 1024 {
-                return bad(format!("dynamics.{name} {v} not in 1..=1024"));
+            int(name, v, 1, 1024)?;
+        }
+        int("dynamics.trunk_blocks", d.trunk_blocks, 1, MAX_TRUNK_BLOCKS)?;
+        int(
+            "dynamics.anchor_divisor",
+            d.anchor_divisor,
+            1,
+            MAX_PARTICLES,
+        )?;
+        int("dynamics.neighbors", d.neighbors, 1, 64)?;
+        float(
+            "dynamics.max_displacement",
+            d.max_displacement,
+            0.0,
+            true,
+            MAX_DISTANCE_M,
+        )?;
+        let g = &d.gnn;
+        int("dynamics.gnn.latent", g.latent, 1, 1024)?;
+        int(
+            "dynamics.gnn.abstract_divisor",
+            g.abstract_divisor,
+            1,
+            MAX_PARTICLES,
+        )?;
+        int(
+            "dynamics.gnn.abstract_neighbors",
+            g.abstract_neighbors,
+            1,
+            64,
+        )?;
+        int(
+            "dynamics.gnn.message_steps",
+            g.message_steps,
+            0,
+            MAX_MESSAGE_STEPS,
+        )?;
+        let e = &self.encoder;
+        for (i, &c) in e.channels.iter().enumerate() {
+            if c == 0 || c > MAX_CHANNELS {
+                return bad(format!(
+                    "encoder.channels[{i}] {c} not in 1..={MAX_CHANNELS}"
+                ));
             }
         }
-        if d.anchor_divisor == 0 {
-            return bad("dynamics.anchor_divisor must be ≥ 1".into());
-        }
-        if d.neighbors == 0 || d.neighbors > 64 {
-            return bad(format!("dynamics.neighbors {} not in 1..=64", d.neighbors));
-        }
-        if !(d.max_displacement.is_finite() && d.max_displacement > 0.0) {
-            return bad(format!(
-                "dynamics.max_displacement {} must be finite and > 0",
-                d.max_displacement
-            ));
-        }
-        let g = &d.gnn;
-        if g.latent == 0 || g.latent > 1024 || g.abstract_divisor == 0 {
-            return bad("dynamics.gnn: latent in 1..=1024 and abstract_divisor ≥ 1".into());
-        }
-        if g.abstract_neighbors == 0 || g.abstract_neighbors > 64 {
-            return bad(format!(
-                "dynamics.gnn.abstract_neighbors {} not in 1..=64",
-                g.abstract_neighbors
-            ));
-        }
-        if self.encoder.channels.contains(&0) {
-            return bad("encoder.channels must all be > 0".into());
+        float("encoder.max_depth", e.max_depth, 0.0, true, MAX_DISTANCE_M)?;
+        for a in 0..3 {
+            for (name, v) in [
+                ("encoder.workspace_min", e.workspace_min[a]),
+                ("encoder.workspace_max", e.workspace_max[a]),
+            ] {
+                float(name, v, -MAX_ABS_COORDINATE, false, MAX_ABS_COORDINATE)?;
+            }
+            if !(e.workspace_min[a] < e.workspace_max[a]) {
+                return bad(format!(
+                    "encoder.workspace_min {:?} must be below workspace_max {:?} on every axis",
+                    e.workspace_min, e.workspace_max
+                ));
+            }
         }
         let r = &self.renderer;
-        if !(r.near > 0.0 && r.far > r.near && r.step > 0.0 && r.cell > 0.0) {
-            return bad("renderer: need 0 < near < far, step > 0, cell > 0".into());
+        float("renderer.near", r.near, 0.0, true, MAX_DISTANCE_M)?;
+        float("renderer.far", r.far, 0.0, true, MAX_DISTANCE_M)?;
+        if !(r.far > r.near) {
+            return bad(format!(
+                "renderer.far {} must exceed renderer.near {}",
+                r.far, r.near
+            ));
         }
-        if r.kernels.is_empty() || r.kernels.iter().any(|k| !(k[1] > 0.0 && k[0] >= 0.0)) {
-            return bad("renderer.kernels: need ≥ 1 kernel with radius ≥ 0, bandwidth > 0".into());
+        float(
+            "renderer.step",
+            r.step,
+            MIN_RENDER_STEP_M,
+            false,
+            MAX_DISTANCE_M,
+        )?;
+        let candidates = (r.far as f64 - r.near as f64) / r.step as f64;
+        if !(1.0..=MAX_RENDER_CANDIDATES as f64).contains(&(candidates + 1e-6)) {
+            return bad(format!(
+                "renderer: (far − near) / step = {candidates:.0} candidate samples per ray, not in 1..={MAX_RENDER_CANDIDATES}"
+            ));
         }
-        if r.neighbors == 0 || r.neighbors > 64 || r.max_samples == 0 || r.mlp_width == 0 {
-            return bad("renderer: neighbors in 1..=64, max_samples and mlp_width > 0".into());
+        int("renderer.max_samples", r.max_samples, 1, MAX_RENDER_SAMPLES)?;
+        float(
+            "renderer.cell",
+            r.cell,
+            MIN_RENDER_STEP_M,
+            false,
+            MAX_RENDER_CELL_M,
+        )?;
+        int("renderer.neighbors", r.neighbors, 1, 64)?;
+        int("renderer.mlp_width", r.mlp_width, 1, 1024)?;
+        float(
+            "renderer.sigma_scale",
+            r.sigma_scale,
+            0.0,
+            true,
+            MAX_SIGMA_SCALE,
+        )?;
+        int(
+            "renderer.kernels (count)",
+            r.kernels.len(),
+            1,
+            MAX_RENDER_KERNELS,
+        )?;
+        for k in &r.kernels {
+            float("renderer.kernels radius", k[0], 0.0, false, MAX_DISTANCE_M)?;
+            float(
+                "renderer.kernels bandwidth",
+                k[1],
+                0.0,
+                true,
+                MAX_DISTANCE_M,
+            )?;
         }
         Ok(())
     }
@@ -325,5 +425,42 @@ mod tests {
         assert!(e.contains("neighbors"), "{e}");
         assert!(ModelConfig::from_json("{not json").is_err());
         assert!("transformer".parse::<Variant>().is_err());
+        type Edit = fn(&mut ModelConfig);
+        let cases: [(&str, Edit); 20] = [
+            ("renderer.step", |c| c.renderer.step = 1e-30),
+            ("renderer.step", |c| c.renderer.step = f32::NAN),
+            ("renderer.far", |c| c.renderer.far = f32::INFINITY),
+            ("renderer.cell", |c| c.renderer.cell = 1e-30),
+            ("renderer.cell", |c| c.renderer.cell = f32::INFINITY),
+            ("renderer.sigma_scale", |c| c.renderer.sigma_scale = -100.0),
+            ("renderer.sigma_scale", |c| {
+                c.renderer.sigma_scale = f32::INFINITY
+            }),
+            ("renderer.max_samples", |c| {
+                c.renderer.max_samples = 1_000_000_000_000
+            }),
+            ("renderer.kernels", |c| c.renderer.kernels[1][1] = f32::NAN),
+            ("renderer.near", |c| c.renderer.near = 0.0),
+            ("renderer.far", |c| c.renderer.far = 0.05),
+            ("trunk_blocks", |c| c.dynamics.trunk_blocks = 1_000_000_000),
+            ("particles", |c| c.particles = 1_000_000_000_000_000),
+            ("particles", |c| c.particles = 0),
+            ("max_displacement", |c| {
+                c.dynamics.max_displacement = f32::INFINITY
+            }),
+            ("max_depth", |c| c.encoder.max_depth = f32::NAN),
+            ("workspace", |c| c.encoder.workspace_max[2] = -1.0),
+            ("workspace_min", |c| {
+                c.encoder.workspace_min[0] = f32::NEG_INFINITY
+            }),
+            ("message_steps", |c| c.dynamics.gnn.message_steps = 1 << 40),
+            ("channels", |c| c.encoder.channels[3] = 1 << 40),
+        ];
+        for (field, edit) in cases {
+            let mut c = ModelConfig::preset(Preset::Small, Variant::Interlacer);
+            edit(&mut c);
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(field), "{field}: {e}");
+        }
     }
 }

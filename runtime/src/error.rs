@@ -87,6 +87,18 @@ pub enum InputError {
     DuplicateIndex { what: &'static str, index: usize },
     #[error("{0}")]
     Other(String),
+    #[error("{what} {value} exceeds the limit of {max} (runtime/src/limits.rs)")]
+    TooLarge {
+        what: &'static str,
+        value: usize,
+        max: usize,
+    },
+    #[error("{what} would need about {:.0} MiB, more than the memory limit of {:.0} MiB (set HDVPD_MEMORY_LIMIT to change it)", .needed / 1048576.0, *.limit as f64 / 1048576.0)]
+    Memory {
+        what: &'static str,
+        needed: f64,
+        limit: u64,
+    },
     #[error(
         "camera {camera}: {what} has {found} elements, expected {expected} for {height}×{width}"
     )]

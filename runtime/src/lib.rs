@@ -9,6 +9,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod aligned;
+pub mod atomic_file;
 pub mod config;
 pub mod dynamics;
 pub mod encode;

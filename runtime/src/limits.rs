@@ -8,6 +8,197 @@
 /// overflow squared distances to infinity and came back as NaN outputs.
 pub const MAX_ABS_COORDINATE: f32 = 1.0e4;
 
+/// Most particles per state (encoder output, dynamics capacity, renderer input):
+/// 128 × the paper's 131072. A larger count is refused before anything is allocated.
+pub const MAX_PARTICLES: usize = 1 << 24;
+
+/// Longest image side (pixels) read, synthesized, encoded or rendered.
+pub const MAX_IMAGE_SIDE: usize = 16_384;
+
+/// Most pixels of one image (64 Mpx; 8K UHD is 33 Mpx).
+pub const MAX_IMAGE_PIXELS: usize = 1 << 26;
+
+/// Most cameras of one observation.
+pub const MAX_CAMERAS: usize = 64;
+
+/// Images are processed by a U-Net that pools three times: sides are multiples of 8.
+pub const IMAGE_MULTIPLE: usize = 8;
+
+/// Most Performer blocks of the dynamics trunk (paper: 3).
+pub const MAX_TRUNK_BLOCKS: usize = 64;
+
+/// Most message-passing steps of the `gnn` baseline (GNS: 10).
+pub const MAX_MESSAGE_STEPS: usize = 64;
+
+/// Most channels of one U-Net layer.
+pub const MAX_CHANNELS: usize = 4096;
+
+/// Most kept samples per ray, S_max (paper: 64).
+pub const MAX_RENDER_SAMPLES: usize = 4096;
+
+/// Most candidate samples per ray, (far − near) / step (preset: 380).
+pub const MAX_RENDER_CANDIDATES: usize = 1 << 20;
+
+/// Most annular kernels of the renderer (paper: 4).
+pub const MAX_RENDER_KERNELS: usize = 64;
+
+/// Renderer and workspace distances (near, far, kernel radii, max depth) are at most
+/// this many metres; the cell the model sees is about a metre across.
+pub const MAX_DISTANCE_M: f32 = 1000.0;
+
+/// Smallest renderer sample spacing δ and occupancy cell (metres): 0.1 mm.
+pub const MIN_RENDER_STEP_M: f32 = 1e-4;
+
+/// Largest occupancy-grid cell (metres).
+pub const MAX_RENDER_CELL_M: f32 = 10.0;
+
+/// Largest σ scale (1/m) of the renderer (preset: 100).
+pub const MAX_SIGMA_SCALE: f32 = 1e6;
+
+/// Most rays per timestep of a training snippet (paper: 128).
+pub const MAX_RAYS: usize = 1 << 16;
+
+/// Most snippets per training batch.
+pub const MAX_BATCH: usize = 4096;
+
+/// Most predicted steps per snippet, K (paper: 6).
+pub const MAX_PREDICTED: usize = 256;
+
+/// Most bytes read from a JSON or TOML file (configs, run files, manifests,
+/// cameras.json, plans); larger files — or `/dev/zero` — are refused while reading.
+pub const MAX_TEXT_FILE_BYTES: u64 = 64 << 20;
+
+/// Most bytes read from a training log (JSONL) by `hdvpd-train plot`.
+pub const MAX_LOG_FILE_BYTES: u64 = 1 << 30;
+
+/// Environment variable overriding the memory limit (bytes; suffixes k, M, G, T of
+/// 1024; `0` or `none` disables the check).
+pub const MEMORY_LIMIT_ENV: &str = "HDVPD_MEMORY_LIMIT";
+
+static MEMORY_LIMIT_OVERRIDE: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Sets the memory limit of this process (bytes; `None` = back to the default).
+/// Takes precedence over [`MEMORY_LIMIT_ENV`].
+pub fn set_memory_limit(bytes: Option<u64>) {
+    MEMORY_LIMIT_OVERRIDE.store(
+        bytes.map_or(0, |b| b.max(1)),
+        std::sync::atomic::Ordering::Relaxed,
+    );
+}
+
+/// Parses a byte count with an optional k/M/G/T suffix (powers of 1024).
+pub fn parse_bytes(s: &str) -> Option<u64> {
+    let s = s.trim();
+    let (num, mult) = match s.char_indices().last()? {
+        (i, 'k' | 'K') => (&s[..i], 1u64 << 10),
+        (i, 'm' | 'M') => (&s[..i], 1 << 20),
+        (i, 'g' | 'G') => (&s[..i], 1 << 30),
+        (i, 't' | 'T') => (&s[..i], 1 << 40),
+        _ => (s, 1),
+    };
+    num.trim().parse::<u64>().ok()?.checked_mul(mult)
+}
+
+/// The machine's memory: MemTotal of /proc/meminfo (None where unknown).
+pub fn machine_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    kb.checked_mul(1024)
+}
+
+/// The memory a runtime, encoder, renderer or training run may plan to allocate:
+/// [`set_memory_limit`], else [`MEMORY_LIMIT_ENV`], else the machine's memory;
+/// `None` = unchecked.
+pub fn memory_limit() -> Result<Option<u64>, crate::error::InputError> {
+    let o = MEMORY_LIMIT_OVERRIDE.load(std::sync::atomic::Ordering::Relaxed);
+    if o != 0 {
+        return Ok(Some(o));
+    }
+    if let Ok(v) = std::env::var(MEMORY_LIMIT_ENV) {
+        if matches!(v.trim(), "0" | "none") {
+            return Ok(None);
+        }
+        return parse_bytes(&v).map(Some).ok_or_else(|| {
+            crate::error::InputError::Other(format!(
+                "{MEMORY_LIMIT_ENV}={v:?} is not a byte count (e.g. 8G)"
+            ))
+        });
+    }
+    Ok(machine_memory())
+}
+
+/// Refuses a plan to allocate `bytes` (an estimate in f64: no overflow) beyond the
+/// memory limit.
+pub fn check_memory(what: &'static str, bytes: f64) -> Result<(), crate::error::InputError> {
+    match memory_limit()? {
+        Some(limit) if !(bytes <= limit as f64) => Err(crate::error::InputError::Memory {
+            what,
+            needed: bytes,
+            limit,
+        }),
+        _ => Ok(()),
+    }
+}
+
+/// Refuses `value > max` with the name and the documented maximum.
+pub fn check_max(
+    what: &'static str,
+    value: usize,
+    max: usize,
+) -> Result<(), crate::error::InputError> {
+    if value > max {
+        return Err(crate::error::InputError::TooLarge { what, value, max });
+    }
+    Ok(())
+}
+
+/// Checks an image size: both sides in 1..=MAX_IMAGE_SIDE, multiples of 8, at most
+/// MAX_IMAGE_PIXELS pixels.
+pub fn check_image_size(
+    what: &str,
+    height: usize,
+    width: usize,
+) -> Result<(), crate::error::InputError> {
+    let bad = |why: String| {
+        Err(crate::error::InputError::Other(format!(
+            "{what}: image {height}×{width} {why}"
+        )))
+    };
+    if height == 0 || width == 0 {
+        return bad("is empty".into());
+    }
+    if height > MAX_IMAGE_SIDE || width > MAX_IMAGE_SIDE || height * width > MAX_IMAGE_PIXELS {
+        return bad(format!(
+            "exceeds the limit of {MAX_IMAGE_SIDE} pixels per side and {MAX_IMAGE_PIXELS} pixels"
+        ));
+    }
+    if !height.is_multiple_of(IMAGE_MULTIPLE) || !width.is_multiple_of(IMAGE_MULTIPLE) {
+        return bad(format!(
+            "is not a multiple of {IMAGE_MULTIPLE} on both sides (the U-Net pools three times)"
+        ));
+    }
+    Ok(())
+}
+
+/// Reads a text file of at most `max` bytes; a longer file (or an endless one such
+/// as `/dev/zero`) is an error after reading `max + 1` bytes, never an unbounded
+/// allocation.
+pub fn read_text(path: &std::path::Path, max: u64) -> std::io::Result<String> {
+    use std::io::Read;
+    let f = std::fs::File::open(path)?;
+    let mut buf = Vec::new();
+    f.take(max + 1).read_to_end(&mut buf)?;
+    if buf.len() as u64 > max {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("larger than the limit of {max} bytes for this kind of file"),
+        ));
+    }
+    String::from_utf8(buf)
+        .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()))
+}
+
 /// Index of the first value that is NaN, infinite or larger than `bound` in magnitude.
 /// Branch-free per chunk (as `first_non_finite` in the dynamics): the integer compare
 /// of the magnitude bits orders NaN > inf > every finite value.
@@ -84,5 +275,34 @@ mod tests {
             matches!(e, crate::error::InputError::NonFinite { index: 0, .. }),
             "{e}"
         );
+    }
+
+    #[test]
+    fn byte_counts_and_bounded_reads() {
+        assert_eq!(parse_bytes("8G"), Some(8 << 30));
+        assert_eq!(parse_bytes("512 k"), Some(512 << 10));
+        assert_eq!(parse_bytes("123"), Some(123));
+        assert_eq!(parse_bytes("99999999999T"), None);
+        assert_eq!(parse_bytes("x"), None);
+        let e = read_text(std::path::Path::new("/dev/zero"), 1000).unwrap_err();
+        assert!(e.to_string().contains("limit of 1000 bytes"), "{e}");
+        assert!(machine_memory().is_some_and(|m| m > 1 << 20));
+    }
+
+    #[test]
+    fn memory_plans_beyond_the_limit_are_refused() {
+        check_memory("test", 1e6).unwrap();
+        let e = check_memory("test", 1e30).unwrap_err();
+        assert!(e.to_string().contains("test"), "{e}");
+        assert!(check_memory("test", f64::INFINITY).is_err());
+        assert!(check_memory("test", f64::NAN).is_err());
+    }
+
+    #[test]
+    fn image_sizes() {
+        check_image_size("x", 240, 320).unwrap();
+        for (h, w) in [(0, 8), (8, 7), (60_000, 60_000), (100_000, 8)] {
+            assert!(check_image_size("x", h, w).is_err(), "{h}x{w}");
+        }
     }
 }

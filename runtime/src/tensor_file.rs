@@ -6,7 +6,6 @@
 //! padding tensors named `__pad.N`, which readers skip.
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::Path;
 
 use half::f16;
@@ -122,22 +121,34 @@ pub fn serialize_tensors(
     Ok(out)
 }
 
-/// Writes tensors to `path` atomically (temp file + rename).
+/// Writes tensors to `path` atomically ([`crate::atomic_file`]: unique temp file,
+/// fsync, rename; on failure the old file is untouched and no temp file is left).
 pub fn write_tensors(
     path: &Path,
     tensors: &[TensorOut<'_>],
     metadata: &HashMap<String, String>,
 ) -> Result<(), WeightsError> {
-    let err = |reason: String| WeightsError::Write {
+    prepare_tensors(path, tensors, metadata)?
+        .commit()
+        .map_err(|e| write_err(path, e))
+}
+
+/// As [`write_tensors`] up to the final rename: the caller commits (to replace
+/// several outputs only once all of them are written).
+pub fn prepare_tensors(
+    path: &Path,
+    tensors: &[TensorOut<'_>],
+    metadata: &HashMap<String, String>,
+) -> Result<crate::atomic_file::Prepared, WeightsError> {
+    let bytes = serialize_tensors(tensors, metadata).map_err(|e| write_err(path, e))?;
+    crate::atomic_file::prepare(path, |w| w.write_all(&bytes)).map_err(|e| write_err(path, e))
+}
+
+fn write_err(path: &Path, e: impl std::fmt::Display) -> WeightsError {
+    WeightsError::Write {
         path: path.display().to_string(),
-        reason,
-    };
-    let bytes = serialize_tensors(tensors, metadata).map_err(err)?;
-    let tmp = path.with_extension("tmp");
-    let mut f = std::fs::File::create(&tmp).map_err(|e| err(e.to_string()))?;
-    f.write_all(&bytes).map_err(|e| err(e.to_string()))?;
-    f.sync_all().ok();
-    std::fs::rename(&tmp, path).map_err(|e| err(e.to_string()))
+        reason: e.to_string(),
+    }
 }
 
 /// A memory-mapped safetensors file.

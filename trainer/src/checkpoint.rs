@@ -25,6 +25,8 @@ fn values(t: &Tensor) -> Result<Vec<f32>> {
 }
 
 /// Writes parameters, optimizer state and metadata to `path` (atomic rename).
+/// A checkpoint holding a NaN or infinite parameter or moment is refused (it could
+/// only spread NaN on resume or export).
 pub fn save(path: &Path, p: &Params, opt: &AdamW, step: u64, run_json: &str) -> Result<()> {
     let mut owned: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
     for n in p.names() {
@@ -32,6 +34,14 @@ pub fn save(path: &Path, p: &Params, opt: &AdamW, step: u64, run_json: &str) -> 
         owned.push((n.clone(), dims.clone(), values(p.get(n)?)?));
         owned.push((format!("{M_PREFIX}{n}"), dims.clone(), values(&opt.m[n])?));
         owned.push((format!("{V_PREFIX}{n}"), dims, values(&opt.v[n])?));
+    }
+    for (name, _, v) in &owned {
+        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            return Err(TrainError::File {
+                path: path.display().to_string(),
+                reason: format!("not written: tensor `{name}` holds {} at element {i}", v[i]),
+            });
+        }
     }
     let tensors: Vec<TensorOut> = owned
         .iter()
@@ -94,6 +104,28 @@ impl Checkpoint {
             run_json: get(METADATA_RUN)?,
             tensors,
         })
+    }
+
+    /// Every tensor finite, second moments ≥ 0 (what `--resume` needs; a NaN moment
+    /// would turn every weight NaN at the first step). The reason names the tensor.
+    pub fn check_finite(&self) -> std::result::Result<(), String> {
+        let mut names: Vec<&String> = self.tensors.keys().collect();
+        names.sort();
+        for name in names {
+            let v = &self.tensors[name].1;
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(format!("tensor `{name}` holds {} at element {i}", v[i]));
+            }
+            if name.starts_with(V_PREFIX) {
+                if let Some(i) = v.iter().position(|&x| x < 0.0) {
+                    return Err(format!(
+                        "tensor `{name}` (a second moment) holds {} < 0 at element {i}",
+                        v[i]
+                    ));
+                }
+            }
+        }
+        Ok(())
     }
 
     /// The model weights alone, validated against the schema.

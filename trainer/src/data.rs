@@ -58,6 +58,12 @@ impl CameraFrame {
                 self.width, self.height
             )));
         }
+        // The runtime's rule (rollout rejects the same cameras): pinhole K without
+        // skew, finite positive focal lengths.
+        hdvpd_runtime::encode::Intrinsics::from_matrix(0, self.k)
+            .map_err(|e| TrainError::Data(format!("frame {}x{}: {e}", self.width, self.height)))?;
+        hdvpd_runtime::encode::validate_pose(0, &self.cam_to_world)
+            .map_err(|e| TrainError::Data(format!("frame {}x{}: {e}", self.width, self.height)))?;
         Ok(())
     }
 }

@@ -149,7 +149,9 @@ pub fn encode(p: &Params, frames: &[CameraFrame], plan: &EncodePlan) -> Result<S
         let fdim = f.dim(1)?;
         feats.push(f.squeeze(0)?.reshape((fdim, ()))?.t()?); // [H·W, F]
     }
-    let all = Tensor::cat(&feats, 0)?;
+    // Contiguous: with one camera `cat` returns the transposed view itself, and
+    // index_select only takes contiguous tensors.
+    let all = Tensor::cat(&feats, 0)?.contiguous()?;
     let n = plan.positions.len();
     let flat: Vec<f32> = plan.positions.iter().flatten().cloned().collect();
     Ok(SceneState {

@@ -18,6 +18,12 @@ pub enum TrainError {
     RunConfig(String),
     #[error("data: {0}")]
     Data(String),
+    #[error("step {step}: {what} is {value}; training stopped before the update (the last checkpoint written is kept)")]
+    NonFinite {
+        step: u64,
+        what: &'static str,
+        value: f64,
+    },
 }
 
 pub type Result<T, E = TrainError> = std::result::Result<T, E>;

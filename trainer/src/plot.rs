@@ -91,10 +91,11 @@ fn moving_average(v: &[f64], window: usize) -> Vec<f64> {
 
 /// Per logged step: (step, mean MSE of the inputs, mean MSE of the predictions).
 fn read_log(path: &Path) -> Result<Vec<(f64, f64, Option<f64>)>> {
-    let text = std::fs::read_to_string(path).map_err(|e| TrainError::File {
-        path: path.display().to_string(),
-        reason: e.to_string(),
-    })?;
+    let text = hdvpd_runtime::limits::read_text(path, hdvpd_runtime::limits::MAX_LOG_FILE_BYTES)
+        .map_err(|e| TrainError::File {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
     let mut rows = Vec::new();
     for (i, line) in text
         .lines()

@@ -19,6 +19,11 @@ use crate::error::{Result, TrainError};
 use crate::model::snippet_loss;
 use crate::optim::{clip_global_norm, AdamW, Schedule};
 use crate::params::Params;
+use hdvpd_runtime::limits::{
+    check_image_size, read_text, MAX_BATCH, MAX_PARTICLES, MAX_PREDICTED, MAX_RAYS,
+    MAX_RENDER_SAMPLES, MAX_TEXT_FILE_BYTES,
+};
+use hdvpd_runtime::parallel::MAX_THREADS;
 
 /// Which model to train.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -38,11 +43,14 @@ pub struct ModelChoice {
 impl ModelChoice {
     pub fn resolve(&self) -> Result<ModelConfig> {
         if let Some(path) = &self.config_json {
-            let s = std::fs::read_to_string(path).map_err(|e| TrainError::File {
+            let s = read_text(path, MAX_TEXT_FILE_BYTES).map_err(|e| TrainError::File {
                 path: path.display().to_string(),
                 reason: e.to_string(),
             })?;
-            return Ok(ModelConfig::from_json(&s)?);
+            return ModelConfig::from_json(&s).map_err(|e| TrainError::File {
+                path: path.display().to_string(),
+                reason: e.to_string(),
+            });
         }
         let preset: Preset = self.preset.parse()?;
         let variant: Variant = self.variant.parse()?;
@@ -173,20 +181,90 @@ fn default_every() -> u64 {
 impl RunConfig {
     pub fn from_toml(s: &str) -> Result<Self> {
         let c: RunConfig = toml::from_str(s).map_err(|e| TrainError::RunConfig(e.to_string()))?;
-        if c.batch == 0 || c.rays == 0 || c.steps == 0 || c.checkpoint_every == 0 {
-            return Err(TrainError::RunConfig(
-                "batch, rays, steps and checkpoint_every must be > 0".into(),
-            ));
-        }
+        c.validate()?;
         Ok(c)
     }
 
+    /// Every field in its documented range (trainer/README.md, runtime limits), every
+    /// float finite; the error names the field and the reason.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |msg: String| Err(TrainError::RunConfig(msg));
+        let int = |name: &str, v: u64, lo: u64, hi: u64| -> Result<()> {
+            if v < lo || v > hi {
+                return bad(format!("{name} = {v} not in {lo}..={hi}"));
+            }
+            Ok(())
+        };
+        let float = |name: &str, v: f64, lo: f64, hi: f64| -> Result<()> {
+            if !(v.is_finite() && v >= lo && v <= hi) {
+                return bad(format!("{name} = {v} must be finite and in [{lo}, {hi}]"));
+            }
+            Ok(())
+        };
+        if self.name.is_empty() || self.name.contains(['/', '\\']) || self.name.len() > 200 {
+            return bad(format!(
+                "name = {:?}: need 1 to 200 characters, no path separator",
+                self.name
+            ));
+        }
+        int("steps", self.steps, 1, u32::MAX as u64)?;
+        int("batch", self.batch as u64, 1, MAX_BATCH as u64)?;
+        int("predicted", self.predicted as u64, 0, MAX_PREDICTED as u64)?;
+        int("rays", self.rays as u64, 1, MAX_RAYS as u64)?;
+        int("checkpoint_every", self.checkpoint_every, 1, u64::MAX)?;
+        int("threads", self.threads as u64, 0, MAX_THREADS as u64)?;
+        float("weight_decay", self.weight_decay, 0.0, 1.0)?;
+        if !(self.grad_clip.is_finite() && self.grad_clip > 0.0) {
+            return bad(format!(
+                "grad_clip = {} must be finite and > 0",
+                self.grad_clip
+            ));
+        }
+        let sc = &self.schedule;
+        for (i, &r) in sc.rates.iter().enumerate() {
+            float(&format!("schedule.rates[{i}] (learning rate)"), r, 0.0, 1.0)?;
+        }
+        if sc.breakpoints[0] > sc.breakpoints[1] {
+            return bad(format!(
+                "schedule.breakpoints {:?} must be ascending",
+                sc.breakpoints
+            ));
+        }
+        int("schedule.reference_steps", sc.reference_steps, 1, u64::MAX)?;
+        match &self.data {
+            DataChoice::Synthetic {
+                count,
+                width,
+                height,
+                push,
+            } => {
+                int("data.count", *count as u64, 1, u32::MAX as u64)?;
+                check_image_size("data", *height, *width)
+                    .map_err(|e| TrainError::RunConfig(e.to_string()))?;
+                float("data.push", *push as f64, -1.0, 1.0)?;
+            }
+            DataChoice::Episodes { stride, .. } => {
+                int("data.stride", *stride as u64, 1, u32::MAX as u64)?;
+            }
+        }
+        if let Some(n) = self.model.particles {
+            int("model.particles", n as u64, 1, MAX_PARTICLES as u64)?;
+        }
+        if let Some(s) = self.model.max_samples {
+            int("model.max_samples", s as u64, 1, MAX_RENDER_SAMPLES as u64)?;
+        }
+        Ok(())
+    }
+
     pub fn load(path: &Path) -> Result<Self> {
-        let s = std::fs::read_to_string(path).map_err(|e| TrainError::File {
+        let s = read_text(path, MAX_TEXT_FILE_BYTES).map_err(|e| TrainError::File {
             path: path.display().to_string(),
             reason: e.to_string(),
         })?;
-        Self::from_toml(&s)
+        Self::from_toml(&s).map_err(|e| match e {
+            TrainError::RunConfig(m) => TrainError::RunConfig(format!("{}: {m}", path.display())),
+            e => e,
+        })
     }
 
     pub fn source(&self) -> Result<Box<dyn SnippetSource>> {
@@ -267,6 +345,7 @@ pub struct Trainer {
 
 impl Trainer {
     pub fn new(run: RunConfig) -> Result<Self> {
+        run.validate()?;
         let config = run.model.resolve()?;
         let params = Params::init_for_training(&config, run.seed, DType::F32)?;
         let opt = AdamW::new(&params, run.weight_decay)?;
@@ -285,7 +364,12 @@ impl Trainer {
 
     /// Continues from a checkpoint (parameters, moments, step).
     pub fn resume(run: RunConfig, path: &Path) -> Result<Self> {
+        run.validate()?;
         let ck = Checkpoint::load(path)?;
+        ck.check_finite().map_err(|reason| TrainError::File {
+            path: path.display().to_string(),
+            reason,
+        })?;
         let config = run.model.resolve()?;
         if ck.config != config {
             return Err(TrainError::RunConfig(format!(
@@ -355,7 +439,23 @@ impl Trainer {
                 }
             }
         }
+        // A non-finite loss or gradient would turn every weight (and moment) NaN:
+        // stop before the update, so the last checkpoint stays the last good state.
+        if !loss_sum.is_finite() {
+            return Err(TrainError::NonFinite {
+                step: self.step + 1,
+                what: "the loss",
+                value: loss_sum,
+            });
+        }
         let grad_norm = clip_global_norm(&mut grads, r.grad_clip)?;
+        if !grad_norm.is_finite() {
+            return Err(TrainError::NonFinite {
+                step: self.step + 1,
+                what: "the gradient norm",
+                value: grad_norm,
+            });
+        }
         let lr = r.schedule.lr(self.step, r.steps);
         self.opt.step(&self.params, &grads, lr)?;
         self.step += 1;

@@ -7,7 +7,7 @@ use crate::error::{Error, InputError};
 use crate::kernels::activation::fast_tanh;
 use crate::kernels::linear::too_wide;
 use crate::kernels::{copy_row, Activation, MatmulPrecision, TILE};
-use crate::limits::check_positions;
+use crate::limits::{check_max, check_memory, check_positions, MAX_PARTICLES};
 use crate::neighbors::KnnGrid;
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::rng::{sample_without_replacement, SplitMix64};
@@ -130,6 +130,12 @@ impl Runtime {
     pub fn new(weights: &Weights, capacity: usize, threads: usize) -> Result<Self, Error> {
         let config = weights.config().clone();
         config.validate()?;
+        check_max("runtime capacity (particles)", capacity, MAX_PARTICLES)?;
+        check_max("runtime threads", threads, crate::parallel::MAX_THREADS)?;
+        check_memory(
+            "dynamics runtime",
+            runtime_bytes(&config, capacity, threads),
+        )?;
         let head = Head::load(weights);
         let d = config.dynamics.width;
         let f = config.feature_dim;
@@ -350,7 +356,7 @@ impl Runtime {
                 capacity: self.capacity,
             });
         }
-        let min = self.config.dynamics.neighbors.max(1);
+        let min = self.config.min_particles();
         if n < min {
             return Err(InputError::TooFew {
                 what: "particle state",
@@ -762,6 +768,28 @@ fn fill_tokens(pool: &ThreadPool, x: &[[f32; 3]], feats: &[f32], f: usize, out: 
 }
 
 /// Anchor divisor of the trunk set: abstract nodes for `gnn`.
+/// Upper-bound estimate (bytes, f64: no overflow) of what [`Runtime::new`] allocates
+/// for `capacity` particles and `threads` threads, checked against the memory limit
+/// before anything is allocated.
+pub fn runtime_bytes(c: &ModelConfig, capacity: usize, threads: usize) -> f64 {
+    let d = c.dynamics.width as f64;
+    let f = c.feature_dim as f64;
+    let k = c.dynamics.key_dim as f64;
+    let g = &c.dynamics.gnn;
+    let gnn = match c.dynamics.variant {
+        Variant::Gnn => g.latent as f64 * (g.abstract_neighbors as f64 + 4.0),
+        _ => 0.0,
+    };
+    let m = 2.0 * capacity as f64 + KINEMATIC_PARTICLES as f64;
+    // Per trunk point: tokens (2 buffers), NA point terms and fp16 rows, trunk rows,
+    // Performer features, positions and indices; per particle: inputs, sorted copies.
+    let per_point =
+        4.0 * d.max(c.head_width() as f64) + 2.0 * (d + f + 64.0) + 2.0 * k + 16.0 + gnn;
+    let per_particle = 4.0 * (f + 3.0) + 32.0;
+    let scratch = threads.max(1) as f64 * (4u64 << 20) as f64;
+    4.0 * (m * per_point + capacity as f64 * per_particle) + scratch
+}
+
 fn trunk_divisor(c: &ModelConfig) -> usize {
     match c.dynamics.variant {
         Variant::Gnn => c.dynamics.gnn.abstract_divisor,

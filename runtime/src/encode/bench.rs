@@ -10,7 +10,7 @@ use serde::Serialize;
 use super::encoder::Encoder;
 use super::observation::Observation;
 use super::synthetic::{render_view, rig_camera, SyntheticView};
-use crate::error::Error;
+use crate::error::{Error, InputError};
 use crate::kernels::MatmulPrecision;
 use crate::parallel::ThreadPool;
 use crate::weights::Weights;
@@ -64,9 +64,17 @@ pub fn bench_encode(
     precision: MatmulPrecision,
     allocations: &dyn Fn() -> u64,
 ) -> Result<BenchRow, Error> {
+    if iterations == 0 {
+        return Err(InputError::TooFew {
+            what: "bench iterations",
+            count: 0,
+            min: 1,
+        }
+        .into());
+    }
+    let mut enc = Encoder::try_new(weights, height, width, cameras, particles, pool.threads())?;
     let views = synthetic_views(cameras, height, width);
     let obs: Vec<Observation<'_>> = views.iter().map(|v| v.observation()).collect();
-    let mut enc = Encoder::new(weights, height, width, cameras, particles, pool.threads());
     enc.set_matmul_precision(precision)?;
     let f = enc.feature_dim();
     let mut x = vec![[0f32; 3]; particles];

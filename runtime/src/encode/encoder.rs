@@ -56,9 +56,65 @@ pub struct Encoder {
 }
 
 impl Encoder {
+    /// As [`Encoder::try_new`].
+    ///
+    /// # Panics
+    /// Where `try_new` returns an error; use `try_new` for sizes that come from a user.
+    pub fn new(
+        weights: &Weights,
+        max_h: usize,
+        max_w: usize,
+        max_cameras: usize,
+        max_particles: usize,
+        threads: usize,
+    ) -> Self {
+        match Self::try_new(weights, max_h, max_w, max_cameras, max_particles, threads) {
+            Ok(e) => e,
+            Err(e) => panic!("{e}"),
+        }
+    }
+
     /// Buffers for up to `max_cameras` images of at most `max_h × max_w`, up to
     /// `max_particles` particles per call and pools of up to `threads` threads.
-    pub fn new(
+    /// Every size is checked against `crate::limits` (image sides and pixels,
+    /// cameras, particles, threads) and the buffers' estimated size against the
+    /// memory limit before anything is allocated.
+    pub fn try_new(
+        weights: &Weights,
+        max_h: usize,
+        max_w: usize,
+        max_cameras: usize,
+        max_particles: usize,
+        threads: usize,
+    ) -> Result<Self, Error> {
+        use crate::limits::*;
+        check_image_size("encoder", max_h, max_w)?;
+        check_max("encoder cameras", max_cameras, MAX_CAMERAS)?;
+        check_max("encoder particles", max_particles, MAX_PARTICLES)?;
+        check_max("encoder threads", threads, crate::parallel::MAX_THREADS)?;
+        let c = &weights.config().encoder.channels;
+        let sum_c: f64 = c.iter().map(|&x| x as f64).sum();
+        let max_c = *c.iter().max().unwrap_or(&1) as f64;
+        let level0 = (max_h as f64 + 2.0) * (max_w as f64 + 2.0);
+        let pixels = (max_cameras * max_h * max_w) as f64;
+        // Feature maps of all levels (≤ 4/3 of level 0 each), candidates and
+        // scratch, per-thread Winograd buffers.
+        let bytes = 4.0 * level0 * (3.0 + 2.0 * sum_c) * 4.0 / 3.0
+            + pixels * 24.0
+            + max_particles as f64 * 4.0
+            + threads.max(1) as f64 * 4.0 * 16.0 * 64.0 * 2.0 * max_c;
+        check_memory("encoder", bytes)?;
+        Ok(Self::build(
+            weights,
+            max_h,
+            max_w,
+            max_cameras,
+            max_particles,
+            threads,
+        ))
+    }
+
+    fn build(
         weights: &Weights,
         max_h: usize,
         max_w: usize,

@@ -8,7 +8,6 @@
 //!   "rgb": "cam0_rgb.png", "depth": "cam0_depth.png"}]}
 //! ```
 
-use std::io::BufWriter;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -79,8 +78,11 @@ fn io_err(path: &Path, e: impl std::fmt::Display) -> Error {
 /// Reads `cameras.json` of `dir`.
 pub fn read_cameras(dir: &Path) -> Result<CamerasFile, Error> {
     let path = dir.join("cameras.json");
-    let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
-    serde_json::from_str(&text).map_err(|e| io_err(&path, e))
+    let text = crate::limits::read_text(&path, crate::limits::MAX_TEXT_FILE_BYTES)
+        .map_err(|e| io_err(&path, e))?;
+    let cams: CamerasFile = serde_json::from_str(&text).map_err(|e| io_err(&path, e))?;
+    check_cameras(&path, &cams)?;
+    Ok(cams)
 }
 
 /// Loads every camera of an observation directory.
@@ -127,6 +129,7 @@ fn read_png(path: &Path, depth16: bool) -> Result<(Vec<u8>, usize, usize), Error
     let mut dec = png::Decoder::new(std::io::BufReader::new(file));
     dec.set_transformations(png::Transformations::EXPAND);
     let mut reader = dec.read_info().map_err(|e| io_err(path, e))?;
+    crate::render::image::check_png_size(path, reader.info())?;
     let mut buf = vec![0; reader.output_buffer_size().unwrap_or(0)];
     let info = reader.next_frame(&mut buf).map_err(|e| io_err(path, e))?;
     let (w, h) = (info.width as usize, info.height as usize);
@@ -166,23 +169,68 @@ fn write_err(path: &Path, e: impl std::fmt::Display) -> Error {
 }
 
 fn write_png(path: &Path, w: usize, h: usize, data: &[u8], depth16: bool) -> Result<(), Error> {
-    let file = std::fs::File::create(path).map_err(|e| write_err(path, e))?;
-    let mut enc = png::Encoder::new(BufWriter::new(file), w as u32, h as u32);
-    if depth16 {
-        enc.set_color(png::ColorType::Grayscale);
-        enc.set_depth(png::BitDepth::Sixteen);
-    } else {
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
+    crate::atomic_file::write_atomic(path, |out| {
+        let mut enc = png::Encoder::new(out, w as u32, h as u32);
+        if depth16 {
+            enc.set_color(png::ColorType::Grayscale);
+            enc.set_depth(png::BitDepth::Sixteen);
+        } else {
+            enc.set_color(png::ColorType::Rgb);
+            enc.set_depth(png::BitDepth::Eight);
+        }
+        let mut wr = enc.write_header().map_err(std::io::Error::other)?;
+        wr.write_image_data(data).map_err(std::io::Error::other)?;
+        wr.finish().map_err(std::io::Error::other)
+    })
+    .map_err(|e| write_err(path, e))
+}
+
+/// Every camera entry: size within the limits and a multiple of 8 (docs/vision.md),
+/// file names inside the directory.
+fn check_cameras(path: &Path, cams: &CamerasFile) -> Result<(), Error> {
+    if cams.cameras.is_empty() || cams.cameras.len() > crate::limits::MAX_CAMERAS {
+        return Err(io_err(
+            path,
+            format!(
+                "{} cameras, expected 1..={}",
+                cams.cameras.len(),
+                crate::limits::MAX_CAMERAS
+            ),
+        ));
     }
-    let mut wr = enc.write_header().map_err(|e| write_err(path, e))?;
-    wr.write_image_data(data).map_err(|e| write_err(path, e))?;
-    wr.finish().map_err(|e| write_err(path, e))
+    for (i, c) in cams.cameras.iter().enumerate() {
+        crate::limits::check_image_size(&format!("camera {i}"), c.height, c.width)
+            .map_err(|e| io_err(path, e))?;
+    }
+    Ok(())
 }
 
 /// Writes views (RGB u8, depth metres → mm, rounded, clamped to u16) as an
 /// observation directory.
 pub fn save_observations(dir: &Path, views: &[(Camera, &[u8], &[f32])]) -> Result<(), Error> {
+    if views.is_empty() || views.len() > crate::limits::MAX_CAMERAS {
+        return Err(InputError::CameraCount {
+            what: "observation directory",
+            found: views.len(),
+            max: crate::limits::MAX_CAMERAS,
+        }
+        .into());
+    }
+    for (i, (cam, rgb, depth)) in views.iter().enumerate() {
+        crate::limits::check_image_size(&format!("camera {i}"), cam.height, cam.width)?;
+        let n = cam.height * cam.width;
+        if rgb.len() != 3 * n || depth.len() != n {
+            return Err(InputError::ImageSize {
+                camera: i,
+                what: "rgb / depth",
+                height: cam.height,
+                width: cam.width,
+                expected: n,
+                found: depth.len(),
+            }
+            .into());
+        }
+    }
     std::fs::create_dir_all(dir).map_err(|e| write_err(dir, e))?;
     let mut cams = CamerasFile {
         cameras: Vec::new(),
@@ -217,7 +265,7 @@ pub fn save_observations(dir: &Path, views: &[(Camera, &[u8], &[f32])]) -> Resul
     }
     let path = dir.join("cameras.json");
     let json = serde_json::to_string_pretty(&cams).map_err(|e| write_err(&path, e))?;
-    std::fs::write(&path, json).map_err(|e| write_err(&path, e))
+    crate::atomic_file::write_bytes(&path, json.as_bytes()).map_err(|e| write_err(&path, e))
 }
 
 /// A skeleton plan: JSON `{"skeletons": [[[x,y,z] × 26] × (steps + 2)]}` — T−2, T−1,
@@ -227,7 +275,8 @@ pub fn read_skeleton_plan(path: &Path) -> Result<Vec<Skeleton>, Error> {
     struct Plan {
         skeletons: Vec<Vec<[f32; 3]>>,
     }
-    let text = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
+    let text = crate::limits::read_text(path, crate::limits::MAX_TEXT_FILE_BYTES)
+        .map_err(|e| io_err(path, e))?;
     let plan: Plan = serde_json::from_str(&text).map_err(|e| io_err(path, e))?;
     plan.skeletons
         .iter()

@@ -41,6 +41,13 @@ pub fn bench_render(
     iterations: usize,
     allocations: &dyn Fn() -> u64,
 ) -> Result<BenchRow, InputError> {
+    if iterations == 0 {
+        return Err(InputError::TooFew {
+            what: "bench iterations",
+            count: 0,
+            min: 1,
+        });
+    }
     let n = positions.len();
     let mut r = Renderer::new(weights, n, pool.threads(), DEFAULT_GRID_CELLS);
     let cam = rig_camera(0, height, width);

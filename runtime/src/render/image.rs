@@ -1,7 +1,7 @@
 //! Images and particle clouds out: PNG (RGB, colour-mapped depth, side-by-side
 //! prediction/ground-truth strips) and PLY point clouds of a particle state.
 
-use std::io::{BufWriter, Write};
+use std::io::Write;
 use std::path::Path;
 
 use crate::error::{Error, InputError};
@@ -112,17 +112,37 @@ impl RgbImage {
         })
     }
 
+    /// Writes the image as PNG, atomically ([`crate::atomic_file`]).
     pub fn write_png(&self, path: &Path) -> Result<(), Error> {
-        let file = std::fs::File::create(path).map_err(|e| out_err(path, e))?;
-        let mut enc =
-            png::Encoder::new(BufWriter::new(file), self.width as u32, self.height as u32);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        let mut writer = enc.write_header().map_err(|e| out_err(path, e))?;
-        writer
-            .write_image_data(&self.data)
-            .map_err(|e| out_err(path, e))?;
-        writer.finish().map_err(|e| out_err(path, e))
+        self.prepare_png(path)?
+            .commit()
+            .map_err(|e| out_err(path, e))
+    }
+
+    /// As [`RgbImage::write_png`] up to the final rename.
+    pub fn prepare_png(&self, path: &Path) -> Result<crate::atomic_file::Prepared, Error> {
+        if self.data.len() != self.width * self.height * 3 || self.width == 0 || self.height == 0 {
+            return Err(out_err(
+                path,
+                format!(
+                    "image {}×{} holds {} bytes",
+                    self.width,
+                    self.height,
+                    self.data.len()
+                ),
+            ));
+        }
+        crate::atomic_file::prepare(path, |w| {
+            let mut enc = png::Encoder::new(w, self.width as u32, self.height as u32);
+            enc.set_color(png::ColorType::Rgb);
+            enc.set_depth(png::BitDepth::Eight);
+            let mut writer = enc.write_header().map_err(std::io::Error::other)?;
+            writer
+                .write_image_data(&self.data)
+                .map_err(std::io::Error::other)?;
+            writer.finish().map_err(std::io::Error::other)
+        })
+        .map_err(|e| out_err(path, e))
     }
 
     /// Reads an 8-bit RGB or RGBA PNG (alpha dropped).
@@ -131,6 +151,7 @@ impl RgbImage {
         let mut dec = png::Decoder::new(std::io::BufReader::new(file));
         dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
         let mut reader = dec.read_info().map_err(|e| read_err(path, e))?;
+        check_png_size(path, reader.info())?;
         let mut buf = vec![0; reader.output_buffer_size().unwrap_or(0)];
         let info = reader.next_frame(&mut buf).map_err(|e| read_err(path, e))?;
         let (w, h) = (info.width as usize, info.height as usize);
@@ -157,6 +178,20 @@ impl RgbImage {
     }
 }
 
+/// Refuses a PNG whose header claims more than `limits::MAX_IMAGE_SIDE` pixels per
+/// side or `MAX_IMAGE_PIXELS` pixels, before its buffer is allocated.
+pub(crate) fn check_png_size(path: &Path, info: &png::Info<'_>) -> Result<(), Error> {
+    use crate::limits::{MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE};
+    let (w, h) = (info.width as usize, info.height as usize);
+    if w > MAX_IMAGE_SIDE || h > MAX_IMAGE_SIDE || w * h > MAX_IMAGE_PIXELS {
+        return Err(read_err(
+            path,
+            format!("image {w}×{h} exceeds the limit of {MAX_IMAGE_SIDE} pixels per side and {MAX_IMAGE_PIXELS} pixels"),
+        ));
+    }
+    Ok(())
+}
+
 /// PSNR (dB) of two equally sized images (peak 255); infinite when identical.
 pub fn psnr(a: &RgbImage, b: &RgbImage) -> f64 {
     let mse = a
@@ -178,6 +213,19 @@ pub fn write_ply(
     feature_dim: usize,
     colors: Option<&[u8]>,
 ) -> Result<(), Error> {
+    prepare_ply(path, positions, features, feature_dim, colors)?
+        .commit()
+        .map_err(|e| out_err(path, e))
+}
+
+/// As [`write_ply`] up to the final rename.
+pub fn prepare_ply(
+    path: &Path,
+    positions: &[[f32; 3]],
+    features: &[f32],
+    feature_dim: usize,
+    colors: Option<&[u8]>,
+) -> Result<crate::atomic_file::Prepared, Error> {
     let n = positions.len();
     if features.len() != n * feature_dim {
         return Err(InputError::Length {
@@ -187,19 +235,15 @@ pub fn write_ply(
         }
         .into());
     }
-    if let Some(c) = colors {
-        if c.len() != n * 3 {
-            return Err(InputError::Length {
-                what: "PLY colours",
-                expected: n * 3,
-                found: c.len(),
-            }
-            .into());
+    if colors.is_some_and(|c| c.len() != n * 3) {
+        return Err(InputError::Length {
+            what: "PLY colours",
+            expected: n * 3,
+            found: colors.map_or(0, <[u8]>::len),
         }
+        .into());
     }
-    let file = std::fs::File::create(path).map_err(|e| out_err(path, e))?;
-    let mut w = BufWriter::new(file);
-    let mut body = || -> std::io::Result<()> {
+    let body = |w: &mut dyn Write| -> std::io::Result<()> {
         writeln!(w, "ply\nformat ascii 1.0\ncomment hdvpd particle state")?;
         writeln!(w, "element vertex {n}")?;
         for a in ["x", "y", "z"] {
@@ -224,7 +268,7 @@ pub fn write_ply(
             }
             writeln!(w)?;
         }
-        w.flush()
+        Ok(())
     };
-    body().map_err(|e| out_err(path, e))
+    crate::atomic_file::prepare(path, body).map_err(|e| out_err(path, e))
 }

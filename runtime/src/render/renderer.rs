@@ -67,9 +67,43 @@ pub struct Renderer {
 }
 
 impl Renderer {
-    /// Buffers for up to `max_particles` particles, `threads` pool threads and an
-    /// occupancy grid of up to `max_cells` cells.
+    /// As [`Renderer::try_new`].
+    ///
+    /// # Panics
+    /// Where `try_new` returns an error; use `try_new` for sizes that come from a user.
     pub fn new(weights: &Weights, max_particles: usize, threads: usize, max_cells: usize) -> Self {
+        match Self::try_new(weights, max_particles, threads, max_cells) {
+            Ok(r) => r,
+            Err(e) => panic!("{e}"),
+        }
+    }
+
+    /// Buffers for up to `max_particles` particles, `threads` pool threads and an
+    /// occupancy grid of up to `max_cells` cells; sizes are checked against
+    /// `crate::limits` and the buffers' estimated size against the memory limit
+    /// before anything is allocated.
+    pub fn try_new(
+        weights: &Weights,
+        max_particles: usize,
+        threads: usize,
+        max_cells: usize,
+    ) -> Result<Self, crate::error::Error> {
+        use crate::limits::*;
+        let cfg = weights.config();
+        cfg.validate()?;
+        check_max("renderer particles", max_particles, MAX_PARTICLES)?;
+        check_max("renderer threads", threads, crate::parallel::MAX_THREADS)?;
+        check_max("renderer grid cells", max_cells, 1 << 32)?;
+        let rows = (RAYS_PER_TASK * cfg.renderer.max_samples) as f64;
+        let per_row = (nerf_input_dim(cfg) + 2 * cfg.renderer.mlp_width + 8) as f64;
+        let bytes = threads.max(1) as f64 * rows * per_row * 4.0
+            + 2.0 * max_cells as f64
+            + 64.0 * max_particles as f64;
+        check_memory("renderer", bytes)?;
+        Ok(Self::build(weights, max_particles, threads, max_cells))
+    }
+
+    fn build(weights: &Weights, max_particles: usize, threads: usize, max_cells: usize) -> Self {
         let cfg = weights.config();
         let r = &cfg.renderer;
         let in_dim = nerf_input_dim(cfg);
