@@ -29,6 +29,8 @@ pub fn run(
     threads: usize,
     precision: MatmulPrecision,
 ) -> CliResult {
+    hdvpd_runtime::atomic_file::check_target(output)
+        .map_err(|e| format!("{}: {e}", output.display()))?;
     let w = Weights::load(weights)?;
     let f = w.config().feature_dim;
     let file = MappedFile::open(input)?;

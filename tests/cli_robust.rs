@@ -286,7 +286,7 @@ fn absurd_configs_and_images_are_refused() {
             .arg(&obs)
             .arg("--output")
             .arg(&state),
-        "cam0_rgb.png",
+        "60000×60000 exceeds",
     );
     // cameras.json that never ends.
     let obs2 = d.join("obs2");

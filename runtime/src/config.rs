@@ -325,7 +325,7 @@ impl ModelConfig {
             ] {
                 float(name, v, -MAX_ABS_COORDINATE, false, MAX_ABS_COORDINATE)?;
             }
-            if !(e.workspace_min[a] < e.workspace_max[a]) {
+            if e.workspace_min[a] >= e.workspace_max[a] {
                 return bad(format!(
                     "encoder.workspace_min {:?} must be below workspace_max {:?} on every axis",
                     e.workspace_min, e.workspace_max
@@ -335,7 +335,7 @@ impl ModelConfig {
         let r = &self.renderer;
         float("renderer.near", r.near, 0.0, true, MAX_DISTANCE_M)?;
         float("renderer.far", r.far, 0.0, true, MAX_DISTANCE_M)?;
-        if !(r.far > r.near) {
+        if r.far <= r.near {
             return bad(format!(
                 "renderer.far {} must exceed renderer.near {}",
                 r.far, r.near

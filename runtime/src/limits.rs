@@ -132,11 +132,13 @@ pub fn memory_limit() -> Result<Option<u64>, crate::error::InputError> {
 /// memory limit.
 pub fn check_memory(what: &'static str, bytes: f64) -> Result<(), crate::error::InputError> {
     match memory_limit()? {
-        Some(limit) if !(bytes <= limit as f64) => Err(crate::error::InputError::Memory {
-            what,
-            needed: bytes,
-            limit,
-        }),
+        Some(limit) if bytes.is_nan() || bytes > limit as f64 => {
+            Err(crate::error::InputError::Memory {
+                what,
+                needed: bytes,
+                limit,
+            })
+        }
         _ => Ok(()),
     }
 }

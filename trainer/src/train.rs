@@ -296,6 +296,51 @@ impl RunConfig {
     }
 }
 
+/// Upper-bound estimate (bytes, f64: no overflow) of what one training step holds
+/// at once: per snippet in flight (`threads` of them), the U-Net activations of the
+/// two encoded steps, the dynamics tokens of K steps and the render samples of 2 + K
+/// steps, each ×3 for the forward values, their gradients and temporaries.
+pub fn training_bytes(
+    c: &ModelConfig,
+    r: &RunConfig,
+    cameras: usize,
+    height: usize,
+    width: usize,
+) -> f64 {
+    let f = c.feature_dim as f64;
+    let k = r.predicted as f64;
+    let sum_c: f64 = c.encoder.channels.iter().map(|&x| x as f64).sum();
+    let pixels = cameras as f64 * height as f64 * width as f64;
+    let unet = 2.0 * pixels * (3.0 + 2.0 * sum_c);
+    let d = c.head_width() as f64;
+    let s = c.dynamics.neighbors as f64;
+    let m = 2.0 * c.particles as f64 + 78.0;
+    let dynamics = k * m * (d * (8.0 + 6.0 * c.dynamics.trunk_blocks as f64) + s * (d + f + 10.0));
+    let rd = &c.renderer;
+    let per_sample =
+        rd.neighbors as f64 * (f + 10.0) + rd.kernels.len() as f64 * f + 3.0 * rd.mlp_width as f64;
+    let render = (2.0 + k) * r.rays as f64 * rd.max_samples as f64 * per_sample;
+    let threads = match r.threads {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        n => n,
+    }
+    .min(r.batch) as f64;
+    threads * 3.0 * 4.0 * (unet + dynamics + render)
+}
+
+/// Refuses a run whose [`training_bytes`] exceed the memory limit
+/// (`hdvpd_runtime::limits::memory_limit`), with the first snippet's image size.
+fn check_training_memory(c: &ModelConfig, r: &RunConfig, source: &dyn SnippetSource) -> Result<()> {
+    let sn = source.get(0)?;
+    let (cams, h, w) = sn
+        .frames
+        .first()
+        .and_then(|f| f.first().map(|fr| (f.len(), fr.height, fr.width)))
+        .unwrap_or((0, 0, 0));
+    hdvpd_runtime::limits::check_memory("training run", training_bytes(c, r, cams, h, w))?;
+    Ok(())
+}
+
 /// What one optimizer step reports.
 #[derive(Clone, Debug, Serialize)]
 pub struct StepLog {
@@ -347,12 +392,13 @@ impl Trainer {
     pub fn new(run: RunConfig) -> Result<Self> {
         run.validate()?;
         let config = run.model.resolve()?;
-        let params = Params::init_for_training(&config, run.seed, DType::F32)?;
-        let opt = AdamW::new(&params, run.weight_decay)?;
         let source = run.source()?;
         if source.is_empty() {
             return Err(TrainError::Data("the data source has no snippets".into()));
         }
+        check_training_memory(&config, &run, source.as_ref())?;
+        let params = Params::init_for_training(&config, run.seed, DType::F32)?;
+        let opt = AdamW::new(&params, run.weight_decay)?;
         Ok(Trainer {
             run,
             params,
@@ -377,8 +423,12 @@ impl Trainer {
                 path.display()
             )));
         }
-        let (params, opt) = ck.restore(run.weight_decay)?;
         let source = run.source()?;
+        if source.is_empty() {
+            return Err(TrainError::Data("the data source has no snippets".into()));
+        }
+        check_training_memory(&config, &run, source.as_ref())?;
+        let (params, opt) = ck.restore(run.weight_decay)?;
         Ok(Trainer {
             run,
             params,

@@ -140,6 +140,37 @@ fn endless_run_files_are_read_with_a_bound() {
 }
 
 #[test]
+fn a_training_run_beyond_the_memory_limit_is_refused_up_front() {
+    let run = run_config("memory");
+    let path = run.out_dir.join("run.toml");
+    let model = run.model.config_json.clone().unwrap();
+    std::fs::write(
+        &path,
+        BASE.replace(
+            "out_dir = \"/nonexistent\"",
+            &format!("out_dir = {:?}", run.out_dir),
+        )
+        .replace(
+            "variant = \"interlacer\"",
+            &format!("variant = \"performer-pct\"\nconfig_json = {model:?}"),
+        ),
+    )
+    .unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_hdvpd-train"))
+        .env("HDVPD_MEMORY_LIMIT", "1k")
+        .args(["train", "--quiet", "--config"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("training run would need"), "{err}");
+    assert!(!run.checkpoint_path(1).exists());
+    std::fs::remove_dir_all(&run.out_dir).ok();
+}
+
+#[test]
 fn a_non_finite_loss_stops_the_run_and_keeps_the_last_checkpoint() {
     let run = run_config("nan-loss");
     let out_dir = run.out_dir.clone();

@@ -770,14 +770,21 @@ fn fill_tokens(pool: &ThreadPool, x: &[[f32; 3]], feats: &[f32], f: usize, out: 
 /// Anchor divisor of the trunk set: abstract nodes for `gnn`.
 /// Upper-bound estimate (bytes, f64: no overflow) of what [`Runtime::new`] allocates
 /// for `capacity` particles and `threads` threads, checked against the memory limit
-/// before anything is allocated.
+/// before anything is allocated. Paper preset, 131072 particles, 2 threads: 685 MB
+/// (interlacer) / 1055 MB (gnn) estimated; `hdvpd bench` measured a peak RSS of
+/// 350 / 390 MB, scene and process included.
 pub fn runtime_bytes(c: &ModelConfig, capacity: usize, threads: usize) -> f64 {
     let d = c.dynamics.width as f64;
     let f = c.feature_dim as f64;
     let k = c.dynamics.key_dim as f64;
     let g = &c.dynamics.gnn;
     let gnn = match c.dynamics.variant {
-        Variant::Gnn => g.latent as f64 * (g.abstract_neighbors as f64 + 4.0),
+        // Per point: latents and messages; per abstract node (1 in abstract_divisor):
+        // its edges.
+        Variant::Gnn => {
+            g.latent as f64
+                * (2.0 + (g.abstract_neighbors as f64 + 4.0) / g.abstract_divisor as f64)
+        }
         _ => 0.0,
     };
     let m = 2.0 * capacity as f64 + KINEMATIC_PARTICLES as f64;

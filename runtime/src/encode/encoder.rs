@@ -93,13 +93,19 @@ impl Encoder {
         check_max("encoder particles", max_particles, MAX_PARTICLES)?;
         check_max("encoder threads", threads, crate::parallel::MAX_THREADS)?;
         let c = &weights.config().encoder.channels;
-        let sum_c: f64 = c.iter().map(|&x| x as f64).sum();
         let max_c = *c.iter().max().unwrap_or(&1) as f64;
-        let level0 = (max_h as f64 + 2.0) * (max_w as f64 + 2.0);
+        // Feature maps per U-Net level l (padded, (h >> l + 2)·(w >> l + 2) pixels):
+        // RGB, mid, concatenation and pooled maps hold ≤ 3 + 2·(c[l] + c[7 − l])
+        // channels; plus candidates and scratch per pixel, chosen indices per
+        // particle, per-thread Winograd buffers.
+        let maps: f64 = (0..4)
+            .map(|l| {
+                let px = ((max_h >> l) as f64 + 2.0) * ((max_w >> l) as f64 + 2.0);
+                px * (3.0 + 2.0 * (c[l] + c[7 - l]) as f64)
+            })
+            .sum();
         let pixels = (max_cameras * max_h * max_w) as f64;
-        // Feature maps of all levels (≤ 4/3 of level 0 each), candidates and
-        // scratch, per-thread Winograd buffers.
-        let bytes = 4.0 * level0 * (3.0 + 2.0 * sum_c) * 4.0 / 3.0
+        let bytes = 4.0 * maps
             + pixels * 24.0
             + max_particles as f64 * 4.0
             + threads.max(1) as f64 * 4.0 * 16.0 * 64.0 * 2.0 * max_c;
