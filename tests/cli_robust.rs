@@ -219,6 +219,19 @@ fn synth_obs_and_bench_reject_absurd_sizes() {
         hdvpd().args(["bench", "--steps", "0", "--weights"]).arg(&w),
         "--steps 0",
     );
+    // Weights that are not a regular file (a FIFO would block forever on open).
+    let fifo = d.join("fifo");
+    assert!(Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    for p in [Path::new("/dev/zero"), fifo.as_path()] {
+        fails(
+            hdvpd().args(["bench", "--weights"]).arg(p),
+            "not a regular file",
+        );
+    }
     fails(
         hdvpd()
             .args(["bench", "--particles", "1000000000000", "--weights"])

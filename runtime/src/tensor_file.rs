@@ -160,6 +160,17 @@ pub struct MappedFile {
 impl MappedFile {
     pub fn open(path: &Path) -> Result<Self, WeightsError> {
         let p = path.display().to_string();
+        // Only regular files are mapped: a device maps nothing useful and opening a
+        // FIFO would block until a writer appears.
+        match std::fs::metadata(path) {
+            Ok(m) if !m.is_file() => {
+                return Err(WeightsError::Corrupt {
+                    path: p,
+                    reason: "not a regular file".into(),
+                })
+            }
+            _ => {}
+        }
         let file = std::fs::File::open(path).map_err(|source| WeightsError::Io {
             path: p.clone(),
             source,
