@@ -101,6 +101,9 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
     let png = a.out_dir.join("rollout.png");
     let log_path = a.out_dir.join("rollout.jsonl");
     if a.out_dir.exists() {
+        if !a.out_dir.is_dir() {
+            return Err(format!("{}: --output must be a folder", a.out_dir.display()).into());
+        }
         for p in [&png, &log_path] {
             check_target(p).map_err(|e| format!("{}: {e}", p.display()))?;
         }

@@ -105,6 +105,21 @@ fn rollout_episode_validates_before_touching_the_output() {
     );
     fails(base().args(["--particles", "1000000000000"]), "--particles");
     fails(base().args(["--threads", "1000000000000"]), "thread count");
+    // A file where the output folder should be is refused before any work.
+    let file = d.join("file");
+    std::fs::write(&file, "mine").unwrap();
+    fails(
+        hdvpd()
+            .arg("rollout")
+            .arg("--weights")
+            .arg(&weights)
+            .arg("--episode")
+            .arg(&episode)
+            .arg("--output")
+            .arg(&file),
+        "must be a folder",
+    );
+    assert_eq!(std::fs::read_to_string(&file).unwrap(), "mine");
     assert_eq!(
         std::fs::read_to_string(out.join("rollout.jsonl")).unwrap(),
         "precious\n"
