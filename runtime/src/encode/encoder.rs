@@ -56,9 +56,71 @@ pub struct Encoder {
 }
 
 impl Encoder {
+    /// As [`Encoder::try_new`].
+    ///
+    /// # Panics
+    /// Where `try_new` returns an error; use `try_new` for sizes that come from a user.
+    pub fn new(
+        weights: &Weights,
+        max_h: usize,
+        max_w: usize,
+        max_cameras: usize,
+        max_particles: usize,
+        threads: usize,
+    ) -> Self {
+        match Self::try_new(weights, max_h, max_w, max_cameras, max_particles, threads) {
+            Ok(e) => e,
+            Err(e) => panic!("{e}"),
+        }
+    }
+
     /// Buffers for up to `max_cameras` images of at most `max_h × max_w`, up to
     /// `max_particles` particles per call and pools of up to `threads` threads.
-    pub fn new(
+    /// Every size is checked against `crate::limits` (image sides and pixels,
+    /// cameras, particles, threads) and the buffers' estimated size against the
+    /// memory limit before anything is allocated.
+    pub fn try_new(
+        weights: &Weights,
+        max_h: usize,
+        max_w: usize,
+        max_cameras: usize,
+        max_particles: usize,
+        threads: usize,
+    ) -> Result<Self, Error> {
+        use crate::limits::*;
+        check_image_size("encoder", max_h, max_w)?;
+        check_max("encoder cameras", max_cameras, MAX_CAMERAS)?;
+        check_max("encoder particles", max_particles, MAX_PARTICLES)?;
+        check_max("encoder threads", threads, crate::parallel::MAX_THREADS)?;
+        let c = &weights.config().encoder.channels;
+        let max_c = *c.iter().max().unwrap_or(&1) as f64;
+        // Feature maps per U-Net level l (padded, (h >> l + 2)·(w >> l + 2) pixels):
+        // RGB, mid, concatenation and pooled maps hold ≤ 3 + 2·(c[l] + c[7 − l])
+        // channels; plus candidates and scratch per pixel, chosen indices per
+        // particle, per-thread Winograd buffers.
+        let maps: f64 = (0..4)
+            .map(|l| {
+                let px = ((max_h >> l) as f64 + 2.0) * ((max_w >> l) as f64 + 2.0);
+                px * (3.0 + 2.0 * (c[l] + c[7 - l]) as f64)
+            })
+            .sum();
+        let pixels = (max_cameras * max_h * max_w) as f64;
+        let bytes = 4.0 * maps
+            + pixels * 24.0
+            + max_particles as f64 * 4.0
+            + threads.max(1) as f64 * 4.0 * 16.0 * 64.0 * 2.0 * max_c;
+        check_memory("encoder", bytes)?;
+        Ok(Self::build(
+            weights,
+            max_h,
+            max_w,
+            max_cameras,
+            max_particles,
+            threads,
+        ))
+    }
+
+    fn build(
         weights: &Weights,
         max_h: usize,
         max_w: usize,
