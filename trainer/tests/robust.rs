@@ -15,7 +15,7 @@ use hdvpd_runtime::Variant;
 use hdvpd_trainer::data::synthetic_snippet;
 use hdvpd_trainer::model::snippet_loss;
 use hdvpd_trainer::optim::Schedule;
-use hdvpd_trainer::train::{DataChoice, ModelChoice, RunConfig, Trainer};
+use hdvpd_trainer::train::{DataChoice, Engine, ModelChoice, RunConfig, Trainer};
 use hdvpd_trainer::TrainError;
 
 fn dir(tag: &str) -> PathBuf {
@@ -43,6 +43,7 @@ fn run_config(tag: &str) -> RunConfig {
         grad_clip: 1.0,
         checkpoint_every: 1,
         threads: 1,
+        engine: Engine::default(),
         model: ModelChoice {
             preset: "small".into(),
             variant: "performer-pct".into(),

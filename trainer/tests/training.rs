@@ -166,13 +166,16 @@ fn parallel_snippets_give_the_same_step_as_sequential() {
     std::fs::remove_dir_all(&run.out_dir).ok();
 }
 
-/// The native engine (U-Net on the runtime's kernels, hand-written backward) and the
-/// candle reference train the same model: from the same init and data, the losses of
-/// a short run agree within f32 noise at every step (they differ only in rounding:
-/// Winograd vs candle's convolutions, summation order).
+/// The native engine (U-Net and renderer kernel features native, hand-written
+/// backward) and the candle reference train the same model. At the first step they
+/// compute the same loss and gradient (up to f32 rounding: Winograd vs candle's
+/// convolutions, summation order); after that the runs drift apart as any two f32
+/// runs do (AdamW turns rounding-level differences of near-zero gradient components
+/// into ±lr steps), so later steps are held to a looser bound.
 #[test]
 fn native_and_candle_engines_follow_the_same_loss_curve() {
-    let mut run = run_config("engines", 12, 1000, 3e-3);
+    let steps = 12;
+    let mut run = run_config("engines", steps, 1000, 1e-3);
     run.batch = 2;
     run.data = DataChoice::Synthetic {
         count: 4,
@@ -185,24 +188,28 @@ fn native_and_candle_engines_follow_the_same_loss_curve() {
     run.engine = Engine::Native;
     let mut native = Trainer::new(run.clone()).unwrap();
     let mut worst: f64 = 0.0;
-    for step in 0..12 {
+    for step in 0..steps {
         let (a, b) = (candle.train_step().unwrap(), native.train_step().unwrap());
         let rel = (a.loss - b.loss).abs() / a.loss;
         let rel_g = (a.grad_norm - b.grad_norm).abs() / a.grad_norm;
+        eprintln!(
+            "step {step}: loss {:.8} vs {:.8} ({rel:.1e}), grad norm {:.6e} vs {:.6e} ({rel_g:.1e})",
+            a.loss, b.loss, a.grad_norm, b.grad_norm
+        );
         worst = worst.max(rel);
+        if step == 0 {
+            assert!(
+                rel < 1e-6 && rel_g < 1e-4,
+                "step 0: loss {rel:e}, grad norm {rel_g:e}"
+            );
+        }
         assert!(
-            rel < 1e-3,
+            rel < 1e-2,
             "step {step}: loss {} (candle) vs {} (native)",
             a.loss,
             b.loss
         );
-        assert!(
-            rel_g < 1e-2,
-            "step {step}: grad norm {} vs {}",
-            a.grad_norm,
-            b.grad_norm
-        );
     }
-    eprintln!("engines: worst relative loss difference over 12 steps {worst:.2e}");
+    eprintln!("engines: worst relative loss difference over {steps} steps {worst:.2e}");
     std::fs::remove_dir_all(&run.out_dir).ok();
 }
