@@ -14,11 +14,12 @@ use hdvpd_runtime::encode::bench::{bench_encode, synthetic_views, BenchRow};
 use hdvpd_runtime::encode::files::{
     load_observations, read_skeleton_plan, save_observations, LoadedView,
 };
-use hdvpd_runtime::encode::{Camera, Encoder};
+use hdvpd_runtime::encode::{target_color, workspace_mask, Camera, Depth, Encoder};
 use hdvpd_runtime::kernels::MatmulPrecision;
+use hdvpd_runtime::metrics::{score_frame, FrameMasks};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::bench::{bench_render, encoded_scene};
-use hdvpd_runtime::render::{psnr, write_ply, Renderer, RgbImage, DEFAULT_GRID_CELLS};
+use hdvpd_runtime::render::{write_ply, Renderer, RgbImage, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::tensor_file::{self, read_f32, MappedFile, TensorData, TensorOut};
 use hdvpd_runtime::Weights;
 
@@ -185,19 +186,27 @@ fn render_images(
     Ok((img, dimg, depth))
 }
 
-fn gt_images(v: &LoadedView) -> CliResult<(RgbImage, RgbImage)> {
+/// Ground truth of a view as it is scored (`target_color`: white where depth is
+/// invalid) and its depth colour-mapped.
+fn gt_images(v: &LoadedView, max_depth: f32) -> CliResult<(RgbImage, RgbImage)> {
     let (h, w) = (v.camera.height, v.camera.width);
-    let gt = RgbImage {
-        width: w,
-        height: h,
-        data: v.rgb.clone(),
-    };
     let d: Vec<f32> = v.depth_mm.iter().map(|&z| z as f32 * 1e-3).collect();
-    Ok((gt, RgbImage::from_depth(w, h, &d, 0.1, 2.0)))
+    if v.rgb.len() != h * w * 3 || d.len() != h * w {
+        return Err(format!("view {h}×{w}: RGB or depth has the wrong size").into());
+    }
+    let target: Vec<f32> = (0..h * w)
+        .flat_map(|i| target_color(&v.rgb, d[i], i, max_depth))
+        .collect();
+    Ok((
+        RgbImage::from_f32(w, h, &target)?,
+        RgbImage::from_depth(w, h, &d, 0.1, 2.0),
+    ))
 }
 
 /// `hdvpd render`: a state seen by camera `camera` of `obs`, as a strip
-/// [prediction | ground truth | predicted depth | ground-truth depth].
+/// [prediction | ground truth | predicted depth | ground-truth depth], scored with
+/// `hdvpd_runtime::metrics` (docs/model.md "Metrics"; an observation directory has no
+/// object ids, so there is no moving-object score).
 pub fn render(
     weights: &Path,
     state: &Path,
@@ -207,6 +216,7 @@ pub fn render(
     output: &Path,
 ) -> CliResult {
     let w = Weights::load(weights)?;
+    let e = w.config().encoder.clone();
     let s = load_state(state, w.config().feature_dim)?;
     let views = load_observations(obs)?;
     let v = views
@@ -217,16 +227,29 @@ pub fn render(
     let t = std::time::Instant::now();
     let (img, dimg, _) = render_images(&mut r, &pool, &v.camera, &s)?;
     let ms = t.elapsed().as_secs_f64() * 1e3;
-    let (gt, gtd) = gt_images(v)?;
+    let (gt, gtd) = gt_images(v, e.max_depth)?;
+    let masks = FrameMasks {
+        width: v.camera.width,
+        height: v.camera.height,
+        workspace: workspace_mask(
+            &v.camera,
+            Depth::Millimeters(&v.depth_mm),
+            e.max_depth,
+            e.workspace_min,
+            e.workspace_max,
+        )?,
+        moving: None,
+    };
+    let scores = score_frame(&img.to_f32(), &gt.to_f32(), &masks)?;
     RgbImage::grid(&[vec![&img, &gt, &dimg, &gtd]])?.write_png(output)?;
     println!(
-        "render: {} particles, camera {camera} {}×{} in {ms:.0} ms, PSNR {:.2} dB -> {}",
+        "render: {} particles, camera {camera} {}×{} in {ms:.0} ms -> {}",
         s.x.len(),
         v.camera.height,
         v.camera.width,
-        psnr(&img, &gt),
         output.display()
     );
+    println!("  PSNR / SSIM: {}", scores.summary());
     Ok(())
 }
 
@@ -259,7 +282,7 @@ pub fn rollout(
     let mut rt = Runtime::new(&w, particles, threads)?;
     let mut r = Renderer::new(&w, particles, threads, DEFAULT_GRID_CELLS);
     let cam = vl[0].camera;
-    let (gt, gtd) = gt_images(&vl[0])?;
+    let (gt, gtd) = gt_images(&vl[0], w.config().encoder.max_depth)?;
     let mut rows = vec![];
     let (img, dimg, _) = render_images(&mut r, &pool, &cam, &last)?;
     rows.push((img, dimg));
@@ -425,7 +448,9 @@ pub enum VisionCommand {
     /// Predict a plan's outcome. With --episode: encode two timesteps of a recorded
     /// episode, roll the dynamics along its skeleton, write ground truth / prediction /
     /// static baseline per camera and step into the --output folder (rollout.png,
-    /// rollout.jsonl) and print per-step latency and PSNR. With --obs-prev/--obs-last/
+    /// frames/{truth,model,static,masks}_c{camera}_t{step}.png, rollout.jsonl) and
+    /// print per-step latency and PSNR / SSIM on workspace, moving-object and
+    /// full-frame pixels (docs/model.md "Metrics"). With --obs-prev/--obs-last/
     /// --plan: observation folders and a skeleton plan (JSON); --output is one PNG (a
     /// row per timestep, camera 0) and the last state is saved as PLY beside it.
     Rollout {
@@ -457,6 +482,10 @@ pub enum VisionCommand {
         /// bf16 on AMX (Sapphire Rapids or later).
         #[arg(long, default_value = "f32")]
         precision: MatmulPrecision,
+        /// With --episode: also render the two input steps from their own particles
+        /// (the reconstruction), write them to frames/ and score them.
+        #[arg(long, requires = "episode")]
+        reconstruct: bool,
         #[arg(long)]
         output: PathBuf,
     },
@@ -507,6 +536,7 @@ pub fn run(cmd: VisionCommand) -> CliResult {
             seed,
             threads,
             precision,
+            reconstruct,
             output,
         } => match (episode, obs_prev, obs_last, plan) {
             (Some(episode), ..) => {
@@ -519,6 +549,7 @@ pub fn run(cmd: VisionCommand) -> CliResult {
                     seed,
                     threads,
                     precision,
+                    reconstruct,
                     out_dir: &output,
                 })
             }

@@ -2,8 +2,11 @@
 //! Encode the two input timesteps from every camera, roll the dynamics along the
 //! episode's recorded skeleton (the robot's plan), render each predicted state from
 //! every camera at that timestep's pose, and put it next to the ground truth and the
-//! static baseline (the last input particles, not moved). Prints per-step latency and
-//! PSNR (of the 8-bit images); writes one PNG strip and a JSONL log.
+//! static baseline (the last input particles, not moved). Scores every rendering with
+//! `hdvpd_runtime::metrics` (docs/model.md "Metrics": workspace, moving-object and
+//! full-frame PSNR / SSIM); prints per-step latency and scores; writes one PNG strip,
+//! every frame as its own PNG (`frames/`) and a JSONL log. With `reconstruct`, the
+//! input steps are rendered from their own particles and scored too.
 
 use std::io::Write;
 use std::path::Path;
@@ -11,10 +14,15 @@ use std::time::Instant;
 
 use hdvpd_data::Episode;
 use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
-use hdvpd_runtime::encode::{target_color, Camera, Depth, Encoder, Intrinsics, Observation};
+use hdvpd_runtime::encode::{
+    depth_is_valid, target_color, workspace_mask, Camera, Depth, Encoder, Intrinsics, Observation,
+};
 use hdvpd_runtime::kernels::MatmulPrecision;
+use hdvpd_runtime::metrics::{
+    moved_objects, moving_object_mask, score_frame, FrameMasks, RegionSums, Scores,
+};
 use hdvpd_runtime::parallel::ThreadPool;
-use hdvpd_runtime::render::{psnr, Renderer, RgbImage, DEFAULT_GRID_CELLS};
+use hdvpd_runtime::render::{Renderer, RgbImage, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::Weights;
 
 use crate::cli_vision::State;
@@ -34,6 +42,8 @@ pub struct EpisodeRollout<'a> {
     pub seed: u64,
     pub threads: usize,
     pub precision: MatmulPrecision,
+    /// Also render and score the two input steps (the reconstruction).
+    pub reconstruct: bool,
     pub out_dir: &'a Path,
 }
 
@@ -62,6 +72,94 @@ fn target(fr: &Frame, max_depth: f32) -> Vec<f32> {
     (0..fr.depth.len())
         .flat_map(|i| target_color(&fr.rgb, fr.depth[i], i, max_depth))
         .collect()
+}
+
+/// The scoring regions of camera `c` at step `t` (docs/model.md "Metrics"): the
+/// workspace pixels of the model's box, and the pixels of the objects that moved
+/// between the last input step `t_ref` and `t` (evaluation-only ids and poses; `None`
+/// where the episode has none).
+fn masks(
+    ep: &Episode,
+    fr: &Frame,
+    t: usize,
+    t_ref: usize,
+    c: usize,
+    config: &hdvpd_runtime::ModelConfig,
+) -> CliResult<FrameMasks> {
+    let e = &config.encoder;
+    let workspace = workspace_mask(
+        &fr.camera,
+        Depth::Meters(&fr.depth),
+        e.max_depth,
+        e.workspace_min,
+        e.workspace_max,
+    )?;
+    let labels = (
+        ep.object_ids(t, c)?,
+        ep.object_ids(t_ref, c)?,
+        ep.object_poses(t)?,
+        ep.object_poses(t_ref)?,
+        ep.meta().robot_id,
+    );
+    let moving = match labels {
+        (Some(ids), Some(ids_ref), Some(poses), Some(poses_ref), Some(robot)) => {
+            let moved = moved_objects(&poses_ref, &poses)?;
+            Some(moving_object_mask(ids, ids_ref, &moved, robot)?)
+        }
+        _ => None,
+    };
+    Ok(FrameMasks {
+        width: fr.camera.width,
+        height: fr.camera.height,
+        workspace,
+        moving,
+    })
+}
+
+/// The masks as an image: green = workspace pixel, red = moving-object pixel, blue =
+/// valid depth outside the workspace box (seen, but no particle can be there); black =
+/// invalid depth.
+fn mask_image(m: &FrameMasks, fr: &Frame, max_depth: f32) -> RgbImage {
+    let data = (0..m.width * m.height)
+        .flat_map(|i| {
+            let moving = m.moving.as_ref().is_some_and(|v| v[i]);
+            let outside = !m.workspace[i] && depth_is_valid(fr.depth[i], max_depth);
+            [moving, m.workspace[i], outside].map(|b| if b { 255 } else { 0 })
+        })
+        .collect();
+    RgbImage {
+        width: m.width,
+        height: m.height,
+        data,
+    }
+}
+
+/// Mean over steps of a region's PSNR and SSIM (steps without pixels skipped).
+#[derive(Default)]
+struct Mean {
+    psnr: (f64, usize),
+    ssim: (f64, usize),
+}
+
+impl Mean {
+    fn add(&mut self, s: &RegionSums) {
+        if let (Some(p), Some(q)) = (s.psnr(), s.ssim()) {
+            self.psnr = (self.psnr.0 + p, self.psnr.1 + 1);
+            self.ssim = (self.ssim.0 + q, self.ssim.1 + 1);
+        }
+    }
+
+    fn text(&self) -> String {
+        if self.psnr.1 == 0 {
+            return "–".into();
+        }
+        format!(
+            "{:.2} dB / {:.3} ({} steps)",
+            self.psnr.0 / self.psnr.1 as f64,
+            self.ssim.0 / self.ssim.1 as f64,
+            self.psnr.1
+        )
+    }
 }
 
 fn ms(t: Instant) -> f64 {
@@ -136,6 +234,28 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         a.start + 1
     );
 
+    let t_ref = a.start + 1;
+    let frames_dir = a.out_dir.join("frames");
+    std::fs::create_dir_all(&frames_dir)?;
+    let frame_png =
+        |kind: &str, c: usize, t: usize| frames_dir.join(format!("{kind}_c{c}_t{t}.png"));
+    // What the model can cover: per camera, the workspace pixels of the last input.
+    for c in 0..cams {
+        let fr = frame(&ep, t_ref, c)?;
+        let m = masks(&ep, &fr, t_ref, t_ref, c, &config)?;
+        let valid = fr
+            .depth
+            .iter()
+            .filter(|&&z| depth_is_valid(z, max_depth))
+            .count();
+        let inside = m.workspace.iter().filter(|&&b| b).count();
+        println!(
+            "  camera {c}: workspace pixels {:.1} % of the frame; valid depth outside the workspace box {:.1} % of the frame (t={t_ref})",
+            100.0 * inside as f64 / (h * wd) as f64,
+            100.0 * (valid - inside) as f64 / (h * wd) as f64
+        );
+    }
+
     let mut rgb = vec![0f32; h * wd * 3];
     let mut depth = vec![0f32; h * wd];
     let mut render = |r: &mut Renderer, cam: &Camera, s: &State| -> CliResult<(Vec<f32>, f64)> {
@@ -143,12 +263,64 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         r.render(&pool, cam, &s.x, &s.f, &mut rgb, &mut depth)?;
         Ok((rgb.clone(), ms(t0)))
     };
+    let log_path = a.out_dir.join("rollout.jsonl");
+    let mut log = std::fs::File::create(&log_path)?;
+    let camera_json = |per: &[(Scores, Option<Scores>)]| -> String {
+        let items: Vec<String> = per
+            .iter()
+            .enumerate()
+            .map(|(c, (m, st))| match st {
+                Some(st) => format!(
+                    "{{\"camera\":{c},\"model\":{},\"static\":{}}}",
+                    m.to_json(),
+                    st.to_json()
+                ),
+                None => format!("{{\"camera\":{c},\"model\":{}}}", m.to_json()),
+            })
+            .collect();
+        format!("[{}]", items.join(","))
+    };
+
+    // The input steps: ground truth always; with `reconstruct`, each input rendered
+    // from its own particles and scored.
+    for (t, s) in [(a.start, &prev), (a.start + 1, &last)] {
+        let mut total = Scores::default();
+        let mut per = Vec::new();
+        let mut render_ms = 0.0;
+        for c in 0..cams {
+            let fr = frame(&ep, t, c)?;
+            let gt = target(&fr, max_depth);
+            RgbImage::from_f32(wd, h, &gt)?.write_png(&frame_png("truth", c, t))?;
+            let m = masks(&ep, &fr, t, t_ref, c, &config)?;
+            mask_image(&m, &fr, max_depth).write_png(&frame_png("masks", c, t))?;
+            if a.reconstruct {
+                let (img, r_ms) = render(&mut renderer, &fr.camera, s)?;
+                render_ms += r_ms;
+                let img = RgbImage::from_f32(wd, h, &img)?;
+                img.write_png(&frame_png("model", c, t))?;
+                let sc = score_frame(&img.to_f32(), &RgbImage::from_f32(wd, h, &gt)?.to_f32(), &m)?;
+                total.add(&sc);
+                per.push((sc, None));
+            }
+        }
+        if a.reconstruct {
+            println!(
+                "  t={t} (input, reconstruction): render {cams} views {render_ms:.0} ms | {}",
+                total.summary()
+            );
+            writeln!(
+                log,
+                "{{\"t\":{t},\"kind\":\"input\",\"render_ms\":{render_ms:.3},\"model\":{},\"cameras\":{}}}",
+                total.to_json(),
+                camera_json(&per)
+            )?;
+        }
+    }
+
     let mut next = State::zeros(n, fdim);
     // Per camera: rows ground truth / prediction / static; a column per predicted step.
     let mut rows: Vec<Vec<RgbImage>> = (0..3 * cams).map(|_| Vec::new()).collect();
-    let log_path = a.out_dir.join("rollout.jsonl");
-    let mut log = std::fs::File::create(&log_path)?;
-    let (mut sum_model, mut sum_static) = (0.0, 0.0);
+    let mut means: Vec<[Mean; 3]> = vec![Default::default(), Default::default()];
     let mut step_ms = Vec::new();
     for k in 0..horizon {
         let t = a.start + 2 + k;
@@ -163,29 +335,47 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         )?;
         let dyn_ms = ms(t0);
         step_ms.push(dyn_ms);
-        let (mut p_model, mut p_static, mut render_ms) = (0.0, 0.0, 0.0);
+        let (mut s_model, mut s_static, mut render_ms) =
+            (Scores::default(), Scores::default(), 0.0);
+        let mut per = Vec::new();
         for c in 0..cams {
             let fr = frame(&ep, t, c)?;
             let gt = target(&fr, max_depth);
+            let m = masks(&ep, &fr, t, t_ref, c, &config)?;
             let (pred, r_ms) = render(&mut renderer, &fr.camera, &next)?;
             let (base, _) = render(&mut renderer, &fr.camera, &static_state)?;
             render_ms += r_ms;
             let [gt, pred, base] = [&gt, &pred, &base].map(|v| RgbImage::from_f32(wd, h, v));
             let (gt, pred, base) = (gt?, pred?, base?);
-            p_model += psnr(&pred, &gt) / cams as f64;
-            p_static += psnr(&base, &gt) / cams as f64;
-            for (row, img) in [gt, pred, base].into_iter().enumerate() {
+            let gt_f = gt.to_f32();
+            let sm = score_frame(&pred.to_f32(), &gt_f, &m)?;
+            let ss = score_frame(&base.to_f32(), &gt_f, &m)?;
+            s_model.add(&sm);
+            s_static.add(&ss);
+            per.push((sm, Some(ss)));
+            mask_image(&m, &fr, max_depth).write_png(&frame_png("masks", c, t))?;
+            for (row, (kind, img)) in [("truth", gt), ("model", pred), ("static", base)]
+                .into_iter()
+                .enumerate()
+            {
+                img.write_png(&frame_png(kind, c, t))?;
                 rows[3 * c + row].push(img);
             }
         }
-        sum_model += p_model / horizon as f64;
-        sum_static += p_static / horizon as f64;
-        println!(
-            "  t={t}: dynamics {dyn_ms:.1} ms, render {cams} views {render_ms:.0} ms | PSNR model {p_model:.2} dB, static {p_static:.2} dB"
-        );
+        for (mean, sc) in means.iter_mut().zip([&s_model, &s_static]) {
+            for (slot, (_, r)) in mean.iter_mut().zip(sc.regions()) {
+                slot.add(&r);
+            }
+        }
+        println!("  t={t}: dynamics {dyn_ms:.1} ms, render {cams} views {render_ms:.0} ms");
+        println!("    model:  {}", s_model.summary());
+        println!("    static: {}", s_static.summary());
         writeln!(
             log,
-            "{{\"t\":{t},\"dynamics_ms\":{dyn_ms:.3},\"render_ms\":{render_ms:.3},\"psnr\":{p_model:.4},\"static_psnr\":{p_static:.4}}}"
+            "{{\"t\":{t},\"kind\":\"predicted\",\"dynamics_ms\":{dyn_ms:.3},\"render_ms\":{render_ms:.3},\"model\":{},\"static\":{},\"cameras\":{}}}",
+            s_model.to_json(),
+            s_static.to_json(),
+            camera_json(&per)
         )?;
         std::mem::swap(&mut prev, &mut last);
         std::mem::swap(&mut last, &mut next);
@@ -195,12 +385,22 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
     RgbImage::grid(&refs)?.write_png(&png)?;
     step_ms.sort_by(f64::total_cmp);
     println!(
-        "  mean PSNR over {horizon} predicted steps: model {sum_model:.2} dB, static {sum_static:.2} dB; dynamics step median {:.1} ms",
+        "  mean over {horizon} predicted steps (PSNR / SSIM; all cameras pooled per step); dynamics step median {:.1} ms",
         step_ms[step_ms.len() / 2]
     );
+    for (i, region) in ["workspace", "moving", "full"].iter().enumerate() {
+        // `regions()` order: full, workspace, moving.
+        let j = [1, 2, 0][i];
+        println!(
+            "    {region:>9}: model {}, static {}",
+            means[0][j].text(),
+            means[1][j].text()
+        );
+    }
     println!(
-        "  wrote {} (per camera: ground truth / prediction / static, one column per step) and {}",
+        "  wrote {} (per camera: ground truth / prediction / static, one column per step), {}/{{truth,model,static,masks}}_c{{camera}}_t{{step}}.png and {}",
         png.display(),
+        frames_dir.display(),
         log_path.display()
     );
     Ok(())

@@ -163,26 +163,86 @@ fn rollout_of_a_sample_episode() {
             "2",
             "--start",
             "3",
+            "--reconstruct",
         ])
         .args(["--episode", episode, "--weights"])
         .arg(&weights)
         .arg("--output")
         .arg(&out_dir));
     assert!(stdout.contains("t=5: dynamics"), "{stdout}");
+    assert!(stdout.contains("t=3 (input, reconstruction)"), "{stdout}");
+    for region in ["workspace", "moving", "full"] {
+        assert!(stdout.contains(&format!("{region:>9}: model")), "{stdout}");
+    }
     let img = RgbImage::read_png(&out_dir.join("rollout.png")).unwrap();
     // 2 cameras × (truth, prediction, static) rows of 120×160, 2 columns, 2 px gaps.
     assert_eq!((img.width, img.height), (2 * 160 + 2, 6 * 120 + 5 * 2));
+    // Every frame on its own: truth and model for the inputs (reconstruct) and the
+    // predicted steps, static for the predicted steps, masks everywhere.
+    let frame = |kind: &str, c: usize, t: usize| {
+        let p = out_dir.join(format!("frames/{kind}_c{c}_t{t}.png"));
+        RgbImage::read_png(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+    };
+    for c in 0..2 {
+        for t in 3..7 {
+            for kind in ["truth", "model", "masks"] {
+                assert_eq!(
+                    (frame(kind, c, t).width, frame(kind, c, t).height),
+                    (160, 120)
+                );
+            }
+        }
+        for t in [5, 6] {
+            // The strip's static row is the same image.
+            assert_eq!(frame("static", c, t).width, 160);
+        }
+        assert!(!out_dir.join(format!("frames/static_c{c}_t3.png")).exists());
+    }
     let log = std::fs::read_to_string(out_dir.join("rollout.jsonl")).unwrap();
     let lines: Vec<serde_json::Value> = log
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    assert_eq!(lines.len(), 2);
-    assert_eq!(
-        (lines[0]["t"].as_u64(), lines[1]["t"].as_u64()),
-        (Some(5), Some(6))
+    // Two reconstructions, then two predicted steps.
+    assert_eq!(lines.len(), 4);
+    let ts: Vec<_> = lines.iter().map(|l| l["t"].as_u64().unwrap()).collect();
+    assert_eq!(ts, vec![3, 4, 5, 6]);
+    assert_eq!(lines[0]["kind"], "input");
+    assert_eq!(lines[2]["kind"], "predicted");
+    let frame_px = 2 * 120 * 160;
+    for l in &lines {
+        let keys: &[&str] = if l["kind"] == "input" {
+            &["model"]
+        } else {
+            &["model", "static"]
+        };
+        for who in keys {
+            let s = &l[who];
+            assert_eq!(s["full"]["pixels"].as_u64(), Some(frame_px), "{l}");
+            let ws = s["workspace"]["pixels"].as_u64().unwrap();
+            assert!(ws > frame_px / 4 && ws < frame_px, "{l}");
+            for region in ["full", "workspace"] {
+                let p = s[region]["psnr"].as_f64().unwrap();
+                let q = s[region]["ssim"].as_f64().unwrap();
+                assert!(p > 0.0 && p < 60.0 && q > -1.0 && q < 1.0, "{l}");
+            }
+            // The episode has ids and poses: the moving region is always reported
+            // (null scores when nothing moved since the last input).
+            let mv = &s["moving"];
+            assert!(mv.is_object(), "{l}");
+            assert_eq!(
+                mv["pixels"].as_u64() == Some(0),
+                mv["psnr"].is_null(),
+                "{l}"
+            );
+        }
+        assert_eq!(l["cameras"].as_array().unwrap().len(), 2, "{l}");
+    }
+    // push_00000 pushes the box from t=3 on: the last predicted step has moved pixels.
+    assert!(
+        lines[3]["model"]["moving"]["pixels"].as_u64().unwrap() > 0,
+        "{log}"
     );
-    assert!(lines[0]["psnr"].as_f64().unwrap() > 5.0);
 
     // The episode has 10 steps: inputs 8, 9 leave nothing to predict.
     let out = hdvpd()

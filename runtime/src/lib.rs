@@ -16,6 +16,7 @@ pub mod error;
 pub mod kernels;
 pub mod limits;
 pub mod measure;
+pub mod metrics;
 pub mod neighbors;
 pub mod parallel;
 pub mod reference;

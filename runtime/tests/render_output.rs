@@ -1,6 +1,6 @@
 //! PNG and PLY output: round trips, depth colour map, image grids, typed errors.
 
-use hdvpd_runtime::render::{psnr, write_ply, RgbImage};
+use hdvpd_runtime::render::{write_ply, RgbImage};
 use hdvpd_runtime::Error;
 
 fn tmp(name: &str) -> std::path::PathBuf {
@@ -19,7 +19,12 @@ fn png_round_trip_grid_and_depth_map() {
     img.write_png(&p).unwrap();
     let back = RgbImage::read_png(&p).unwrap();
     assert_eq!(back, img);
-    assert!(psnr(&back, &img).is_infinite());
+    assert_eq!(
+        back.to_f32(),
+        rgb.iter()
+            .map(|&v| (v * 255.0 + 0.5).floor() / 255.0)
+            .collect::<Vec<f32>>()
+    );
     // Depth: 0 (no hit) is white, near and far ends differ, values clamp.
     let d = RgbImage::from_depth(4, 1, &[0.0, 0.1, 2.0, 9.0], 0.1, 2.0);
     assert_eq!(&d.data[0..3], &[255, 255, 255]);

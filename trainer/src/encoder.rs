@@ -97,7 +97,7 @@ impl EncodePlan {
                         continue;
                     }
                     let w = unproject(fr, u, v, z);
-                    if (0..3).all(|a| w[a] >= e.workspace_min[a] && w[a] <= e.workspace_max[a]) {
+                    if hdvpd_runtime::encode::in_box(w, e.workspace_min, e.workspace_max) {
                         cand.push(((base + px) as u32, w));
                     }
                 }

@@ -1,8 +1,15 @@
 //! Evaluation (SPEC §5): PSNR and SSIM of full rendered frames against ground truth
 //! for the two reconstructions and every predicted step, next to the "static"
-//! baseline (the last input particles, not moved).
+//! baseline (the last input particles, not moved). The metrics and the scoring
+//! regions — full frame, workspace pixels, moving-object pixels — are
+//! `hdvpd_runtime::metrics` (docs/model.md "Metrics"), the same code as `hdvpd
+//! rollout` and `hdvpd render`.
 
 use candle_core::DType;
+use hdvpd_runtime::encode::{workspace_mask, Camera, Depth, Intrinsics};
+use hdvpd_runtime::metrics::{
+    moved_objects, moving_object_mask, region_sums, ssim_map, FrameMasks, RegionSums,
+};
 use serde::Serialize;
 
 use crate::data::{CameraFrame, Labels, Snippet};
@@ -45,133 +52,104 @@ pub fn target_frame(fr: &CameraFrame, max_depth: f32) -> Vec<f32> {
         .collect()
 }
 
-pub fn psnr(a: &[f32], b: &[f32]) -> f64 {
-    let mse = a
-        .iter()
-        .zip(b)
-        .map(|(x, y)| ((x - y) as f64).powi(2))
-        .sum::<f64>()
-        / a.len() as f64;
-    10.0 * (1.0 / mse.max(1e-12)).log10()
-}
-
-/// SSIM (Wang et al. 2004): 11×11 Gaussian window, σ 1.5, K1 0.01, K2 0.03, data
-/// range 1, per channel, averaged over valid window centres and channels.
-pub fn ssim(a: &[f32], b: &[f32], width: usize, height: usize) -> f64 {
-    const R: usize = 5;
-    let g: Vec<f64> = (0..=2 * R)
-        .map(|i| (-((i as f64 - R as f64).powi(2)) / (2.0 * 1.5 * 1.5)).exp())
-        .collect();
-    let gs: f64 = g.iter().sum::<f64>().powi(2);
-    let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
-    let (mut total, mut count) = (0.0, 0usize);
-    if width <= 2 * R || height <= 2 * R {
-        return f64::NAN;
-    }
-    for ch in 0..3 {
-        for y in R..height - R {
-            for x in R..width - R {
-                let (mut ma, mut mb, mut aa, mut bb, mut ab) = (0.0, 0.0, 0.0, 0.0, 0.0);
-                for dy in 0..=2 * R {
-                    for dx in 0..=2 * R {
-                        let w = g[dy] * g[dx] / gs;
-                        let i = ((y + dy - R) * width + x + dx - R) * 3 + ch;
-                        let (va, vb) = (a[i] as f64, b[i] as f64);
-                        ma += w * va;
-                        mb += w * vb;
-                        aa += w * va * va;
-                        bb += w * vb * vb;
-                        ab += w * va * vb;
-                    }
-                }
-                let (va, vb, cov) = (aa - ma * ma, bb - mb * mb, ab - ma * mb);
-                total += ((2.0 * ma * mb + c1) * (2.0 * cov + c2))
-                    / ((ma * ma + mb * mb + c1) * (va + vb + c2));
-                count += 1;
-            }
-        }
-    }
-    total / count as f64
-}
-
-/// Scores of one timestep (averaged over cameras).
+/// Scores of one timestep, all cameras pooled (docs/model.md "Metrics": one MSE over
+/// the region's pixels of every camera; SSIM the mean of the map over them). NaN where
+/// a region has no pixels (or, for the moving objects, the snippet has no labels).
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct StepScore {
     /// 0, 1 = reconstructions of the inputs; ≥ 2 = predictions.
     pub timestep: usize,
+    /// Full frame.
     pub psnr: f64,
     pub ssim: f64,
     /// The static baseline (last input state) at predicted steps; equal to the model's
     /// own scores at input steps.
     pub static_psnr: f64,
     pub static_ssim: f64,
-    /// PSNR over the pixels whose target differs (> 0.05 in a channel) from the same
-    /// camera's last input frame: where motion is; NaN at input steps or if none.
+    /// Workspace pixels: valid depth unprojecting inside the model's workspace box.
+    pub workspace_psnr: f64,
+    pub workspace_ssim: f64,
+    pub static_workspace_psnr: f64,
+    pub static_workspace_ssim: f64,
+    pub workspace_pixels: usize,
+    /// Moving-object pixels: the objects whose pose changed (> 2 mm or > 1°) between
+    /// the last input and this step, in either frame (needs the episode's ids and
+    /// poses).
+    pub moving_psnr: f64,
+    pub moving_ssim: f64,
+    pub static_moving_psnr: f64,
+    pub static_moving_ssim: f64,
+    pub moving_pixels: usize,
+    /// Extra regions (PSNR only): pixels whose target differs (> 0.05 in a channel)
+    /// from the same camera's last input frame (NaN at input steps), and the robot's
+    /// pixels in either frame (needs labels).
     pub changed_psnr: f64,
     pub static_changed_psnr: f64,
     pub changed_pixels: usize,
-    /// PSNR over the pixels of objects that moved (> 2 mm or > 1°) between the last
-    /// input and this step, in either frame (needs the episode's ids and poses).
-    /// NaN at input steps, without labels, or when no object moved.
-    pub object_psnr: f64,
-    pub static_object_psnr: f64,
-    pub object_pixels: usize,
-    /// PSNR over the robot's pixels in either frame (same conditions).
     pub robot_psnr: f64,
     pub static_robot_psnr: f64,
 }
 
-/// Did object `o` move between poses `a` and `b` (> 2 mm, or > 1° of rotation)?
-fn moved(a: &[f32; 7], b: &[f32; 7]) -> bool {
-    let dp = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
-    let dot = (a[3] * b[3] + a[4] * b[4] + a[5] * b[5] + a[6] * b[6])
-        .abs()
-        .min(1.0);
-    let angle = 2.0 * dot.acos();
-    dp > 0.002 || angle > 1f32.to_radians()
-}
-
 /// Does any object move between steps `a` and `b` of the snippet? False without labels.
 pub fn objects_move(sn: &Snippet, a: usize, b: usize) -> bool {
-    sn.labels
-        .as_ref()
-        .is_some_and(|l| l.poses[a].iter().zip(&l.poses[b]).any(|(p, q)| moved(p, q)))
+    sn.labels.as_ref().is_some_and(|l| {
+        moved_objects(&l.poses[a], &l.poses[b]).is_ok_and(|m| m.iter().any(|&x| x))
+    })
 }
 
-/// Pixel masks of step t (all cameras concatenated): moved objects, robot.
-fn region_masks(l: &Labels, t: usize) -> (Vec<bool>, Vec<bool>) {
-    let moving: Vec<bool> = l.poses[t]
-        .iter()
-        .zip(&l.poses[1])
-        .map(|(a, b)| moved(a, b))
-        .collect();
-    let is_moving =
-        |id: u8| id != 0 && id != l.robot_id && moving.get(id as usize - 1) == Some(&true);
-    let (mut obj, mut robot) = (Vec::new(), Vec::new());
-    for (now, last) in l.ids[t].iter().zip(&l.ids[1]) {
-        for (&a, &b) in now.iter().zip(last) {
-            obj.push(is_moving(a) || is_moving(b));
-            robot.push(a == l.robot_id || b == l.robot_id);
-        }
+/// The scoring masks of camera `ci` at step t (reference: the last input, step 1):
+/// workspace, moving objects (with labels), robot (with labels).
+fn frame_masks(
+    c: &hdvpd_runtime::ModelConfig,
+    fr: &CameraFrame,
+    labels: Option<&Labels>,
+    t: usize,
+    ci: usize,
+) -> Result<(FrameMasks, Option<Vec<bool>>)> {
+    let e = &c.encoder;
+    let camera = Camera {
+        width: fr.width,
+        height: fr.height,
+        intrinsics: Intrinsics::from_matrix(ci, fr.k)?,
+        camera_to_world: fr.cam_to_world,
+    };
+    let workspace = workspace_mask(
+        &camera,
+        Depth::Meters(&fr.depth),
+        e.max_depth,
+        e.workspace_min,
+        e.workspace_max,
+    )?;
+    let (mut moving, mut robot) = (None, None);
+    if let Some(l) = labels {
+        let moved = moved_objects(&l.poses[1], &l.poses[t])?;
+        moving = Some(moving_object_mask(
+            &l.ids[t][ci],
+            &l.ids[1][ci],
+            &moved,
+            l.robot_id,
+        )?);
+        robot = Some(
+            l.ids[t][ci]
+                .iter()
+                .zip(&l.ids[1][ci])
+                .map(|(&a, &b)| a == l.robot_id || b == l.robot_id)
+                .collect(),
+        );
     }
-    (obj, robot)
+    Ok((
+        FrameMasks {
+            width: fr.width,
+            height: fr.height,
+            workspace,
+            moving,
+        },
+        robot,
+    ))
 }
 
-/// PSNR over the pixels in `mask`.
-pub fn masked_psnr(a: &[f32], b: &[f32], mask: &[bool]) -> f64 {
-    let (mut se, mut n) = (0.0, 0usize);
-    for (i, &m) in mask.iter().enumerate() {
-        if m {
-            for c in 0..3 {
-                se += ((a[3 * i + c] - b[3 * i + c]) as f64).powi(2);
-            }
-            n += 3;
-        }
-    }
-    if n == 0 {
-        return f64::NAN;
-    }
-    10.0 * (1.0 / (se / n as f64).max(1e-12)).log10()
+fn nan(v: Option<f64>) -> f64 {
+    v.unwrap_or(f64::NAN)
 }
 
 /// Full frames of one camera at one timestep, RGB in [0,1]: ground truth, the model's
@@ -206,55 +184,78 @@ pub fn evaluate_snippet(
     let mut frames = Vec::new();
     for (t, s) in states.iter().enumerate() {
         let mut row = Vec::new();
-        let mut sc = StepScore {
-            timestep: t,
-            ..Default::default()
-        };
-        let cams = sn.frames[t].len() as f64;
-        let (mut img_all, mut base_all, mut tgt_all, mut mask_all) =
-            (vec![], vec![], vec![], vec![]);
+        // Per region, model and static: full, workspace, moving, changed, robot.
+        let mut sums = [[RegionSums::default(); 2]; 5];
+        let mut labelled = false;
         for (ci, fr) in sn.frames[t].iter().enumerate() {
+            let (w, h) = (fr.width, fr.height);
             let target = target_frame(fr, c.encoder.max_depth);
             let img = render_frame(p, s, fr)?;
-            sc.psnr += psnr(&img, &target) / cams;
-            sc.ssim += ssim(&img, &target, fr.width, fr.height) / cams;
             let base = if t < 2 {
                 img.clone()
             } else {
                 render_frame(p, &s1, fr)?
             };
-            sc.static_psnr += psnr(&base, &target) / cams;
-            sc.static_ssim += ssim(&base, &target, fr.width, fr.height) / cams;
+            let (masks, robot) = frame_masks(c, fr, sn.labels.as_ref(), t, ci)?;
+            labelled |= masks.moving.is_some();
             let last = target_frame(&sn.frames[1][ci], c.encoder.max_depth);
-            mask_all.extend((0..fr.width * fr.height).map(|i| {
-                t >= 2 && (0..3).any(|k| (target[3 * i + k] - last[3 * i + k]).abs() > 0.05)
-            }));
-            img_all.extend(&img);
-            base_all.extend(&base);
-            tgt_all.extend(&target);
+            let changed: Vec<bool> = (0..w * h)
+                .map(|i| {
+                    t >= 2 && (0..3).any(|k| (target[3 * i + k] - last[3 * i + k]).abs() > 0.05)
+                })
+                .collect();
+            for (k, frame) in [&img, &base].into_iter().enumerate() {
+                let map = ssim_map(frame, &target, w, h)?;
+                let regions = [
+                    None,
+                    Some(&masks.workspace[..]),
+                    masks.moving.as_deref(),
+                    Some(&changed[..]),
+                    robot.as_deref(),
+                ];
+                for (r, mask) in regions.into_iter().enumerate() {
+                    if r == 0 || mask.is_some() {
+                        sums[r][k].add(&region_sums(frame, &target, &map, mask, w, h)?);
+                    }
+                }
+            }
             row.push(FrameTriple {
-                width: fr.width,
-                height: fr.height,
+                width: w,
+                height: h,
                 target,
                 model: img,
                 baseline: base,
             });
         }
         frames.push(row);
-        sc.changed_pixels = mask_all.iter().filter(|&&m| m).count();
-        sc.changed_psnr = masked_psnr(&img_all, &tgt_all, &mask_all);
-        sc.static_changed_psnr = masked_psnr(&base_all, &tgt_all, &mask_all);
-        (sc.object_psnr, sc.static_object_psnr) = (f64::NAN, f64::NAN);
-        (sc.robot_psnr, sc.static_robot_psnr) = (f64::NAN, f64::NAN);
-        if let (true, Some(l)) = (t >= 2, &sn.labels) {
-            let (obj, robot) = region_masks(l, t);
-            sc.object_pixels = obj.iter().filter(|&&m| m).count();
-            sc.object_psnr = masked_psnr(&img_all, &tgt_all, &obj);
-            sc.static_object_psnr = masked_psnr(&base_all, &tgt_all, &obj);
-            sc.robot_psnr = masked_psnr(&img_all, &tgt_all, &robot);
-            sc.static_robot_psnr = masked_psnr(&base_all, &tgt_all, &robot);
-        }
-        out.push(sc);
+        let [full, ws, mv, ch, rb] = sums;
+        let (p_, s_) = (
+            |r: &RegionSums| nan(r.psnr()),
+            |r: &RegionSums| nan(r.ssim()),
+        );
+        let none = |v: f64| if labelled { v } else { f64::NAN };
+        out.push(StepScore {
+            timestep: t,
+            psnr: p_(&full[0]),
+            ssim: s_(&full[0]),
+            static_psnr: p_(&full[1]),
+            static_ssim: s_(&full[1]),
+            workspace_psnr: p_(&ws[0]),
+            workspace_ssim: s_(&ws[0]),
+            static_workspace_psnr: p_(&ws[1]),
+            static_workspace_ssim: s_(&ws[1]),
+            workspace_pixels: ws[0].pixels,
+            moving_psnr: none(p_(&mv[0])),
+            moving_ssim: none(s_(&mv[0])),
+            static_moving_psnr: none(p_(&mv[1])),
+            static_moving_ssim: none(s_(&mv[1])),
+            moving_pixels: mv[0].pixels,
+            changed_psnr: p_(&ch[0]),
+            static_changed_psnr: p_(&ch[1]),
+            changed_pixels: ch[0].pixels,
+            robot_psnr: none(p_(&rb[0])),
+            static_robot_psnr: none(p_(&rb[1])),
+        });
     }
     Ok(SnippetEval {
         scores: out,
@@ -265,49 +266,36 @@ pub fn evaluate_snippet(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::data::synthetic_snippet;
+    use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 
     #[test]
-    fn metrics_of_identical_and_different_images() {
-        let (w, h) = (16, 16);
-        let a: Vec<f32> = (0..w * h * 3).map(|i| (i % 7) as f32 / 7.0).collect();
-        assert!((ssim(&a, &a, w, h) - 1.0).abs() < 1e-9);
-        assert!(psnr(&a, &a) > 100.0);
-        let b: Vec<f32> = a.iter().map(|x| (x + 0.1).min(1.0)).collect();
-        assert!(ssim(&a, &b, w, h) < 1.0);
-        let mse = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| ((x - y) as f64).powi(2))
-            .sum::<f64>()
-            / a.len() as f64;
-        assert!((psnr(&a, &b) - (-10.0 * mse.log10())).abs() < 1e-9);
-        let all = vec![true; w * h];
-        assert!((masked_psnr(&a, &b, &all) - psnr(&a, &b)).abs() < 1e-9);
-        assert!(masked_psnr(&a, &b, &vec![false; w * h]).is_nan());
-    }
-
-    #[test]
-    fn moved_objects_and_robot_masks() {
+    fn masks_of_a_labelled_frame() {
+        let c = ModelConfig::preset(Preset::Small, Variant::Interlacer);
+        let sn = synthetic_snippet(3, 16, 8, 0.01, 1);
+        let fr = &sn.frames[2][0];
         let still = [0.5, 0.5, 0.02, 1.0, 0.0, 0.0, 0.0];
         let shifted = [0.503, 0.5, 0.02, 1.0, 0.0, 0.0, 0.0];
-        let half = (1f32.to_radians()).sin(); // a 2° turn about z
-        let turned = [0.5, 0.5, 0.02, (1.0 - half * half).sqrt(), 0.0, 0.0, half];
-        assert!(!moved(&still, &still) && moved(&still, &shifted) && moved(&still, &turned));
-        // Step 0 unused; ids at steps 1 (last input) and 2; objects 0 (moves), 1 (still).
+        // Object 0 moves between step 1 (last input) and 2, object 1 does not.
+        let ids = |v: u8| vec![vec![v; 16 * 8]];
+        let mut now = ids(0);
+        now[0][..4].copy_from_slice(&[1, 2, 255, 0]);
+        let mut last = ids(0);
+        last[0][..4].copy_from_slice(&[0, 0, 0, 1]);
         let l = Labels {
-            ids: vec![
-                vec![vec![0; 4]],
-                vec![vec![1, 0, 2, 255]],
-                vec![vec![0, 1, 2, 0]],
-            ],
-            poses: vec![vec![still, still]; 2]
-                .into_iter()
-                .chain([vec![shifted, still]])
-                .collect(),
+            ids: vec![ids(0), last, now],
+            poses: vec![vec![still, still], vec![still, still], vec![shifted, still]],
             robot_id: 255,
         };
-        let (obj, robot) = region_masks(&l, 2);
-        assert_eq!(obj, vec![true, true, false, false]);
-        assert_eq!(robot, vec![false, false, false, true]);
+        let (m, robot) = frame_masks(&c, fr, Some(&l), 2, 0).unwrap();
+        assert_eq!(&m.moving.unwrap()[..5], &[true, false, false, true, false]);
+        assert_eq!(&robot.unwrap()[..4], &[false, false, true, false]);
+        // Workspace: exactly the valid-depth pixels inside the preset's box (the
+        // synthetic table and box lie inside it; the background has no depth).
+        let inside: Vec<bool> = fr.depth.iter().map(|&z| z > 0.0).collect();
+        assert_eq!(m.workspace, inside);
+        assert!(inside.iter().any(|&b| b) && inside.iter().any(|&b| !b));
+        let (m, robot) = frame_masks(&c, fr, None, 2, 0).unwrap();
+        assert!(m.moving.is_none() && robot.is_none());
     }
 }

@@ -37,7 +37,8 @@ enum Cmd {
         quiet: bool,
     },
     /// PSNR/SSIM per timestep vs the static baseline on snippets of the run's data
-    /// source (indices from --first), written as JSONL to stdout.
+    /// source (indices from --first), on workspace, moving-object and full-frame pixels
+    /// (docs/model.md "Metrics"), written as JSONL to stdout; means on stderr.
     Eval {
         #[arg(long)]
         config: PathBuf,
@@ -108,7 +109,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             let source = run.source()?;
             // Per timestep and metric: sum and count of the finite values (region
             // scores are NaN where a snippet has no such pixels).
-            let mut sums: Vec<[(f64, usize); 10]> = vec![[(0.0, 0); 10]; 2 + run.predicted];
+            let mut sums: Vec<[(f64, usize); 16]> = vec![[(0.0, 0); 16]; 2 + run.predicted];
             let mut i = first;
             let mut done = 0;
             // Synthetic sources generate any index (those past `len` were never
@@ -132,14 +133,20 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                 for s in ev.scores {
                     println!("{}", serde_json::json!({"snippet": i, "score": s}));
                     let parts = [
+                        s.workspace_psnr,
+                        s.workspace_ssim,
+                        s.static_workspace_psnr,
+                        s.static_workspace_ssim,
+                        s.moving_psnr,
+                        s.moving_ssim,
+                        s.static_moving_psnr,
+                        s.static_moving_ssim,
                         s.psnr,
                         s.ssim,
                         s.static_psnr,
                         s.static_ssim,
                         s.changed_psnr,
                         s.static_changed_psnr,
-                        s.object_psnr,
-                        s.static_object_psnr,
                         s.robot_psnr,
                         s.static_robot_psnr,
                     ];
@@ -158,9 +165,9 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             for (t, a) in sums.iter().enumerate() {
                 let m: Vec<f64> = a.iter().map(|&x| mean(x)).collect();
                 eprintln!(
-                    "t{t} ({}): PSNR {:.2} SSIM {:.4} | static PSNR {:.2} SSIM {:.4} | changed pixels: {:.2} vs static {:.2} | moved objects: {:.2} vs {:.2} ({} snippets) | robot: {:.2} vs {:.2}",
+                    "t{t} ({}): PSNR / SSIM model vs static | workspace {:.2} / {:.4} vs {:.2} / {:.4} | moving objects {:.2} / {:.4} vs {:.2} / {:.4} ({} snippets) | full frame {:.2} / {:.4} vs {:.2} / {:.4} | changed pixels PSNR {:.2} vs {:.2} | robot PSNR {:.2} vs {:.2}",
                     if t < 2 { "input" } else { "predicted" },
-                    m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], a[6].1, m[8], m[9]
+                    m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], a[4].1, m[8], m[9], m[10], m[11], m[12], m[13], m[14], m[15]
                 );
             }
             Ok(())

@@ -31,6 +31,10 @@ pub struct ModelChoice {
     pub particles: Option<usize>,
     pub feature_dim: Option<usize>,
     pub max_samples: Option<usize>,
+    /// The encoder's workspace box, world frame, metres (docs/model.md "What the
+    /// model covers"); the preset's [−0.1, −0.1, −0.05] … [1.1, 1.1, 0.6] otherwise.
+    pub workspace_min: Option<[f32; 3]>,
+    pub workspace_max: Option<[f32; 3]>,
     /// A full config JSON file instead of preset + overrides.
     pub config_json: Option<PathBuf>,
 }
@@ -55,6 +59,18 @@ impl ModelChoice {
         }
         if let Some(s) = self.max_samples {
             c.renderer.max_samples = s;
+        }
+        if let Some(lo) = self.workspace_min {
+            c.encoder.workspace_min = lo;
+        }
+        if let Some(hi) = self.workspace_max {
+            c.encoder.workspace_max = hi;
+        }
+        let (lo, hi) = (c.encoder.workspace_min, c.encoder.workspace_max);
+        if (0..3).any(|a| !(lo[a].is_finite() && hi[a].is_finite() && lo[a] < hi[a])) {
+            return Err(TrainError::RunConfig(format!(
+                "model.workspace_min {lo:?} must be below model.workspace_max {hi:?} on every axis"
+            )));
         }
         c.validate()?;
         Ok(c)
@@ -422,5 +438,35 @@ impl Trainer {
         }
         bar.finish();
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn choice(extra: &str) -> ModelChoice {
+        toml::from_str(&format!(
+            "preset = \"small\"\nvariant = \"interlacer\"\n{extra}"
+        ))
+        .unwrap()
+    }
+
+    #[test]
+    fn workspace_box_override() {
+        let c = choice("").resolve().unwrap();
+        assert_eq!(
+            (c.encoder.workspace_min, c.encoder.workspace_max),
+            ([-0.1, -0.1, -0.05], [1.1, 1.1, 0.6])
+        );
+        let c = choice("workspace_min = [-0.4, -0.3, -0.05]\nworkspace_max = [1.1, 1.1, 1.3]")
+            .resolve()
+            .unwrap();
+        assert_eq!(c.encoder.workspace_min, [-0.4, -0.3, -0.05]);
+        assert_eq!(c.encoder.workspace_max, [1.1, 1.1, 1.3]);
+        let err = choice("workspace_max = [1.1, -0.2, 0.6]")
+            .resolve()
+            .unwrap_err();
+        assert!(err.to_string().contains("workspace_min"), "{err}");
     }
 }

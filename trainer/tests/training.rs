@@ -46,6 +46,8 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
             particles: None,
             feature_dim: None,
             max_samples: None,
+            workspace_min: None,
+            workspace_max: None,
             config_json: Some(cfg),
         },
         data: DataChoice::Synthetic {

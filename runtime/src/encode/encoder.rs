@@ -8,7 +8,8 @@
 //! with 0 < M < N, all M in candidate order, then N − M draws `SplitMix64::new(seed)
 //! .below(M)` with replacement.
 
-use super::observation::{depth_is_valid, Observation};
+use super::camera::Camera;
+use super::observation::{depth_is_valid, Depth, Observation};
 use super::unet::UNet;
 use crate::error::{Error, InputError};
 use crate::kernels::linear::too_wide;
@@ -38,6 +39,41 @@ pub struct EncodeStats {
     pub with_replacement: bool,
     /// FLOPs of the U-Net convs plus the sampled 1×1 output conv.
     pub flops: u64,
+}
+
+/// Whether a world point lies inside the workspace box `[lo, hi]` (inclusive on both
+/// ends): the encoder's particle filter (docs/vision.md).
+#[inline]
+pub fn in_box(p: [f32; 3], lo: [f32; 3], hi: [f32; 3]) -> bool {
+    (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a])
+}
+
+/// The pixels the encoder can turn into particles (`H·W`, row-major): valid depth
+/// (`depth_is_valid` with `max_depth`) whose unprojection lies inside the workspace box
+/// `[lo, hi]` — exactly the encoder's candidate rule. `depth.len()` must be the
+/// camera's `H·W`.
+pub fn workspace_mask(
+    camera: &Camera,
+    depth: Depth<'_>,
+    max_depth: f32,
+    lo: [f32; 3],
+    hi: [f32; 3],
+) -> Result<Vec<bool>, InputError> {
+    let (h, w) = (camera.height, camera.width);
+    if depth.len() != h * w {
+        return Err(InputError::Length {
+            what: "workspace mask: depth image",
+            expected: h * w,
+            found: depth.len(),
+        });
+    }
+    Ok((0..h * w)
+        .map(|pixel| {
+            let z = depth.meters(pixel);
+            depth_is_valid(z, max_depth)
+                && in_box(camera.unproject(pixel % w, pixel / w, z), lo, hi)
+        })
+        .collect())
 }
 
 /// The encoder with every buffer sized at construction.
@@ -214,7 +250,7 @@ impl Encoder {
                 }
                 valid += 1;
                 let p = obs.camera.unproject(pixel % w, pixel / w, z);
-                if (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]) {
+                if in_box(p, lo, hi) {
                     self.candidates[count] = Candidate {
                         position: p,
                         camera: cam as u32,

@@ -12,6 +12,6 @@ pub mod unet;
 pub mod winograd;
 
 pub use camera::{validate_pose, Camera, Intrinsics, Pose};
-pub use encoder::{EncodeStats, Encoder};
+pub use encoder::{in_box, workspace_mask, EncodeStats, Encoder};
 pub use observation::{depth_is_valid, target_color, Depth, Observation, SIDE_MULTIPLE};
 pub use synthetic::{look_at, render_view, rig_camera, SyntheticView};

@@ -49,6 +49,11 @@ impl RgbImage {
         })
     }
 
+    /// As floats in [0, 1] (`v / 255`), the form `crate::metrics` scores.
+    pub fn to_f32(&self) -> Vec<f32> {
+        self.data.iter().map(|&v| v as f32 / 255.0).collect()
+    }
+
     /// Depth colour-mapped over [lo, hi] metres (near = yellow … far = dark blue);
     /// 0 (nothing hit) is white.
     pub fn from_depth(width: usize, height: usize, depth: &[f32], lo: f32, hi: f32) -> Self {
@@ -155,18 +160,6 @@ impl RgbImage {
             data,
         })
     }
-}
-
-/// PSNR (dB) of two equally sized images (peak 255); infinite when identical.
-pub fn psnr(a: &RgbImage, b: &RgbImage) -> f64 {
-    let mse = a
-        .data
-        .iter()
-        .zip(&b.data)
-        .map(|(&x, &y)| (x as f64 - y as f64).powi(2))
-        .sum::<f64>()
-        / a.data.len().max(1) as f64;
-    10.0 * (255.0f64 * 255.0 / mse).log10()
 }
 
 /// Writes a particle state as an ASCII PLY: `x y z` and the features `f0 … f{F−1}`,

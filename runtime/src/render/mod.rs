@@ -11,6 +11,6 @@ pub mod renderer;
 
 pub use composite::{composite, RayResult};
 pub use features::sample_features;
-pub use image::{psnr, write_ply, RgbImage};
+pub use image::{write_ply, RgbImage};
 pub use occupancy::{SampleParams, SamplePlacement};
 pub use renderer::{RenderStats, Renderer, DEFAULT_GRID_CELLS, RAYS_PER_TASK};
