@@ -42,8 +42,12 @@ enum Cmd {
     Eval {
         #[arg(long)]
         config: PathBuf,
+        /// A trainer checkpoint …
+        #[arg(long, required_unless_present = "weights", conflicts_with = "weights")]
+        checkpoint: Option<PathBuf>,
+        /// … or runtime weights (e.g. the shipped weights/mujoco-small-interlacer.safetensors).
         #[arg(long)]
-        checkpoint: PathBuf,
+        weights: Option<PathBuf>,
         /// First snippet index (use indices not seen in training for held-out scores).
         #[arg(long, default_value_t = 0)]
         first: usize,
@@ -97,6 +101,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
         Cmd::Eval {
             config,
             checkpoint,
+            weights,
             first,
             count,
             every,
@@ -104,8 +109,16 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             png,
         } => {
             let run = RunConfig::load(&config)?;
-            let ck = Checkpoint::load(&checkpoint)?;
-            let p = Params::from_weights(&ck.weights()?, candle_core::DType::F32)?;
+            let w = match (checkpoint, weights) {
+                (Some(ck), _) => Checkpoint::load(&ck)?.weights()?,
+                (None, Some(w)) => hdvpd_runtime::Weights::load(&w)?,
+                (None, None) => {
+                    return Err(TrainError::RunConfig(
+                        "eval needs --checkpoint or --weights".into(),
+                    ))
+                }
+            };
+            let p = Params::from_weights(&w, candle_core::DType::F32)?;
             let source = run.source()?;
             // Per timestep and metric: sum and count of the finite values (region
             // scores are NaN where a snippet has no such pixels).
