@@ -14,6 +14,19 @@ use hdvpd_runtime::Weights;
 
 type Boxes = [(&'static str, [f32; 3], [f32; 3])];
 
+/// One camera's counts over all steps.
+#[derive(Default)]
+struct Stats {
+    pixels: usize,
+    valid: usize,
+    /// Valid pixels inside each box.
+    inside: Vec<usize>,
+    /// Outside the weights' box and showing the robot.
+    robot: usize,
+    /// World points outside the weights' box.
+    outside: Vec<[f32; 3]>,
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let [weights, episodes @ ..] = &args[..] else {
@@ -33,15 +46,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let mut cams = 0;
     let mut names = Vec::new();
-    // Per camera: frame pixels, valid, inside each box, outside (robot), outside points.
-    let mut stats: Vec<(usize, usize, Vec<usize>, usize, Vec<[f32; 3]>)> = Vec::new();
+    let mut stats: Vec<Stats> = Vec::new();
     for path in episodes {
         let ep = Episode::open(Path::new(path))?;
         if cams == 0 {
             cams = ep.cameras();
             names = ep.meta().cameras.clone();
             stats = (0..cams)
-                .map(|_| (0, 0, vec![0; boxes.len()], 0, Vec::new()))
+                .map(|_| Stats {
+                    inside: vec![0; boxes.len()],
+                    ..Default::default()
+                })
                 .collect();
         }
         let robot = ep.meta().robot_id;
@@ -63,27 +78,29 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     e.workspace_min,
                     e.workspace_max,
                 )?;
-                st.0 += depth.len();
+                st.pixels += depth.len();
                 for (i, &z) in depth.iter().enumerate() {
                     if !depth_is_valid(z, e.max_depth) {
                         continue;
                     }
-                    st.1 += 1;
+                    st.valid += 1;
                     let p = camera.unproject(i % camera.width, i / camera.width, z);
                     for (k, (_, lo, hi)) in boxes.iter().enumerate() {
-                        st.2[k] += in_box(p, *lo, *hi) as usize;
+                        st.inside[k] += in_box(p, *lo, *hi) as usize;
                     }
                     if !inside[i] {
-                        st.3 +=
+                        st.robot +=
                             matches!((ids, robot), (Some(ids), Some(r)) if ids[i] == r) as usize;
-                        st.4.push(p);
+                        st.outside.push(p);
                     }
                 }
             }
         }
     }
     let pct = |a: usize, b: usize| 100.0 * a as f64 / b.max(1) as f64;
-    for (c, (px, valid, inside, robot, outside)) in stats.iter_mut().enumerate() {
+    for (c, st) in stats.iter_mut().enumerate() {
+        let (px, valid, inside, robot) = (&st.pixels, &st.valid, &st.inside, &st.robot);
+        let outside = &mut st.outside;
         println!(
             "camera {c} ({}): valid depth {:.1} % of the frame",
             names.get(c).map_or("?", String::as_str),
