@@ -82,7 +82,10 @@ fn synth_encode_render_rollout() {
         .arg(&obs0)
         .arg("--output")
         .arg(&png));
-    assert!(out.contains("PSNR"), "{out}");
+    // One convention (docs/model.md "Metrics"): workspace and full frame; an
+    // observation directory has no object ids, so no moving-object score.
+    assert!(out.contains("PSNR / SSIM: workspace "), "{out}");
+    assert!(out.contains("moving – (no labels), full "), "{out}");
     let img = RgbImage::read_png(&png).unwrap();
     assert_eq!((img.width, img.height), (4 * 64 + 3 * 2, 48));
 
