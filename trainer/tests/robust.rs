@@ -50,6 +50,8 @@ fn run_config(tag: &str) -> RunConfig {
             particles: None,
             feature_dim: None,
             max_samples: None,
+            workspace_min: None,
+            workspace_max: None,
             config_json: Some(cfg),
         },
         data: DataChoice::Synthetic {
