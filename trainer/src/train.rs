@@ -401,9 +401,16 @@ fn snippet_grads(
     sn: &Snippet,
     seed: u64,
     native_threads: usize,
+    slot: &mut Option<NativeEncoder>,
 ) -> Result<SnippetGrads> {
     let mut native = match r.engine {
-        Engine::Native => Some(NativeEncoder::new(params, native_threads)?),
+        Engine::Native => Some(match slot.take() {
+            Some(mut enc) => {
+                enc.reload(params)?;
+                enc
+            }
+            None => NativeEncoder::new(params, native_threads)?,
+        }),
         Engine::Candle => None,
     };
     let out = match native.as_mut() {
@@ -452,6 +459,7 @@ fn snippet_grads(
             grads.push((n.clone(), gi.detach()));
         }
     }
+    *slot = native;
     Ok(SnippetGrads {
         loss,
         per_step: out.per_step,
@@ -466,6 +474,9 @@ pub struct Trainer {
     pub opt: AdamW,
     pub step: u64,
     source: Box<dyn SnippetSource>,
+    /// The native engine's encoder per concurrent snippet, kept across steps (its
+    /// pool, tapes and gradient maps are reused; the weights are repacked each step).
+    native: Vec<Option<NativeEncoder>>,
 }
 
 impl Trainer {
@@ -485,6 +496,7 @@ impl Trainer {
             opt,
             step: 0,
             source,
+            native: Vec::new(),
         })
     }
 
@@ -515,6 +527,7 @@ impl Trainer {
             opt,
             step: ck.step,
             source,
+            native: Vec::new(),
         })
     }
 
@@ -542,13 +555,20 @@ impl Trainer {
         let mut grads: HashMap<String, Tensor> = HashMap::new();
         let mut loss_sum = 0.0;
         let mut per_step = vec![0.0; 2 + r.predicted];
+        let concurrent = threads.clamp(1, r.batch.max(1));
+        if self.native.len() != concurrent {
+            self.native = (0..concurrent).map(|_| None).collect();
+        }
+        let params = &self.params;
         for group in picked.chunks(threads.max(1)) {
             let outs: Vec<Result<SnippetGrads>> = std::thread::scope(|scope| {
                 let handles: Vec<_> = group
                     .iter()
-                    .map(|(sn, seed)| {
-                        let params = &self.params;
-                        scope.spawn(move || snippet_grads(params, r, sn, *seed, native_threads))
+                    .zip(self.native.iter_mut())
+                    .map(|((sn, seed), slot)| {
+                        scope.spawn(move || {
+                            snippet_grads(params, r, sn, *seed, native_threads, slot)
+                        })
                     })
                     .collect();
                 handles

@@ -12,6 +12,21 @@ use crate::encoder::EncodePlan;
 use crate::error::{Result, TrainError};
 use crate::params::Params;
 
+/// The U-Net of `p`'s current encoder tensors (f32 parameters only).
+fn pack(p: &Params, threads: usize) -> Result<NativeUnet> {
+    if p.dtype() != DType::F32 {
+        return Err(TrainError::RunConfig(
+            "the native engine trains f32 parameters only".into(),
+        ));
+    }
+    let mut values = std::collections::HashMap::new();
+    for n in p.names().iter().filter(|n| n.starts_with("encoder.")) {
+        let v: Vec<f32> = p.get(n)?.flatten_all()?.to_vec1()?;
+        values.insert(n.clone(), v);
+    }
+    Ok(NativeUnet::new(p.config(), threads, |n| &values[n][..]))
+}
+
 /// One encoded timestep: the forward tapes of its cameras, which pixels became
 /// particles, and the candle leaf that carries their features.
 struct Encoded {
@@ -29,23 +44,16 @@ pub struct NativeEncoder {
     pool: ThreadPool,
     steps: Vec<Encoded>,
     work: Option<GradMaps>,
+    /// Tapes of earlier steps, reused by the next encodes.
+    spare: Vec<ImageTape>,
+    threads: usize,
 }
 
 impl NativeEncoder {
     /// Packs the current values of `p`'s encoder tensors (f32 parameters only).
     pub fn new(p: &Params, threads: usize) -> Result<Self> {
-        if p.dtype() != DType::F32 {
-            return Err(TrainError::RunConfig(
-                "the native engine trains f32 parameters only".into(),
-            ));
-        }
         let config = p.config().clone();
-        let mut values = std::collections::HashMap::new();
-        for n in p.names().iter().filter(|n| n.starts_with("encoder.")) {
-            let v: Vec<f32> = p.get(n)?.flatten_all()?.to_vec1()?;
-            values.insert(n.clone(), v);
-        }
-        let unet = NativeUnet::new(&config, threads, |n| &values[n][..]);
+        let unet = pack(p, threads)?;
         let pool = ThreadPool::try_new(threads)
             .map_err(|e| TrainError::RunConfig(format!("native engine threads: {e}")))?;
         Ok(NativeEncoder {
@@ -54,7 +62,23 @@ impl NativeEncoder {
             pool,
             steps: Vec::new(),
             work: None,
+            spare: Vec::new(),
+            threads,
         })
+    }
+
+    /// Repacks the current values of `p` (same model config) for the next step; the
+    /// pool, tapes and gradient maps are kept.
+    pub fn reload(&mut self, p: &Params) -> Result<()> {
+        if p.config() != &self.config {
+            return Err(TrainError::RunConfig(
+                "native encoder: reload with another model config".into(),
+            ));
+        }
+        self.unet = pack(p, self.threads)?;
+        self.spare
+            .extend(self.steps.drain(..).flat_map(|s| s.tapes));
+        Ok(())
     }
 
     /// The U-Net on every camera, then the features of the planned pixels as a candle
@@ -75,7 +99,10 @@ impl NativeEncoder {
             }
         }
         for fr in frames {
-            let mut tape = ImageTape::new(&self.config, fr.height, fr.width);
+            let mut tape = match self.spare.iter().position(|t| t.fits(fr.height, fr.width)) {
+                Some(i) => self.spare.swap_remove(i),
+                None => ImageTape::new(&self.config, fr.height, fr.width),
+            };
             self.unet
                 .forward(&self.pool, &fr.rgb, fr.height, fr.width, &mut tape);
             tapes.push(tape);

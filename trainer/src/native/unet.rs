@@ -139,6 +139,8 @@ impl UnetGrads {
 pub struct ImageTape {
     h: usize,
     w: usize,
+    max_h: usize,
+    max_w: usize,
     rgb: FeatureMap,
     /// First conv of each down block, levels 0..3.
     a: [FeatureMap; 4],
@@ -160,6 +162,8 @@ impl ImageTape {
         ImageTape {
             h: 0,
             w: 0,
+            max_h,
+            max_w,
             rgb: map(0, 3),
             a: [map(0, ch[0]), map(1, ch[1]), map(2, ch[2]), map(3, ch[3])],
             cat: [
@@ -172,6 +176,11 @@ impl ImageTape {
             m: [map(0, ch[7]), map(1, ch[6]), map(2, ch[5]), map(3, ch[4])],
             u3: map(0, ch[7]),
         }
+    }
+
+    /// Whether this tape can hold an `h × w` image.
+    pub fn fits(&self, h: usize, w: usize) -> bool {
+        self.max_h == h && self.max_w == w
     }
 
     pub fn height(&self) -> usize {
