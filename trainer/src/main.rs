@@ -73,8 +73,10 @@ enum Cmd {
     /// Training curve of a run's JSONL log as a PNG (MSE per step, log scale):
     /// reconstructions blue, predicted steps red, 20-step moving averages.
     Plot {
-        #[arg(long)]
-        log: PathBuf,
+        /// One or more logs (repeat `--log`): the first in blue / red, the second in
+        /// green / orange, further ones in greys.
+        #[arg(long, required = true)]
+        log: Vec<PathBuf>,
         #[arg(short, long)]
         output: PathBuf,
     },
@@ -108,6 +110,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             if let Some(e) = engine {
                 run.engine = e;
             }
+            configure_candle_threads(&run);
             let mut t = match resume {
                 Some(ck) => Trainer::resume(run, &ck)?,
                 None => Trainer::new(run)?,
@@ -202,7 +205,8 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             Ok(())
         }
         Cmd::Plot { log, output } => {
-            hdvpd_trainer::plot::training_curve(&log, &output)?;
+            let logs: Vec<&std::path::Path> = log.iter().map(|l| l.as_path()).collect();
+            hdvpd_trainer::plot::training_curves(&logs, &output)?;
             eprintln!("wrote {}", output.display());
             Ok(())
         }
@@ -216,6 +220,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             if let Some(e) = engine {
                 run.engine = e;
             }
+            configure_candle_threads(&run);
             let (h, w) = {
                 let sn = run.source()?.get(0)?;
                 (sn.frames[0][0].height, sn.frames[0][0].width)
@@ -317,6 +322,19 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
     }
 }
 
+/// candle's CPU ops run on a pool whose idle workers spin; on 2 cores the spinning
+/// costs more than the parallelism gains when snippets already run in parallel
+/// (docs/perf.md, "Training"). So candle gets the cores left to each concurrent
+/// snippet, unless CANDLE_NUM_THREADS says otherwise. Must run before the first candle
+/// op, while the process has one thread.
+fn configure_candle_threads(run: &RunConfig) {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let per_snippet = (cores / run.concurrent_snippets()).max(1);
+        std::env::set_var("CANDLE_NUM_THREADS", per_snippet.to_string());
+    }
+}
+
 /// The process's peak resident set (VmHWM), in MB; None where /proc is missing.
 fn peak_rss_mb() -> Option<f64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
@@ -359,14 +377,6 @@ fn write_strip(
 }
 
 fn main() -> ExitCode {
-    // candle's CPU ops run on a pool whose idle workers spin; on 2 cores (loaded by
-    // anything else) the spinning costs more than the parallelism gains. The trainer
-    // parallelizes over the snippets of a batch instead (`threads` in the run file)
-    // and the native engine has its own pool. Measured in trainer/README.md. Set
-    // before the first candle op and before any thread exists.
-    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
-        std::env::set_var("CANDLE_NUM_THREADS", "1");
-    }
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -132,16 +132,59 @@ fn read_log(path: &Path) -> Result<Vec<(f64, f64, Option<f64>)>> {
 
 /// Draws the curve of the JSONL log `log` (see `train::StepLog`) into `output`.
 pub fn training_curve(log: &Path, output: &Path) -> Result<()> {
-    let rows = read_log(log)?;
-    let rec: Vec<f64> = rows.iter().map(|r| r.1).collect();
-    let pred: Vec<f64> = rows.iter().filter_map(|r| r.2).collect();
-    let all = rec.iter().chain(&pred).copied().filter(|v| *v > 0.0);
+    training_curves(&[log], output)
+}
+
+/// Colours (raw, moving average) of reconstructions and predictions, per log: blue /
+/// red for the first, green / orange for the second, grey / black for the rest.
+const PALETTE: [[[u8; 3]; 4]; 3] = [
+    [
+        [190, 205, 240],
+        [30, 80, 200],
+        [245, 195, 190],
+        [200, 40, 30],
+    ],
+    [
+        [190, 235, 200],
+        [20, 150, 60],
+        [250, 220, 170],
+        [230, 130, 0],
+    ],
+    [
+        [215, 215, 215],
+        [40, 40, 40],
+        [215, 215, 215],
+        [110, 110, 110],
+    ],
+];
+
+/// Draws the curves of several logs on one set of axes (e.g. two engines on one run).
+pub fn training_curves(logs: &[&Path], output: &Path) -> Result<()> {
+    let runs: Vec<Vec<(f64, f64, Option<f64>)>> =
+        logs.iter().map(|l| read_log(l)).collect::<Result<_>>()?;
+    if runs.is_empty() {
+        return Err(TrainError::File {
+            path: output.display().to_string(),
+            reason: "no log to plot".into(),
+        });
+    }
+    let all = runs
+        .iter()
+        .flatten()
+        .flat_map(|r| [Some(r.1), r.2])
+        .flatten()
+        .filter(|v| *v > 0.0);
     let (lo, hi) = all.fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(v), b.max(v)));
+    let first = runs.iter().map(|r| r[0].0).fold(f64::INFINITY, f64::min);
+    let last = runs
+        .iter()
+        .map(|r| r[r.len() - 1].0)
+        .fold(f64::NEG_INFINITY, f64::max);
     let (dlo, dhi) = (
         lo.log10().floor(),
         hi.log10().ceil().max(lo.log10().floor() + 1.0),
     );
-    let (s0, s1) = (rows[0].0, rows[rows.len() - 1].0.max(rows[0].0 + 1.0));
+    let (s0, s1) = (first, last.max(first + 1.0));
     let px = |s: f64| LEFT as f64 + (s - s0) / (s1 - s0) * (W - LEFT - RIGHT) as f64;
     let py = |v: f64| {
         let t = (v.max(1e-12).log10() - dlo) / (dhi - dlo);
@@ -190,10 +233,13 @@ pub fn training_curve(log: &Path, output: &Path) -> Result<()> {
             c.line((px(v[i].0), py(w[0])), (px(v[i + 1].0), py(w[1])), avg);
         }
     };
-    let rec_pts: Vec<(f64, f64)> = rows.iter().map(|r| (r.0, r.1)).collect();
-    let pred_pts: Vec<(f64, f64)> = rows.iter().filter_map(|r| r.2.map(|p| (r.0, p))).collect();
-    series(&mut c, &rec_pts, [190, 205, 240], [30, 80, 200]);
-    series(&mut c, &pred_pts, [245, 195, 190], [200, 40, 30]);
+    for (i, rows) in runs.iter().enumerate() {
+        let [rec_raw, rec_avg, pred_raw, pred_avg] = PALETTE[i.min(PALETTE.len() - 1)];
+        let rec_pts: Vec<(f64, f64)> = rows.iter().map(|r| (r.0, r.1)).collect();
+        let pred_pts: Vec<(f64, f64)> = rows.iter().filter_map(|r| r.2.map(|p| (r.0, p))).collect();
+        series(&mut c, &rec_pts, rec_raw, rec_avg);
+        series(&mut c, &pred_pts, pred_raw, pred_avg);
+    }
     let img = RgbImage {
         width: W,
         height: H,
@@ -238,6 +284,12 @@ mod tests {
         // Both series were drawn.
         let has = |rgb: [u8; 3]| img.data.chunks(3).any(|p| p == rgb);
         assert!(has([30, 80, 200]) && has([200, 40, 30]));
+        // Two logs on one chart: the second's colours appear too.
+        training_curves(&[&log, &log], &png).unwrap();
+        let img = RgbImage::read_png(&png).unwrap();
+        let has = |rgb: [u8; 3]| img.data.chunks(3).any(|p| p == rgb);
+        assert!(has([20, 150, 60]) && has([230, 130, 0]));
+        assert!(training_curves(&[], &png).is_err());
         std::fs::write(&log, "{\"step\": 1}\n").unwrap();
         assert!(training_curve(&log, &png)
             .unwrap_err()

@@ -165,10 +165,10 @@ pub struct RunConfig {
     pub checkpoint_every: u64,
     /// Snippets of a batch computed at once, one thread each (0 = one per core, the
     /// default). The gradients are summed in batch order, so the result does not
-    /// depend on it. `hdvpd-train` runs candle's ops single-threaded (unless
-    /// CANDLE_NUM_THREADS says otherwise): on 2 loaded cores, 2 snippet threads with
-    /// single-threaded candle took 3.9 s per step where 1 thread over candle's
-    /// spinning pool took 12 s (trainer/README.md).
+    /// depend on it. `hdvpd-train` gives candle's ops the cores left to each
+    /// concurrent snippet (unless CANDLE_NUM_THREADS says otherwise): on 2 loaded
+    /// cores, 2 snippet threads with single-threaded candle took 3.9 s per step where
+    /// 1 thread over candle's spinning pool took 12 s (docs/perf.md, "Training").
     #[serde(default = "default_threads")]
     pub threads: usize,
     /// How the gradients are computed (docs: trainer/README.md).
@@ -189,6 +189,17 @@ pub enum Engine {
     Native,
     /// Everything in candle's autodiff (the reference).
     Candle,
+}
+
+impl RunConfig {
+    /// Snippets computed at once: `threads` (0 = one per core), at most the batch.
+    pub fn concurrent_snippets(&self) -> usize {
+        let threads = match self.threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        };
+        threads.clamp(1, self.batch.max(1))
+    }
 }
 
 fn default_batch() -> usize {
@@ -551,11 +562,11 @@ impl Trainer {
         };
         // The native engine's pool: the cores left to each concurrent snippet.
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let native_threads = (cores / threads.clamp(1, r.batch.max(1))).max(1);
+        let native_threads = (cores / r.concurrent_snippets()).max(1);
         let mut grads: HashMap<String, Tensor> = HashMap::new();
         let mut loss_sum = 0.0;
         let mut per_step = vec![0.0; 2 + r.predicted];
-        let concurrent = threads.clamp(1, r.batch.max(1));
+        let concurrent = r.concurrent_snippets();
         if self.native.len() != concurrent {
             self.native = (0..concurrent).map(|_| None).collect();
         }
