@@ -10,6 +10,7 @@ use hdvpd_runtime::{InputError, Variant};
 
 use crate::gnn::{gnn_step, merged_points, GnnPlan};
 use crate::knn::grid;
+use crate::native::na_edges::NaEdges;
 use crate::nn::{layer_norm, linear, mlp_gelu, safe_norm};
 use crate::params::Params;
 
@@ -30,6 +31,8 @@ pub struct NaPlan {
     pub nearest_anchor: Tensor,
     pub r: usize,
     pub s: usize,
+    /// Edge stage by the native fused op (`native::na_edges`) instead of candle's graph.
+    pub native: bool,
 }
 
 impl NaPlan {
@@ -68,6 +71,7 @@ impl NaPlan {
             nearest_anchor: t(nearest),
             r,
             s,
+            native: false,
         })
     }
 }
@@ -78,6 +82,15 @@ pub struct StepPlan {
     pub trunk: Option<NaPlan>,
     /// Only for the `gnn` variant.
     pub gnn: Option<GnnPlan>,
+}
+
+impl StepPlan {
+    /// Runs the NA edge stages of this step with the native fused op.
+    pub fn set_native(&mut self, on: bool) {
+        for na in self.step.iter_mut().chain(self.trunk.as_mut()) {
+            na.native = on;
+        }
+    }
 }
 
 /// Seed of the anchors of one NA layer within a dynamics step seeded `seed`; labels
@@ -148,18 +161,29 @@ pub fn neighbor_attender(
     h: &Tensor,
     plan: &NaPlan,
 ) -> Result<Tensor> {
-    let (r, s) = (plan.r, plan.s);
+    let s = plan.s;
     let din = h.dim(1)?;
     let xi = x.index_select(&plan.anchors, 0)?; // [r,3]
-    let xj = x.index_select(&plan.neighbors, 0)?.reshape((r, s, 3))?;
-    let xi_b = xi.unsqueeze(1)?.broadcast_as((r, s, 3))?;
-    let diff = (&xi_b - &xj)?;
-    let dist = safe_norm(&diff)?;
-    let hj = h.index_select(&plan.neighbors, 0)?.reshape((r, s, din))?;
-    let e = Tensor::cat(&[&xi_b.contiguous()?, &xj, &diff, &dist, &hj], 2)?;
-    let logits = mlp_gelu(p, &format!("{prefix}.edge_mlp"), &e)?; // [r,s,1]
-    let w = candle_nn::ops::softmax(&logits, 1)?;
-    let agg = e.broadcast_mul(&w)?.sum(1)?; // [r, 10+Din]
+    let agg = if plan.native {
+        let e = format!("{prefix}.edge_mlp");
+        let w0 = p.get(&format!("{e}.0.weight"))?;
+        let parts = [
+            w0.flatten_all()?,
+            p.get(&format!("{e}.0.bias"))?.flatten_all()?,
+            p.get(&format!("{e}.1.weight"))?.flatten_all()?,
+            p.get(&format!("{e}.1.bias"))?.flatten_all()?,
+        ];
+        let op = NaEdges {
+            anchors: plan.anchors.to_vec1()?,
+            neighbors: plan.neighbors.to_vec1()?,
+            s,
+            width: w0.dim(0)?,
+        };
+        x.contiguous()?
+            .apply_op3(&h.contiguous()?, &Tensor::cat(&parts, 0)?, op)?
+    } else {
+        edge_aggregate(p, prefix, x, h, &xi, plan)?
+    };
     let fa = agg.index_select(&plan.nearest_anchor, 0)?;
     let xa = xi.index_select(&plan.nearest_anchor, 0)?;
     let u = Tensor::cat(&[h, &fa, &(x - xa)?], 1)?;
@@ -169,6 +193,28 @@ pub fn neighbor_attender(
     } else {
         Ok(out)
     }
+}
+
+/// The NA edge stage in candle's graph: `Σ_j softmax_j(edge_mlp(e_ij)) e_ij` per anchor.
+fn edge_aggregate(
+    p: &Params,
+    prefix: &str,
+    x: &Tensor,
+    h: &Tensor,
+    xi: &Tensor,
+    plan: &NaPlan,
+) -> Result<Tensor> {
+    let (r, s) = (plan.r, plan.s);
+    let din = h.dim(1)?;
+    let xj = x.index_select(&plan.neighbors, 0)?.reshape((r, s, 3))?;
+    let xi_b = xi.unsqueeze(1)?.broadcast_as((r, s, 3))?;
+    let diff = (&xi_b - &xj)?;
+    let dist = safe_norm(&diff)?;
+    let hj = h.index_select(&plan.neighbors, 0)?.reshape((r, s, din))?;
+    let e = Tensor::cat(&[&xi_b.contiguous()?, &xj, &diff, &dist, &hj], 2)?;
+    let logits = mlp_gelu(p, &format!("{prefix}.edge_mlp"), &e)?; // [r,s,1]
+    let w = candle_nn::ops::softmax(&logits, 1)?;
+    e.broadcast_mul(&w)?.sum(1) // [r, 10+Din]
 }
 
 /// Pre-LN attention block; `softmax` selects quadratic attention, otherwise the

@@ -69,8 +69,9 @@ pub struct Plans {
     pub renders: Vec<RenderPlan>,
     /// Reuse the stored plans instead of building new ones.
     pub frozen: bool,
-    /// Render with the native kernel-features op (`native::render_features`).
-    pub native_render: bool,
+    /// Native fused ops (`native::render_features`, `native::na_edges`) in the plans
+    /// built here.
+    pub native: bool,
 }
 
 /// Rolls the dynamics from two states over the kinematic points of each predicted
@@ -110,6 +111,8 @@ pub fn rollout_planned(
                 rollout_step_seed(seed, i),
             )
             .map_err(input_err)?;
+            let mut plan = plan;
+            plan.set_native(plans.native);
             plans.steps.push(plan);
         }
         let next = dynamics_step(p, &states[n - 2], &states[n - 1], k, &plans.steps[i])?;
@@ -170,7 +173,7 @@ pub fn render_loss_planned(
             )
             .map_err(input_err)?;
             let mut plan = plan;
-            plan.native = plans.native_render;
+            plan.native = plans.native;
             plans.renders.push(plan);
         }
         let rgb = render(p, s, &plans.renders[t])?;

@@ -432,7 +432,7 @@ fn snippet_grads(
             };
             let (s0, s1) = (encode(0)?, encode(1)?);
             let mut plans = Plans {
-                native_render: true,
+                native: true,
                 ..Plans::default()
             };
             snippet_loss_from_states(
