@@ -4,6 +4,7 @@
 
 use candle_core::{Result, Tensor, D};
 
+use crate::native::elementwise;
 use crate::params::Params;
 
 /// `x·Wᵀ + b` over the last axis of `x` (any leading shape); `P.weight [out, in]`.
@@ -22,6 +23,11 @@ pub fn linear(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
 pub fn layer_norm(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
     let w = p.get(&format!("{prefix}.weight"))?;
     let b = p.get(&format!("{prefix}.bias"))?;
+    if elementwise::enabled() {
+        return x
+            .contiguous()?
+            .apply_op3(w, b, elementwise::LayerNorm { eps: 1e-5 });
+    }
     let mean = x.mean_keepdim(D::Minus1)?;
     let xc = x.broadcast_sub(&mean)?;
     let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
@@ -32,6 +38,9 @@ pub fn layer_norm(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
 /// GELU, tanh approximation (SPEC §3): ½x(1 + tanh(√(2/π)(x + 0.044715x³))).
 /// Written out rather than `Tensor::gelu`, whose backward uses 6-digit constants.
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    if elementwise::enabled() {
+        return x.contiguous()?.apply_op1(elementwise::Gelu);
+    }
     let c = (2.0 / std::f64::consts::PI).sqrt();
     // x·(1 + 0.044715x²) rather than powf(3): powf is a transcendental per element.
     let inner = ((x.sqr()? * 0.044715)? + 1.0)?.mul(x)?.affine(c, 0.0)?;

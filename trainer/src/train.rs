@@ -414,6 +414,8 @@ fn snippet_grads(
     native_threads: usize,
     slot: &mut Option<NativeEncoder>,
 ) -> Result<SnippetGrads> {
+    // GELU and LayerNorm as fused ops on this (the snippet's) thread.
+    let _fused = (r.engine == Engine::Native).then(crate::native::elementwise::Enable::new);
     let mut native = match r.engine {
         Engine::Native => Some(match slot.take() {
             Some(mut enc) => {

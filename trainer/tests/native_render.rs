@@ -99,7 +99,8 @@ fn native_kernel_features_match_the_candle_graph() {
     }
 }
 
-/// The native NA edge op against the candle graph, in f64 and in f32: one dynamics
+/// The native NA edge op, GELU and LayerNorm against the candle graph, in f64 and in
+/// f32: one dynamics
 /// step's outputs and the gradients of a loss on them with respect to both states'
 /// positions and features and every dynamics weight (normalized error ≤ 1e-4).
 #[test]
@@ -118,6 +119,7 @@ fn native_na_edges_match_the_candle_graph() {
         points_of(x1.as_tensor()).unwrap(),
     );
     let run = |p: &Params, native: bool| {
+        let _fused = native.then(hdvpd_trainer::native::elementwise::Enable::new);
         let dt = p.dtype();
         let vars: Vec<Var> = [&x0, &f0, &x1, &f1]
             .iter()

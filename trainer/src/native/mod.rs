@@ -3,9 +3,11 @@
 //! (a native layer's output enters candle as a leaf; after candle's backward, the
 //! leaf's gradient drives the native backward). Today: the encoder U-Net (the part of
 //! a snippet candle spent most of its time on, in its conv backward) and the
-//! renderer's kernel features and the Neighbor-Attender's edge stage (fused candle
-//! ops). The rest of the dynamics, the NeRF MLP and compositing still run in candle.
+//! renderer's kernel features, the Neighbor-Attender's edge stage, GELU and LayerNorm
+//! (fused candle ops). Linear layers, the Performer's attention, the NeRF MLP and
+//! compositing still run in candle.
 
+pub mod elementwise;
 pub mod encode;
 pub mod na_edges;
 pub mod render_features;
