@@ -11,6 +11,10 @@ use crate::snippet::{Snippet, SnippetSpec};
 
 pub const MANIFEST: &str = "manifest.json";
 pub const MANIFEST_FORMAT: &str = "hdvpd-dataset";
+/// Most steps a manifest entry may claim. `snippets` enumerates windows from the
+/// manifest's counts without opening files: an unchecked `steps` of 2⁶⁴ − 1 made it
+/// loop for ever (found by the fuzz harness, docs/fuzzing.md).
+pub const MAX_EPISODE_STEPS: usize = 1 << 16;
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EpisodeEntry {
@@ -101,6 +105,16 @@ impl Dataset {
                     "split `{split}` names `{f}`, which is not in `episodes`"
                 )));
             }
+        }
+        if let Some(e) = manifest
+            .episodes
+            .iter()
+            .find(|e| e.steps > MAX_EPISODE_STEPS)
+        {
+            return Err(bad(format!(
+                "`{}` claims {} steps, more than the limit of {MAX_EPISODE_STEPS}",
+                e.file, e.steps
+            )));
         }
         for ps in &manifest.planning_sets {
             if ps.plans.len() != ps.candidates.len() || ps.outcomes.len() != ps.candidates.len() {

@@ -77,6 +77,13 @@ pub enum InputError {
         value: f32,
         bound: f32,
     },
+    #[error("{what}: particle {index} has feature {value:e}, beyond the limit of ±{bound:e}")]
+    FeatureOutOfRange {
+        what: &'static str,
+        index: usize,
+        value: f32,
+        bound: f32,
+    },
     #[error("{what}: index {index} out of range for {count} points")]
     IndexOutOfRange {
         what: &'static str,

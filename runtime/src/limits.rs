@@ -10,6 +10,11 @@ pub const MAX_ABS_COORDINATE: f32 = 1.0e4;
 
 /// Most particles per state (encoder output, dynamics capacity, renderer input):
 /// 128 × the paper's 131072. A larger count is refused before anything is allocated.
+/// Largest feature magnitude accepted by `Runtime::step` and `Renderer::prepare`:
+/// beyond it the networks' activations overflow f32 (found by the fuzz harness,
+/// docs/fuzzing.md: features of 1e38 rendered NaN pixels). Encoder features are O(1).
+pub const MAX_ABS_FEATURE: f32 = 1.0e4;
+
 pub const MAX_PARTICLES: usize = 1 << 24;
 
 /// Longest image side (pixels) read, synthesized, encoded or rendered.
@@ -203,7 +208,13 @@ pub fn read_text(path: &std::path::Path, max: u64) -> std::io::Result<String> {
 
 /// Index of the first value that is NaN, infinite or larger than `bound` in magnitude.
 /// Branch-free per chunk (as `first_non_finite` in the dynamics): the integer compare
-/// of the magnitude bits orders NaN > inf > every finite value.
+/// of the magnitude bits orders NaN > inf > every finite value. Features of every
+/// particle go through it each step: compiled for AVX2 / AVX-512 / NEON too.
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
 pub(crate) fn first_beyond(v: &[f32], bound: f32) -> Option<usize> {
     const CHUNK: usize = 256;
     let limit = bound.abs().to_bits();
@@ -240,6 +251,32 @@ pub(crate) fn check_positions(
                 }
             } else {
                 crate::error::InputError::NonFinite { what, index: i / 3 }
+            })
+        }
+    }
+}
+
+/// Checks that every feature is finite and within [`MAX_ABS_FEATURE`]; the error
+/// names the particle (`width` features each).
+pub(crate) fn check_features(
+    what: &'static str,
+    features: &[f32],
+    width: usize,
+) -> Result<(), crate::error::InputError> {
+    match first_beyond(features, MAX_ABS_FEATURE) {
+        None => Ok(()),
+        Some(i) => {
+            let value = features[i];
+            let index = i / width.max(1);
+            Err(if value.is_finite() {
+                crate::error::InputError::FeatureOutOfRange {
+                    what,
+                    index,
+                    value,
+                    bound: MAX_ABS_FEATURE,
+                }
+            } else {
+                crate::error::InputError::NonFinite { what, index }
             })
         }
     }

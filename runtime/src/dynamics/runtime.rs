@@ -7,7 +7,7 @@ use crate::error::{Error, InputError};
 use crate::kernels::activation::fast_tanh;
 use crate::kernels::linear::too_wide;
 use crate::kernels::{copy_row, Activation, MatmulPrecision, TILE};
-use crate::limits::{check_max, check_memory, check_positions, MAX_PARTICLES};
+use crate::limits::{check_features, check_max, check_memory, check_positions, MAX_PARTICLES};
 use crate::neighbors::KnnGrid;
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::rng::{sample_without_replacement, SplitMix64};
@@ -369,8 +369,8 @@ impl Runtime {
         check_len("f_last", input.f_last.len(), n * f)?;
         check_positions("x_prev", input.x_prev)?;
         check_positions("x_last", input.x_last)?;
-        check_finite("f_prev", input.f_prev, f)?;
-        check_finite("f_last", input.f_last, f)?;
+        check_features("f_prev", input.f_prev, f)?;
+        check_features("f_last", input.f_last, f)?;
         for s in input.skeletons {
             check_positions("skeleton", s)?;
         }
@@ -869,38 +869,4 @@ fn check_len(what: &'static str, found: usize, expected: usize) -> Result<(), In
         });
     }
     Ok(())
-}
-
-fn check_finite(what: &'static str, v: &[f32], width: usize) -> Result<(), InputError> {
-    match first_non_finite(v) {
-        Some(i) => Err(InputError::NonFinite {
-            what,
-            index: i / width,
-        }),
-        None => Ok(()),
-    }
-}
-
-/// Index of the first NaN or infinity. Chunks are checked branch-free (the plain
-/// `position` search is a scalar loop with a branch per value: ~2 ms per step at
-/// 131072 particles); only a failing chunk is searched.
-#[multiversion::multiversion(targets(
-    "x86_64+avx512f+avx512bw+avx512vl+fma",
-    "x86_64+avx2+fma",
-    "aarch64+neon"
-))]
-fn first_non_finite(v: &[f32]) -> Option<usize> {
-    const CHUNK: usize = 256;
-    for (c, chunk) in v.chunks(CHUNK).enumerate() {
-        let bad = chunk.iter().fold(false, |bad, x| {
-            bad | (x.to_bits() & 0x7F80_0000 == 0x7F80_0000)
-        });
-        if bad {
-            return chunk
-                .iter()
-                .position(|x| !x.is_finite())
-                .map(|i| c * CHUNK + i);
-        }
-    }
-    None
 }

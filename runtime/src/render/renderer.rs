@@ -184,12 +184,7 @@ impl Renderer {
                 found: features.len(),
             });
         }
-        if let Some(i) = features.iter().position(|v| !v.is_finite()) {
-            return Err(InputError::NonFinite {
-                what: "renderer features",
-                index: i / self.feature_dim,
-            });
-        }
+        crate::limits::check_features("renderer features", features, self.feature_dim)?;
         self.placement.build(positions)?;
         self.knn.build(positions)
     }
