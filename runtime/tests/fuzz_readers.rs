@@ -82,9 +82,13 @@ fn weights_case(seed: &mut Vec<u8>, m: &mut Mutator) -> Outcome {
             }
             Ok(())
         });
+    // The input saved is the header only (the corpus replays it over the shipped
+    // file's data): the whole file is 0.5 MB.
+    let header_len = fuzz_common::split_safetensors(&bytes)
+        .map_or(bytes.len().min(64 << 10), |(h, _)| 8 + h.len());
     Outcome {
         result,
-        input: bytes,
+        input: bytes[..header_len.min(bytes.len())].to_vec(),
     }
 }
 
