@@ -243,7 +243,11 @@ impl KnnGrid {
             if cells.is_some_and(|c| c <= budget) {
                 return;
             }
-            cell *= 1.01;
+            // Strictly growing: at subnormal sizes `cell * 1.01` rounds back to
+            // `cell`, and the loop never ended (fuzz harness: 63 points at the
+            // origin and one at y = 1e-45; docs/fuzzing.md).
+            let grown = cell * 1.01;
+            cell = if grown > cell { grown } else { cell * 2.0 };
         }
     }
 
@@ -735,7 +739,9 @@ impl Selection for TopK<'_> {
 /// Smallest cell edge h (by bisection) with Π_a (⌊e_a/h⌋ + 1) ≤ budget.
 fn smallest_cell(extent: [f32; 3], budget: usize) -> f32 {
     let max_e = extent[0].max(extent[1]).max(extent[2]);
-    if max_e <= 0.0 {
+    // Extents below 1e-30 m are one point: one cell (also keeps the bisection below
+    // away from subnormal sizes, whose reciprocal is infinite).
+    if max_e <= 1e-30 {
         return 1.0;
     }
     let count = |h: f32| -> f64 {

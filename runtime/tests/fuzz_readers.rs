@@ -350,7 +350,17 @@ fn step_render_case(st: &mut StepState, m: &mut Mutator) -> Outcome {
     } else {
         AnchorChoice::Seeded(m.rng.next_u64())
     };
+    let debug = std::env::var_os("HDVPD_FUZZ_DEBUG").is_some();
+    if debug {
+        eprintln!(
+            "n {n} given {given} x_prev {:?} x_last {:?} skel {:?} anchors {:?}",
+            s.x_prev, s.x_last, s.skeletons, anchors
+        );
+    }
     let mut result = step(&mut st.rt, &s.step_input(), choice, f).map(|_| ());
+    if debug {
+        eprintln!("step: {result:?}");
+    }
     // Render the (mutated) state, from a camera that is sometimes broken too.
     if result.is_ok() || m.chance(2) {
         let mut cam: Camera = rig_camera(m.below(2), SIDE, SIDE);
@@ -361,6 +371,9 @@ fn step_render_case(st: &mut StepState, m: &mut Mutator) -> Outcome {
                 2 => cam.camera_to_world[m.below(4)][m.below(4)] = m.float(),
                 _ => cam.width = m.pick(&[0usize, 7, 9, 24]),
             }
+        }
+        if debug {
+            eprintln!("render camera {cam:?}");
         }
         let (px, ft) = (&s.x_last, &s.f_last);
         let pixels = cam.width * cam.height;
@@ -611,4 +624,33 @@ fn fuzz_regression_huge_features_are_refused() {
         .render(&st.pool, &cam, &s.x_last, &s.f_last, &mut rgb, &mut depth)
         .unwrap();
     assert!(rgb.iter().chain(&depth).all(|v| v.is_finite()));
+}
+
+/// Finding of the recorded campaign (step_render, case 3967, a hang): 63 particles at
+/// the origin and one at y = 1e-45 (a subnormal extent) made the neighbour grid's
+/// cell search loop for ever (`cell * 1.01 == cell`). Run under the watchdog.
+#[test]
+fn fuzz_regression_subnormal_extent_does_not_hang() {
+    run("regression_subnormal_extent", 1, step_state, |st, _| {
+        let f = st.f;
+        let mut s = table_scene(CAPACITY, f, 1);
+        for x in s.x_prev.iter_mut().chain(s.x_last.iter_mut()) {
+            *x = [0.0; 3];
+        }
+        s.x_last[48][1] = 1e-45;
+        let mut knn = hdvpd_runtime::neighbors::KnnGrid::with_capacity(CAPACITY);
+        knn.build(&s.x_last).unwrap();
+        step(&mut st.rt, &s.step_input(), AnchorChoice::Seeded(1), f).unwrap();
+        st.renderer.prepare(&s.x_last, &s.f_last).unwrap();
+        let cam = rig_camera(0, SIDE, SIDE);
+        let (mut rgb, mut depth) = (vec![0f32; SIDE * SIDE * 3], vec![0f32; SIDE * SIDE]);
+        let r = st
+            .renderer
+            .render(&st.pool, &cam, &s.x_last, &s.f_last, &mut rgb, &mut depth);
+        assert!(r.is_ok(), "{r:?}");
+        Outcome {
+            result: Ok(()),
+            input: Vec::new(),
+        }
+    });
 }
