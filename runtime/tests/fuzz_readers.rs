@@ -5,7 +5,8 @@
 //! `cargo test --workspace --test fuzz_readers` runs a few hundred cases per target;
 //! `HDVPD_FUZZ_SECONDS=300 cargo test --release --workspace --test fuzz_readers --
 //! --nocapture --test-threads 1` runs each target for 5 minutes and prints the
-//! executions and distinct errors.
+//! executions and distinct errors. `HDVPD_FUZZ_DEBUG=1` prints the state and camera
+//! of each `step_render` case (with `HDVPD_FUZZ_CASE=I`: one case).
 
 mod fuzz_common;
 
@@ -64,7 +65,7 @@ fn step(
 
 // ---------------------------------------------------------------- weights
 
-fn weights_case(seed: &mut Vec<u8>, m: &mut Mutator) -> Outcome {
+fn weights_case(seed: &[u8], m: &mut Mutator) -> Outcome {
     let bytes = m.safetensors(seed);
     let result = Weights::from_bytes("fuzz.safetensors", &bytes)
         .map_err(err)
@@ -94,7 +95,7 @@ fn weights_case(seed: &mut Vec<u8>, m: &mut Mutator) -> Outcome {
 
 #[test]
 fn fuzz_weights() {
-    run("weights", 1000, weights_bytes, weights_case);
+    run("weights", 1000, weights_bytes, |s, m| weights_case(s, m));
 }
 
 // ---------------------------------------------------------------- dynamics input
