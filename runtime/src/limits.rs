@@ -8,13 +8,13 @@
 /// overflow squared distances to infinity and came back as NaN outputs.
 pub const MAX_ABS_COORDINATE: f32 = 1.0e4;
 
-/// Most particles per state (encoder output, dynamics capacity, renderer input):
-/// 128 × the paper's 131072. A larger count is refused before anything is allocated.
 /// Largest feature magnitude accepted by `Runtime::step` and `Renderer::prepare`:
-/// beyond it the networks' activations overflow f32 (found by the fuzz harness,
-/// docs/fuzzing.md: features of 1e38 rendered NaN pixels). Encoder features are O(1).
+/// beyond it the networks' activations can overflow f32 (found by the fuzz harness,
+/// docs/fuzzing.md: features of 1e38 rendered NaN pixels).
 pub const MAX_ABS_FEATURE: f32 = 1.0e4;
 
+/// Most particles per state (encoder output, dynamics capacity, renderer input):
+/// 128 × the paper's 131072. A larger count is refused before anything is allocated.
 pub const MAX_PARTICLES: usize = 1 << 24;
 
 /// Longest image side (pixels) read, synthesized, encoded or rendered.
@@ -207,9 +207,10 @@ pub fn read_text(path: &std::path::Path, max: u64) -> std::io::Result<String> {
 }
 
 /// Index of the first value that is NaN, infinite or larger than `bound` in magnitude.
-/// Branch-free per chunk (as `first_non_finite` in the dynamics): the integer compare
-/// of the magnitude bits orders NaN > inf > every finite value. Features of every
-/// particle go through it each step: compiled for AVX2 / AVX-512 / NEON too.
+/// Branch-free per chunk (a `position` search is a scalar loop with a branch per
+/// value: ~2 ms per step at 131072 particles); the integer compare of the magnitude
+/// bits orders NaN > inf > every finite value. Every feature of every particle goes
+/// through it each step: compiled for AVX2 / AVX-512 / NEON too.
 #[multiversion::multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512vl+fma",
     "x86_64+avx2+fma",
