@@ -72,6 +72,8 @@ pub struct Plans {
     /// Native fused ops (`native::render_features`, `native::na_edges`) in the plans
     /// built here.
     pub native: bool,
+    /// With `native`: the NA edge stages too (off only for A/B runs).
+    pub native_na: bool,
 }
 
 /// Rolls the dynamics from two states over the kinematic points of each predicted
@@ -112,7 +114,7 @@ pub fn rollout_planned(
             )
             .map_err(input_err)?;
             let mut plan = plan;
-            plan.set_native(plans.native);
+            plan.set_native(plans.native && plans.native_na);
             plans.steps.push(plan);
         }
         let next = dynamics_step(p, &states[n - 2], &states[n - 1], k, &plans.steps[i])?;

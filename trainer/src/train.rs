@@ -414,8 +414,12 @@ fn snippet_grads(
     native_threads: usize,
     slot: &mut Option<NativeEncoder>,
 ) -> Result<SnippetGrads> {
-    // GELU and LayerNorm as fused ops on this (the snippet's) thread.
-    let _fused = (r.engine == Engine::Native).then(crate::native::elementwise::Enable::new);
+    // GELU and LayerNorm as fused ops on this (the snippet's) thread. For A/B runs,
+    // HDVPD_NATIVE_OFF=elem,na turns fused ops of the native engine off (docs/perf.md).
+    let off = std::env::var("HDVPD_NATIVE_OFF").unwrap_or_default();
+    let native_engine = r.engine == Engine::Native;
+    let _fused =
+        (native_engine && !off.contains("elem")).then(crate::native::elementwise::Enable::new);
     let mut native = match r.engine {
         Engine::Native => Some(match slot.take() {
             Some(mut enc) => {
@@ -435,6 +439,7 @@ fn snippet_grads(
             let (s0, s1) = (encode(0)?, encode(1)?);
             let mut plans = Plans {
                 native: true,
+                native_na: !off.contains("na"),
                 ..Plans::default()
             };
             snippet_loss_from_states(
