@@ -329,9 +329,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
 /// op, while the process has one thread.
 fn configure_candle_threads(run: &RunConfig) {
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let per_snippet = (cores / run.concurrent_snippets()).max(1);
-        std::env::set_var("CANDLE_NUM_THREADS", per_snippet.to_string());
+        std::env::set_var("CANDLE_NUM_THREADS", run.threads_per_snippet().to_string());
     }
 }
 

@@ -200,6 +200,12 @@ impl RunConfig {
         };
         threads.clamp(1, self.batch.max(1))
     }
+
+    /// The cores left to each concurrent snippet (candle's ops and the native pool).
+    pub fn threads_per_snippet(&self) -> usize {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        (cores / self.concurrent_snippets()).max(1)
+    }
 }
 
 fn default_batch() -> usize {
@@ -567,9 +573,7 @@ impl Trainer {
             0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
             n => n,
         };
-        // The native engine's pool: the cores left to each concurrent snippet.
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let native_threads = (cores / r.concurrent_snippets()).max(1);
+        let native_threads = r.threads_per_snippet();
         let mut grads: HashMap<String, Tensor> = HashMap::new();
         let mut loss_sum = 0.0;
         let mut per_step = vec![0.0; 2 + r.predicted];

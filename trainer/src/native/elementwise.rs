@@ -11,7 +11,9 @@
 
 use std::cell::Cell;
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
+
+use super::storage::{f64s, like, storage, values};
 
 thread_local! {
     static ENABLED: Cell<bool> = const { Cell::new(false) };
@@ -45,33 +47,8 @@ impl Drop for Enable {
     }
 }
 
-fn values(s: &CpuStorage, l: &Layout) -> Result<(Vec<f64>, DType)> {
-    let Some((a, b)) = l.contiguous_offsets() else {
-        candle_core::bail!("fused op: contiguous tensors only")
-    };
-    Ok(match s {
-        CpuStorage::F32(v) => (v[a..b].iter().map(|&x| x as f64).collect(), DType::F32),
-        CpuStorage::F64(v) => (v[a..b].to_vec(), DType::F64),
-        _ => candle_core::bail!("fused op: f32 or f64 tensors only"),
-    })
-}
-
-fn storage(v: Vec<f64>, dtype: DType) -> CpuStorage {
-    match dtype {
-        DType::F64 => CpuStorage::F64(v),
-        _ => CpuStorage::F32(v.into_iter().map(|x| x as f32).collect()),
-    }
-}
-
-fn f64s(t: &Tensor) -> Result<Vec<f64>> {
-    t.to_dtype(DType::F64)?.flatten_all()?.to_vec1()
-}
-
-fn like(v: Vec<f64>, t: &Tensor) -> Result<Tensor> {
-    Tensor::from_vec(v, t.shape(), t.device())?.to_dtype(t.dtype())
-}
-
-fn gelu(x: f64) -> (f64, f64) {
+/// GELU (tanh form) and its derivative at `x`.
+pub(crate) fn gelu(x: f64) -> (f64, f64) {
     let c = (2.0 / std::f64::consts::PI).sqrt();
     let t = (c * x * (1.0 + 0.044715 * x * x)).tanh();
     let slope = 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c * (1.0 + 3.0 * 0.044715 * x * x);

@@ -11,6 +11,7 @@ pub mod elementwise;
 pub mod encode;
 pub mod na_edges;
 pub mod render_features;
+mod storage;
 pub mod unet;
 
 pub use encode::NativeEncoder;

@@ -16,7 +16,10 @@
 //!   from `e_j` to `x_i, x_j, h_j` (the norm's derivative `(x_i − x_j)/√(‖·‖² + ε²)`).
 //! Scatters run anchor after anchor on one thread (deterministic bits).
 
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+
+use super::elementwise::gelu;
+use super::storage::{f64s, like, storage, values};
 
 const EPS: f64 = 1e-6;
 const GEOMETRY: usize = 10;
@@ -29,26 +32,6 @@ pub struct NaEdges {
     pub s: usize,
     /// Hidden width of the edge MLP.
     pub width: usize,
-}
-
-fn values(s: &CpuStorage, l: &Layout) -> Result<Vec<f64>> {
-    let Some((a, b)) = l.contiguous_offsets() else {
-        candle_core::bail!("NA edges: contiguous tensors only")
-    };
-    Ok(match s {
-        CpuStorage::F32(v) => v[a..b].iter().map(|&x| x as f64).collect(),
-        CpuStorage::F64(v) => v[a..b].to_vec(),
-        _ => candle_core::bail!("NA edges: f32 or f64 tensors only"),
-    })
-}
-
-fn gelu(x: f64) -> (f64, f64) {
-    let c = (2.0 / std::f64::consts::PI).sqrt();
-    let u = c * x * (1.0 + 0.044715 * x * x);
-    let t = u.tanh();
-    let value = 0.5 * x * (1.0 + t);
-    let slope = 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * c * (1.0 + 3.0 * 0.044715 * x * x);
-    (value, slope)
 }
 
 /// Views of the packed edge MLP.
@@ -140,17 +123,6 @@ impl NaEdges {
     }
 }
 
-fn storage(v: Vec<f64>, dtype: DType) -> CpuStorage {
-    match dtype {
-        DType::F64 => CpuStorage::F64(v),
-        _ => CpuStorage::F32(v.into_iter().map(|x| x as f32).collect()),
-    }
-}
-
-fn tensor(v: Vec<f64>, shape: (usize, usize), like: &Tensor) -> Result<Tensor> {
-    Tensor::from_vec(v, shape, like.device())?.to_dtype(like.dtype())
-}
-
 impl CustomOp3 for NaEdges {
     fn name(&self) -> &'static str {
         "na-edges"
@@ -165,7 +137,7 @@ impl CustomOp3 for NaEdges {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (x, h, wp) = (values(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
+        let ((x, dtype), (h, _), (wp, _)) = (values(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
         let (p, din) = l2.shape().dims2()?;
         if l1.shape().dims2()? != (p, 3) {
             candle_core::bail!("NA edges: x must be [P,3] beside h [P,Din]");
@@ -184,10 +156,6 @@ impl CustomOp3 for NaEdges {
                 }
             }
         }
-        let dtype = match s1 {
-            CpuStorage::F64(_) => DType::F64,
-            _ => DType::F32,
-        };
         Ok((storage(out, dtype), Shape::from((r, ew))))
     }
 
@@ -199,8 +167,6 @@ impl CustomOp3 for NaEdges {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let f64s =
-            |t: &Tensor| -> Result<Vec<f64>> { t.to_dtype(DType::F64)?.flatten_all()?.to_vec1() };
         let (x, h, wp, g) = (f64s(x_t)?, f64s(h_t)?, f64s(wp_t)?, f64s(grad)?);
         let (p, din) = h_t.dims2()?;
         self.check(p, din, wp.len())?;
@@ -257,11 +223,10 @@ impl CustomOp3 for NaEdges {
                 }
             }
         }
-        let n = wp.len();
         Ok((
-            Some(tensor(gx, (p, 3), x_t)?),
-            Some(tensor(gh, (p, din), h_t)?),
-            Some(tensor(gw, (1, n), wp_t)?.reshape(n)?),
+            Some(like(gx, x_t)?),
+            Some(like(gh, h_t)?),
+            Some(like(gw, wp_t)?),
         ))
     }
 }
