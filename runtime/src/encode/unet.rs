@@ -67,21 +67,24 @@ impl OutConv {
 /// One 3×3 conv of the net: Winograd where the input has ≥ 8 channels, direct for
 /// the RGB layer; level-3 layers keep the direct form too for odd sides (H or W not
 /// divisible by 16).
-struct Layer {
+pub struct ConvLayer {
     direct: Option<Conv3x3>,
     winograd: Option<Winograd3x3>,
 }
 
-impl Layer {
-    fn new(weight: &[f32], bias: &[f32], cin: usize, cout: usize, level: usize) -> Self {
+impl ConvLayer {
+    /// From PyTorch layout `weight [cout, cin, 3, 3]`; `level` is the U-Net level
+    /// (0 = full resolution) the layer runs at.
+    pub fn new(weight: &[f32], bias: &[f32], cin: usize, cout: usize, level: usize) -> Self {
         let wino = cin >= 8;
-        Layer {
+        ConvLayer {
             direct: (!wino || level == 3).then(|| Conv3x3::new(weight, bias, cin, cout)),
             winograd: wino.then(|| Winograd3x3::new(weight, bias, cin, cout)),
         }
     }
 
-    fn run(
+    /// Runs the layer on `input` into `out` (fused bias + ReLU).
+    pub fn run(
         &self,
         pool: &ThreadPool,
         scratch: &PerThread<WinogradScratch>,
@@ -118,7 +121,7 @@ impl Layer {
 }
 
 pub struct UNet {
-    convs: Vec<Layer>,
+    convs: Vec<ConvLayer>,
     scratch: PerThread<WinogradScratch>,
     scratch_threads: usize,
     pub(crate) out: OutConv,
@@ -164,7 +167,7 @@ impl UNet {
                 let w = weights.get(&format!("{p}.weight"));
                 let b = weights.get(&format!("{p}.bias"));
                 let level = if i < 4 { i } else { 7 - i };
-                convs.push(Layer::new(w, b, cin, c[i], level));
+                convs.push(ConvLayer::new(w, b, cin, c[i], level));
             }
         }
         let out = OutConv::new(

@@ -23,8 +23,9 @@ use std::sync::Mutex;
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
-use hdvpd_runtime::encode::conv::{Conv3x3, FeatureMap, Output};
-use hdvpd_runtime::encode::winograd::{Winograd3x3, WinogradScratch};
+use hdvpd_runtime::encode::conv::{FeatureMap, Output};
+use hdvpd_runtime::encode::unet::ConvLayer;
+use hdvpd_runtime::encode::winograd::WinogradScratch;
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::schema::unet_block_channels;
 use hdvpd_runtime::scratch::PerThread;
@@ -42,8 +43,9 @@ pub fn conv_names(c: &ModelConfig) -> Vec<String> {
 }
 
 struct Conv {
-    direct: Conv3x3,
-    winograd: Option<Winograd3x3>,
+    /// The inference layer (the runtime's kernel choice: Winograd from 8 input channels
+    /// on even sides, the direct kernel elsewhere).
+    layer: ConvLayer,
     cin: usize,
     cout: usize,
     /// `[tap][cout][cin]` (tap = 3·ky + kx).
@@ -51,7 +53,7 @@ struct Conv {
 }
 
 impl Conv {
-    fn new(weight: &[f32], bias: &[f32], cin: usize, cout: usize) -> Self {
+    fn new(weight: &[f32], bias: &[f32], cin: usize, cout: usize, level: usize) -> Self {
         let mut taps = vec![0.0; 9 * cout * cin];
         for co in 0..cout {
             for ci in 0..cin {
@@ -61,26 +63,10 @@ impl Conv {
             }
         }
         Conv {
-            direct: Conv3x3::new(weight, bias, cin, cout),
-            // The runtime's rule (encode/unet.rs): Winograd from 8 input channels.
-            winograd: (cin >= 8).then(|| Winograd3x3::new(weight, bias, cin, cout)),
+            layer: ConvLayer::new(weight, bias, cin, cout, level),
             cin,
             cout,
             taps,
-        }
-    }
-
-    fn forward(
-        &self,
-        pool: &ThreadPool,
-        scratch: &PerThread<WinogradScratch>,
-        input: &FeatureMap,
-        out: Output<'_>,
-    ) {
-        let even = input.height().is_multiple_of(2) && input.width().is_multiple_of(2);
-        match &self.winograd {
-            Some(w) if even => w.run(pool, scratch, input, out),
-            _ => self.direct.run(pool, input, out),
         }
     }
 }
@@ -215,7 +201,9 @@ impl NativeUnet {
     pub fn new<'a>(c: &ModelConfig, threads: usize, get: impl Fn(&str) -> &'a [f32]) -> Self {
         let specs = unet_block_channels(c);
         let mut convs = Vec::new();
-        for (name, cin, cout) in &specs {
+        for (block, (name, cin, cout)) in specs.iter().enumerate() {
+            // Down blocks run at levels 0..3, up blocks at 3..0.
+            let level = if block < 4 { block } else { 7 - block };
             for (j, ci) in [(0, *cin), (1, *cout)] {
                 let p = format!("{name}.conv{j}");
                 convs.push(Conv::new(
@@ -223,6 +211,7 @@ impl NativeUnet {
                     get(&format!("{p}.bias")),
                     ci,
                     *cout,
+                    level,
                 ));
             }
         }
@@ -274,22 +263,22 @@ impl NativeUnet {
         let [cat0, cat1, cat2] = &mut t.cat;
         let [p1, p2, p3] = &mut t.p;
         let [m0, m1, m2, m3] = &mut t.m;
-        cv[0].forward(pool, sc, &t.rgb, plain(a0));
-        cv[1].forward(pool, sc, a0, pooled(cat0, c[6], p1));
-        cv[2].forward(pool, sc, p1, plain(a1));
-        cv[3].forward(pool, sc, a1, pooled(cat1, c[5], p2));
-        cv[4].forward(pool, sc, p2, plain(a2));
-        cv[5].forward(pool, sc, a2, pooled(cat2, c[4], p3));
-        cv[6].forward(pool, sc, p3, plain(a3));
-        cv[7].forward(pool, sc, a3, plain(&mut t.b3));
-        cv[8].forward(pool, sc, &t.b3, plain(m3));
-        cv[9].forward(pool, sc, m3, upsampled(cat2));
-        cv[10].forward(pool, sc, cat2, plain(m2));
-        cv[11].forward(pool, sc, m2, upsampled(cat1));
-        cv[12].forward(pool, sc, cat1, plain(m1));
-        cv[13].forward(pool, sc, m1, upsampled(cat0));
-        cv[14].forward(pool, sc, cat0, plain(m0));
-        cv[15].forward(pool, sc, m0, plain(&mut t.u3));
+        cv[0].layer.run(pool, sc, &t.rgb, plain(a0));
+        cv[1].layer.run(pool, sc, a0, pooled(cat0, c[6], p1));
+        cv[2].layer.run(pool, sc, p1, plain(a1));
+        cv[3].layer.run(pool, sc, a1, pooled(cat1, c[5], p2));
+        cv[4].layer.run(pool, sc, p2, plain(a2));
+        cv[5].layer.run(pool, sc, a2, pooled(cat2, c[4], p3));
+        cv[6].layer.run(pool, sc, p3, plain(a3));
+        cv[7].layer.run(pool, sc, a3, plain(&mut t.b3));
+        cv[8].layer.run(pool, sc, &t.b3, plain(m3));
+        cv[9].layer.run(pool, sc, m3, upsampled(cat2));
+        cv[10].layer.run(pool, sc, cat2, plain(m2));
+        cv[11].layer.run(pool, sc, m2, upsampled(cat1));
+        cv[12].layer.run(pool, sc, cat1, plain(m1));
+        cv[13].layer.run(pool, sc, m1, upsampled(cat0));
+        cv[14].layer.run(pool, sc, cat0, plain(m0));
+        cv[15].layer.run(pool, sc, m0, plain(&mut t.u3));
     }
 
     /// The F features of pixel (y, x) after [`NativeUnet::forward`]: the 1×1 output
@@ -702,7 +691,7 @@ mod tests {
             .map(|_| r.next_f64() as f32 - 0.5)
             .collect();
         let bias = vec![0.0; cout];
-        let conv = Conv::new(&weight, &bias, cin, cout);
+        let conv = Conv::new(&weight, &bias, cin, cout, 0);
         let input = random_map(h, w, cin + 2, 4);
         let gpre = random_map(h, w, cout, 5);
         let mut net_grads = UnetGrads {
