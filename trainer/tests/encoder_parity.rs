@@ -3,9 +3,12 @@
 //! ≤ 1e-4: f32 Winograd convolutions vs the trainer's f64), with and without
 //! subsampling by replacement.
 
+mod common;
+
 use candle_core::DType;
+use common::observations;
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::encode::{Camera, Depth, Encoder, Intrinsics, Observation};
+use hdvpd_runtime::encode::Encoder;
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::Weights;
 use hdvpd_trainer::data::synthetic_snippet;
@@ -22,19 +25,7 @@ fn trainer_and_runtime_encode_the_same_particles() {
     let w = p.to_weights().unwrap(); // the runtime sees the same (He-scaled) weights
     let sn = synthetic_snippet(1, 40, 32, 0.0, 6);
     let frames = &sn.frames[0];
-    let obs: Vec<Observation> = frames
-        .iter()
-        .map(|fr| Observation {
-            camera: Camera {
-                width: fr.width,
-                height: fr.height,
-                intrinsics: Intrinsics::from_matrix(0, fr.k).unwrap(),
-                camera_to_world: fr.cam_to_world,
-            },
-            rgb: &fr.rgb,
-            depth: Depth::Meters(&fr.depth),
-        })
-        .collect();
+    let obs = observations(frames);
     let pool = ThreadPool::new(1);
     let mut enc = Encoder::new(&w, 32, 40, 2, 4000, 1);
     for (n, seed) in [(500usize, 3u64), (4000, 4)] {

@@ -4,32 +4,19 @@
 //! ≤ 1e-4; candle's own gradients are checked against finite differences in
 //! tests/gradients.rs).
 
+mod common;
+
 use candle_core::{DType, Device, Tensor};
+use common::observations;
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::encode::{Camera, Depth, Encoder, Intrinsics, Observation};
+use hdvpd_runtime::encode::Encoder;
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::rng::SplitMix64;
 use hdvpd_runtime::Weights;
-use hdvpd_trainer::data::{synthetic_snippet, CameraFrame};
+use hdvpd_trainer::data::synthetic_snippet;
 use hdvpd_trainer::encoder::{encode, EncodePlan};
 use hdvpd_trainer::native::NativeEncoder;
 use hdvpd_trainer::Params;
-
-fn observations(frames: &[CameraFrame]) -> Vec<Observation<'_>> {
-    frames
-        .iter()
-        .map(|fr| Observation {
-            camera: Camera {
-                width: fr.width,
-                height: fr.height,
-                intrinsics: Intrinsics::from_matrix(0, fr.k).unwrap(),
-                camera_to_world: fr.cam_to_world,
-            },
-            rgb: &fr.rgb,
-            depth: Depth::Meters(&fr.depth),
-        })
-        .collect()
-}
 
 /// Small-preset weights with lively U-Net activations: He-scaled weights and random
 /// (non-zero) biases, so that exact-zero pre-activations, where ReLU's derivative is

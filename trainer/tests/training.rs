@@ -141,9 +141,8 @@ fn resume_continues_with_the_same_next_step_loss() {
     std::fs::remove_dir_all(&run.out_dir).ok();
 }
 
-#[test]
-fn parallel_snippets_give_the_same_step_as_sequential() {
-    let mut run = run_config("threads", 2, 1000, 3e-3);
+/// `run` with batches of 2 snippets drawn from 4 synthetic ones.
+fn batch_of_two(mut run: RunConfig) -> RunConfig {
     run.batch = 2;
     run.data = DataChoice::Synthetic {
         count: 4,
@@ -151,6 +150,12 @@ fn parallel_snippets_give_the_same_step_as_sequential() {
         height: 24,
         push: 0.01,
     };
+    run
+}
+
+#[test]
+fn parallel_snippets_give_the_same_step_as_sequential() {
+    let mut run = batch_of_two(run_config("threads", 2, 1000, 3e-3));
     let mut seq = Trainer::new(run.clone()).unwrap();
     run.threads = 2;
     let mut par = Trainer::new(run.clone()).unwrap();
@@ -177,14 +182,7 @@ fn parallel_snippets_give_the_same_step_as_sequential() {
 #[test]
 fn native_and_candle_engines_follow_the_same_loss_curve() {
     let steps = 12;
-    let mut run = run_config("engines", steps, 1000, 1e-3);
-    run.batch = 2;
-    run.data = DataChoice::Synthetic {
-        count: 4,
-        width: 32,
-        height: 24,
-        push: 0.01,
-    };
+    let mut run = batch_of_two(run_config("engines", steps, 1000, 1e-3));
     run.engine = Engine::Candle;
     let mut candle = Trainer::new(run.clone()).unwrap();
     run.engine = Engine::Native;

@@ -81,3 +81,23 @@ pub fn scene(x: &Var, f: &Var) -> SceneState {
         f: f.as_tensor().clone(),
     }
 }
+
+/// The runtime's observation views of a trainer snippet's frames.
+pub fn observations(
+    frames: &[hdvpd_trainer::data::CameraFrame],
+) -> Vec<hdvpd_runtime::encode::Observation<'_>> {
+    use hdvpd_runtime::encode::{Camera, Depth, Intrinsics, Observation};
+    frames
+        .iter()
+        .map(|fr| Observation {
+            camera: Camera {
+                width: fr.width,
+                height: fr.height,
+                intrinsics: Intrinsics::from_matrix(0, fr.k).unwrap(),
+                camera_to_world: fr.cam_to_world,
+            },
+            rgb: &fr.rgb,
+            depth: Depth::Meters(&fr.depth),
+        })
+        .collect()
+}
