@@ -11,6 +11,7 @@ use hdvpd_runtime::{InputError, Variant};
 use crate::gnn::{gnn_step, merged_points, GnnPlan};
 use crate::knn::grid;
 use crate::native::na_edges::NaEdges;
+use crate::native::performer::PerformerBlock;
 use crate::nn::{layer_norm, linear, mlp_gelu, safe_norm};
 use crate::params::Params;
 
@@ -82,6 +83,8 @@ pub struct StepPlan {
     pub trunk: Option<NaPlan>,
     /// Only for the `gnn` variant.
     pub gnn: Option<GnnPlan>,
+    /// Performer blocks by the native fused op (`native::performer`).
+    pub native_blocks: bool,
 }
 
 impl StepPlan {
@@ -131,6 +134,7 @@ impl StepPlan {
                     step: vec![],
                     trunk: None,
                     gnn: None,
+                    native_blocks: false,
                 })
             }
             Variant::Gnn => {
@@ -138,6 +142,7 @@ impl StepPlan {
                     step: vec![],
                     trunk: None,
                     gnn: Some(GnnPlan::build(p, &merged_points(x0, x1, kin), seed)?),
+                    native_blocks: false,
                 })
             }
         }
@@ -149,6 +154,7 @@ impl StepPlan {
             step: vec![na(x0, "anchors_prev")?, na(x1, "anchors_last")?],
             trunk: Some(na(&all, "anchors_trunk")?),
             gnn: None,
+            native_blocks: false,
         })
     }
 }
@@ -244,6 +250,32 @@ pub fn attention_block(p: &Params, prefix: &str, h: &Tensor, softmax: bool) -> R
     h + f
 }
 
+/// A Performer block (as [`attention_block`] with `softmax = false`) by the native fused
+/// op, its 16 tensors packed in [`PerformerBlock::TENSORS`] order.
+pub fn performer_block_native(p: &Params, prefix: &str, h: &Tensor) -> Result<Tensor> {
+    let t = |n: &str| p.get(&format!("{prefix}.{n}"));
+    let parts = PerformerBlock::TENSORS
+        .iter()
+        .map(|n| t(n)?.flatten_all())
+        .collect::<Result<Vec<_>>>()?;
+    let op = PerformerBlock::new(
+        h.dim(1)?,
+        t("attn.q.weight")?.dim(0)?,
+        t("attn.v.weight")?.dim(0)?,
+        t("ffn.0.weight")?.dim(0)?,
+    );
+    h.contiguous()?.apply_op2(&Tensor::cat(&parts, 0)?, op)
+}
+
+/// A Performer block by the plan's engine.
+fn performer(p: &Params, prefix: &str, h: &Tensor, plan: &StepPlan) -> Result<Tensor> {
+    if plan.native_blocks {
+        performer_block_native(p, prefix, h)
+    } else {
+        attention_block(p, prefix, h, false)
+    }
+}
+
 /// Kinematic token inputs [78, 32]: onehot(joint, 26) ⊕ onehot(step, 3) ⊕ x, in
 /// order (step, joint) with step 0 = T−2; `kin` holds the 78 points in that order.
 pub fn kinematic_input(kin: &[[f32; 3]], dtype: DType) -> Result<Tensor> {
@@ -282,7 +314,7 @@ pub fn dynamics_step(
         } else {
             linear(p, &format!("{pre}.embed"), &h0)?
         };
-        tokens.push(attention_block(p, &format!("{pre}.block"), &h, false)?);
+        tokens.push(performer(p, &format!("{pre}.block"), &h, plan)?);
     }
     let kin_in = kinematic_input(kin, p.dtype())?;
     let hk = linear(p, "dynamics.kinematic_embed", &kin_in)?;
@@ -294,7 +326,7 @@ pub fn dynamics_step(
         h = neighbor_attender(p, "dynamics.trunk.na", &x, &h, plan.trunk.as_ref().unwrap())?;
     }
     for i in 0..c.dynamics.trunk_blocks {
-        h = attention_block(p, &trunk_block_prefix(i), &h, false)?;
+        h = performer(p, &trunk_block_prefix(i), &h, plan)?;
     }
     head(p, &h.narrow(0, n, n)?, s1)
 }

@@ -74,6 +74,8 @@ pub struct Plans {
     pub native: bool,
     /// With `native`: the NA edge stages too (off only for A/B runs).
     pub native_na: bool,
+    /// With `native`: the Performer blocks (`native::performer`; off only for A/B runs).
+    pub native_blocks: bool,
 }
 
 /// Rolls the dynamics from two states over the kinematic points of each predicted
@@ -115,6 +117,7 @@ pub fn rollout_planned(
             .map_err(input_err)?;
             let mut plan = plan;
             plan.set_native(plans.native && plans.native_na);
+            plan.native_blocks = plans.native && plans.native_blocks;
             plans.steps.push(plan);
         }
         let next = dynamics_step(p, &states[n - 2], &states[n - 1], k, &plans.steps[i])?;

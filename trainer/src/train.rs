@@ -421,7 +421,7 @@ fn snippet_grads(
     slot: &mut Option<NativeEncoder>,
 ) -> Result<SnippetGrads> {
     // GELU and LayerNorm as fused ops on this (the snippet's) thread. For A/B runs,
-    // HDVPD_NATIVE_OFF=elem,na turns fused ops of the native engine off (docs/perf.md).
+    // HDVPD_NATIVE_OFF=elem,na,attn turns fused ops of the native engine off (docs/perf.md).
     let off = std::env::var("HDVPD_NATIVE_OFF").unwrap_or_default();
     let native_engine = r.engine == Engine::Native;
     let _fused =
@@ -446,6 +446,7 @@ fn snippet_grads(
             let mut plans = Plans {
                 native: true,
                 native_na: !off.contains("na"),
+                native_blocks: !off.contains("attn"),
                 ..Plans::default()
             };
             snippet_loss_from_states(

@@ -7,9 +7,11 @@
 //! (fused candle ops). Linear layers, the Performer's attention, the NeRF MLP and
 //! compositing still run in candle.
 
+pub mod dense;
 pub mod elementwise;
 pub mod encode;
 pub mod na_edges;
+pub mod performer;
 pub mod render_features;
 mod storage;
 pub mod unet;

@@ -1,0 +1,287 @@
+//! Row-major dense-layer maths for the native ops, generic over f32 (training) and f64
+//! (the gradient checks): linear layers and their backward as faer matmuls, LayerNorm
+//! and GELU over rows. Every function takes its outputs as slices, so an op plans its
+//! buffers once.
+
+use std::ops::{Add, AddAssign, Div, Mul, Neg, Sub};
+
+use faer::linalg::matmul::matmul;
+use faer::traits::ComplexField;
+use faer::{Accum, MatMut, MatRef, Par};
+
+/// f32 or f64.
+pub trait Real:
+    ComplexField
+    + Copy
+    + Default
+    + PartialOrd
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Div<Output = Self>
+    + Neg<Output = Self>
+    + AddAssign
+    + Send
+    + Sync
+    + 'static
+{
+    fn of(x: f64) -> Self;
+    fn get(self) -> f64;
+    fn sqrt(self) -> Self;
+    fn tanh(self) -> Self;
+}
+
+impl Real for f32 {
+    fn of(x: f64) -> Self {
+        x as f32
+    }
+    fn get(self) -> f64 {
+        self as f64
+    }
+    fn sqrt(self) -> Self {
+        f32::sqrt(self)
+    }
+    fn tanh(self) -> Self {
+        f32::tanh(self)
+    }
+}
+
+impl Real for f64 {
+    fn of(x: f64) -> Self {
+        x
+    }
+    fn get(self) -> f64 {
+        self
+    }
+    fn sqrt(self) -> Self {
+        f64::sqrt(self)
+    }
+    fn tanh(self) -> Self {
+        f64::tanh(self)
+    }
+}
+
+fn rows<T: Real>(v: &[T], r: usize, c: usize) -> MatRef<'_, T> {
+    MatRef::from_row_major_slice(&v[..r * c], r, c)
+}
+
+fn rows_mut<T: Real>(v: &mut [T], r: usize, c: usize) -> MatMut<'_, T> {
+    MatMut::from_row_major_slice_mut(&mut v[..r * c], r, c)
+}
+
+fn accum(add: bool) -> Accum {
+    if add {
+        Accum::Add
+    } else {
+        Accum::Replace
+    }
+}
+
+/// `out[m×n] (+)= a[m×k] · b[k×n]`.
+pub fn mm<T: Real>(out: &mut [T], a: &[T], b: &[T], m: usize, k: usize, n: usize, add: bool) {
+    matmul(
+        rows_mut(out, m, n),
+        accum(add),
+        rows(a, m, k),
+        rows(b, k, n),
+        T::of(1.0),
+        Par::Seq,
+    );
+}
+
+/// `out[m×n] (+)= a[m×k] · b[n×k]ᵀ` (a linear layer's forward with `W = b [out, in]`).
+pub fn mm_nt<T: Real>(out: &mut [T], a: &[T], b: &[T], m: usize, k: usize, n: usize, add: bool) {
+    matmul(
+        rows_mut(out, m, n),
+        accum(add),
+        rows(a, m, k),
+        rows(b, n, k).transpose(),
+        T::of(1.0),
+        Par::Seq,
+    );
+}
+
+/// `out[k×n] (+)= a[m×k]ᵀ · b[m×n]` (a weight gradient: `dW = dYᵀ X`).
+pub fn mm_tn<T: Real>(out: &mut [T], a: &[T], b: &[T], m: usize, k: usize, n: usize, add: bool) {
+    matmul(
+        rows_mut(out, k, n),
+        accum(add),
+        rows(a, m, k).transpose(),
+        rows(b, m, n),
+        T::of(1.0),
+        Par::Seq,
+    );
+}
+
+/// A linear layer `y = x·Wᵀ + b` over `m` rows; `w [out, inp]`.
+pub fn linear<T: Real>(y: &mut [T], x: &[T], w: &[T], b: &[T], m: usize, inp: usize) {
+    let out = b.len();
+    mm_nt(y, x, w, m, inp, out, false);
+    for row in y[..m * out].chunks_exact_mut(out) {
+        for (v, &c) in row.iter_mut().zip(b) {
+            *v += c;
+        }
+    }
+}
+
+/// The backward of [`linear`]: `dW += dyᵀ x`, `db += Σ dy`, and `dx (+)= dy·W` where
+/// given.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_backward<T: Real>(
+    dy: &[T],
+    x: &[T],
+    w: &[T],
+    m: usize,
+    inp: usize,
+    dw: &mut [T],
+    db: &mut [T],
+    dx: Option<(&mut [T], bool)>,
+) {
+    let out = db.len();
+    mm_tn(dw, dy, x, m, out, inp, true);
+    column_sums(db, dy, m);
+    if let Some((dx, add)) = dx {
+        mm(dx, dy, w, m, out, inp, add);
+    }
+}
+
+/// `acc[c] += Σ_rows v[r][c]` over `m` rows of width `acc.len()`.
+pub fn column_sums<T: Real>(acc: &mut [T], v: &[T], m: usize) {
+    let n = acc.len();
+    for row in v[..m * n].chunks_exact(n) {
+        for (a, &x) in acc.iter_mut().zip(row) {
+            *a += x;
+        }
+    }
+}
+
+pub const LN_EPS: f64 = 1e-5;
+
+/// LayerNorm over rows of width `n` (eps 1e-5, as `nn::layer_norm`): writes the
+/// normalized rows `x̂`, `1/σ` per row and `y = γ x̂ + β`.
+pub fn layer_norm<T: Real>(x: &[T], g: &[T], b: &[T], xhat: &mut [T], inv: &mut [T], y: &mut [T]) {
+    let n = g.len();
+    let scale = T::of(1.0 / n as f64);
+    for (((row, xh), is), out) in x
+        .chunks_exact(n)
+        .zip(xhat.chunks_exact_mut(n))
+        .zip(inv.iter_mut())
+        .zip(y.chunks_exact_mut(n))
+    {
+        let mut mean = T::default();
+        for &v in row {
+            mean += v;
+        }
+        mean = mean * scale;
+        let mut var = T::default();
+        for &v in row {
+            var += (v - mean) * (v - mean);
+        }
+        let s = T::of(1.0) / (var * scale + T::of(LN_EPS)).sqrt();
+        *is = s;
+        for ((o, h), (&v, (&gk, &bk))) in out.iter_mut().zip(xh.iter_mut()).zip(row.iter().zip(g.iter().zip(b))) {
+            *h = (v - mean) * s;
+            *o = *h * gk + bk;
+        }
+    }
+}
+
+/// The backward of [`layer_norm`]: with `ĝ = γ ⊙ dy`,
+/// `dx (+)= (ĝ − mean(ĝ) − x̂·mean(ĝ x̂))/σ`, `dγ += Σ dy ⊙ x̂`, `dβ += Σ dy`.
+pub fn layer_norm_backward<T: Real>(
+    dy: &[T],
+    xhat: &[T],
+    inv: &[T],
+    g: &[T],
+    dx: &mut [T],
+    add: bool,
+    dg: &mut [T],
+    db: &mut [T],
+) {
+    let n = g.len();
+    let scale = T::of(1.0 / n as f64);
+    for (((dyr, xr), &is), dxr) in dy
+        .chunks_exact(n)
+        .zip(xhat.chunks_exact(n))
+        .zip(inv)
+        .zip(dx.chunks_exact_mut(n))
+    {
+        let (mut mg, mut mgx) = (T::default(), T::default());
+        for k in 0..n {
+            let gh = dyr[k] * g[k];
+            mg += gh;
+            mgx += gh * xr[k];
+            dg[k] += dyr[k] * xr[k];
+            db[k] += dyr[k];
+        }
+        let (mg, mgx) = (mg * scale, mgx * scale);
+        for k in 0..n {
+            let v = (dyr[k] * g[k] - mg - xr[k] * mgx) * is;
+            if add {
+                dxr[k] += v;
+            } else {
+                dxr[k] = v;
+            }
+        }
+    }
+}
+
+/// GELU (tanh form, as `nn::gelu`) of `z` into `out`.
+pub fn gelu<T: Real>(z: &[T], out: &mut [T]) {
+    let c = T::of((2.0 / std::f64::consts::PI).sqrt());
+    let (half, one, a) = (T::of(0.5), T::of(1.0), T::of(0.044715));
+    for (o, &x) in out.iter_mut().zip(z) {
+        let t = (c * x * (one + a * x * x)).tanh();
+        *o = half * x * (one + t);
+    }
+}
+
+/// `dz = dg ⊙ GELU'(z)` in place of `dg`.
+pub fn gelu_backward<T: Real>(z: &[T], dg: &mut [T]) {
+    let c = T::of((2.0 / std::f64::consts::PI).sqrt());
+    let (half, one, a, a3) = (T::of(0.5), T::of(1.0), T::of(0.044715), T::of(3.0 * 0.044715));
+    for (d, &x) in dg.iter_mut().zip(z) {
+        let t = (c * x * (one + a * x * x)).tanh();
+        let slope = half * (one + t) + half * x * (one - t * t) * c * (one + a3 * x * x);
+        *d = *d * slope;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The three matmul layouts against a naive f64 triple loop.
+    #[test]
+    fn matmul_layouts_match_naive_loops() {
+        let (m, k, n) = (7, 5, 3);
+        let a: Vec<f64> = (0..m * k).map(|i| (i as f64 * 0.37).sin()).collect();
+        let b: Vec<f64> = (0..k * n).map(|i| (i as f64 * 0.91).cos()).collect();
+        let at = |i: usize, j: usize| a[i * k + j];
+        let bt = |i: usize, j: usize| b[i * n + j];
+        let mut out = vec![0.0; m * n];
+        mm(&mut out, &a, &b, m, k, n, false);
+        for i in 0..m {
+            for j in 0..n {
+                let want: f64 = (0..k).map(|l| at(i, l) * bt(l, j)).sum();
+                assert!((out[i * n + j] - want).abs() < 1e-12);
+            }
+        }
+        // b as [n, k] for mm_nt: bᵀ laid out row-major.
+        let bnt: Vec<f64> = (0..n * k).map(|i| bt(i % k, i / k)).collect();
+        let mut out2 = vec![1.0; m * n];
+        mm_nt(&mut out2, &a, &bnt, m, k, n, true);
+        for (x, y) in out2.iter().zip(&out) {
+            assert!((x - 1.0 - y).abs() < 1e-12);
+        }
+        // aᵀ·c with c [m, n]
+        let mut out3 = vec![0.0; k * n];
+        mm_tn(&mut out3, &a, &out, m, k, n, false);
+        for i in 0..k {
+            for j in 0..n {
+                let want: f64 = (0..m).map(|l| at(l, i) * out[l * n + j]).sum();
+                assert!((out3[i * n + j] - want).abs() < 1e-12);
+            }
+        }
+    }
+}

@@ -1,0 +1,142 @@
+//! The native dynamics ops (fused forward, hand-written backward) against the candle
+//! graphs they replace: outputs and the gradients of a random linear loss with respect
+//! to the inputs and every weight, in f64 (normalized error ≤ 1e-10: the same maths in
+//! another order) and in f32 (≤ 1e-4). The candle graphs are checked against finite
+//! differences in tests/gradients.rs, so this chains the native ops to the same truth.
+
+mod common;
+
+use candle_core::{DType, Device, Tensor, Var};
+use common::{params, state, tiny, var, SHIFT_INVARIANT};
+use hdvpd_runtime::rng::SplitMix64;
+use hdvpd_runtime::Variant;
+use hdvpd_trainer::dynamics::{
+    attention_block, dynamics_step, performer_block_native, points_of, SceneState, StepPlan,
+};
+use hdvpd_trainer::Params;
+
+fn normalized(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let diff = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max);
+    diff / b.iter().map(|x| x.abs()).fold(0.0, f64::max).max(1e-12)
+}
+
+fn values(t: &Tensor) -> Vec<f64> {
+    t.to_dtype(DType::F64)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+/// `Σ y ⊙ R` for a fixed random R (so every output element carries gradient).
+fn random_loss(y: &Tensor, seed: u64) -> Tensor {
+    let mut r = SplitMix64::new(seed);
+    let w: Vec<f64> = (0..y.elem_count()).map(|_| r.next_f64() - 0.5).collect();
+    let w = Tensor::from_vec(w, y.shape(), &Device::Cpu)
+        .unwrap()
+        .to_dtype(y.dtype())
+        .unwrap();
+    (y * w).unwrap().sum_all().unwrap()
+}
+
+/// (name, values) of the output and of the gradients of `inputs` and all weights.
+fn outputs_and_grads(p: &Params, inputs: &[(&str, &Var)], y: &Tensor) -> Vec<(String, Vec<f64>)> {
+    let g = random_loss(y, 5).backward().unwrap();
+    let mut out = vec![("output".to_string(), values(y))];
+    for (n, v) in inputs {
+        out.push((format!("d{n}"), values(g.get(v.as_tensor()).unwrap())));
+    }
+    // Shift-invariant weights have zero gradient by construction: their computed
+    // gradient is rounding noise in either engine.
+    for n in p.names().iter().filter(|n| !SHIFT_INVARIANT.iter().any(|s| n.ends_with(s))) {
+        if let Some(t) = g.get(p.var(n).unwrap().as_tensor()) {
+            out.push((format!("d{n}"), values(t)));
+        }
+    }
+    out
+}
+
+fn compare(a: &[(String, Vec<f64>)], b: &[(String, Vec<f64>)], tol: f64) {
+    assert_eq!(
+        a.iter().map(|x| &x.0).collect::<Vec<_>>(),
+        b.iter().map(|x| &x.0).collect::<Vec<_>>(),
+        "the same tensors carry gradients"
+    );
+    for ((n, x), (_, y)) in a.iter().zip(b) {
+        let e = normalized(x, y);
+        eprintln!("{n:<45} {e:.2e}");
+        assert!(e <= tol, "{n}: normalized error {e:.2e} > {tol:.0e}");
+    }
+}
+
+#[test]
+fn native_performer_block_matches_the_candle_graph() {
+    let c = tiny(Variant::Interlacer);
+    let p64 = params(&c, DType::F64);
+    let p32 = Params::from_weights(&p64.to_weights().unwrap(), DType::F32).unwrap();
+    let h64 = var(37, c.dynamics.width, -1.0, 1.0, 7);
+    let h32 = Var::from_tensor(&h64.as_tensor().to_dtype(DType::F32).unwrap()).unwrap();
+    let prefix = "dynamics.trunk.block0";
+    for (p, h, tol) in [(&p64, &h64, 1e-10), (&p32, &h32, 1e-4)] {
+        let graph = attention_block(p, prefix, h.as_tensor(), false).unwrap();
+        let native = performer_block_native(p, prefix, h.as_tensor()).unwrap();
+        let a = outputs_and_grads(p, &[("h", h)], &native);
+        let b = outputs_and_grads(p, &[("h", h)], &graph);
+        eprintln!("{:?}", p.dtype());
+        compare(&a, &b, tol);
+    }
+    // The f32 op against the f64 graph: f32 rounding only.
+    let native = performer_block_native(&p32, prefix, h32.as_tensor()).unwrap();
+    let graph = attention_block(&p64, prefix, h64.as_tensor(), false).unwrap();
+    assert!(normalized(&values(&native), &values(&graph)) < 1e-5);
+}
+
+#[test]
+fn performer_block_rejects_tokens_of_the_wrong_width() {
+    let c = tiny(Variant::Interlacer);
+    let p = params(&c, DType::F64);
+    let h = var(5, c.dynamics.width + 1, -1.0, 1.0, 7);
+    let e = performer_block_native(&p, "dynamics.trunk.block0", h.as_tensor()).unwrap_err();
+    assert!(e.to_string().contains("do not fit"), "{e}");
+}
+
+/// A whole dynamics step with native Performer blocks against the candle graph's,
+/// gradients to both input states and all weights, for the two variants with blocks.
+#[test]
+fn native_blocks_in_a_dynamics_step_match_the_graph() {
+    for v in [Variant::Interlacer, Variant::PerformerPct] {
+        let c = tiny(v);
+        let p = params(&c, DType::F64);
+        let (x0, f0) = state(40, c.feature_dim, 21);
+        let (x1, f1) = state(40, c.feature_dim, 23);
+        let kin: Vec<[f32; 3]> = (0..78)
+            .map(|i| [0.45 + 0.001 * i as f32, 0.5, 0.12])
+            .collect();
+        let run = |native: bool| {
+            let mut plan = StepPlan::build(
+                &p,
+                &points_of(x0.as_tensor()).unwrap(),
+                &points_of(x1.as_tensor()).unwrap(),
+                &kin,
+                9,
+            )
+            .unwrap();
+            plan.native_blocks = native;
+            let s = |x: &Var, f: &Var| SceneState {
+                x: x.as_tensor().clone(),
+                f: f.as_tensor().clone(),
+            };
+            let next = dynamics_step(&p, &s(&x0, &f0), &s(&x1, &f1), &kin, &plan).unwrap();
+            let y = Tensor::cat(&[&next.x, &next.f], 1).unwrap();
+            outputs_and_grads(&p, &[("x0", &x0), ("f0", &f0), ("x1", &x1), ("f1", &f1)], &y)
+        };
+        eprintln!("{v:?}");
+        compare(&run(true), &run(false), 1e-10);
+    }
+}
