@@ -179,12 +179,12 @@ pub fn neighbor_attender(
             p.get(&format!("{e}.1.weight"))?.flatten_all()?,
             p.get(&format!("{e}.1.bias"))?.flatten_all()?,
         ];
-        let op = NaEdges {
-            anchors: plan.anchors.to_vec1()?,
-            neighbors: plan.neighbors.to_vec1()?,
+        let op = NaEdges::new(
+            plan.anchors.to_vec1()?,
+            plan.neighbors.to_vec1()?,
             s,
-            width: w0.dim(0)?,
-        };
+            w0.dim(0)?,
+        );
         x.contiguous()?
             .apply_op3(&h.contiguous()?, &Tensor::cat(&parts, 0)?, op)?
     } else {

@@ -3,11 +3,15 @@
 //! and GELU over rows. Every function takes its outputs as slices, so an op plans its
 //! buffers once.
 
+use std::any::Any;
 use std::ops::{Add, AddAssign, Div, Mul, Neg, Sub};
+use std::sync::Mutex;
 
+use candle_core::{CpuStorage, Layout, Result, WithDType};
 use faer::linalg::matmul::matmul;
 use faer::traits::ComplexField;
 use faer::{Accum, MatMut, MatRef, Par};
+use hdvpd_runtime::kernels::fast_exp;
 
 /// f32 or f64.
 pub trait Real:
@@ -28,7 +32,11 @@ pub trait Real:
     fn of(x: f64) -> Self;
     fn get(self) -> f64;
     fn sqrt(self) -> Self;
-    fn tanh(self) -> Self;
+    fn exp(self) -> Self;
+    /// GELU (tanh form) and its derivative: in f32 the runtime's `kernels::gelu`
+    /// formula (`x·σ(2y)` with its `fast_exp`, so the trainer's forward is the
+    /// runtime's), in f64 the exact function.
+    fn gelu(self) -> (Self, Self);
 }
 
 impl Real for f32 {
@@ -41,8 +49,17 @@ impl Real for f32 {
     fn sqrt(self) -> Self {
         f32::sqrt(self)
     }
-    fn tanh(self) -> Self {
-        f32::tanh(self)
+    fn exp(self) -> Self {
+        fast_exp(self)
+    }
+    #[inline(always)]
+    fn gelu(self) -> (Self, Self) {
+        const C: f32 = 0.797_884_6; // √(2/π)
+        let x = self;
+        // g = x·σ(2y), y = c(x + 0.044715x³): g' = σ + 2xσ(1 − σ)·y'.
+        let s = 1.0 / (1.0 + fast_exp(-2.0 * C * (x + 0.044_715 * x * x * x)));
+        let dy = C * (1.0 + 3.0 * 0.044_715 * x * x);
+        (x * s, s + 2.0 * x * s * (1.0 - s) * dy)
     }
 }
 
@@ -56,8 +73,57 @@ impl Real for f64 {
     fn sqrt(self) -> Self {
         f64::sqrt(self)
     }
-    fn tanh(self) -> Self {
-        f64::tanh(self)
+    fn exp(self) -> Self {
+        f64::exp(self)
+    }
+    fn gelu(self) -> (Self, Self) {
+        super::elementwise::gelu(self)
+    }
+}
+
+/// The dtypes the fused ops compute in, with typed access to candle's storage.
+pub trait Float: Real + WithDType {
+    fn storage(v: Vec<Self>) -> CpuStorage;
+    fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [Self]>;
+}
+
+macro_rules! float {
+    ($t:ty, $v:ident) => {
+        impl Float for $t {
+            fn storage(v: Vec<Self>) -> CpuStorage {
+                CpuStorage::$v(v)
+            }
+            fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [Self]> {
+                let Some((a, b)) = l.contiguous_offsets() else {
+                    candle_core::bail!("fused op: contiguous tensors only")
+                };
+                match s {
+                    CpuStorage::$v(v) => Ok(&v[a..b]),
+                    _ => candle_core::bail!("fused op: inputs of different dtypes"),
+                }
+            }
+        }
+    };
+}
+float!(f32, F32);
+float!(f64, F64);
+
+/// The activations one forward of a fused op keeps for its backward (candle calls the
+/// op's backward once per graph, with the op itself; an absent or mismatched tape
+/// means "recompute").
+#[derive(Default)]
+pub struct Tape(Mutex<Option<Box<dyn Any + Send>>>);
+
+impl Tape {
+    pub fn put<S: Any + Send>(&self, s: S) {
+        if let Ok(mut t) = self.0.lock() {
+            *t = Some(Box::new(s));
+        }
+    }
+
+    pub fn take<S: Any + Send>(&self) -> Option<S> {
+        let b = self.0.lock().ok()?.take()?;
+        b.downcast::<S>().ok().map(|b| *b)
     }
 }
 
@@ -226,30 +292,42 @@ pub fn layer_norm_backward<T: Real>(
     }
 }
 
-/// GELU (tanh form, as `nn::gelu`) of `z` into `out`.
+/// GELU (tanh form, [`Real::gelu`]) of `z` into `out`.
 pub fn gelu<T: Real>(z: &[T], out: &mut [T]) {
-    let c = T::of((2.0 / std::f64::consts::PI).sqrt());
-    let (half, one, a) = (T::of(0.5), T::of(1.0), T::of(0.044715));
     for (o, &x) in out.iter_mut().zip(z) {
-        let t = (c * x * (one + a * x * x)).tanh();
-        *o = half * x * (one + t);
+        *o = x.gelu().0;
     }
 }
 
 /// `dz = dg ⊙ GELU'(z)` in place of `dg`.
 pub fn gelu_backward<T: Real>(z: &[T], dg: &mut [T]) {
-    let c = T::of((2.0 / std::f64::consts::PI).sqrt());
-    let (half, one, a, a3) = (T::of(0.5), T::of(1.0), T::of(0.044715), T::of(3.0 * 0.044715));
     for (d, &x) in dg.iter_mut().zip(z) {
-        let t = (c * x * (one + a * x * x)).tanh();
-        let slope = half * (one + t) + half * x * (one - t * t) * c * (one + a3 * x * x);
-        *d = *d * slope;
+        *d = *d * x.gelu().1;
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The f32 GELU and its slope against the f64 function (the runtime's bound for
+    /// its `gelu`, 5e-7 relative to 1 + |g|; the slope by central differences of f64).
+    #[test]
+    fn f32_gelu_and_slope_match_f64() {
+        let (mut wv, mut ws) = (0f64, 0f64);
+        for i in -16000..16000 {
+            let x = i as f32 * 5e-4;
+            let (g, s) = x.gelu();
+            let (g64, s64) = (x as f64).gelu();
+            wv = wv.max((g as f64 - g64).abs() / (1.0 + g64.abs()));
+            ws = ws.max((s as f64 - s64).abs());
+            let h = 1e-6;
+            let fd = ((x as f64 + h).gelu().0 - (x as f64 - h).gelu().0) / (2.0 * h);
+            assert!((fd - s64).abs() < 1e-8, "f64 slope at {x}");
+        }
+        assert!(wv < 5e-7, "gelu {wv:.2e}");
+        assert!(ws < 2e-6, "slope {ws:.2e}");
+    }
 
     /// The three matmul layouts against a naive f64 triple loop.
     #[test]

@@ -7,19 +7,20 @@
 //!
 //! Inputs: positions `x [P,3]`, features `h [P,Din]`, and the edge MLP's four tensors
 //! packed into one vector (`W0 [width, 10+Din] | b0 | W1 [1, width] | b1`), so that their
-//! gradients flow back through candle's `cat`. Arithmetic in f64 whatever the tensors'
-//! dtype (the op is memory-bound; f64 keeps it within rounding of the reference).
+//! gradients flow back through candle's `cat`. The edges of all anchors are one matrix
+//! `E [r·s, 10+Din]`, so the MLP's first layer and its two backward products are faer
+//! matmuls; arithmetic in the tensors' dtype (f32 to train, f64 for the checks). The
+//! forward keeps `E`, the pre-activations and the softmax weights for the backward.
 //!
 //! Backward per anchor, with upstream `G = ∂L/∂a_i`:
 //!   `∂L/∂w_j = G·e_j`, `∂L/∂e_j ⊇ w_j G`, `∂L/∂ℓ_j = w_j (∂L/∂w_j − Σ_k w_k ∂L/∂w_k)`,
 //!   then through the MLP (GELU' of the tanh form) to `W0, b0, W1, b1` and `e_j`, and
 //!   from `e_j` to `x_i, x_j, h_j` (the norm's derivative `(x_i − x_j)/√(‖·‖² + ε²)`).
-//! Scatters run anchor after anchor on one thread (deterministic bits).
+//! Scatters run edge after edge on one thread (deterministic bits).
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::elementwise::gelu;
-use super::storage::{f64s, like, storage, values};
+use super::dense::{column_sums, mm, mm_nt, mm_tn, Float, Tape};
 
 const EPS: f64 = 1e-6;
 const GEOMETRY: usize = 10;
@@ -32,84 +33,40 @@ pub struct NaEdges {
     pub s: usize,
     /// Hidden width of the edge MLP.
     pub width: usize,
+    tape: Tape,
 }
 
-/// Views of the packed edge MLP.
-struct Mlp<'a> {
-    w0: &'a [f64],
-    b0: &'a [f64],
-    w1: &'a [f64],
-    b1: f64,
+/// What the backward reads of one forward.
+struct Saved<T> {
+    din: usize,
+    /// Edge vectors `[r·s, 10+Din]`.
+    e: Vec<T>,
+    /// Hidden pre-activations `[r·s, width]`.
+    pre: Vec<T>,
+    /// Softmax weights `[r·s]`.
+    w: Vec<T>,
 }
 
 impl NaEdges {
+    pub fn new(anchors: Vec<u32>, neighbors: Vec<u32>, s: usize, width: usize) -> Self {
+        NaEdges {
+            anchors,
+            neighbors,
+            s,
+            width,
+            tape: Tape::default(),
+        }
+    }
+
     fn packed_len(&self, din: usize) -> usize {
         let e = GEOMETRY + din;
         self.width * e + self.width + self.width + 1
     }
 
-    fn mlp<'a>(&self, w: &'a [f64], din: usize) -> Mlp<'a> {
-        let (e, wd) = (GEOMETRY + din, self.width);
-        let (w0, rest) = w.split_at(wd * e);
-        let (b0, rest) = rest.split_at(wd);
-        let (w1, rest) = rest.split_at(wd);
-        Mlp {
-            w0,
-            b0,
-            w1,
-            b1: rest[0],
-        }
-    }
-
-    /// Edge vectors, hidden pre-activations and softmax weights of anchor slot `a`.
-    #[allow(clippy::too_many_arguments)]
-    fn anchor(
-        &self,
-        a: usize,
-        x: &[f64],
-        h: &[f64],
-        din: usize,
-        m: &Mlp<'_>,
-        e: &mut [f64],
-        pre: &mut [f64],
-        w: &mut [f64],
-    ) {
-        let (ew, s, wd) = (GEOMETRY + din, self.s, self.width);
-        let i = self.anchors[a] as usize;
-        let xi = [x[3 * i], x[3 * i + 1], x[3 * i + 2]];
-        for j in 0..s {
-            let nj = self.neighbors[a * s + j] as usize;
-            let ej = &mut e[j * ew..(j + 1) * ew];
-            let xj = [x[3 * nj], x[3 * nj + 1], x[3 * nj + 2]];
-            let d = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
-            ej[..3].copy_from_slice(&xi);
-            ej[3..6].copy_from_slice(&xj);
-            ej[6..9].copy_from_slice(&d);
-            ej[9] = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + EPS * EPS).sqrt() - EPS;
-            ej[GEOMETRY..].copy_from_slice(&h[nj * din..(nj + 1) * din]);
-            let mut logit = m.b1;
-            for u in 0..wd {
-                let row = &m.w0[u * ew..(u + 1) * ew];
-                let z = m.b0[u] + row.iter().zip(ej.iter()).map(|(a, b)| a * b).sum::<f64>();
-                pre[j * wd + u] = z;
-                logit += m.w1[u] * gelu(z).0;
-            }
-            w[j] = logit;
-        }
-        let max = w[..s].iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        let mut sum = 0.0;
-        for v in w[..s].iter_mut() {
-            *v = (*v - max).exp();
-            sum += *v;
-        }
-        for v in w[..s].iter_mut() {
-            *v /= sum;
-        }
-    }
-
     fn check(&self, p: usize, din: usize, packed: usize) -> Result<()> {
         let r = self.anchors.len();
         if self.neighbors.len() != r * self.s
+            || self.s == 0
             || self
                 .anchors
                 .iter()
@@ -120,6 +77,205 @@ impl NaEdges {
             candle_core::bail!("NA edges: plan or packed MLP does not fit the tensors");
         }
         Ok(())
+    }
+
+    fn forward<T: Float>(&self, x: &[T], h: &[T], wp: &[T], din: usize) -> (Vec<T>, Saved<T>) {
+        let (ew, s, wd, r) = (GEOMETRY + din, self.s, self.width, self.anchors.len());
+        let edges = r * s;
+        let (w0, rest) = wp.split_at(wd * ew);
+        let (b0, rest) = rest.split_at(wd);
+        let (w1, b1) = (&rest[..wd], rest[wd]);
+        let z = T::default();
+        let mut e = vec![z; edges * ew];
+        let eps = T::of(EPS);
+        for (a, &i) in self.anchors.iter().enumerate() {
+            let i = i as usize;
+            let xi = [x[3 * i], x[3 * i + 1], x[3 * i + 2]];
+            for (ej, &nj) in e[a * s * ew..(a + 1) * s * ew]
+                .chunks_exact_mut(ew)
+                .zip(&self.neighbors[a * s..(a + 1) * s])
+            {
+                let nj = nj as usize;
+                let xj = [x[3 * nj], x[3 * nj + 1], x[3 * nj + 2]];
+                let d = [xi[0] - xj[0], xi[1] - xj[1], xi[2] - xj[2]];
+                ej[..3].copy_from_slice(&xi);
+                ej[3..6].copy_from_slice(&xj);
+                ej[6..9].copy_from_slice(&d);
+                ej[9] = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + eps * eps).sqrt() - eps;
+                ej[GEOMETRY..].copy_from_slice(&h[nj * din..(nj + 1) * din]);
+            }
+        }
+        let mut pre = vec![z; edges * wd];
+        mm_nt(&mut pre, &e, w0, edges, ew, wd, false);
+        let mut w = vec![z; edges];
+        for (row, l) in pre.chunks_exact_mut(wd).zip(w.iter_mut()) {
+            let mut logit = b1;
+            for ((p, &b), &c) in row.iter_mut().zip(b0).zip(w1) {
+                *p += b;
+                logit += c * p.gelu().0;
+            }
+            *l = logit;
+        }
+        let mut out = vec![z; r * ew];
+        for ((wa, ea), oa) in w
+            .chunks_exact_mut(s)
+            .zip(e.chunks_exact(s * ew))
+            .zip(out.chunks_exact_mut(ew))
+        {
+            let max = wa.iter().copied().fold(wa[0], |m, v| if v > m { v } else { m });
+            let mut sum = z;
+            for v in wa.iter_mut() {
+                *v = (*v - max).exp();
+                sum += *v;
+            }
+            for (v, ej) in wa.iter_mut().zip(ea.chunks_exact(ew)) {
+                *v = *v / sum;
+                for (o, &ev) in oa.iter_mut().zip(ej) {
+                    *o += *v * ev;
+                }
+            }
+        }
+        (out, Saved { din, e, pre, w })
+    }
+
+    /// Gradients of `x`, `h` and the packed MLP for upstream `g [r, 10+Din]`.
+    fn backward<T: Float>(
+        &self,
+        wp: &[T],
+        g: &[T],
+        p: usize,
+        sv: &Saved<T>,
+    ) -> (Vec<T>, Vec<T>, Vec<T>) {
+        let din = sv.din;
+        let (ew, s, wd, r) = (GEOMETRY + din, self.s, self.width, self.anchors.len());
+        let edges = r * s;
+        let (w0, rest) = wp.split_at(wd * ew);
+        let w1 = &rest[wd..2 * wd];
+        let z = T::default();
+        let mut gw = vec![z; wp.len()];
+        // ∂L/∂ℓ per edge, and ∂L/∂e_j ⊇ w_j G.
+        let mut dlogit = vec![z; edges];
+        let mut de = vec![z; edges * ew];
+        for a in 0..r {
+            let ga = &g[a * ew..(a + 1) * ew];
+            let ea = &sv.e[a * s * ew..(a + 1) * s * ew];
+            let wa = &sv.w[a * s..(a + 1) * s];
+            let dl = &mut dlogit[a * s..(a + 1) * s];
+            let mut mean = z;
+            for (d, ej) in dl.iter_mut().zip(ea.chunks_exact(ew)) {
+                let mut v = z;
+                for (&x, &y) in ga.iter().zip(ej) {
+                    v += x * y;
+                }
+                *d = v;
+            }
+            for (&wj, &d) in wa.iter().zip(dl.iter()) {
+                mean += wj * d;
+            }
+            for ((d, &wj), dej) in dl
+                .iter_mut()
+                .zip(wa)
+                .zip(de[a * s * ew..(a + 1) * s * ew].chunks_exact_mut(ew))
+            {
+                *d = wj * (*d - mean);
+                for (o, &gv) in dej.iter_mut().zip(ga) {
+                    *o = wj * gv;
+                }
+            }
+        }
+        // Through the MLP: ℓ = W1·GELU(pre) + b1, pre = E·W0ᵀ + b0.
+        let mut dpre = vec![z; edges * wd];
+        {
+            let (gw0, rest) = gw.split_at_mut(wd * ew);
+            let (gb0, rest) = rest.split_at_mut(wd);
+            let (gw1, gb1) = rest.split_at_mut(wd);
+            for ((dp, pr), &dl) in dpre
+                .chunks_exact_mut(wd)
+                .zip(sv.pre.chunks_exact(wd))
+                .zip(&dlogit)
+            {
+                gb1[0] += dl;
+                for (((o, &x), &c), gc) in dp.iter_mut().zip(pr).zip(w1).zip(gw1.iter_mut()) {
+                    let (act, slope) = x.gelu();
+                    *gc += dl * act;
+                    *o = dl * c * slope;
+                }
+            }
+            column_sums(gb0, &dpre, edges);
+            mm_tn(gw0, &dpre, &sv.e, edges, wd, ew, true);
+        }
+        mm(&mut de, &dpre, w0, edges, wd, ew, true);
+        // From the edge vectors to positions and features.
+        let (mut gx, mut gh) = (vec![z; p * 3], vec![z; p * din]);
+        for (a, &i) in self.anchors.iter().enumerate() {
+            let i = i as usize;
+            for ((dej, ej), &nj) in de[a * s * ew..(a + 1) * s * ew]
+                .chunks_exact(ew)
+                .zip(sv.e[a * s * ew..(a + 1) * s * ew].chunks_exact(ew))
+                .zip(&self.neighbors[a * s..(a + 1) * s])
+            {
+                let nj = nj as usize;
+                let diff = &ej[6..9];
+                let norm = ej[9] + T::of(EPS);
+                for k in 0..3 {
+                    let through_norm = dej[9] * diff[k] / norm;
+                    gx[3 * i + k] += dej[k] + dej[6 + k] + through_norm;
+                    gx[3 * nj + k] += dej[3 + k] - dej[6 + k] - through_norm;
+                }
+                for (o, &v) in gh[nj * din..(nj + 1) * din]
+                    .iter_mut()
+                    .zip(&dej[GEOMETRY..])
+                {
+                    *o += v;
+                }
+            }
+        }
+        (gx, gh, gw)
+    }
+
+    fn fwd_typed<T: Float>(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, h, wp) = (T::slice(s1, l1)?, T::slice(s2, l2)?, T::slice(s3, l3)?);
+        let (p, din) = l2.shape().dims2()?;
+        if l1.shape().dims2()? != (p, 3) {
+            candle_core::bail!("NA edges: x must be [P,3] beside h [P,Din]");
+        }
+        self.check(p, din, wp.len())?;
+        let (out, saved) = self.forward(x, h, wp, din);
+        self.tape.put(saved);
+        let r = self.anchors.len();
+        Ok((T::storage(out), Shape::from((r, GEOMETRY + din))))
+    }
+
+    fn bwd_typed<T: Float>(
+        &self,
+        x_t: &Tensor,
+        h_t: &Tensor,
+        wp_t: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let v = |t: &Tensor| t.contiguous()?.flatten_all()?.to_vec1::<T>();
+        let (wp, g) = (v(wp_t)?, v(grad)?);
+        let (p, din) = h_t.dims2()?;
+        self.check(p, din, wp.len())?;
+        let saved = match self.tape.take::<Saved<T>>().filter(|s| s.din == din) {
+            Some(s) => s,
+            None => self.forward(&v(x_t)?, &v(h_t)?, &wp, din).1,
+        };
+        let (gx, gh, gw) = self.backward(&wp, &g, p, &saved);
+        let d = x_t.device();
+        Ok((
+            Tensor::from_vec(gx, x_t.shape(), d)?,
+            Tensor::from_vec(gh, h_t.shape(), d)?,
+            Tensor::from_vec(gw, wp_t.shape(), d)?,
+        ))
     }
 }
 
@@ -137,26 +293,11 @@ impl CustomOp3 for NaEdges {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let ((x, dtype), (h, _), (wp, _)) = (values(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
-        let (p, din) = l2.shape().dims2()?;
-        if l1.shape().dims2()? != (p, 3) {
-            candle_core::bail!("NA edges: x must be [P,3] beside h [P,Din]");
+        match s1 {
+            CpuStorage::F32(_) => self.fwd_typed::<f32>(s1, l1, s2, l2, s3, l3),
+            CpuStorage::F64(_) => self.fwd_typed::<f64>(s1, l1, s2, l2, s3, l3),
+            _ => candle_core::bail!("NA edges: f32 or f64 tensors only"),
         }
-        self.check(p, din, wp.len())?;
-        let m = self.mlp(&wp, din);
-        let (ew, s, r) = (GEOMETRY + din, self.s, self.anchors.len());
-        let mut out = vec![0.0f64; r * ew];
-        let (mut e, mut pre, mut w) = (vec![0.0; s * ew], vec![0.0; s * self.width], vec![0.0; s]);
-        for a in 0..r {
-            self.anchor(a, &x, &h, din, &m, &mut e, &mut pre, &mut w);
-            let o = &mut out[a * ew..(a + 1) * ew];
-            for j in 0..s {
-                for (ov, ev) in o.iter_mut().zip(&e[j * ew..(j + 1) * ew]) {
-                    *ov += w[j] * ev;
-                }
-            }
-        }
-        Ok((storage(out, dtype), Shape::from((r, ew))))
     }
 
     fn bwd(
@@ -167,66 +308,11 @@ impl CustomOp3 for NaEdges {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (x, h, wp, g) = (f64s(x_t)?, f64s(h_t)?, f64s(wp_t)?, f64s(grad)?);
-        let (p, din) = h_t.dims2()?;
-        self.check(p, din, wp.len())?;
-        let m = self.mlp(&wp, din);
-        let (ew, s, wd, r) = (GEOMETRY + din, self.s, self.width, self.anchors.len());
-        let (mut gx, mut gh, mut gw) = (vec![0.0; p * 3], vec![0.0; p * din], vec![0.0; wp.len()]);
-        let (mut e, mut pre, mut w) = (vec![0.0; s * ew], vec![0.0; s * wd], vec![0.0; s]);
-        let mut dw = vec![0.0; s];
-        let mut de = vec![0.0; ew];
-        let b0_at = wd * ew;
-        let w1_at = b0_at + wd;
-        let b1_at = w1_at + wd;
-        for a in 0..r {
-            self.anchor(a, &x, &h, din, &m, &mut e, &mut pre, &mut w);
-            let ga = &g[a * ew..(a + 1) * ew];
-            for j in 0..s {
-                dw[j] = ga
-                    .iter()
-                    .zip(&e[j * ew..(j + 1) * ew])
-                    .map(|(a, b)| a * b)
-                    .sum();
-            }
-            let mean: f64 = (0..s).map(|j| w[j] * dw[j]).sum();
-            let i = self.anchors[a] as usize;
-            for j in 0..s {
-                let dlogit = w[j] * (dw[j] - mean);
-                let ej = &e[j * ew..(j + 1) * ew];
-                for (d, &gv) in de.iter_mut().zip(ga) {
-                    *d = w[j] * gv;
-                }
-                gw[b1_at] += dlogit;
-                for u in 0..wd {
-                    let (act, slope) = gelu(pre[j * wd + u]);
-                    gw[w1_at + u] += dlogit * act;
-                    let dpre = dlogit * m.w1[u] * slope;
-                    gw[b0_at + u] += dpre;
-                    let row = &m.w0[u * ew..(u + 1) * ew];
-                    let grow = &mut gw[u * ew..(u + 1) * ew];
-                    for k in 0..ew {
-                        grow[k] += dpre * ej[k];
-                        de[k] += dpre * row[k];
-                    }
-                }
-                let nj = self.neighbors[a * s + j] as usize;
-                let diff = &ej[6..9];
-                let norm = (diff.iter().map(|v| v * v).sum::<f64>() + EPS * EPS).sqrt();
-                for k in 0..3 {
-                    let through_norm = de[9] * diff[k] / norm;
-                    gx[3 * i + k] += de[k] + de[6 + k] + through_norm;
-                    gx[3 * nj + k] += de[3 + k] - de[6 + k] - through_norm;
-                }
-                for (o, &v) in gh[nj * din..(nj + 1) * din].iter_mut().zip(&de[GEOMETRY..]) {
-                    *o += v;
-                }
-            }
-        }
-        Ok((
-            Some(like(gx, x_t)?),
-            Some(like(gh, h_t)?),
-            Some(like(gw, wp_t)?),
-        ))
+        let (gx, gh, gw) = match x_t.dtype() {
+            candle_core::DType::F32 => self.bwd_typed::<f32>(x_t, h_t, wp_t, grad)?,
+            candle_core::DType::F64 => self.bwd_typed::<f64>(x_t, h_t, wp_t, grad)?,
+            dt => candle_core::bail!("NA edges: {dt:?} tensors"),
+        };
+        Ok((Some(gx), Some(gh), Some(gw)))
     }
 }

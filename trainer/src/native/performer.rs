@@ -20,13 +20,11 @@
 //! Arithmetic in the tensors' dtype (f32 to train, f64 for the checks); matmuls by faer
 //! on the calling thread (a snippet's thread: snippets of a batch run in parallel).
 
-use std::sync::Mutex;
-
-use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor, WithDType};
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
 use super::dense::{
     column_sums, gelu, gelu_backward, layer_norm, layer_norm_backward, linear, linear_backward,
-    mm, mm_nt, mm_tn, Real,
+    mm, mm_nt, mm_tn, Float, Real, Tape,
 };
 
 const PHI_FLOOR: f64 = 1e-3;
@@ -38,7 +36,7 @@ pub struct PerformerBlock {
     pub v: usize,
     pub f: usize,
     /// The forward's activations, taken by the backward (recomputed if absent).
-    tape: Mutex<Option<Tape>>,
+    tape: Tape,
 }
 
 /// Offsets of the packed tensors.
@@ -123,49 +121,6 @@ struct Saved<T> {
     act: Vec<T>,
 }
 
-enum Tape {
-    F32(Saved<f32>),
-    F64(Saved<f64>),
-}
-
-/// The dtypes the op computes in, with their tape slot.
-trait Float: Real + WithDType {
-    fn wrap(s: Saved<Self>) -> Tape;
-    fn unwrap(t: Tape) -> Option<Saved<Self>>;
-    fn storage(v: Vec<Self>) -> CpuStorage;
-    fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [Self]>;
-}
-
-macro_rules! float {
-    ($t:ty, $v:ident) => {
-        impl Float for $t {
-            fn wrap(s: Saved<Self>) -> Tape {
-                Tape::$v(s)
-            }
-            fn unwrap(t: Tape) -> Option<Saved<Self>> {
-                match t {
-                    Tape::$v(s) => Some(s),
-                    _ => None,
-                }
-            }
-            fn storage(v: Vec<Self>) -> CpuStorage {
-                CpuStorage::$v(v)
-            }
-            fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [Self]> {
-                let Some((a, b)) = l.contiguous_offsets() else {
-                    candle_core::bail!("performer block: contiguous tensors only")
-                };
-                match s {
-                    CpuStorage::$v(v) => Ok(&v[a..b]),
-                    _ => candle_core::bail!("performer block: tokens and weights differ in dtype"),
-                }
-            }
-        }
-    };
-}
-float!(f32, F32);
-float!(f64, F64);
-
 impl PerformerBlock {
     /// Names of the packed tensors under the block's prefix, in packing order.
     pub const TENSORS: [&'static str; 16] = [
@@ -193,7 +148,7 @@ impl PerformerBlock {
             k,
             v,
             f,
-            tape: Mutex::new(None),
+            tape: Tape::default(),
         }
     }
 
@@ -439,10 +394,7 @@ impl PerformerBlock {
         let gv = g.contiguous()?.flatten_all()?.to_vec1::<T>()?;
         let saved = self
             .tape
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("performer block: tape poisoned".into()))?
-            .take()
-            .and_then(T::unwrap)
+            .take::<Saved<T>>()
             .filter(|s| s.m * self.d == hv.len());
         let saved = match saved {
             Some(s) => s,
@@ -466,9 +418,7 @@ impl PerformerBlock {
         let (m, d) = l1.shape().dims2()?;
         self.check(m, d, p.len())?;
         let (out, saved) = self.forward(h, p);
-        if let Ok(mut t) = self.tape.lock() {
-            *t = Some(T::wrap(saved));
-        }
+        self.tape.put(saved);
         Ok((T::storage(out), l1.shape().clone()))
     }
 }
