@@ -15,6 +15,27 @@ pub fn process_cpu_seconds() -> f64 {
         * 1e-9
 }
 
+/// CPU time (user + system) of the whole process since it started, threads that have
+/// exited included, seconds (Linux `/proc/self/stat`, clock-tick resolution; NaN
+/// elsewhere). For work on short-lived threads, which [`process_cpu_seconds`] misses.
+pub fn process_cpu_seconds_total() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    // Fields after the command name (which may hold spaces) start at state (3rd);
+    // utime and stime are the 14th and 15th.
+    let Some(rest) = stat.rfind(')').map(|i| &stat[i + 1..]) else {
+        return f64::NAN;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok());
+    match (ticks(11), ticks(12)) {
+        // USER_HZ is 100 on every Linux ABI this project targets.
+        (Some(u), Some(s)) => (u + s) / 100.0,
+        _ => f64::NAN,
+    }
+}
+
 /// p50 and p99 of durations in ms.
 pub fn percentiles(times_ms: &mut [f64]) -> (f64, f64) {
     times_ms.sort_by(f64::total_cmp);

@@ -227,12 +227,19 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             };
             let mut t = Trainer::new(run)?;
             t.train_step()?; // warm-up
-            let mut ms: Vec<f64> = (0..reps.max(1))
-                .map(|_| t.train_step().map(|l| l.seconds * 1e3))
+            let logs: Vec<_> = (0..reps.max(1))
+                .map(|_| t.train_step())
                 .collect::<hdvpd_trainer::Result<_>>()?;
+            let mut ms: Vec<f64> = logs.iter().map(|l| l.seconds * 1e3).collect();
             ms.sort_by(f64::total_cmp);
             let r = &t.run;
             let p50 = ms[ms.len() / 2];
+            // Medians of the per-step phase times and CPU time (ms).
+            let median = |f: &dyn Fn(&hdvpd_trainer::train::StepLog) -> f64| {
+                let mut v: Vec<f64> = logs.iter().map(|l| f(l) * 1e3).collect();
+                v.sort_by(f64::total_cmp);
+                v[v.len() / 2]
+            };
             println!(
                 "{}",
                 serde_json::json!({
@@ -247,6 +254,15 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                     "step_ms_p50": p50,
                     "step_ms_min": ms[0],
                     "snippets_per_s": r.batch as f64 / (p50 / 1e3),
+                    "forward_ms": median(&|l| l.phases.forward()),
+                    "backward_ms": median(&|l| l.phases.backward()),
+                    "snippet_phases_ms": {
+                        "encode": median(&|l| l.phases.encode),
+                        "dynamics_render": median(&|l| l.phases.dynamics_render),
+                        "graph_backward": median(&|l| l.phases.graph_backward),
+                        "encoder_backward": median(&|l| l.phases.encoder_backward),
+                    },
+                    "cpu_ms_per_step": median(&|l| l.cpu_seconds),
                     "peak_rss_mb": peak_rss_mb(),
                 })
             );

@@ -403,6 +403,34 @@ pub struct StepLog {
     /// MSE per timestep (2 inputs, then predictions), averaged over the batch.
     pub per_step: Vec<f64>,
     pub seconds: f64,
+    /// Where a snippet's time went, seconds, averaged over the batch's snippets.
+    pub phases: Phases,
+    /// CPU seconds of the whole process during the step (all threads).
+    pub cpu_seconds: f64,
+}
+
+/// Wall seconds of one snippet's phases (snippets of a batch run concurrently).
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct Phases {
+    /// Encoding the two input steps (U-Net forward, unprojection, subsampling).
+    pub encode: f64,
+    /// Dynamics rollout, rendering and the loss (forward).
+    pub dynamics_render: f64,
+    /// candle's backward over the dynamics and renderer (the native ops' backward
+    /// passes run inside it).
+    pub graph_backward: f64,
+    /// The native U-Net's backward.
+    pub encoder_backward: f64,
+}
+
+impl Phases {
+    pub fn forward(&self) -> f64 {
+        self.encode + self.dynamics_render
+    }
+
+    pub fn backward(&self) -> f64 {
+        self.graph_backward + self.encoder_backward
+    }
 }
 
 /// Loss (scaled by 1/batch) and detached gradients of one snippet of a batch.
@@ -410,6 +438,7 @@ struct SnippetGrads {
     loss: f64,
     per_step: Vec<f64>,
     grads: Vec<(String, Tensor)>,
+    phases: Phases,
 }
 
 fn snippet_grads(
@@ -436,6 +465,8 @@ fn snippet_grads(
         }),
         Engine::Candle => None,
     };
+    let mut phases = Phases::default();
+    let t0 = Instant::now();
     let out = match native.as_mut() {
         Some(enc) => {
             let mut encode = |t| -> Result<_> {
@@ -443,6 +474,7 @@ fn snippet_grads(
                 enc.encode(&sn.frames[t], &plan)
             };
             let (s0, s1) = (encode(0)?, encode(1)?);
+            phases.encode = t0.elapsed().as_secs_f64();
             let mut plans = Plans {
                 native: true,
                 native_na: !off.contains("na"),
@@ -465,7 +497,11 @@ fn snippet_grads(
     };
     let scaled = (out.loss / r.batch as f64)?;
     let loss = scaled.to_scalar::<f32>()? as f64;
+    phases.dynamics_render = t0.elapsed().as_secs_f64() - phases.encode;
+    let t1 = Instant::now();
     let g = scaled.backward()?;
+    phases.graph_backward = t1.elapsed().as_secs_f64();
+    let t2 = Instant::now();
     let mut grads = Vec::new();
     let mut encoder_grads = match native.as_mut() {
         Some(enc) => {
@@ -476,6 +512,7 @@ fn snippet_grads(
         }
         None => HashMap::new(),
     };
+    phases.encoder_backward = t2.elapsed().as_secs_f64();
     for n in params.names() {
         if let Some(gi) = encoder_grads.remove(n) {
             grads.push((n.clone(), gi));
@@ -489,6 +526,7 @@ fn snippet_grads(
         loss,
         per_step: out.per_step,
         grads,
+        phases,
     })
 }
 
@@ -560,6 +598,8 @@ impl Trainer {
     /// (one backward each) to bound memory.
     pub fn train_step(&mut self) -> Result<StepLog> {
         let t0 = Instant::now();
+        let cpu0 = hdvpd_runtime::measure::process_cpu_seconds_total();
+        let mut phases = Phases::default();
         let r = &self.run;
         let step_seed = SplitMix64::derived(r.seed, &format!("step{}", self.step)).next_u64();
         let mut pick = SplitMix64::new(step_seed);
@@ -603,6 +643,11 @@ impl Trainer {
             for out in outs {
                 let out = out?;
                 loss_sum += out.loss;
+                let (a, b, k) = (&mut phases, &out.phases, 1.0 / r.batch as f64);
+                a.encode += b.encode * k;
+                a.dynamics_render += b.dynamics_render * k;
+                a.graph_backward += b.graph_backward * k;
+                a.encoder_backward += b.encoder_backward * k;
                 for (a, v) in per_step.iter_mut().zip(&out.per_step) {
                     *a += v / r.batch as f64;
                 }
@@ -642,6 +687,8 @@ impl Trainer {
             grad_norm,
             per_step,
             seconds: t0.elapsed().as_secs_f64(),
+            phases,
+            cpu_seconds: hdvpd_runtime::measure::process_cpu_seconds_total() - cpu0,
         })
     }
 
