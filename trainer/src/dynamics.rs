@@ -10,7 +10,7 @@ use hdvpd_runtime::{InputError, Variant};
 
 use crate::gnn::{gnn_step, merged_points, GnnPlan};
 use crate::knn::grid;
-use crate::native::na_edges::NaEdges;
+use crate::native::neighbor_attender::NeighborAttender;
 use crate::native::performer::PerformerBlock;
 use crate::nn::{layer_norm, linear, mlp_gelu, safe_norm};
 use crate::params::Params;
@@ -32,7 +32,8 @@ pub struct NaPlan {
     pub nearest_anchor: Tensor,
     pub r: usize,
     pub s: usize,
-    /// Edge stage by the native fused op (`native::na_edges`) instead of candle's graph.
+    /// The whole layer by the native fused op (`native::neighbor_attender`) instead of
+    /// candle's graph.
     pub native: bool,
 }
 
@@ -167,29 +168,12 @@ pub fn neighbor_attender(
     h: &Tensor,
     plan: &NaPlan,
 ) -> Result<Tensor> {
-    let s = plan.s;
+    if plan.native {
+        return neighbor_attender_native(p, prefix, x, h, plan);
+    }
     let din = h.dim(1)?;
     let xi = x.index_select(&plan.anchors, 0)?; // [r,3]
-    let agg = if plan.native {
-        let e = format!("{prefix}.edge_mlp");
-        let w0 = p.get(&format!("{e}.0.weight"))?;
-        let parts = [
-            w0.flatten_all()?,
-            p.get(&format!("{e}.0.bias"))?.flatten_all()?,
-            p.get(&format!("{e}.1.weight"))?.flatten_all()?,
-            p.get(&format!("{e}.1.bias"))?.flatten_all()?,
-        ];
-        let op = NaEdges::new(
-            plan.anchors.to_vec1()?,
-            plan.neighbors.to_vec1()?,
-            s,
-            w0.dim(0)?,
-        );
-        x.contiguous()?
-            .apply_op3(&h.contiguous()?, &Tensor::cat(&parts, 0)?, op)?
-    } else {
-        edge_aggregate(p, prefix, x, h, &xi, plan)?
-    };
+    let agg = edge_aggregate(p, prefix, x, h, &xi, plan)?;
     let fa = agg.index_select(&plan.nearest_anchor, 0)?;
     let xa = xi.index_select(&plan.nearest_anchor, 0)?;
     let u = Tensor::cat(&[h, &fa, &(x - xa)?], 1)?;
@@ -199,6 +183,43 @@ pub fn neighbor_attender(
     } else {
         Ok(out)
     }
+}
+
+/// [`neighbor_attender`] by the native fused op, its eight tensors packed as
+/// [`NeighborAttender`] reads them.
+fn neighbor_attender_native(
+    p: &Params,
+    prefix: &str,
+    x: &Tensor,
+    h: &Tensor,
+    plan: &NaPlan,
+) -> Result<Tensor> {
+    let t = |n: &str| p.get(&format!("{prefix}.{n}"));
+    let names = [
+        "edge_mlp.0.weight",
+        "edge_mlp.0.bias",
+        "edge_mlp.1.weight",
+        "edge_mlp.1.bias",
+        "update_mlp.0.weight",
+        "update_mlp.0.bias",
+        "update_mlp.1.weight",
+        "update_mlp.1.bias",
+    ];
+    let parts = names
+        .iter()
+        .map(|n| t(n)?.flatten_all())
+        .collect::<Result<Vec<_>>>()?;
+    let op = NeighborAttender::new(
+        plan.anchors.to_vec1()?,
+        plan.neighbors.to_vec1()?,
+        plan.s,
+        plan.nearest_anchor.to_vec1()?,
+        t("edge_mlp.0.weight")?.dim(0)?,
+        t("update_mlp.0.weight")?.dim(0)?,
+        t("update_mlp.1.weight")?.dim(0)?,
+    );
+    x.contiguous()?
+        .apply_op3(&h.contiguous()?, &Tensor::cat(&parts, 0)?, op)
 }
 
 /// The NA edge stage in candle's graph: `Σ_j softmax_j(edge_mlp(e_ij)) e_ij` per anchor.

@@ -54,7 +54,11 @@ fn outputs_and_grads(p: &Params, inputs: &[(&str, &Var)], y: &Tensor) -> Vec<(St
     }
     // Shift-invariant weights have zero gradient by construction: their computed
     // gradient is rounding noise in either engine.
-    for n in p.names().iter().filter(|n| !SHIFT_INVARIANT.iter().any(|s| n.ends_with(s))) {
+    for n in p
+        .names()
+        .iter()
+        .filter(|n| !SHIFT_INVARIANT.iter().any(|s| n.ends_with(s)))
+    {
         if let Some(t) = g.get(p.var(n).unwrap().as_tensor()) {
             out.push((format!("d{n}"), values(t)));
         }
@@ -134,9 +138,110 @@ fn native_blocks_in_a_dynamics_step_match_the_graph() {
             };
             let next = dynamics_step(&p, &s(&x0, &f0), &s(&x1, &f1), &kin, &plan).unwrap();
             let y = Tensor::cat(&[&next.x, &next.f], 1).unwrap();
-            outputs_and_grads(&p, &[("x0", &x0), ("f0", &f0), ("x1", &x1), ("f1", &f1)], &y)
+            outputs_and_grads(
+                &p,
+                &[("x0", &x0), ("f0", &f0), ("x1", &x1), ("f1", &f1)],
+                &y,
+            )
         };
         eprintln!("{v:?}");
         compare(&run(true), &run(false), 1e-10);
+    }
+}
+
+/// The native Neighbor-Attender op, GELU and LayerNorm against the candle graph, in
+/// f64 and in f32: one dynamics step's outputs and the gradients of a loss on them with respect to both states'
+/// positions and features and every dynamics weight (normalized error ≤ 1e-4).
+#[test]
+fn native_neighbor_attender_matches_the_candle_graph() {
+    use hdvpd_trainer::dynamics::{dynamics_step, StepPlan};
+    let c = tiny(Variant::Interlacer);
+    let p64 = params(&c, DType::F64);
+    let p32 = Params::from_weights(&p64.to_weights().unwrap(), DType::F32).unwrap();
+    let (x0, f0) = state(c.particles, c.feature_dim, 21);
+    let (x1, f1) = state(c.particles, c.feature_dim, 23);
+    let kin: Vec<[f32; 3]> = (0..78)
+        .map(|i| [0.45 + 0.001 * i as f32, 0.5, 0.12])
+        .collect();
+    let (pts0, pts1) = (
+        points_of(x0.as_tensor()).unwrap(),
+        points_of(x1.as_tensor()).unwrap(),
+    );
+    let run = |p: &Params, native: bool| {
+        let _fused = native.then(hdvpd_trainer::native::elementwise::Enable::new);
+        let dt = p.dtype();
+        let vars: Vec<Var> = [&x0, &f0, &x1, &f1]
+            .iter()
+            .map(|v| Var::from_tensor(&v.as_tensor().to_dtype(dt).unwrap()).unwrap())
+            .collect();
+        let s0 = SceneState {
+            x: vars[0].as_tensor().clone(),
+            f: vars[1].as_tensor().clone(),
+        };
+        let s1 = SceneState {
+            x: vars[2].as_tensor().clone(),
+            f: vars[3].as_tensor().clone(),
+        };
+        let mut plan = StepPlan::build(p, &pts0, &pts1, &kin, 5).unwrap();
+        plan.set_native(native);
+        let next = dynamics_step(p, &s0, &s1, &kin, &plan).unwrap();
+        let mut r = SplitMix64::new(9);
+        let n = c.particles;
+        let wx: Vec<f64> = (0..n * 3).map(|_| r.next_f64() - 0.5).collect();
+        let wf: Vec<f64> = (0..n * c.feature_dim).map(|_| r.next_f64() - 0.5).collect();
+        let t = |v: Vec<f64>, cols| {
+            Tensor::from_vec(v, (n, cols), &Device::Cpu)
+                .unwrap()
+                .to_dtype(dt)
+                .unwrap()
+        };
+        let loss = ((&next.x * t(wx, 3)).unwrap().sum_all().unwrap()
+            + (&next.f * t(wf, c.feature_dim)).unwrap().sum_all().unwrap())
+        .unwrap();
+        let g = loss.backward().unwrap();
+        let mut out = vec![
+            ("x_next".to_string(), values(&next.x)),
+            ("f_next".to_string(), values(&next.f)),
+        ];
+        for (name, v) in ["x0", "f0", "x1", "f1"].iter().zip(&vars) {
+            out.push((name.to_string(), values(g.get(v.as_tensor()).unwrap())));
+        }
+        for n in p.names().iter().filter(|n| n.starts_with("dynamics.")) {
+            if let Some(gi) = g.get(p.get(n).unwrap()) {
+                out.push((n.clone(), values(gi)));
+            }
+        }
+        out
+    };
+    let reference = run(&p64, false);
+    for (p, bound) in [(&p64, 1e-9), (&p32, 1e-4)] {
+        let native = run(p, true);
+        assert_eq!(native.len(), reference.len());
+        let mut worst = (0.0, String::new());
+        for ((name, a), (_, b)) in native.iter().zip(&reference) {
+            // Shift-invariant biases have (near-)zero reference gradients: absolute.
+            let e = if common::SHIFT_INVARIANT.iter().any(|t| name.ends_with(t)) {
+                a.iter()
+                    .zip(b)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0, f64::max)
+            } else {
+                normalized(a, b)
+            };
+            if e > worst.0 {
+                worst = (e, name.clone());
+            }
+            assert!(
+                e <= bound,
+                "{name} ({:?}): normalized error {e:.2e}",
+                p.dtype()
+            );
+        }
+        eprintln!(
+            "neighbor attender {:?}: worst {:.2e} ({})",
+            p.dtype(),
+            worst.0,
+            worst.1
+        );
     }
 }

@@ -245,7 +245,11 @@ pub fn layer_norm<T: Real>(x: &[T], g: &[T], b: &[T], xhat: &mut [T], inv: &mut 
         }
         let s = T::of(1.0) / (var * scale + T::of(LN_EPS)).sqrt();
         *is = s;
-        for ((o, h), (&v, (&gk, &bk))) in out.iter_mut().zip(xh.iter_mut()).zip(row.iter().zip(g.iter().zip(b))) {
+        for ((o, h), (&v, (&gk, &bk))) in out
+            .iter_mut()
+            .zip(xh.iter_mut())
+            .zip(row.iter().zip(g.iter().zip(b)))
+        {
             *h = (v - mean) * s;
             *o = *h * gk + bk;
         }

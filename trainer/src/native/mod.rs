@@ -11,6 +11,7 @@ pub mod dense;
 pub mod elementwise;
 pub mod encode;
 pub mod na_edges;
+pub mod neighbor_attender;
 pub mod performer;
 pub mod render_features;
 mod storage;

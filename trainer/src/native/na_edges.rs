@@ -1,5 +1,5 @@
-//! The Neighbor-Attender's edge stage as one fused candle op with a hand-written
-//! backward: for each anchor i and its s neighbours j, the edge vector
+//! The Neighbor-Attender's edge stage with a hand-written backward (run inside the
+//! fused [`super::neighbor_attender::NeighborAttender`] op): for each anchor i and its s neighbours j, the edge vector
 //! `e_ij = x_i ⊕ x_j ⊕ (x_i − x_j) ⊕ ‖x_i − x_j‖ ⊕ h_j`, the edge MLP
 //! `ℓ_ij = W1·GELU(W0 e_ij + b0) + b1`, the softmax over j and the aggregate
 //! `a_i = Σ_j softmax(ℓ)_ij e_ij` (the candle graph materialized `[r, s, ·]` tensors
@@ -18,14 +18,14 @@
 //!   from `e_j` to `x_i, x_j, h_j` (the norm's derivative `(x_i − x_j)/√(‖·‖² + ε²)`).
 //! Scatters run edge after edge on one thread (deterministic bits).
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::Result;
 
-use super::dense::{column_sums, mm, mm_nt, mm_tn, Float, Tape};
+use super::dense::{column_sums, mm, mm_nt, mm_tn, Float};
 
 const EPS: f64 = 1e-6;
 const GEOMETRY: usize = 10;
 
-/// The op over one NA plan: `(x, h, packed edge MLP) → [r, 10 + Din]`.
+/// The edge stage over one NA plan: `(x, h, packed edge MLP) → [r, 10 + Din]`.
 pub struct NaEdges {
     pub anchors: Vec<u32>,
     /// `r·s` neighbour indices, anchor after anchor.
@@ -33,11 +33,10 @@ pub struct NaEdges {
     pub s: usize,
     /// Hidden width of the edge MLP.
     pub width: usize,
-    tape: Tape,
 }
 
 /// What the backward reads of one forward.
-struct Saved<T> {
+pub(crate) struct Saved<T> {
     din: usize,
     /// Edge vectors `[r·s, 10+Din]`.
     e: Vec<T>,
@@ -54,16 +53,15 @@ impl NaEdges {
             neighbors,
             s,
             width,
-            tape: Tape::default(),
         }
     }
 
-    fn packed_len(&self, din: usize) -> usize {
+    pub(crate) fn packed_len(&self, din: usize) -> usize {
         let e = GEOMETRY + din;
         self.width * e + self.width + self.width + 1
     }
 
-    fn check(&self, p: usize, din: usize, packed: usize) -> Result<()> {
+    pub(crate) fn check(&self, p: usize, din: usize, packed: usize) -> Result<()> {
         let r = self.anchors.len();
         if self.neighbors.len() != r * self.s
             || self.s == 0
@@ -79,7 +77,13 @@ impl NaEdges {
         Ok(())
     }
 
-    fn forward<T: Float>(&self, x: &[T], h: &[T], wp: &[T], din: usize) -> (Vec<T>, Saved<T>) {
+    pub(crate) fn forward<T: Float>(
+        &self,
+        x: &[T],
+        h: &[T],
+        wp: &[T],
+        din: usize,
+    ) -> (Vec<T>, Saved<T>) {
         let (ew, s, wd, r) = (GEOMETRY + din, self.s, self.width, self.anchors.len());
         let edges = r * s;
         let (w0, rest) = wp.split_at(wd * ew);
@@ -122,7 +126,10 @@ impl NaEdges {
             .zip(e.chunks_exact(s * ew))
             .zip(out.chunks_exact_mut(ew))
         {
-            let max = wa.iter().copied().fold(wa[0], |m, v| if v > m { v } else { m });
+            let max = wa
+                .iter()
+                .copied()
+                .fold(wa[0], |m, v| if v > m { v } else { m });
             let mut sum = z;
             for v in wa.iter_mut() {
                 *v = (*v - max).exp();
@@ -139,7 +146,7 @@ impl NaEdges {
     }
 
     /// Gradients of `x`, `h` and the packed MLP for upstream `g [r, 10+Din]`.
-    fn backward<T: Float>(
+    pub(crate) fn backward<T: Float>(
         &self,
         wp: &[T],
         g: &[T],
@@ -231,88 +238,5 @@ impl NaEdges {
             }
         }
         (gx, gh, gw)
-    }
-
-    fn fwd_typed<T: Float>(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (x, h, wp) = (T::slice(s1, l1)?, T::slice(s2, l2)?, T::slice(s3, l3)?);
-        let (p, din) = l2.shape().dims2()?;
-        if l1.shape().dims2()? != (p, 3) {
-            candle_core::bail!("NA edges: x must be [P,3] beside h [P,Din]");
-        }
-        self.check(p, din, wp.len())?;
-        let (out, saved) = self.forward(x, h, wp, din);
-        self.tape.put(saved);
-        let r = self.anchors.len();
-        Ok((T::storage(out), Shape::from((r, GEOMETRY + din))))
-    }
-
-    fn bwd_typed<T: Float>(
-        &self,
-        x_t: &Tensor,
-        h_t: &Tensor,
-        wp_t: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Tensor, Tensor, Tensor)> {
-        let v = |t: &Tensor| t.contiguous()?.flatten_all()?.to_vec1::<T>();
-        let (wp, g) = (v(wp_t)?, v(grad)?);
-        let (p, din) = h_t.dims2()?;
-        self.check(p, din, wp.len())?;
-        let saved = match self.tape.take::<Saved<T>>().filter(|s| s.din == din) {
-            Some(s) => s,
-            None => self.forward(&v(x_t)?, &v(h_t)?, &wp, din).1,
-        };
-        let (gx, gh, gw) = self.backward(&wp, &g, p, &saved);
-        let d = x_t.device();
-        Ok((
-            Tensor::from_vec(gx, x_t.shape(), d)?,
-            Tensor::from_vec(gh, h_t.shape(), d)?,
-            Tensor::from_vec(gw, wp_t.shape(), d)?,
-        ))
-    }
-}
-
-impl CustomOp3 for NaEdges {
-    fn name(&self) -> &'static str {
-        "na-edges"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        match s1 {
-            CpuStorage::F32(_) => self.fwd_typed::<f32>(s1, l1, s2, l2, s3, l3),
-            CpuStorage::F64(_) => self.fwd_typed::<f64>(s1, l1, s2, l2, s3, l3),
-            _ => candle_core::bail!("NA edges: f32 or f64 tensors only"),
-        }
-    }
-
-    fn bwd(
-        &self,
-        x_t: &Tensor,
-        h_t: &Tensor,
-        wp_t: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (gx, gh, gw) = match x_t.dtype() {
-            candle_core::DType::F32 => self.bwd_typed::<f32>(x_t, h_t, wp_t, grad)?,
-            candle_core::DType::F64 => self.bwd_typed::<f64>(x_t, h_t, wp_t, grad)?,
-            dt => candle_core::bail!("NA edges: {dt:?} tensors"),
-        };
-        Ok((Some(gx), Some(gh), Some(gw)))
     }
 }

@@ -23,8 +23,8 @@
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
 use super::dense::{
-    column_sums, gelu, gelu_backward, layer_norm, layer_norm_backward, linear, linear_backward,
-    mm, mm_nt, mm_tn, Float, Real, Tape,
+    column_sums, gelu, gelu_backward, layer_norm, layer_norm_backward, linear, linear_backward, mm,
+    mm_nt, mm_tn, Float, Real, Tape,
 };
 
 const PHI_FLOOR: f64 = 1e-3;
@@ -192,7 +192,14 @@ impl PerformerBlock {
             pre: vec![z0; m * fd],
             act: vec![z0; m * fd],
         };
-        layer_norm(h, w(LN1_W), w(LN1_B), &mut sv.xhat1, &mut sv.inv1, &mut sv.u1);
+        layer_norm(
+            h,
+            w(LN1_W),
+            w(LN1_B),
+            &mut sv.xhat1,
+            &mut sv.inv1,
+            &mut sv.u1,
+        );
         linear(&mut sv.q, &sv.u1, w(Q_W), w(Q_B), m, d);
         linear(&mut sv.k, &sv.u1, w(K_W), w(K_B), m, d);
         linear(&mut sv.v, &sv.u1, w(V_W), w(V_B), m, d);
@@ -207,11 +214,10 @@ impl PerformerBlock {
         mm_tn(&mut sv.s, &sv.phk, &sv.v, m, kd, vd, false);
         column_sums(&mut sv.z, &sv.phk, m);
         mm(&mut sv.a, &sv.phq, &sv.s, m, kd, vd, false);
-        for ((row, den), pq) in sv
-            .a
-            .chunks_exact_mut(vd)
-            .zip(sv.den.iter_mut())
-            .zip(sv.phq.chunks_exact(kd))
+        for ((row, den), pq) in
+            sv.a.chunks_exact_mut(vd)
+                .zip(sv.den.iter_mut())
+                .zip(sv.phq.chunks_exact(kd))
         {
             let mut dn = zero;
             for (&x, &zk) in pq.iter().zip(&sv.z) {
@@ -226,7 +232,14 @@ impl PerformerBlock {
         let mut out = h.to_vec();
         mm_nt(&mut out, &sv.a, w(O_W), m, vd, d, true);
         add_bias(&mut out, w(O_B));
-        layer_norm(&out, w(LN2_W), w(LN2_B), &mut sv.xhat2, &mut sv.inv2, &mut sv.u2);
+        layer_norm(
+            &out,
+            w(LN2_W),
+            w(LN2_B),
+            &mut sv.xhat2,
+            &mut sv.inv2,
+            &mut sv.u2,
+        );
         linear(&mut sv.pre, &sv.u2, w(F0_W), w(F0_B), m, d);
         gelu(&sv.pre, &mut sv.act);
         mm_nt(&mut out, &sv.act, w(F1_W), m, fd, d, true);
