@@ -14,6 +14,11 @@ use hdvpd_trainer::model::{encode_step, render_loss, rollout, snippet_loss};
 use hdvpd_trainer::train::{Engine, RunConfig, Trainer};
 use hdvpd_trainer::{Params, TrainError};
 
+/// Counts allocations, so that `bench` reports allocations per step.
+#[global_allocator]
+static ALLOCATOR: hdvpd_runtime::measure::CountingAllocator =
+    hdvpd_runtime::measure::CountingAllocator;
+
 #[derive(Parser)]
 #[command(
     name = "hdvpd-train",
@@ -82,8 +87,9 @@ enum Cmd {
     },
     /// Times optimizer steps with the run's settings (batch, K, rays, particles) and
     /// prints one JSON line: engine, sizes, step time (median and min over the steps
-    /// after a warm-up step), snippets/s, peak RSS. `--stages` instead prints the
-    /// candle forward's stage split of one snippet.
+    /// after a warm-up step), snippets/s, forward / backward time and the phases of a
+    /// snippet, CPU time and allocations per step, peak RSS. `--stages` instead prints
+    /// the candle forward's stage split of one snippet.
     Bench {
         #[arg(long)]
         config: PathBuf,
@@ -227,9 +233,16 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             };
             let mut t = Trainer::new(run)?;
             t.train_step()?; // warm-up
+            let mut allocs = Vec::new();
             let logs: Vec<_> = (0..reps.max(1))
-                .map(|_| t.train_step())
+                .map(|_| {
+                    let a0 = hdvpd_runtime::measure::allocations();
+                    let l = t.train_step();
+                    allocs.push(hdvpd_runtime::measure::allocations() - a0);
+                    l
+                })
                 .collect::<hdvpd_trainer::Result<_>>()?;
+            allocs.sort_unstable();
             let mut ms: Vec<f64> = logs.iter().map(|l| l.seconds * 1e3).collect();
             ms.sort_by(f64::total_cmp);
             let r = &t.run;
@@ -251,6 +264,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                     "height": h,
                     "width": w,
                     "steps_timed": ms.len(),
+                    "step_ms": p50,
                     "step_ms_p50": p50,
                     "step_ms_min": ms[0],
                     "snippets_per_s": r.batch as f64 / (p50 / 1e3),
@@ -263,6 +277,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                         "encoder_backward": median(&|l| l.phases.encoder_backward),
                     },
                     "cpu_ms_per_step": median(&|l| l.cpu_seconds),
+                    "allocs_per_step": allocs[allocs.len() / 2],
                     "peak_rss_mb": peak_rss_mb(),
                 })
             );

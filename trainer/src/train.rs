@@ -182,9 +182,11 @@ pub struct RunConfig {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum Engine {
-    /// The encoder U-Net on the runtime's kernels with a hand-written backward
-    /// (`native/`); dynamics and renderer in candle. Same gradients as `candle`
-    /// (tests/native_unet.rs).
+    /// Hand-written forward and backward passes (`native/`) for the encoder U-Net,
+    /// the Neighbor-Attender layers, the Performer blocks and the renderer's kernel
+    /// features, joined by candle's graph (kinematic block, head, NeRF MLP,
+    /// compositing, loss). Same gradients as `candle` (tests/native_unet.rs,
+    /// tests/native_dynamics.rs, tests/native_render.rs).
     #[default]
     Native,
     /// Everything in candle's autodiff (the reference).

@@ -1,11 +1,13 @@
 //! The native training engine: layers whose forward runs the runtime's own kernels and
 //! whose backward is written by hand, joined to the candle graph at tensor boundaries
 //! (a native layer's output enters candle as a leaf; after candle's backward, the
-//! leaf's gradient drives the native backward). Today: the encoder U-Net (the part of
-//! a snippet candle spent most of its time on, in its conv backward) and the
-//! renderer's kernel features, the Neighbor-Attender's edge stage, GELU and LayerNorm
-//! (fused candle ops). Linear layers, the Performer's attention, the NeRF MLP and
-//! compositing still run in candle.
+//! leaf's gradient drives the native backward), or as fused candle ops that keep their
+//! forward's activations for their backward. Today: the encoder U-Net (`unet`,
+//! `encode`), whole Neighbor-Attender layers (`neighbor_attender` over `na_edges`),
+//! Performer blocks (`performer`), the renderer's kernel features
+//! (`render_features`), GELU and LayerNorm (`elementwise`), on the row-major maths of
+//! `dense`. The kinematic (softmax) block, the head, the `gnn` variant, the NeRF MLP,
+//! compositing, the loss and AdamW still run in candle.
 
 pub mod dense;
 pub mod elementwise;
