@@ -47,8 +47,27 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
     ((inner.tanh()? + 1.0)? * x)?.affine(0.5, 0.0)
 }
 
-/// `Linear → GELU → Linear` with tensors `P.0`, `P.1`.
+/// `Linear → GELU → Linear` with tensors `P.0`, `P.1` (one fused op where the native
+/// ops are on: `native::mlp`).
 pub fn mlp_gelu(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
+    if elementwise::enabled() {
+        let t = |n: &str| p.get(&format!("{prefix}.{n}"));
+        let (w0, w1) = (t("0.weight")?, t("1.weight")?);
+        let parts = [w0, t("0.bias")?, w1, t("1.bias")?]
+            .iter()
+            .map(|t| t.flatten_all())
+            .collect::<Result<Vec<_>>>()?;
+        let dims = x.dims().to_vec();
+        let input = *dims.last().expect("MLP input has an axis");
+        let op = crate::native::mlp::GeluMlp::new(input, w0.dim(0)?, w1.dim(0)?);
+        let y = x
+            .reshape(((), input))?
+            .contiguous()?
+            .apply_op2(&Tensor::cat(&parts, 0)?, op)?;
+        let mut out = dims;
+        *out.last_mut().unwrap() = w1.dim(0)?;
+        return y.reshape(out);
+    }
     let h = gelu(&linear(p, &format!("{prefix}.0"), x)?)?;
     linear(p, &format!("{prefix}.1"), &h)
 }

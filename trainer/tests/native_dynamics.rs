@@ -245,3 +245,61 @@ fn native_neighbor_attender_matches_the_candle_graph() {
         );
     }
 }
+
+/// A dynamics step of every variant with every native op on (fused NA, Performer,
+/// MLP, GELU, LayerNorm) against the candle graph, in f64 (≤ 1e-9) and f32 (≤ 1e-4):
+/// outputs and the gradients to both states and all weights.
+#[test]
+fn every_variant_with_all_native_ops_matches_the_graph() {
+    for v in [Variant::Interlacer, Variant::PerformerPct, Variant::Gnn] {
+        let c = tiny(v);
+        let p64 = params(&c, DType::F64);
+        let p32 = Params::from_weights(&p64.to_weights().unwrap(), DType::F32).unwrap();
+        let (x0, f0) = state(40, c.feature_dim, 31);
+        let (x1, f1) = state(40, c.feature_dim, 33);
+        let kin: Vec<[f32; 3]> = (0..78)
+            .map(|i| [0.45 + 0.001 * i as f32, 0.5, 0.12])
+            .collect();
+        let run = |p: &Params, native: bool| {
+            let _fused = native.then(hdvpd_trainer::native::elementwise::Enable::new);
+            let dt = p.dtype();
+            let vars: Vec<Var> = [&x0, &f0, &x1, &f1]
+                .iter()
+                .map(|v| Var::from_tensor(&v.as_tensor().to_dtype(dt).unwrap()).unwrap())
+                .collect();
+            let mut plan = StepPlan::build(
+                p,
+                &points_of(x0.as_tensor()).unwrap(),
+                &points_of(x1.as_tensor()).unwrap(),
+                &kin,
+                9,
+            )
+            .unwrap();
+            plan.set_native(native);
+            plan.native_blocks = native;
+            let s = |x: &Var, f: &Var| SceneState {
+                x: x.as_tensor().clone(),
+                f: f.as_tensor().clone(),
+            };
+            let next = dynamics_step(
+                p,
+                &s(&vars[0], &vars[1]),
+                &s(&vars[2], &vars[3]),
+                &kin,
+                &plan,
+            )
+            .unwrap();
+            let y = Tensor::cat(&[&next.x, &next.f], 1).unwrap();
+            let named: Vec<(&str, &Var)> = ["x0", "f0", "x1", "f1"]
+                .into_iter()
+                .zip(vars.iter())
+                .collect();
+            outputs_and_grads(p, &named, &y)
+        };
+        let reference = run(&p64, false);
+        for (p, tol) in [(&p64, 1e-9), (&p32, 1e-4)] {
+            eprintln!("{v:?} {:?}", p.dtype());
+            compare(&run(p, true), &reference, tol);
+        }
+    }
+}

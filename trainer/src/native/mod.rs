@@ -12,6 +12,7 @@
 pub mod dense;
 pub mod elementwise;
 pub mod encode;
+pub mod mlp;
 pub mod na_edges;
 pub mod neighbor_attender;
 pub mod performer;

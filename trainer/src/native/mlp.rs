@@ -1,0 +1,178 @@
+//! `Linear → GELU → Linear` (`nn::mlp_gelu`) as one fused candle op with a hand-written
+//! backward: the `gnn` variant's MLPs, the kinematic block's encoders and every MLP
+//! outside the fused Neighbor-Attender and Performer ops. candle spelled it as two
+//! matmuls, two broadcast adds and the GELU, five tensors kept for the backward; here
+//! the forward keeps the pre-activations and activations.
+//!
+//! Inputs: rows `x [R, In]` and the four tensors packed `W0 [H, In] | b0 | W1 [Out, H] |
+//! b1`. Arithmetic in the tensors' dtype.
+
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+
+use super::dense::{gelu, gelu_backward, linear, linear_backward, Float, Tape};
+
+/// The op for an MLP of input width `inp`, hidden width `hidden`, output width `out`.
+pub struct GeluMlp {
+    pub inp: usize,
+    pub hidden: usize,
+    pub out: usize,
+    tape: Tape,
+}
+
+struct Saved<T> {
+    rows: usize,
+    pre: Vec<T>,
+    act: Vec<T>,
+}
+
+impl GeluMlp {
+    pub fn new(inp: usize, hidden: usize, out: usize) -> Self {
+        GeluMlp {
+            inp,
+            hidden,
+            out,
+            tape: Tape::default(),
+        }
+    }
+
+    /// Offsets of `b0, W1, b1` and the packed length.
+    fn layout(&self) -> [usize; 4] {
+        let a = self.hidden * self.inp;
+        let b = a + self.hidden;
+        let c = b + self.out * self.hidden;
+        [a, b, c, c + self.out]
+    }
+
+    fn forward<T: Float>(&self, x: &[T], wp: &[T]) -> (Vec<T>, Saved<T>) {
+        let [a, b, c, end] = self.layout();
+        let rows = x.len() / self.inp;
+        let z = T::default();
+        let mut pre = vec![z; rows * self.hidden];
+        linear(&mut pre, x, &wp[..a], &wp[a..b], rows, self.inp);
+        let mut act = vec![z; rows * self.hidden];
+        gelu(&pre, &mut act);
+        let mut y = vec![z; rows * self.out];
+        linear(&mut y, &act, &wp[b..c], &wp[c..end], rows, self.hidden);
+        (y, Saved { rows, pre, act })
+    }
+
+    fn backward<T: Float>(&self, x: &[T], wp: &[T], g: &[T], sv: &Saved<T>) -> (Vec<T>, Vec<T>) {
+        let [a, b, c, end] = self.layout();
+        let rows = sv.rows;
+        let z = T::default();
+        let mut gw = vec![z; end];
+        let mut dact = vec![z; rows * self.hidden];
+        {
+            let (gw1, gb1) = gw[b..].split_at_mut(c - b);
+            linear_backward(
+                g,
+                &sv.act,
+                &wp[b..c],
+                rows,
+                self.hidden,
+                gw1,
+                gb1,
+                Some((&mut dact, false)),
+            );
+        }
+        gelu_backward(&sv.pre, &mut dact);
+        let mut dx = vec![z; rows * self.inp];
+        {
+            let (gw0, gb0) = gw[..b].split_at_mut(a);
+            linear_backward(
+                &dact,
+                x,
+                &wp[..a],
+                rows,
+                self.inp,
+                gw0,
+                gb0,
+                Some((&mut dx, false)),
+            );
+        }
+        (dx, gw)
+    }
+
+    fn check(&self, cols: usize, packed: usize) -> Result<()> {
+        if cols != self.inp || packed != self.layout()[3] {
+            candle_core::bail!(
+                "GELU MLP: rows of width {cols} or {packed} packed weights do not fit \
+                 {} → {} → {}",
+                self.inp,
+                self.hidden,
+                self.out
+            );
+        }
+        Ok(())
+    }
+
+    fn fwd_typed<T: Float>(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, wp) = (T::slice(s1, l1)?, T::slice(s2, l2)?);
+        let (rows, cols) = l1.shape().dims2()?;
+        self.check(cols, wp.len())?;
+        let (y, saved) = self.forward(x, wp);
+        self.tape.put(saved);
+        Ok((T::storage(y), Shape::from((rows, self.out))))
+    }
+
+    fn bwd_typed<T: Float>(
+        &self,
+        x_t: &Tensor,
+        wp_t: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let v = |t: &Tensor| t.contiguous()?.flatten_all()?.to_vec1::<T>();
+        let (x, wp, g) = (v(x_t)?, v(wp_t)?, v(grad)?);
+        let rows = x.len() / self.inp;
+        let saved = match self.tape.take::<Saved<T>>().filter(|s| s.rows == rows) {
+            Some(s) => s,
+            None => self.forward(&x, &wp).1,
+        };
+        let (dx, gw) = self.backward(&x, &wp, &g, &saved);
+        Ok((
+            Tensor::from_vec(dx, x_t.shape(), x_t.device())?,
+            Tensor::from_vec(gw, wp_t.shape(), wp_t.device())?,
+        ))
+    }
+}
+
+impl CustomOp2 for GeluMlp {
+    fn name(&self) -> &'static str {
+        "gelu-mlp"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        match s1 {
+            CpuStorage::F32(_) => self.fwd_typed::<f32>(s1, l1, s2, l2),
+            CpuStorage::F64(_) => self.fwd_typed::<f64>(s1, l1, s2, l2),
+            _ => candle_core::bail!("GELU MLP: f32 or f64 tensors only"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wp: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, gw) = match x.dtype() {
+            candle_core::DType::F32 => self.bwd_typed::<f32>(x, wp, grad)?,
+            candle_core::DType::F64 => self.bwd_typed::<f64>(x, wp, grad)?,
+            dt => candle_core::bail!("GELU MLP: {dt:?} tensors"),
+        };
+        Ok((Some(dx), Some(gw)))
+    }
+}
