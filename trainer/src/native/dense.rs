@@ -37,6 +37,42 @@ pub trait Real:
     /// formula (`x·σ(2y)` with its `fast_exp`, so the trainer's forward is the
     /// runtime's), in f64 the exact function.
     fn gelu(self) -> (Self, Self);
+    /// [`Real::gelu`]'s value over a slice (vectorized for the CPU in f32).
+    fn gelu_slice(z: &[Self], out: &mut [Self]) {
+        for (o, &x) in out.iter_mut().zip(z) {
+            *o = x.gelu().0;
+        }
+    }
+    /// `dg ⊙ GELU'(z)` in place of `dg` (vectorized for the CPU in f32).
+    fn gelu_backward_slice(z: &[Self], dg: &mut [Self]) {
+        for (d, &x) in dg.iter_mut().zip(z) {
+            *d = *d * x.gelu().1;
+        }
+    }
+}
+
+// The f32 GELU loops, compiled for the CPU's vector width (they are elementwise, so
+// every target gives the same bits).
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+fn gelu_f32(z: &[f32], out: &mut [f32]) {
+    for (o, &x) in out.iter_mut().zip(z) {
+        *o = x.gelu().0;
+    }
+}
+
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+fn gelu_backward_f32(z: &[f32], dg: &mut [f32]) {
+    for (d, &x) in dg.iter_mut().zip(z) {
+        *d *= x.gelu().1;
+    }
 }
 
 impl Real for f32 {
@@ -60,6 +96,12 @@ impl Real for f32 {
         let s = 1.0 / (1.0 + fast_exp(-2.0 * C * (x + 0.044_715 * x * x * x)));
         let dy = C * (1.0 + 3.0 * 0.044_715 * x * x);
         (x * s, s + 2.0 * x * s * (1.0 - s) * dy)
+    }
+    fn gelu_slice(z: &[Self], out: &mut [Self]) {
+        gelu_f32(z, out)
+    }
+    fn gelu_backward_slice(z: &[Self], dg: &mut [Self]) {
+        gelu_backward_f32(z, dg)
     }
 }
 
@@ -298,16 +340,12 @@ pub fn layer_norm_backward<T: Real>(
 
 /// GELU (tanh form, [`Real::gelu`]) of `z` into `out`.
 pub fn gelu<T: Real>(z: &[T], out: &mut [T]) {
-    for (o, &x) in out.iter_mut().zip(z) {
-        *o = x.gelu().0;
-    }
+    T::gelu_slice(z, out)
 }
 
 /// `dz = dg ⊙ GELU'(z)` in place of `dg`.
 pub fn gelu_backward<T: Real>(z: &[T], dg: &mut [T]) {
-    for (d, &x) in dg.iter_mut().zip(z) {
-        *d = *d * x.gelu().1;
-    }
+    T::gelu_backward_slice(z, dg)
 }
 
 #[cfg(test)]

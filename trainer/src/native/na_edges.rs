@@ -20,7 +20,7 @@
 
 use candle_core::Result;
 
-use super::dense::{column_sums, mm, mm_nt, mm_tn, Float};
+use super::dense::{column_sums, gelu, gelu_backward, linear, linear_backward, mm, mm_tn, Float};
 
 const EPS: f64 = 1e-6;
 const GEOMETRY: usize = 10;
@@ -40,8 +40,9 @@ pub(crate) struct Saved<T> {
     din: usize,
     /// Edge vectors `[r·s, 10+Din]`.
     e: Vec<T>,
-    /// Hidden pre-activations `[r·s, width]`.
+    /// Hidden pre-activations and activations `[r·s, width]`.
     pre: Vec<T>,
+    act: Vec<T>,
     /// Softmax weights `[r·s]`.
     w: Vec<T>,
 }
@@ -110,16 +111,11 @@ impl NaEdges {
             }
         }
         let mut pre = vec![z; edges * wd];
-        mm_nt(&mut pre, &e, w0, edges, ew, wd, false);
+        linear(&mut pre, &e, w0, b0, edges, ew);
+        let mut act = vec![z; edges * wd];
+        gelu(&pre, &mut act);
         let mut w = vec![z; edges];
-        for (row, l) in pre.chunks_exact_mut(wd).zip(w.iter_mut()) {
-            let mut logit = b1;
-            for ((p, &b), &c) in row.iter_mut().zip(b0).zip(w1) {
-                *p += b;
-                logit += c * p.gelu().0;
-            }
-            *l = logit;
-        }
+        linear(&mut w, &act, w1, &[b1], edges, wd);
         let mut out = vec![z; r * ew];
         for ((wa, ea), oa) in w
             .chunks_exact_mut(s)
@@ -142,7 +138,16 @@ impl NaEdges {
                 }
             }
         }
-        (out, Saved { din, e, pre, w })
+        (
+            out,
+            Saved {
+                din,
+                e,
+                pre,
+                act,
+                w,
+            },
+        )
     }
 
     /// Gradients of `x`, `h` and the packed MLP for upstream `g [r, 10+Din]`.
@@ -196,18 +201,18 @@ impl NaEdges {
             let (gw0, rest) = gw.split_at_mut(wd * ew);
             let (gb0, rest) = rest.split_at_mut(wd);
             let (gw1, gb1) = rest.split_at_mut(wd);
-            for ((dp, pr), &dl) in dpre
-                .chunks_exact_mut(wd)
-                .zip(sv.pre.chunks_exact(wd))
-                .zip(&dlogit)
-            {
-                gb1[0] += dl;
-                for (((o, &x), &c), gc) in dp.iter_mut().zip(pr).zip(w1).zip(gw1.iter_mut()) {
-                    let (act, slope) = x.gelu();
-                    *gc += dl * act;
-                    *o = dl * c * slope;
-                }
-            }
+            // ℓ = act·W1ᵀ + b1: dW1 = dℓᵀ act, db1 = Σ dℓ, dact = dℓ W1.
+            linear_backward(
+                &dlogit,
+                &sv.act,
+                w1,
+                edges,
+                wd,
+                gw1,
+                gb1,
+                Some((&mut dpre, false)),
+            );
+            gelu_backward(&sv.pre, &mut dpre);
             column_sums(gb0, &dpre, edges);
             mm_tn(gw0, &dpre, &sv.e, edges, wd, ew, true);
         }
