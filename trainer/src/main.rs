@@ -405,7 +405,22 @@ fn write_strip(
         .map_err(|e| TrainError::Data(e.to_string()))
 }
 
+/// Keeps freed memory in the process: a training step allocates and frees the same
+/// large buffers every step (candle's tensors, the native ops' tapes), and glibc's
+/// defaults return blocks above 128 kB–32 MB to the kernel on free, so every step paid
+/// for page faults and zeroing of fresh pages (measured on `bench-shipped.toml`:
+/// ~14 500 minor faults per step with the defaults, ~1 000 with these settings; docs/perf.md).
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
 fn main() -> ExitCode {
+    keep_freed_memory();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
