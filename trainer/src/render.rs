@@ -22,34 +22,98 @@ pub struct Ray {
     pub dir: [f32; 3],
 }
 
-/// Cells (⌊p / cell⌋) holding a particle, dilated by one cell in all 26 directions.
+/// Cells (⌊p / cell⌋) holding a particle, dilated by one cell in all 26 directions:
+/// a dense byte per cell over the dilated bounding box (one lookup per candidate
+/// sample, the hot loop of plan building), or a hash set where the box would exceed
+/// [`Occupancy::MAX_DENSE_CELLS`] (particles spread over kilometres).
 pub struct Occupancy {
     cell: f32,
-    cells: HashSet<[i32; 3]>,
+    cells: Cells,
+}
+
+enum Cells {
+    Dense {
+        lo: [i64; 3],
+        dims: [usize; 3],
+        occupied: Vec<bool>,
+    },
+    Sparse(HashSet<[i64; 3]>),
 }
 
 impl Occupancy {
+    /// 64 M cells (64 MB): a 2 cm grid over 8 × 8 × 20 m.
+    pub const MAX_DENSE_CELLS: usize = 1 << 26;
+
     pub fn new(points: &[[f32; 3]], cell: f32) -> Self {
-        let mut cells = HashSet::with_capacity(points.len() * 4);
-        for p in points {
-            let c = Self::index(p, cell);
-            for dx in -1..=1 {
-                for dy in -1..=1 {
-                    for dz in -1..=1 {
-                        cells.insert([c[0] + dx, c[1] + dy, c[2] + dz]);
-                    }
-                }
+        Self::with_dense_limit(points, cell, Self::MAX_DENSE_CELLS)
+    }
+
+    fn with_dense_limit(points: &[[f32; 3]], cell: f32, max_dense: usize) -> Self {
+        let idx: Vec<[i64; 3]> = points.iter().map(|p| Self::index(p, cell)).collect();
+        let (mut lo, mut hi) = ([i64::MAX; 3], [i64::MIN; 3]);
+        for c in &idx {
+            for a in 0..3 {
+                lo[a] = lo[a].min(c[a] - 1);
+                hi[a] = hi[a].max(c[a] + 1);
             }
         }
+        let dims = [0, 1, 2].map(|a| (hi[a].saturating_sub(lo[a]) + 1).max(0) as usize);
+        let total = dims
+            .iter()
+            .try_fold(1usize, |acc, &d| acc.checked_mul(d))
+            .filter(|&t| t <= max_dense && !idx.is_empty());
+        let cells = match total {
+            Some(total) => {
+                let mut occupied = vec![false; total];
+                for c in &idx {
+                    let base = [0, 1, 2].map(|a| (c[a] - lo[a]) as usize);
+                    for x in base[0] - 1..=base[0] + 1 {
+                        for y in base[1] - 1..=base[1] + 1 {
+                            let row = (x * dims[1] + y) * dims[2];
+                            occupied[row + base[2] - 1..=row + base[2] + 1].fill(true);
+                        }
+                    }
+                }
+                Cells::Dense { lo, dims, occupied }
+            }
+            _ => {
+                let mut set = HashSet::with_capacity(idx.len() * 4);
+                for c in &idx {
+                    for dx in -1..=1 {
+                        for dy in -1..=1 {
+                            for dz in -1..=1 {
+                                set.insert([c[0] + dx, c[1] + dy, c[2] + dz]);
+                            }
+                        }
+                    }
+                }
+                Cells::Sparse(set)
+            }
+        };
         Occupancy { cell, cells }
     }
 
-    fn index(p: &[f32; 3], cell: f32) -> [i32; 3] {
-        p.map(|v| (v / cell).floor() as i32)
+    fn index(p: &[f32; 3], cell: f32) -> [i64; 3] {
+        // f32 → i64 saturates: positions are bounded (±1e4 m) long before that matters.
+        p.map(|v| (v / cell).floor() as i64)
     }
 
     pub fn contains(&self, p: &[f32; 3]) -> bool {
-        self.cells.contains(&Self::index(p, self.cell))
+        let c = Self::index(p, self.cell);
+        match &self.cells {
+            Cells::Dense { lo, dims, occupied } => {
+                let mut at = 0usize;
+                for a in 0..3 {
+                    let i = c[a] - lo[a];
+                    if i < 0 || i as usize >= dims[a] {
+                        return false;
+                    }
+                    at = at * dims[a] + i as usize;
+                }
+                occupied[at]
+            }
+            Cells::Sparse(set) => set.contains(&c),
+        }
     }
 }
 
@@ -267,4 +331,37 @@ pub fn render(p: &Params, state: &SceneState, plan: &RenderPlan) -> Result<Tenso
     )?;
     let t_end = padded.sum_keepdim(D::Minus1)?.neg()?.exp()?;
     rgb + white.broadcast_mul(&t_end)?
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The dense grid and the hash set hold the same cells: every query of a random
+    /// cloud (points near particles, far away, on cell borders) agrees.
+    #[test]
+    fn dense_and_sparse_occupancy_agree() {
+        let mut r = SplitMix64::new(3);
+        let mut pts: Vec<[f32; 3]> = (0..300)
+            .map(|_| [0, 1, 2].map(|_| (r.next_f64() * 0.6 - 0.2) as f32))
+            .collect();
+        pts.push([0.04, -0.02, 0.0]); // exactly on cell borders
+        let dense = Occupancy::new(&pts, 0.02);
+        let sparse = Occupancy::with_dense_limit(&pts, 0.02, 0);
+        assert!(matches!(dense.cells, Cells::Dense { .. }));
+        assert!(matches!(sparse.cells, Cells::Sparse(_)));
+        let mut inside = 0;
+        for i in 0..20000 {
+            let q = if i % 2 == 0 {
+                let p = pts[i % pts.len()];
+                p.map(|v| v + (r.next_f64() * 0.1 - 0.05) as f32)
+            } else {
+                [0, 1, 2].map(|_| (r.next_f64() * 2.0 - 1.0) as f32)
+            };
+            assert_eq!(dense.contains(&q), sparse.contains(&q), "{q:?}");
+            inside += dense.contains(&q) as usize;
+        }
+        assert!(inside > 1000, "the test probes occupied cells ({inside})");
+        assert!(!Occupancy::new(&[], 0.02).contains(&[0.0; 3]));
+    }
 }
