@@ -110,11 +110,12 @@ pub fn rollout_step_seed(seed: u64, h: usize) -> u64 {
 
 /// Positions of a tensor [P,3] as f32 triples (for graph building).
 pub fn points_of(x: &Tensor) -> Result<Vec<[f32; 3]>> {
-    Ok(x.to_dtype(DType::F32)?
-        .to_vec2::<f32>()?
-        .into_iter()
-        .map(|r| [r[0], r[1], r[2]])
-        .collect())
+    // One flat copy (to_vec2 would allocate a row per point).
+    let v = x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    if v.len() % 3 != 0 {
+        candle_core::bail!("positions must be [P, 3]");
+    }
+    Ok(v.chunks_exact(3).map(|r| [r[0], r[1], r[2]]).collect())
 }
 
 impl StepPlan {

@@ -239,11 +239,11 @@ pub fn sample_features(
     let c = p.config();
     let (q, k, fd) = (plan.samples, plan.k, c.feature_dim);
     if plan.native && p.dtype() == DType::F32 {
-        let positions = plan.sample_pos.to_vec2::<f32>()?;
+        let positions = crate::dynamics::points_of(&plan.sample_pos)?;
         let op = KernelFeatures {
             kernels: c.renderer.kernels.clone(),
             neighbors: plan.neighbors.to_vec1()?,
-            positions: positions.iter().map(|r| [r[0], r[1], r[2]]).collect(),
+            positions,
             k,
         };
         let out = state
