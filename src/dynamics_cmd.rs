@@ -7,19 +7,12 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, Skeleton, StepInput};
+use hdvpd_runtime::dynamics::{Runtime, StateFile};
 use hdvpd_runtime::kernels::MatmulPrecision;
-use hdvpd_runtime::tensor_file::{self, read_f32, read_indices, MappedFile, TensorData, TensorOut};
+use hdvpd_runtime::tensor_file::{self, MappedFile, TensorData, TensorOut};
 use hdvpd_runtime::Weights;
 
 type CliResult = Result<(), Box<dyn std::error::Error>>;
-
-fn points(name: &str, shape: &[usize], v: Vec<f32>) -> Result<Vec<[f32; 3]>, String> {
-    if shape.len() != 2 || shape[1] != 3 {
-        return Err(format!("`{name}` has shape {shape:?}, expected [N, 3]"));
-    }
-    Ok(v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
-}
 
 pub fn run(
     weights: &Path,
@@ -34,54 +27,19 @@ pub fn run(
     let w = Weights::load(weights)?;
     let f = w.config().feature_dim;
     let file = MappedFile::open(input)?;
-    let (st, _) = file.parse()?;
-    let get = |name: &str| read_f32(&st, name);
-    let (sx, x_prev) = get("x_prev")?;
-    let x_prev = points("x_prev", &sx, x_prev)?;
-    let (sx, x_last) = get("x_last")?;
-    let x_last = points("x_last", &sx, x_last)?;
-    let n = x_last.len();
-    let (sf, f_prev) = get("f_prev")?;
-    let (sl, f_last) = get("f_last")?;
-    for (name, s) in [("f_prev", &sf), ("f_last", &sl)] {
-        if s != &[x_prev.len(), f] && s != &[n, f] {
-            return Err(format!("`{name}` has shape {s:?}, expected [{n}, {f}]").into());
-        }
-    }
-    let (ss, skel) = get("skeleton")?;
-    if ss != [3, 26, 3] {
-        return Err(format!("`skeleton` has shape {ss:?}, expected [3, 26, 3]").into());
-    }
-    let mut skeletons: [Skeleton; 3] = [[[0.0; 3]; 26]; 3];
-    for (i, c) in skel.chunks_exact(3).enumerate() {
-        skeletons[i / 26][i % 26] = [c[0], c[1], c[2]];
-    }
-    let anchors: Vec<Option<Vec<u32>>> = ["anchors_prev", "anchors_last", "anchors_trunk"]
-        .iter()
-        .map(|name| read_indices(&st, name).map(|o| o.map(|(_, v)| v)))
-        .collect::<Result<_, _>>()?;
-    let choice = match (&anchors[0], &anchors[1], &anchors[2]) {
-        (Some(prev), Some(last), Some(trunk)) => AnchorChoice::Given { prev, last, trunk },
-        (None, None, None) => AnchorChoice::Seeded(seed),
-        _ => {
-            return Err(
-                "give all three of anchors_prev, anchors_last, anchors_trunk, or none".into(),
-            )
-        }
-    };
+    let state = StateFile::parse(&input.display().to_string(), file.bytes(), f)?;
+    let n = state.x_last.len();
     let mut rt = Runtime::new(&w, n, threads)?;
     rt.set_matmul_precision(precision)?;
     let mut x_next = vec![[0f32; 3]; n];
     let mut f_next = vec![0f32; n * f];
-    let input = StepInput {
-        x_prev: &x_prev,
-        f_prev: &f_prev,
-        x_last: &x_last,
-        f_last: &f_last,
-        skeletons: &skeletons,
-    };
     let t = std::time::Instant::now();
-    rt.step(&input, choice, &mut x_next, &mut f_next)?;
+    rt.step(
+        &state.input(),
+        state.anchor_choice(seed),
+        &mut x_next,
+        &mut f_next,
+    )?;
     let ms = t.elapsed().as_secs_f64() * 1e3;
     let used = rt.used_anchors();
     let flat: Vec<f32> = x_next.iter().flatten().copied().collect();

@@ -14,15 +14,13 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use fuzz_common::{replay_corpus, run, scratch_dir, Mutator, Outcome};
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, Skeleton, StepInput};
+use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, Skeleton, StateFile, StepInput};
 use hdvpd_runtime::encode::files::{load_observations, read_skeleton_plan, save_observations};
 use hdvpd_runtime::encode::{render_view, rig_camera, Camera};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::{Renderer, RgbImage};
 use hdvpd_runtime::synthetic::{table_scene, Scene};
-use hdvpd_runtime::tensor_file::{
-    parse_bytes, read_f32, read_indices, serialize_tensors, TensorData, TensorOut,
-};
+use hdvpd_runtime::tensor_file::{serialize_tensors, TensorData, TensorOut};
 use hdvpd_runtime::Weights;
 
 const WEIGHTS: &str = "../weights/mujoco-small-interlacer.safetensors";
@@ -165,54 +163,10 @@ fn dynamics_state() -> DynState {
     DynState { rt, f, seeds }
 }
 
-fn points(name: &str, shape: &[usize], v: Vec<f32>) -> Result<Vec<[f32; 3]>, String> {
-    if shape.len() != 2 || shape[1] != 3 {
-        return Err(format!("`{name}` has shape {shape:?}, expected [N, 3]"));
-    }
-    Ok(v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
-}
-
-/// The reader of `hdvpd dynamics` (src/dynamics_cmd.rs), then one step.
+/// The reader of `hdvpd dynamics` (`dynamics::StateFile`, the CLI's), then one step.
 fn read_dynamics_input(rt: &mut Runtime, f: usize, bytes: &[u8]) -> Result<(), String> {
-    let (st, _) = parse_bytes("fuzz.safetensors", bytes).map_err(err)?;
-    let get = |name: &str| read_f32(&st, name).map_err(err);
-    let (sx, x_prev) = get("x_prev")?;
-    let x_prev = points("x_prev", &sx, x_prev)?;
-    let (sx, x_last) = get("x_last")?;
-    let x_last = points("x_last", &sx, x_last)?;
-    let n = x_last.len();
-    let (sf, f_prev) = get("f_prev")?;
-    let (sl, f_last) = get("f_last")?;
-    for (name, s) in [("f_prev", &sf), ("f_last", &sl)] {
-        if s != &[x_prev.len(), f] && s != &[n, f] {
-            return Err(format!("`{name}` has shape {s:?}, expected [{n}, {f}]"));
-        }
-    }
-    let (ss, skel) = get("skeleton")?;
-    if ss != [3, 26, 3] {
-        return Err(format!("`skeleton` has shape {ss:?}"));
-    }
-    let mut skeletons: [Skeleton; 3] = [[[0.0; 3]; 26]; 3];
-    for (i, c) in skel.chunks_exact(3).enumerate() {
-        skeletons[i / 26][i % 26] = [c[0], c[1], c[2]];
-    }
-    let anchors: Vec<Option<Vec<u32>>> = ["anchors_prev", "anchors_last", "anchors_trunk"]
-        .iter()
-        .map(|name| read_indices(&st, name).map(|o| o.map(|(_, v)| v)))
-        .collect::<Result<_, _>>()?;
-    let choice = match (&anchors[0], &anchors[1], &anchors[2]) {
-        (Some(prev), Some(last), Some(trunk)) => AnchorChoice::Given { prev, last, trunk },
-        (None, None, None) => AnchorChoice::Seeded(3),
-        _ => return Err("some anchors".into()),
-    };
-    let input = StepInput {
-        x_prev: &x_prev,
-        f_prev: &f_prev,
-        x_last: &x_last,
-        f_last: &f_last,
-        skeletons: &skeletons,
-    };
-    step(rt, &input, choice, f).map(|_| ())
+    let state = StateFile::parse("fuzz.safetensors", bytes, f)?;
+    step(rt, &state.input(), state.anchor_choice(3), f).map(|_| ())
 }
 
 #[test]

@@ -10,6 +10,8 @@ pub mod kinematic;
 pub mod neighbor_attender;
 pub mod network;
 pub mod runtime;
+pub mod state_file;
 
 pub use kinematic::Skeleton;
 pub use runtime::{anchor_count, AnchorChoice, Runtime, StepInput, UsedAnchors, STAGES};
+pub use state_file::StateFile;
