@@ -365,3 +365,119 @@ fn winograd_conv_matches_naive_f64() {
         }
     }
 }
+
+/// Each kernel set this CPU has (AVX-512, AVX2 + FMA, portable) against the naive f64
+/// conv and against the portable kernels, direct and Winograd, on shapes that cover
+/// every register-tile class: C_in not a multiple of 8 (masked transform tails),
+/// 16-, 32- and 32+16-wide channel blocks, 1..=16 rows per GEMM call and partial
+/// pixel tiles. Bounds: max |err| / max |ref| < 1e-5 against f64 (as above), and
+/// max |set − portable| / max |ref| < 1e-5 (the SIMD sets fuse each multiply-add, so
+/// they round once where the portable loop rounds twice: a few ulps × 9·C_in, not
+/// the same bits). A set the CPU lacks is reported as skipped, by name.
+#[test]
+fn every_kernel_set_matches_portable_and_naive_f64() {
+    use hdvpd_runtime::encode::winograd::{Winograd3x3, WinogradScratch};
+    use hdvpd_runtime::kernels::KernelSet;
+    use hdvpd_runtime::scratch::PerThread;
+    let mut rng = SplitMix64::new(17);
+    let pool = ThreadPool::new(2);
+    let scratch = PerThread::new(2, || WinogradScratch::new(64, 64));
+    // (cin, cout, h, w)
+    let shapes = [
+        (3, 32, 4, 10),
+        (5, 16, 3, 13),
+        (9, 48, 4, 26),
+        (12, 16, 4, 26),
+        (64, 40, 2, 70),
+    ];
+    let mut ran = Vec::new();
+    for set in KernelSet::ALL {
+        if !set.supported() {
+            eprintln!(
+                "skipped: {} encoder conv kernels (CPU lacks {})",
+                set.name(),
+                set.requirement()
+            );
+            continue;
+        }
+        ran.push(set.name());
+        let (mut worst_ref, mut worst_portable) = (0.0f64, 0.0f64);
+        for &(cin, cout, h, w) in &shapes {
+            let x = Img {
+                c: cin,
+                h,
+                w,
+                v: random(&mut rng, cin * h * w, 1.0)
+                    .iter()
+                    .map(|&v| v as f64)
+                    .collect(),
+            };
+            let wt = random(&mut rng, cout * cin * 9, 0.5);
+            let b = random(&mut rng, cout, 0.2);
+            let want = conv_ref(&x, &wt, &b, cout);
+            let mut input = FeatureMap::with_capacity(h, w, cin + 1);
+            load(&mut input, &x);
+            // [direct, winograd] outputs of `set`, then of the portable kernels.
+            let run = |set: KernelSet| {
+                let mut direct = FeatureMap::with_capacity(h, w, cout);
+                let conv = Conv3x3::new(&wt, &b, cin, cout).with_kernel_set(set);
+                assert_eq!(conv.kernel_set(), set);
+                let out = Output::Plain {
+                    map: &mut direct,
+                    channel: 0,
+                };
+                conv.run(&pool, &input, out);
+                let mut wino = FeatureMap::with_capacity(h, w, cout);
+                if h % 2 == 0 && w % 2 == 0 {
+                    let conv = Winograd3x3::new(&wt, &b, cin, cout).with_kernel_set(set);
+                    assert_eq!(conv.kernel_set(), set);
+                    let out = Output::Plain {
+                        map: &mut wino,
+                        channel: 0,
+                    };
+                    conv.run(&pool, &scratch, &input, out);
+                }
+                [direct, wino]
+            };
+            let got = run(set);
+            let portable = run(KernelSet::Portable);
+            for (kind, (g, p)) in ["direct", "winograd"].iter().zip(got.iter().zip(&portable)) {
+                if g.height() == 0 {
+                    continue; // odd side: no Winograd run
+                }
+                let e = rel_err(g, 0, &want);
+                assert!(e < 1e-5, "{} {kind} {cin}->{cout} {h}x{w}: rel err {e}", set.name());
+                // The portable output as an Img, to measure the two sets' distance on
+                // the same scale (max |ref|).
+                let mut pv = Img {
+                    c: cout,
+                    h,
+                    w,
+                    v: vec![0.0; cout * h * w],
+                };
+                for c in 0..cout {
+                    for y in 0..h {
+                        for xx in 0..w {
+                            pv.v[(c * h + y) * w + xx] = p.pixel(y, xx)[c] as f64;
+                        }
+                    }
+                }
+                let scale = want.v.iter().fold(1e-12f64, |m, v| m.max(v.abs()));
+                let pm = pv.v.iter().fold(1e-12f64, |m, v| m.max(v.abs()));
+                let d = rel_err(g, 0, &pv) * pm / scale;
+                assert!(
+                    d < 1e-5,
+                    "{} {kind} {cin}->{cout} {h}x{w}: vs portable {d}",
+                    set.name()
+                );
+                worst_ref = worst_ref.max(e);
+                worst_portable = worst_portable.max(d);
+            }
+        }
+        eprintln!(
+            "{}: max rel err vs f64 {worst_ref:.2e}, vs portable {worst_portable:.2e}",
+            set.name()
+        );
+    }
+    assert!(ran.contains(&"portable"));
+}

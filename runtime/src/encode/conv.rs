@@ -13,9 +13,12 @@
 //!   upsampling, written straight into the concatenation buffer of the next level).
 //!
 //! Kernel: a tile of 8 output pixels × 32 (or 16) output channels kept in AVX-512
-//! registers while the 9 taps × C_in inputs stream past; a portable version of the
-//! same loop serves other CPUs. Results depend only on the pixel, never on the thread.
+//! registers while the 9 taps × C_in inputs stream past; on AVX2 + FMA the same tile
+//! in strips of ≤ 12 eight-lane accumulators ([`crate::encode::fma_avx2`]); a portable
+//! version of the same loop serves other CPUs. The kernel set is chosen once at
+//! construction ([`KernelSet`]). Results depend only on the pixel, never on the thread.
 
+use crate::kernels::KernelSet;
 use crate::parallel::ThreadPool;
 
 /// Pixels per register tile.
@@ -134,7 +137,7 @@ pub struct Conv3x3 {
     blocks: Vec<Block>,
     packed: Vec<f32>,
     bias: Vec<f32>,
-    simd: bool,
+    kernels: KernelSet,
 }
 
 impl Conv3x3 {
@@ -169,14 +172,28 @@ impl Conv3x3 {
             blocks,
             packed,
             bias: bias.to_vec(),
-            simd: crate::kernels::avx512_available(),
+            kernels: KernelSet::best(),
         }
     }
 
     /// Forces the portable kernel (to test it on machines with AVX-512).
-    pub fn portable(mut self) -> Self {
-        self.simd = false;
+    pub fn portable(self) -> Self {
+        self.with_kernel_set(KernelSet::Portable)
+    }
+
+    /// Forces kernel set `set` (tests, benches of one set).
+    ///
+    /// # Panics
+    /// Where the CPU lacks the set's instructions (its kernels would fault).
+    pub fn with_kernel_set(mut self, set: KernelSet) -> Self {
+        assert!(set.supported(), "CPU lacks {}", set.requirement());
+        self.kernels = set;
         self
+    }
+
+    /// The kernel set this layer runs.
+    pub fn kernel_set(&self) -> KernelSet {
+        self.kernels
     }
 
     pub fn cin(&self) -> usize {
@@ -208,18 +225,18 @@ impl Conv3x3 {
             macro_rules! go {
                 ($v:literal) => {
                     match n {
-                        12 => kernel::<12, $v>(self.simd, inp, cs, pitch, cin, w, acc),
-                        11 => kernel::<11, $v>(self.simd, inp, cs, pitch, cin, w, acc),
-                        10 => kernel::<10, $v>(self.simd, inp, cs, pitch, cin, w, acc),
-                        9 => kernel::<9, $v>(self.simd, inp, cs, pitch, cin, w, acc),
-                        8 => kernel::<8, $v>(self.simd, inp, cs, pitch, cin, w, acc),
-                        7 => kernel::<7, $v>(self.simd, inp, cs, pitch, cin, w, acc),
-                        6 => kernel::<6, $v>(self.simd, inp, cs, pitch, cin, w, acc),
-                        5 => kernel::<5, $v>(self.simd, inp, cs, pitch, cin, w, acc),
-                        4 => kernel::<4, $v>(self.simd, inp, cs, pitch, cin, w, acc),
-                        3 => kernel::<3, $v>(self.simd, inp, cs, pitch, cin, w, acc),
-                        2 => kernel::<2, $v>(self.simd, inp, cs, pitch, cin, w, acc),
-                        _ => kernel::<1, $v>(self.simd, inp, cs, pitch, cin, w, acc),
+                        12 => kernel::<12, $v>(self.kernels, inp, cs, pitch, cin, w, acc),
+                        11 => kernel::<11, $v>(self.kernels, inp, cs, pitch, cin, w, acc),
+                        10 => kernel::<10, $v>(self.kernels, inp, cs, pitch, cin, w, acc),
+                        9 => kernel::<9, $v>(self.kernels, inp, cs, pitch, cin, w, acc),
+                        8 => kernel::<8, $v>(self.kernels, inp, cs, pitch, cin, w, acc),
+                        7 => kernel::<7, $v>(self.kernels, inp, cs, pitch, cin, w, acc),
+                        6 => kernel::<6, $v>(self.kernels, inp, cs, pitch, cin, w, acc),
+                        5 => kernel::<5, $v>(self.kernels, inp, cs, pitch, cin, w, acc),
+                        4 => kernel::<4, $v>(self.kernels, inp, cs, pitch, cin, w, acc),
+                        3 => kernel::<3, $v>(self.kernels, inp, cs, pitch, cin, w, acc),
+                        2 => kernel::<2, $v>(self.kernels, inp, cs, pitch, cin, w, acc),
+                        _ => kernel::<1, $v>(self.kernels, inp, cs, pitch, cin, w, acc),
                     }
                 };
             }
@@ -392,7 +409,7 @@ impl Sink {
 /// `pitch` apart, `cin` channels), `w` for `9·cin·16V` floats, `acc` for `P·16V`.
 #[inline]
 unsafe fn kernel<const P: usize, const V: usize>(
-    simd: bool,
+    kernels: KernelSet,
     inp: *const f32,
     cs: usize,
     pitch: usize,
@@ -400,12 +417,30 @@ unsafe fn kernel<const P: usize, const V: usize>(
     w: *const f32,
     acc: &mut [f32],
 ) {
-    #[cfg(target_arch = "x86_64")]
-    if simd {
-        return avx512::tile::<P, V>(inp, cs, pitch, cin, w, acc.as_mut_ptr());
+    match kernels {
+        // SAFETY (both SIMD arms): the caller's bounds; the set was checked against
+        // the CPU when the layer was built (`KernelSet::best` / `with_kernel_set`).
+        #[cfg(target_arch = "x86_64")]
+        KernelSet::Avx512 => avx512::tile::<P, V>(inp, cs, pitch, cin, w, acc.as_mut_ptr()),
+        #[cfg(target_arch = "x86_64")]
+        KernelSet::Avx2Fma => {
+            // The 9 taps are 9 row offsets into the padded map; each tap's weights
+            // are the next `cin` rows of the packed block.
+            let taps: [usize; 9] = std::array::from_fn(|t| (t / 3) * pitch + (t % 3) * cs);
+            super::fma_avx2::gemm_rows::<P>(
+                inp,
+                cs,
+                &taps,
+                cin,
+                w,
+                16 * V,
+                cin * 16 * V,
+                acc.as_mut_ptr(),
+                16 * V,
+            )
+        }
+        _ => portable::<P, V>(inp, cs, pitch, cin, w, acc),
     }
-    let _ = simd;
-    portable::<P, V>(inp, cs, pitch, cin, w, acc)
 }
 
 /// The same loop in plain Rust (any CPU).

@@ -6,6 +6,8 @@ pub mod camera;
 pub mod conv;
 pub mod encoder;
 pub mod files;
+#[cfg(target_arch = "x86_64")]
+mod fma_avx2;
 pub mod observation;
 pub mod synthetic;
 pub mod unet;

@@ -8,11 +8,17 @@
 //! bias, ReLU, emit. F(2,3) with interpolation points 0, ±1, ∞ has transforms of
 //! 0/±1/½ entries, so its rounding error stays at a few ulps × C_in (tested against
 //! the f64 direct convolution with the same tolerance as the direct kernel).
+//!
+//! Kernel sets ([`KernelSet`], chosen at construction): AVX-512 (16 lanes, masked
+//! tails), AVX2 + FMA ([`super::fma_avx2`]: 8 lanes, the GEMMs as 12-accumulator
+//! tiles over all of a chunk's rows at once), portable. The transforms are the same
+//! additions in every set (same bits); the GEMMs' FMAs round once per step where the
+//! portable loop rounds twice.
 
 use super::conv::{FeatureMap, Output, Sink};
 use crate::aligned::AlignedVec;
 use crate::kernels::amx::{self, PackedBf16};
-use crate::kernels::MatmulPrecision;
+use crate::kernels::{KernelSet, MatmulPrecision};
 use crate::parallel::ThreadPool;
 use crate::scratch::PerThread;
 
@@ -31,7 +37,7 @@ pub struct Winograd3x3 {
     /// `[ξ][block][ci][width]`, blocks concatenated per ξ.
     packed: Vec<f32>,
     bias: Vec<f32>,
-    simd: bool,
+    kernels: KernelSet,
     /// `U_ξ` `[cin, cout_pad]` in bf16 AMX layout, one per ξ, while the layer runs
     /// in bf16.
     amx: Option<Vec<PackedBf16>>,
@@ -114,7 +120,7 @@ impl Winograd3x3 {
             blocks,
             packed,
             bias: bias.to_vec(),
-            simd: crate::kernels::avx512_available(),
+            kernels: KernelSet::best(),
             amx: None,
         }
     }
@@ -152,10 +158,25 @@ impl Winograd3x3 {
         true
     }
 
-    /// Forces the portable GEMM kernel (tests).
-    pub fn portable(mut self) -> Self {
-        self.simd = false;
+    /// Forces the portable kernels (tests).
+    pub fn portable(self) -> Self {
+        self.with_kernel_set(KernelSet::Portable)
+    }
+
+    /// Forces kernel set `set` for the transforms and the f32 GEMMs (tests, benches
+    /// of one set; bf16 AMX products, where set, stay AMX).
+    ///
+    /// # Panics
+    /// Where the CPU lacks the set's instructions (its kernels would fault).
+    pub fn with_kernel_set(mut self, set: KernelSet) -> Self {
+        assert!(set.supported(), "CPU lacks {}", set.requirement());
+        self.kernels = set;
         self
+    }
+
+    /// The kernel set this layer runs.
+    pub fn kernel_set(&self) -> KernelSet {
+        self.kernels
     }
 
     pub fn cin(&self) -> usize {
@@ -212,13 +233,20 @@ impl Winograd3x3 {
                 std::array::from_fn(|i| &input.padded(2 * ty + i / 4, 2 * tx + i % 4)[..cin]);
             let base = t * cin;
             #[cfg(target_arch = "x86_64")]
-            if self.simd {
+            if self.kernels != KernelSet::Portable {
                 let src: [*const f32; 16] = std::array::from_fn(|i| d[i].as_ptr());
                 let dst: [*mut f32; 16] =
                     std::array::from_fn(|xi| v[xi * CHUNK * cin + base..].as_mut_ptr());
                 // SAFETY: each source row has `cin` floats; each destination row has
-                // ≥ `cin` floats (rows of V are CHUNK·cin apart, t < CHUNK).
-                unsafe { avx512::input_transform(&src, &dst, cin) };
+                // ≥ `cin` floats (rows of V are CHUNK·cin apart, t < CHUNK); the set's
+                // instructions were checked against the CPU at construction.
+                unsafe {
+                    if self.kernels == KernelSet::Avx512 {
+                        avx512::input_transform(&src, &dst, cin)
+                    } else {
+                        super::fma_avx2::input_transform(&src, &dst, cin)
+                    }
+                };
                 continue;
             }
             let mut c0 = 0;
@@ -251,13 +279,41 @@ impl Winograd3x3 {
             for b in &self.blocks {
                 let wts = &self.packed[off..off + cin * b.width];
                 off += cin * b.width;
+                #[cfg(target_arch = "x86_64")]
+                if self.kernels == KernelSet::Avx2Fma {
+                    // All n ≤ CHUNK rows in one call: the kernel splits them into
+                    // balanced register tiles itself.
+                    let a = &v[xi * CHUNK * cin..(xi * CHUNK + n) * cin];
+                    let o = xi * CHUNK * cout_pad + b.co0;
+                    let out = &mut m[o..o + (n - 1) * cout_pad + b.width];
+                    assert!(wts.len() >= cin * b.width && b.width.is_multiple_of(16));
+                    // SAFETY: `a` holds n rows of cin, `wts` cin rows of b.width, `out`
+                    // n rows (cout_pad apart) of b.width (sliced above); AVX2 + FMA
+                    // checked at construction.
+                    unsafe {
+                        super::fma_avx2::gemm_rows_dyn(
+                            n,
+                            a.as_ptr(),
+                            cin,
+                            &[0],
+                            cin,
+                            wts.as_ptr(),
+                            b.width,
+                            0,
+                            out.as_mut_ptr(),
+                            cout_pad,
+                            b.width,
+                        )
+                    };
+                    continue;
+                }
                 let mut t0 = 0;
                 while t0 < n {
                     let p = 8.min(n - t0);
                     let a = &v[(xi * CHUNK + t0) * cin..(xi * CHUNK + t0 + p) * cin];
                     let o = (xi * CHUNK + t0) * cout_pad + b.co0;
                     let out = &mut m[o..o + (p - 1) * cout_pad + b.width];
-                    gemm_tile(self.simd, a, cin, p, wts, b.width, out, cout_pad);
+                    gemm_tile(self.kernels, a, cin, p, wts, b.width, out, cout_pad);
                     t0 += p;
                 }
             }
@@ -272,7 +328,7 @@ impl Winograd3x3 {
                 &m[o..o + cout]
             });
             #[cfg(target_arch = "x86_64")]
-            let done = self.simd && {
+            let done = self.kernels != KernelSet::Portable && {
                 let src: [*const f32; 16] = std::array::from_fn(|xi| mrow[xi].as_ptr());
                 let [[y00, y01], [y10, y11]] = &mut *y;
                 let dst = [
@@ -281,8 +337,16 @@ impl Winograd3x3 {
                     y10.as_mut_ptr(),
                     y11.as_mut_ptr(),
                 ];
-                // SAFETY: rows of M hold `cout` floats, outputs 512 ≥ cout.
-                unsafe { avx512::output_transform(&src, &dst, self.bias.as_ptr(), cout) };
+                let bias = self.bias.as_ptr();
+                // SAFETY: rows of M hold `cout` floats, outputs 512 ≥ cout; the set's
+                // instructions were checked against the CPU at construction.
+                unsafe {
+                    if self.kernels == KernelSet::Avx512 {
+                        avx512::output_transform(&src, &dst, bias, cout)
+                    } else {
+                        super::fma_avx2::output_transform(&src, &dst, bias, cout)
+                    }
+                };
                 true
             };
             #[cfg(not(target_arch = "x86_64"))]
@@ -376,10 +440,11 @@ fn output_transform(m: &[[f32; LANES]; 16], bias: &[f32; LANES]) -> [[f32; LANES
     y
 }
 
-/// `acc[r·ldo + j] = Σ_kk a[r·k + kk] · w[kk·width + j]` for `p ≤ 8` rows.
+/// `acc[r·ldo + j] = Σ_kk a[r·k + kk] · w[kk·width + j]` for `p ≤ 8` rows, AVX-512
+/// or portable (AVX2 + FMA calls `fma_avx2::gemm_rows_dyn` on whole chunks instead).
 #[allow(clippy::too_many_arguments)]
 fn gemm_tile(
-    simd: bool,
+    kernels: KernelSet,
     a: &[f32],
     k: usize,
     p: usize,
@@ -390,7 +455,7 @@ fn gemm_tile(
 ) {
     assert!(a.len() >= p * k && w.len() >= k * width && acc.len() >= (p - 1) * ldo + width);
     #[cfg(target_arch = "x86_64")]
-    if simd {
+    if kernels == KernelSet::Avx512 {
         // SAFETY: bounds asserted above; AVX-512F detected at construction.
         unsafe {
             macro_rules! go {
@@ -431,7 +496,8 @@ fn gemm_tile(
         }
         return;
     }
-    let _ = simd;
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = kernels;
     for r in 0..p {
         let out = &mut acc[r * ldo..r * ldo + width];
         out.fill(0.0);

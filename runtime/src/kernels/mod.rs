@@ -185,6 +185,84 @@ pub fn set_portable_kernels(portable: bool) {
     PORTABLE_ONLY.store(portable, std::sync::atomic::Ordering::Relaxed);
 }
 
+/// The instruction-set family a kernel was compiled for, chosen once when a layer is
+/// built (the encoder's convolutions hold one; see [`KernelSet::best`]). Every set
+/// has the same arithmetic order within a tile; the SIMD sets fuse multiply-adds
+/// (one rounding instead of two), so they agree with [`KernelSet::Portable`] within
+/// a few ulps × the reduction length rather than bit for bit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KernelSet {
+    /// AVX-512 F (+ BW, VL, DQ): 16-lane registers, masked tails.
+    Avx512,
+    /// AVX2 + FMA: 8-lane registers (AMD Zen 1–3, Intel Core without AVX-512).
+    Avx2Fma,
+    /// Plain Rust, compiled for the target's baseline (SSE2 on x86-64): any CPU.
+    Portable,
+}
+
+impl KernelSet {
+    /// Every set, fastest first (tests iterate over it and skip what the CPU lacks).
+    pub const ALL: [KernelSet; 3] = [KernelSet::Avx512, KernelSet::Avx2Fma, KernelSet::Portable];
+
+    /// The fastest set this CPU runs, or `Portable` after
+    /// [`set_portable_kernels`]`(true)`.
+    pub fn best() -> KernelSet {
+        if PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed) {
+            KernelSet::Portable
+        } else if KernelSet::Avx512.supported() {
+            KernelSet::Avx512
+        } else if KernelSet::Avx2Fma.supported() {
+            KernelSet::Avx2Fma
+        } else {
+            KernelSet::Portable
+        }
+    }
+
+    /// Whether this CPU has the instructions the set's kernels use (whatever
+    /// [`set_portable_kernels`] says: tests force a set explicitly).
+    pub fn supported(self) -> bool {
+        match self {
+            KernelSet::Avx512 => avx512_detected(),
+            KernelSet::Avx2Fma => avx2_fma_detected(),
+            KernelSet::Portable => true,
+        }
+    }
+
+    /// Short name for reports and bench JSON (`avx512`, `avx2`, `portable`).
+    pub fn name(self) -> &'static str {
+        match self {
+            KernelSet::Avx512 => "avx512",
+            KernelSet::Avx2Fma => "avx2",
+            KernelSet::Portable => "portable",
+        }
+    }
+
+    /// What a CPU needs for the set, for "skipped" messages.
+    pub fn requirement(self) -> &'static str {
+        match self {
+            KernelSet::Avx512 => "AVX-512 F/BW/VL/DQ",
+            KernelSet::Avx2Fma => "AVX2 + FMA",
+            KernelSet::Portable => "nothing",
+        }
+    }
+}
+
+/// The CPU has AVX2 and FMA (checked once).
+pub(crate) fn avx2_fma_detected() -> bool {
+    static DETECTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *DETECTED.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    })
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
