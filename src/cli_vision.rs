@@ -388,7 +388,7 @@ pub fn bench(
                 rows.push(bench_encode(
                     &pool, &w, 2, h, wd, 65536, iterations, precision, &count,
                 )?);
-                print_row(rows.last().expect("row"), json, rows.len() == 1);
+                print_encode_row(rows.last().expect("row"), json, rows.len() == 1);
             }
         }
         "render" => {
@@ -405,6 +405,22 @@ pub fn bench(
         }
     }
     Ok(())
+}
+
+/// [`print_row`] with, in JSON, the kernel set the encoder's convolutions ran
+/// (`kernel_set`, first key; the row type is shared with the renderer's bench, whose
+/// kernels do not hold a set yet).
+fn print_encode_row(r: &BenchRow, json: bool, header: bool) {
+    if json {
+        let row = r.to_json();
+        let fields = row.strip_prefix('{').expect("a JSON object");
+        println!(
+            "{{\"kernel_set\":\"{}\",{fields}",
+            hdvpd_runtime::kernels::KernelSet::best().name()
+        );
+        return;
+    }
+    print_row(r, json, header);
 }
 
 fn print_row(r: &BenchRow, json: bool, header: bool) {

@@ -10,7 +10,7 @@ mod episode_rollout;
 use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
-use hdvpd_runtime::kernels::MatmulPrecision;
+use hdvpd_runtime::kernels::{KernelSet, MatmulPrecision};
 
 #[global_allocator]
 static ALLOCATOR: alloc_counter::CountingAllocator = alloc_counter::CountingAllocator;
@@ -71,6 +71,11 @@ enum Command {
         /// Rapids or later).
         #[arg(long, default_value = "f32")]
         precision: MatmulPrecision,
+        /// Fastest kernel set the encoder's convolutions may use: avx512, avx2 or
+        /// portable (default: the fastest this CPU has). Lets an AVX-512 machine
+        /// measure what an AVX2 + FMA CPU runs.
+        #[arg(long)]
+        kernel_set: Option<String>,
     },
     #[command(flatten)]
     Vision(cli_vision::VisionCommand),
@@ -98,10 +103,24 @@ fn main() {
             steps,
             json,
             precision,
-        } => match stage.as_str() {
+            kernel_set,
+        } => match kernel_set.as_deref().map(|n| (n, KernelSet::from_name(n))) {
+            Some((n, None)) => {
+                Err(format!("--kernel-set {n}: expected avx512, avx2 or portable").into())
+            }
+            Some((_, Some(set))) if !set.supported() => {
+                Err(format!("--kernel-set {}: CPU lacks {}", set.name(), set.requirement()).into())
+            }
+            limit => {
+                if let Some((_, Some(set))) = limit {
+                    hdvpd_runtime::kernels::limit_kernel_set(set);
+                }
+                match stage.as_str() {
             "dynamics" => bench::run(&weights, &particles, threads, steps, json, precision),
             "control" => control_bench::run(&weights, threads, steps, json, precision),
             other => cli_vision::bench(other, &weights, threads, steps, json, precision),
+                }
+            }
         },
         Command::Vision(v) => cli_vision::run(v),
     };

@@ -392,6 +392,7 @@ fn every_kernel_set_matches_portable_and_naive_f64() {
     ];
     let mut ran = Vec::new();
     for set in KernelSet::ALL {
+        assert_eq!(KernelSet::from_name(set.name()), Some(set));
         if !set.supported() {
             eprintln!(
                 "skipped: {} encoder conv kernels (CPU lacks {})",

@@ -204,18 +204,18 @@ impl KernelSet {
     /// Every set, fastest first (tests iterate over it and skip what the CPU lacks).
     pub const ALL: [KernelSet; 3] = [KernelSet::Avx512, KernelSet::Avx2Fma, KernelSet::Portable];
 
-    /// The fastest set this CPU runs, or `Portable` after
-    /// [`set_portable_kernels`]`(true)`.
+    /// The fastest set this CPU runs, no faster than [`limit_kernel_set`] allows, or
+    /// `Portable` after [`set_portable_kernels`]`(true)`.
     pub fn best() -> KernelSet {
         if PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed) {
-            KernelSet::Portable
-        } else if KernelSet::Avx512.supported() {
-            KernelSet::Avx512
-        } else if KernelSet::Avx2Fma.supported() {
-            KernelSet::Avx2Fma
-        } else {
-            KernelSet::Portable
+            return KernelSet::Portable;
         }
+        let limit = KERNEL_SET_LIMIT.load(std::sync::atomic::Ordering::Relaxed) as usize;
+        KernelSet::ALL[limit.min(KernelSet::ALL.len() - 1)..]
+            .iter()
+            .copied()
+            .find(|s| s.supported())
+            .unwrap_or(KernelSet::Portable)
     }
 
     /// Whether this CPU has the instructions the set's kernels use (whatever
@@ -226,6 +226,11 @@ impl KernelSet {
             KernelSet::Avx2Fma => avx2_fma_detected(),
             KernelSet::Portable => true,
         }
+    }
+
+    /// The set named `name` (as [`KernelSet::name`] writes it).
+    pub fn from_name(name: &str) -> Option<KernelSet> {
+        KernelSet::ALL.into_iter().find(|s| s.name() == name)
     }
 
     /// Short name for reports and bench JSON (`avx512`, `avx2`, `portable`).
@@ -245,6 +250,18 @@ impl KernelSet {
             KernelSet::Portable => "nothing",
         }
     }
+}
+
+/// Index into [`KernelSet::ALL`] of the fastest set [`KernelSet::best`] may pick.
+static KERNEL_SET_LIMIT: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+/// Process-wide: layers built after the call use no set faster than `fastest` (e.g.
+/// `Avx2Fma` on an AVX-512 machine, to measure what an AVX2 robot computer runs).
+/// Today only the encoder's convolutions hold a [`KernelSet`]; the other kernels
+/// still follow [`avx512_available`].
+pub fn limit_kernel_set(fastest: KernelSet) {
+    let i = KernelSet::ALL.iter().position(|&s| s == fastest).unwrap_or(0);
+    KERNEL_SET_LIMIT.store(i as u8, std::sync::atomic::Ordering::Relaxed);
 }
 
 /// The CPU has AVX2 and FMA (checked once).
