@@ -108,17 +108,20 @@ fn main() {
             Some((n, None)) => {
                 Err(format!("--kernel-set {n}: expected avx512, avx2 or portable").into())
             }
-            Some((_, Some(set))) if !set.supported() => {
-                Err(format!("--kernel-set {}: CPU lacks {}", set.name(), set.requirement()).into())
-            }
+            Some((_, Some(set))) if !set.supported() => Err(format!(
+                "--kernel-set {}: CPU lacks {}",
+                set.name(),
+                set.requirement()
+            )
+            .into()),
             limit => {
                 if let Some((_, Some(set))) = limit {
                     hdvpd_runtime::kernels::limit_kernel_set(set);
                 }
                 match stage.as_str() {
-            "dynamics" => bench::run(&weights, &particles, threads, steps, json, precision),
-            "control" => control_bench::run(&weights, threads, steps, json, precision),
-            other => cli_vision::bench(other, &weights, threads, steps, json, precision),
+                    "dynamics" => bench::run(&weights, &particles, threads, steps, json, precision),
+                    "control" => control_bench::run(&weights, threads, steps, json, precision),
+                    other => cli_vision::bench(other, &weights, threads, steps, json, precision),
                 }
             }
         },

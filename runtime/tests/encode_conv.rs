@@ -447,7 +447,11 @@ fn every_kernel_set_matches_portable_and_naive_f64() {
                     continue; // odd side: no Winograd run
                 }
                 let e = rel_err(g, 0, &want);
-                assert!(e < 1e-5, "{} {kind} {cin}->{cout} {h}x{w}: rel err {e}", set.name());
+                assert!(
+                    e < 1e-5,
+                    "{} {kind} {cin}->{cout} {h}x{w}: rel err {e}",
+                    set.name()
+                );
                 // The portable output as an Img, to measure the two sets' distance on
                 // the same scale (max |ref|).
                 let mut pv = Img {

@@ -76,7 +76,7 @@ pub unsafe fn gemm_rows_dyn(
     while c0 < width {
         let mut r0 = 0;
         for g in 0..groups {
-            let rows = (p - r0) / (groups - g) + usize::from((p - r0) % (groups - g) != 0);
+            let rows = (p - r0).div_ceil(groups - g);
             let (ar, wc, oc) = (a.add(r0 * lda), w.add(c0), out.add(r0 * ldo + c0));
             macro_rules! go {
                 ($nv:literal) => {

@@ -260,7 +260,10 @@ static KERNEL_SET_LIMIT: std::sync::atomic::AtomicU8 = std::sync::atomic::Atomic
 /// Today only the encoder's convolutions hold a [`KernelSet`]; the other kernels
 /// still follow [`avx512_available`].
 pub fn limit_kernel_set(fastest: KernelSet) {
-    let i = KernelSet::ALL.iter().position(|&s| s == fastest).unwrap_or(0);
+    let i = KernelSet::ALL
+        .iter()
+        .position(|&s| s == fastest)
+        .unwrap_or(0);
     KERNEL_SET_LIMIT.store(i as u8, std::sync::atomic::Ordering::Relaxed);
 }
 
