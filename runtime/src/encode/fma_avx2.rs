@@ -7,8 +7,9 @@
 //! contraction without fast-math) and does not choose the register tile, which is
 //! what the speed comes from. AVX2 has 16 `ymm` registers and Zen 2/3 run two FMAs
 //! per cycle with 5 cycles latency, so a tile needs ≥ 10 independent accumulators and
-//! must leave room for the weight vectors and a broadcast: 12 accumulators (3 rows ×
-//! 32 channels or 6 rows × 16), 4 (or 2) weight vectors, 1 broadcast.
+//! must leave room for its operands: 12 accumulators (3 rows × 32 channels with 3
+//! broadcasts and 1 weight vector live, or 6 rows × 16 with 2 weight vectors and 1
+//! broadcast).
 //!
 //! Every function here requires AVX2 and FMA; callers hold a
 //! [`KernelSet::Avx2Fma`] that was checked against the CPU at construction.
@@ -124,11 +125,26 @@ unsafe fn strip<const R: usize, const NV: usize>(
         let (at, wt) = (a.add(tap), w.add(t * wtap));
         for kk in 0..k {
             let wr = wt.add(kk * ldw);
-            let wv: [__m256; NV] = std::array::from_fn(|v| _mm256_loadu_ps(wr.add(8 * v)));
-            for (r, ar) in acc.iter_mut().enumerate() {
-                let x = _mm256_broadcast_ss(&*at.add(r * lda + kk));
+            // Of the two loop orders, the one that fits 16 registers: R·NV
+            // accumulators plus either all NV weight vectors and one broadcast (6 × 16)
+            // or all R broadcasts and one weight vector (3 × 32; holding its 4 weight
+            // vectors would need 17 and spill an accumulator in the inner loop).
+            if NV <= R {
+                let wv: [__m256; NV] = std::array::from_fn(|v| _mm256_loadu_ps(wr.add(8 * v)));
+                for (r, ar) in acc.iter_mut().enumerate() {
+                    let x = _mm256_broadcast_ss(&*at.add(r * lda + kk));
+                    for v in 0..NV {
+                        ar[v] = _mm256_fmadd_ps(x, wv[v], ar[v]);
+                    }
+                }
+            } else {
+                let x: [__m256; R] =
+                    std::array::from_fn(|r| _mm256_broadcast_ss(&*at.add(r * lda + kk)));
                 for v in 0..NV {
-                    ar[v] = _mm256_fmadd_ps(x, wv[v], ar[v]);
+                    let wv = _mm256_loadu_ps(wr.add(8 * v));
+                    for (ar, &xr) in acc.iter_mut().zip(&x) {
+                        ar[v] = _mm256_fmadd_ps(xr, wv, ar[v]);
+                    }
                 }
             }
         }
