@@ -157,6 +157,9 @@ unsafe fn strip<const R: usize, const NV: usize>(
 }
 
 /// Lane mask of the first `l` (1..=8) lanes, for `maskload` / `maskstore` tails.
+///
+/// # Safety
+/// AVX2 (reads 8 of the 16 constants, from index `8 − l`).
 #[target_feature(enable = "avx2")]
 #[inline]
 unsafe fn first_lanes(l: usize) -> __m256i {
