@@ -20,6 +20,7 @@ pub mod measure;
 pub mod metrics;
 pub mod neighbors;
 pub mod parallel;
+pub mod plan;
 pub mod reference;
 pub mod render;
 pub mod rng;
