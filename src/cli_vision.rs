@@ -400,7 +400,7 @@ pub fn bench(
         }
         other => {
             return Err(
-                format!("unknown stage `{other}` (dynamics, encode, render, control)").into(),
+                format!("unknown stage `{other}` (dynamics, encode, render, control, plan)").into(),
             )
         }
     }

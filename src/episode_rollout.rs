@@ -28,7 +28,7 @@ use hdvpd_runtime::Weights;
 
 use crate::cli_vision::State;
 
-type CliResult<T = ()> = Result<T, Box<dyn std::error::Error>>;
+use crate::cli_vision::CliResult;
 
 /// What `rollout_episode` reads and writes.
 pub struct EpisodeRollout<'a> {
@@ -48,13 +48,29 @@ pub struct EpisodeRollout<'a> {
     pub out_dir: &'a Path,
 }
 
-struct Frame {
-    camera: Camera,
-    rgb: Vec<u8>,
-    depth: Vec<f32>,
+/// One camera's view of an episode step, as the encoder and the scores read it.
+pub(crate) struct Frame {
+    pub camera: Camera,
+    pub rgb: Vec<u8>,
+    pub depth: Vec<f32>,
 }
 
-fn frame(ep: &Episode, t: usize, c: usize) -> CliResult<Frame> {
+impl Frame {
+    pub fn observation(&self) -> Observation<'_> {
+        Observation {
+            camera: self.camera,
+            rgb: &self.rgb,
+            depth: Depth::Meters(&self.depth),
+        }
+    }
+}
+
+/// Every camera of step `t`.
+pub(crate) fn frames(ep: &Episode, t: usize) -> CliResult<Vec<Frame>> {
+    (0..ep.cameras()).map(|c| frame(ep, t, c)).collect()
+}
+
+pub(crate) fn frame(ep: &Episode, t: usize, c: usize) -> CliResult<Frame> {
     let cam = ep.camera(t, c)?;
     Ok(Frame {
         camera: Camera {
@@ -69,7 +85,7 @@ fn frame(ep: &Episode, t: usize, c: usize) -> CliResult<Frame> {
 }
 
 /// Ground truth as the trainer scores it (`target_color`).
-fn target(fr: &Frame, max_depth: f32) -> Vec<f32> {
+pub(crate) fn target(fr: &Frame, max_depth: f32) -> Vec<f32> {
     (0..fr.depth.len())
         .flat_map(|i| target_color(&fr.rgb, fr.depth[i], i, max_depth))
         .collect()
@@ -215,17 +231,8 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
     rt.set_matmul_precision(a.precision)?;
     let mut renderer = Renderer::try_new(&w, n, pool.threads(), DEFAULT_GRID_CELLS)?;
     let mut state = |t: usize, seed: u64| -> CliResult<(State, f64)> {
-        let frames: Vec<Frame> = (0..cams)
-            .map(|c| frame(&ep, t, c))
-            .collect::<CliResult<_>>()?;
-        let obs: Vec<Observation> = frames
-            .iter()
-            .map(|f| Observation {
-                camera: f.camera,
-                rgb: &f.rgb,
-                depth: Depth::Meters(&f.depth),
-            })
-            .collect();
+        let frames = frames(&ep, t)?;
+        let obs: Vec<Observation> = frames.iter().map(Frame::observation).collect();
         let mut s = State::zeros(n, fdim);
         let t0 = Instant::now();
         enc.encode(&pool, &obs, seed, &mut s.x, &mut s.f)?;

@@ -6,6 +6,9 @@ mod cli_vision;
 mod control_bench;
 mod dynamics_cmd;
 mod episode_rollout;
+mod plan_bench;
+mod plan_cmd;
+mod plot;
 
 use std::path::PathBuf;
 
@@ -44,21 +47,20 @@ enum Command {
     },
     /// Latency of a stage on synthetic scenes: the dynamics step (variant from the
     /// weights), the encoder (2 cameras, 240×320 and 480×640, 65536 particles), the
-    /// renderer (131072 particles, 120×160 and 480×640), or the control step
-    /// (`control`: encode 2 × 240×320 + one dynamics step at 65536, timed together).
+    /// renderer (131072 particles, 120×160 and 480×640), the control step
+    /// (`control`: encode 2 × 240×320 + one dynamics step at 65536, timed together),
+    /// or a planner candidate (`plan`: a 9-step rollout + push cost; default
+    /// 16384,65536 particles; --steps = timed candidates).
     Bench {
         #[arg(long)]
         weights: PathBuf,
-        /// dynamics, encode, render or control.
+        /// dynamics, encode, render, control or plan.
         #[arg(long, default_value = "dynamics")]
         stage: String,
-        /// Particle counts, comma-separated.
-        #[arg(
-            long,
-            value_delimiter = ',',
-            default_value = "4096,16384,32768,65536,131072"
-        )]
-        particles: Vec<usize>,
+        /// Particle counts, comma-separated (default 4096,16384,32768,65536,131072;
+        /// 16384,65536 for `plan`).
+        #[arg(long, value_delimiter = ',')]
+        particles: Option<Vec<usize>>,
         #[arg(long, default_value_t = 2)]
         threads: usize,
         /// Timed steps per particle count (after 2 warm-up steps).
@@ -72,8 +74,75 @@ enum Command {
         #[arg(long, default_value = "f32")]
         precision: MatmulPrecision,
     },
+    /// Evaluate a planning set's candidate plans (docs/data.md "Planning sets"):
+    /// encode the shared step-0 scene once, roll every candidate, score it with the
+    /// paper's push or grasp cost, rank; compare with the set's true outcomes
+    /// (Spearman ρ, chosen plan's true error, grasp success). Writes plan.json,
+    /// plan.png (cost vs plan parameter: red predicted, blue true), best/worst.png
+    /// and .ply (final states) into --output.
+    Plan {
+        #[arg(long)]
+        weights: PathBuf,
+        /// A planning set's folder (DATASET/planning/NAME), or a dataset with one set.
+        #[arg(long)]
+        set: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+        /// Push: goal box displacement along +y in metres (default 0.075); grasp: lift
+        /// height in metres (default 0.2).
+        #[arg(long, allow_hyphen_values = true)]
+        goal: Option<f32>,
+        /// Default: the model config's particle count.
+        #[arg(long)]
+        particles: Option<usize>,
+        /// Stop starting candidates that would end past this many ms after encoding;
+        /// report the best so far.
+        #[arg(long)]
+        deadline_ms: Option<f64>,
+        /// Select the object as the particles inside this box, `xmin,ymin,zmin,xmax,ymax,zmax`
+        /// (world, m) instead of by the episode's evaluation-only object ids.
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true, conflicts_with = "select_sphere")]
+        select_box: Option<Vec<f32>>,
+        /// Or inside this sphere, `x,y,z,radius`.
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        select_sphere: Option<Vec<f32>>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long, default_value = "f32")]
+        precision: MatmulPrecision,
+    },
     #[command(flatten)]
     Vision(cli_vision::VisionCommand),
+}
+
+fn region(
+    select_box: Option<Vec<f32>>,
+    select_sphere: Option<Vec<f32>>,
+) -> Result<Option<hdvpd_runtime::plan::Region>, Box<dyn std::error::Error>> {
+    use hdvpd_runtime::plan::Region;
+    Ok(match (select_box, select_sphere) {
+        (Some(b), _) => {
+            let [x0, y0, z0, x1, y1, z1] = b[..] else {
+                return Err(format!("--select-box: need 6 numbers, got {}", b.len()).into());
+            };
+            Some(Region::Box {
+                min: [x0, y0, z0],
+                max: [x1, y1, z1],
+            })
+        }
+        (None, Some(s)) => {
+            let [x, y, z, r] = s[..] else {
+                return Err(format!("--select-sphere: need 4 numbers, got {}", s.len()).into());
+            };
+            Some(Region::Sphere {
+                center: [x, y, z],
+                radius: r,
+            })
+        }
+        (None, None) => None,
+    })
 }
 
 fn main() {
@@ -99,10 +168,51 @@ fn main() {
             json,
             precision,
         } => match stage.as_str() {
-            "dynamics" => bench::run(&weights, &particles, threads, steps, json, precision),
+            "dynamics" => bench::run(
+                &weights,
+                &particles.unwrap_or_else(|| vec![4096, 16384, 32768, 65536, 131072]),
+                threads,
+                steps,
+                json,
+                precision,
+            ),
+            "plan" => plan_bench::run(
+                &weights,
+                &particles.unwrap_or_else(|| plan_bench::DEFAULT_PARTICLES.to_vec()),
+                threads,
+                steps,
+                json,
+                precision,
+            ),
             "control" => control_bench::run(&weights, threads, steps, json, precision),
             other => cli_vision::bench(other, &weights, threads, steps, json, precision),
         },
+        Command::Plan {
+            weights,
+            set,
+            output,
+            goal,
+            particles,
+            deadline_ms,
+            select_box,
+            select_sphere,
+            seed,
+            threads,
+            precision,
+        } => region(select_box, select_sphere).and_then(|select| {
+            plan_cmd::run(&plan_cmd::PlanArgs {
+                weights: &weights,
+                set: &set,
+                output: &output,
+                goal,
+                particles,
+                deadline_ms,
+                select,
+                seed,
+                threads,
+                precision,
+            })
+        }),
         Command::Vision(v) => cli_vision::run(v),
     };
     if let Err(e) = result {
