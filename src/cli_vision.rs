@@ -399,9 +399,10 @@ pub fn bench(
             }
         }
         other => {
-            return Err(
-                format!("unknown stage `{other}` (dynamics, encode, render, control, plan)").into(),
+            return Err(format!(
+                "unknown stage `{other}` (dynamics, encode, render, control, plan)"
             )
+            .into())
         }
     }
     Ok(())

@@ -5,6 +5,7 @@ mod bench;
 mod cli_vision;
 mod control_bench;
 mod dynamics_cmd;
+mod edit_cmd;
 mod episode_rollout;
 mod plan_bench;
 mod plan_cmd;
@@ -101,7 +102,12 @@ enum Command {
         deadline_ms: Option<f64>,
         /// Select the object as the particles inside this box, `xmin,ymin,zmin,xmax,ymax,zmax`
         /// (world, m) instead of by the episode's evaluation-only object ids.
-        #[arg(long, value_delimiter = ',', allow_hyphen_values = true, conflicts_with = "select_sphere")]
+        #[arg(
+            long,
+            value_delimiter = ',',
+            allow_hyphen_values = true,
+            conflicts_with = "select_sphere"
+        )]
         select_box: Option<Vec<f32>>,
         /// Or inside this sphere, `x,y,z,radius`.
         #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
@@ -113,8 +119,87 @@ enum Command {
         #[arg(long, default_value = "f32")]
         precision: MatmulPrecision,
     },
+    /// Scene editing in 3D: encode step --step of an episode, select an object's
+    /// particles (--object NAME by the episode's evaluation-only ids, or a box /
+    /// sphere), apply one edit (--translate, --rotate-z, --delete or --duplicate),
+    /// render original and edited from every camera, optionally roll both forward
+    /// --horizon steps along the episode's skeletons. Writes edit.png (per camera:
+    /// truth | original | edited | difference), edit.json and PLYs into --output.
+    Edit {
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long)]
+        episode: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        step: usize,
+        #[arg(long, conflicts_with_all = ["select_box", "select_sphere"])]
+        object: Option<String>,
+        /// `xmin,ymin,zmin,xmax,ymax,zmax` (world, m).
+        #[arg(
+            long,
+            value_delimiter = ',',
+            allow_hyphen_values = true,
+            conflicts_with = "select_sphere"
+        )]
+        select_box: Option<Vec<f32>>,
+        /// `x,y,z,radius` (world, m).
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        select_sphere: Option<Vec<f32>>,
+        /// Move the selection by `dx,dy,dz` (m).
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true,
+              conflicts_with_all = ["rotate_z", "delete", "duplicate"])]
+        translate: Option<Vec<f32>>,
+        /// Rotate the selection about the vertical through its centroid (degrees).
+        #[arg(long, allow_hyphen_values = true, conflicts_with_all = ["delete", "duplicate"])]
+        rotate_z: Option<f32>,
+        /// Remove the selection.
+        #[arg(long, conflicts_with = "duplicate")]
+        delete: bool,
+        /// Add a copy of the selection moved by `dx,dy,dz` (m).
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        duplicate: Option<Vec<f32>>,
+        /// Also roll original and edited forward this many steps.
+        #[arg(long)]
+        horizon: Option<usize>,
+        #[arg(long)]
+        particles: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long)]
+        output: PathBuf,
+    },
     #[command(flatten)]
     Vision(cli_vision::VisionCommand),
+}
+
+fn vec3(what: &str, v: &[f32]) -> Result<[f32; 3], Box<dyn std::error::Error>> {
+    match *v {
+        [x, y, z] => Ok([x, y, z]),
+        _ => Err(format!("{what}: need 3 numbers dx,dy,dz, got {}", v.len()).into()),
+    }
+}
+
+fn edit_of(
+    translate: Option<Vec<f32>>,
+    rotate_z: Option<f32>,
+    delete: bool,
+    duplicate: Option<Vec<f32>>,
+) -> Result<hdvpd_runtime::plan::Edit, Box<dyn std::error::Error>> {
+    use hdvpd_runtime::plan::Edit;
+    Ok(match (translate, rotate_z, delete, duplicate) {
+        (Some(t), None, false, None) => Edit::Translate(vec3("--translate", &t)?),
+        (None, Some(deg), false, None) => Edit::Rotate {
+            axis: [0.0, 0.0, 1.0],
+            radians: deg.to_radians(),
+        },
+        (None, None, true, None) => Edit::Delete,
+        (None, None, false, Some(d)) => Edit::Duplicate(vec3("--duplicate", &d)?),
+        _ => {
+            return Err("give exactly one of --translate, --rotate-z, --delete, --duplicate".into())
+        }
+    })
 }
 
 fn region(
@@ -211,6 +296,38 @@ fn main() {
                 seed,
                 threads,
                 precision,
+            })
+        }),
+        Command::Edit {
+            weights,
+            episode,
+            step,
+            object,
+            select_box,
+            select_sphere,
+            translate,
+            rotate_z,
+            delete,
+            duplicate,
+            horizon,
+            particles,
+            seed,
+            threads,
+            output,
+        } => region(select_box, select_sphere).and_then(|region| {
+            let edit = edit_of(translate, rotate_z, delete, duplicate)?;
+            edit_cmd::run(&edit_cmd::EditArgs {
+                weights: &weights,
+                episode: &episode,
+                step,
+                object: object.as_deref(),
+                region,
+                edit,
+                horizon,
+                particles,
+                seed,
+                threads,
+                output: &output,
             })
         }),
         Command::Vision(v) => cli_vision::run(v),

@@ -38,6 +38,53 @@ const PUSH_SUCCESS_ERROR: f64 = 0.02;
 /// A particle and a pixel agree when their depths are within this (m).
 const ID_DEPTH_TOLERANCE: f32 = 0.015;
 
+/// The particles of `x` (encoded from step `t` of `ep`, whose frames are `frames`)
+/// that the episode's evaluation-only `object_ids` label as object `name`; returns
+/// them and a description. The ids only choose indices: they never reach the model.
+pub(crate) fn select_object(
+    ep: &Episode,
+    t: usize,
+    frames: &[Frame],
+    x: &[[f32; 3]],
+    name: &str,
+) -> CliResult<(Vec<u32>, String)> {
+    let objects = &ep.meta().objects;
+    let o = objects.iter().position(|s| s == name).ok_or_else(|| {
+        format!("no object named `{name}` (objects: {objects:?}); or give --select-box / --select-sphere")
+    })?;
+    let id = u8::try_from(o + 1).map_err(|_| "object index beyond the u8 ids")?;
+    let mut views = Vec::new();
+    for (c, fr) in frames.iter().enumerate() {
+        let ids = ep
+            .object_ids(t, c)?
+            .ok_or("no object_ids in the episode; give --select-box or --select-sphere")?;
+        views.push(IdView {
+            camera: fr.camera,
+            ids,
+            depth_m: &fr.depth,
+        });
+    }
+    let sel = select_by_object_id(x, &views, id, ID_DEPTH_TOLERANCE)?;
+    Ok((
+        sel,
+        format!("object_ids == {id} (`{name}`, evaluation-only labels)"),
+    ))
+}
+
+/// `state` seen by `camera`.
+pub(crate) fn render_view(
+    renderer: &mut Renderer,
+    pool: &ThreadPool,
+    camera: &hdvpd_runtime::encode::Camera,
+    x: &[[f32; 3]],
+    f: &[f32],
+) -> CliResult<RgbImage> {
+    let (h, w) = (camera.height, camera.width);
+    let (mut rgb, mut depth) = (vec![0f32; h * w * 3], vec![0f32; h * w]);
+    renderer.render(pool, camera, x, f, &mut rgb, &mut depth)?;
+    Ok(RgbImage::from_f32(w, h, &rgb)?)
+}
+
 pub struct PlanArgs<'a> {
     pub weights: &'a Path,
     pub set: &'a Path,
@@ -157,7 +204,13 @@ pub fn run(a: &PlanArgs) -> CliResult {
     let family = match set.family.as_str() {
         "push" => Family::Push,
         "grasp" => Family::Grasp,
-        other => return Err(format!("planning set `{}`: family `{other}` has no cost (push, grasp)", set.name).into()),
+        other => {
+            return Err(format!(
+                "planning set `{}`: family `{other}` has no cost (push, grasp)",
+                set.name
+            )
+            .into())
+        }
     };
     let m = set.candidates.len();
     if m == 0 {
@@ -179,7 +232,14 @@ pub fn run(a: &PlanArgs) -> CliResult {
     if out.exists() && !out.is_dir() {
         return Err(format!("{}: --output must be a folder", out.display()).into());
     }
-    let names = ["plan.json", "plan.png", "best.png", "worst.png", "best.ply", "worst.ply"];
+    let names = [
+        "plan.json",
+        "plan.png",
+        "best.png",
+        "worst.png",
+        "best.ply",
+        "worst.ply",
+    ];
     let paths: Vec<PathBuf> = names.iter().map(|n| out.join(n)).collect();
     for p in &paths {
         if out.exists() {
@@ -199,14 +259,25 @@ pub fn run(a: &PlanArgs) -> CliResult {
     let first = &eps[0];
     let steps = first.steps();
     if steps < 2 {
-        return Err(format!("{}: {steps} steps; a plan needs at least 1 step after step 0", set.candidates[0]).into());
+        return Err(format!(
+            "{}: {steps} steps; a plan needs at least 1 step after step 0",
+            set.candidates[0]
+        )
+        .into());
     }
     let horizon = steps - 1;
     let skel0 = first.skeleton(0)?;
     let mut skeletons = Vec::with_capacity(m * horizon);
     for (k, ep) in eps.iter().enumerate() {
-        if ep.steps() != steps || ep.cameras() != first.cameras() || (ep.height(), ep.width()) != (first.height(), first.width()) {
-            return Err(format!("{}: steps, cameras or image size differ from candidate 0", set.candidates[k]).into());
+        if ep.steps() != steps
+            || ep.cameras() != first.cameras()
+            || (ep.height(), ep.width()) != (first.height(), first.width())
+        {
+            return Err(format!(
+                "{}: steps, cameras or image size differ from candidate 0",
+                set.candidates[k]
+            )
+            .into());
         }
         if ep.skeleton(0)? != skel0 {
             return Err(format!("{}: step 0 differs from candidate 0 (a planning set's candidates share their start)", set.candidates[k]).into());
@@ -238,28 +309,8 @@ pub fn run(a: &PlanArgs) -> CliResult {
     };
     let (selection, selected_by) = match a.select {
         Some(r) => (r.select(planner.initial_x())?, format!("{r:?}")),
-        None => {
-            let o = first
-                .meta()
-                .objects
-                .iter()
-                .position(|s| s == object)
-                .ok_or_else(|| format!("{}: no object named `{object}`; give --select-box or --select-sphere", set.candidates[0]))?;
-            let id = u8::try_from(o + 1).map_err(|_| "object index beyond the u8 ids")?;
-            let mut views = Vec::new();
-            for (c, fr) in start_frames.iter().enumerate() {
-                let ids = first.object_ids(0, c)?.ok_or_else(|| {
-                    format!("{}: no object_ids; give --select-box or --select-sphere", set.candidates[0])
-                })?;
-                views.push(IdView {
-                    camera: fr.camera,
-                    ids,
-                    depth_m: &fr.depth,
-                });
-            }
-            let sel = select_by_object_id(planner.initial_x(), &views, id, ID_DEPTH_TOLERANCE)?;
-            (sel, format!("object_ids == {id} (`{object}`, evaluation-only labels)"))
-        }
+        None => select_object(first, 0, &start_frames, planner.initial_x(), object)
+            .map_err(|e| format!("{}: {e}", set.candidates[0]))?,
     };
     let c0 = centroid(planner.initial_x(), &selection);
     let selected = selection.len();
@@ -356,7 +407,11 @@ pub fn run(a: &PlanArgs) -> CliResult {
         Family::Push => ("distance cm", "disp y cm"),
         Family::Grasp => ("offset mm", "lift cm"),
     };
-    let pscale = if family == Family::Push { 100.0 } else { 1000.0 };
+    let pscale = if family == Family::Push {
+        100.0
+    } else {
+        1000.0
+    };
     println!(
         "plan: {} ({} family, {m} candidates × {horizon} steps), {} variant, {n} particles; object: {selected} particles by {selected_by}",
         set.name,
@@ -404,11 +459,17 @@ pub fn run(a: &PlanArgs) -> CliResult {
         320,
         &[
             Series {
-                points: &rows.iter().filter_map(|r| Some((r.param, r.cost?))).collect::<Vec<_>>(),
+                points: &rows
+                    .iter()
+                    .filter_map(|r| Some((r.param, r.cost?)))
+                    .collect::<Vec<_>>(),
                 color: RED,
             },
             Series {
-                points: &rows.iter().filter_map(|r| Some((r.param, r.true_cost?))).collect::<Vec<_>>(),
+                points: &rows
+                    .iter()
+                    .filter_map(|r| Some((r.param, r.true_cost?)))
+                    .collect::<Vec<_>>(),
                 color: BLUE,
             },
         ],
@@ -420,9 +481,7 @@ pub fn run(a: &PlanArgs) -> CliResult {
         let (x, f) = (x.to_vec(), f.to_vec());
         let mut rows_img = Vec::new();
         for fr in frames(&eps[k], steps - 1)? {
-            let (mut rgb, mut depth) = (vec![0f32; h * wd * 3], vec![0f32; h * wd]);
-            renderer.render(&pool, &fr.camera, &x, &f, &mut rgb, &mut depth)?;
-            let pred = RgbImage::from_f32(wd, h, &rgb)?;
+            let pred = render_view(&mut renderer, &pool, &fr.camera, &x, &f)?;
             let truth = RgbImage::from_f32(wd, h, &target(&fr, config.encoder.max_depth))?;
             rows_img.push(vec![pred, truth]);
         }

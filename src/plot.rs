@@ -60,7 +60,10 @@ pub fn line_plot(width: usize, height: usize, series: &[Series<'_>]) -> RgbImage
             data: vec![255; width * height * 3],
         },
     };
-    let all = series.iter().flat_map(|s| s.points.iter()).filter(|p| p.0.is_finite() && p.1.is_finite());
+    let all = series
+        .iter()
+        .flat_map(|s| s.points.iter())
+        .filter(|p| p.0.is_finite() && p.1.is_finite());
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, 0f64, f64::MIN);
     for &(x, y) in all {
         x0 = x0.min(x);
@@ -106,7 +109,11 @@ pub fn line_plot(width: usize, height: usize, series: &[Series<'_>]) -> RgbImage
             .collect();
         pts.sort_by(|a, b| a.0.total_cmp(&b.0));
         for w2 in pts.windows(2) {
-            cv.line((px(w2[0].0), py(w2[0].1)), (px(w2[1].0), py(w2[1].1)), s.color);
+            cv.line(
+                (px(w2[0].0), py(w2[0].1)),
+                (px(w2[1].0), py(w2[1].1)),
+                s.color,
+            );
         }
         for &(x, y) in &pts {
             cv.dot((px(x), py(y)), s.color);

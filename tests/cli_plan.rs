@@ -49,7 +49,10 @@ fn fails(cmd: &mut Command, needle: &str) {
     let err = String::from_utf8_lossy(&out.stderr).into_owned();
     assert_eq!(out.status.code(), Some(1), "{cmd:?}: {err}");
     assert_eq!(err.trim().lines().count(), 1, "{cmd:?}: {err}");
-    assert!(err.contains(needle), "{cmd:?}: expected `{needle}` in {err}");
+    assert!(
+        err.contains(needle),
+        "{cmd:?}: expected `{needle}` in {err}"
+    );
 }
 
 fn plan(out: &Path, extra: &[&str]) -> Command {
@@ -180,7 +183,17 @@ fn bench_plan_stage_reports_candidates_without_allocations() {
         .save(&w, StorageDtype::F32, &HashMap::new())
         .unwrap();
     let stdout = ok(hdvpd()
-        .args(["bench", "--stage", "plan", "--particles", "1024", "--steps", "2", "--json", "--weights"])
+        .args([
+            "bench",
+            "--stage",
+            "plan",
+            "--particles",
+            "1024",
+            "--steps",
+            "2",
+            "--json",
+            "--weights",
+        ])
         .arg(&w));
     let j: Value = serde_json::from_str(stdout.trim()).unwrap();
     assert_eq!(j["stage"], "plan");

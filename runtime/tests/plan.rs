@@ -59,7 +59,10 @@ fn ranking_sorts_costs_and_final_states_are_reproducible() {
         c
     };
     let ev = p.evaluate(&plans, &mut cost, None).unwrap();
-    assert_eq!((ev.evaluated, ev.candidates, ev.deadline_hit), (6, 6, false));
+    assert_eq!(
+        (ev.evaluated, ev.candidates, ev.deadline_hit),
+        (6, 6, false)
+    );
     let costs = ev.costs.to_vec();
     let ranking = ev.ranking.to_vec();
     for w in ranking.windows(2) {
@@ -124,9 +127,7 @@ fn deadline_returns_best_so_far() {
     let plans = Plans::new(&sk, H).unwrap();
     let mut cost = |r: &Rolled<'_>| centroid_y(r.final_x);
     // Already past: nothing evaluated, no best.
-    let ev = p
-        .evaluate(&plans, &mut cost, Some(Instant::now()))
-        .unwrap();
+    let ev = p.evaluate(&plans, &mut cost, Some(Instant::now())).unwrap();
     assert_eq!((ev.evaluated, ev.best(), ev.deadline_hit), (0, None, true));
     // Time one candidate, then allow about 3 of 12.
     let t = Instant::now();
@@ -134,7 +135,10 @@ fn deadline_returns_best_so_far() {
     let one = t.elapsed();
     let deadline = Instant::now() + one * 3;
     let ev = p.evaluate(&plans, &mut cost, Some(deadline)).unwrap();
-    assert!(ev.deadline_hit && ev.evaluated >= 1 && ev.evaluated < 12, "{ev:?}");
+    assert!(
+        ev.deadline_hit && ev.evaluated >= 1 && ev.evaluated < 12,
+        "{ev:?}"
+    );
     let best = ev.best().unwrap();
     assert!(best < ev.evaluated);
     assert!(ev.costs.iter().all(|&c| c >= ev.costs[best]));

@@ -79,6 +79,10 @@ fn evaluating_candidates_does_not_allocate_after_warm_up() {
         let ev = planner.evaluate(&plans, cost, Some(deadline)).unwrap();
         assert_eq!(ev.evaluated, 6);
         let after = ALLOCATIONS.load(Ordering::SeqCst);
-        assert_eq!(after - before, 0, "allocations while evaluating 12 candidates");
+        assert_eq!(
+            after - before,
+            0,
+            "allocations while evaluating 12 candidates"
+        );
     }
 }

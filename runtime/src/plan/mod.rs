@@ -1,4 +1,5 @@
-//! Plan evaluation (the paper's "Downstream robotic applications"): encode the scene
+//! Plan evaluation (the paper's "Downstream robotic applications") and scene
+//! editing ([`edit`]). The planner encodes the scene
 //! once, roll every candidate plan out from the shared state, score each with a
 //! pluggable [`Cost`], rank them.
 //!
@@ -33,6 +34,7 @@
 //! `runtime/tests/plan_alloc.rs`; a [`Cost`] must keep its scratch in itself).
 
 pub mod cost;
+pub mod edit;
 pub mod select;
 
 use std::time::Instant;
@@ -48,6 +50,7 @@ use crate::rng::SplitMix64;
 use crate::weights::Weights;
 
 pub use cost::{median_in_place, Cost, GraspCost, PushCost, Rolled};
+pub use edit::{apply_edit, Edit};
 pub use select::{centroid, select_by_object_id, IdView, Region};
 
 /// Most candidates one planner holds (costs and ranking are sized by it).
@@ -68,7 +71,7 @@ impl<'a> Plans<'a> {
         if horizon == 0 {
             return Err(InputError::Other("plans: horizon must be ≥ 1 step".into()));
         }
-        if skeletons.is_empty() || skeletons.len() % horizon != 0 {
+        if skeletons.is_empty() || !skeletons.len().is_multiple_of(horizon) {
             return Err(InputError::Other(format!(
                 "plans: {} skeletons are not a whole number of {horizon}-step plans",
                 skeletons.len()
@@ -372,10 +375,7 @@ impl Planner {
 
     /// Rolls candidate plan `plan` (H skeletons) exactly as [`Self::evaluate`] does and
     /// returns its final state (e.g. to render the chosen plan's outcome).
-    pub fn rollout_candidate(
-        &mut self,
-        plan: &[Skeleton],
-    ) -> Result<(&[[f32; 3]], &[f32]), Error> {
+    pub fn rollout_candidate(&mut self, plan: &[Skeleton]) -> Result<(&[[f32; 3]], &[f32]), Error> {
         self.require_state()?;
         if plan.is_empty() {
             return Err(InputError::Other("planner: a plan needs ≥ 1 step".into()).into());

@@ -130,7 +130,10 @@ pub fn select_by_object_id(
             }
             let pix = w * v.camera.width + u;
             let d = v.depth_m[pix];
-            if !(d > 0.0) || (d - z).abs() > depth_tolerance {
+            // NaN depth fails `d > 0.0` too: an invalid pixel sees nothing.
+            if d.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+                || (d - z).abs() > depth_tolerance
+            {
                 continue;
             }
             if v.ids[pix] == id {
