@@ -119,6 +119,10 @@ fn moving_the_box_particles_moves_the_box_and_nothing_else() {
     let inside = changed.iter().filter(|&&i| near[i]).count();
     let outside = changed.len() - inside;
     let far_pixels = near.iter().filter(|&&v| !v).count();
+    eprintln!(
+        "{} box particles; changed pixels: {inside} near the box, {outside} of {far_pixels} far from it",
+        sel.len()
+    );
     // Something changed, and (nearly) all of it near the box: at most 0.5 % of the
     // far pixels (the renderer's k nearest neighbours can reach a little further).
     assert!(inside >= 20, "only {inside} changed pixels near the box");
@@ -134,6 +138,7 @@ fn moving_the_box_particles_moves_the_box_and_nothing_else() {
         .map(|(&o, &nw)| color_diff(&b, &a, nw, o))
         .sum();
     let stayed: f32 = new_px.iter().map(|&nw| color_diff(&b, &a, nw, nw)).sum();
+    eprintln!("box colour moved: {moved:.2} vs stayed {stayed:.2} (sum of mean |Δrgb| over box pixels)");
     assert!(
         moved < stayed,
         "edited box pixels differ from the original box by {moved}, from the old background by {stayed}"
