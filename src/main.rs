@@ -7,6 +7,7 @@ mod control_bench;
 mod dynamics_cmd;
 mod edit_cmd;
 mod episode_rollout;
+mod inspect_cmd;
 mod plan_bench;
 mod plan_cmd;
 mod plot;
@@ -170,6 +171,43 @@ enum Command {
         #[arg(long)]
         output: PathBuf,
     },
+    /// Dataset inspection: the model's loss on every snippet of a dataset (inputs
+    /// reconstructed + predicted steps, all cameras), a histogram with the
+    /// threshold median + k·MAD, the outliers ranked with their worst frame (camera,
+    /// step) and a thumbnail (truth | prediction). Writes inspect.json,
+    /// histogram.png, outliers/*.png into --output.
+    Inspect {
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+        /// A split of the manifest, or `all`.
+        #[arg(long, default_value = "all")]
+        split: String,
+        /// Predicted steps per snippet (after the 2 inputs).
+        #[arg(long, default_value_t = 2)]
+        predicted: usize,
+        /// Steps between snippet starts.
+        #[arg(long, default_value_t = 3)]
+        stride: usize,
+        /// Score only the first this many snippets (a sample).
+        #[arg(long)]
+        max_snippets: Option<usize>,
+        /// Outlier threshold: median + k·MAD (MAD scaled to σ for normal data).
+        #[arg(long, default_value_t = 3.0)]
+        k: f64,
+        /// Thumbnails of the top outliers.
+        #[arg(long, default_value_t = 8)]
+        thumbnails: usize,
+        #[arg(long)]
+        particles: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
     #[command(flatten)]
     Vision(cli_vision::VisionCommand),
 }
@@ -329,6 +367,33 @@ fn main() {
                 threads,
                 output: &output,
             })
+        }),
+        Command::Inspect {
+            weights,
+            dataset,
+            output,
+            split,
+            predicted,
+            stride,
+            max_snippets,
+            k,
+            thumbnails,
+            particles,
+            seed,
+            threads,
+        } => inspect_cmd::run(&inspect_cmd::InspectArgs {
+            weights: &weights,
+            dataset: &dataset,
+            output: &output,
+            split: &split,
+            predicted,
+            stride,
+            max_snippets,
+            k,
+            thumbnails,
+            particles,
+            seed,
+            threads,
         }),
         Command::Vision(v) => cli_vision::run(v),
     };

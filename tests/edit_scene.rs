@@ -138,7 +138,9 @@ fn moving_the_box_particles_moves_the_box_and_nothing_else() {
         .map(|(&o, &nw)| color_diff(&b, &a, nw, o))
         .sum();
     let stayed: f32 = new_px.iter().map(|&nw| color_diff(&b, &a, nw, nw)).sum();
-    eprintln!("box colour moved: {moved:.2} vs stayed {stayed:.2} (sum of mean |Δrgb| over box pixels)");
+    eprintln!(
+        "box colour moved: {moved:.2} vs stayed {stayed:.2} (sum of mean |Δrgb| over box pixels)"
+    );
     assert!(
         moved < stayed,
         "edited box pixels differ from the original box by {moved}, from the old background by {stayed}"
