@@ -2,14 +2,17 @@
 //! paper's appendix "Dataset inspection"). Every snippet (2 input steps + K predicted
 //! steps; windows of `2 + K` steps every `stride`) is encoded, rolled along its
 //! recorded skeletons and rendered from every camera; every frame (camera × step:
-//! the inputs reconstructed, then the predicted steps) gets the per-pixel MSE against
-//! the frame as the trainer scores it (`target_color`). Data the model cannot explain
+//! the inputs reconstructed, then the predicted steps) is compared with the frame as
+//! the trainer scores it (`target_color`): its mean MSE (the training loss) and its
+//! largest MSE over 16 × 16-pixel tiles, so that a fault covering a small part of an
+//! image is not averaged away. Data the model cannot explain
 //! — a miscalibrated camera, a wrong exposure, an object that appears from nowhere —
 //! scores far above the rest.
 //!
-//! Frames are compared per camera (a wrist camera's loss is naturally higher than a
-//! fixed overhead camera's): a frame's robust z-score is `(mse − median_c) / MAD_c`
-//! over all frames of its camera c. A snippet's **score is its worst frame's z**
+//! Frames are compared per camera and kind (a wrist camera's loss is naturally
+//! higher than a fixed overhead camera's, a prediction's than a reconstruction's): a
+//! frame's robust z-score is `(tile-max MSE − median) / MAD` over all frames of the
+//! same camera and kind. A snippet's **score is its worst frame's z**
 //! (one bad image must not be averaged away by the good ones); that frame (camera,
 //! step, input or predicted) is the reason column. Outlier threshold: `median + k ·
 //! MAD` over the snippet scores, MAD scaled by 1.4826 (the standard deviation for
@@ -54,6 +57,9 @@ struct Cell {
     step: usize,
     camera: usize,
     input: bool,
+    /// Mean over the frame (the training loss).
+    mean: f64,
+    /// Largest tile MSE ([`tile_max_mse`]): what the z-scores compare.
     mse: f64,
 }
 
@@ -74,6 +80,32 @@ fn mse(a: &[f32], b: &[f32]) -> f64 {
         .map(|(x, y)| ((x - y) as f64).powi(2))
         .sum::<f64>()
         / a.len().max(1) as f64
+}
+
+/// Side of the tiles of [`tile_max_mse`] (pixels).
+pub const TILE: usize = 16;
+
+/// The largest MSE over the frame's `TILE × TILE` tiles (RGB `[H·W·3]`): a fault that
+/// covers a small part of the image (an object from nowhere) is not averaged away by
+/// the rest of the frame.
+pub fn tile_max_mse(a: &[f32], b: &[f32], width: usize, height: usize) -> f64 {
+    let mut best = 0f64;
+    for ty in (0..height).step_by(TILE) {
+        for tx in (0..width).step_by(TILE) {
+            let (mut sum, mut count) = (0f64, 0usize);
+            for y in ty..(ty + TILE).min(height) {
+                for x in tx..(tx + TILE).min(width) {
+                    for k in 0..3 {
+                        let i = 3 * (y * width + x) + k;
+                        sum += ((a[i] - b[i]) as f64).powi(2);
+                        count += 1;
+                    }
+                }
+            }
+            best = best.max(sum / count.max(1) as f64);
+        }
+    }
+    best
 }
 
 /// Median and scaled MAD.
@@ -238,12 +270,14 @@ pub fn run(a: &InspectArgs) -> CliResult {
             |renderer: &mut Renderer, s: &State, t: usize, input: bool| -> CliResult<Vec<Cell>> {
                 let mut v = Vec::new();
                 for (c, fr) in frames(ep, t)?.iter().enumerate() {
-                    let img = render_view(renderer, &pool, &fr.camera, &s.x, &s.f)?;
+                    let img = render_view(renderer, &pool, &fr.camera, &s.x, &s.f)?.to_f32();
+                    let truth = target(fr, max_depth);
                     v.push(Cell {
                         step: t,
                         camera: c,
                         input,
-                        mse: mse(&img.to_f32(), &target(fr, max_depth)),
+                        mean: mse(&img, &truth),
+                        mse: tile_max_mse(&img, &truth, fr.camera.width, fr.camera.height),
                     });
                 }
                 Ok(v)
@@ -265,7 +299,7 @@ pub fn run(a: &InspectArgs) -> CliResult {
             cells.extend(score(&mut renderer, &next, t, false)?);
             states.push(next);
         }
-        let loss = cells.iter().map(|c| c.mse).sum::<f64>() / cells.len() as f64;
+        let loss = cells.iter().map(|c| c.mean).sum::<f64>() / cells.len() as f64;
         losses.push(SnippetLoss {
             episode: e,
             start,
@@ -277,23 +311,32 @@ pub fn run(a: &InspectArgs) -> CliResult {
     }
     eprintln!();
 
-    // Per camera: median and MAD of the frame losses; a snippet scores its worst z.
+    // Per camera and kind (reconstructed input / predicted: a prediction's loss is
+    // naturally higher): median and MAD of the frame losses; a snippet scores its
+    // worst frame's z.
     let cameras = losses
         .iter()
         .flat_map(|l| l.cells.iter().map(|c| c.camera + 1))
         .max()
         .unwrap_or(0);
-    let per_camera: Vec<(f64, f64)> = (0..cameras)
+    let per_camera: Vec<[(f64, f64); 2]> = (0..cameras)
         .map(|c| {
-            let v: Vec<f64> = losses
-                .iter()
-                .flat_map(|l| l.cells.iter().filter(|x| x.camera == c).map(|x| x.mse))
-                .collect();
-            median_mad(&v)
+            [true, false].map(|input| {
+                let v: Vec<f64> = losses
+                    .iter()
+                    .flat_map(|l| {
+                        l.cells
+                            .iter()
+                            .filter(|x| x.camera == c && x.input == input)
+                            .map(|x| x.mse)
+                    })
+                    .collect();
+                median_mad(&v)
+            })
         })
         .collect();
     let z = |c: &Cell| {
-        let (m, mad) = per_camera[c.camera];
+        let (m, mad) = per_camera[c.camera][usize::from(!c.input)];
         (c.mse - m) / mad.max(1e-12)
     };
     for l in &mut losses {
@@ -384,7 +427,8 @@ pub fn run(a: &InspectArgs) -> CliResult {
             "worst_camera": l.worst.camera,
             "worst_step": l.worst.step,
             "worst_kind": if l.worst.input { "input (reconstruction)" } else { "predicted" },
-            "worst_mse": l.worst.mse,
+            "worst_tile_mse": l.worst.mse,
+            "worst_frame_mse": l.worst.mean,
             "thumbnail": thumb_names[i],
         })
     };
@@ -395,8 +439,8 @@ pub fn run(a: &InspectArgs) -> CliResult {
         "snippet_steps": len,
         "stride": a.stride,
         "particles": n,
-        "score": "max over the snippet's frames (cameras x steps: 2 inputs reconstructed + predicted) of the frame MSE's robust z within its camera: (mse - median_c) / MAD_c",
-        "per_camera_median_mad": per_camera,
+        "score": "max over the snippet's frames (cameras x steps: 2 inputs reconstructed + predicted) of the frame's largest 16x16-tile MSE as a robust z within its camera and kind: (mse - median) / MAD",
+        "per_camera_median_mad_input_predicted": per_camera.iter().map(|p| json!({"input": p[0], "predicted": p[1]})).collect::<Vec<_>>(),
         "median": median,
         "mad_scaled": mad,
         "k": a.k,
@@ -446,6 +490,22 @@ pub fn run(a: &InspectArgs) -> CliResult {
 #[cfg(test)]
 mod tests {
     use super::median_mad;
+
+    #[test]
+    fn tile_max_finds_a_small_patch() {
+        let (w, h) = (64, 32);
+        let a = vec![0.5f32; w * h * 3];
+        let mut b = a.clone();
+        for y in 0..4 {
+            for x in 40..44 {
+                b[3 * (y * w + x)] = 1.5;
+            }
+        }
+        // 16 of 2048 pixels differ by 1 in one channel: 1/3 · 16/256 in their tile.
+        let t = super::tile_max_mse(&a, &b, w, h);
+        assert!((t - 16.0 / 256.0 / 3.0).abs() < 1e-9, "{t}");
+        assert!(super::mse(&a, &b) < t / 5.0);
+    }
 
     #[test]
     fn median_and_mad() {

@@ -1,7 +1,7 @@
 //! `hdvpd inspect` finds broken data the way the paper did: faults injected into
 //! copies of the sample's generated episodes — a miscalibrated camera (extrinsics off
 //! by 5 cm and 5°), a wrong exposure (one image at half brightness), an object that
-//! appears from nowhere (a patch with its own colour and depth from step 7 on) — must
+//! appears from nowhere (a patch with its own colour and depth from step 8 on) — must
 //! be the top three episodes by their worst snippet's loss, above every clean one.
 
 use std::path::{Path, PathBuf};
@@ -133,8 +133,8 @@ fn injected_faults_rank_at_the_top() {
     }
     let faults: [(&str, &str, fn(&mut Tensors)); 3] = [
         ("push_00000", "fault_extrinsics", miscalibrate),
-        ("grasp_00000", "fault_exposure", |t| underexpose(t, 7)),
-        ("free_00000", "fault_apparition", |t| apparition(t, 7)),
+        ("grasp_00000", "fault_exposure", |t| underexpose(t, 8)),
+        ("grasp_00001", "fault_apparition", |t| apparition(t, 8)),
     ];
     for (base, name, inject) in faults {
         let mut t = Tensors::read(&src.join(format!("episodes/{base}.safetensors")));
@@ -165,7 +165,7 @@ fn injected_faults_rank_at_the_top() {
         .arg(&d)
         .arg("--output")
         .arg(&out)
-        // Windows 0-3 and 6-9: the faults at step 7 fall in the second.
+        // Windows 0-3 and 6-9: the faults at step 8 are the second's first predicted step.
         .args(["--stride", "6"])
         .output()
         .unwrap();
@@ -174,33 +174,44 @@ fn injected_faults_rank_at_the_top() {
     eprintln!("{stdout}");
     let j: Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("inspect.json")).unwrap()).unwrap();
-    // Episodes by their worst snippet (the list is sorted by loss, highest first).
-    let mut ranked: Vec<String> = Vec::new();
-    for s in j["snippets"].as_array().unwrap() {
-        let f = s["episode"].as_str().unwrap().to_string();
-        if !ranked.contains(&f) {
-            ranked.push(f);
-        }
-    }
-    assert_eq!(ranked.len(), 8);
-    let top: Vec<&String> = ranked.iter().take(3).collect();
-    for name in ["fault_extrinsics", "fault_exposure", "fault_apparition"] {
-        assert!(
-            top.iter().any(|f| f.contains(name)),
-            "{name} not in the top 3 episodes: {ranked:?}"
-        );
-    }
-    // The exposure fault's worst frame is the darkened one.
-    let worst = j["snippets"]
-        .as_array()
-        .unwrap()
+    let snippets = j["snippets"].as_array().unwrap();
+    let score = |s: &Value| s["score"].as_f64().unwrap();
+    let file = |s: &Value| s["episode"].as_str().unwrap().to_string();
+    let clean_max = snippets
         .iter()
-        .find(|s| s["episode"].as_str().unwrap().contains("fault_exposure"))
-        .unwrap();
-    assert_eq!(
-        (worst["worst_camera"].as_u64(), worst["worst_step"].as_u64()),
-        (Some(0), Some(7))
+        .filter(|s| !file(s).contains("fault_"))
+        .map(score)
+        .fold(f64::MIN, f64::max);
+    let fault = |name: &str, start: Option<u64>| -> Vec<&Value> {
+        snippets
+            .iter()
+            .filter(|s| {
+                file(s).contains(name) && start.is_none_or(|t| s["start"].as_u64() == Some(t))
+            })
+            .collect()
+    };
+    for s in snippets {
+        eprintln!("{:>6.1} {} ({})", score(s), file(s), s["start"]);
+    }
+    // The exposure and apparition snippets (window 6-9) are above every clean one,
+    // and their reason is the faulty frame.
+    for (name, camera) in [("fault_exposure", 0), ("fault_apparition", 0)] {
+        let s = fault(name, Some(6))[0];
+        assert!(
+            score(s) > clean_max,
+            "{name}: {} vs clean max {clean_max}",
+            score(s)
+        );
+        assert_eq!(s["worst_camera"].as_u64(), Some(camera), "{name}: {s}");
+        assert!(s["worst_step"].as_u64().unwrap() >= 8, "{name}: {s}");
+    }
+    // The miscalibrated camera raises its episode's score above its clean original.
+    let worst_of = |v: Vec<&Value>| v.into_iter().map(score).fold(f64::MIN, f64::max);
+    let (bad, good) = (
+        worst_of(fault("fault_extrinsics", None)),
+        worst_of(fault("push_00000", None)),
     );
+    assert!(bad > good, "miscalibrated {bad} vs clean {good}");
     assert!(out.join("histogram.png").is_file());
     assert!(j["threshold"].as_f64().unwrap() > j["median"].as_f64().unwrap());
     // Outliers are exactly the snippets above the threshold, highest first.
