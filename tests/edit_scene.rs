@@ -43,7 +43,7 @@ fn render(
 fn pixel(cam: &Camera, p: [f32; 3]) -> Option<(usize, usize)> {
     let ([u, v], z) = cam.project(p);
     (z > 0.0 && u >= 0.0 && v >= 0.0 && (u as usize) < cam.width && (v as usize) < cam.height)
-        .then(|| (u as usize, v as usize))
+        .then_some((u as usize, v as usize))
 }
 
 fn color_diff(a: &[f32], b: &[f32], i: usize, j: usize) -> f32 {

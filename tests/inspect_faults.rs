@@ -124,6 +124,9 @@ fn apparition(t: &mut Tensors, from: usize) {
     }
 }
 
+/// (copy of, name of the faulty copy, what breaks it)
+type Fault = (&'static str, &'static str, fn(&mut Tensors));
+
 /// Builds the faulty copy of the sample, runs `hdvpd inspect` and returns its JSON.
 fn inspect_with_faults(tag: &str) -> Value {
     let src = root().join("data/sample");
@@ -137,7 +140,7 @@ fn inspect_with_faults(tag: &str) -> Value {
         let f = e["file"].as_str().unwrap();
         std::fs::copy(src.join(f), d.join(f)).unwrap();
     }
-    let faults: [(&str, &str, fn(&mut Tensors)); 3] = [
+    let faults: [Fault; 3] = [
         ("push_00000", "fault_extrinsics", miscalibrate),
         ("grasp_00000", "fault_exposure", |t| underexpose(t, 8)),
         ("grasp_00001", "fault_apparition", |t| apparition(t, 8)),
