@@ -10,6 +10,9 @@
  * process: the library's workers included) and the library's heap allocations.
  * The last line printed is one JSON object.
  *
+ * Defaults: the shipped trained weights, 2048 particles (the model's own count), two
+ * 120×160 cameras (the size it was trained on), 2 threads, f32.
+ *
  * Frames: synthetic RGB-D views of a table-top scene (hdvpd_synthetic_view), copied
  * into the input buffers each period as a camera driver would; skeletons: synthetic,
  * new each period.
@@ -169,8 +172,8 @@ int main(int argc, char **argv) {
         .warmup = 3,
         .period_ms = 500.0,
         .particles = 0,
-        .height = 240,
-        .width = 320,
+        .height = 120, /* the shipped model's cameras (data/sample episodes) */
+        .width = 160,
         .threads = 2,
         .precision = HDVPD_PRECISION_F32,
         .co_runner = 0,
@@ -245,13 +248,14 @@ int main(int argc, char **argv) {
 
     struct rusage ru0, ru1;
     uint64_t a0 = 0, a1 = 0;
-    int misses = 0, allocs_known = 1;
+    int misses = 0, skipped = 0, allocs_known = 1;
     double release = now_ms() + o.period_ms;
     for (int i = 0; i < total; i++) {
         if (i == o.warmup) {
             getrusage(RUSAGE_SELF, &ru0);
             allocs_known = hdvpd_allocation_count(&a0) == HDVPD_STATUS_OK;
             misses = 0;
+            skipped = 0;
         }
         struct timespec t = to_timespec(release);
         while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &t, NULL) == EINTR) {
@@ -282,10 +286,13 @@ int main(int argc, char **argv) {
         lat[i] = t2 - release;
         enc_ms[i] = t1 - t0;
         step_ms[i] = t2 - t1;
-        /* Late: count every period missed and release at the next one still ahead. */
+        /* A miss: the work ended after this period's deadline (release + period).
+           The next release is the next period boundary still ahead (missed ones are
+           skipped, not queued). */
         release += o.period_ms;
+        if (t2 > release) misses++;
         while (t2 > release) {
-            misses++;
+            skipped++;
             release += o.period_ms;
         }
     }
@@ -318,8 +325,8 @@ int main(int argc, char **argv) {
         for (int k = 0; k < bins[b] * 50 / m; k++) putchar('#');
         putchar('\n');
     }
-    printf("  p50 %.1f  p99 %.1f  max %.1f  (encode p50 %.1f, step p50 %.1f); %d deadline misses\n", p50,
-           p99, max, percentile(e, m, 0.5), percentile(s, m, 0.5), misses);
+    printf("  p50 %.1f  p99 %.1f  max %.1f  (encode p50 %.1f, step p50 %.1f); %d deadline misses (%d periods skipped)\n",
+           p50, p99, max, percentile(e, m, 0.5), percentile(s, m, 0.5), misses, skipped);
     long minor = ru1.ru_minflt - ru0.ru_minflt, major = ru1.ru_majflt - ru0.ru_majflt;
     char allocs[32];
     if (allocs_known)
@@ -329,11 +336,12 @@ int main(int argc, char **argv) {
     printf("{\"iterations\": %d, \"period_ms\": %g, \"particles\": %zu, \"cameras\": %d, \"height\": %zu, "
            "\"width\": %zu, \"threads\": %zu, \"precision\": \"%s\", \"p50_ms\": %.2f, \"p99_ms\": %.2f, "
            "\"max_ms\": %.2f, \"encode_p50_ms\": %.2f, \"step_p50_ms\": %.2f, \"deadline_misses\": %d, "
+           "\"skipped_periods\": %d, "
            "\"allocs_per_iteration\": %s, \"minor_faults_per_iteration\": %g, "
            "\"major_faults_per_iteration\": %g, \"co_runner_threads\": %d, \"mlock\": %s}\n",
            m, o.period_ms, n, CAMERAS, o.height, o.width, o.threads,
            o.precision == HDVPD_PRECISION_BF16 ? "bf16" : "f32", p50, p99, max, percentile(e, m, 0.5),
-           percentile(s, m, 0.5), misses, allocs, (double)minor / m, (double)major / m, o.co_runner,
+           percentile(s, m, 0.5), misses, skipped, allocs, (double)minor / m, (double)major / m, o.co_runner,
            locked ? "true" : "false");
 
     hdvpd_encoder_free(enc);

@@ -1,0 +1,84 @@
+//! Steady state through the C ABI: after warm-up, encode + step + render make no heap
+//! allocation (the library's own counter) and take no page fault (Linux,
+//! /proc/self/stat). One test in this binary, so no other test thread allocates or
+//! faults meanwhile.
+
+mod common;
+
+use std::ptr;
+
+use common::*;
+use hdvpd_capi::*;
+
+/// (minor, major) page faults of this process so far.
+#[cfg(target_os = "linux")]
+fn faults() -> (u64, u64) {
+    let stat = std::fs::read_to_string("/proc/self/stat").expect("/proc/self/stat");
+    // Fields after the parenthesized command name: state is field 3, minflt 10, majflt 12.
+    let rest = &stat[stat.rfind(')').expect("comm") + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    (f[7].parse().unwrap(), f[9].parse().unwrap())
+}
+
+#[cfg(not(target_os = "linux"))]
+fn faults() -> (u64, u64) {
+    (0, 0)
+}
+
+fn allocations() -> u64 {
+    let mut a = 0;
+    // SAFETY: a writable out-parameter.
+    ok(unsafe { hdvpd_allocation_count(&mut a) });
+    a
+}
+
+#[test]
+fn encode_step_render_allocate_nothing_and_fault_nothing_after_warm_up() {
+    const H: usize = 120;
+    const W: usize = 160;
+    let w = load_weights();
+    let i = info(w);
+    let (n, f) = (i.particles, i.feature_dim);
+    let (mut enc, mut rt, mut ren) = (ptr::null_mut(), ptr::null_mut(), ptr::null_mut());
+    let views = [View::new(0, H, W), View::new(1, H, W)];
+    let obs = [views[0].observation(), views[1].observation()];
+    let mut states = [State::zeros(n, f), State::zeros(n, f), State::zeros(n, f)];
+    let skel = skeletons(3, 3);
+    let mut rgb = vec![0f32; H * W * 3];
+    let mut depth = vec![0f32; H * W];
+    // SAFETY: a live weights handle and writable out-parameters.
+    unsafe {
+        ok(hdvpd_encoder_create(w, H, W, 2, n, 2, 0, &mut enc));
+        ok(hdvpd_runtime_create(w, n, 2, 0, &mut rt));
+        ok(hdvpd_renderer_create(w, n, 2, &mut ren));
+        ok(hdvpd_encode(enc, obs.as_ptr(), 2, 1, states[0].output()));
+    }
+    // SAFETY: live handles; every buffer valid for its length.
+    let mut iteration = |k: u64| unsafe {
+        let [a, b, c] = &mut states;
+        ok(hdvpd_encode(enc, obs.as_ptr(), 2, k, b.output()));
+        ok(hdvpd_runtime_step(rt, a.input(), b.input(), skel.as_ptr(), skel.len(), k, c.output()));
+        ok(hdvpd_render(ren, &views[0].camera, c.input(), rgb.as_mut_ptr(), rgb.len(), depth.as_mut_ptr(), depth.len()));
+        std::mem::swap(a, b);
+    };
+    for k in 0..2 {
+        iteration(k);
+    }
+    let f0 = faults();
+    let a0 = allocations();
+    const STEPS: u64 = 5;
+    for k in 0..STEPS {
+        iteration(10 + k);
+    }
+    let a1 = allocations();
+    let f1 = faults();
+    assert_eq!(a1 - a0, 0, "allocations in {STEPS} steady-state iterations");
+    assert_eq!((f1.0 - f0.0, f1.1 - f0.1), (0, 0), "(minor, major) page faults in {STEPS} iterations");
+    // SAFETY: live handles, not used afterwards.
+    unsafe {
+        hdvpd_encoder_free(enc);
+        hdvpd_runtime_free(rt);
+        hdvpd_renderer_free(ren);
+        hdvpd_weights_free(w);
+    }
+}
