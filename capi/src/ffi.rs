@@ -62,9 +62,9 @@ impl CapiError {
         use HdvpdStatus as S;
         match self {
             CapiError::Null(_) => S::NullPointer,
-            CapiError::NotMultiple { .. } | CapiError::Length { .. } | CapiError::TooLong { .. } => {
-                S::Length
-            }
+            CapiError::NotMultiple { .. }
+            | CapiError::Length { .. }
+            | CapiError::TooLong { .. } => S::Length,
             CapiError::Misaligned(_) | CapiError::Overlap { .. } | CapiError::Invalid(_) => {
                 S::InvalidArgument
             }
@@ -93,7 +93,11 @@ thread_local! {
 fn set_last_error(message: String) {
     // An interior NUL would cut the C string short; no message of ours has one, but
     // a file name might.
-    let bytes: Vec<u8> = message.into_bytes().into_iter().filter(|&b| b != 0).collect();
+    let bytes: Vec<u8> = message
+        .into_bytes()
+        .into_iter()
+        .filter(|&b| b != 0)
+        .collect();
     let c = CString::new(bytes).unwrap_or_default();
     LAST_ERROR.with(|e| *e.borrow_mut() = Some(c));
 }
@@ -191,7 +195,11 @@ fn check_pointer<T>(ptr: *const T, len: usize, what: &'static str) -> CapiResult
 /// # Safety
 /// Where `len > 0`: `ptr` points to `len` initialized `T`s that nothing writes while
 /// the returned slice lives.
-pub(crate) unsafe fn input<'a, T>(ptr: *const T, len: usize, what: &'static str) -> CapiResult<&'a [T]> {
+pub(crate) unsafe fn input<'a, T>(
+    ptr: *const T,
+    len: usize,
+    what: &'static str,
+) -> CapiResult<&'a [T]> {
     if !check_pointer(ptr, len, what)? {
         return Ok(&[]);
     }
@@ -205,7 +213,11 @@ pub(crate) unsafe fn input<'a, T>(ptr: *const T, len: usize, what: &'static str)
 /// # Safety
 /// Where `len > 0`: `ptr` points to `len` `T`s that nothing else reads or writes
 /// while the returned slice lives ([`check_disjoint`] checks the other arguments).
-pub(crate) unsafe fn output<'a, T>(ptr: *mut T, len: usize, what: &'static str) -> CapiResult<&'a mut [T]> {
+pub(crate) unsafe fn output<'a, T>(
+    ptr: *mut T,
+    len: usize,
+    what: &'static str,
+) -> CapiResult<&'a mut [T]> {
     if !check_pointer(ptr, len, what)? {
         return Ok(&mut []);
     }
@@ -217,9 +229,17 @@ pub(crate) unsafe fn output<'a, T>(ptr: *mut T, len: usize, what: &'static str) 
 ///
 /// # Safety
 /// As [`input`] for `len` floats.
-pub(crate) unsafe fn points<'a>(ptr: *const f32, len: usize, what: &'static str) -> CapiResult<&'a [[f32; 3]]> {
-    if len % 3 != 0 {
-        return Err(CapiError::NotMultiple { what, multiple: 3, found: len });
+pub(crate) unsafe fn points<'a>(
+    ptr: *const f32,
+    len: usize,
+    what: &'static str,
+) -> CapiResult<&'a [[f32; 3]]> {
+    if !len.is_multiple_of(3) {
+        return Err(CapiError::NotMultiple {
+            what,
+            multiple: 3,
+            found: len,
+        });
     }
     // SAFETY: [f32; 3] has f32's alignment and no padding, so `len` floats are
     // `len / 3` points (the caller's contract covers the floats).
@@ -230,9 +250,17 @@ pub(crate) unsafe fn points<'a>(ptr: *const f32, len: usize, what: &'static str)
 ///
 /// # Safety
 /// As [`output`] for `len` floats.
-pub(crate) unsafe fn points_mut<'a>(ptr: *mut f32, len: usize, what: &'static str) -> CapiResult<&'a mut [[f32; 3]]> {
-    if len % 3 != 0 {
-        return Err(CapiError::NotMultiple { what, multiple: 3, found: len });
+pub(crate) unsafe fn points_mut<'a>(
+    ptr: *mut f32,
+    len: usize,
+    what: &'static str,
+) -> CapiResult<&'a mut [[f32; 3]]> {
+    if !len.is_multiple_of(3) {
+        return Err(CapiError::NotMultiple {
+            what,
+            multiple: 3,
+            found: len,
+        });
     }
     // SAFETY: as in `points`.
     unsafe { output(ptr.cast::<[f32; 3]>(), len / 3, what) }
@@ -262,7 +290,11 @@ impl Span {
 pub(crate) fn check_disjoint(outputs: &[Span], inputs: &[Span]) -> CapiResult {
     for (i, o) in outputs.iter().enumerate() {
         for other in outputs[i + 1..].iter().chain(inputs) {
-            if o.start < o.end && other.start < other.end && o.start < other.end && other.start < o.end {
+            if o.start < o.end
+                && other.start < other.end
+                && o.start < other.end
+                && other.start < o.end
+            {
                 return Err(CapiError::Overlap {
                     out: o.name,
                     other: other.name,

@@ -14,7 +14,9 @@ use std::path::Path;
 
 use hdvpd_runtime::config::{SKELETON_POINTS, SKELETON_STEPS};
 use hdvpd_runtime::dynamics::{AnchorChoice, Skeleton, StepInput};
-use hdvpd_runtime::encode::{rig_camera, render_view, Camera, Depth, Encoder, Intrinsics, Observation};
+use hdvpd_runtime::encode::{
+    render_view, rig_camera, Camera, Depth, Encoder, Intrinsics, Observation,
+};
 use hdvpd_runtime::error::InputError;
 use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::limits::{check_image_size, MAX_CAMERAS};
@@ -28,8 +30,8 @@ mod alloc;
 mod ffi;
 
 use ffi::{
-    check_disjoint, guard, guard_handle, input, output, points, points_mut, CapiError,
-    CapiResult, Poisonable, Span,
+    check_disjoint, guard, guard_handle, input, output, points, points_mut, CapiError, CapiResult,
+    Poisonable, Span,
 };
 
 /// Version of this ABI: bumped on every incompatible change of a signature, struct
@@ -219,7 +221,8 @@ impl HdvpdCamera {
                 cx: self.cx,
                 cy: self.cy,
             },
-            camera_to_world: [0, 1, 2, 3].map(|r| [m[4 * r], m[4 * r + 1], m[4 * r + 2], m[4 * r + 3]]),
+            camera_to_world: [0, 1, 2, 3]
+                .map(|r| [m[4 * r], m[4 * r + 1], m[4 * r + 2], m[4 * r + 3]]),
         }
     }
 
@@ -244,7 +247,9 @@ impl HdvpdCamera {
         self.width
             .checked_mul(self.height)
             .filter(|p| p.checked_mul(3).is_some())
-            .ok_or_else(|| CapiError::Invalid(format!("camera {}×{} overflows", self.height, self.width)))
+            .ok_or_else(|| {
+                CapiError::Invalid(format!("camera {}×{} overflows", self.height, self.width))
+            })
     }
 }
 
@@ -353,7 +358,10 @@ pub unsafe extern "C" fn hdvpd_allocation_count(out: *mut u64) -> HdvpdStatus {
 /// # Safety
 /// `path` is NULL or NUL-terminated; `out` is NULL or writable.
 #[no_mangle]
-pub unsafe extern "C" fn hdvpd_weights_load(path: *const c_char, out: *mut *mut HdvpdWeights) -> HdvpdStatus {
+pub unsafe extern "C" fn hdvpd_weights_load(
+    path: *const c_char,
+    out: *mut *mut HdvpdWeights,
+) -> HdvpdStatus {
     guard(|| {
         if path.is_null() {
             return Err(CapiError::Null("path"));
@@ -373,7 +381,10 @@ pub unsafe extern "C" fn hdvpd_weights_load(path: *const c_char, out: *mut *mut 
 /// # Safety
 /// `weights` is NULL or live; `out` is NULL or writable.
 #[no_mangle]
-pub unsafe extern "C" fn hdvpd_weights_info(weights: *const HdvpdWeights, out: *mut HdvpdModelInfo) -> HdvpdStatus {
+pub unsafe extern "C" fn hdvpd_weights_info(
+    weights: *const HdvpdWeights,
+    out: *mut HdvpdModelInfo,
+) -> HdvpdStatus {
     guard(|| {
         // SAFETY: NULL or live (the caller's contract).
         let w = unsafe { weights_ref(weights) }?;
@@ -452,7 +463,7 @@ pub unsafe extern "C" fn hdvpd_runtime_free(runtime: *mut HdvpdRuntime) {
 /// # Safety
 /// As `ffi::input` for `len` floats.
 unsafe fn skeletons<'a>(ptr: *const f32, len: usize) -> CapiResult<&'a [Skeleton]> {
-    if len % SKELETON_FLOATS != 0 {
+    if !len.is_multiple_of(SKELETON_FLOATS) {
         return Err(CapiError::NotMultiple {
             what: "skeletons",
             multiple: SKELETON_FLOATS,
@@ -465,7 +476,12 @@ unsafe fn skeletons<'a>(ptr: *const f32, len: usize) -> CapiResult<&'a [Skeleton
 }
 
 /// The read-only spans of two states and the skeletons, for overlap checks.
-fn in_spans(prev: &HdvpdStateIn, last: &HdvpdStateIn, skel: *const f32, skel_len: usize) -> [Span; 5] {
+fn in_spans(
+    prev: &HdvpdStateIn,
+    last: &HdvpdStateIn,
+    skel: *const f32,
+    skel_len: usize,
+) -> [Span; 5] {
     [
         Span::of("prev.x", prev.x, prev.x_len),
         Span::of("prev.f", prev.f, prev.f_len),
@@ -498,7 +514,10 @@ pub unsafe extern "C" fn hdvpd_runtime_step(
 ) -> HdvpdStatus {
     let body = |h: &mut HdvpdRuntime| -> CapiResult {
         check_disjoint(
-            &[Span::of("next.x", next.x, next.x_len), Span::of("next.f", next.f, next.f_len)],
+            &[
+                Span::of("next.x", next.x, next.x_len),
+                Span::of("next.f", next.f, next.f_len),
+            ],
             &in_spans(&prev, &last, skeletons, skeletons_len),
         )?;
         // SAFETY: each pointer is valid for its length (the caller's contract); the
@@ -554,7 +573,10 @@ pub unsafe extern "C" fn hdvpd_runtime_rollout(
 ) -> HdvpdStatus {
     let body = |h: &mut HdvpdRuntime| -> CapiResult {
         check_disjoint(
-            &[Span::of("out.x", out.x, out.x_len), Span::of("out.f", out.f, out.f_len)],
+            &[
+                Span::of("out.x", out.x, out.x_len),
+                Span::of("out.f", out.f, out.f_len),
+            ],
             &in_spans(&prev, &last, skeletons, skeletons_len),
         )?;
         // SAFETY: as in `hdvpd_runtime_step`.
@@ -602,8 +624,14 @@ pub unsafe extern "C" fn hdvpd_encoder_create(
         let p = self::precision(precision)?;
         let enc = (|| {
             let pool = ThreadPool::try_new(threads).map_err(hdvpd_runtime::Error::from)?;
-            let mut encoder =
-                Encoder::try_new(w, max_height, max_width, max_cameras, max_particles, pool.threads())?;
+            let mut encoder = Encoder::try_new(
+                w,
+                max_height,
+                max_width,
+                max_cameras,
+                max_particles,
+                pool.threads(),
+            )?;
             encoder.set_matmul_precision(p)?;
             Ok(HdvpdEncoder {
                 encoder,
@@ -634,8 +662,12 @@ unsafe fn observation<'a>(o: &HdvpdObservation) -> CapiResult<Observation<'a>> {
     // SAFETY (the unsafe blocks below): each pointer is valid for its length (the
     // caller's contract).
     let depth = match (o.depth_m.is_null(), o.depth_mm.is_null()) {
-        (false, true) => Depth::Meters(unsafe { input(o.depth_m, o.depth_len, "observation depth_m") }?),
-        (true, false) => Depth::Millimeters(unsafe { input(o.depth_mm, o.depth_len, "observation depth_mm") }?),
+        (false, true) => {
+            Depth::Meters(unsafe { input(o.depth_m, o.depth_len, "observation depth_m") }?)
+        }
+        (true, false) => {
+            Depth::Millimeters(unsafe { input(o.depth_mm, o.depth_len, "observation depth_mm") }?)
+        }
         (true, true) if o.depth_len == 0 => Depth::Meters(&[]),
         (true, true) => return Err(CapiError::Null("observation depth_m and depth_mm")),
         (false, false) => {
@@ -679,7 +711,10 @@ pub unsafe extern "C" fn hdvpd_encode(
             }
             .into());
         }
-        let outs = [Span::of("out.x", out.x, out.x_len), Span::of("out.f", out.f, out.f_len)];
+        let outs = [
+            Span::of("out.x", out.x, out.x_len),
+            Span::of("out.f", out.f, out.f_len),
+        ];
         for o in obs {
             let ins = [
                 Span::of("observation rgb", o.rgb, o.rgb_len),
@@ -772,8 +807,14 @@ pub unsafe extern "C" fn hdvpd_render(
         let cam = unsafe { camera.as_ref() }.ok_or(CapiError::Null("camera"))?;
         cam.pixels()?;
         check_disjoint(
-            &[Span::of("rgb", rgb, rgb_len), Span::of("depth", depth, depth_len)],
-            &[Span::of("state.x", state.x, state.x_len), Span::of("state.f", state.f, state.f_len)],
+            &[
+                Span::of("rgb", rgb, rgb_len),
+                Span::of("depth", depth, depth_len),
+            ],
+            &[
+                Span::of("state.x", state.x, state.x_len),
+                Span::of("state.f", state.f, state.f_len),
+            ],
         )?;
         // SAFETY: every buffer is valid for its length (the caller's contract); the
         // outputs overlap nothing (checked above).
@@ -785,7 +826,8 @@ pub unsafe extern "C" fn hdvpd_render(
                 output(depth, depth_len, "depth")?,
             )
         };
-        h.renderer.render(&h.pool, &cam.camera(), x, f, rgb, depth)?;
+        h.renderer
+            .render(&h.pool, &cam.camera(), x, f, rgb, depth)?;
         Ok(())
     };
     // SAFETY: `renderer` is NULL or live and unshared (the caller's contract).
@@ -822,14 +864,32 @@ pub unsafe extern "C" fn hdvpd_synthetic_view(
         if camera.is_null() {
             return Err(CapiError::Null("camera"));
         }
-        for (what, expected, found) in [("rgb", height * width * 3, rgb_len), ("depth_m", height * width, depth_len)] {
+        for (what, expected, found) in [
+            ("rgb", height * width * 3, rgb_len),
+            ("depth_m", height * width, depth_len),
+        ] {
             if expected != found {
-                return Err(CapiError::Length { what, expected, found });
+                return Err(CapiError::Length {
+                    what,
+                    expected,
+                    found,
+                });
             }
         }
-        check_disjoint(&[Span::of("rgb", rgb, rgb_len), Span::of("depth_m", depth_m, depth_len)], &[])?;
+        check_disjoint(
+            &[
+                Span::of("rgb", rgb, rgb_len),
+                Span::of("depth_m", depth_m, depth_len),
+            ],
+            &[],
+        )?;
         // SAFETY: valid for their lengths (the caller's contract), disjoint (checked).
-        let (rgb, depth) = unsafe { (output(rgb, rgb_len, "rgb")?, output(depth_m, depth_len, "depth_m")?) };
+        let (rgb, depth) = unsafe {
+            (
+                output(rgb, rgb_len, "rgb")?,
+                output(depth_m, depth_len, "depth_m")?,
+            )
+        };
         let view = render_view(&rig_camera(index, height, width));
         rgb.copy_from_slice(&view.rgb);
         depth.copy_from_slice(&view.depth);
@@ -846,9 +906,13 @@ pub unsafe extern "C" fn hdvpd_synthetic_view(
 /// # Safety
 /// `out` is valid for `len` floats.
 #[no_mangle]
-pub unsafe extern "C" fn hdvpd_synthetic_skeletons(seed: u64, out: *mut f32, len: usize) -> HdvpdStatus {
+pub unsafe extern "C" fn hdvpd_synthetic_skeletons(
+    seed: u64,
+    out: *mut f32,
+    len: usize,
+) -> HdvpdStatus {
     guard(|| {
-        if len % SKELETON_FLOATS != 0 {
+        if !len.is_multiple_of(SKELETON_FLOATS) {
             return Err(CapiError::NotMultiple {
                 what: "skeletons",
                 multiple: SKELETON_FLOATS,
@@ -859,7 +923,11 @@ pub unsafe extern "C" fn hdvpd_synthetic_skeletons(seed: u64, out: *mut f32, len
         let pts = unsafe { points_mut(out, len, "skeletons") }?;
         let mut rng = SplitMix64::new(seed);
         for p in pts {
-            *p = [rng.next_f64() as f32, rng.next_f64() as f32, 0.3 * rng.next_f64() as f32];
+            *p = [
+                rng.next_f64() as f32,
+                rng.next_f64() as f32,
+                0.3 * rng.next_f64() as f32,
+            ];
         }
         Ok(())
     })

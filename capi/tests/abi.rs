@@ -11,7 +11,7 @@ use std::ptr;
 use common::*;
 use hdvpd_capi::*;
 use hdvpd_runtime::dynamics::{AnchorChoice, Skeleton, StepInput};
-use hdvpd_runtime::encode::{rig_camera, render_view, Encoder};
+use hdvpd_runtime::encode::{render_view, rig_camera, Encoder};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::{Renderer, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::{Runtime, Weights};
@@ -30,7 +30,18 @@ fn runtime(w: *const HdvpdWeights, capacity: usize) -> *mut HdvpdRuntime {
 fn encoder(w: *const HdvpdWeights, particles: usize) -> *mut HdvpdEncoder {
     let mut e = ptr::null_mut();
     // SAFETY: as above.
-    ok(unsafe { hdvpd_encoder_create(w, H, W, 2, particles, THREADS, HdvpdPrecision::F32 as i32, &mut e) });
+    ok(unsafe {
+        hdvpd_encoder_create(
+            w,
+            H,
+            W,
+            2,
+            particles,
+            THREADS,
+            HdvpdPrecision::F32 as i32,
+            &mut e,
+        )
+    });
     e
 }
 
@@ -63,68 +74,164 @@ fn null_handles_and_pointers_are_errors() {
     // SAFETY (whole test): every non-NULL pointer is valid for its length.
     unsafe {
         let mut wp = ptr::null_mut();
-        fails(hdvpd_weights_load(ptr::null(), &mut wp), HdvpdStatus::NullPointer, "path");
+        fails(
+            hdvpd_weights_load(ptr::null(), &mut wp),
+            HdvpdStatus::NullPointer,
+            "path",
+        );
         let path = CString::new(weights_path().to_str().unwrap()).unwrap();
-        fails(hdvpd_weights_load(path.as_ptr(), ptr::null_mut()), HdvpdStatus::NullPointer, "out");
+        fails(
+            hdvpd_weights_load(path.as_ptr(), ptr::null_mut()),
+            HdvpdStatus::NullPointer,
+            "out",
+        );
         fails(
             hdvpd_weights_info(ptr::null(), &mut HdvpdModelInfo::default()),
             HdvpdStatus::NullPointer,
             "weights",
         );
-        fails(hdvpd_weights_info(w, ptr::null_mut()), HdvpdStatus::NullPointer, "out");
+        fails(
+            hdvpd_weights_info(w, ptr::null_mut()),
+            HdvpdStatus::NullPointer,
+            "out",
+        );
         let mut rt = ptr::null_mut();
-        fails(hdvpd_runtime_create(ptr::null(), n, 1, 0, &mut rt), HdvpdStatus::NullPointer, "weights");
+        fails(
+            hdvpd_runtime_create(ptr::null(), n, 1, 0, &mut rt),
+            HdvpdStatus::NullPointer,
+            "weights",
+        );
         assert!(rt.is_null(), "a failed create leaves *out alone");
         let mut e = ptr::null_mut();
-        fails(hdvpd_encoder_create(ptr::null(), H, W, 2, n, 1, 0, &mut e), HdvpdStatus::NullPointer, "weights");
-        let mut r = ptr::null_mut();
-        fails(hdvpd_renderer_create(ptr::null(), n, 1, &mut r), HdvpdStatus::NullPointer, "weights");
         fails(
-            hdvpd_runtime_step(ptr::null_mut(), s.input(), s.input(), skel.as_ptr(), skel.len(), 0, out.output()),
+            hdvpd_encoder_create(ptr::null(), H, W, 2, n, 1, 0, &mut e),
+            HdvpdStatus::NullPointer,
+            "weights",
+        );
+        let mut r = ptr::null_mut();
+        fails(
+            hdvpd_renderer_create(ptr::null(), n, 1, &mut r),
+            HdvpdStatus::NullPointer,
+            "weights",
+        );
+        fails(
+            hdvpd_runtime_step(
+                ptr::null_mut(),
+                s.input(),
+                s.input(),
+                skel.as_ptr(),
+                skel.len(),
+                0,
+                out.output(),
+            ),
             HdvpdStatus::NullPointer,
             "runtime",
         );
         fails(
-            hdvpd_runtime_rollout(ptr::null_mut(), s.input(), s.input(), skel.as_ptr(), skel.len(), 0, out.output()),
+            hdvpd_runtime_rollout(
+                ptr::null_mut(),
+                s.input(),
+                s.input(),
+                skel.as_ptr(),
+                skel.len(),
+                0,
+                out.output(),
+            ),
             HdvpdStatus::NullPointer,
             "runtime",
         );
         let obs = [view.observation()];
-        fails(hdvpd_encode(ptr::null_mut(), obs.as_ptr(), 1, 0, out.output()), HdvpdStatus::NullPointer, "encoder");
         fails(
-            hdvpd_render(ptr::null_mut(), &view.camera, s.input(), rgb.as_mut_ptr(), rgb.len(), depth.as_mut_ptr(), depth.len()),
+            hdvpd_encode(ptr::null_mut(), obs.as_ptr(), 1, 0, out.output()),
+            HdvpdStatus::NullPointer,
+            "encoder",
+        );
+        fails(
+            hdvpd_render(
+                ptr::null_mut(),
+                &view.camera,
+                s.input(),
+                rgb.as_mut_ptr(),
+                rgb.len(),
+                depth.as_mut_ptr(),
+                depth.len(),
+            ),
             HdvpdStatus::NullPointer,
             "renderer",
         );
-        fails(hdvpd_allocation_count(ptr::null_mut()), HdvpdStatus::NullPointer, "out");
+        fails(
+            hdvpd_allocation_count(ptr::null_mut()),
+            HdvpdStatus::NullPointer,
+            "out",
+        );
 
         // NULL buffers with a nonzero length, on live handles.
         let rt = runtime(w, n);
         let mut bad = s.input();
         bad.f = ptr::null();
         fails(
-            hdvpd_runtime_step(rt, s.input(), bad, skel.as_ptr(), skel.len(), 0, out.output()),
+            hdvpd_runtime_step(
+                rt,
+                s.input(),
+                bad,
+                skel.as_ptr(),
+                skel.len(),
+                0,
+                out.output(),
+            ),
             HdvpdStatus::NullPointer,
             "last.f",
         );
         fails(
-            hdvpd_runtime_step(rt, s.input(), s.input(), ptr::null(), skel.len(), 0, out.output()),
+            hdvpd_runtime_step(
+                rt,
+                s.input(),
+                s.input(),
+                ptr::null(),
+                skel.len(),
+                0,
+                out.output(),
+            ),
             HdvpdStatus::NullPointer,
             "skeletons",
         );
         let enc = encoder(w, n);
-        fails(hdvpd_encode(enc, ptr::null(), 1, 0, out.output()), HdvpdStatus::NullPointer, "observations");
+        fails(
+            hdvpd_encode(enc, ptr::null(), 1, 0, out.output()),
+            HdvpdStatus::NullPointer,
+            "observations",
+        );
         let mut o = view.observation();
         o.depth_m = ptr::null();
-        fails(hdvpd_encode(enc, &o, 1, 0, out.output()), HdvpdStatus::NullPointer, "depth");
+        fails(
+            hdvpd_encode(enc, &o, 1, 0, out.output()),
+            HdvpdStatus::NullPointer,
+            "depth",
+        );
         let ren = renderer(w, n);
         fails(
-            hdvpd_render(ren, ptr::null(), s.input(), rgb.as_mut_ptr(), rgb.len(), depth.as_mut_ptr(), depth.len()),
+            hdvpd_render(
+                ren,
+                ptr::null(),
+                s.input(),
+                rgb.as_mut_ptr(),
+                rgb.len(),
+                depth.as_mut_ptr(),
+                depth.len(),
+            ),
             HdvpdStatus::NullPointer,
             "camera",
         );
         fails(
-            hdvpd_render(ren, &view.camera, s.input(), ptr::null_mut(), rgb.len(), depth.as_mut_ptr(), depth.len()),
+            hdvpd_render(
+                ren,
+                &view.camera,
+                s.input(),
+                ptr::null_mut(),
+                rgb.len(),
+                depth.as_mut_ptr(),
+                depth.len(),
+            ),
             HdvpdStatus::NullPointer,
             "rgb",
         );
@@ -160,14 +267,30 @@ fn wrong_lengths_and_bad_arguments_are_errors() {
         let mut short = s.input();
         short.x_len -= 1;
         fails(
-            hdvpd_runtime_step(rt, s.input(), short, skel.as_ptr(), skel.len(), 0, out.output()),
+            hdvpd_runtime_step(
+                rt,
+                s.input(),
+                short,
+                skel.as_ptr(),
+                skel.len(),
+                0,
+                out.output(),
+            ),
             HdvpdStatus::Length,
             "multiple of 3",
         );
         let mut short = s.input();
         short.f_len -= 1;
         fails(
-            hdvpd_runtime_step(rt, short, s.input(), skel.as_ptr(), skel.len(), 0, out.output()),
+            hdvpd_runtime_step(
+                rt,
+                short,
+                s.input(),
+                skel.as_ptr(),
+                skel.len(),
+                0,
+                out.output(),
+            ),
             HdvpdStatus::Length,
             "f_prev",
         );
@@ -179,12 +302,28 @@ fn wrong_lengths_and_bad_arguments_are_errors() {
             "f_next",
         );
         fails(
-            hdvpd_runtime_step(rt, s.input(), s.input(), skel.as_ptr(), skel.len() - 1, 0, out.output()),
+            hdvpd_runtime_step(
+                rt,
+                s.input(),
+                s.input(),
+                skel.as_ptr(),
+                skel.len() - 1,
+                0,
+                out.output(),
+            ),
             HdvpdStatus::Length,
             "skeletons",
         );
         fails(
-            hdvpd_runtime_step(rt, s.input(), s.input(), skel.as_ptr(), skel.len() / 3 * 2, 0, out.output()),
+            hdvpd_runtime_step(
+                rt,
+                s.input(),
+                s.input(),
+                skel.as_ptr(),
+                skel.len() / 3 * 2,
+                0,
+                out.output(),
+            ),
             HdvpdStatus::Length,
             "skeletons",
         );
@@ -200,7 +339,15 @@ fn wrong_lengths_and_bad_arguments_are_errors() {
         let big = State::zeros(n + 1, f);
         let mut big_out = State::zeros(n + 1, f);
         fails(
-            hdvpd_runtime_step(rt, big.input(), big.input(), skel.as_ptr(), skel.len(), 0, big_out.output()),
+            hdvpd_runtime_step(
+                rt,
+                big.input(),
+                big.input(),
+                skel.as_ptr(),
+                skel.len(),
+                0,
+                big_out.output(),
+            ),
             HdvpdStatus::Input,
             "capacity",
         );
@@ -212,33 +359,73 @@ fn wrong_lengths_and_bad_arguments_are_errors() {
             f_len: out.f.len(),
         };
         fails(
-            hdvpd_runtime_step(rt, s.input(), s.input(), skel.as_ptr(), skel.len(), 0, aliased),
+            hdvpd_runtime_step(
+                rt,
+                s.input(),
+                s.input(),
+                skel.as_ptr(),
+                skel.len(),
+                0,
+                aliased,
+            ),
             HdvpdStatus::InvalidArgument,
             "overlaps",
         );
         // Encode: a wrong RGB length, a wrong depth length, both depths set, 0 cameras.
         let mut o = view.observation();
         o.rgb_len -= 3;
-        fails(hdvpd_encode(enc, &o, 1, 0, out.output()), HdvpdStatus::Length, "RGB");
+        fails(
+            hdvpd_encode(enc, &o, 1, 0, out.output()),
+            HdvpdStatus::Length,
+            "RGB",
+        );
         let mut o = view.observation();
         o.depth_len -= 1;
-        fails(hdvpd_encode(enc, &o, 1, 0, out.output()), HdvpdStatus::Length, "depth");
+        fails(
+            hdvpd_encode(enc, &o, 1, 0, out.output()),
+            HdvpdStatus::Length,
+            "depth",
+        );
         let mm = vec![1000u16; H * W];
         let mut o = view.observation();
         o.depth_mm = mm.as_ptr();
-        fails(hdvpd_encode(enc, &o, 1, 0, out.output()), HdvpdStatus::InvalidArgument, "depth_mm");
+        fails(
+            hdvpd_encode(enc, &o, 1, 0, out.output()),
+            HdvpdStatus::InvalidArgument,
+            "depth_mm",
+        );
         let o = view.observation();
-        fails(hdvpd_encode(enc, &o, 0, 0, out.output()), HdvpdStatus::Input, "cameras");
+        fails(
+            hdvpd_encode(enc, &o, 0, 0, out.output()),
+            HdvpdStatus::Input,
+            "cameras",
+        );
         let mut o2 = out.output();
         o2.f_len -= 1;
-        fails(hdvpd_encode(enc, &o, 1, 0, o2), HdvpdStatus::Length, "features");
+        fails(
+            hdvpd_encode(enc, &o, 1, 0, o2),
+            HdvpdStatus::Length,
+            "features",
+        );
         // A non-rigid camera pose.
         let mut o = view.observation();
         o.camera.camera_to_world[0] = 2.0;
-        fails(hdvpd_encode(enc, &o, 1, 0, out.output()), HdvpdStatus::Input, "rigid");
+        fails(
+            hdvpd_encode(enc, &o, 1, 0, out.output()),
+            HdvpdStatus::Input,
+            "rigid",
+        );
         // Render: wrong output lengths, an overflowing camera size.
         fails(
-            hdvpd_render(ren, &view.camera, s.input(), rgb.as_mut_ptr(), rgb.len() - 1, depth.as_mut_ptr(), depth.len()),
+            hdvpd_render(
+                ren,
+                &view.camera,
+                s.input(),
+                rgb.as_mut_ptr(),
+                rgb.len() - 1,
+                depth.as_mut_ptr(),
+                depth.len(),
+            ),
             HdvpdStatus::Length,
             "RGB",
         );
@@ -246,13 +433,25 @@ fn wrong_lengths_and_bad_arguments_are_errors() {
         huge.width = usize::MAX / 2;
         huge.height = 4;
         fails(
-            hdvpd_render(ren, &huge, s.input(), rgb.as_mut_ptr(), rgb.len(), depth.as_mut_ptr(), depth.len()),
+            hdvpd_render(
+                ren,
+                &huge,
+                s.input(),
+                rgb.as_mut_ptr(),
+                rgb.len(),
+                depth.as_mut_ptr(),
+                depth.len(),
+            ),
             HdvpdStatus::InvalidArgument,
             "overflows",
         );
         // Create: unknown precision, bf16 where there is no AMX, too many threads.
         let mut p = ptr::null_mut();
-        fails(hdvpd_runtime_create(w, n, 1, 7, &mut p), HdvpdStatus::InvalidArgument, "precision 7");
+        fails(
+            hdvpd_runtime_create(w, n, 1, 7, &mut p),
+            HdvpdStatus::InvalidArgument,
+            "precision 7",
+        );
         if !hdvpd_runtime::kernels::MatmulPrecision::Bf16.available() {
             fails(
                 hdvpd_runtime_create(w, n, 1, HdvpdPrecision::Bf16 as i32, &mut p),
@@ -260,18 +459,38 @@ fn wrong_lengths_and_bad_arguments_are_errors() {
                 "AMX",
             );
         }
-        fails(hdvpd_runtime_create(w, n, 100_000, 0, &mut p), HdvpdStatus::Input, "threads");
+        fails(
+            hdvpd_runtime_create(w, n, 100_000, 0, &mut p),
+            HdvpdStatus::Input,
+            "threads",
+        );
         let mut e = ptr::null_mut();
-        fails(hdvpd_encoder_create(w, 12, W, 1, n, 1, 0, &mut e), HdvpdStatus::Input, "multiple of 8");
+        fails(
+            hdvpd_encoder_create(w, 12, W, 1, n, 1, 0, &mut e),
+            HdvpdStatus::Input,
+            "multiple of 8",
+        );
         assert!(p.is_null() && e.is_null());
         // Weights: a missing file, a file that is not weights, a path that is not UTF-8.
         let mut wp = ptr::null_mut();
         let missing = CString::new("/nonexistent/weights.safetensors").unwrap();
-        fails(hdvpd_weights_load(missing.as_ptr(), &mut wp), HdvpdStatus::Weights, "nonexistent");
+        fails(
+            hdvpd_weights_load(missing.as_ptr(), &mut wp),
+            HdvpdStatus::Weights,
+            "nonexistent",
+        );
         let not_weights = CString::new(concat!(env!("CARGO_MANIFEST_DIR"), "/Cargo.toml")).unwrap();
-        fails(hdvpd_weights_load(not_weights.as_ptr(), &mut wp), HdvpdStatus::Weights, "Cargo.toml");
+        fails(
+            hdvpd_weights_load(not_weights.as_ptr(), &mut wp),
+            HdvpdStatus::Weights,
+            "Cargo.toml",
+        );
         let latin1 = CString::new(vec![b'/', 0xff, b'x']).unwrap();
-        fails(hdvpd_weights_load(latin1.as_ptr(), &mut wp), HdvpdStatus::InvalidArgument, "UTF-8");
+        fails(
+            hdvpd_weights_load(latin1.as_ptr(), &mut wp),
+            HdvpdStatus::InvalidArgument,
+            "UTF-8",
+        );
         assert!(wp.is_null());
         // Skeleton helper: not a whole number of skeletons.
         let mut sk = vec![0f32; 77];
@@ -287,7 +506,15 @@ fn wrong_lengths_and_bad_arguments_are_errors() {
         let obs = [obs[0].observation(), obs[1].observation()];
         ok(hdvpd_encode(enc, obs.as_ptr(), 2, 1, prev.output()));
         ok(hdvpd_encode(enc, obs.as_ptr(), 2, 2, last.output()));
-        ok(hdvpd_runtime_step(rt, prev.input(), last.input(), skel.as_ptr(), skel.len(), 3, out.output()));
+        ok(hdvpd_runtime_step(
+            rt,
+            prev.input(),
+            last.input(),
+            skel.as_ptr(),
+            skel.len(),
+            3,
+            out.output(),
+        ));
         hdvpd_runtime_free(rt);
         hdvpd_encoder_free(enc);
         hdvpd_renderer_free(ren);
@@ -306,9 +533,21 @@ fn a_panic_becomes_a_status_and_poisons_the_handle() {
     let skel = skeletons(1, 3);
     // SAFETY: a live handle; buffers valid for their lengths.
     unsafe {
-        fails(hdvpd_debug_panic(rt), HdvpdStatus::Panic, "hdvpd_debug_panic on a runtime of capacity");
         fails(
-            hdvpd_runtime_step(rt, s.input(), s.input(), skel.as_ptr(), skel.len(), 0, out.output()),
+            hdvpd_debug_panic(rt),
+            HdvpdStatus::Panic,
+            "hdvpd_debug_panic on a runtime of capacity",
+        );
+        fails(
+            hdvpd_runtime_step(
+                rt,
+                s.input(),
+                s.input(),
+                skel.as_ptr(),
+                skel.len(),
+                0,
+                out.output(),
+            ),
             HdvpdStatus::Poisoned,
             "panic",
         );
@@ -323,7 +562,15 @@ fn a_panic_becomes_a_status_and_poisons_the_handle() {
         let mut last = State::zeros(n, f);
         ok(hdvpd_encode(e, obs.as_ptr(), 2, 1, prev.output()));
         ok(hdvpd_encode(e, obs.as_ptr(), 2, 2, last.output()));
-        ok(hdvpd_runtime_step(rt2, prev.input(), last.input(), skel.as_ptr(), skel.len(), 0, out.output()));
+        ok(hdvpd_runtime_step(
+            rt2,
+            prev.input(),
+            last.input(),
+            skel.as_ptr(),
+            skel.len(),
+            0,
+            out.output(),
+        ));
         hdvpd_runtime_free(rt2);
         hdvpd_encoder_free(e);
         hdvpd_weights_free(w);
@@ -372,9 +619,33 @@ fn round_trip_agrees_exactly_with_the_rust_api() {
         hdvpd_weights_free(w); // the handles keep what they need
         ok(hdvpd_encode(enc, obs.as_ptr(), 2, 11, prev.output()));
         ok(hdvpd_encode(enc, obs.as_ptr(), 2, 12, last.output()));
-        ok(hdvpd_runtime_step(rt, prev.input(), last.input(), step_skel.as_ptr(), step_skel.len(), 13, next.output()));
-        ok(hdvpd_runtime_rollout(rt, prev.input(), last.input(), skel.as_ptr(), skel.len(), 14, roll.output()));
-        ok(hdvpd_render(ren, &views[0].camera, next.input(), rgb.as_mut_ptr(), rgb.len(), depth.as_mut_ptr(), depth.len()));
+        ok(hdvpd_runtime_step(
+            rt,
+            prev.input(),
+            last.input(),
+            step_skel.as_ptr(),
+            step_skel.len(),
+            13,
+            next.output(),
+        ));
+        ok(hdvpd_runtime_rollout(
+            rt,
+            prev.input(),
+            last.input(),
+            skel.as_ptr(),
+            skel.len(),
+            14,
+            roll.output(),
+        ));
+        ok(hdvpd_render(
+            ren,
+            &views[0].camera,
+            next.input(),
+            rgb.as_mut_ptr(),
+            rgb.len(),
+            depth.as_mut_ptr(),
+            depth.len(),
+        ));
         hdvpd_encoder_free(enc);
         hdvpd_runtime_free(rt);
         hdvpd_renderer_free(ren);
@@ -383,7 +654,10 @@ fn round_trip_agrees_exactly_with_the_rust_api() {
     // Through the Rust API.
     let pool = ThreadPool::try_new(THREADS).unwrap();
     let mut r_enc = Encoder::try_new(&rust_w, H, W, 2, n, pool.threads()).unwrap();
-    let r_views = [render_view(&rig_camera(0, H, W)), render_view(&rig_camera(1, H, W))];
+    let r_views = [
+        render_view(&rig_camera(0, H, W)),
+        render_view(&rig_camera(1, H, W)),
+    ];
     let r_obs = [r_views[0].observation(), r_views[1].observation()];
     let mut xp = vec![[0f32; 3]; n];
     let mut fp = vec![0f32; n * f];
@@ -406,20 +680,29 @@ fn round_trip_agrees_exactly_with_the_rust_api() {
         f_last: &fl,
         skeletons: skeletons[..3].try_into().unwrap(),
     };
-    r_rt.step(&input, AnchorChoice::Seeded(13), &mut xn, &mut fnx).unwrap();
+    r_rt.step(&input, AnchorChoice::Seeded(13), &mut xn, &mut fnx)
+        .unwrap();
     assert_eq!(next.points(), xn);
     assert_eq!(next.f, fnx);
     assert_ne!(next.x, last.x, "the step moved something");
     let mut xr = vec![[0f32; 3]; 3 * n];
     let mut fr = vec![0f32; 3 * n * f];
-    r_rt.rollout(&xp, &fp, &xl, &fl, &skeletons, 14, &mut xr, &mut fr).unwrap();
+    r_rt.rollout(&xp, &fp, &xl, &fl, &skeletons, 14, &mut xr, &mut fr)
+        .unwrap();
     assert_eq!(roll.points(), xr);
     assert_eq!(roll.f, fr);
     let mut r_ren = Renderer::try_new(&rust_w, n, pool.threads(), DEFAULT_GRID_CELLS).unwrap();
     let mut r_rgb = vec![0f32; H * W * 3];
     let mut r_depth = vec![0f32; H * W];
     r_ren
-        .render(&pool, &r_views[0].camera, &xn, &fnx, &mut r_rgb, &mut r_depth)
+        .render(
+            &pool,
+            &r_views[0].camera,
+            &xn,
+            &fnx,
+            &mut r_rgb,
+            &mut r_depth,
+        )
         .unwrap();
     assert_eq!(rgb, r_rgb);
     assert_eq!(depth, r_depth);

@@ -57,8 +57,24 @@ fn encode_step_render_allocate_nothing_and_fault_nothing_after_warm_up() {
     let mut iteration = |k: u64| unsafe {
         let [a, b, c] = &mut states;
         ok(hdvpd_encode(enc, obs.as_ptr(), 2, k, b.output()));
-        ok(hdvpd_runtime_step(rt, a.input(), b.input(), skel.as_ptr(), skel.len(), k, c.output()));
-        ok(hdvpd_render(ren, &views[0].camera, c.input(), rgb.as_mut_ptr(), rgb.len(), depth.as_mut_ptr(), depth.len()));
+        ok(hdvpd_runtime_step(
+            rt,
+            a.input(),
+            b.input(),
+            skel.as_ptr(),
+            skel.len(),
+            k,
+            c.output(),
+        ));
+        ok(hdvpd_render(
+            ren,
+            &views[0].camera,
+            c.input(),
+            rgb.as_mut_ptr(),
+            rgb.len(),
+            depth.as_mut_ptr(),
+            depth.len(),
+        ));
         std::mem::swap(a, b);
     };
     for k in 0..2 {
@@ -73,7 +89,11 @@ fn encode_step_render_allocate_nothing_and_fault_nothing_after_warm_up() {
     let a1 = allocations();
     let f1 = faults();
     assert_eq!(a1 - a0, 0, "allocations in {STEPS} steady-state iterations");
-    assert_eq!((f1.0 - f0.0, f1.1 - f0.1), (0, 0), "(minor, major) page faults in {STEPS} iterations");
+    assert_eq!(
+        (f1.0 - f0.0, f1.1 - f0.1),
+        (0, 0),
+        "(minor, major) page faults in {STEPS} iterations"
+    );
     // SAFETY: live handles, not used afterwards.
     unsafe {
         hdvpd_encoder_free(enc);
