@@ -7,7 +7,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 target="${CARGO_TARGET_DIR:-target}"
 # A no-op when the library is up to date (`cargo build --release -p hdvpd-capi`).
-cargo build --release --quiet -p hdvpd-capi
+cargo build --release --locked --quiet -p hdvpd-capi
 lib="$target/release/libhdvpd_capi.a"
 out="$target/c-example"
 mkdir -p "$out"
