@@ -8,7 +8,8 @@
  * - Status: every fallible call returns an HdvpdStatus; on failure
  *   hdvpd_last_error() (thread-local) says why. No Rust panic crosses into C: a
  *   panic becomes HDVPD_STATUS_PANIC and poisons the handle (later calls on it
- *   return HDVPD_STATUS_POISONED; free it and create another).
+ *   return HDVPD_STATUS_POISONED; free it and create another). This needs the
+ *   library built with panic = "unwind" (Cargo's default, as in this workspace).
  * - Arguments: NULL handles, NULL buffers with a nonzero length, wrong lengths,
  *   misaligned buffers and outputs that overlap inputs are errors, never crashes.
  *   Lengths count elements (floats, bytes), not bytes of memory, except where noted.
