@@ -269,15 +269,16 @@ pub struct HdvpdObservation {
     pub depth_len: usize,
 }
 
-/// A new handle in `*out`, or an error (then `*out` is left alone).
+/// The handle `make` builds into `*out`, or an error (then `*out` is left alone).
+/// `out` is checked first, so nothing is built for a NULL one.
 ///
 /// # Safety
 /// `out` is NULL or writable.
-unsafe fn put<T>(out: *mut *mut T, value: CapiResult<T>) -> CapiResult {
+unsafe fn put<T>(out: *mut *mut T, make: impl FnOnce() -> CapiResult<T>) -> CapiResult {
     if out.is_null() {
         return Err(CapiError::Null("out"));
     }
-    let boxed = Box::into_raw(Box::new(value?));
+    let boxed = Box::into_raw(Box::new(make()?));
     // SAFETY: non-NULL and writable (the caller's contract).
     unsafe { *out = boxed };
     Ok(())
@@ -370,9 +371,12 @@ pub unsafe extern "C" fn hdvpd_weights_load(
         let path = unsafe { CStr::from_ptr(path) }
             .to_str()
             .map_err(|_| CapiError::Invalid("path is not UTF-8".into()))?;
-        let weights = Weights::load(Path::new(path)).map_err(|e| CapiError::Runtime(e.into()));
+        let load = || {
+            let weights = Weights::load(Path::new(path)).map_err(hdvpd_runtime::Error::from)?;
+            Ok(HdvpdWeights { weights })
+        };
         // SAFETY: `out` is NULL or writable (the caller's contract).
-        unsafe { put(out, weights.map(|weights| HdvpdWeights { weights })) }
+        unsafe { put(out, load) }
     })
 }
 
@@ -435,14 +439,14 @@ pub unsafe extern "C" fn hdvpd_runtime_create(
         // SAFETY: NULL or live (the caller's contract).
         let w = unsafe { weights_ref(weights) }?;
         let p = self::precision(precision)?;
-        let rt = (|| {
+        let rt = || {
             let mut runtime = Runtime::new(w, capacity, threads)?;
             runtime.set_matmul_precision(p)?;
             Ok(HdvpdRuntime {
                 runtime,
                 poisoned: false,
             })
-        })();
+        };
         // SAFETY: `out` is NULL or writable (the caller's contract).
         unsafe { put(out, rt) }
     })
@@ -622,7 +626,7 @@ pub unsafe extern "C" fn hdvpd_encoder_create(
         // SAFETY: NULL or live (the caller's contract).
         let w = unsafe { weights_ref(weights) }?;
         let p = self::precision(precision)?;
-        let enc = (|| {
+        let enc = || {
             let pool = ThreadPool::try_new(threads).map_err(hdvpd_runtime::Error::from)?;
             let mut encoder = Encoder::try_new(
                 w,
@@ -638,7 +642,7 @@ pub unsafe extern "C" fn hdvpd_encoder_create(
                 pool,
                 poisoned: false,
             })
-        })();
+        };
         // SAFETY: `out` is NULL or writable (the caller's contract).
         unsafe { put(out, enc) }
     })
@@ -761,7 +765,7 @@ pub unsafe extern "C" fn hdvpd_renderer_create(
     guard(|| {
         // SAFETY: NULL or live (the caller's contract).
         let w = unsafe { weights_ref(weights) }?;
-        let r = (|| {
+        let r = || {
             let pool = ThreadPool::try_new(threads).map_err(hdvpd_runtime::Error::from)?;
             let renderer = Renderer::try_new(w, max_particles, pool.threads(), DEFAULT_GRID_CELLS)?;
             Ok(HdvpdRenderer {
@@ -769,7 +773,7 @@ pub unsafe extern "C" fn hdvpd_renderer_create(
                 pool,
                 poisoned: false,
             })
-        })();
+        };
         // SAFETY: `out` is NULL or writable (the caller's contract).
         unsafe { put(out, r) }
     })
