@@ -16,9 +16,11 @@ use crate::error::InputError;
 #[cfg(target_arch = "x86_64")]
 mod knn_block_avx512;
 mod nearest_block;
+mod ray;
 #[cfg(target_arch = "x86_64")]
 mod top16_avx512;
 pub use nearest_block::NearestCache;
+pub use ray::{RayKnn, RayKnnStats, DEFAULT_RAY_CANDIDATES};
 
 /// Mean points per occupied cell the build aims for, by default (16-NN queries).
 /// Measured on a table-top cloud: 4 beat 2.5, 5, 8 and 12 with the ring search;
@@ -62,6 +64,8 @@ pub struct KnnGrid {
     last_cell: Option<f32>,
     /// Queries with k ≤ 16 keep their selection in AVX-512 registers.
     avx512: bool,
+    /// Builds so far: caches of a grid's points ([`RayKnn`]) notice a rebuild.
+    build_count: u64,
 }
 
 impl KnnGrid {
@@ -93,6 +97,7 @@ impl KnnGrid {
             point_cell: vec![0; max_points],
             last_cell: None,
             avx512: crate::kernels::avx512_available(),
+            build_count: 0,
         }
     }
 
@@ -147,6 +152,7 @@ impl KnnGrid {
             }
         }
         self.n = n;
+        self.build_count = self.build_count.wrapping_add(1);
         if n == 0 {
             self.dims = [1; 3];
             self.start[0] = 0;
@@ -289,6 +295,7 @@ impl KnnGrid {
     /// with `ids = cell_order()` (same extent and counts → same cells; the counting
     /// sort is stable), without a second build.
     pub fn renumber_in_cell_order(&mut self) {
+        self.build_count = self.build_count.wrapping_add(1);
         for (s, i) in self.sorted_index[..self.n].iter_mut().enumerate() {
             *i = s as u32;
         }
