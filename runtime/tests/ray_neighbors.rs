@@ -156,7 +156,8 @@ fn ray_knn_is_the_grid_answer_and_brute_force() {
 
 #[test]
 fn tiny_cache_capacity_falls_back_exactly() {
-    // Capacities too small for most boxes: gather fails, answers come from the grid.
+    // Capacities (non-empty cells) too small for most boxes: gather fails, answers
+    // come from the grid.
     for seed in 200..240 {
         let s = check_case(seed, 1 + (seed as usize % 40));
         assert!(s.fallbacks > 0 || s.queries == 0);

@@ -2,28 +2,30 @@
 //! ray front to back (the renderer's): the same neighbours as [`KnnGrid::knn`]
 //! (sorted by distance², then tie key), found from a cached candidate set.
 //!
-//! The cache is the points of a box of grid cells, gathered once (copied into a
-//! contiguous structure of arrays) around a query and the ray segment ahead of it.
-//! A query is answered from the cache when the cache proves the answer:
+//! The cache is the list of non-empty rows of grid cells (a row: cells x0..=x1 at
+//! one (y, z), whose points are contiguous in the grid) of a box around a query and
+//! the ray segment ahead of it, gathered once. A query is answered from the cache
+//! when the cache proves the answer:
 //!
-//! * the k-th best candidate is strictly closer (distance², f32 as everywhere in
-//!   `neighbors`) than the box's nearest inner face (less the same rounding slack
-//!   as the ring search), so every point outside the box is strictly worse; faces
-//!   on the grid's boundary count as infinitely far (no point lies beyond them);
-//! * only candidates within a bound `u` of the query are offered to the selection
-//!   (the previous answer's neighbours, re-measured from the new query, bound the
-//!   k-th distance²); a bound that is too small leaves fewer than k candidates and
-//!   the query falls through, so any `u` gives the exact answer.
+//! * only rows within a bound √u of the query (y/z gap) are scanned, each over the
+//!   x-range of cells that can hold a point within √u (the ring search's exact row
+//!   pruning, `KnnGrid::pruned_row`), and only points within distance² `u` are
+//!   offered to the selection; the previous answer's neighbours, re-measured from the
+//!   new query, bound the k-th distance² (a bound that is too small leaves fewer than
+//!   k candidates and the query falls through, so any `u` gives the exact answer);
+//! * the k-th best is strictly closer (distance², f32 as everywhere in `neighbors`)
+//!   than the box's nearest inner face (less the ring search's rounding slack), so
+//!   every point outside the box is strictly worse; faces on the grid's boundary
+//!   count as infinitely far (no point lies beyond them).
 //!
-//! Otherwise the box is rebuilt around the query (radius from `u` or the last
-//! answer), and if that still proves nothing (too many points for the cache, no
-//! usable radius yet) the query is [`KnnGrid::knn`]'s. The cache changes only the
-//! cost, never the answer, so answers do not depend on query order or threads.
+//! Render samples lie up to a few cm off the surface, so a query's ball is large but
+//! mostly empty: the ring search pays for every empty row and ring of it, the row
+//! list only for the few occupied rows near the surface.
+//!
+use super::KnnGrid;
 
-use super::{before, KnnGrid, Top16};
-
-/// Default candidate capacity: 8192 points (160 KiB of cache per thread).
-pub const DEFAULT_RAY_CANDIDATES: usize = 8192;
+/// Default cache capacity: 4096 non-empty rows (64 KiB per thread).
+pub const DEFAULT_RAY_CANDIDATES: usize = 4096;
 
 /// What the cache did (for tuning and tests).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -31,11 +33,15 @@ pub struct RayKnnStats {
     pub queries: u64,
     /// Answered from the box that was already there.
     pub cached: u64,
-    /// Boxes gathered, and points copied into them.
+    /// Boxes gathered, and the non-empty rows listed for them.
     pub boxes: u64,
     pub gathered: u64,
     /// Answered by [`KnnGrid::knn`] instead.
     pub fallbacks: u64,
+    /// Rows and points the cached scans measured, and candidates buffered.
+    pub rows_scanned: u64,
+    pub points_scanned: u64,
+    pub inserted: u64,
 }
 
 /// A box of grid cells, inclusive per axis.
@@ -48,11 +54,12 @@ struct CellBox {
 /// Per-thread cache of candidates for consecutive queries; see the module docs.
 pub struct RayKnn {
     capacity: usize,
-    x: Vec<f32>,
-    y: Vec<f32>,
-    z: Vec<f32>,
-    index: Vec<u32>,
-    tie: Vec<u32>,
+    /// Non-empty rows of the box: low corner (y, z; world, as `KnnGrid::gap`
+    /// computes it) and cell indices.
+    corner_y: Vec<f32>,
+    corner_z: Vec<f32>,
+    row_y: Vec<u32>,
+    row_z: Vec<u32>,
     len: usize,
     /// The gathered box (`None`: nothing cached, or the grid was rebuilt).
     cells: Option<CellBox>,
@@ -61,26 +68,29 @@ pub struct RayKnn {
     /// Positions of the last answer's neighbours (`prev_len` of them).
     prev: [[f32; 3]; 16],
     prev_len: usize,
+    /// The scan's candidate buffer (kept here: no per-query initialization).
+    scan: Box<[(u64, u32); SCAN_BUFFER]>,
     /// The last answer's query and k-th distance, where `prev` is unknown.
     last: Option<([f32; 3], f32)>,
     pub stats: RayKnnStats,
 }
 
 impl RayKnn {
-    /// A cache of up to `capacity` candidate points (allocated here, once).
+    /// A cache of up to `capacity` non-empty rows (allocated here, once).
     pub fn with_capacity(capacity: usize) -> Self {
         RayKnn {
             capacity,
-            x: vec![0.0; capacity],
-            y: vec![0.0; capacity],
-            z: vec![0.0; capacity],
-            index: vec![0; capacity],
-            tie: vec![0; capacity],
+            // Padded to whole 16-lane blocks with far corners (see `gather`).
+            corner_y: vec![f32::INFINITY; capacity + 16],
+            corner_z: vec![f32::INFINITY; capacity + 16],
+            row_y: vec![0; capacity + 16],
+            row_z: vec![0; capacity + 16],
             len: 0,
             cells: None,
             grid_build: u64::MAX,
             prev: [[0.0; 3]; 16],
             prev_len: 0,
+            scan: Box::new([(0, 0); SCAN_BUFFER]),
             last: None,
             stats: RayKnnStats::default(),
         }
@@ -161,41 +171,37 @@ impl RayKnn {
         }
     }
 
-    /// Copies the points of the cells within `r` (Chebyshev) of the segment
-    /// `q … q + ahead` into the cache; false (cache emptied) when they exceed its
-    /// capacity.
+    /// Lists the non-empty rows of the cells within `r` (Chebyshev) of the segment
+    /// `q … q + ahead`; false (cache emptied) when they exceed its capacity.
     fn gather(&mut self, grid: &KnnGrid, q: [f32; 3], ahead: [f32; 3], r: f32) -> bool {
         self.cells = None;
         self.len = 0;
         let cell = |v: f32, a: usize| -> usize {
             let c = ((v - grid.origin[a]) * grid.inv_cell).max(0.0);
-            // NaN and huge values clamp to the last cell.
+            // Huge values clamp to the last cell.
             (c.min((grid.dims[a] - 1) as f32) as usize).min(grid.dims[a] - 1)
         };
         let lo: [usize; 3] = std::array::from_fn(|a| cell(q[a].min(q[a] + ahead[a]) - r, a));
         let hi: [usize; 3] = std::array::from_fn(|a| cell(q[a].max(q[a] + ahead[a]) + r, a));
-        let mut total = 0usize;
-        for z in lo[2]..=hi[2] {
-            for y in lo[1]..=hi[1] {
-                let (s, e) = grid.run(lo[0] as isize, hi[0] as isize, y as isize, z as isize);
-                total += e - s;
-            }
-        }
-        if total > self.capacity {
-            return false;
-        }
         let mut n = 0;
         for z in lo[2]..=hi[2] {
             for y in lo[1]..=hi[1] {
                 let (s, e) = grid.run(lo[0] as isize, hi[0] as isize, y as isize, z as isize);
-                let m = e - s;
-                self.x[n..n + m].copy_from_slice(&grid.sx[s..e]);
-                self.y[n..n + m].copy_from_slice(&grid.sy[s..e]);
-                self.z[n..n + m].copy_from_slice(&grid.sz[s..e]);
-                self.index[n..n + m].copy_from_slice(&grid.sorted_index[s..e]);
-                self.tie[n..n + m].copy_from_slice(&grid.sorted_tie[s..e]);
-                n += m;
+                if s == e {
+                    continue;
+                }
+                if n == self.capacity {
+                    return false;
+                }
+                self.corner_y[n] = grid.origin[1] + y as f32 * grid.cell;
+                self.corner_z[n] = grid.origin[2] + z as f32 * grid.cell;
+                (self.row_y[n], self.row_z[n]) = (y as u32, z as u32);
+                n += 1;
             }
+        }
+        // Far corners up to the next whole block: the scan reads whole blocks.
+        for pad in n..n.next_multiple_of(16) {
+            (self.corner_y[pad], self.corner_z[pad]) = (f32::INFINITY, 0.0);
         }
         self.len = n;
         self.cells = Some(CellBox { lo, hi });
@@ -239,27 +245,30 @@ impl RayKnn {
         dist2: &mut [f32],
     ) -> bool {
         let bound = Self::outside_distance(grid, cells, q);
-        let top = select_dispatch(
-            &self.x[..self.len],
-            &self.y[..self.len],
-            &self.z[..self.len],
-            &self.tie[..self.len],
-            q,
-            k,
-            u,
-        );
+        // Whole blocks: `gather` pads the list with far corners.
+        let n = self.len.next_multiple_of(16);
+        let rows = Rows {
+            corner: [&self.corner_y[..n], &self.corner_z[..n]],
+            y: &self.row_y[..n],
+            z: &self.row_z[..n],
+            x: (cells.lo[0] as isize, cells.hi[0] as isize),
+        };
+        let (top, work) = select_dispatch(grid, &rows, q, k, u, &mut self.scan);
+        self.stats.rows_scanned += work[0];
+        self.stats.points_scanned += work[1];
+        self.stats.inserted += work[2];
         if top.found < k {
             return false;
         }
-        let worst = top.dist2[k - 1];
+        let worst = top.dist2(k - 1);
         if !(bound == f32::INFINITY || worst < bound * bound) {
             return false;
         }
         for j in 0..k {
-            let slot = top.index[j] as usize;
-            index[j] = self.index[slot];
-            dist2[j] = top.dist2[j];
-            self.prev[j] = [self.x[slot], self.y[slot], self.z[slot]];
+            let slot = top.slot[j] as usize;
+            index[j] = grid.sorted_index[slot];
+            dist2[j] = top.dist2(j);
+            self.prev[j] = [grid.sx[slot], grid.sy[slot], grid.sz[slot]];
         }
         self.prev_len = k;
         self.last = Some((q, worst.sqrt()));
@@ -273,6 +282,15 @@ fn dist2(p: [f32; 3], q: [f32; 3]) -> f32 {
     dx * dx + dy * dy + dz * dz
 }
 
+/// The cached rows of a box, as the scan reads them (whole 16-row blocks).
+struct Rows<'a> {
+    corner: [&'a [f32]; 2],
+    y: &'a [u32],
+    z: &'a [u32],
+    /// The box's cell range along x.
+    x: (isize, isize),
+}
+
 /// The selection scan compiled for several instruction sets, chosen at run time.
 #[multiversion::multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512vl+fma",
@@ -280,55 +298,151 @@ fn dist2(p: [f32; 3], q: [f32; 3]) -> f32 {
     "aarch64+neon"
 ))]
 fn select_dispatch(
-    x: &[f32],
-    y: &[f32],
-    z: &[f32],
-    tie: &[u32],
+    grid: &KnnGrid,
+    rows: &Rows<'_>,
     q: [f32; 3],
     k: usize,
     u: f32,
-) -> Top16 {
-    select_inline(x, y, z, tie, q, k, u)
+    buf: &mut [(u64, u32); SCAN_BUFFER],
+) -> (Best, [u64; 3]) {
+    select_inline(grid, rows, q, k, u, buf)
 }
 
-/// Top-k (by distance², tie key) of the candidates within distance² `u`, in a
-/// [`Top16`] whose `index` holds candidate slots. Distances as `block_dist2`.
+/// Candidates kept between compactions of a scan (each compaction keeps the k best
+/// and lowers the distance limit to the k-th).
+const SCAN_BUFFER: usize = 128;
+
+/// A scan's k best, sorted: `key` = distance² bits ≪ 32 | tie key (distances² are
+/// ≥ +0 and not NaN, so the bits order as the values), `slot` the sorted slot.
+struct Best {
+    found: usize,
+    key: [u64; 16],
+    slot: [u32; 16],
+}
+
+impl Best {
+    #[inline(always)]
+    fn dist2(&self, j: usize) -> f32 {
+        f32::from_bits((self.key[j] >> 32) as u32)
+    }
+}
+
+/// Keeps the k smallest (by key) of `buf`, sorted, in `buf[..k]`.
+#[inline(always)]
+fn keep_best(buf: &mut [(u64, u32)], k: usize) {
+    if buf.len() > k {
+        buf.select_nth_unstable_by_key(k - 1, |e| e.0);
+    }
+    let m = buf.len().min(k);
+    buf[..m].sort_unstable_by_key(|e| e.0);
+}
+
+/// Top-k (by distance², tie key) of the listed rows' points within distance² `u`.
+/// Rows are skipped by their y/z gap (as `KnnGrid::gap`), then pruned to the
+/// reachable x-range (`KnnGrid::pruned_row`); points are measured as `block_dist2`;
+/// candidates within the limit are buffered and the k best selected (one partial
+/// sort per buffer, instead of a sorted insertion per candidate).
 #[inline(always)]
 fn select_inline(
-    x: &[f32],
-    y: &[f32],
-    z: &[f32],
-    tie: &[u32],
+    grid: &KnnGrid,
+    rows: &Rows<'_>,
     q: [f32; 3],
     k: usize,
     u: f32,
-) -> Top16 {
-    let mut top = Top16::new(k);
-    let n = x.len().min(y.len()).min(z.len()).min(tie.len());
-    let mut s = 0;
-    while s < n {
-        let e = (s + 16).min(n);
-        let mut d2 = [f32::INFINITY; 16];
-        let (xs, ys, zs) = (&x[s..e], &y[s..e], &z[s..e]);
-        for i in 0..e - s {
-            let (dx, dy, dz) = (xs[i] - q[0], ys[i] - q[1], zs[i] - q[2]);
-            d2[i] = dx * dx + dy * dy + dz * dz;
-        }
-        let limit = u.min(top.dist2[k - 1]);
-        let mut mask = 0u32;
-        for (i, &d) in d2.iter().enumerate() {
-            mask |= ((d <= limit) as u32) << i;
-        }
-        mask &= (1u32 << (e - s)) - 1;
-        while mask != 0 {
-            let i = mask.trailing_zeros() as usize;
-            mask &= mask - 1;
-            let key = tie[s + i];
-            if before(d2[i], key, top.dist2[k - 1], top.keys[k - 1]) {
-                top.insert(d2[i], (s + i) as u32, key);
+    buf: &mut [(u64, u32); SCAN_BUFFER],
+) -> (Best, [u64; 3]) {
+    let mut len = 0usize;
+    let mut limit = u;
+    let mut work = [0u64; 3];
+    let n = rows.corner[0].len().min(rows.corner[1].len());
+    let n = n.min(rows.y.len()).min(rows.z.len()) / 16 * 16;
+    let (h, slack) = (grid.cell, 1e-4 * grid.cell);
+    let mut c = 0;
+    while c < n {
+        let ce = c + 16;
+        let lo: [&[f32; 16]; 2] = std::array::from_fn(|a| {
+            rows.corner[a][c..ce].try_into().expect("whole blocks")
+        });
+        let mut row_d2 = [0f32; 16];
+        for a in 0..2 {
+            for i in 0..16 {
+                // `if` rather than f32::max: plain vector max (no NaN; an infinite
+                // padding corner gives an infinite distance).
+                let below = lo[a][i] - q[a + 1];
+                let above = q[a + 1] - (lo[a][i] + h);
+                let g = if below > above { below } else { above };
+                let g = g - slack;
+                let g = if g > 0.0 { g } else { 0.0 };
+                row_d2[i] += g * g;
             }
         }
-        s = e;
+        let mut near = 0u32;
+        for (i, &d) in row_d2.iter().enumerate() {
+            near |= ((d <= limit) as u32) << i;
+        }
+        while near != 0 {
+            let i = near.trailing_zeros() as usize;
+            near &= near - 1;
+            let (y, z) = (rows.y[c + i] as isize, rows.z[c + i] as isize);
+            let Some((x0, x1)) = grid.pruned_row(rows.x.0, rows.x.1, y, z, q, limit) else {
+                continue;
+            };
+            let (a, b) = grid.run(x0, x1, y, z);
+            work[0] += 1;
+            work[1] += (b - a) as u64;
+            let mut s = a;
+            while s < b {
+                let e = (s + 16).min(b);
+                let d2 = if e - s == 16 {
+                    full_block_dist2(grid, s, q)
+                } else {
+                    super::block_dist2(grid, s, e, q)
+                };
+                let mut mask = 0u32;
+                for (j, &d) in d2.iter().enumerate() {
+                    mask |= ((d <= limit) as u32) << j;
+                }
+                mask &= (1u32 << (e - s)) - 1;
+                while mask != 0 {
+                    let j = mask.trailing_zeros() as usize;
+                    mask &= mask - 1;
+                    let key = (d2[j].to_bits() as u64) << 32 | grid.sorted_tie[s + j] as u64;
+                    buf[len] = (key, (s + j) as u32);
+                    len += 1;
+                    if len == SCAN_BUFFER {
+                        keep_best(&mut buf[..len], k);
+                        len = k;
+                        limit = f32::from_bits((buf[k - 1].0 >> 32) as u32);
+                    }
+                }
+                s = e;
+            }
+        }
+        c = ce;
     }
-    top
+    work[2] = len as u64;
+    keep_best(&mut buf[..len], k);
+    let mut best = Best {
+        found: len.min(k),
+        key: [u64::MAX; 16],
+        slot: [0; 16],
+    };
+    for j in 0..best.found {
+        (best.key[j], best.slot[j]) = buf[j];
+    }
+    (best, work)
+}
+
+/// `block_dist2` of a whole block of 16 (fixed length: the loop vectorizes).
+#[inline(always)]
+fn full_block_dist2(grid: &KnnGrid, s: usize, q: [f32; 3]) -> [f32; 16] {
+    let xs: &[f32; 16] = grid.sx[s..s + 16].try_into().expect("16");
+    let ys: &[f32; 16] = grid.sy[s..s + 16].try_into().expect("16");
+    let zs: &[f32; 16] = grid.sz[s..s + 16].try_into().expect("16");
+    let mut d2 = [0f32; 16];
+    for i in 0..16 {
+        let (dx, dy, dz) = (xs[i] - q[0], ys[i] - q[1], zs[i] - q[2]);
+        d2[i] = dx * dx + dy * dy + dz * dz;
+    }
+    d2
 }

@@ -13,7 +13,7 @@ use super::occupancy::{SampleParams, SamplePlacement};
 use crate::encode::Camera;
 use crate::error::InputError;
 use crate::kernels::{Activation, Linear};
-use crate::neighbors::KnnGrid;
+use crate::neighbors::{KnnGrid, RayKnn, RayKnnStats, DEFAULT_RAY_CANDIDATES};
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::schema::nerf_input_dim;
 use crate::scratch::PerThread;
@@ -21,6 +21,10 @@ use crate::weights::Weights;
 
 /// Pixels per task.
 pub const RAYS_PER_TASK: usize = 32;
+
+/// Samples ahead (in candidate steps) that a rebuilt neighbour-candidate box covers
+/// beyond the sample that rebuilt it.
+const RAY_SEGMENT_SAMPLES: f32 = 4.0;
 
 /// Default occupancy-grid capacity: 2²⁴ cells (a 5.1 m cube of 2 cm cells; 16 MiB).
 pub const DEFAULT_GRID_CELLS: usize = 1 << 24;
@@ -33,6 +37,8 @@ pub struct RenderStats {
     pub samples: usize,
     /// MLP + kernel-feature FLOPs (kNN and grid walk not counted).
     pub flops: u64,
+    /// How the samples' neighbour searches were answered.
+    pub neighbor_cache: RayKnnStats,
 }
 
 struct Tile {
@@ -46,6 +52,8 @@ struct Tile {
     t: Vec<f32>,
     index: Vec<u32>,
     dist2: Vec<f32>,
+    /// Candidates of the current ray segment (exact 16-NN per sample from them).
+    ray_knn: RayKnn,
     rays_with_samples: usize,
     samples: usize,
 }
@@ -64,6 +72,7 @@ pub struct Renderer {
     tiles: PerThread<Tile>,
     threads: usize,
     max_particles: usize,
+    segment_samples: f32,
 }
 
 impl Renderer {
@@ -96,7 +105,7 @@ impl Renderer {
         check_max("renderer grid cells", max_cells, 1 << 32)?;
         let rows = (RAYS_PER_TASK * cfg.renderer.max_samples) as f64;
         let per_row = (nerf_input_dim(cfg) + 2 * cfg.renderer.mlp_width + 8) as f64;
-        let bytes = threads.max(1) as f64 * rows * per_row * 4.0
+        let bytes = threads.max(1) as f64 * (rows * per_row * 4.0 + 20.0 * DEFAULT_RAY_CANDIDATES as f64)
             + 2.0 * max_cells as f64
             + 64.0 * max_particles as f64;
         check_memory("renderer", bytes)?;
@@ -150,11 +159,16 @@ impl Renderer {
                 t: vec![0.0; rows],
                 index: vec![0; r.neighbors],
                 dist2: vec![0.0; r.neighbors],
+                ray_knn: RayKnn::with_capacity(DEFAULT_RAY_CANDIDATES),
                 rays_with_samples: 0,
                 samples: 0,
             }),
             threads: threads.max(1),
             max_particles,
+            segment_samples: std::env::var("HDVPD_RAY_AHEAD")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(RAY_SEGMENT_SAMPLES),
         }
     }
 
@@ -227,6 +241,7 @@ impl Renderer {
             let tile = unsafe { self.tiles.get(t) };
             tile.rays_with_samples = 0;
             tile.samples = 0;
+            tile.ray_knn.stats = RayKnnStats::default();
         }
         let rgb_out = SharedMut::new(rgb);
         let depth_out = SharedMut::new(depth);
@@ -253,6 +268,15 @@ impl Renderer {
             let tile = unsafe { self.tiles.get(t) };
             stats.rays_with_samples += tile.rays_with_samples;
             stats.samples += tile.samples;
+            let (a, b) = (&mut stats.neighbor_cache, tile.ray_knn.stats);
+            a.queries += b.queries;
+            a.cached += b.cached;
+            a.boxes += b.boxes;
+            a.gathered += b.gathered;
+            a.fallbacks += b.fallbacks;
+            a.rows_scanned += b.rows_scanned;
+            a.points_scanned += b.points_scanned;
+            a.inserted += b.inserted;
         }
         stats.flops = stats.samples as u64 * self.flops_per_sample();
         Ok(stats)
@@ -293,12 +317,20 @@ impl Renderer {
             tile.counts[r] = n;
             let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
             let dir = [d[0] / norm, d[1] / norm, d[2] / norm];
+            // A rebuilt candidate box also covers the next few samples' stretch.
+            let reach = self.segment_samples * self.params.step * norm;
+            let ahead = dir.map(|v| v * reach);
             for &k in &ks[..n] {
                 let t = self.params.t(k as usize);
                 let q = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
-                let m = self
-                    .knn
-                    .knn(q, self.neighbors, &mut tile.index, &mut tile.dist2);
+                let m = tile.ray_knn.knn(
+                    &self.knn,
+                    q,
+                    ahead,
+                    self.neighbors,
+                    &mut tile.index,
+                    &mut tile.dist2,
+                );
                 tile.t[rows] = t;
                 tile.weight_sum[rows] = sample_features(
                     &self.kernels,
