@@ -322,3 +322,51 @@ fn empty_state_renders_white_and_bad_inputs_are_errors() {
         .unwrap_err();
     assert!(matches!(e, InputError::NonRigidPose { .. }));
 }
+
+#[test]
+fn early_termination_stays_within_its_bound() {
+    let cfg = ModelConfig::preset(Preset::Small, Variant::Interlacer);
+    let weights = Weights::init(&cfg, 17, true);
+    let f = cfg.feature_dim;
+    let mut rng = SplitMix64::new(8);
+    let pts = cloud(&mut rng, 3000);
+    let feats: Vec<f32> = (0..pts.len() * f)
+        .map(|_| (rng.next_f64() * 4.0 - 2.0) as f32)
+        .collect();
+    let (h, w) = (24, 32);
+    let cam = camera(h, w);
+    let pool = ThreadPool::new(2);
+    let mut r = Renderer::new(&weights, pts.len(), 2, 1 << 20);
+    let (mut rgb, mut depth) = (vec![0f32; h * w * 3], vec![0f32; h * w]);
+    let full = r
+        .render(&pool, &cam, &pts, &feats, &mut rgb, &mut depth)
+        .unwrap();
+    assert_eq!(full.terminated_rays, 0, "off by default");
+    for cutoff in [1e-1f32, 1e-2, 1e-4] {
+        r.set_transmittance_cutoff(cutoff).unwrap();
+        let (mut rgb2, mut depth2) = (vec![0f32; h * w * 3], vec![0f32; h * w]);
+        let cut = r
+            .render(&pool, &cam, &pts, &feats, &mut rgb2, &mut depth2)
+            .unwrap();
+        if cutoff >= 1e-2 {
+            assert!(cut.terminated_rays > 10, "cutoff {cutoff}: {cut:?}");
+            assert!(cut.samples < full.samples, "cutoff {cutoff}: {cut:?}");
+        }
+        // Colour: at most the cutoff per channel (plus f32 rounding of the MLP
+        // run on other tiles). Depth: 2·ε·far/(1 − ε) where the ray was opaque.
+        let far = cfg.renderer.far;
+        for p in 0..h * w {
+            for c in 0..3 {
+                let e = (rgb2[p * 3 + c] - rgb[p * 3 + c]).abs();
+                assert!(e <= cutoff + 1e-5, "cutoff {cutoff} pixel {p}: {e}");
+            }
+            if depth2[p] > 0.0 && depth[p] > 0.0 {
+                let e = (depth2[p] - depth[p]).abs();
+                assert!(e <= 2.0 * cutoff * far / (1.0 - cutoff) + 1e-4, "depth {p}: {e}");
+            }
+        }
+    }
+    assert!(r.set_transmittance_cutoff(1.0).is_err());
+    assert!(r.set_transmittance_cutoff(f32::NAN).is_err());
+    assert!(r.set_transmittance_cutoff(-0.1).is_err());
+}

@@ -63,9 +63,6 @@ pub fn bench_render(
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let allocs = (allocations() - a0) as f64 / iterations.max(1) as f64;
-    if std::env::var_os("HDVPD_RENDER_STATS").is_some() {
-        eprintln!("render stats {height}x{width}: {stats:?}");
-    }
     let cpu_ms = (process_cpu_seconds() - cpu0) * 1e3 / iterations.max(1) as f64;
     let (p50, p99) = percentiles(&mut times);
     Ok(BenchRow {

@@ -24,6 +24,60 @@ pub struct RayResult {
     pub opacity: f32,
 }
 
+/// Front-to-back compositing of one ray, sample by sample (the same arithmetic, in
+/// the same order, as [`composite`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Compositor {
+    pub transmittance: f32,
+    rgb: [f32; 3],
+    opacity: f32,
+    depth: f32,
+}
+
+impl Default for Compositor {
+    fn default() -> Self {
+        Compositor {
+            transmittance: 1.0,
+            rgb: [0.0; 3],
+            opacity: 0.0,
+            depth: 0.0,
+        }
+    }
+}
+
+impl Compositor {
+    /// Adds the next sample: raw MLP output `o` (4), kernel weight total, depth t.
+    #[inline]
+    pub fn add(&mut self, o: &[f32], weight_sum: f32, t: f32, sigma_scale: f32, delta_s: f32) {
+        let sigma = sigma_scale * (1.0 - fast_exp(-weight_sum)) * softplus(o[0]);
+        let alpha = 1.0 - fast_exp(-sigma * delta_s);
+        let w = self.transmittance * alpha;
+        for c in 0..3 {
+            self.rgb[c] += w * sigmoid(o[1 + c]);
+        }
+        self.opacity += w;
+        self.depth += w * t;
+        self.transmittance *= 1.0 - alpha;
+    }
+
+    /// The composite against white of the samples added so far.
+    pub fn finish(&self) -> RayResult {
+        let mut rgb = self.rgb;
+        for c in rgb.iter_mut() {
+            *c += self.transmittance;
+        }
+        RayResult {
+            rgb,
+            depth: if self.opacity < 1e-3 {
+                0.0
+            } else {
+                self.depth / self.opacity
+            },
+            opacity: self.opacity,
+        }
+    }
+}
+
 /// Composites samples with raw MLP outputs `raw[s·4..s·4+4]`, kernel weight totals
 /// `weight_sum[s] = Σ_m s_m`, depths `t[s]`; all samples have length `delta_s`.
 pub fn composite(
@@ -33,26 +87,9 @@ pub fn composite(
     sigma_scale: f32,
     delta_s: f32,
 ) -> RayResult {
-    let mut transmittance = 1.0f32;
-    let mut rgb = [0.0f32; 3];
-    let (mut opacity, mut depth) = (0.0f32, 0.0f32);
+    let mut c = Compositor::default();
     for (s, o) in raw.chunks_exact(4).enumerate() {
-        let sigma = sigma_scale * (1.0 - fast_exp(-weight_sum[s])) * softplus(o[0]);
-        let alpha = 1.0 - fast_exp(-sigma * delta_s);
-        let w = transmittance * alpha;
-        for c in 0..3 {
-            rgb[c] += w * sigmoid(o[1 + c]);
-        }
-        opacity += w;
-        depth += w * t[s];
-        transmittance *= 1.0 - alpha;
+        c.add(o, weight_sum[s], t[s], sigma_scale, delta_s);
     }
-    for c in rgb.iter_mut() {
-        *c += transmittance;
-    }
-    RayResult {
-        rgb,
-        depth: if opacity < 1e-3 { 0.0 } else { depth / opacity },
-        opacity,
-    }
+    c.finish()
 }

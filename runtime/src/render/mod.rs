@@ -9,7 +9,7 @@ pub mod image;
 pub mod occupancy;
 pub mod renderer;
 
-pub use composite::{composite, RayResult};
+pub use composite::{composite, Compositor, RayResult};
 pub use features::sample_features;
 pub use image::{write_ply, RgbImage};
 pub use occupancy::{SampleParams, SamplePlacement};

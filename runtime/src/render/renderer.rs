@@ -4,10 +4,13 @@
 //! Per call: build the occupancy grid and the kNN grid once, then tasks of
 //! [`RAYS_PER_TASK`] consecutive pixels each: place samples by DDA, gather each kept
 //! sample's 16-NN kernel features into a packed tile (only kept samples, no padding
-//! to S_max), run the NeRF MLP on the tile, composite ray by ray. Each pixel's result
-//! depends only on its ray, so images are the same for any thread count.
+//! to S_max), run the NeRF MLP on the tile, composite ray by ray. The 16-NN of a
+//! ray's samples, front to back, come from a per-thread [`RayKnn`] (candidate rows
+//! of a box along the ray, gathered once, answer proved per sample): exactly
+//! `KnnGrid::knn`'s neighbours. Each pixel's result depends only on its ray (the
+//! cache changes cost, never answers), so images are the same for any thread count.
 
-use super::composite::composite;
+use super::composite::Compositor;
 use super::features::sample_features;
 use super::occupancy::{SampleParams, SamplePlacement};
 use crate::encode::Camera;
@@ -26,6 +29,10 @@ pub const RAYS_PER_TASK: usize = 32;
 /// beyond the sample that rebuilt it.
 const RAY_SEGMENT_SAMPLES: f32 = 4.0;
 
+/// Samples per ray and wave when early termination is on: the MLP runs on the
+/// tile's next samples of every live ray, then rays below the cutoff drop out.
+const TERMINATION_WAVE: usize = 8;
+
 /// Default occupancy-grid capacity: 2²⁴ cells (a 5.1 m cube of 2 cm cells; 16 MiB).
 pub const DEFAULT_GRID_CELLS: usize = 1 << 24;
 
@@ -34,7 +41,10 @@ pub const DEFAULT_GRID_CELLS: usize = 1 << 24;
 pub struct RenderStats {
     pub rays: usize,
     pub rays_with_samples: usize,
+    /// Kept samples whose features and MLP ran (fewer than kept with a cutoff).
     pub samples: usize,
+    /// Rays stopped by the transmittance cutoff.
+    pub terminated_rays: usize,
     /// MLP + kernel-feature FLOPs (kNN and grid walk not counted).
     pub flops: u64,
     /// How the samples' neighbour searches were answered.
@@ -55,6 +65,7 @@ struct Tile {
     /// Candidates of the current ray segment (exact 16-NN per sample from them).
     ray_knn: RayKnn,
     rays_with_samples: usize,
+    terminated: usize,
     samples: usize,
 }
 
@@ -72,7 +83,8 @@ pub struct Renderer {
     tiles: PerThread<Tile>,
     threads: usize,
     max_particles: usize,
-    segment_samples: f32,
+    /// Early ray termination threshold ε (0: off, the default; docs/model.md).
+    transmittance_cutoff: f32,
 }
 
 impl Renderer {
@@ -161,15 +173,29 @@ impl Renderer {
                 dist2: vec![0.0; r.neighbors],
                 ray_knn: RayKnn::with_capacity(DEFAULT_RAY_CANDIDATES),
                 rays_with_samples: 0,
+                terminated: 0,
                 samples: 0,
             }),
             threads: threads.max(1),
             max_particles,
-            segment_samples: std::env::var("HDVPD_RAY_AHEAD")
-                .ok()
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(RAY_SEGMENT_SAMPLES),
+            transmittance_cutoff: 0.0,
         }
+    }
+
+    /// Early ray termination: compositing of a ray stops after the first sample that
+    /// leaves its transmittance below `cutoff`, and its later samples are not
+    /// evaluated. Each colour channel then differs from the full composite by at
+    /// most `cutoff` (docs/model.md, "Early ray termination"). 0 (the default) turns
+    /// it off: every kept sample is composited, as SPEC §4 and the trainer do.
+    /// Values outside [0, 1) are an error.
+    pub fn set_transmittance_cutoff(&mut self, cutoff: f32) -> Result<(), InputError> {
+        if !(0.0..1.0).contains(&cutoff) {
+            return Err(InputError::Other(format!(
+                "transmittance cutoff {cutoff} outside [0, 1)"
+            )));
+        }
+        self.transmittance_cutoff = cutoff;
+        Ok(())
     }
 
     pub fn sample_params(&self) -> &SampleParams {
@@ -241,6 +267,7 @@ impl Renderer {
             let tile = unsafe { self.tiles.get(t) };
             tile.rays_with_samples = 0;
             tile.samples = 0;
+            tile.terminated = 0;
             tile.ray_knn.stats = RayKnnStats::default();
         }
         let rgb_out = SharedMut::new(rgb);
@@ -268,6 +295,7 @@ impl Renderer {
             let tile = unsafe { self.tiles.get(t) };
             stats.rays_with_samples += tile.rays_with_samples;
             stats.samples += tile.samples;
+            stats.terminated_rays += tile.terminated;
             let (a, b) = (&mut stats.neighbor_cache, tile.ray_knn.stats);
             a.queries += b.queries;
             a.cached += b.cached;
@@ -306,77 +334,122 @@ impl Renderer {
         depth: &mut [f32],
     ) {
         let s_max = self.params.max_samples;
-        let (in_dim, f) = (self.in_dim, self.feature_dim);
-        let mut rows = 0;
+        let (in_dim, f, w) = (self.in_dim, self.feature_dim, self.width);
+        let nr = end - start;
         let mut rays = [([0f32; 3], [0f32; 3]); RAYS_PER_TASK];
         for (r, p) in (start..end).enumerate() {
             let (o, d) = camera.ray(p % camera.width, p / camera.width);
             rays[r] = (o, d);
             let ks = &mut tile.ks[r * s_max..(r + 1) * s_max];
-            let n = self.placement.place(o, d, &self.params, ks);
-            tile.counts[r] = n;
-            let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            let dir = [d[0] / norm, d[1] / norm, d[2] / norm];
-            // A rebuilt candidate box also covers the next few samples' stretch.
-            let reach = self.segment_samples * self.params.step * norm;
-            let ahead = dir.map(|v| v * reach);
-            for &k in &ks[..n] {
-                let t = self.params.t(k as usize);
-                let q = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
-                let m = tile.ray_knn.knn(
-                    &self.knn,
-                    q,
-                    ahead,
-                    self.neighbors,
-                    &mut tile.index,
-                    &mut tile.dist2,
-                );
-                tile.t[rows] = t;
-                tile.weight_sum[rows] = sample_features(
-                    &self.kernels,
-                    f,
-                    &tile.index[..m],
-                    &tile.dist2[..m],
-                    features,
-                    dir,
-                    &mut tile.x[rows * in_dim..(rows + 1) * in_dim],
-                );
-                rows += 1;
-            }
-            tile.rays_with_samples += (n > 0) as usize;
+            tile.counts[r] = self.placement.place(o, d, &self.params, ks);
+            tile.rays_with_samples += (tile.counts[r] > 0) as usize;
         }
-        tile.samples += rows;
-        let w = self.width;
-        self.mlp[0].forward(
-            &tile.x[..rows * in_dim],
-            &mut tile.h1[..rows * w],
-            Activation::Relu,
-        );
-        self.mlp[1].forward(
-            &tile.h1[..rows * w],
-            &mut tile.h2[..rows * w],
-            Activation::Relu,
-        );
-        self.mlp[2].forward(
-            &tile.h2[..rows * w],
-            &mut tile.raw[..rows * 4],
-            Activation::None,
-        );
-        let mut row = 0;
-        for r in 0..end - start {
-            let n = tile.counts[r];
-            let d = rays[r].1;
-            let delta_s = self.params.step * (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            let res = composite(
-                &tile.raw[row * 4..(row + n) * 4],
-                &tile.weight_sum[row..row + n],
-                &tile.t[row..row + n],
-                self.sigma_scale,
-                delta_s,
+        // Without a cutoff one wave holds every kept sample (the tile as before);
+        // with one, waves of TERMINATION_WAVE samples per live ray.
+        let wave = if self.transmittance_cutoff > 0.0 {
+            TERMINATION_WAVE
+        } else {
+            s_max
+        };
+        let mut comp = [Compositor::default(); RAYS_PER_TASK];
+        let mut done = [0usize; RAYS_PER_TASK];
+        let mut live = [false; RAYS_PER_TASK];
+        for r in 0..nr {
+            live[r] = tile.counts[r] > 0;
+        }
+        let mut wave_rows = [0usize; RAYS_PER_TASK];
+        loop {
+            let mut rows = 0;
+            for r in 0..nr {
+                wave_rows[r] = 0;
+                if !live[r] {
+                    continue;
+                }
+                let (o, d) = rays[r];
+                let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                let dir = [d[0] / norm, d[1] / norm, d[2] / norm];
+                // A rebuilt candidate box also covers the next few samples' stretch.
+                let reach = RAY_SEGMENT_SAMPLES * self.params.step * norm;
+                let ahead = dir.map(|v| v * reach);
+                let (a, b) = (done[r], (done[r] + wave).min(tile.counts[r]));
+                for i in a..b {
+                    let k = tile.ks[r * s_max + i];
+                    let t = self.params.t(k as usize);
+                    let q = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
+                    let m = tile.ray_knn.knn(
+                        &self.knn,
+                        q,
+                        ahead,
+                        self.neighbors,
+                        &mut tile.index,
+                        &mut tile.dist2,
+                    );
+                    tile.t[rows] = t;
+                    tile.weight_sum[rows] = sample_features(
+                        &self.kernels,
+                        f,
+                        &tile.index[..m],
+                        &tile.dist2[..m],
+                        features,
+                        dir,
+                        &mut tile.x[rows * in_dim..(rows + 1) * in_dim],
+                    );
+                    rows += 1;
+                }
+                wave_rows[r] = b - a;
+            }
+            if rows == 0 {
+                break;
+            }
+            tile.samples += rows;
+            self.mlp[0].forward(
+                &tile.x[..rows * in_dim],
+                &mut tile.h1[..rows * w],
+                Activation::Relu,
             );
+            self.mlp[1].forward(
+                &tile.h1[..rows * w],
+                &mut tile.h2[..rows * w],
+                Activation::Relu,
+            );
+            self.mlp[2].forward(
+                &tile.h2[..rows * w],
+                &mut tile.raw[..rows * 4],
+                Activation::None,
+            );
+            let mut row = 0;
+            for r in 0..nr {
+                let n = wave_rows[r];
+                if n == 0 {
+                    continue;
+                }
+                let d = rays[r].1;
+                let delta_s = self.params.step * (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                for s in row..row + n {
+                    comp[r].add(
+                        &tile.raw[s * 4..s * 4 + 4],
+                        tile.weight_sum[s],
+                        tile.t[s],
+                        self.sigma_scale,
+                        delta_s,
+                    );
+                    // The termination rule (docs/model.md): stop after the first
+                    // sample that leaves transmittance below the cutoff.
+                    if comp[r].transmittance < self.transmittance_cutoff {
+                        live[r] = false;
+                        tile.terminated += 1;
+                        break;
+                    }
+                }
+                done[r] += n;
+                live[r] &= done[r] < tile.counts[r];
+                row += n;
+            }
+        }
+        for r in 0..nr {
+            let res = comp[r].finish();
             rgb[r * 3..r * 3 + 3].copy_from_slice(&res.rgb);
             depth[r] = res.depth;
-            row += n;
         }
     }
 }
