@@ -33,11 +33,7 @@ fn cloud(rng: &mut SplitMix64, kind: u64, n: usize) -> Vec<[f32; 3]> {
         0 => (0..n)
             .map(|i| {
                 if i % 4 == 0 {
-                    [
-                        0.3 + 0.1 * u(rng),
-                        0.3 + 0.1 * u(rng),
-                        0.1 * u(rng).powi(3),
-                    ]
+                    [0.3 + 0.1 * u(rng), 0.3 + 0.1 * u(rng), 0.1 * u(rng).powi(3)]
                 } else {
                     [u(rng), u(rng), 0.002 * u(rng)]
                 }
@@ -81,7 +77,7 @@ fn ray_queries(rng: &mut SplitMix64, lo: [f32; 3], hi: [f32; 3], step: f32) -> V
     let mut t = 0.0f32;
     for _ in 0..count {
         // Mostly consecutive samples; sometimes a gap (skipped empty cells).
-        t += if rng.next_u64() % 8 == 0 {
+        t += if rng.next_u64().is_multiple_of(8) {
             step * 10.0
         } else {
             step
@@ -132,7 +128,11 @@ fn check_case(seed: u64, capacity: usize) -> hdvpd_runtime::neighbors::RayKnnSta
             assert_eq!(i1[..m1], i2[..m2], "seed {seed} query {q:?} k {k}");
             assert_eq!(d1[..m1], d2[..m2], "seed {seed} query {q:?} k {k}");
             let want = brute_force_f32(&points, q, k);
-            let got: Vec<(f32, u32)> = d1[..m1].iter().copied().zip(i1[..m1].iter().copied()).collect();
+            let got: Vec<(f32, u32)> = d1[..m1]
+                .iter()
+                .copied()
+                .zip(i1[..m1].iter().copied())
+                .collect();
             assert_eq!(got, want, "seed {seed} query {q:?} k {k}: vs brute force");
         }
     }
@@ -203,7 +203,14 @@ fn degenerate_queries_and_grids() {
     let (mut i2, mut d2) = ([0u32; 16], [0f32; 16]);
     assert_eq!(m, grid.knn([f32::NAN, 0.0, 0.0], 16, &mut i2, &mut d2));
     // Far-away query and huge `ahead`: still exact.
-    let m = ray.knn(&grid, [1e6, -1e6, 0.0], [1e30, 0.0, 0.0], 3, &mut i1, &mut d1);
+    let m = ray.knn(
+        &grid,
+        [1e6, -1e6, 0.0],
+        [1e30, 0.0, 0.0],
+        3,
+        &mut i1,
+        &mut d1,
+    );
     let m2 = grid.knn([1e6, -1e6, 0.0], 3, &mut i2, &mut d2);
     assert_eq!((m, &i1[..m], &d1[..m]), (m2, &i2[..m2], &d2[..m2]));
 }

@@ -362,7 +362,10 @@ fn early_termination_stays_within_its_bound() {
             }
             if depth2[p] > 0.0 && depth[p] > 0.0 {
                 let e = (depth2[p] - depth[p]).abs();
-                assert!(e <= 2.0 * cutoff * far / (1.0 - cutoff) + 1e-4, "depth {p}: {e}");
+                assert!(
+                    e <= 2.0 * cutoff * far / (1.0 - cutoff) + 1e-4,
+                    "depth {p}: {e}"
+                );
             }
         }
     }

@@ -360,9 +360,8 @@ fn select_inline(
     let mut c = 0;
     while c < n {
         let ce = c + 16;
-        let lo: [&[f32; 16]; 2] = std::array::from_fn(|a| {
-            rows.corner[a][c..ce].try_into().expect("whole blocks")
-        });
+        let lo: [&[f32; 16]; 2] =
+            std::array::from_fn(|a| rows.corner[a][c..ce].try_into().expect("whole blocks"));
         let mut row_d2 = [0f32; 16];
         for a in 0..2 {
             for i in 0..16 {

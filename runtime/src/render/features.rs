@@ -137,11 +137,23 @@ mod tests {
         for case in 0..2000 {
             let k = 1 + case % 20;
             let nk = 1 + case % kernels.len();
-            let index: Vec<u32> = (0..k).map(|_| (rng.next_u64() % n_points as u64) as u32).collect();
-            let dist2: Vec<f32> = (0..k).map(|_| (rng.next_f64() as f32 * 0.08).powi(2)).collect();
+            let index: Vec<u32> = (0..k)
+                .map(|_| (rng.next_u64() % n_points as u64) as u32)
+                .collect();
+            let dist2: Vec<f32> = (0..k)
+                .map(|_| (rng.next_f64() as f32 * 0.08).powi(2))
+                .collect();
             let width = nk * (f + 1) + 3;
             let (mut a, mut b) = (vec![0f32; width], vec![0f32; width]);
-            let ta = sample_features(&kernels[..nk], f, &index, &dist2, &features, [0.1, 0.2, 0.3], &mut a);
+            let ta = sample_features(
+                &kernels[..nk],
+                f,
+                &index,
+                &dist2,
+                &features,
+                [0.1, 0.2, 0.3],
+                &mut a,
+            );
             let tb = plain(&kernels[..nk], f, &index, &dist2, &features, &mut b);
             b[nk * (f + 1)..].copy_from_slice(&[0.1, 0.2, 0.3]);
             assert_eq!(ta.to_bits(), tb.to_bits(), "case {case}");

@@ -117,7 +117,8 @@ impl Renderer {
         check_max("renderer grid cells", max_cells, 1 << 32)?;
         let rows = (RAYS_PER_TASK * cfg.renderer.max_samples) as f64;
         let per_row = (nerf_input_dim(cfg) + 2 * cfg.renderer.mlp_width + 8) as f64;
-        let bytes = threads.max(1) as f64 * (rows * per_row * 4.0 + 20.0 * DEFAULT_RAY_CANDIDATES as f64)
+        let bytes = threads.max(1) as f64
+            * (rows * per_row * 4.0 + 20.0 * DEFAULT_RAY_CANDIDATES as f64)
             + 2.0 * max_cells as f64
             + 64.0 * max_particles as f64;
         check_memory("renderer", bytes)?;
