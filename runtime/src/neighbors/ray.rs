@@ -22,6 +22,10 @@
 //! mostly empty: the ring search pays for every empty row and ring of it, the row
 //! list only for the few occupied rows near the surface.
 //!
+//! Tie keys are taken to be distinct (point indices, or distinct ids given to
+//! `KnnGrid::build_with_ids`): equal distances then order the same way here and in
+//! the ring search.
+
 use super::KnnGrid;
 
 /// Default cache capacity: 4096 non-empty rows (64 KiB per thread).
