@@ -6,6 +6,7 @@
 use std::collections::HashSet;
 
 use candle_core::{DType, Device, Result, Tensor, D};
+use hdvpd_runtime::neighbors::{RayKnn, DEFAULT_RAY_CANDIDATES};
 use hdvpd_runtime::rng::SplitMix64;
 use hdvpd_runtime::{InputError, ModelConfig};
 
@@ -188,14 +189,19 @@ impl RenderPlan {
             (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
         let mut d2 = vec![0f32; k];
         let mut idx = vec![0u32; k];
+        // The samples of a ray front to back: the renderer's ray-coherent exact k-NN
+        // (the same neighbours as `grid.knn`, from a cached candidate box).
+        let mut ray_knn = RayKnn::with_capacity(DEFAULT_RAY_CANDIDATES);
         for (i, ray) in rays.iter().enumerate() {
             let dn = ray.dir.iter().map(|v| v * v).sum::<f32>().sqrt();
+            // A rebuilt candidate box also covers the next 4 candidate steps.
+            let ahead = ray.dir.map(|v| v * 4.0 * r.step);
             for (s, t) in place_samples(c, &occ, ray, jitter.as_deref_mut())
                 .into_iter()
                 .enumerate()
             {
                 let q = [0, 1, 2].map(|a| ray.origin[a] + t * ray.dir[a]);
-                grid.knn(q, k, &mut idx, &mut d2);
+                ray_knn.knn(&grid, q, ahead, k, &mut idx, &mut d2);
                 nbr.extend_from_slice(&idx);
                 pos.extend_from_slice(&q);
                 dir.extend(ray.dir.map(|v| v / dn));

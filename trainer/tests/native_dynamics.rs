@@ -7,32 +7,13 @@
 mod common;
 
 use candle_core::{DType, Device, Tensor, Var};
-use common::{params, state, tiny, var, SHIFT_INVARIANT};
+use common::{normalized, params, state, tiny, values, var, SHIFT_INVARIANT};
 use hdvpd_runtime::rng::SplitMix64;
 use hdvpd_runtime::Variant;
 use hdvpd_trainer::dynamics::{
     attention_block, dynamics_step, performer_block_native, points_of, SceneState, StepPlan,
 };
 use hdvpd_trainer::Params;
-
-fn normalized(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    let diff = a
-        .iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max);
-    diff / b.iter().map(|x| x.abs()).fold(0.0, f64::max).max(1e-12)
-}
-
-fn values(t: &Tensor) -> Vec<f64> {
-    t.to_dtype(DType::F64)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap()
-}
 
 /// `Σ y ⊙ R` for a fixed random R (so every output element carries gradient).
 fn random_loss(y: &Tensor, seed: u64) -> Tensor {

@@ -7,7 +7,7 @@
 mod common;
 
 use candle_core::{DType, Device, Tensor, Var};
-use common::{params, state, tiny};
+use common::{normalized, params, state, tiny, values};
 use hdvpd_runtime::rng::SplitMix64;
 use hdvpd_runtime::Variant;
 use hdvpd_trainer::dynamics::{points_of, SceneState};
@@ -29,24 +29,6 @@ fn rays_through(center: [f32; 3], n: usize) -> Vec<Ray> {
             }
         })
         .collect()
-}
-
-fn normalized(a: &[f64], b: &[f64]) -> f64 {
-    let diff = a
-        .iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max);
-    diff / b.iter().map(|x| x.abs()).fold(0.0, f64::max).max(1e-12)
-}
-
-fn values(t: &Tensor) -> Vec<f64> {
-    t.to_dtype(DType::F64)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap()
 }
 
 #[test]

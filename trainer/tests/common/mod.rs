@@ -101,3 +101,24 @@ pub fn observations(
         })
         .collect()
 }
+
+/// max |a − b| / max |b|: the error of `a` against the reference `b`.
+pub fn normalized(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let diff = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max);
+    diff / b.iter().map(|x| x.abs()).fold(0.0, f64::max).max(1e-12)
+}
+
+/// A tensor's values as f64.
+pub fn values(t: &Tensor) -> Vec<f64> {
+    t.to_dtype(DType::F64)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
