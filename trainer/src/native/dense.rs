@@ -4,7 +4,7 @@
 //! buffers once.
 
 use std::any::Any;
-use std::ops::{Add, AddAssign, Div, Mul, Neg, Sub};
+use std::ops::{Add, AddAssign, Div, DivAssign, Mul, MulAssign, Neg, Sub};
 use std::sync::Mutex;
 
 use candle_core::{CpuStorage, Layout, Result, WithDType};
@@ -25,6 +25,8 @@ pub trait Real:
     + Div<Output = Self>
     + Neg<Output = Self>
     + AddAssign
+    + MulAssign
+    + DivAssign
     + Send
     + Sync
     + 'static
@@ -46,7 +48,7 @@ pub trait Real:
     /// `dg ⊙ GELU'(z)` in place of `dg` (vectorized for the CPU in f32).
     fn gelu_backward_slice(z: &[Self], dg: &mut [Self]) {
         for (d, &x) in dg.iter_mut().zip(z) {
-            *d = *d * x.gelu().1;
+            *d *= x.gelu().1;
         }
     }
 }
@@ -280,7 +282,7 @@ pub fn layer_norm<T: Real>(x: &[T], g: &[T], b: &[T], xhat: &mut [T], inv: &mut 
         for &v in row {
             mean += v;
         }
-        mean = mean * scale;
+        mean *= scale;
         let mut var = T::default();
         for &v in row {
             var += (v - mean) * (v - mean);
@@ -300,6 +302,7 @@ pub fn layer_norm<T: Real>(x: &[T], g: &[T], b: &[T], xhat: &mut [T], inv: &mut 
 
 /// The backward of [`layer_norm`]: with `ĝ = γ ⊙ dy`,
 /// `dx (+)= (ĝ − mean(ĝ) − x̂·mean(ĝ x̂))/σ`, `dγ += Σ dy ⊙ x̂`, `dβ += Σ dy`.
+#[allow(clippy::too_many_arguments)]
 pub fn layer_norm_backward<T: Real>(
     dy: &[T],
     xhat: &[T],

@@ -132,7 +132,7 @@ impl NaEdges {
                 sum += *v;
             }
             for (v, ej) in wa.iter_mut().zip(ea.chunks_exact(ew)) {
-                *v = *v / sum;
+                *v /= sum;
                 for (o, &ev) in oa.iter_mut().zip(ej) {
                     *o += *v * ev;
                 }

@@ -225,7 +225,7 @@ impl PerformerBlock {
             }
             *den = dn;
             for x in row.iter_mut() {
-                *x = *x / dn;
+                *x /= dn;
             }
         }
         // h1 = h + a·Woᵀ + bo, kept in `out`, which then takes the FFN's residual.
@@ -336,7 +336,7 @@ impl PerformerBlock {
             }
             *dd = -(s / den);
             for x in dn.iter_mut() {
-                *x = *x / den;
+                *x /= den;
             }
         }
         // num = φq·S, den = φq·z.
