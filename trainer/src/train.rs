@@ -708,6 +708,7 @@ impl Trainer {
         };
         std::fs::create_dir_all(&self.run.out_dir).map_err(io)?;
         let log_path = self.run.out_dir.join(format!("{}.jsonl", self.run.name));
+        trim_log(&log_path, self.step).map_err(io)?;
         let mut log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -729,12 +730,11 @@ impl Trainer {
         let first = self.step;
         while self.step < self.run.steps {
             let s = self.train_step()?;
-            writeln!(
-                log,
-                "{}",
-                serde_json::to_string(&s).expect("log serializes")
-            )
-            .map_err(io)?;
+            // One write per line: a crash leaves whole lines (or one partial line,
+            // which `trim_log` drops on resume).
+            let mut line = serde_json::to_string(&s).expect("log serializes");
+            line.push('\n');
+            log.write_all(line.as_bytes()).map_err(io)?;
             let rate = (self.step - first) as f64 / start.elapsed().as_secs_f64();
             bar.set_message(format!(
                 "loss {:.5} lr {:.1e} |g| {:.3} {:.2} steps/s",
@@ -750,9 +750,69 @@ impl Trainer {
     }
 }
 
+/// Makes the JSONL log end at `step` before a run (re)starts there: drops a partial
+/// last line (a crash mid-write) and the lines of steps after `step` (logged after the
+/// checkpoint a resumed run starts from, so they would appear twice). Rewritten
+/// atomically, only where something is dropped.
+fn trim_log(path: &Path, step: u64) -> std::io::Result<()> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(e),
+    };
+    let mut keep = String::with_capacity(text.len());
+    for line in text.split_inclusive('\n') {
+        if !line.ends_with('\n') {
+            break;
+        }
+        let logged = serde_json::from_str::<serde_json::Value>(line)
+            .ok()
+            .and_then(|v| v.get("step")?.as_u64());
+        if logged.is_some_and(|s| s > step) {
+            break;
+        }
+        keep.push_str(line);
+    }
+    if keep.len() == text.len() {
+        return Ok(());
+    }
+    hdvpd_runtime::atomic_file::write_bytes(path, keep.as_bytes())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn log_is_trimmed_to_the_resume_step() {
+        let dir = std::env::temp_dir().join(format!("hdvpd-trim-log-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("run.jsonl");
+        let lines: String = (1..=5).map(|s| format!("{{\"step\":{s}}}\n")).collect();
+        std::fs::write(&path, format!("{lines}{{\"step\":6,\"lo")).unwrap();
+        trim_log(&path, 5).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            lines,
+            "partial line dropped"
+        );
+        trim_log(&path, 3).unwrap();
+        let left = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(
+            left.lines().count(),
+            3,
+            "steps after the resume point dropped"
+        );
+        assert!(left.ends_with("{\"step\":3}\n"));
+        trim_log(&path, 10).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            left,
+            "nothing to drop"
+        );
+        trim_log(&dir.join("absent.jsonl"), 0).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     fn choice(extra: &str) -> ModelChoice {
         toml::from_str(&format!(
