@@ -377,6 +377,7 @@ pub fn bench(
     iterations: usize,
     json: bool,
     precision: MatmulPrecision,
+    transmittance_cutoff: f32,
 ) -> CliResult {
     let w = Weights::load(weights)?;
     let pool = ThreadPool::try_new(threads)?;
@@ -394,7 +395,17 @@ pub fn bench(
         "render" => {
             let (x, f) = encoded_scene(&pool, &w, 131072)?;
             for (h, wd) in [(120, 160), (480, 640)] {
-                rows.push(bench_render(&pool, &w, &x, &f, h, wd, iterations, &count)?);
+                rows.push(bench_render(
+                    &pool,
+                    &w,
+                    &x,
+                    &f,
+                    h,
+                    wd,
+                    iterations,
+                    transmittance_cutoff,
+                    &count,
+                )?);
                 print_row(rows.last().expect("row"), json, rows.len() == 1);
             }
         }

@@ -80,6 +80,10 @@ enum Command {
         /// measure what an AVX2 + FMA CPU runs.
         #[arg(long)]
         kernel_set: Option<String>,
+        /// `--stage render`: stop a ray once its transmittance falls below this
+        /// (docs/model.md, "Early ray termination (runtime option, off by default)"; 0 = off, the default).
+        #[arg(long, default_value_t = 0.0)]
+        transmittance_cutoff: f32,
     },
     /// Evaluate a planning set's candidate plans (docs/data.md "Planning sets"):
     /// encode the shared step-0 scene once, roll every candidate, score it with the
@@ -296,6 +300,7 @@ fn main() {
             json,
             precision,
             kernel_set,
+            transmittance_cutoff,
         } => match kernel_set.as_deref().map(|n| (n, KernelSet::from_name(n))) {
             Some((n, None)) => {
                 Err(format!("--kernel-set {n}: expected avx512, avx2 or portable").into())
@@ -328,7 +333,15 @@ fn main() {
                         precision,
                     ),
                     "control" => control_bench::run(&weights, threads, steps, json, precision),
-                    other => cli_vision::bench(other, &weights, threads, steps, json, precision),
+                    other => cli_vision::bench(
+                        other,
+                        &weights,
+                        threads,
+                        steps,
+                        json,
+                        precision,
+                        transmittance_cutoff,
+                    ),
                 }
             }
         },

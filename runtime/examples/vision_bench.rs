@@ -41,7 +41,7 @@ fn main() {
     let row = match a.get(1).map(String::as_str) {
         Some("render") => {
             let (x, f) = encoded_scene(&pool, &weights, n).unwrap();
-            bench_render(&pool, &weights, &x, &f, h, w, iters, &count).map_err(Into::into)
+            bench_render(&pool, &weights, &x, &f, h, w, iters, 0.0, &count).map_err(Into::into)
         }
         _ => bench_encode(
             &pool,

@@ -29,7 +29,8 @@ pub fn encoded_scene(
 }
 
 /// Times `iterations` renders (after one warm-up) of rig camera 0 at `height × width`
-/// from `positions`/`features`.
+/// from `positions`/`features`, with early ray termination at transmittance
+/// `cutoff` (0: off, the default renderer).
 #[allow(clippy::too_many_arguments)]
 pub fn bench_render(
     pool: &ThreadPool,
@@ -39,6 +40,7 @@ pub fn bench_render(
     height: usize,
     width: usize,
     iterations: usize,
+    cutoff: f32,
     allocations: &dyn Fn() -> u64,
 ) -> Result<BenchRow, InputError> {
     if iterations == 0 {
@@ -50,6 +52,7 @@ pub fn bench_render(
     }
     let n = positions.len();
     let mut r = Renderer::new(weights, n, pool.threads(), DEFAULT_GRID_CELLS);
+    r.set_transmittance_cutoff(cutoff)?;
     let cam = rig_camera(0, height, width);
     let mut rgb = vec![0f32; height * width * 3];
     let mut depth = vec![0f32; height * width];
