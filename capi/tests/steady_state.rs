@@ -77,7 +77,9 @@ fn encode_step_render_allocate_nothing_and_fault_nothing_after_warm_up() {
         ));
         std::mem::swap(a, b);
     };
-    for k in 0..2 {
+    // Warm-up: the states drift over the first iterations, and buffers sized for the
+    // worst case are reached further (first touches) until they settle.
+    for k in 0..8 {
         iteration(k);
     }
     let f0 = faults();

@@ -135,10 +135,15 @@ impl ThreadPool {
             workers: Vec::with_capacity(threads - 1),
             threads,
         };
+        // The caller runs tasks too: its stack is prefaulted like the workers' (so the
+        // thread that creates a pool needs ≥ 256 KiB of free stack; Rust and pthread
+        // defaults are 2–8 MiB).
+        prefault_stack();
         for id in 1..threads {
             let s = Arc::clone(&pool.shared);
             let handle = std::thread::Builder::new()
                 .name(format!("hdvpd-worker-{id}"))
+                .stack_size(WORKER_STACK)
                 .spawn(move || worker(&s, id))
                 .map_err(|source| PoolError::Spawn { id, source })?;
             // On an early return, Drop shuts down and joins the workers spawned so far.
@@ -261,7 +266,28 @@ fn cancel(next: &AtomicUsize, tasks: usize) {
     next.fetch_max(tasks, Ordering::Relaxed);
 }
 
+/// Stack a worker touches at start: the deepest task (kNN fallbacks, kernels with
+/// stack tiles) stays far below it, so no task faults in a fresh stack page later
+/// (a page fault in a control loop's steady state).
+/// The creating thread (which also runs tasks) needs at least this much stack free.
+const PREFAULT_STACK: usize = 256 * 1024;
+
+/// Workers' stack size (Rust's default, stated: the prefault must fit in it).
+const WORKER_STACK: usize = 2 * 1024 * 1024;
+
+/// Writes `PREFAULT_STACK` bytes of this thread's stack, making those pages resident.
+#[inline(never)]
+fn prefault_stack() {
+    let mut probe = [0u8; PREFAULT_STACK];
+    for i in (0..PREFAULT_STACK).step_by(4096) {
+        // SAFETY: `i` is in bounds of the local array; volatile so the writes stay.
+        unsafe { std::ptr::write_volatile(probe.as_mut_ptr().add(i), 1) };
+    }
+    std::hint::black_box(&probe);
+}
+
 fn worker(shared: &Shared, id: usize) {
+    prefault_stack();
     let mut seen = 0u64;
     let me = shared as *const Shared as usize;
     loop {

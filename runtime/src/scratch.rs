@@ -10,6 +10,21 @@ use crate::neighbors::NearestCache;
 /// dense regions; larger blocks take the plain query).
 const NEAREST_BLOCK: usize = 1024;
 
+/// `n` default values whose pages are all resident: `vec![0; n]` comes from calloc, whose
+/// zero pages are mapped on first touch, so a buffer sized for the worst case faults
+/// the first time a call reaches further into it (a page fault in a control loop's
+/// steady state). One volatile write per 4 KiB page makes it resident at construction.
+pub fn resident_vec<T: Copy + Default>(n: usize) -> Vec<T> {
+    let mut v = vec![T::default(); n];
+    let per_page = (4096 / std::mem::size_of::<T>().max(1)).max(1);
+    for i in (0..n).step_by(per_page) {
+        // SAFETY: `i < n`, so the pointer is in bounds, aligned and writable; volatile
+        // so that the store of the value already there is not elided.
+        unsafe { std::ptr::write_volatile(v.as_mut_ptr().add(i), T::default()) };
+    }
+    v
+}
+
 pub struct PerThread<T> {
     slots: Vec<UnsafeCell<T>>,
 }

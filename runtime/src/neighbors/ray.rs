@@ -87,8 +87,8 @@ impl RayKnn {
             // Padded to whole 16-lane blocks with far corners (see `gather`).
             corner_y: vec![f32::INFINITY; capacity + 16],
             corner_z: vec![f32::INFINITY; capacity + 16],
-            row_y: vec![0; capacity + 16],
-            row_z: vec![0; capacity + 16],
+            row_y: crate::scratch::resident_vec(capacity + 16),
+            row_z: crate::scratch::resident_vec(capacity + 16),
             len: 0,
             cells: None,
             grid_build: u64::MAX,

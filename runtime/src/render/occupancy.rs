@@ -66,8 +66,8 @@ impl SamplePlacement {
             max_cells,
             lo: [0; 3],
             dims: [0; 3],
-            occupied: vec![0; max_cells],
-            tmp: vec![0; max_cells],
+            occupied: crate::scratch::resident_vec(max_cells),
+            tmp: crate::scratch::resident_vec(max_cells),
             empty: true,
         }
     }

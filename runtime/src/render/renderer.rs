@@ -19,7 +19,7 @@ use crate::kernels::{Activation, Linear};
 use crate::neighbors::{KnnGrid, RayKnn, RayKnnStats, DEFAULT_RAY_CANDIDATES};
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::schema::nerf_input_dim;
-use crate::scratch::PerThread;
+use crate::scratch::{resident_vec, PerThread};
 use crate::weights::Weights;
 
 /// Pixels per task.
@@ -162,14 +162,14 @@ impl Renderer {
             placement: SamplePlacement::with_capacity(r.cell, max_cells),
             knn: KnnGrid::with_capacity(max_particles),
             tiles: PerThread::new(threads.max(1), || Tile {
-                ks: vec![0; rows],
+                ks: resident_vec(rows),
                 counts: [0; RAYS_PER_TASK],
-                x: vec![0.0; rows * in_dim],
-                h1: vec![0.0; rows * width],
-                h2: vec![0.0; rows * width],
-                raw: vec![0.0; rows * 4],
-                weight_sum: vec![0.0; rows],
-                t: vec![0.0; rows],
+                x: resident_vec(rows * in_dim),
+                h1: resident_vec(rows * width),
+                h2: resident_vec(rows * width),
+                raw: resident_vec(rows * 4),
+                weight_sum: resident_vec(rows),
+                t: resident_vec(rows),
                 index: vec![0; r.neighbors],
                 dist2: vec![0.0; r.neighbors],
                 ray_knn: RayKnn::with_capacity(DEFAULT_RAY_CANDIDATES),
