@@ -1,28 +1,15 @@
 //! Quick vision timings with an allocation counter:
 //! `cargo run --release -p hdvpd-runtime --example vision_bench -- encode|render H W N ITERS THREADS`.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
-
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::encode::bench::bench_encode;
+use hdvpd_runtime::measure::{allocations, CountingAllocator};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::bench::{bench_render, encoded_scene};
 use hdvpd_runtime::Weights;
 
-struct Counting;
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        System.alloc(l)
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        System.dealloc(p, l)
-    }
-}
 #[global_allocator]
-static A: Counting = Counting;
+static A: CountingAllocator = CountingAllocator;
 
 fn main() {
     let a: Vec<String> = std::env::args().collect();
@@ -37,7 +24,7 @@ fn main() {
     let cfg = ModelConfig::preset(Preset::Paper, Variant::Interlacer);
     let weights = Weights::init(&cfg, 1, true);
     let pool = ThreadPool::new(threads);
-    let count = || ALLOCS.load(Ordering::Relaxed);
+    let count = allocations;
     let row = match a.get(1).map(String::as_str) {
         Some("render") => {
             let (x, f) = encoded_scene(&pool, &weights, n).unwrap();

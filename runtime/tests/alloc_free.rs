@@ -2,35 +2,15 @@
 //! counted by a global allocator (this file holds one test, so no other test thread
 //! allocates meanwhile).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
-
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
 use hdvpd_runtime::kernels::MatmulPrecision;
+use hdvpd_runtime::measure::{allocations, CountingAllocator};
 use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
 
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-
-struct Counting;
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        System.alloc(l)
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        System.dealloc(p, l)
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        System.realloc(p, l, n)
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 #[test]
 fn steps_and_rollouts_do_not_allocate_after_warm_up() {
@@ -68,7 +48,7 @@ fn steps_and_rollouts_do_not_allocate_after_warm_up() {
         )
         .unwrap();
 
-        let before = ALLOCATIONS.load(Ordering::SeqCst);
+        let before = allocations();
         for i in 0..5 {
             rt.step(&input, AnchorChoice::Seeded(i), &mut x, &mut fe)
                 .unwrap();
@@ -99,7 +79,7 @@ fn steps_and_rollouts_do_not_allocate_after_warm_up() {
             &mut fe[..m * f],
         )
         .unwrap();
-        let after = ALLOCATIONS.load(Ordering::SeqCst);
+        let after = allocations();
         assert_eq!(
             after - before,
             0,

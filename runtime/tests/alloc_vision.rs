@@ -1,35 +1,16 @@
 //! Zero heap allocations per encode and per render after warm-up (counting global
 //! allocator; the pool's worker threads count too).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
-
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::encode::{render_view, rig_camera, Encoder, Observation};
 use hdvpd_runtime::kernels::MatmulPrecision;
+use hdvpd_runtime::measure::{allocations, CountingAllocator};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::Renderer;
 use hdvpd_runtime::Weights;
 
-struct Counting;
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        System.alloc(l)
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        System.realloc(p, l, n)
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        System.dealloc(p, l)
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 #[test]
 fn encode_and_render_allocate_nothing_after_warm_up() {
@@ -51,26 +32,26 @@ fn encode_and_render_allocate_nothing_after_warm_up() {
     ren.render(&pool, &cam, &x, &feat, &mut rgb, &mut depth)
         .unwrap();
 
-    let before = ALLOCS.load(Ordering::SeqCst);
+    let before = allocations();
     for seed in 1..4 {
         enc.encode(&pool, &obs, seed, &mut x, &mut feat).unwrap();
     }
-    let after_encode = ALLOCS.load(Ordering::SeqCst);
+    let after_encode = allocations();
     for _ in 0..3 {
         let s = ren
             .render(&pool, &cam, &x, &feat, &mut rgb, &mut depth)
             .unwrap();
         assert!(s.samples > 0);
     }
-    let after_render = ALLOCS.load(Ordering::SeqCst);
+    let after_render = allocations();
     if MatmulPrecision::Bf16.available() {
         enc.set_matmul_precision(MatmulPrecision::Bf16).unwrap();
         enc.encode(&pool, &obs, 0, &mut x, &mut feat).unwrap();
-        let before_bf16 = ALLOCS.load(Ordering::SeqCst);
+        let before_bf16 = allocations();
         for seed in 1..4 {
             enc.encode(&pool, &obs, seed, &mut x, &mut feat).unwrap();
         }
-        let after = ALLOCS.load(Ordering::SeqCst);
+        let after = allocations();
         assert_eq!(after - before_bf16, 0, "allocations in 3 bf16 encodes");
     }
     assert_eq!(after_encode - before, 0, "allocations in 3 encodes");

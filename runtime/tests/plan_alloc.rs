@@ -1,36 +1,16 @@
 //! Zero heap allocations per planner candidate after warm-up, counted by a global
 //! allocator (one test in this file, so no other test thread allocates meanwhile).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
+use hdvpd_runtime::measure::{allocations, CountingAllocator};
 use hdvpd_runtime::plan::{Cost, GraspCost, Planner, Plans, PushCost, Region, Rolled};
 use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
 
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-
-struct Counting;
-
-// SAFETY: defers to the system allocator; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        System.alloc(l)
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        System.dealloc(p, l)
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        System.realloc(p, l, n)
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 #[test]
 fn evaluating_candidates_does_not_allocate_after_warm_up() {
@@ -72,13 +52,13 @@ fn evaluating_candidates_does_not_allocate_after_warm_up() {
     for cost in costs {
         // Warm-up: first-touch of pages, lazily sized thread-local state.
         planner.evaluate(&plans, cost, None).unwrap();
-        let before = ALLOCATIONS.load(Ordering::SeqCst);
+        let before = allocations();
         let ev = planner.evaluate(&plans, cost, None).unwrap();
         assert_eq!(ev.evaluated, 6);
         let deadline = Instant::now() + Duration::from_secs(3600);
         let ev = planner.evaluate(&plans, cost, Some(deadline)).unwrap();
         assert_eq!(ev.evaluated, 6);
-        let after = ALLOCATIONS.load(Ordering::SeqCst);
+        let after = allocations();
         assert_eq!(
             after - before,
             0,
