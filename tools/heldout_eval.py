@@ -1,0 +1,138 @@
+#!/usr/bin/env python3
+"""Held-out evaluation of runtime weights on the episodes of a dataset folder.
+
+Runs `hdvpd rollout --episode E --start S --horizon H --reconstruct` for every episode
+of the dataset (and every start), reads each `rollout.jsonl` and aggregates the
+project's metric convention (docs/model.md "Metrics"): per step, PSNR / SSIM of the
+model and of the static baseline on workspace, moving-object and full-frame pixels;
+reconstruction per camera on workspace pixels; in how many windows the model beats
+static at each step. Writes `summary.json` and `summary.md` into --output.
+
+    python3 tools/heldout_eval.py --weights W --dataset data/generated/heldout \
+        --output out/heldout [--starts 0,4] [--horizon 4] [--hdvpd target/release/hdvpd]
+
+Standard library only (the runtime does the rendering and scoring).
+"""
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+
+
+def rollout(args, episode, start, out):
+    log = os.path.join(out, "rollout.jsonl")
+    if os.path.exists(log) and not args.force:
+        return log
+    cmd = [
+        args.hdvpd, "rollout", "--weights", args.weights, "--episode", episode,
+        "--start", str(start), "--horizon", str(args.horizon), "--reconstruct",
+        "--threads", str(args.threads), "--output", out,
+    ]
+    r = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if r.returncode != 0:
+        sys.exit(f"{' '.join(cmd)} failed ({r.returncode}):\n{r.stderr}")
+    return log
+
+
+def mean(xs):
+    xs = [x for x in xs if x is not None]
+    return statistics.fmean(xs) if xs else None
+
+
+def fmt(x, digits=2):
+    return "–" if x is None else f"{x:.{digits}f}"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--weights", required=True)
+    ap.add_argument("--dataset", required=True)
+    ap.add_argument("--output", required=True)
+    ap.add_argument("--starts", default="0,4")
+    ap.add_argument("--horizon", type=int, default=4)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--limit", type=int, default=0, help="first N episodes only")
+    ap.add_argument("--hdvpd", default="target/release/hdvpd")
+    ap.add_argument("--force", action="store_true", help="rerun existing rollouts")
+    args = ap.parse_args()
+
+    manifest = json.load(open(os.path.join(args.dataset, "manifest.json")))
+    episodes = [e["file"] for e in manifest["episodes"]]
+    if args.limit:
+        episodes = episodes[: args.limit]
+    starts = [int(s) for s in args.starts.split(",")]
+    os.makedirs(args.output, exist_ok=True)
+
+    windows = []
+    for i, f in enumerate(episodes):
+        name = os.path.splitext(os.path.basename(f))[0]
+        for s in starts:
+            out = os.path.join(args.output, "rollouts", f"{name}-s{s}")
+            log = rollout(args, os.path.join(args.dataset, f), s, out)
+            rows = [json.loads(line) for line in open(log)]
+            windows.append({"episode": name, "start": s, "rows": rows})
+            print(f"[{i + 1}/{len(episodes)}] {name} start {s}", file=sys.stderr, flush=True)
+
+    def region(row, who, reg, key):
+        r = row.get(who)
+        return None if r is None else r[reg][key]
+
+    def camera(row, cam, reg, key):
+        for c in row["cameras"]:
+            if c["camera"] == cam:
+                return c["model"][reg][key]
+        return None
+
+    summary = {"weights": args.weights, "dataset": args.dataset, "starts": starts,
+               "horizon": args.horizon, "windows": len(windows), "reconstruction": {},
+               "steps": []}
+    cams = sorted({c["camera"] for w in windows for c in w["rows"][0]["cameras"]})
+    for cam in cams:
+        summary["reconstruction"][f"camera{cam}"] = {
+            k: mean([camera(r, cam, "workspace", k) for w in windows for r in w["rows"]
+                     if r["kind"] == "input"]) for k in ("psnr", "ssim")}
+    for h in range(args.horizon):
+        st = {"step": f"t+{h + 1}"}
+        for reg in ("workspace", "moving", "full"):
+            for who in ("model", "static"):
+                for k in ("psnr", "ssim"):
+                    vals = [region(w["rows"][2 + h], who, reg, k) for w in windows
+                            if len(w["rows"]) > 2 + h]
+                    st[f"{reg}_{who}_{k}"] = mean(vals)
+            pairs = [(region(w["rows"][2 + h], "model", reg, "psnr"),
+                      region(w["rows"][2 + h], "static", reg, "psnr"))
+                     for w in windows if len(w["rows"]) > 2 + h]
+            pairs = [(m, s) for m, s in pairs if m is not None and s is not None]
+            st[f"{reg}_windows"] = len(pairs)
+            st[f"{reg}_model_better"] = sum(m > s for m, s in pairs)
+        summary["steps"].append(st)
+
+    with open(os.path.join(args.output, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    md = [f"{len(windows)} windows ({len(episodes)} episodes × starts {starts}), "
+          f"horizon {args.horizon}, weights `{args.weights}`", "",
+          "Reconstruction (input steps, workspace pixels): " + ", ".join(
+              f"camera {c}: {fmt(v['psnr'])} dB / {fmt(v['ssim'], 3)}"
+              for c, v in ((k[6:], v) for k, v in summary["reconstruction"].items())), "",
+          "| step | workspace PSNR model / static | better in | workspace SSIM model / static "
+          "| moving PSNR model / static | better in | full PSNR model / static |",
+          "|---|---|---|---|---|---|---|"]
+    for st in summary["steps"]:
+        md.append(
+            f"| {st['step']} | {fmt(st['workspace_model_psnr'])} / {fmt(st['workspace_static_psnr'])} "
+            f"| {st['workspace_model_better']}/{st['workspace_windows']} "
+            f"| {fmt(st['workspace_model_ssim'], 3)} / {fmt(st['workspace_static_ssim'], 3)} "
+            f"| {fmt(st['moving_model_psnr'])} / {fmt(st['moving_static_psnr'])} "
+            f"| {st['moving_model_better']}/{st['moving_windows']} "
+            f"| {fmt(st['full_model_psnr'])} / {fmt(st['full_static_psnr'])} |")
+    text = "\n".join(md) + "\n"
+    with open(os.path.join(args.output, "summary.md"), "w") as f:
+        f.write(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
