@@ -21,19 +21,19 @@ fn normalized_error(a: impl Iterator<Item = f32>, b: impl Iterator<Item = f32>) 
     (num / den.max(1e-30)).sqrt()
 }
 
-fn skip() -> bool {
-    let no = !MatmulPrecision::Bf16.available();
-    if no {
-        eprintln!("skipped: this CPU/OS has no AMX-BF16");
-    }
-    no
+/// Every test here runs where the CPU has AMX-BF16 (else it is reported ignored,
+/// `build.rs`); there the runtime must use it.
+fn require_amx() {
+    assert!(
+        MatmulPrecision::Bf16.available(),
+        "the CPU has AMX-BF16 but the runtime does not use it (OS tile permission?)"
+    );
 }
 
 #[test]
+#[cfg_attr(not(hdvpd_host_amx_bf16), ignore = "needs AMX-BF16 (this CPU lacks it)")]
 fn bf16_step_matches_f32_within_bound_and_is_deterministic() {
-    if skip() {
-        return;
-    }
+    require_amx();
     for variant in [Variant::Interlacer, Variant::PerformerPct, Variant::Gnn] {
         let c = ModelConfig::preset(Preset::Paper, variant);
         let w = Weights::init(&c, 5, false);
@@ -80,10 +80,9 @@ fn bf16_step_matches_f32_within_bound_and_is_deterministic() {
 }
 
 #[test]
+#[cfg_attr(not(hdvpd_host_amx_bf16), ignore = "needs AMX-BF16 (this CPU lacks it)")]
 fn bf16_encode_matches_f32_within_bound() {
-    if skip() {
-        return;
-    }
+    require_amx();
     let cfg = ModelConfig::preset(Preset::Paper, Variant::Interlacer);
     let weights = Weights::init(&cfg, 3, true);
     let f = cfg.feature_dim;
@@ -106,6 +105,7 @@ fn bf16_encode_matches_f32_within_bound() {
 }
 
 #[test]
+#[cfg_attr(not(hdvpd_host_amx_bf16), ignore = "needs AMX-BF16 (this CPU lacks it)")]
 fn layers_wider_than_the_amx_kernel_stay_f32() {
     use hdvpd_runtime::kernels::Linear;
     let mut wide = Linear::new(600, 8, vec![0.1; 600 * 8], vec![0.0; 8]);

@@ -20,11 +20,15 @@ fn normalized_error(a: &[f32], b: &[f32]) -> f64 {
 }
 
 #[test]
+#[cfg_attr(
+    not(all(hdvpd_host_amx_bf16, hdvpd_host_avx512fp16)),
+    ignore = "needs AMX-BF16 and AVX512-FP16 (this CPU lacks them)"
+)]
 fn fp16_elementwise_stays_within_bound_of_f32_elementwise() {
-    if !MatmulPrecision::Bf16.available() || !half::available() {
-        eprintln!("skipped: this CPU/OS lacks AMX-BF16 or AVX512-FP16");
-        return;
-    }
+    assert!(
+        MatmulPrecision::Bf16.available() && half::available(),
+        "the CPU has AMX-BF16 and AVX512-FP16 but the runtime does not use them (OS tile permission?)"
+    );
     let cases = [
         (Preset::Paper, Variant::Interlacer, None),
         (Preset::Paper, Variant::PerformerPct, None),

@@ -212,11 +212,12 @@ fn block_cached_nearest_member_is_exact() {
 /// selection over blocks) give the portable kernels' answers bit for bit — indices
 /// and distances — on random, clustered, duplicated, dense and degenerate clouds.
 #[test]
+#[cfg_attr(not(hdvpd_host_avx512), ignore = "needs AVX-512 (this CPU lacks it)")]
 fn simd_selection_gives_the_portable_answers() {
-    if !hdvpd_runtime::kernels::avx512_available() {
-        eprintln!("skipped: no AVX-512 here");
-        return;
-    }
+    assert!(
+        hdvpd_runtime::kernels::avx512_available(),
+        "the CPU has AVX-512 but the runtime does not use it"
+    );
     let mut rng = SplitMix64::new(9);
     let mut clouds = vec![uniform(&mut rng, 3000, -1.0, 1.0)];
     // A thin surface with many exact duplicates (ties broken by index).

@@ -11,11 +11,15 @@ use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
 
 #[test]
+#[cfg_attr(
+    not(all(hdvpd_host_amx_bf16, hdvpd_host_avx512fp16)),
+    ignore = "needs AMX-BF16 and AVX512-FP16 (this CPU lacks them)"
+)]
 fn stage1_ahead_gives_the_same_bits() {
-    if !MatmulPrecision::Bf16.available() || !half::available() {
-        eprintln!("skipped: this CPU/OS lacks AMX-BF16 or AVX512-FP16");
-        return;
-    }
+    assert!(
+        MatmulPrecision::Bf16.available() && half::available(),
+        "the CPU has AMX-BF16 and AVX512-FP16 but the runtime does not use them (OS tile permission?)"
+    );
     for (preset, n) in [(Preset::Paper, 3000), (Preset::Small, 1000)] {
         let c = ModelConfig::preset(preset, Variant::Interlacer);
         let w = Weights::init(&c, 5, false);

@@ -549,11 +549,12 @@ mod tests {
     /// term (`add_xw_rows` then fp16), then h in fp16 with zeros to the padded width —
     /// on lines and off them, for input widths with and without padding.
     #[test]
+    #[cfg_attr(not(hdvpd_host_avx512fp16), ignore = "needs AVX512-FP16 (this CPU lacks it)")]
     fn half_edge_rows_match_the_f32_passes() {
-        if !crate::kernels::half::available() {
-            eprintln!("skipped: no AVX512-FP16 on this machine");
-            return;
-        }
+        assert!(
+            crate::kernels::half::available(),
+            "the CPU has AVX512-FP16 but the runtime does not use it"
+        );
         let mut rng = SplitMix64::new(3);
         for (d, din) in [(32, 19), (64, 64), (64, 19), (128, 70)] {
             for (rows, offset) in [(1, 0), (37, 0), (37, 16)] {

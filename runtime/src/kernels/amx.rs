@@ -556,11 +556,12 @@ mod tests {
     /// Against f64 sums of the same bf16-rounded operands: only the f32
     /// accumulation order differs, so the bound is f32-tight (1e-5 normalized).
     #[test]
+    #[cfg_attr(not(hdvpd_host_amx_bf16), ignore = "needs AMX-BF16 (this CPU lacks it)")]
     fn amx_matches_reference_on_awkward_shapes() {
-        if !available() {
-            eprintln!("skipped: no AMX on this machine");
-            return;
-        }
+        assert!(
+            available(),
+            "the CPU has AMX-BF16 but the runtime does not use it"
+        );
         let mut rng = SplitMix64::new(11);
         for &(rows, k, n) in &[
             (1, 3, 1),

@@ -335,11 +335,12 @@ mod tests {
     /// fp16 GELU vs the f64 reference of the fp16-rounded input, error normalized by
     /// (1 + |gelu|): stated bound 2e-3 (fp16 carries 2⁻¹¹ ≈ 4.9e-4 per rounding).
     #[test]
+    #[cfg_attr(not(hdvpd_host_avx512fp16), ignore = "needs AVX512-FP16 (this CPU lacks it)")]
     fn fp16_gelu_within_bound() {
-        if !available() {
-            eprintln!("skipped: no AVX512-FP16");
-            return;
-        }
+        assert!(
+            available(),
+            "the CPU has AVX512-FP16 but the runtime does not use it"
+        );
         let mut worst = 0f64;
         let mut inputs: Vec<f32> = (-40000..40000).map(|i| i as f32 * 2.5e-4).collect();
         inputs.extend((-3000..3000).map(|i| i as f32 * 0.05));
@@ -365,10 +366,15 @@ mod tests {
 
     /// Straight to bf16 = the f32 round trip then the AMX input rounding, bit for bit.
     #[test]
+    #[cfg_attr(
+        not(all(hdvpd_host_avx512fp16, hdvpd_host_avx512bf16)),
+        ignore = "needs AVX512-FP16 and AVX512-BF16 (this CPU lacks them)"
+    )]
     fn bias_gelu_to_bf16_gives_the_round_trip_bits() {
-        if !available() || !bf16_detected() {
-            return;
-        }
+        assert!(
+            available() && bf16_detected(),
+            "the CPU has AVX512-FP16 and AVX512-BF16 but the runtime does not use them"
+        );
         let bias: Vec<f32> = (0..64).map(|i| (i as f32 - 20.0) * 0.07).collect();
         let x: Vec<f32> = (0..64 * 9)
             .map(|i| ((i * 53) % 211) as f32 * 0.04 - 4.0)
@@ -385,10 +391,9 @@ mod tests {
     }
 
     #[test]
+    #[cfg_attr(not(hdvpd_host_avx512fp16), ignore = "needs AVX512-FP16 (this CPU lacks it)")]
     fn fp16_bias_gelu_adds_the_bias_per_column() {
-        if !available() {
-            return;
-        }
+        assert!(available(), "the CPU has AVX512-FP16 but the runtime does not use it");
         let bias: Vec<f32> = (0..64).map(|i| (i as f32 - 32.0) * 0.1).collect();
         let x: Vec<f32> = (0..64 * 5)
             .map(|i| ((i * 37) % 101) as f32 * 0.03 - 1.5)

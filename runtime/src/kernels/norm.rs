@@ -342,11 +342,12 @@ mod tests {
 
     /// The AVX-512 version computes the portable version's bits.
     #[test]
+    #[cfg_attr(not(hdvpd_host_avx512), ignore = "needs AVX-512 (this CPU lacks it)")]
     fn simd_layer_norm_gives_the_portable_bits() {
-        if !crate::kernels::avx512_available() {
-            eprintln!("skipped: no AVX-512 here");
-            return;
-        }
+        assert!(
+            crate::kernels::avx512_available(),
+            "the CPU has AVX-512 but the runtime does not use it"
+        );
         let mut rng = crate::rng::SplitMix64::new(7);
         let mut normal = || (rng.next_f64() * 2.0 - 1.0) as f32 * 1.7;
         for (d, rows) in [(16, 3), (64, 37), (48, 16), (128, 1)] {
@@ -366,6 +367,7 @@ mod tests {
 
     /// Straight to bf16 = the f32 rows rounded as the AMX matmul rounds its input.
     #[test]
+    #[cfg_attr(not(hdvpd_host_amx_bf16), ignore = "needs AMX-BF16 (this CPU lacks it)")]
     fn layer_norm_to_bf16_gives_the_rounded_f32_bits() {
         let mut rng = crate::rng::SplitMix64::new(8);
         let mut normal = || (rng.next_f64() * 2.0 - 1.0) as f32 * 1.3;
@@ -375,10 +377,10 @@ mod tests {
             let b: Vec<f32> = (0..d).map(|_| normal()).collect();
             let ln = LayerNorm::new(&g, &b);
             let mut rows16 = vec![0u16; rows * d];
-            if !ln.forward_bf16(&x, &mut rows16) {
-                eprintln!("skipped: no AVX-512 BF16 here");
-                return;
-            }
+            assert!(
+                ln.forward_bf16(&x, &mut rows16),
+                "the CPU has AMX-BF16 but the bf16 LayerNorm path did not run"
+            );
             let mut f = vec![0f32; rows * d];
             ln.forward(&x, &mut f);
             let want: Vec<u16> = f.iter().map(|&v| crate::kernels::amx::to_bf16(v)).collect();

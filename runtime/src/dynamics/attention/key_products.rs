@@ -119,11 +119,12 @@ mod tests {
     /// inputs, every supported width and ragged row counts: f32 rounding only
     /// (bound 1e-6 normalized).
     #[test]
+    #[cfg_attr(not(hdvpd_host_avx512), ignore = "needs AVX-512 (this CPU lacks it)")]
     fn key_products_match_f64_reference() {
-        if !crate::kernels::avx512_available() {
-            eprintln!("skipped: no AVX-512 on this machine");
-            return;
-        }
+        assert!(
+            crate::kernels::avx512_available(),
+            "the CPU has AVX-512 but the runtime does not use it"
+        );
         let mut rng = SplitMix64::new(5);
         let mut uniform = |n: usize, lo: f64| -> Vec<f32> {
             (0..n).map(|_| (lo + rng.next_f64()) as f32).collect()

@@ -529,11 +529,12 @@ mod tests {
     /// `1 + Σ_c |w₂,c · GELU(z_c)|` (the logit's scale): stated bound 1.5e-3, ≈ 3× the measured 5e-4 (each of
     /// z, GELU and the products carries fp16's 2⁻¹¹ relative rounding).
     #[test]
+    #[cfg_attr(not(hdvpd_host_avx512fp16), ignore = "needs AVX512-FP16 (this CPU lacks it)")]
     fn fp16_edge_logits_within_bound() {
-        if !crate::kernels::half::available() {
-            eprintln!("skipped: no AVX512-FP16");
-            return;
-        }
+        assert!(
+            crate::kernels::half::available(),
+            "the CPU has AVX512-FP16 but the runtime does not use it"
+        );
         let mut rng = SplitMix64::new(11);
         let mut uni = |s: f32| (rng.next_f64() as f32 * 2.0 - 1.0) * s;
         let mut worst = 0f64;
@@ -577,11 +578,12 @@ mod tests {
     /// rounding only (bound 1e-6 normalized), widths with padding, one and two
     /// 128-column sweeps.
     #[test]
+    #[cfg_attr(not(hdvpd_host_avx512fp16), ignore = "needs AVX512-FP16 (this CPU lacks it)")]
     fn fp16_row_aggregation_matches_f64_sums() {
-        if !crate::kernels::half::available() {
-            eprintln!("skipped: no AVX512-FP16");
-            return;
-        }
+        assert!(
+            crate::kernels::half::available(),
+            "the CPU has AVX512-FP16 but the runtime does not use it"
+        );
         let mut rng = SplitMix64::new(12);
         let mut uni = |s: f64| (rng.next_f64() * 2.0 - 1.0) * s;
         for din in [19usize, 64, 130] {
@@ -639,10 +641,9 @@ mod tests {
     /// The 16-vector reduction tree puts each vector's lane sum in its lane:
     /// integer-valued lanes, so every summation order gives the exact sum.
     #[test]
+    #[cfg_attr(not(hdvpd_host_avx512), ignore = "needs AVX-512 (this CPU lacks it)")]
     fn row_sums16_sums_each_vector_into_its_lane() {
-        if !crate::kernels::avx512_available() {
-            return;
-        }
+        assert!(crate::kernels::avx512_available(), "the CPU has AVX-512 but the runtime does not use it");
         use std::arch::x86_64::*;
         let mut rng = SplitMix64::new(21);
         for _ in 0..20 {
