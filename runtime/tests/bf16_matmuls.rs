@@ -31,7 +31,10 @@ fn require_amx() {
 }
 
 #[test]
-#[cfg_attr(not(hdvpd_host_amx_bf16), ignore = "needs AMX-BF16 (this CPU lacks it)")]
+#[cfg_attr(
+    not(hdvpd_host_amx_bf16),
+    ignore = "needs AMX-BF16 (this CPU lacks it)"
+)]
 fn bf16_step_matches_f32_within_bound_and_is_deterministic() {
     require_amx();
     for variant in [Variant::Interlacer, Variant::PerformerPct, Variant::Gnn] {
@@ -80,7 +83,10 @@ fn bf16_step_matches_f32_within_bound_and_is_deterministic() {
 }
 
 #[test]
-#[cfg_attr(not(hdvpd_host_amx_bf16), ignore = "needs AMX-BF16 (this CPU lacks it)")]
+#[cfg_attr(
+    not(hdvpd_host_amx_bf16),
+    ignore = "needs AMX-BF16 (this CPU lacks it)"
+)]
 fn bf16_encode_matches_f32_within_bound() {
     require_amx();
     let cfg = ModelConfig::preset(Preset::Paper, Variant::Interlacer);
@@ -105,7 +111,10 @@ fn bf16_encode_matches_f32_within_bound() {
 }
 
 #[test]
-#[cfg_attr(not(hdvpd_host_amx_bf16), ignore = "needs AMX-BF16 (this CPU lacks it)")]
+#[cfg_attr(
+    not(hdvpd_host_amx_bf16),
+    ignore = "needs AMX-BF16 (this CPU lacks it)"
+)]
 fn layers_wider_than_the_amx_kernel_stay_f32() {
     use hdvpd_runtime::kernels::Linear;
     let mut wide = Linear::new(600, 8, vec![0.1; 600 * 8], vec![0.0; 8]);

@@ -549,7 +549,10 @@ mod tests {
     /// term (`add_xw_rows` then fp16), then h in fp16 with zeros to the padded width —
     /// on lines and off them, for input widths with and without padding.
     #[test]
-    #[cfg_attr(not(hdvpd_host_avx512fp16), ignore = "needs AVX512-FP16 (this CPU lacks it)")]
+    #[cfg_attr(
+        not(hdvpd_host_avx512fp16),
+        ignore = "needs AVX512-FP16 (this CPU lacks it)"
+    )]
     fn half_edge_rows_match_the_f32_passes() {
         assert!(
             crate::kernels::half::available(),

@@ -556,7 +556,10 @@ mod tests {
     /// Against f64 sums of the same bf16-rounded operands: only the f32
     /// accumulation order differs, so the bound is f32-tight (1e-5 normalized).
     #[test]
-    #[cfg_attr(not(hdvpd_host_amx_bf16), ignore = "needs AMX-BF16 (this CPU lacks it)")]
+    #[cfg_attr(
+        not(hdvpd_host_amx_bf16),
+        ignore = "needs AMX-BF16 (this CPU lacks it)"
+    )]
     fn amx_matches_reference_on_awkward_shapes() {
         assert!(
             available(),

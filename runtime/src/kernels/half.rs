@@ -335,7 +335,10 @@ mod tests {
     /// fp16 GELU vs the f64 reference of the fp16-rounded input, error normalized by
     /// (1 + |gelu|): stated bound 2e-3 (fp16 carries 2⁻¹¹ ≈ 4.9e-4 per rounding).
     #[test]
-    #[cfg_attr(not(hdvpd_host_avx512fp16), ignore = "needs AVX512-FP16 (this CPU lacks it)")]
+    #[cfg_attr(
+        not(hdvpd_host_avx512fp16),
+        ignore = "needs AVX512-FP16 (this CPU lacks it)"
+    )]
     fn fp16_gelu_within_bound() {
         assert!(
             available(),
@@ -391,9 +394,15 @@ mod tests {
     }
 
     #[test]
-    #[cfg_attr(not(hdvpd_host_avx512fp16), ignore = "needs AVX512-FP16 (this CPU lacks it)")]
+    #[cfg_attr(
+        not(hdvpd_host_avx512fp16),
+        ignore = "needs AVX512-FP16 (this CPU lacks it)"
+    )]
     fn fp16_bias_gelu_adds_the_bias_per_column() {
-        assert!(available(), "the CPU has AVX512-FP16 but the runtime does not use it");
+        assert!(
+            available(),
+            "the CPU has AVX512-FP16 but the runtime does not use it"
+        );
         let bias: Vec<f32> = (0..64).map(|i| (i as f32 - 32.0) * 0.1).collect();
         let x: Vec<f32> = (0..64 * 5)
             .map(|i| ((i * 37) % 101) as f32 * 0.03 - 1.5)

@@ -367,7 +367,10 @@ mod tests {
 
     /// Straight to bf16 = the f32 rows rounded as the AMX matmul rounds its input.
     #[test]
-    #[cfg_attr(not(hdvpd_host_amx_bf16), ignore = "needs AMX-BF16 (this CPU lacks it)")]
+    #[cfg_attr(
+        not(hdvpd_host_amx_bf16),
+        ignore = "needs AMX-BF16 (this CPU lacks it)"
+    )]
     fn layer_norm_to_bf16_gives_the_rounded_f32_bits() {
         let mut rng = crate::rng::SplitMix64::new(8);
         let mut normal = || (rng.next_f64() * 2.0 - 1.0) as f32 * 1.3;

@@ -529,7 +529,10 @@ mod tests {
     /// `1 + Σ_c |w₂,c · GELU(z_c)|` (the logit's scale): stated bound 1.5e-3, ≈ 3× the measured 5e-4 (each of
     /// z, GELU and the products carries fp16's 2⁻¹¹ relative rounding).
     #[test]
-    #[cfg_attr(not(hdvpd_host_avx512fp16), ignore = "needs AVX512-FP16 (this CPU lacks it)")]
+    #[cfg_attr(
+        not(hdvpd_host_avx512fp16),
+        ignore = "needs AVX512-FP16 (this CPU lacks it)"
+    )]
     fn fp16_edge_logits_within_bound() {
         assert!(
             crate::kernels::half::available(),
@@ -578,7 +581,10 @@ mod tests {
     /// rounding only (bound 1e-6 normalized), widths with padding, one and two
     /// 128-column sweeps.
     #[test]
-    #[cfg_attr(not(hdvpd_host_avx512fp16), ignore = "needs AVX512-FP16 (this CPU lacks it)")]
+    #[cfg_attr(
+        not(hdvpd_host_avx512fp16),
+        ignore = "needs AVX512-FP16 (this CPU lacks it)"
+    )]
     fn fp16_row_aggregation_matches_f64_sums() {
         assert!(
             crate::kernels::half::available(),
@@ -643,7 +649,10 @@ mod tests {
     #[test]
     #[cfg_attr(not(hdvpd_host_avx512), ignore = "needs AVX-512 (this CPU lacks it)")]
     fn row_sums16_sums_each_vector_into_its_lane() {
-        assert!(crate::kernels::avx512_available(), "the CPU has AVX-512 but the runtime does not use it");
+        assert!(
+            crate::kernels::avx512_available(),
+            "the CPU has AVX-512 but the runtime does not use it"
+        );
         use std::arch::x86_64::*;
         let mut rng = SplitMix64::new(21);
         for _ in 0..20 {
