@@ -1,5 +1,5 @@
 //! Pinhole cameras in the OpenCV convention (x right, y down, z forward) with a
-//! camera-to-world transform, and the pixel-centre rule of SPEC.md §1: pixel (u, v)
+//! camera-to-world transform, and the pixel-centre rule of docs/model.md §2.4: pixel (u, v)
 //! covers [u, u+1) x [v, v+1) and its centre is (u + 0.5, v + 0.5).
 
 /// One camera at one timestep.

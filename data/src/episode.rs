@@ -12,7 +12,7 @@ use crate::camera::Camera;
 use crate::error::{DataError, Result};
 use crate::meta::{EpisodeMeta, METADATA_KEY};
 
-/// Skeleton points per timestep (SPEC.md §2).
+/// Skeleton points per timestep (docs/model.md §3).
 pub const SKELETON_POINTS: usize = 26;
 
 /// How depth is stored in the file.
@@ -532,7 +532,7 @@ impl Episode {
     }
 
     /// World points of the valid depth pixels of step t, camera c, with max depth
-    /// `max_depth` (metres; SPEC.md masks beyond 2 m). Returns (pixel index, point).
+    /// `max_depth` (metres; docs/model.md §2.2: 2 m). Returns (pixel index, point).
     pub fn unproject(&self, t: usize, c: usize, max_depth: f32) -> Result<Vec<(usize, [f32; 3])>> {
         let cam = self.camera(t, c)?;
         let depth = self.depth_m(t, c)?;

@@ -1,4 +1,4 @@
-//! Training snippets: windows of consecutive steps of an episode (SPEC.md §5: 8 steps,
+//! Training snippets: windows of consecutive steps of an episode (docs/model.md §7: 8 steps,
 //! 2 inputs + 6 predicted, 500 ms apart).
 
 use crate::error::{DataError, Result};

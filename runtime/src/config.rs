@@ -27,7 +27,7 @@ pub const KINEMATIC_INPUT: usize = SKELETON_POINTS + SKELETON_STEPS + 3;
 /// x_i ⊕ x_j ⊕ (x_i − x_j) ⊕ ‖x_i − x_j‖.
 pub const EDGE_GEOMETRY: usize = 10;
 
-/// Which dynamics network a weights file holds (SPEC.md §3).
+/// Which dynamics network a weights file holds (docs/model.md §4).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Variant {
@@ -35,7 +35,7 @@ pub enum Variant {
     Interlacer,
     /// Performer-PCT only: NA layers replaced by per-timestep linear embeddings.
     PerformerPct,
-    /// VPD-style hierarchical GNN baseline (docs/model.md §gnn).
+    /// VPD-style hierarchical GNN baseline (docs/model.md §4.8).
     Gnn,
 }
 
@@ -63,7 +63,7 @@ impl std::str::FromStr for Variant {
     }
 }
 
-/// Dynamics network hyper-parameters (SPEC.md §3).
+/// Dynamics network hyper-parameters (docs/model.md §4).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DynamicsConfig {
     pub variant: Variant,
@@ -73,7 +73,7 @@ pub struct DynamicsConfig {
     pub key_dim: usize,
     /// Performer value dimension (paper: 64).
     pub value_dim: usize,
-    /// Hidden width of the Performer feed-forward network (SPEC: 2·D).
+    /// Hidden width of the Performer feed-forward network (default 2·D; docs/model.md §4.6).
     pub ffn_dim: usize,
     /// Performer blocks after the trunk NA (paper: 3).
     pub trunk_blocks: usize,
@@ -101,7 +101,7 @@ pub struct GnnConfig {
     pub message_steps: usize,
 }
 
-/// U-Net encoder and unprojection (SPEC.md §1).
+/// U-Net encoder and unprojection (docs/model.md §2).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EncoderConfig {
     /// The eight channel widths [b0, b1, b2, b3, u0, u1, u2, u3].
@@ -114,7 +114,7 @@ pub struct EncoderConfig {
     pub workspace_max: [f32; 3],
 }
 
-/// Point-NeRF renderer (SPEC.md §4).
+/// Point-NeRF renderer (docs/model.md §5).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RendererConfig {
     pub near: f32,

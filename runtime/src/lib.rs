@@ -5,7 +5,7 @@
 //! sized at construction for a fixed particle capacity, and a step makes no heap
 //! allocation after warm-up.
 
-// Index loops mirror the SPEC formulas in kernels and the f64 reference.
+// Index loops mirror the formulas of docs/model.md in kernels and the f64 reference.
 #![allow(clippy::needless_range_loop)]
 
 pub mod aligned;

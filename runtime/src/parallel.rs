@@ -3,7 +3,7 @@
 //!
 //! Why not rayon: a `ThreadPool::install` from a thread outside the pool pushes a job
 //! on crossbeam's injector, which allocates a new block every 63 pushes
-//! (measured, rust-ml-findings.md) — a robot's control thread is outside the pool, so
+//! (measured with rayon 1.12) — a robot's control thread is outside the pool, so
 //! "zero allocations per step" would not hold. Here the caller publishes a borrowed
 //! closure, every thread (the caller included) pulls task indices from an atomic
 //! counter, and the caller waits until all workers have checked out.

@@ -1,4 +1,4 @@
-//! Naive f64 reference of the dynamics step, written straight from SPEC.md §2–3 with
+//! Naive f64 reference of the dynamics step, written straight from docs/model.md §3–4 with
 //! no algebraic rewrites: the test oracle for every optimized kernel and for the
 //! trainer. Slow (quadratic kNN); use on small inputs.
 
@@ -150,7 +150,7 @@ pub fn attention_block(w: &Weights, prefix: &str, h: &Mat, softmax: bool) -> Mat
     out
 }
 
-/// Neighbor-Attender exactly as SPEC.md §3 lists it; `anchors` sorted ascending.
+/// Neighbor-Attender exactly as docs/model.md §4.3 lists it; `anchors` sorted ascending.
 pub fn neighbor_attender(
     w: &Weights,
     prefix: &str,
@@ -300,7 +300,7 @@ pub fn dynamics_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
     (x_next, f_next)
 }
 
-/// The `gnn` baseline (docs/model.md §gnn) in f64; `anchors[2]` are the abstract nodes.
+/// The `gnn` baseline (docs/model.md §4.8) in f64; `anchors[2]` are the abstract nodes.
 fn gnn_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
     let c = w.config();
     let (f, n) = (c.feature_dim, inp.x_last.len());

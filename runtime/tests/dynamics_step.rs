@@ -1,4 +1,4 @@
-//! The optimized dynamics step against the naive f64 reference (SPEC.md §3), on fresh
+//! The optimized dynamics step against the naive f64 reference (docs/model.md §4), on fresh
 //! random inputs, for both attention variants and two widths.
 //!
 //! Tolerance: normalized error ‖got − ref‖ / ‖ref‖ of the predicted deltas (Δx, Δf)

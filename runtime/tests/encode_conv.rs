@@ -1,5 +1,5 @@
 //! The encoder's 3×3 conv (fused ReLU, pooled and upsampled outputs) and the whole
-//! U-Net against naive f64 loops written from SPEC.md §1, on fresh random inputs.
+//! U-Net against naive f64 loops written from docs/model.md §2.3, on fresh random inputs.
 //! Tolerance: max |err| / max |ref| < 1e-5 (f32 accumulation over ≤ 9·C_in terms).
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
@@ -208,7 +208,7 @@ fn conv_pool_and_upsample_match_naive_f64() {
     }
 }
 
-/// The U-Net of SPEC.md §1 in f64, straight from the text.
+/// The U-Net of docs/model.md §2.3 in f64, straight from the text.
 fn unet_ref(weights: &Weights, rgb: &[u8], h: usize, w: usize) -> Img {
     let c = weights.config().encoder.channels;
     let x = Img {

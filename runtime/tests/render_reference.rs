@@ -1,4 +1,4 @@
-//! Renderer vs a naive reference written from SPEC.md §4: brute-force sample
+//! Renderer vs a naive reference written from docs/model.md §5: brute-force sample
 //! placement, f64 brute-force 16-NN, kernels, MLP and compositing. Also: the DDA keeps
 //! exactly the brute-force sample set, never skips a candidate within 2 cm of a
 //! particle, images do not depend on the thread count, and bad inputs are errors.
@@ -115,7 +115,7 @@ fn camera(h: usize, w: usize) -> Camera {
     }
 }
 
-/// SPEC.md §4 in f64 for one pixel (placement by the shared predicate: it is the
+/// docs/model.md §5 in f64 for one pixel (placement by the shared predicate: it is the
 /// definition, and its f32 arithmetic is part of it).
 #[allow(clippy::too_many_arguments)]
 fn reference_pixel(

@@ -1,5 +1,5 @@
 //! What the trainer consumes: snippets of RGB-D frames from calibrated cameras plus
-//! the robot skeleton (SPEC §1–2, §5). The episode reader (`hdvpd-data`) produces
+//! the robot skeleton (docs/model.md §2–3, §7). The episode reader (`hdvpd-data`) produces
 //! these; [`synthetic_snippet`] makes small analytic scenes for tests.
 
 use hdvpd_runtime::config::SKELETON_POINTS;
@@ -24,7 +24,7 @@ pub struct CameraFrame {
 
 impl CameraFrame {
     /// The unnormalized ray direction `R·((u+½−cx)/fx, (v+½−cy)/fy, 1)` of a pixel
-    /// (SPEC §4), and the camera centre.
+    /// (docs/model.md §5.1), and the camera centre.
     pub fn ray(&self, u: usize, v: usize) -> ([f32; 3], [f32; 3]) {
         let c = [
             (u as f32 + 0.5 - self.k[0][2]) / self.k[0][0],

@@ -1,4 +1,4 @@
-//! The dynamics step of SPEC.md §3 (Interlacer and the `performer-pct` variant):
+//! The dynamics step of docs/model.md §4 (Interlacer and the `performer-pct` variant):
 //! graph building (anchors, kNN — no gradient) is separate from the differentiable
 //! forward, so gradient checks can hold the graph fixed.
 
@@ -38,7 +38,7 @@ pub struct NaPlan {
 }
 
 impl NaPlan {
-    /// SPEC §3 NA steps 1, 2 and 5: r = ⌈P/divisor⌉ anchors sampled without replacement
+    /// NA steps 1, 2, 5 (docs/model.md §4.3): r = ⌈P/divisor⌉ anchors drawn without replacement
     /// with `seed`, s-NN of every anchor among all points, nearest anchor of every point.
     pub fn build(
         points: &[[f32; 3]],
@@ -161,7 +161,7 @@ impl StepPlan {
     }
 }
 
-/// Neighbor-Attender `NA(x, h; Din → Dout)` of SPEC §3 over a fixed graph.
+/// Neighbor-Attender `NA(x, h; Din → Dout)` of docs/model.md §4.3 over a fixed graph.
 pub fn neighbor_attender(
     p: &Params,
     prefix: &str,
@@ -313,7 +313,7 @@ pub fn kinematic_input(kin: &[[f32; 3]], dtype: DType) -> Result<Tensor> {
 }
 
 /// One dynamics step: states at T−2 and T−1 and the kinematic points of T−2, T−1, T
-/// → state at T (SPEC §3 steps 1–5).
+/// → state at T (docs/model.md §4.2 steps 1–5).
 pub fn dynamics_step(
     p: &Params,
     s0: &SceneState,
@@ -357,7 +357,7 @@ fn kin_input_positions(kin_in: &Tensor) -> Result<Tensor> {
     kin_in.narrow(1, SKELETON_POINTS + SKELETON_STEPS, 3)
 }
 
-/// SPEC §3 step 5: `y = Linear(LN(h))`, Δx = bound·tanh(y[0:3]), Δf = y[3:].
+/// docs/model.md §4.2 step 5: `y = Linear(LN(h))`, Δx = bound·tanh(y[0:3]), Δf = y[3:].
 pub fn head(p: &Params, h: &Tensor, prev: &SceneState) -> Result<SceneState> {
     let c = p.config();
     let y = linear(

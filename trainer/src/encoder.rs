@@ -1,4 +1,4 @@
-//! SPEC §1: U-Net features per pixel, unprojection of valid depth, workspace filter,
+//! docs/model.md §2: U-Net features per pixel, unprojection of valid depth, workspace filter,
 //! seeded subsampling to exactly N particles. Selection (which pixels) is fixed
 //! CPU work; features keep their gradient to the U-Net.
 
@@ -71,7 +71,7 @@ pub struct EncodePlan {
     pub positions: Vec<[f32; 3]>,
 }
 
-/// World point of pixel (u, v) at depth z (SPEC §1 unprojection).
+/// World point of pixel (u, v) at depth z (docs/model.md §2.4).
 pub fn unproject(frame: &CameraFrame, u: usize, v: usize, z: f32) -> [f32; 3] {
     let k = &frame.k;
     let c = [

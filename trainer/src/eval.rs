@@ -1,4 +1,4 @@
-//! Evaluation (SPEC §5): PSNR and SSIM of full rendered frames against ground truth
+//! Evaluation (docs/model.md §8): PSNR and SSIM of full rendered frames against ground truth
 //! for the two reconstructions and every predicted step, next to the "static"
 //! baseline (the last input particles, not moved). The metrics and the scoring
 //! regions — full frame, workspace pixels, moving-object pixels — are

@@ -1,4 +1,4 @@
-//! The `gnn` baseline of docs/model.md §gnn (encode → particle→abstract mean →
+//! The `gnn` baseline of docs/model.md §4.8 (encode → particle→abstract mean →
 //! abstract↔abstract message passing → abstract→particle → shared head), over a
 //! fixed graph like the Interlacer's.
 

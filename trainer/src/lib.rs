@@ -1,4 +1,4 @@
-//! hdvpd-trainer: the HD-VPD model of SPEC.md in candle (reverse-mode autodiff),
+//! hdvpd-trainer: the HD-VPD model of docs/model.md in candle (reverse-mode autodiff),
 //! with the training loop, checkpoints and evaluation. Tensor names and shapes come
 //! from `hdvpd_runtime::schema`, so a checkpoint exports straight to runtime weights.
 

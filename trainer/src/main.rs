@@ -22,7 +22,7 @@ static ALLOCATOR: hdvpd_runtime::measure::CountingAllocator =
 #[derive(Parser)]
 #[command(
     name = "hdvpd-train",
-    about = "Train the HD-VPD world model (SPEC.md §5)"
+    about = "Train the HD-VPD world model (docs/model.md §7)"
 )]
 struct Cli {
     #[command(subcommand)]

@@ -1,4 +1,4 @@
-//! The training objective of SPEC §5 on one snippet: encode the two input timesteps,
+//! The training objective of docs/model.md §7 on one snippet: encode the two input timesteps,
 //! roll the dynamics out K steps, render sampled rays of every timestep from its own
 //! particles, mean squared RGB error.
 
@@ -191,7 +191,7 @@ pub fn render_loss_planned(
     Ok(SnippetLoss { loss, per_step })
 }
 
-/// SPEC §5 on one snippet: 2 input + `predicted` steps, `rays` rays per timestep.
+/// docs/model.md §7 on one snippet: 2 input + `predicted` steps, `rays` rays per timestep.
 pub fn snippet_loss(
     p: &Params,
     sn: &Snippet,

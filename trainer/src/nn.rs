@@ -1,6 +1,6 @@
 //! Differentiable building blocks, written from plain candle ops whose backward is
-//! known to be right (candle's fused LayerNorm/softmax_last_dim have none; see
-//! shared/notes/rust-ml-findings.md). Every function here has a finite-difference test.
+//! known to be right (candle's fused LayerNorm/softmax_last_dim have none: the
+//! gradient graph is cut without an error). Every function here has a finite-difference test.
 
 use candle_core::{Result, Tensor, D};
 
@@ -19,7 +19,7 @@ pub fn linear(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
     y.reshape(out)
 }
 
-/// LayerNorm over the last axis, eps 1e-5 (SPEC §3), from differentiable ops.
+/// LayerNorm over the last axis, eps 1e-5 (docs/model.md §4), from differentiable ops.
 pub fn layer_norm(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
     let w = p.get(&format!("{prefix}.weight"))?;
     let b = p.get(&format!("{prefix}.bias"))?;
@@ -35,7 +35,7 @@ pub fn layer_norm(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
     y.broadcast_mul(w)?.broadcast_add(b)
 }
 
-/// GELU, tanh approximation (SPEC §3): ½x(1 + tanh(√(2/π)(x + 0.044715x³))).
+/// GELU, tanh approximation (docs/model.md §4): ½x(1 + tanh(√(2/π)(x + 0.044715x³))).
 /// Written out rather than `Tensor::gelu`, whose backward uses 6-digit constants.
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
     if elementwise::enabled() {

@@ -1,5 +1,5 @@
 //! AdamW (PyTorch semantics: decoupled weight decay), global gradient-norm clipping
-//! and the piecewise learning-rate schedule of SPEC §5. Written here rather than
+//! and the piecewise learning-rate schedule of docs/model.md §7. Written here rather than
 //! taken from candle-nn so that its state can be checkpointed and resumed exactly.
 
 use std::collections::HashMap;
@@ -98,7 +98,7 @@ pub fn clip_global_norm(grads: &mut HashMap<String, Tensor>, max_norm: f64) -> R
     Ok(norm)
 }
 
-/// SPEC §5: lr[0] until breakpoint 0, lr[1] until breakpoint 1, then lr[2]; the
+/// docs/model.md §7: lr[0] until breakpoint 0, lr[1] until breakpoint 1, then lr[2]; the
 /// breakpoints (paper: 1000 and 100K of 1M steps) scale with `total / reference`
 /// for runs shorter than the reference.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]

@@ -1,4 +1,4 @@
-//! SPEC §4: sample placement over the dilated occupancy grid (fixed, no gradient),
+//! docs/model.md §5: sample placement over the dilated occupancy grid (fixed, no gradient),
 //! then differentiable kernel features, NeRF MLP and compositing against white.
 //! Kept samples are packed (most rays keep far fewer than S_max); compositing
 //! scatters them into a [rays, S_max] layout with `index_add` (correct gradients).
@@ -126,7 +126,7 @@ pub fn candidate_count(c: &ModelConfig) -> usize {
     ((r.far as f64 - r.near as f64) / r.step as f64 + 1e-6).floor() as usize
 }
 
-/// Kept sample depths t of one ray, front to back (SPEC §4): candidates
+/// Kept sample depths t of one ray, front to back (docs/model.md §5.2): candidates
 /// `near + (k + u_k)·δ`, u_k = ½ without `jitter`, U(0,1) from it otherwise; the first
 /// S_max whose point lies in an occupied cell.
 pub fn place_samples(
@@ -306,7 +306,7 @@ pub fn sample_fields(
     Ok((sigma, sigmoid(&o.narrow(1, 1, 3)?)?))
 }
 
-/// Rendered colours [rays, 3] (SPEC §4 compositing against white).
+/// Rendered colours [rays, 3] (docs/model.md §5.5 compositing against white).
 pub fn render(p: &Params, state: &SceneState, plan: &RenderPlan) -> Result<Tensor> {
     let dt = p.dtype();
     let dev = &Device::Cpu;

@@ -1,4 +1,4 @@
-//! Rules of SPEC §1 and §4 the trainer must keep: subsampling, unprojection, sample
+//! Rules of docs/model.md §2 and §5 the trainer must keep: subsampling, unprojection, sample
 //! placement; and the whole loss reaching every parameter (no silently cut graph).
 
 mod common;

@@ -1,4 +1,4 @@
-//! The `gnn` baseline: a VPD-style hierarchical GNN (docs/model.md §gnn).
+//! The `gnn` baseline: a VPD-style hierarchical GNN (docs/model.md §4.8).
 //!
 //! As in the Neighbor-Attender, the first layer of every MLP over a concatenation is
 //! split by block, and means of MLP outputs use `mean(W·g + b) = W·mean(g) + b`, so

@@ -1,4 +1,4 @@
-//! Kinematic particles from robot skeletons (SPEC.md §2): the skeletons at T−2, T−1
+//! Kinematic particles from robot skeletons (docs/model.md §3): the skeletons at T−2, T−1
 //! and T give 78 particles, ordered step-major (index = step·26 + joint), each with
 //! feature `onehot(joint, 26) ⊕ onehot(step, 3) ⊕ x`.
 

@@ -1,5 +1,5 @@
 //! Dynamics: two particle states + robot skeletons → the next particle state
-//! (SPEC.md §2–3). `network` packs the layers, `runtime` owns the buffers and runs
+//! (docs/model.md §3–4). `network` packs the layers, `runtime` owns the buffers and runs
 //! steps and rollouts.
 
 mod anchor_index;

@@ -1,4 +1,4 @@
-//! The Neighbor-Attender layer (paper §3.1, SPEC.md §3).
+//! The Neighbor-Attender layer (paper §3.1, docs/model.md §4.3).
 //!
 //! The first linear layer of each MLP acts on a concatenation, so it is split by
 //! input block and each block is evaluated where it is cheapest (an exact rewrite):
@@ -220,8 +220,8 @@ impl NeighborAttender {
 
     /// `out = NA(x, h)`: `x` `[P]`, `h` `[P, Din]`, `out` `[P, Dout]`; `anchors`
     /// distinct point indices, listed in the order of their ids; `ids[i]` is point
-    /// i's index in the caller's numbering, which breaks distance ties (SPEC: "ties
-    /// broken by index") when points are stored permuted. `grid`: a grid over `x`
+    /// i's index in the caller's numbering, which breaks distance ties (docs/model.md
+    /// §4.4) when points are stored permuted. `grid`: a grid over `x`
     /// with these ids if the caller has one (see
     /// [`KnnGrid::renumber_in_cell_order`]); else the layer builds its own.
     /// `after_tile(t, rows, scratch)`: run on each finished output tile (`TILE`

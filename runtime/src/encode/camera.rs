@@ -1,4 +1,4 @@
-//! Pinhole cameras (SPEC.md §1, §4): OpenCV convention (x right, y down, z forward),
+//! Pinhole cameras (docs/model.md §2.4, §5.1): OpenCV convention (x right, y down, z forward),
 //! intrinsics `K` and a camera-to-world rigid transform. Shared by the encoder
 //! (unprojection) and the renderer (rays).
 
@@ -126,7 +126,7 @@ impl Camera {
     }
 
     /// Unprojects the centre of pixel (u, v) at camera depth z to world coordinates
-    /// (SPEC.md §1): `((u+½−cx)z/fx, (v+½−cy)z/fy, z)` then `T·p`.
+    /// (docs/model.md §2.4): `((u+½−cx)z/fx, (v+½−cy)z/fy, z)` then `T·p`.
     #[inline]
     pub fn unproject(&self, u: usize, v: usize, z: f32) -> [f32; 3] {
         let k = &self.intrinsics;
@@ -138,7 +138,7 @@ impl Camera {
         transform_point(&self.camera_to_world, pc)
     }
 
-    /// Ray through the centre of pixel (u, v) (SPEC.md §4): origin (camera centre) and
+    /// Ray through the centre of pixel (u, v) (docs/model.md §5.1): origin (camera centre) and
     /// `d = R·((u+½−cx)/fx, (v+½−cy)/fy, 1)`, so that the ray parameter is camera depth.
     #[inline]
     pub fn ray(&self, u: usize, v: usize) -> ([f32; 3], [f32; 3]) {

@@ -1,9 +1,9 @@
-//! Observations → particles (SPEC.md §1): validate, unproject valid depth pixels of
+//! Observations → particles (docs/model.md §2): validate, unproject valid depth pixels of
 //! every camera, keep those inside the workspace box, subsample to exactly N with a
 //! seed, and compute the U-Net features of the chosen pixels only.
 //!
 //! Candidate order (trainer and runtime must agree): camera by camera, pixels in
-//! row-major order. Subsampling (decision of SPEC.md §1): with M ≥ N candidates,
+//! row-major order. Subsampling (docs/model.md §2.5): with M ≥ N candidates,
 //! `rng::sample_without_replacement(seed, M, …)` gives the N chosen in draw order;
 //! with 0 < M < N, all M in candidate order, then N − M draws `SplitMix64::new(seed)
 //! .below(M)` with replacement.

@@ -1,4 +1,4 @@
-//! Observations → particles (SPEC.md §1). Kinematic particles (§2) live in
+//! Observations → particles (docs/model.md §2). Kinematic particles (§2) live in
 //! `crate::dynamics::kinematic`.
 
 pub mod bench;

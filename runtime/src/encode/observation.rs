@@ -1,4 +1,4 @@
-//! One camera's observation at one timestep (SPEC.md §1): borrowed RGB and depth
+//! One camera's observation at one timestep (docs/model.md §2.1): borrowed RGB and depth
 //! images plus the camera. Validation turns every malformed input into a typed error.
 
 use super::camera::Camera;

@@ -1,4 +1,4 @@
-//! The encoder U-Net of SPEC.md §1 on preallocated feature maps.
+//! The encoder U-Net of docs/model.md §2.3 on preallocated feature maps.
 //!
 //! Data flow (level l has size H/2^l × W/2^l; `cat_l` are concatenation buffers with
 //! the upsampled path in their first channels and the skip in the rest):

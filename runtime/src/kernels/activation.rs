@@ -6,7 +6,7 @@ use multiversion::multiversion;
 pub enum Activation {
     None,
     Relu,
-    /// tanh approximation (SPEC.md §3).
+    /// tanh approximation (docs/model.md §4).
     Gelu,
 }
 

@@ -1,4 +1,4 @@
-//! LayerNorm over rows (eps 1e-5, SPEC.md §3).
+//! LayerNorm over rows (eps 1e-5, docs/model.md §4).
 
 use multiversion::multiversion;
 

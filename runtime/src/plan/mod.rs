@@ -23,7 +23,7 @@
 //!
 //! A plan is the robot's skeleton at each of the H future steps; the input pair
 //! carries its own two skeletons, so step h of a candidate uses the skeletons
-//! `(h−2, h−1, h)` with −2 and −1 the inputs' (SPEC.md §2).
+//! `(h−2, h−1, h)` with −2 and −1 the inputs' (docs/model.md §3).
 //!
 //! Every candidate runs with the **same anchor seeds** per step (common random
 //! numbers): differences in cost come from the plans, not from the anchor draw, and

@@ -1,5 +1,5 @@
 //! NeRF output → density and colour, and front-to-back compositing against white
-//! (SPEC.md §4).
+//! (docs/model.md §5.4–5.5).
 
 use crate::kernels::fast_exp;
 

@@ -1,4 +1,4 @@
-//! Per-sample features from the k nearest particles (SPEC.md §4): four annular kernels
+//! Per-sample features from the k nearest particles (docs/model.md §5.3): four annular kernels
 //! `w_jm = exp(−((d_j − r_m)/b_m)²)`, `s_m = Σ_j w_jm`, `g_m = Σ_j w_jm f_j / (s_m + 1e-6)`;
 //! the NeRF input row is `⊕_m (g_m ⊕ log(1+s_m)) ⊕ direction`.
 

@@ -1,4 +1,4 @@
-//! Particles → images (SPEC.md §4): rays, sample placement on the particles'
+//! Particles → images (docs/model.md §5): rays, sample placement on the particles'
 //! occupancy grid, 16-NN annular kernel features, the NeRF MLP, compositing against
 //! white; PNG and PLY output.
 

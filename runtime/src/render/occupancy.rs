@@ -1,4 +1,4 @@
-//! Sample placement (SPEC.md §4): the particles' occupancy grid (2 cm cells, cell
+//! Sample placement (docs/model.md §5.2): the particles' occupancy grid (2 cm cells, cell
 //! index `⌊p / cell⌋` in world coordinates, dilated by one cell in all 26 directions)
 //! and a cell-by-cell march (Amanatides–Woo DDA) that yields exactly the candidate
 //! samples `t_k = near + (k + ½)·δ` whose point lies in an occupied cell, front to

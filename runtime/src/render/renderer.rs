@@ -1,4 +1,4 @@
-//! Particles → RGB and expected-depth images (SPEC.md §4), on buffers sized at
+//! Particles → RGB and expected-depth images (docs/model.md §5), on buffers sized at
 //! construction.
 //!
 //! Per call: build the occupancy grid and the kNN grid once, then tasks of
@@ -187,7 +187,7 @@ impl Renderer {
     /// leaves its transmittance below `cutoff`, and its later samples are not
     /// evaluated. Each colour channel then differs from the full composite by at
     /// most `cutoff` (docs/model.md, "Early ray termination"). 0 (the default) turns
-    /// it off: every kept sample is composited, as SPEC §4 and the trainer do.
+    /// it off: every kept sample is composited, as docs/model.md §5.5 and the trainer do.
     /// Values outside [0, 1) are an error.
     pub fn set_transmittance_cutoff(&mut self, cutoff: f32) -> Result<(), InputError> {
         if !(0.0..1.0).contains(&cutoff) {

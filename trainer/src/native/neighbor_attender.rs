@@ -1,4 +1,4 @@
-//! A whole Neighbor-Attender layer (SPEC §3 NA steps 3–6 over a fixed plan) as one
+//! A whole Neighbor-Attender layer (docs/model.md §4.3 NA steps 3–6 over a fixed plan) as one
 //! fused candle op with a hand-written backward: the edge stage of [`NaEdges`], the
 //! gather of every point's nearest anchor, the update MLP on
 //! `u_p = h_p ⊕ a_{n(p)} ⊕ (x_p − x_{n(p)})` and the residual where `Dout = Din`.

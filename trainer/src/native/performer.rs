@@ -1,4 +1,4 @@
-//! A Performer block (SPEC §3: pre-LN linear attention with φ(z) = ReLU(z) + 1e-3, then
+//! A Performer block (docs/model.md §4.6: pre-LN linear attention, φ(z) = ReLU(z) + 1e-3, then
 //! a pre-LN GELU FFN, both residual) as one fused candle op with a hand-written
 //! backward. The candle graph spelled the block as ~30 ops over `[M, ·]` tensors, each
 //! allocated and kept for its backward; here the forward keeps only what the backward

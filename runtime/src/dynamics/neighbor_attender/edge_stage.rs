@@ -1,6 +1,6 @@
 //! The Neighbor-Attender's edge stage for one anchor (its kNN found by the caller,
 //! which requests the next anchor's rows meanwhile): logits of its k edges, their
-//! softmax and the weighted edge features (SPEC.md §3), as portable code compiled per
+//! softmax and the weighted edge features (docs/model.md §4.3), as portable code compiled per
 //! instruction set, with AVX-512 kernels for the logits, the softmax and the
 //! aggregation where the CPU has them, and fp16 logits (AVX512-FP16) beside bf16
 //! matmuls.
