@@ -87,14 +87,26 @@ fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
-/// Indices of the k nearest points to `q`, by (distance, index).
+/// The ranking key of every neighbour search (docs/model.md §4.4): the f32 squared
+/// distance `(dx·dx + dy·dy) + dz·dz` of the f32 coordinates, without FMA. Every
+/// position the reference ranks is an f32 value held in f64, so the casts are exact.
+/// Ranking by the f64 distance instead flips near-ties (relative gaps of 1e-8–1e-10)
+/// on real encoded states, where one surface is seen at two timesteps.
+fn rank_key(p: [f64; 3], q: [f64; 3]) -> f32 {
+    let d = |a: usize| p[a] as f32 - q[a] as f32;
+    let (dx, dy, dz) = (d(0), d(1), d(2));
+    (dx * dx + dy * dy) + dz * dz
+}
+
+/// Indices of the k nearest points to `q`, by ([`rank_key`], index), as the runtime
+/// and the trainer rank them.
 pub fn knn(x: &[[f64; 3]], q: [f64; 3], k: usize) -> Vec<usize> {
-    let mut all: Vec<(f64, usize)> = x
+    let mut all: Vec<(f32, usize)> = x
         .iter()
         .enumerate()
-        .map(|(i, p)| (dist(*p, q), i))
+        .map(|(i, p)| (rank_key(*p, q), i))
         .collect();
-    all.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     all.into_iter().take(k).map(|(_, i)| i).collect()
 }
 
