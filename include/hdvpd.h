@@ -1,5 +1,5 @@
 /*
- * hdvpd.h: the HD-VPD runtime (encoder, dynamics, renderer) from C and C++.
+ * hdvpd.h: the HD-VPD runtime (encoder, dynamics, renderer, planner) from C and C++.
  *
  * Link: the static library (libhdvpd_capi.a, plus -lpthread -ldl -lm) or the shared
  * one (libhdvpd_capi.so). Build: cargo build --release -p hdvpd-capi.
@@ -19,9 +19,11 @@
  * - Allocation: only the _load and _create calls allocate (handles and every buffer
  *   a later call needs), and hdvpd_synthetic_view (a demo helper). Encode, step,
  *   rollout and render make no heap allocation once warmed up (the first call of
- *   each may still fault in pages; steady state is 0, see hdvpd_allocation_count);
- *   a failing call may allocate its error message.
- * - Threads: each runtime, encoder and renderer owns a pool of `threads` threads,
+ *   each on a thread may still make the matmul library's per-thread buffers and
+ *   fault in pages; steady state is 0, see hdvpd_allocation_count). The planner
+ *   warms itself up at create: its calls allocate nothing from the first one on
+ *   (on the creating thread). A failing call may allocate its error message.
+ * - Threads: each runtime, encoder, renderer and planner owns a pool of `threads` threads,
  *   the caller's included: threads - 1 workers named hdvpd-worker-N are spawned by
  *   the create call, park on a condition variable between calls (no spinning) and
  *   are joined by the _free call. A call runs on the calling thread as pool thread 0
@@ -51,6 +53,9 @@
 
 // Skeletons one dynamics step reads (T−2, T−1, T).
 #define HDVPD_SKELETON_STEPS 3
+
+// Most steps of one candidate plan (`max_horizon` of `hdvpd_planner_create`).
+#define MAX_PLAN_HORIZON 1024
 
 // Result of every fallible call. On anything but `HDVPD_STATUS_OK`,
 // `hdvpd_last_error()` describes the failure and no output was written except
@@ -115,9 +120,56 @@ typedef int32_t HdvpdPrecision;
 #endif // __STDC_VERSION__ >= 202311L
 #endif // __cplusplus
 
+// What a plan cost scores (`HdvpdPlanCost::kind`).
+enum HdvpdCostKind
+#if defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+  : int32_t
+#endif // defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+ {
+  // The paper's push cost: |median displacement of the selected particles along
+  // `axis` − `goal`| (metres), as `PushCost`.
+  HDVPD_COST_KIND_PUSH = 0,
+  // The paper's grasp cost: mean distance (m) of the selected particles to the
+  // point `goal` metres above their centroid in the last input state, as
+  // `GraspCost` with that goal point.
+  HDVPD_COST_KIND_LIFT = 1,
+};
+#ifndef __cplusplus
+#if __STDC_VERSION__ >= 202311L
+typedef enum HdvpdCostKind HdvpdCostKind;
+#else
+typedef int32_t HdvpdCostKind;
+#endif // __STDC_VERSION__ >= 202311L
+#endif // __cplusplus
+
+// Shape of an object selection (`HdvpdRegion::kind`).
+enum HdvpdRegionKind
+#if defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+  : int32_t
+#endif // defined(__cplusplus) || __STDC_VERSION__ >= 202311L
+ {
+  // Axis-aligned box `min ≤ p ≤ max` per axis (inclusive).
+  HDVPD_REGION_KIND_BOX = 0,
+  // Ball `|p − center| ≤ radius`.
+  HDVPD_REGION_KIND_SPHERE = 1,
+};
+#ifndef __cplusplus
+#if __STDC_VERSION__ >= 202311L
+typedef enum HdvpdRegionKind HdvpdRegionKind;
+#else
+typedef int32_t HdvpdRegionKind;
+#endif // __STDC_VERSION__ >= 202311L
+#endif // __cplusplus
+
 // The encoder (opaque): observations → particles; buffers for fixed image, camera
 // and particle maxima and its own pool, all made at create.
 typedef struct HdvpdEncoder HdvpdEncoder;
+
+// Plan evaluation (opaque): rolls M candidate plans of H steps out from one shared
+// input pair and scores each with a cost, as the Rust `Planner` does (the same
+// anchor seeds for every candidate). Holds a dynamics runtime with its pool,
+// three working states, the input pair and the cost's buffers, all made at create.
+typedef struct HdvpdPlanner HdvpdPlanner;
 
 // The renderer (opaque): particles → RGB and depth images; buffers for a fixed
 // particle maximum and its own pool, all made at create.
@@ -188,6 +240,47 @@ typedef struct HdvpdObservation {
   // Elements of the depth image (H·W).
   size_t depth_len;
 } HdvpdObservation;
+
+// A region of the world frame (metres) that selects "the object": the particles of
+// the last input state inside it. A box reads `min` and `max`, a sphere `center`
+// and `radius`; the other fields are ignored.
+typedef struct HdvpdRegion {
+  // An `HdvpdRegionKind`.
+  int32_t kind;
+  float min[3];
+  float max[3];
+  float center[3];
+  float radius;
+} HdvpdRegion;
+
+// The cost of a plan evaluation: which particles are the object (`region`, selected
+// in the last input state) and what should happen to them.
+typedef struct HdvpdPlanCost {
+  // An `HdvpdCostKind`.
+  int32_t kind;
+  struct HdvpdRegion region;
+  // Push: the push direction (world frame, finite, non-zero; normalised by the
+  // library). Ignored by lift.
+  float axis[3];
+  // Push: the signed goal distance along `axis` (m). Lift: the goal height above
+  // the selection's centroid (m).
+  float goal;
+} HdvpdPlanCost;
+
+// What `hdvpd_planner_evaluate` did besides the costs and the ranking.
+typedef struct HdvpdPlanSummary {
+  // Candidates evaluated: `costs[k]` and `ranking[r]` are valid for
+  // `k, r < evaluated` (all M unless the deadline stopped the loop).
+  size_t evaluated;
+  // M, the candidates given.
+  size_t candidates;
+  // 1 when the deadline stopped the loop before every candidate was evaluated.
+  uint32_t deadline_hit;
+  // Particles the cost's region selected.
+  size_t selected;
+  // Wall milliseconds of the call (selection, rollouts, costs, ranking).
+  double elapsed_ms;
+} HdvpdPlanSummary;
 
 #ifdef __cplusplus
 extern "C" {
@@ -355,6 +448,123 @@ HdvpdStatus hdvpd_render(struct HdvpdRenderer *renderer,
                          size_t rgb_len,
                          float *depth,
                          size_t depth_len);
+
+// Creates a planner for input states of up to `capacity` particles, up to
+// `max_candidates` candidate plans of up to `max_horizon` steps per evaluation,
+// with a pool of `threads` threads (0 counts as 1; spawned here, as for the
+// runtime) and matmul `precision` (an `HdvpdPrecision`). Allocates every buffer an
+// evaluation needs (three working states, the input pair, a selection and cost
+// scratch of `capacity` entries, costs and ranking of `max_candidates`), then rolls
+// one warm-up step of a synthetic scene of `capacity` particles (where that is at
+// least `min_particles`) on the calling thread and the workers, so that the matmul
+// library's lazily made per-thread buffers exist before the first evaluation: from
+// then on the planner's calls allocate nothing on this thread (a different calling
+// thread makes its own such buffers in its first call). The planner has no input
+// state afterwards.
+//
+// # Safety
+// `weights` is NULL or live; `out` is NULL or writable.
+HdvpdStatus hdvpd_planner_create(const struct HdvpdWeights *weights,
+                                 size_t capacity,
+                                 size_t max_candidates,
+                                 size_t max_horizon,
+                                 size_t threads,
+                                 int32_t precision,
+                                 struct HdvpdPlanner **out);
+
+// Frees a planner and joins its workers (NULL: no-op).
+//
+// # Safety
+// `planner` is NULL or a live handle, not used afterwards.
+void hdvpd_planner_free(struct HdvpdPlanner *planner);
+
+// Sets the planner's input pair: the encoded states at T−2 (`prev`) and T−1
+// (`last`, the same N ≤ capacity particles) and their two skeletons (`skeletons`:
+// 2 × 78 floats, T−2 first). Copies them (the buffers may be reused at once); the
+// values are checked by the first step. No allocation; calling thread only.
+//
+// # Safety
+// `planner` is NULL or live and not used by another thread during the call; every
+// buffer is valid for its length.
+HdvpdStatus hdvpd_planner_set_state(struct HdvpdPlanner *planner,
+                                    struct HdvpdStateIn prev,
+                                    struct HdvpdStateIn last,
+                                    const float *skeletons,
+                                    size_t skeletons_len);
+
+// Encodes the planner's input pair straight from observations: `prev` (the
+// `prev_cameras` views at T−2, seed `seed`) and `last` (T−1, seed `seed + 1`),
+// each into `capacity` particles (the encoder's `max_particles` must be at least
+// the planner's capacity), with their two skeletons as in
+// `hdvpd_planner_set_state`. The same bits as `hdvpd_encode` of each into N =
+// capacity particles. No allocation; runs on the calling thread and the
+// encoder's workers. On an error the planner has no input state.
+//
+// # Safety
+// `planner` and `encoder` are NULL or live and not used by another thread during
+// the call; the observations and skeletons are valid as in `hdvpd_encode`.
+HdvpdStatus hdvpd_planner_encode(struct HdvpdPlanner *planner,
+                                 struct HdvpdEncoder *encoder,
+                                 const struct HdvpdObservation *prev,
+                                 size_t prev_cameras,
+                                 const struct HdvpdObservation *last,
+                                 size_t last_cameras,
+                                 uint64_t seed,
+                                 const float *skeletons,
+                                 size_t skeletons_len);
+
+// Evaluates M = `candidates` plans of H = `horizon` steps (≤ the create call's
+// maxima) from the input pair (set by `hdvpd_planner_set_state` or
+// `hdvpd_planner_encode`). `plans` holds M·H skeletons, candidate-major
+// (`plans_len` = M·H·78 floats): candidate k's skeleton at future step h starts at
+// float (k·H + h)·78; step h of a candidate reads the skeletons h−2, h−1, h, with
+// −2 and −1 the input pair's. Every candidate runs with the same anchor seeds
+// (derived from `seed`), as the Rust `Planner` with `set_seed(seed)`: the same
+// costs, bit for bit.
+//
+// `cost` selects the object's particles in the last input state (an empty
+// selection is an error) and says what to score. With `deadline_ms ≥ 0` the call
+// aims to return within that many milliseconds of its start: a candidate starts
+// only if the time left is at least the mean duration of those before it, and a
+// rollout in progress is abandoned at a step boundary past the deadline;
+// `deadline_ms < 0` (or +infinity) evaluates every candidate; NaN is an error.
+//
+// Outputs (caller-owned, M entries each): `costs[k]` the cost of candidate k (NaN
+// where not evaluated), `ranking` the evaluated candidates from best (lowest cost)
+// to worst, ties by index, non-finite costs last (UINT32_MAX past the evaluated
+// ones), and `*summary`. No allocation; runs on the calling thread and the
+// planner's workers.
+//
+// # Safety
+// `planner` is NULL or live and not used by another thread during the call; `cost`
+// and `summary` are NULL or valid; every buffer is valid for its length.
+HdvpdStatus hdvpd_planner_evaluate(struct HdvpdPlanner *planner,
+                                   const float *plans,
+                                   size_t plans_len,
+                                   size_t candidates,
+                                   size_t horizon,
+                                   const struct HdvpdPlanCost *cost,
+                                   uint64_t seed,
+                                   double deadline_ms,
+                                   float *costs,
+                                   size_t costs_len,
+                                   uint32_t *ranking,
+                                   size_t ranking_len,
+                                   struct HdvpdPlanSummary *summary);
+
+// Rolls one plan of H = `horizon` steps (`plan_len` = H·78 floats, H ≤ the
+// create call's `max_horizon`) from the input pair exactly as
+// `hdvpd_planner_evaluate` with `seed` rolls a candidate, and writes its final
+// state into `out` (N particles, the input pair's), e.g. to render the chosen
+// plan's outcome. No allocation; threads as `hdvpd_planner_evaluate`.
+//
+// # Safety
+// As `hdvpd_planner_evaluate`; `out`'s buffers are valid for their lengths.
+HdvpdStatus hdvpd_planner_rollout(struct HdvpdPlanner *planner,
+                                  const float *plan,
+                                  size_t plan_len,
+                                  uint64_t seed,
+                                  struct HdvpdStateOut out);
 
 // A synthetic RGB-D view of a table-top scene (a checkered table and a box) from
 // camera `index` of a fixed rig (0 and 1 look from the front-left and front-right),

@@ -171,6 +171,45 @@ pub(crate) unsafe fn guard_handle<H: Poisonable>(
     finish(result)
 }
 
+/// As [`guard_handle`], on two handles of distinct types (a call that uses both):
+/// either NULL or poisoned is an error, and a panic poisons both.
+///
+/// # Safety
+/// Each pointer is NULL or a live handle of its type that no other thread uses
+/// during the call.
+pub(crate) unsafe fn guard_pair<A: Poisonable, B: Poisonable>(
+    a: *mut A,
+    b: *mut B,
+    f: impl FnOnce(&mut A, &mut B) -> CapiResult,
+) -> HdvpdStatus {
+    if a.is_null() {
+        return finish(Ok(Err(CapiError::Null(A::NAME))));
+    }
+    if b.is_null() {
+        return finish(Ok(Err(CapiError::Null(B::NAME))));
+    }
+    let result = catch_unwind(AssertUnwindSafe(|| {
+        // SAFETY: non-NULL, live and unshared for the call (the caller's contract);
+        // of distinct types, so distinct objects.
+        let (a, b) = unsafe { (&mut *a, &mut *b) };
+        if *a.poisoned() {
+            return Err(CapiError::Poisoned(A::NAME));
+        }
+        if *b.poisoned() {
+            return Err(CapiError::Poisoned(B::NAME));
+        }
+        f(a, b)
+    }));
+    if result.is_err() {
+        // SAFETY: as above; the `&mut`s inside the closure ended with the unwind.
+        unsafe {
+            *(*a).poisoned() = true;
+            *(*b).poisoned() = true;
+        }
+    }
+    finish(result)
+}
+
 fn check_pointer<T>(ptr: *const T, len: usize, what: &'static str) -> CapiResult<bool> {
     if len == 0 {
         return Ok(false);

@@ -11,6 +11,7 @@
 
 use std::ffi::{c_char, CStr};
 use std::path::Path;
+use std::time::{Duration, Instant};
 
 use hdvpd_runtime::config::{SKELETON_POINTS, SKELETON_STEPS};
 use hdvpd_runtime::dynamics::{AnchorChoice, Skeleton, StepInput};
@@ -21,6 +22,7 @@ use hdvpd_runtime::error::InputError;
 use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::limits::{check_image_size, MAX_CAMERAS};
 use hdvpd_runtime::parallel::ThreadPool;
+use hdvpd_runtime::plan::{centroid, Cost, GraspCost, Planner, Plans, PushCost, Region};
 use hdvpd_runtime::render::{Renderer, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::rng::SplitMix64;
 use hdvpd_runtime::{Runtime, Weights};
@@ -30,8 +32,8 @@ mod alloc;
 mod ffi;
 
 use ffi::{
-    check_disjoint, guard, guard_handle, input, output, points, points_mut, CapiError, CapiResult,
-    Poisonable, Span,
+    check_disjoint, guard, guard_handle, guard_pair, input, output, points, points_mut, CapiError,
+    CapiResult, Poisonable, Span,
 };
 
 /// Version of this ABI: bumped on every incompatible change of a signature, struct
@@ -467,16 +469,29 @@ pub unsafe extern "C" fn hdvpd_runtime_free(runtime: *mut HdvpdRuntime) {
 /// # Safety
 /// As `ffi::input` for `len` floats.
 unsafe fn skeletons<'a>(ptr: *const f32, len: usize) -> CapiResult<&'a [Skeleton]> {
+    // SAFETY: the caller's contract.
+    unsafe { skeletons_named(ptr, len, "skeletons") }
+}
+
+/// As [`skeletons`], named `what` in errors.
+///
+/// # Safety
+/// As `ffi::input` for `len` floats.
+unsafe fn skeletons_named<'a>(
+    ptr: *const f32,
+    len: usize,
+    what: &'static str,
+) -> CapiResult<&'a [Skeleton]> {
     if !len.is_multiple_of(SKELETON_FLOATS) {
         return Err(CapiError::NotMultiple {
-            what: "skeletons",
+            what,
             multiple: SKELETON_FLOATS,
             found: len,
         });
     }
     // SAFETY: `Skeleton` is `[[f32; 3]; 26]`: f32's alignment, no padding, so `len`
     // floats are `len / 78` skeletons (the caller's contract covers the floats).
-    unsafe { input(ptr.cast::<Skeleton>(), len / SKELETON_FLOATS, "skeletons") }
+    unsafe { input(ptr.cast::<Skeleton>(), len / SKELETON_FLOATS, what) }
 }
 
 /// The read-only spans of two states and the skeletons, for overlap checks.
@@ -687,6 +702,47 @@ unsafe fn observation<'a>(o: &HdvpdObservation) -> CapiResult<Observation<'a>> {
     })
 }
 
+/// The `cameras` observations at `observations` as the runtime's views, in a fixed
+/// array (no allocation) with the count; each one's buffers checked against `outs`
+/// for overlap.
+///
+/// # Safety
+/// `observations` is NULL or points to `cameras` observations whose buffers are
+/// valid for their lengths.
+unsafe fn views<'a>(
+    what: &'static str,
+    observations: *const HdvpdObservation,
+    cameras: usize,
+    outs: &[Span],
+) -> CapiResult<([Observation<'a>; MAX_CAMERAS], usize)> {
+    // SAFETY: `observations` is valid for `cameras` elements (the caller's contract).
+    let obs = unsafe { input(observations, cameras, "observations") }?;
+    if obs.is_empty() || obs.len() > MAX_CAMERAS {
+        return Err(InputError::CameraCount {
+            what,
+            found: obs.len(),
+            max: MAX_CAMERAS,
+        }
+        .into());
+    }
+    for o in obs {
+        let ins = [
+            Span::of("observation rgb", o.rgb, o.rgb_len),
+            Span::of("observation depth_m", o.depth_m, o.depth_len),
+            Span::of("observation depth_mm", o.depth_mm, o.depth_len),
+        ];
+        check_disjoint(outs, &ins)?;
+    }
+    // SAFETY: every observation's buffers are valid for their lengths (contract).
+    let first = unsafe { observation(&obs[0]) }?;
+    let mut views = [first; MAX_CAMERAS];
+    for (slot, o) in views.iter_mut().zip(obs).skip(1) {
+        // SAFETY: as above.
+        *slot = unsafe { observation(o) }?;
+    }
+    Ok((views, obs.len()))
+}
+
 /// Encodes one timestep's `cameras` observations into `out` (N = `out.x_len / 3`
 /// particles, ≤ the encoder's `max_particles`), deterministically for a seed. No
 /// allocation; runs on the calling thread and the encoder's workers. On an error
@@ -705,44 +761,21 @@ pub unsafe extern "C" fn hdvpd_encode(
     out: HdvpdStateOut,
 ) -> HdvpdStatus {
     let body = |h: &mut HdvpdEncoder| -> CapiResult {
-        // SAFETY: `observations` is valid for `cameras` elements (the caller's contract).
-        let obs = unsafe { input(observations, cameras, "observations") }?;
-        if obs.is_empty() || obs.len() > MAX_CAMERAS {
-            return Err(InputError::CameraCount {
-                what: "encode",
-                found: obs.len(),
-                max: MAX_CAMERAS,
-            }
-            .into());
-        }
         let outs = [
             Span::of("out.x", out.x, out.x_len),
             Span::of("out.f", out.f, out.f_len),
         ];
-        for o in obs {
-            let ins = [
-                Span::of("observation rgb", o.rgb, o.rgb_len),
-                Span::of("observation depth_m", o.depth_m, o.depth_len),
-                Span::of("observation depth_mm", o.depth_mm, o.depth_len),
-            ];
-            check_disjoint(&outs, &ins)?;
-        }
-        // SAFETY: every observation's buffers and `out`'s are valid for their lengths
-        // (the caller's contract); the outputs overlap no input (checked above).
-        let (first, x, f) = unsafe {
+        // SAFETY: `observations` is valid for `cameras` elements whose buffers are
+        // valid for their lengths, and `out`'s buffers for theirs (the caller's
+        // contract); the outputs overlap no input (checked by `views`).
+        let ((views, count), x, f) = unsafe {
             (
-                observation(&obs[0])?,
+                self::views("encode", observations, cameras, &outs)?,
                 points_mut(out.x, out.x_len, "out.x")?,
                 output(out.f, out.f_len, "out.f")?,
             )
         };
-        // A fixed array instead of a Vec: encode allocates nothing.
-        let mut views = [first; MAX_CAMERAS];
-        for (slot, o) in views.iter_mut().zip(obs).skip(1) {
-            // SAFETY: as above.
-            *slot = unsafe { observation(o) }?;
-        }
-        h.encoder.encode(&h.pool, &views[..obs.len()], seed, x, f)?;
+        h.encoder.encode(&h.pool, &views[..count], seed, x, f)?;
         Ok(())
     };
     // SAFETY: `encoder` is NULL or live and unshared (the caller's contract).
@@ -836,6 +869,504 @@ pub unsafe extern "C" fn hdvpd_render(
     };
     // SAFETY: `renderer` is NULL or live and unshared (the caller's contract).
     unsafe { guard_handle(renderer, body) }
+}
+
+/// What a plan cost scores (`HdvpdPlanCost::kind`).
+#[repr(i32)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum HdvpdCostKind {
+    /// The paper's push cost: |median displacement of the selected particles along
+    /// `axis` − `goal`| (metres), as `PushCost`.
+    Push = 0,
+    /// The paper's grasp cost: mean distance (m) of the selected particles to the
+    /// point `goal` metres above their centroid in the last input state, as
+    /// `GraspCost` with that goal point.
+    Lift = 1,
+}
+
+/// Shape of an object selection (`HdvpdRegion::kind`).
+#[repr(i32)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum HdvpdRegionKind {
+    /// Axis-aligned box `min ≤ p ≤ max` per axis (inclusive).
+    Box = 0,
+    /// Ball `|p − center| ≤ radius`.
+    Sphere = 1,
+}
+
+/// A region of the world frame (metres) that selects "the object": the particles of
+/// the last input state inside it. A box reads `min` and `max`, a sphere `center`
+/// and `radius`; the other fields are ignored.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default)]
+pub struct HdvpdRegion {
+    /// An `HdvpdRegionKind`.
+    pub kind: i32,
+    pub min: [f32; 3],
+    pub max: [f32; 3],
+    pub center: [f32; 3],
+    pub radius: f32,
+}
+
+impl HdvpdRegion {
+    fn region(&self) -> CapiResult<Region> {
+        match self.kind {
+            k if k == HdvpdRegionKind::Box as i32 => Ok(Region::Box {
+                min: self.min,
+                max: self.max,
+            }),
+            k if k == HdvpdRegionKind::Sphere as i32 => Ok(Region::Sphere {
+                center: self.center,
+                radius: self.radius,
+            }),
+            other => Err(CapiError::Invalid(format!(
+                "region kind {other}: expected HDVPD_REGION_KIND_BOX (0) or \
+                 HDVPD_REGION_KIND_SPHERE (1)"
+            ))),
+        }
+    }
+}
+
+/// The cost of a plan evaluation: which particles are the object (`region`, selected
+/// in the last input state) and what should happen to them.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default)]
+pub struct HdvpdPlanCost {
+    /// An `HdvpdCostKind`.
+    pub kind: i32,
+    pub region: HdvpdRegion,
+    /// Push: the push direction (world frame, finite, non-zero; normalised by the
+    /// library). Ignored by lift.
+    pub axis: [f32; 3],
+    /// Push: the signed goal distance along `axis` (m). Lift: the goal height above
+    /// the selection's centroid (m).
+    pub goal: f32,
+}
+
+/// What `hdvpd_planner_evaluate` did besides the costs and the ranking.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default)]
+pub struct HdvpdPlanSummary {
+    /// Candidates evaluated: `costs[k]` and `ranking[r]` are valid for
+    /// `k, r < evaluated` (all M unless the deadline stopped the loop).
+    pub evaluated: usize,
+    /// M, the candidates given.
+    pub candidates: usize,
+    /// 1 when the deadline stopped the loop before every candidate was evaluated.
+    pub deadline_hit: u32,
+    /// Particles the cost's region selected.
+    pub selected: usize,
+    /// Wall milliseconds of the call (selection, rollouts, costs, ranking).
+    pub elapsed_ms: f64,
+}
+
+/// Plan evaluation (opaque): rolls M candidate plans of H steps out from one shared
+/// input pair and scores each with a cost, as the Rust `Planner` does (the same
+/// anchor seeds for every candidate). Holds a dynamics runtime with its pool,
+/// three working states, the input pair and the cost's buffers, all made at create.
+pub struct HdvpdPlanner {
+    planner: Planner,
+    max_horizon: usize,
+    /// Room for `capacity` indices: the cost's selection, made per evaluation.
+    selection: Vec<u32>,
+    push: PushCost,
+    lift: GraspCost,
+    poisoned: bool,
+}
+
+impl Poisonable for HdvpdPlanner {
+    const NAME: &'static str = "planner";
+    fn poisoned(&mut self) -> &mut bool {
+        &mut self.poisoned
+    }
+}
+
+/// Creates a planner for input states of up to `capacity` particles, up to
+/// `max_candidates` candidate plans of up to `max_horizon` steps per evaluation,
+/// with a pool of `threads` threads (0 counts as 1; spawned here, as for the
+/// runtime) and matmul `precision` (an `HdvpdPrecision`). Allocates every buffer an
+/// evaluation needs (three working states, the input pair, a selection and cost
+/// scratch of `capacity` entries, costs and ranking of `max_candidates`), then rolls
+/// one warm-up step of a synthetic scene of `capacity` particles (where that is at
+/// least `min_particles`) on the calling thread and the workers, so that the matmul
+/// library's lazily made per-thread buffers exist before the first evaluation: from
+/// then on the planner's calls allocate nothing on this thread (a different calling
+/// thread makes its own such buffers in its first call). The planner has no input
+/// state afterwards.
+///
+/// # Safety
+/// `weights` is NULL or live; `out` is NULL or writable.
+#[no_mangle]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn hdvpd_planner_create(
+    weights: *const HdvpdWeights,
+    capacity: usize,
+    max_candidates: usize,
+    max_horizon: usize,
+    threads: usize,
+    precision: i32,
+    out: *mut *mut HdvpdPlanner,
+) -> HdvpdStatus {
+    guard(|| {
+        // SAFETY: NULL or live (the caller's contract).
+        let w = unsafe { weights_ref(weights) }?;
+        let p = self::precision(precision)?;
+        if max_horizon == 0 || max_horizon > MAX_PLAN_HORIZON {
+            return Err(CapiError::Invalid(format!(
+                "max_horizon {max_horizon}: expected 1 ..= {MAX_PLAN_HORIZON}"
+            )));
+        }
+        let make = || {
+            let mut planner = Planner::new(w, capacity, max_candidates, threads)?;
+            planner.set_matmul_precision(p)?;
+            planner.warm_up()?;
+            // Costs made for `capacity` selected particles: `reset` then re-targets
+            // them without allocating. Index 0 repeated is a valid placeholder.
+            let room = capacity.max(1);
+            let push = PushCost::new(vec![0; room], [1.0, 0.0, 0.0], 0.0)?;
+            let lift = GraspCost::new(vec![0; room], [0.0; 3])?;
+            let mut selection = Vec::new();
+            selection
+                .try_reserve_exact(room)
+                .map_err(|_| CapiError::Invalid(format!("{room} selection indices")))?;
+            Ok(HdvpdPlanner {
+                planner,
+                max_horizon,
+                selection,
+                push,
+                lift,
+                poisoned: false,
+            })
+        };
+        // SAFETY: `out` is NULL or writable (the caller's contract).
+        unsafe { put(out, make) }
+    })
+}
+
+/// Most steps of one candidate plan (`max_horizon` of `hdvpd_planner_create`).
+pub const MAX_PLAN_HORIZON: usize = 1024;
+
+/// Frees a planner and joins its workers (NULL: no-op).
+///
+/// # Safety
+/// `planner` is NULL or a live handle, not used afterwards.
+#[no_mangle]
+pub unsafe extern "C" fn hdvpd_planner_free(planner: *mut HdvpdPlanner) {
+    // SAFETY: the caller's contract.
+    unsafe { free(planner) }
+}
+
+/// Two skeletons (2 × 78 floats) as an array.
+///
+/// # Safety
+/// As `ffi::input` for `len` floats.
+unsafe fn skeleton_pair(ptr: *const f32, len: usize) -> CapiResult<[Skeleton; 2]> {
+    // SAFETY: the caller's contract.
+    let s = unsafe { skeletons(ptr, len) }?;
+    s.try_into().map_err(|_| CapiError::Length {
+        what: "skeletons",
+        expected: 2 * SKELETON_FLOATS,
+        found: len,
+    })
+}
+
+/// Sets the planner's input pair: the encoded states at T−2 (`prev`) and T−1
+/// (`last`, the same N ≤ capacity particles) and their two skeletons (`skeletons`:
+/// 2 × 78 floats, T−2 first). Copies them (the buffers may be reused at once); the
+/// values are checked by the first step. No allocation; calling thread only.
+///
+/// # Safety
+/// `planner` is NULL or live and not used by another thread during the call; every
+/// buffer is valid for its length.
+#[no_mangle]
+pub unsafe extern "C" fn hdvpd_planner_set_state(
+    planner: *mut HdvpdPlanner,
+    prev: HdvpdStateIn,
+    last: HdvpdStateIn,
+    skeletons: *const f32,
+    skeletons_len: usize,
+) -> HdvpdStatus {
+    let body = |h: &mut HdvpdPlanner| -> CapiResult {
+        // SAFETY: each pointer is valid for its length (the caller's contract); all
+        // are read only.
+        let (skel, x_prev, f_prev, x_last, f_last) = unsafe {
+            (
+                skeleton_pair(skeletons, skeletons_len)?,
+                points(prev.x, prev.x_len, "prev.x")?,
+                input(prev.f, prev.f_len, "prev.f")?,
+                points(last.x, last.x_len, "last.x")?,
+                input(last.f, last.f_len, "last.f")?,
+            )
+        };
+        h.planner
+            .set_state(x_prev, f_prev, x_last, f_last, skel)
+            .map_err(CapiError::from)
+    };
+    // SAFETY: `planner` is NULL or live and unshared (the caller's contract).
+    unsafe { guard_handle(planner, body) }
+}
+
+/// Encodes the planner's input pair straight from observations: `prev` (the
+/// `prev_cameras` views at T−2, seed `seed`) and `last` (T−1, seed `seed + 1`),
+/// each into `capacity` particles (the encoder's `max_particles` must be at least
+/// the planner's capacity), with their two skeletons as in
+/// `hdvpd_planner_set_state`. The same bits as `hdvpd_encode` of each into N =
+/// capacity particles. No allocation; runs on the calling thread and the
+/// encoder's workers. On an error the planner has no input state.
+///
+/// # Safety
+/// `planner` and `encoder` are NULL or live and not used by another thread during
+/// the call; the observations and skeletons are valid as in `hdvpd_encode`.
+#[no_mangle]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn hdvpd_planner_encode(
+    planner: *mut HdvpdPlanner,
+    encoder: *mut HdvpdEncoder,
+    prev: *const HdvpdObservation,
+    prev_cameras: usize,
+    last: *const HdvpdObservation,
+    last_cameras: usize,
+    seed: u64,
+    skeletons: *const f32,
+    skeletons_len: usize,
+) -> HdvpdStatus {
+    let body = |h: &mut HdvpdPlanner, e: &mut HdvpdEncoder| -> CapiResult {
+        // SAFETY: the observations and skeletons are valid for their lengths (the
+        // caller's contract); the planner's buffers are its own (no overlap).
+        let (skel, (prev_views, np), (last_views, nl)) = unsafe {
+            (
+                skeleton_pair(skeletons, skeletons_len)?,
+                views("planner prev", prev, prev_cameras, &[])?,
+                views("planner last", last, last_cameras, &[])?,
+            )
+        };
+        h.planner.encode_inputs(
+            &mut e.encoder,
+            &e.pool,
+            &prev_views[..np],
+            &last_views[..nl],
+            seed,
+            skel,
+        )?;
+        Ok(())
+    };
+    // SAFETY: NULL or live and unshared (the caller's contract).
+    unsafe { guard_pair(planner, encoder, body) }
+}
+
+/// Evaluates M = `candidates` plans of H = `horizon` steps (≤ the create call's
+/// maxima) from the input pair (set by `hdvpd_planner_set_state` or
+/// `hdvpd_planner_encode`). `plans` holds M·H skeletons, candidate-major
+/// (`plans_len` = M·H·78 floats): candidate k's skeleton at future step h starts at
+/// float (k·H + h)·78; step h of a candidate reads the skeletons h−2, h−1, h, with
+/// −2 and −1 the input pair's. Every candidate runs with the same anchor seeds
+/// (derived from `seed`), as the Rust `Planner` with `set_seed(seed)`: the same
+/// costs, bit for bit.
+///
+/// `cost` selects the object's particles in the last input state (an empty
+/// selection is an error) and says what to score. With `deadline_ms ≥ 0` the call
+/// aims to return within that many milliseconds of its start: a candidate starts
+/// only if the time left is at least the mean duration of those before it, and a
+/// rollout in progress is abandoned at a step boundary past the deadline;
+/// `deadline_ms < 0` (or +infinity) evaluates every candidate; NaN is an error.
+///
+/// Outputs (caller-owned, M entries each): `costs[k]` the cost of candidate k (NaN
+/// where not evaluated), `ranking` the evaluated candidates from best (lowest cost)
+/// to worst, ties by index, non-finite costs last (UINT32_MAX past the evaluated
+/// ones), and `*summary`. No allocation; runs on the calling thread and the
+/// planner's workers.
+///
+/// # Safety
+/// `planner` is NULL or live and not used by another thread during the call; `cost`
+/// and `summary` are NULL or valid; every buffer is valid for its length.
+#[no_mangle]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn hdvpd_planner_evaluate(
+    planner: *mut HdvpdPlanner,
+    plans: *const f32,
+    plans_len: usize,
+    candidates: usize,
+    horizon: usize,
+    cost: *const HdvpdPlanCost,
+    seed: u64,
+    deadline_ms: f64,
+    costs: *mut f32,
+    costs_len: usize,
+    ranking: *mut u32,
+    ranking_len: usize,
+    summary: *mut HdvpdPlanSummary,
+) -> HdvpdStatus {
+    let body = |h: &mut HdvpdPlanner| -> CapiResult {
+        let start = Instant::now();
+        // SAFETY: NULL or readable (the caller's contract).
+        let cost = *unsafe { cost.as_ref() }.ok_or(CapiError::Null("cost"))?;
+        if summary.is_null() {
+            return Err(CapiError::Null("summary"));
+        }
+        let deadline = if deadline_ms.is_nan() {
+            return Err(CapiError::Invalid("deadline_ms is NaN".into()));
+        } else if deadline_ms < 0.0 {
+            None
+        } else {
+            Duration::try_from_secs_f64(deadline_ms / 1e3)
+                .ok()
+                .and_then(|d| start.checked_add(d))
+        };
+        if candidates == 0 || candidates > h.planner.max_candidates() {
+            return Err(CapiError::Invalid(format!(
+                "candidates {candidates}: expected 1 ..= {} (the create call's max_candidates)",
+                h.planner.max_candidates()
+            )));
+        }
+        if horizon == 0 || horizon > h.max_horizon {
+            return Err(CapiError::Invalid(format!(
+                "horizon {horizon}: expected 1 ..= {} (the create call's max_horizon)",
+                h.max_horizon
+            )));
+        }
+        for (what, expected, found) in [
+            ("plans", candidates * horizon * SKELETON_FLOATS, plans_len),
+            ("costs", candidates, costs_len),
+            ("ranking", candidates, ranking_len),
+        ] {
+            if found != expected {
+                return Err(CapiError::Length {
+                    what,
+                    expected,
+                    found,
+                });
+            }
+        }
+        check_disjoint(
+            &[
+                Span::of("costs", costs, costs_len),
+                Span::of("ranking", ranking, ranking_len),
+                Span::of("summary", summary, 1),
+            ],
+            &[Span::of("plans", plans, plans_len)],
+        )?;
+        // SAFETY: valid for their lengths (the caller's contract), the outputs
+        // disjoint from everything else (checked above).
+        let (skel, costs_out, ranking_out) = unsafe {
+            (
+                skeletons_named(plans, plans_len, "plans")?,
+                output(costs, costs_len, "costs")?,
+                output(ranking, ranking_len, "ranking")?,
+            )
+        };
+        if !summary.is_aligned() {
+            return Err(CapiError::Misaligned("summary"));
+        }
+        let plans = Plans::new(skel, horizon)?;
+        if h.planner.particles() == 0 {
+            return Err(CapiError::Invalid(
+                "planner: no input state (call hdvpd_planner_set_state or hdvpd_planner_encode first)"
+                    .into(),
+            ));
+        }
+        let region = cost.region.region()?;
+        region.select_into(h.planner.initial_x(), &mut h.selection)?;
+        let selected = h.selection.len();
+        let c: &mut dyn Cost = match cost.kind {
+            k if k == HdvpdCostKind::Push as i32 => {
+                h.push.reset(&h.selection, cost.axis, cost.goal)?;
+                &mut h.push
+            }
+            k if k == HdvpdCostKind::Lift as i32 => {
+                let c0 = centroid(h.planner.initial_x(), &h.selection);
+                h.lift
+                    .reset(&h.selection, [c0[0], c0[1], c0[2] + cost.goal])?;
+                &mut h.lift
+            }
+            other => return Err(CapiError::Invalid(format!(
+                "cost kind {other}: expected HDVPD_COST_KIND_PUSH (0) or HDVPD_COST_KIND_LIFT (1)"
+            ))),
+        };
+        h.planner.set_seed(seed);
+        let ev = h.planner.evaluate(&plans, c, deadline)?;
+        let evaluated = ev.evaluated;
+        costs_out[..evaluated].copy_from_slice(ev.costs);
+        costs_out[evaluated..].fill(f32::NAN);
+        ranking_out[..evaluated].copy_from_slice(ev.ranking);
+        ranking_out[evaluated..].fill(u32::MAX);
+        let s = HdvpdPlanSummary {
+            evaluated,
+            candidates: ev.candidates,
+            deadline_hit: ev.deadline_hit as u32,
+            selected,
+            elapsed_ms: start.elapsed().as_secs_f64() * 1e3,
+        };
+        // SAFETY: non-NULL, aligned (checked) and writable (the caller's contract).
+        unsafe { *summary = s };
+        Ok(())
+    };
+    // SAFETY: `planner` is NULL or live and unshared (the caller's contract).
+    unsafe { guard_handle(planner, body) }
+}
+
+/// Rolls one plan of H = `horizon` steps (`plan_len` = H·78 floats, H ≤ the
+/// create call's `max_horizon`) from the input pair exactly as
+/// `hdvpd_planner_evaluate` with `seed` rolls a candidate, and writes its final
+/// state into `out` (N particles, the input pair's), e.g. to render the chosen
+/// plan's outcome. No allocation; threads as `hdvpd_planner_evaluate`.
+///
+/// # Safety
+/// As `hdvpd_planner_evaluate`; `out`'s buffers are valid for their lengths.
+#[no_mangle]
+pub unsafe extern "C" fn hdvpd_planner_rollout(
+    planner: *mut HdvpdPlanner,
+    plan: *const f32,
+    plan_len: usize,
+    seed: u64,
+    out: HdvpdStateOut,
+) -> HdvpdStatus {
+    let body = |h: &mut HdvpdPlanner| -> CapiResult {
+        check_disjoint(
+            &[
+                Span::of("out.x", out.x, out.x_len),
+                Span::of("out.f", out.f, out.f_len),
+            ],
+            &[Span::of("plan", plan, plan_len)],
+        )?;
+        // SAFETY: valid for their lengths (the caller's contract); disjoint (checked).
+        let (skel, x, f) = unsafe {
+            (
+                skeletons_named(plan, plan_len, "plan")?,
+                points_mut(out.x, out.x_len, "out.x")?,
+                output(out.f, out.f_len, "out.f")?,
+            )
+        };
+        if skel.is_empty() || skel.len() > h.max_horizon {
+            return Err(CapiError::Invalid(format!(
+                "plan of {} steps: expected 1 ..= {} (the create call's max_horizon)",
+                skel.len(),
+                h.max_horizon
+            )));
+        }
+        let (n, fd) = (h.planner.particles(), h.planner.feature_dim());
+        if h.planner.particles() == 0 {
+            return Err(CapiError::Invalid(
+                "planner: no input state (call hdvpd_planner_set_state or hdvpd_planner_encode first)"
+                    .into(),
+            ));
+        }
+        for (what, expected, found) in [("out.x", 3 * n, out.x_len), ("out.f", n * fd, out.f_len)] {
+            if expected != found {
+                return Err(CapiError::Length {
+                    what,
+                    expected,
+                    found,
+                });
+            }
+        }
+        h.planner.set_seed(seed);
+        let (fx, ff) = h.planner.rollout_candidate(skel)?;
+        x.copy_from_slice(fx);
+        f.copy_from_slice(ff);
+        Ok(())
+    };
+    // SAFETY: `planner` is NULL or live and unshared (the caller's contract).
+    unsafe { guard_handle(planner, body) }
 }
 
 /// A synthetic RGB-D view of a table-top scene (a checkered table and a box) from

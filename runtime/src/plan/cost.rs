@@ -90,6 +90,18 @@ impl PushCost {
     /// distance along it (m).
     pub fn new(selection: Vec<u32>, axis: [f32; 3], goal: f32) -> Result<Self, InputError> {
         nonempty("push cost", &selection)?;
+        let axis = Self::unit_axis(axis, goal)?;
+        let scratch = vec![0.0; selection.len()];
+        Ok(PushCost {
+            selection,
+            axis,
+            goal,
+            scratch,
+        })
+    }
+
+    /// The normalised axis, or an error for a bad axis or goal.
+    fn unit_axis(axis: [f32; 3], goal: f32) -> Result<[f32; 3], InputError> {
         let len = axis.iter().map(|a| a * a).sum::<f32>().sqrt();
         if !(len.is_finite() && len > 0.0) || axis.iter().any(|a| !a.is_finite()) {
             return Err(InputError::Other(format!(
@@ -101,13 +113,27 @@ impl PushCost {
                 "push cost: goal distance {goal} must be finite"
             )));
         }
-        let scratch = vec![0.0; selection.len()];
-        Ok(PushCost {
-            selection,
-            axis: axis.map(|a| a / len),
-            goal,
-            scratch,
-        })
+        Ok(axis.map(|a| a / len))
+    }
+
+    /// Re-targets this cost as `new(selection.to_vec(), axis, goal)` would make it,
+    /// reusing its buffers: no allocation where the cost was made with at least
+    /// `selection.len()` particles (the C ABI's planner makes one with room for its
+    /// capacity at create). On an error the cost is unchanged.
+    pub fn reset(
+        &mut self,
+        selection: &[u32],
+        axis: [f32; 3],
+        goal: f32,
+    ) -> Result<(), InputError> {
+        nonempty("push cost", selection)?;
+        self.axis = Self::unit_axis(axis, goal)?;
+        self.goal = goal;
+        self.selection.clear();
+        self.selection.extend_from_slice(selection);
+        self.scratch.clear();
+        self.scratch.resize(selection.len(), 0.0);
+        Ok(())
     }
 
     /// Median displacement of the selected particles along the axis (m).
@@ -150,17 +176,36 @@ pub struct GraspCost {
 impl GraspCost {
     pub fn new(selection: Vec<u32>, goal: [f32; 3]) -> Result<Self, InputError> {
         nonempty("grasp cost", &selection)?;
-        if goal.iter().any(|g| !g.is_finite()) {
-            return Err(InputError::Other(format!(
-                "grasp cost: goal {goal:?} must be finite"
-            )));
-        }
+        Self::check_goal(goal)?;
         let scratch = vec![0.0; selection.len()];
         Ok(GraspCost {
             selection,
             goal,
             scratch,
         })
+    }
+
+    fn check_goal(goal: [f32; 3]) -> Result<(), InputError> {
+        if goal.iter().any(|g| !g.is_finite()) {
+            return Err(InputError::Other(format!(
+                "grasp cost: goal {goal:?} must be finite"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Re-targets this cost as `new(selection.to_vec(), goal)` would make it, reusing
+    /// its buffers (no allocation where it was made with at least `selection.len()`
+    /// particles). On an error the cost is unchanged.
+    pub fn reset(&mut self, selection: &[u32], goal: [f32; 3]) -> Result<(), InputError> {
+        nonempty("grasp cost", selection)?;
+        Self::check_goal(goal)?;
+        self.goal = goal;
+        self.selection.clear();
+        self.selection.extend_from_slice(selection);
+        self.scratch.clear();
+        self.scratch.resize(selection.len(), 0.0);
+        Ok(())
     }
 
     /// Median vertical displacement of the selected particles (m): the predicted
@@ -232,6 +277,16 @@ mod tests {
         assert!(PushCost::new(vec![], [0.0, 1.0, 0.0], 0.1).is_err());
         assert!(PushCost::new(vec![0], [0.0; 3], 0.1).is_err());
         assert!(PushCost::new(vec![0], [0.0, 1.0, 0.0], f32::INFINITY).is_err());
+
+        // `reset` makes what `new` makes, and leaves the cost alone on an error.
+        let mut other = PushCost::new(vec![3; 4], [1.0, 0.0, 0.0], 0.7).unwrap();
+        other.reset(&[0, 1, 2], [0.0, 2.0, 0.0], 0.1).unwrap();
+        assert_eq!(other.selection(), c.selection());
+        assert_eq!((other.axis, other.goal), (c.axis, c.goal));
+        assert_eq!(other.cost(&r), c.cost(&r));
+        assert!(other.reset(&[0], [0.0; 3], 0.2).is_err());
+        assert!(other.reset(&[], [0.0, 1.0, 0.0], 0.2).is_err());
+        assert_eq!((other.selection(), other.goal()), (c.selection(), c.goal()));
     }
 
     #[test]
@@ -254,5 +309,11 @@ mod tests {
         );
         assert!(a.abs() < 1e-6 && (b - 0.2).abs() < 1e-6);
         assert!((c.lift(&initial, &lifted) - 0.2).abs() < 1e-6);
+
+        let mut other = GraspCost::new(vec![0; 3], [1.0; 3]).unwrap();
+        other.reset(&[0, 1], [0.0, 0.0, 0.2]).unwrap();
+        assert_eq!(c_cost(&mut other, &initial, &missed), b);
+        assert!(other.reset(&[0], [f32::NAN; 3]).is_err());
+        assert_eq!(other.goal(), [0.0, 0.0, 0.2]);
     }
 }

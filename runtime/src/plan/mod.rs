@@ -285,6 +285,31 @@ impl Planner {
         Ok(())
     }
 
+    /// Rolls one step of a synthetic table scene of `capacity` particles (where the
+    /// capacity holds at least the model's minimum) on the calling thread and the
+    /// pool, so that what the first step makes lazily (the matmul library's
+    /// per-thread packing buffers, first touches of the working states) is made now,
+    /// not in the first evaluation. Leaves no input state. For callers that promise
+    /// no allocation after construction (the C ABI's planner); per thread: another
+    /// calling thread makes its own buffers on its first step.
+    pub fn warm_up(&mut self) -> Result<(), Error> {
+        let n = self.capacity;
+        if n < self.rt.config().min_particles() {
+            return Ok(());
+        }
+        let s = crate::synthetic::table_scene(n, self.feature_dim, 0);
+        self.set_state(
+            &s.x_prev,
+            &s.f_prev,
+            &s.x_last,
+            &s.f_last,
+            [s.skeletons[0], s.skeletons[1]],
+        )?;
+        let r = self.roll(&s.skeletons[2..], None);
+        self.n = 0;
+        r.map(|_| ())
+    }
+
     /// Particles of the current input pair.
     pub fn particles(&self) -> usize {
         self.n

@@ -59,17 +59,25 @@ impl Region {
     /// Indices (ascending) of the particles of `x` inside the region; an error when
     /// the region is invalid or holds no particle (a cost over nothing is meaningless).
     pub fn select(&self, x: &[[f32; 3]]) -> Result<Vec<u32>, InputError> {
+        let mut sel = Vec::new();
+        self.select_into(x, &mut sel)?;
+        Ok(sel)
+    }
+
+    /// As [`Self::select`], into `out` (cleared first): no allocation where `out`
+    /// already has room for `x.len()` indices (callers that must not allocate per
+    /// call, such as the C ABI's planner, size it once). On an error `out` is empty.
+    pub fn select_into(&self, x: &[[f32; 3]], out: &mut Vec<u32>) -> Result<(), InputError> {
+        out.clear();
         self.validate()?;
-        let sel: Vec<u32> = (0..x.len() as u32)
-            .filter(|&i| self.contains(x[i as usize]))
-            .collect();
-        if sel.is_empty() {
+        out.extend((0..x.len() as u32).filter(|&i| self.contains(x[i as usize])));
+        if out.is_empty() {
             return Err(InputError::Other(format!(
                 "selection region {self:?} holds none of the {} particles",
                 x.len()
             )));
         }
-        Ok(sel)
+        Ok(())
     }
 }
 
