@@ -1278,9 +1278,11 @@ pub unsafe extern "C" fn hdvpd_planner_evaluate(
                     .reset(&h.selection, [c0[0], c0[1], c0[2] + cost.goal])?;
                 &mut h.lift
             }
-            other => return Err(CapiError::Invalid(format!(
+            other => {
+                return Err(CapiError::Invalid(format!(
                 "cost kind {other}: expected HDVPD_COST_KIND_PUSH (0) or HDVPD_COST_KIND_LIFT (1)"
-            ))),
+            )))
+            }
         };
         h.planner.set_seed(seed);
         let ev = h.planner.evaluate(&plans, c, deadline)?;
