@@ -7,6 +7,7 @@ use std::ffi::{c_char, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
 use hdvpd_runtime::error::InputError;
+use hdvpd_runtime::parallel::PoolError;
 use hdvpd_runtime::Error;
 
 use crate::HdvpdStatus;
@@ -74,6 +75,8 @@ impl CapiError {
             CapiError::Runtime(e) => match e {
                 Error::Config(_) | Error::Weights(_) => S::Weights,
                 Error::Input(InputError::Length { .. } | InputError::ImageSize { .. }) => S::Length,
+                Error::Pool(PoolError::Pin { .. }) => S::InvalidArgument,
+                Error::Pool(PoolError::PinUnsupported) => S::Unsupported,
                 Error::Input(InputError::Memory { .. }) | Error::Pool(_) => S::Resource,
                 Error::Input(_) => S::Input,
                 Error::Unsupported(_) => S::Unsupported,
@@ -121,6 +124,10 @@ fn panic_message(payload: &(dyn Any + Send)) -> String {
 }
 
 fn finish(result: Result<CapiResult, Box<dyn Any + Send>>) -> HdvpdStatus {
+    // Every call ends here, on the caller's thread (pool thread 0 of the call): an
+    // AMX tile configuration a bf16 matmul loaded on it is released (a thread-local
+    // read where none was loaded).
+    hdvpd_runtime::kernels::amx::release_tiles();
     let err = match result {
         Ok(Ok(())) => return HdvpdStatus::Ok,
         Ok(Err(e)) => e,

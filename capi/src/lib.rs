@@ -93,9 +93,12 @@ pub enum HdvpdPrecision {
     /// f32 operands and accumulation: the reference, on every CPU.
     F32 = 0,
     /// bf16 operands, f32 accumulation, on Intel AMX tiles (Sapphire Rapids or
-    /// later, Linux); `HDVPD_STATUS_UNSUPPORTED` elsewhere. The calling thread keeps
-    /// an AMX tile configuration loaded after the first such call (the process asks
-    /// Linux for AMX permission once); f32 leaves no such state.
+    /// later, Linux); `HDVPD_STATUS_UNSUPPORTED` elsewhere. The process asks Linux
+    /// for AMX permission once. A call's AMX matmuls on the calling thread (pool
+    /// thread 0) load a tile configuration, which the call releases
+    /// (`tilerelease`) before it returns: no AMX state stays on the caller's thread
+    /// (the pool's workers keep theirs between calls). Not verifiable on CPUs
+    /// without AMX, where this path never runs.
     Bf16 = 1,
 }
 
@@ -1369,6 +1372,81 @@ pub unsafe extern "C" fn hdvpd_planner_rollout(
     };
     // SAFETY: `planner` is NULL or live and unshared (the caller's contract).
     unsafe { guard_handle(planner, body) }
+}
+
+/// Pins a pool's workers (see `hdvpd_runtime_pin_workers`).
+///
+/// # Safety
+/// `cpus` is NULL or valid for `len` elements.
+unsafe fn pin(pool: &ThreadPool, cpus: *const usize, len: usize) -> CapiResult {
+    // SAFETY: the caller's contract.
+    let cpus = unsafe { input(cpus, len, "cpus") }?;
+    pool.pin_workers(cpus)
+        .map_err(|e| CapiError::from(hdvpd_runtime::Error::from(e)))
+}
+
+/// Pins the runtime's workers to CPUs (Linux, `pthread_setaffinity_np`): worker k
+/// (pool thread k, 1 ≤ k < threads) to `cpus[(k − 1) % len]`, or with `len` 0 (then
+/// `cpus` may be NULL) to CPU k mod the CPUs online, leaving CPU 0 to the caller.
+/// The calling thread (pool thread 0 of every call) is not pinned: that is the
+/// caller's choice (`pthread_setaffinity_np(pthread_self(), ...)`). Optional; call
+/// after create, before the loop. No allocation. `HDVPD_STATUS_INVALID_ARGUMENT`
+/// for a CPU the process may not use (the workers before it stay pinned),
+/// `HDVPD_STATUS_UNSUPPORTED` off Linux (for a pool with workers).
+///
+/// # Safety
+/// `runtime` is NULL or live and not used by another thread during the call; `cpus`
+/// is NULL or valid for `len` elements.
+#[no_mangle]
+pub unsafe extern "C" fn hdvpd_runtime_pin_workers(
+    runtime: *mut HdvpdRuntime,
+    cpus: *const usize,
+    len: usize,
+) -> HdvpdStatus {
+    // SAFETY: the caller's contract (both).
+    unsafe { guard_handle(runtime, |h| pin(h.runtime.pool(), cpus, len)) }
+}
+
+/// As `hdvpd_runtime_pin_workers`, for the encoder's pool.
+///
+/// # Safety
+/// As `hdvpd_runtime_pin_workers`.
+#[no_mangle]
+pub unsafe extern "C" fn hdvpd_encoder_pin_workers(
+    encoder: *mut HdvpdEncoder,
+    cpus: *const usize,
+    len: usize,
+) -> HdvpdStatus {
+    // SAFETY: the caller's contract (both).
+    unsafe { guard_handle(encoder, |h| pin(&h.pool, cpus, len)) }
+}
+
+/// As `hdvpd_runtime_pin_workers`, for the renderer's pool.
+///
+/// # Safety
+/// As `hdvpd_runtime_pin_workers`.
+#[no_mangle]
+pub unsafe extern "C" fn hdvpd_renderer_pin_workers(
+    renderer: *mut HdvpdRenderer,
+    cpus: *const usize,
+    len: usize,
+) -> HdvpdStatus {
+    // SAFETY: the caller's contract (both).
+    unsafe { guard_handle(renderer, |h| pin(&h.pool, cpus, len)) }
+}
+
+/// As `hdvpd_runtime_pin_workers`, for the planner's pool.
+///
+/// # Safety
+/// As `hdvpd_runtime_pin_workers`.
+#[no_mangle]
+pub unsafe extern "C" fn hdvpd_planner_pin_workers(
+    planner: *mut HdvpdPlanner,
+    cpus: *const usize,
+    len: usize,
+) -> HdvpdStatus {
+    // SAFETY: the caller's contract (both).
+    unsafe { guard_handle(planner, |h| pin(h.planner.runtime().pool(), cpus, len)) }
 }
 
 /// A synthetic RGB-D view of a table-top scene (a checkered table and a box) from

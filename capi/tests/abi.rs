@@ -708,3 +708,68 @@ fn round_trip_agrees_exactly_with_the_rust_api() {
     assert_eq!(depth, r_depth);
     assert!(depth.iter().any(|&d| d > 0.0), "the render hit particles");
 }
+
+/// Threads of this process named `name` whose allowed CPU list is exactly `cpus`
+/// (Linux, /proc/self/task/*/status).
+#[cfg(target_os = "linux")]
+fn threads_allowed_on(name: &str, cpus: &str) -> usize {
+    let mut count = 0;
+    for task in std::fs::read_dir("/proc/self/task").unwrap().flatten() {
+        let comm = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
+        let status = std::fs::read_to_string(task.path().join("status")).unwrap_or_default();
+        let allowed = status
+            .lines()
+            .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+            .map(str::trim);
+        if comm.trim() == name && allowed == Some(cpus) {
+            count += 1;
+        }
+    }
+    count
+}
+
+#[cfg(target_os = "linux")]
+#[test]
+fn workers_can_be_pinned() {
+    let w = load_weights();
+    let n = info(w).particles;
+    let rt = runtime(w, n);
+    let ren = renderer(w, n);
+    let cpu_count = std::thread::available_parallelism().map_or(1, |c| c.get());
+    // SAFETY: live handles; buffers valid for their lengths.
+    unsafe {
+        fails(
+            hdvpd_runtime_pin_workers(ptr::null_mut(), ptr::null(), 0),
+            HdvpdStatus::NullPointer,
+            "runtime",
+        );
+        fails(
+            hdvpd_runtime_pin_workers(rt, ptr::null(), 1),
+            HdvpdStatus::NullPointer,
+            "cpus",
+        );
+        let far = [1usize << 20];
+        fails(
+            hdvpd_runtime_pin_workers(rt, far.as_ptr(), 1),
+            HdvpdStatus::InvalidArgument,
+            "CPU 1048576",
+        );
+        // Only this test pins: with several CPUs no worker is confined to CPU 0 yet
+        // (other tests' pools may be alive, unpinned).
+        let before = threads_allowed_on("hdvpd-worker-1", "0");
+        if cpu_count > 1 {
+            assert_eq!(before, 0);
+        }
+        let zero = [0usize];
+        ok(hdvpd_runtime_pin_workers(rt, zero.as_ptr(), 1));
+        ok(hdvpd_renderer_pin_workers(ren, zero.as_ptr(), 1));
+        if cpu_count > 1 {
+            assert_eq!(threads_allowed_on("hdvpd-worker-1", "0"), 2);
+        }
+        // Default placement (worker k on CPU k mod the CPUs online) succeeds here.
+        ok(hdvpd_runtime_pin_workers(rt, ptr::null(), 0));
+        hdvpd_runtime_free(rt);
+        hdvpd_renderer_free(ren);
+        hdvpd_weights_free(w);
+    }
+}

@@ -716,3 +716,21 @@ fn null_wrong_lengths_and_bad_arguments_are_errors() {
         hdvpd_weights_free(w);
     }
 }
+
+#[test]
+fn planner_workers_can_be_pinned() {
+    let w = load_weights();
+    let p = planner(w, info(w).particles);
+    let far = [1usize << 20];
+    // SAFETY: a live handle; buffers valid for their lengths.
+    unsafe {
+        fails(
+            hdvpd_planner_pin_workers(p, far.as_ptr(), 1),
+            HdvpdStatus::InvalidArgument,
+            "CPU",
+        );
+        ok(hdvpd_planner_pin_workers(p, [0usize].as_ptr(), 1));
+        hdvpd_planner_free(p);
+        hdvpd_weights_free(w);
+    }
+}

@@ -17,9 +17,18 @@
  * into the input buffers each period as a camera driver would; skeletons: synthetic,
  * new each period.
  *
+ * --plan-candidates M [--plan-horizon H] [--plan-deadline-ms D] adds a short plan
+ * evaluation to every iteration (hdvpd_planner_*): M synthetic candidate plans of H
+ * steps (default 3) from the newest encoded pair, scored by a push cost on the
+ * particles within 10 cm of particle 0, optionally under a deadline of D ms; the
+ * iteration's latency then includes it, and the JSON line reports its own p50 / max
+ * and the fewest candidates evaluated in one iteration.
+ *
  * --co-runner [K] forks a process with K threads (default: one per online CPU)
  * that spin on a 32 MiB buffer beside the loop, to show the worst case under
  * interference. --mlock locks the process's memory (mlockall) after set-up.
+ * --pin pins the loop's thread to CPU 0 and every pool's workers to CPUs 1, 2, ...
+ * (worker k on CPU k mod the CPUs online: hdvpd_*_pin_workers with no list).
  *
  * Build and run: bash examples/c/run.sh [ARGS] (after cargo build --release -p
  * hdvpd-capi; run.sh does that build too).
@@ -27,6 +36,7 @@
 #define _GNU_SOURCE
 #include <errno.h>
 #include <pthread.h>
+#include <sched.h>
 #include <signal.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -54,14 +64,19 @@ struct options {
     int precision;
     int co_runner; /* hog threads; 0: none */
     int mlock;
+    int pin;
     uint64_t seed;
+    size_t plan_candidates; /* 0: no plan evaluation */
+    size_t plan_horizon;
+    double plan_deadline_ms; /* < 0: none */
 };
 
 static void usage(const char *argv0) {
     fprintf(stderr,
             "usage: %s [--weights PATH] [--iterations N] [--warmup N] [--period-ms MS]\n"
             "          [--particles N] [--height H] [--width W] [--threads T]\n"
-            "          [--precision f32|bf16] [--co-runner [K]] [--mlock] [--seed S]\n",
+            "          [--precision f32|bf16] [--co-runner [K]] [--mlock] [--pin] [--seed S]\n"
+            "          [--plan-candidates M] [--plan-horizon H] [--plan-deadline-ms D]\n",
             argv0);
     exit(2);
 }
@@ -149,6 +164,9 @@ static void parse(int argc, char **argv, struct options *o) {
         else if (!strcmp(a, "--width")) { NEXT(); o->width = (size_t)strtoull(v, NULL, 10); }
         else if (!strcmp(a, "--threads")) { NEXT(); o->threads = (size_t)strtoull(v, NULL, 10); }
         else if (!strcmp(a, "--seed")) { NEXT(); o->seed = strtoull(v, NULL, 10); }
+        else if (!strcmp(a, "--plan-candidates")) { NEXT(); o->plan_candidates = (size_t)strtoull(v, NULL, 10); }
+        else if (!strcmp(a, "--plan-horizon")) { NEXT(); o->plan_horizon = (size_t)strtoull(v, NULL, 10); }
+        else if (!strcmp(a, "--plan-deadline-ms")) { NEXT(); o->plan_deadline_ms = atof(v); }
         else if (!strcmp(a, "--precision")) {
             NEXT();
             if (!strcmp(v, "f32")) o->precision = HDVPD_PRECISION_F32;
@@ -159,10 +177,11 @@ static void parse(int argc, char **argv, struct options *o) {
             o->co_runner = cpus > 0 ? (int)cpus : 1;
             if (v && v[0] >= '0' && v[0] <= '9') { o->co_runner = atoi(v); i++; }
         } else if (!strcmp(a, "--mlock")) o->mlock = 1;
+        else if (!strcmp(a, "--pin")) o->pin = 1;
         else usage(argv[0]);
 #undef NEXT
     }
-    if (o->iterations < 1 || o->warmup < 0 || !(o->period_ms > 0)) usage(argv[0]);
+    if (o->iterations < 1 || o->warmup < 0 || !(o->period_ms > 0) || o->plan_horizon < 1) usage(argv[0]);
 }
 
 int main(int argc, char **argv) {
@@ -178,7 +197,11 @@ int main(int argc, char **argv) {
         .precision = HDVPD_PRECISION_F32,
         .co_runner = 0,
         .mlock = 0,
+        .pin = 0,
         .seed = 1,
+        .plan_candidates = 0,
+        .plan_horizon = 3,
+        .plan_deadline_ms = -1.0,
     };
     parse(argc, argv, &o);
     if (hdvpd_abi_version() != HDVPD_ABI_VERSION) {
@@ -200,7 +223,34 @@ int main(int argc, char **argv) {
     check(hdvpd_encoder_create(w, o.height, o.width, CAMERAS, n, o.threads, o.precision, &enc),
           "hdvpd_encoder_create");
     check(hdvpd_runtime_create(w, n, o.threads, o.precision, &rt), "hdvpd_runtime_create");
+    HdvpdPlanner *planner = NULL;
+    size_t m_plans = o.plan_candidates, h_plans = o.plan_horizon;
+    size_t plan_floats = m_plans * h_plans * HDVPD_SKELETON_POINTS * 3;
+    float *plans = NULL, *plan_costs = NULL;
+    uint32_t *plan_ranking = NULL;
+    if (m_plans > 0) {
+        check(hdvpd_planner_create(w, n, m_plans, h_plans, o.threads, o.precision, &planner),
+              "hdvpd_planner_create");
+        plans = malloc(plan_floats * sizeof(float));
+        plan_costs = malloc(m_plans * sizeof(float));
+        plan_ranking = malloc(m_plans * sizeof(uint32_t));
+        if (!plans || !plan_costs || !plan_ranking) return 1;
+    }
     hdvpd_weights_free(w); /* the handles keep what they need */
+    if (o.pin) {
+        /* The loop's thread (pool thread 0 of every call) on CPU 0, workers on 1, 2, ... */
+        cpu_set_t set;
+        CPU_ZERO(&set);
+        CPU_SET(0, &set);
+        int rc = pthread_setaffinity_np(pthread_self(), sizeof set, &set);
+        if (rc != 0) {
+            fprintf(stderr, "control_loop: pthread_setaffinity_np: %s\n", strerror(rc));
+            return 1;
+        }
+        check(hdvpd_encoder_pin_workers(enc, NULL, 0), "hdvpd_encoder_pin_workers");
+        check(hdvpd_runtime_pin_workers(rt, NULL, 0), "hdvpd_runtime_pin_workers");
+        if (planner) check(hdvpd_planner_pin_workers(planner, NULL, 0), "hdvpd_planner_pin_workers");
+    }
 
     size_t px = o.height * o.width;
     uint8_t *frames_rgb[CAMERAS], *rgb[CAMERAS];
@@ -231,7 +281,9 @@ int main(int argc, char **argv) {
     double *lat = calloc((size_t)total, sizeof(double));
     double *enc_ms = calloc((size_t)total, sizeof(double));
     double *step_ms = calloc((size_t)total, sizeof(double));
-    if (!lat || !enc_ms || !step_ms) return 1;
+    double *plan_ms = calloc((size_t)total, sizeof(double));
+    if (!lat || !enc_ms || !step_ms || !plan_ms) return 1;
+    size_t plan_evaluated_min = m_plans;
     for (int c = 0; c < CAMERAS; c++) {
         memcpy(rgb[c], frames_rgb[c], px * 3);
         memcpy(depth[c], frames_depth[c], px * sizeof(float));
@@ -256,6 +308,7 @@ int main(int argc, char **argv) {
             allocs_known = hdvpd_allocation_count(&a0) == HDVPD_STATUS_OK;
             misses = 0;
             skipped = 0;
+            plan_evaluated_min = m_plans;
         }
         struct timespec t = to_timespec(release);
         while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &t, NULL) == EINTR) {
@@ -278,20 +331,45 @@ int main(int argc, char **argv) {
                                  (HdvpdStateOut){xs[next], n * 3, fs[next], n * f}),
               "hdvpd_runtime_step");
         double t2 = now_ms();
-        /* The predicted state would go to the planner here; the latest becomes previous. */
+        if (planner) {
+            /* M candidate plans from the newest encoded pair (T−2, T−1 and their
+               skeletons), a push of the particles near particle 0 by 5 cm along +y. */
+            check(hdvpd_synthetic_skeletons(o.seed + 1000 + (uint64_t)i, plans, plan_floats),
+                  "hdvpd_synthetic_skeletons");
+            check(hdvpd_planner_set_state(planner, (HdvpdStateIn){xs[prev], n * 3, fs[prev], n * f},
+                                          (HdvpdStateIn){xs[last], n * 3, fs[last], n * f}, skeletons,
+                                          2 * HDVPD_SKELETON_POINTS * 3),
+                  "hdvpd_planner_set_state");
+            const float *p0 = xs[last];
+            HdvpdPlanCost cost = {
+                .kind = HDVPD_COST_KIND_PUSH,
+                .region = {.kind = HDVPD_REGION_KIND_SPHERE, .center = {p0[0], p0[1], p0[2]}, .radius = 0.1f},
+                .axis = {0.0f, 1.0f, 0.0f},
+                .goal = 0.05f,
+            };
+            HdvpdPlanSummary summary;
+            check(hdvpd_planner_evaluate(planner, plans, plan_floats, m_plans, h_plans, &cost,
+                                         o.seed + 2000 + (uint64_t)i, o.plan_deadline_ms, plan_costs,
+                                         m_plans, plan_ranking, m_plans, &summary),
+                  "hdvpd_planner_evaluate");
+            if (summary.evaluated < plan_evaluated_min) plan_evaluated_min = summary.evaluated;
+        }
+        double t3 = now_ms();
+        /* The latest state becomes previous. */
         int tmp = prev;
         prev = last;
         last = tmp;
         (void)next;
-        lat[i] = t2 - release;
+        lat[i] = t3 - release;
         enc_ms[i] = t1 - t0;
         step_ms[i] = t2 - t1;
+        plan_ms[i] = t3 - t2;
         /* A miss: the work ended after this period's deadline (release + period).
            The next release is the next period boundary still ahead (missed ones are
            skipped, not queued). */
         release += o.period_ms;
-        if (t2 > release) misses++;
-        while (t2 > release) {
+        if (t3 > release) misses++;
+        while (t3 > release) {
             skipped++;
             release += o.period_ms;
         }
@@ -304,7 +382,8 @@ int main(int argc, char **argv) {
     }
 
     int m = o.iterations;
-    double *l = lat + o.warmup, *e = enc_ms + o.warmup, *s = step_ms + o.warmup;
+    double *l = lat + o.warmup, *e = enc_ms + o.warmup, *s = step_ms + o.warmup, *pl = plan_ms + o.warmup;
+    qsort(pl, (size_t)m, sizeof(double), cmp_double);
     qsort(l, (size_t)m, sizeof(double), cmp_double);
     qsort(e, (size_t)m, sizeof(double), cmp_double);
     qsort(s, (size_t)m, sizeof(double), cmp_double);
@@ -327,6 +406,15 @@ int main(int argc, char **argv) {
     }
     printf("  p50 %.1f  p99 %.1f  max %.1f  (encode p50 %.1f, step p50 %.1f); %d deadline misses (%d periods skipped)\n",
            p50, p99, max, percentile(e, m, 0.5), percentile(s, m, 0.5), misses, skipped);
+    char plan_json[160];
+    if (planner) {
+        printf("  plan evaluation (%zu candidates x %zu steps): p50 %.1f  max %.1f ms, fewest evaluated %zu\n",
+               m_plans, h_plans, percentile(pl, m, 0.5), pl[m - 1], plan_evaluated_min);
+        snprintf(plan_json, sizeof plan_json, "%.2f, \"plan_max_ms\": %.2f, \"plan_evaluated_min\": %zu",
+                 percentile(pl, m, 0.5), pl[m - 1], plan_evaluated_min);
+    } else {
+        snprintf(plan_json, sizeof plan_json, "null, \"plan_max_ms\": null, \"plan_evaluated_min\": null");
+    }
     long minor = ru1.ru_minflt - ru0.ru_minflt, major = ru1.ru_majflt - ru0.ru_majflt;
     char allocs[32];
     if (allocs_known)
@@ -338,14 +426,20 @@ int main(int argc, char **argv) {
            "\"max_ms\": %.2f, \"encode_p50_ms\": %.2f, \"step_p50_ms\": %.2f, \"deadline_misses\": %d, "
            "\"skipped_periods\": %d, "
            "\"allocs_per_iteration\": %s, \"minor_faults_per_iteration\": %g, "
-           "\"major_faults_per_iteration\": %g, \"co_runner_threads\": %d, \"mlock\": %s}\n",
+           "\"major_faults_per_iteration\": %g, \"co_runner_threads\": %d, \"mlock\": %s, \"pin\": %s, "
+           "\"plan_candidates\": %zu, \"plan_horizon\": %zu, \"plan_p50_ms\": %s}\n",
            m, o.period_ms, n, CAMERAS, o.height, o.width, o.threads,
            o.precision == HDVPD_PRECISION_BF16 ? "bf16" : "f32", p50, p99, max, percentile(e, m, 0.5),
            percentile(s, m, 0.5), misses, skipped, allocs, (double)minor / m, (double)major / m, o.co_runner,
-           locked ? "true" : "false");
+           locked ? "true" : "false", o.pin ? "true" : "false", m_plans, planner ? h_plans : 0, plan_json);
 
     hdvpd_encoder_free(enc);
     hdvpd_runtime_free(rt);
+    hdvpd_planner_free(planner);
+    free(plans);
+    free(plan_costs);
+    free(plan_ranking);
+    free(plan_ms);
     for (int c = 0; c < CAMERAS; c++) {
         free(frames_rgb[c]);
         free(rgb[c]);

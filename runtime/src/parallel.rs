@@ -46,6 +46,15 @@ pub enum PoolError {
         #[source]
         source: std::io::Error,
     },
+    #[error("pinning worker thread {id} to CPU {cpu}: {source}")]
+    Pin {
+        id: usize,
+        cpu: usize,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("pinning threads to CPUs is supported on Linux only")]
+    PinUnsupported,
 }
 
 /// Erased pointer to the current job; valid only between publish and completion.
@@ -155,6 +164,91 @@ impl ThreadPool {
     /// Number of threads that execute tasks (caller included).
     pub fn threads(&self) -> usize {
         self.threads
+    }
+
+    /// Pins the pool's workers (threads 1..threads; the calling thread, thread 0 of
+    /// every `run`, is the caller's to pin) to CPUs: worker k to `cpus[(k − 1) %
+    /// cpus.len()]`, or with `cpus` empty to CPU k (mod the CPUs online), leaving
+    /// CPU 0 to the caller. Linux (`pthread_setaffinity_np`); elsewhere
+    /// [`PoolError::PinUnsupported`]. No allocation. On an error the workers pinned
+    /// before it stay pinned. A pool of one thread has nothing to pin.
+    pub fn pin_workers(&self, cpus: &[usize]) -> Result<(), PoolError> {
+        #[cfg(target_os = "linux")]
+        {
+            use std::os::unix::thread::JoinHandleExt;
+            // SAFETY: sysconf has no preconditions.
+            let online = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1) as usize;
+            for (i, w) in self.workers.iter().enumerate() {
+                let id = i + 1;
+                let cpu = if cpus.is_empty() {
+                    id % online
+                } else {
+                    cpus[i % cpus.len()]
+                };
+                let err = |source| PoolError::Pin { id, cpu, source };
+                if cpu >= libc::CPU_SETSIZE as usize {
+                    return Err(err(std::io::Error::from_raw_os_error(libc::EINVAL)));
+                }
+                // SAFETY: a zeroed cpu_set_t is the empty set; `cpu` < CPU_SETSIZE
+                // (checked); the pthread is alive (joined only by Drop).
+                let rc = unsafe {
+                    let mut set: libc::cpu_set_t = std::mem::zeroed();
+                    libc::CPU_SET(cpu, &mut set);
+                    libc::pthread_setaffinity_np(
+                        w.as_pthread_t(),
+                        std::mem::size_of::<libc::cpu_set_t>(),
+                        &set,
+                    )
+                };
+                if rc != 0 {
+                    return Err(err(std::io::Error::from_raw_os_error(rc)));
+                }
+            }
+            Ok(())
+        }
+        #[cfg(not(target_os = "linux"))]
+        {
+            let _ = cpus;
+            if self.workers.is_empty() {
+                return Ok(());
+            }
+            Err(PoolError::PinUnsupported)
+        }
+    }
+
+    /// The CPUs worker `k` (1 ≤ k < threads) may run on (Linux; None elsewhere or
+    /// for an index without a worker). Allocates the returned list: for tests and
+    /// diagnostics, not for a control loop.
+    pub fn worker_cpus(&self, k: usize) -> Option<Vec<usize>> {
+        #[cfg(target_os = "linux")]
+        {
+            use std::os::unix::thread::JoinHandleExt;
+            let w = self.workers.get(k.checked_sub(1)?)?;
+            // SAFETY: a zeroed cpu_set_t is valid to write into; the pthread is alive.
+            let set = unsafe {
+                let mut set: libc::cpu_set_t = std::mem::zeroed();
+                let rc = libc::pthread_getaffinity_np(
+                    w.as_pthread_t(),
+                    std::mem::size_of::<libc::cpu_set_t>(),
+                    &mut set,
+                );
+                if rc != 0 {
+                    return None;
+                }
+                set
+            };
+            // SAFETY: CPU_ISSET reads the set in bounds.
+            Some(
+                (0..libc::CPU_SETSIZE as usize)
+                    .filter(|&c| unsafe { libc::CPU_ISSET(c, &set) })
+                    .collect(),
+            )
+        }
+        #[cfg(not(target_os = "linux"))]
+        {
+            let _ = k;
+            None
+        }
     }
 
     /// Runs `f(task, thread)` for every task in `0..tasks`, in parallel, and returns
@@ -414,6 +508,43 @@ pub fn for_each_chunk<T: Send>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn pinned_workers_run_where_they_were_pinned() {
+        let pool = ThreadPool::new(3);
+        let before = pool.worker_cpus(1).unwrap();
+        assert!(!before.is_empty());
+        let cpu = before[0];
+        pool.pin_workers(&[cpu]).unwrap();
+        assert_eq!(pool.worker_cpus(1).unwrap(), vec![cpu]);
+        assert_eq!(pool.worker_cpus(2).unwrap(), vec![cpu]);
+        assert!(pool.worker_cpus(0).is_none() && pool.worker_cpus(3).is_none());
+        // The pool still runs every task.
+        let hits = AtomicUsize::new(0);
+        pool.run(50, &|_, _| {
+            hits.fetch_add(1, Ordering::Relaxed);
+        });
+        assert_eq!(hits.load(Ordering::Relaxed), 50);
+        // A CPU out of the set's range is an error naming the worker.
+        let e = pool.pin_workers(&[1 << 20]).unwrap_err();
+        assert!(matches!(e, PoolError::Pin { id: 1, .. }), "{e}");
+        // Default placement: worker k on CPU k mod the CPUs online.
+        // SAFETY: sysconf has no preconditions.
+        let online = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1) as usize;
+        match pool.pin_workers(&[]) {
+            Ok(()) => {
+                assert_eq!(pool.worker_cpus(1).unwrap(), vec![1 % online]);
+                assert_eq!(pool.worker_cpus(2).unwrap(), vec![2 % online]);
+            }
+            // A CPU outside this process's cpuset (containers) is refused.
+            Err(e) => assert!(matches!(e, PoolError::Pin { .. }), "{e}"),
+        }
+        assert!(
+            ThreadPool::new(1).pin_workers(&[0]).is_ok(),
+            "no worker to pin"
+        );
+    }
 
     #[test]
     fn every_task_runs_once_with_valid_thread_ids() {

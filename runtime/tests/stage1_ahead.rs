@@ -1,7 +1,8 @@
 //! The trunk NA's stage 1 and spatial index done ahead by the step encoders' last
 //! passes (bf16 matmuls with fp16 gather rows) give the bits of the trunk doing
 //! them itself — with a particle count whose tiles straddle the two states and the
-//! kinematic rows. One test per process: the switch is process-wide.
+//! kinematic rows. The test that flips the process-wide switch is the only one that
+//! reads it; the other sets each runtime's own choice.
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::dynamics::runtime::set_trunk_stage1_ahead;
@@ -44,4 +45,34 @@ fn stage1_ahead_gives_the_same_bits() {
         );
     }
     set_trunk_stage1_ahead(true);
+}
+
+/// The per-runtime choice overrides the process-wide switch (which the test above
+/// flips; this one never reads it): two runtimes in one process keep their own
+/// setting, and both give the same bits (where the path exists: AMX + AVX512-FP16).
+#[test]
+fn per_runtime_choice_overrides_the_switch() {
+    let c = ModelConfig::preset(Preset::Small, Variant::Interlacer);
+    let w = Weights::init(&c, 5, false);
+    let n = 1000;
+    let s = table_scene(n, c.feature_dim, 9);
+    let input = s.step_input();
+    let mut own = Runtime::new(&w, n, 2).unwrap();
+    let mut ahead = Runtime::new(&w, n, 2).unwrap();
+    own.set_trunk_stage1_ahead(Some(false));
+    ahead.set_trunk_stage1_ahead(Some(true));
+    assert!(!own.trunk_stage1_ahead() && ahead.trunk_stage1_ahead());
+    if !MatmulPrecision::Bf16.available() || !half::available() {
+        eprintln!("bits not compared: this CPU/OS lacks AMX-BF16 or AVX512-FP16");
+        return;
+    }
+    let mut run = |rt: &mut Runtime| {
+        rt.set_matmul_precision(MatmulPrecision::Bf16).unwrap();
+        let (mut x, mut fe) = (vec![[0f32; 3]; n], vec![0f32; n * c.feature_dim]);
+        rt.step(&input, AnchorChoice::Seeded(4), &mut x, &mut fe)
+            .unwrap();
+        (x, fe)
+    };
+    assert_eq!(run(&mut own), run(&mut ahead));
+    assert!(!own.trunk_stage1_ahead() && ahead.trunk_stage1_ahead());
 }

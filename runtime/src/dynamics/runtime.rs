@@ -104,13 +104,17 @@ pub struct Runtime {
     /// Seconds spent per stage in the last step (see [`STAGES`]).
     stage_seconds: [f64; 7],
     precision: MatmulPrecision,
+    /// This instance's trunk stage-1-ahead choice; None follows the process-wide
+    /// [`set_trunk_stage1_ahead`].
+    stage1_ahead: Option<bool>,
 }
 
 static TRUNK_STAGE1_AHEAD: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
 
 /// Process-wide: let the step encoders' last passes do the trunk NA's stage 1 and
 /// build its index (default), or leave both to the trunk NA; the results are the
-/// same bits either way. For tests and measurement.
+/// same bits either way. For tests and measurement. A runtime whose own choice is
+/// set ([`Runtime::set_trunk_stage1_ahead`]) ignores this switch.
 pub fn set_trunk_stage1_ahead(on: bool) {
     TRUNK_STAGE1_AHEAD.store(on, std::sync::atomic::Ordering::Relaxed);
 }
@@ -208,6 +212,7 @@ impl Runtime {
             ],
             stage_seconds: [0.0; 7],
             precision: MatmulPrecision::F32,
+            stage1_ahead: None,
             config,
         })
     }
@@ -236,6 +241,24 @@ impl Runtime {
 
     pub fn matmul_precision(&self) -> MatmulPrecision {
         self.precision
+    }
+
+    /// This instance's choice of the trunk NA's stage 1 done ahead (see the
+    /// process-wide [`set_trunk_stage1_ahead`], which `None`, the default, follows):
+    /// the same bits either way, read at every step, so that one runtime can be
+    /// measured both ways while another in the process keeps its own setting.
+    pub fn set_trunk_stage1_ahead(&mut self, on: Option<bool>) {
+        self.stage1_ahead = on;
+    }
+
+    /// Whether the next step does the trunk's stage 1 ahead where it can.
+    pub fn trunk_stage1_ahead(&self) -> bool {
+        self.stage1_ahead.unwrap_or_else(trunk_stage1_ahead)
+    }
+
+    /// The runtime's thread pool (e.g. to pin its workers, [`ThreadPool::pin_workers`]).
+    pub fn pool(&self) -> &ThreadPool {
+        &self.pool
     }
 
     pub fn config(&self) -> &ModelConfig {
@@ -532,9 +555,10 @@ impl Runtime {
         // cache (the trunk's own stage 1 read the 67 MB of tokens cold, at the read
         // bandwidth), and its spatial index as a side task of state 1's last pass
         // (it overlapped that stage 1 before).
+        let stage1_ahead = self.stage1_ahead.unwrap_or_else(trunk_stage1_ahead);
         let trunk_ahead = net.trunk_na.as_ref().filter(|na| {
             na.rows_ahead()
-                && trunk_stage1_ahead()
+                && stage1_ahead
                 && net
                     .steps
                     .iter()

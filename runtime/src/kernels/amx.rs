@@ -387,6 +387,28 @@ unsafe fn configure_tiles() {
     }
 }
 
+/// Releases this thread's AMX tile configuration (`tilerelease`) where an AMX
+/// matmul loaded it; a no-op (one thread-local read) on threads that never ran one,
+/// on CPUs without AMX and with f32 matmuls. The next AMX matmul on the thread loads
+/// the configuration again (~700 cycles once). For the C ABI, whose calls run on the
+/// caller's thread as pool thread 0: it releases the configuration before returning
+/// so that nothing of the library's AMX state stays on a thread the library does not
+/// own (the pool's workers keep theirs).
+pub fn release_tiles() {
+    #[cfg(target_arch = "x86_64")]
+    if CONFIGURED.get() {
+        // SAFETY: the flag is set only after `ldtilecfg` ran on this thread, so AMX
+        // is present and the OS granted tile state; `tilerelease` has no operands.
+        unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
+        CONFIGURED.set(false);
+    }
+}
+
+/// Whether this thread holds a tile configuration loaded by an AMX matmul.
+pub fn tiles_configured() -> bool {
+    CONFIGURED.get()
+}
+
 /// C (32 × 32 at `c_ptr`, row stride `c_stride` bytes) = (0 or the C block at
 /// `c_load`, same stride) + A (32 rows at `a`, stride `a_stride` bytes) · W columns
 /// c0..c0+32.

@@ -20,7 +20,10 @@ pub fn available() -> bool {
 static ENABLED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
 
 /// Process-wide: let the bf16 path use the fp16 kernels (default) or keep its
-/// elementwise math in f32 (for comparisons and tests); read at every call.
+/// elementwise math in f32 (for comparisons and tests); read at every call. It
+/// stays process-wide for the reason given at [`super::set_portable_kernels`]
+/// (read inside shared kernels with no instance at hand); it only matters beside
+/// bf16 matmuls on AVX512-FP16 CPUs, and the C ABI does not expose it.
 pub fn set_enabled(on: bool) {
     ENABLED.store(on, std::sync::atomic::Ordering::Relaxed);
 }

@@ -62,7 +62,9 @@ static STREAMING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool:
 /// Turns non-temporal stores of write-once rows ([`stream_row`], the NA's fp16 edge
 /// terms) off or back on (on by default); the results are the same bits either way.
 /// For measurement on a given machine: with a large shared L3 a normal store may
-/// leave rows there for the next pass to find.
+/// leave rows there for the next pass to find. Process-wide (read inside the shared
+/// row kernels, like [`set_portable_kernels`]); since it cannot change any result
+/// it cannot change another instance's arithmetic, only its memory traffic.
 pub fn set_streaming_stores(on: bool) {
     STREAMING.store(on, std::sync::atomic::Ordering::Relaxed);
 }
@@ -181,6 +183,14 @@ pub(crate) fn avx512_detected() -> bool {
 /// Process-wide: run the portable kernels even where AVX-512 is present (for tests
 /// of the code other CPUs run, and comparisons). Affects kernels chosen after the
 /// call; grids made earlier keep their choice (see `KnnGrid::set_portable`).
+///
+/// Why process-wide and not a runtime option: the choice is read inside ~15
+/// element-wise and attention kernels (`avx512_available`) that runtimes, encoders
+/// and renderers share and call from their pools' threads, with no instance at
+/// hand; a per-instance choice would have to travel through every kernel signature
+/// (or a thread-local, read on every kernel call, set by each pool task). Changing
+/// it changes results within the stated bounds (not bits), so set it before
+/// creating instances; the C ABI does not expose it.
 pub fn set_portable_kernels(portable: bool) {
     PORTABLE_ONLY.store(portable, std::sync::atomic::Ordering::Relaxed);
 }
