@@ -7,6 +7,7 @@ use std::ffi::{c_char, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
 use hdvpd_runtime::error::InputError;
+use hdvpd_runtime::parallel::PoolError;
 use hdvpd_runtime::Error;
 
 use crate::HdvpdStatus;
@@ -74,6 +75,8 @@ impl CapiError {
             CapiError::Runtime(e) => match e {
                 Error::Config(_) | Error::Weights(_) => S::Weights,
                 Error::Input(InputError::Length { .. } | InputError::ImageSize { .. }) => S::Length,
+                Error::Pool(PoolError::Pin { .. }) => S::InvalidArgument,
+                Error::Pool(PoolError::PinUnsupported) => S::Unsupported,
                 Error::Input(InputError::Memory { .. }) | Error::Pool(_) => S::Resource,
                 Error::Input(_) => S::Input,
                 Error::Unsupported(_) => S::Unsupported,
@@ -121,6 +124,10 @@ fn panic_message(payload: &(dyn Any + Send)) -> String {
 }
 
 fn finish(result: Result<CapiResult, Box<dyn Any + Send>>) -> HdvpdStatus {
+    // Every call ends here, on the caller's thread (pool thread 0 of the call): an
+    // AMX tile configuration a bf16 matmul loaded on it is released (a thread-local
+    // read where none was loaded).
+    hdvpd_runtime::kernels::amx::release_tiles();
     let err = match result {
         Ok(Ok(())) => return HdvpdStatus::Ok,
         Ok(Err(e)) => e,
@@ -167,6 +174,45 @@ pub(crate) unsafe fn guard_handle<H: Poisonable>(
     if result.is_err() {
         // SAFETY: as above; the `&mut` inside the closure ended with the unwind.
         unsafe { *(*handle).poisoned() = true };
+    }
+    finish(result)
+}
+
+/// As [`guard_handle`], on two handles of distinct types (a call that uses both):
+/// either NULL or poisoned is an error, and a panic poisons both.
+///
+/// # Safety
+/// Each pointer is NULL or a live handle of its type that no other thread uses
+/// during the call.
+pub(crate) unsafe fn guard_pair<A: Poisonable, B: Poisonable>(
+    a: *mut A,
+    b: *mut B,
+    f: impl FnOnce(&mut A, &mut B) -> CapiResult,
+) -> HdvpdStatus {
+    if a.is_null() {
+        return finish(Ok(Err(CapiError::Null(A::NAME))));
+    }
+    if b.is_null() {
+        return finish(Ok(Err(CapiError::Null(B::NAME))));
+    }
+    let result = catch_unwind(AssertUnwindSafe(|| {
+        // SAFETY: non-NULL, live and unshared for the call (the caller's contract);
+        // of distinct types, so distinct objects.
+        let (a, b) = unsafe { (&mut *a, &mut *b) };
+        if *a.poisoned() {
+            return Err(CapiError::Poisoned(A::NAME));
+        }
+        if *b.poisoned() {
+            return Err(CapiError::Poisoned(B::NAME));
+        }
+        f(a, b)
+    }));
+    if result.is_err() {
+        // SAFETY: as above; the `&mut`s inside the closure ended with the unwind.
+        unsafe {
+            *(*a).poisoned() = true;
+            *(*b).poisoned() = true;
+        }
     }
     finish(result)
 }
