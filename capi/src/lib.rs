@@ -670,6 +670,7 @@ unsafe fn observation<'a>(o: &HdvpdObservation) -> CapiResult<Observation<'a>> {
             Depth::Meters(unsafe { input(o.depth_m, o.depth_len, "observation depth_m") }?)
         }
         (true, false) => {
+            // SAFETY: `depth_mm` is valid for `depth_len` values (the caller's contract).
             Depth::Millimeters(unsafe { input(o.depth_mm, o.depth_len, "observation depth_mm") }?)
         }
         (true, true) if o.depth_len == 0 => Depth::Meters(&[]),
@@ -682,6 +683,7 @@ unsafe fn observation<'a>(o: &HdvpdObservation) -> CapiResult<Observation<'a>> {
     };
     Ok(Observation {
         camera: o.camera.camera(),
+        // SAFETY: `rgb` is valid for `rgb_len` values (the caller's contract).
         rgb: unsafe { input(o.rgb, o.rgb_len, "observation rgb") }?,
         depth,
     })

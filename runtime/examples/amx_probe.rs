@@ -1,10 +1,21 @@
 //! AMX bf16 vs faer f32 on the dynamics' matmul shapes, one thread (probe).
-use hdvpd_runtime::kernels::amx::{self, PackedBf16};
-use hdvpd_runtime::kernels::linear::gemm;
-use std::time::Instant;
+//! x86-64 with AMX only; elsewhere it says so and exits.
 
+#[cfg(not(target_arch = "x86_64"))]
 fn main() {
-    println!("amx available: {}", amx::available());
+    println!("amx_probe: x86-64 only (AMX)");
+}
+
+#[cfg(target_arch = "x86_64")]
+fn main() {
+    use hdvpd_runtime::kernels::amx::{self, PackedBf16};
+    use hdvpd_runtime::kernels::linear::gemm;
+    use std::time::Instant;
+
+    if !amx::available() {
+        println!("amx_probe: needs AMX-BF16 (this CPU or OS lacks it)");
+        return;
+    }
     for &(rows, k, n) in &[
         (16, 32, 32),
         (16, 64, 64),

@@ -21,10 +21,13 @@
 
 use std::any::Any;
 use std::cell::Cell;
+use std::ops::Range;
 use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
+
+use crate::scratch::PerThread;
 
 type Task<'a> = dyn Fn(usize, usize) + Sync + 'a;
 type PanicPayload = Box<dyn Any + Send + 'static>;
@@ -411,6 +414,83 @@ pub fn for_each_chunk<T: Send>(
     });
 }
 
+/// Runs `f(rows, out_rows, scratch)` for each tile of `tile` rows of `out`, in
+/// parallel: `out` is `rows` rows of `width` values; the task for tile t gets the row
+/// range `t·tile .. min((t+1)·tile, rows)`, those rows of `out` and the scratch slot of
+/// the thread that runs it. The tiles (and so the results) depend on `tile` only, not
+/// on the thread count.
+///
+/// The safe form of a `SharedMut` output plus a `PerThread::get` lookup: the output
+/// views are disjoint by construction and the scratch is handed out for this call only.
+///
+/// # Panics
+/// If `out.len() != rows · width`, if `scratch` has fewer slots than the pool has
+/// threads, if `scratch` is already handed out by another such call (nested in `f`,
+/// or on another pool at the same time), or where `f` panics.
+pub fn for_each_row_tile<T: Send, S: Send>(
+    pool: &ThreadPool,
+    rows: usize,
+    tile: usize,
+    (out, width): (&mut [T], usize),
+    scratch: &PerThread<S>,
+    f: &(dyn Fn(Range<usize>, &mut [T], &mut S) + Sync),
+) {
+    assert_eq!(out.len(), rows * width, "output of {rows} rows × {width}");
+    let tile = tile.max(1);
+    let _lent = scratch.lend();
+    let out = SharedMut::new(out);
+    pool.run(rows.div_ceil(tile), &|t, thread| {
+        let r = t * tile..((t + 1) * tile).min(rows);
+        // SAFETY: task t's rows are its own (tiles are disjoint) and lie inside `out`
+        // (`range` checks the bounds too).
+        let o = unsafe { out.range(r.start * width, r.end * width) };
+        // SAFETY: `thread` is unique among this pool's running tasks (`run`), and
+        // `_lent` keeps any other safe user of `scratch` out until `run` returns, so
+        // slot `thread` has no other live reference; the borrow ends with the task.
+        let s = unsafe { scratch.get(thread) };
+        f(r, o, s);
+    });
+}
+
+/// [`for_each_row_tile`] over two outputs of `rows` rows each (of `width_a` and
+/// `width_b` values), without scratch: `f(rows, a_rows, b_rows)`.
+///
+/// # Panics
+/// If an output's length is not `rows` times its width, or where `f` panics.
+pub fn for_each_row_tile2<T: Send, U: Send>(
+    pool: &ThreadPool,
+    rows: usize,
+    tile: usize,
+    (a, width_a): (&mut [T], usize),
+    (b, width_b): (&mut [U], usize),
+    f: &(dyn Fn(Range<usize>, &mut [T], &mut [U]) + Sync),
+) {
+    assert_eq!(
+        a.len(),
+        rows * width_a,
+        "first output of {rows} rows × {width_a}"
+    );
+    assert_eq!(
+        b.len(),
+        rows * width_b,
+        "second output of {rows} rows × {width_b}"
+    );
+    let tile = tile.max(1);
+    let (a, b) = (SharedMut::new(a), SharedMut::new(b));
+    pool.run(rows.div_ceil(tile), &|t, _| {
+        let r = t * tile..((t + 1) * tile).min(rows);
+        // SAFETY: task t's rows are its own in both outputs (tiles are disjoint) and
+        // lie inside them (`range` checks the bounds too).
+        let (oa, ob) = unsafe {
+            (
+                a.range(r.start * width_a, r.end * width_a),
+                b.range(r.start * width_b, r.end * width_b),
+            )
+        };
+        f(r, oa, ob);
+    });
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -600,5 +680,58 @@ mod tests {
             }
         });
         assert!(v.iter().enumerate().all(|(i, &x)| i == x));
+    }
+
+    #[test]
+    fn row_tiles_cover_the_rows_with_per_thread_scratch() {
+        for threads in [1, 2, 3] {
+            let pool = ThreadPool::new(threads);
+            let scratch = PerThread::new(threads, || vec![0usize; 4]);
+            let (rows, width) = (1001, 3);
+            let mut v = vec![0usize; rows * width];
+            for_each_row_tile(&pool, rows, 64, (&mut v, width), &scratch, &|r, out, s| {
+                assert_eq!(out.len(), r.len() * width);
+                s[0] += 1;
+                for (i, x) in out.iter_mut().enumerate() {
+                    *x = r.start * width + i;
+                }
+            });
+            assert!(v.iter().enumerate().all(|(i, &x)| i == x));
+            let mut a = vec![0usize; rows];
+            let mut b = vec![0u8; rows * 2];
+            for_each_row_tile2(&pool, rows, 100, (&mut a, 1), (&mut b, 2), &|r, oa, ob| {
+                assert_eq!((oa.len(), ob.len()), (r.len(), 2 * r.len()));
+                oa.iter_mut().zip(r).for_each(|(x, i)| *x = i);
+                ob.fill(7);
+            });
+            assert!(a.iter().enumerate().all(|(i, &x)| i == x));
+            assert!(b.iter().all(|&x| x == 7));
+        }
+    }
+
+    /// Handing the same scratch out again from inside a task (here on another pool,
+    /// which `run` alone would allow) is a panic, not two `&mut` to one slot; the
+    /// scratch is usable again afterwards.
+    #[test]
+    fn nested_row_tiles_on_one_scratch_panic() {
+        within_seconds(60, || {
+            let (outer, inner) = (ThreadPool::new(2), ThreadPool::new(2));
+            let scratch = PerThread::new(2, || 0u32);
+            let mut v = vec![0u32; 8];
+            let r = catch_unwind(AssertUnwindSafe(|| {
+                for_each_row_tile(&outer, 8, 4, (&mut v, 1), &scratch, &|_, _, _| {
+                    let mut w = vec![0u32; 2];
+                    for_each_row_tile(&inner, 2, 1, (&mut w, 1), &scratch, &|_, _, _| {});
+                });
+            }));
+            let payload = r.expect_err("the nested call must panic");
+            let msg = payload.downcast_ref::<&str>().copied().unwrap_or_default();
+            assert!(msg.contains("handed out twice"), "{msg:?}");
+            for_each_row_tile(&outer, 8, 4, (&mut v, 1), &scratch, &|_, o, s| {
+                *s += 1;
+                o.fill(1);
+            });
+            assert!(v.iter().all(|&x| x == 1));
+        });
     }
 }

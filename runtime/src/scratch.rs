@@ -2,6 +2,7 @@
 //! concurrently running tasks, and uses that slot.
 
 use std::cell::UnsafeCell;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use crate::aligned::AlignedVec;
 use crate::neighbors::NearestCache;
@@ -27,25 +28,51 @@ pub fn resident_vec<T: Copy + Default>(n: usize) -> Vec<T> {
 
 pub struct PerThread<T> {
     slots: Vec<UnsafeCell<T>>,
+    /// Set while [`crate::parallel::for_each_row_tile`] hands the slots out, so that a
+    /// second such call on the same scratch (nested in a task, or on another thread's
+    /// pool) panics instead of handing a slot out twice.
+    lent: AtomicBool,
 }
 
 // SAFETY: a slot is only accessed by the one task that runs on that thread index at a
-// time (the `ThreadPool::run` contract).
+// time (the `ThreadPool::run` contract), and `T: Send` lets that task's thread use it.
 unsafe impl<T: Send> Sync for PerThread<T> {}
 
 impl<T> PerThread<T> {
     pub fn new(threads: usize, mut make: impl FnMut() -> T) -> Self {
         PerThread {
             slots: (0..threads).map(|_| UnsafeCell::new(make())).collect(),
+            lent: AtomicBool::new(false),
         }
     }
 
     /// # Safety
-    /// `thread` must be the index the pool passed to the running task, and the
-    /// reference must not outlive that task.
+    /// No other reference to slot `thread` may be live while the returned one is:
+    /// `thread` is the index a pool passed to the running task, every concurrent user
+    /// of this scratch runs on that same pool, and the reference does not outlive the
+    /// task. (The safe way: [`crate::parallel::for_each_row_tile`].)
     #[allow(clippy::mut_from_ref)]
     pub unsafe fn get(&self, thread: usize) -> &mut T {
         &mut *self.slots[thread].get()
+    }
+
+    /// Marks the slots as handed out until the guard drops.
+    ///
+    /// # Panics
+    /// If they are handed out already.
+    pub(crate) fn lend(&self) -> Lent<'_> {
+        let was = self.lent.swap(true, Ordering::Acquire);
+        assert!(!was, "per-thread scratch handed out twice at once");
+        Lent(&self.lent)
+    }
+}
+
+/// While alive, the slots of one [`PerThread`] are handed out (see [`PerThread::lend`]).
+pub(crate) struct Lent<'a>(&'a AtomicBool);
+
+impl Drop for Lent<'_> {
+    fn drop(&mut self) {
+        self.0.store(false, Ordering::Release);
     }
 }
 

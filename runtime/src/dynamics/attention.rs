@@ -409,6 +409,9 @@ pub fn performer_chain_after_keys(
                 ((t + 1) * TILE).min(update.end),
             );
             let rows = r1 - r0;
+            // SAFETY: `thread` is this task's index from `pool.run` (unique among its
+            // running tasks; the chain's scratch is used on this pool only); `s` ends
+            // with the task.
             let s = unsafe { scratch.get(thread) };
             // SAFETY: tile rows (and their φ(q) rows) are disjoint across tasks.
             let hr = unsafe { hs.range(r0 * d, r1 * d) };

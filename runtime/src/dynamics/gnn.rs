@@ -12,7 +12,7 @@ use crate::kernels::activation::{bias_activation, gelu};
 use crate::kernels::linear::gemm;
 use crate::kernels::{Activation, Linear, MatmulPrecision, TILE};
 use crate::neighbors::KnnGrid;
-use crate::parallel::{SharedMut, ThreadPool};
+use crate::parallel::{for_each_chunk, for_each_row_tile, for_each_row_tile2, ThreadPool};
 use crate::schema::gnn_process_prefix;
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
@@ -150,11 +150,10 @@ impl GnnNetwork {
     ) {
         let mlp = &self.encode_step[t];
         let (l, tin) = (self.latent, mlp.l0.input);
-        crate::parallel::for_each_chunk(pool, out, TILE * l, &|c, o, thread| {
-            let rows = o.len() / l;
-            let s = unsafe { scratch.get(thread) };
-            let x = &tokens[c * TILE * tin..(c * TILE + rows) * tin];
-            mlp.forward(x, &mut s.a[..rows * l], o);
+        let n = out.len() / l;
+        for_each_row_tile(pool, n, TILE, (out, l), scratch, &|r, o, s| {
+            let x = &tokens[r.start * tin..r.end * tin];
+            mlp.forward(x, &mut s.a[..r.len() * l], o);
         });
     }
 
@@ -189,17 +188,14 @@ impl GnnNetwork {
         // 1. Particle → abstract: hidden messages g_p = GELU(h_p·W_h + (x_p−x_a)·W_r + b).
         {
             let (grid, apos) = (&bufs.grid, &bufs.positions);
-            let msg = SharedMut::new(&mut bufs.messages[..m * l]);
-            let near = SharedMut::new(&mut bufs.nearest[..m]);
+            let msg = (&mut bufs.messages[..m * l], l);
+            let near = (&mut bufs.nearest[..m], 1);
             let hs: &[f32] = h;
             let wh = self.to_abstract.block(0..l);
             let wr = &self.to_abstract.l0.w[l * l..];
-            pool.run(m.div_ceil(TILE), &|t, _| {
-                let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(m));
-                let g = unsafe { msg.range(r0 * l, r1 * l) };
-                gemm(&hs[r0 * l..r1 * l], l, wh, g, Accum::Replace);
-                let nr = unsafe { near.range(r0, r1) };
-                for ((row, xp), n) in g.chunks_exact_mut(l).zip(&x[r0..r1]).zip(nr.iter_mut()) {
+            for_each_row_tile2(pool, m, TILE, msg, near, &|r, g, nr| {
+                gemm(&hs[r.start * l..r.end * l], l, wh, g, Accum::Replace);
+                for ((row, xp), n) in g.chunks_exact_mut(l).zip(&x[r]).zip(nr.iter_mut()) {
                     let (ai, _) = grid.nearest(*xp).expect("abstract nodes are non-empty");
                     *n = ai;
                     let xa = apos[ai as usize];
@@ -229,14 +225,12 @@ impl GnnNetwork {
         // z_a = W2·mean(g) + b2 (0 for a node without members).
         {
             let (msg, members, starts) = (&bufs.messages, &bufs.members, &bufs.member_start);
-            let zs = SharedMut::new(&mut bufs.z[..a * l]);
+            let zs = (&mut bufs.z[..a * l], l);
             let l1 = &self.to_abstract.l1;
-            pool.run(a.div_ceil(TILE), &|t, thread| {
-                let (a0, a1) = (t * TILE, ((t + 1) * TILE).min(a));
-                let s = unsafe { scratch.get(thread) };
-                let mean = &mut s.a[..(a1 - a0) * l];
+            for_each_row_tile(pool, a, TILE, zs, scratch, &|r, z, s| {
+                let mean = &mut s.a[..r.len() * l];
                 mean.fill(0.0);
-                for (i, row) in (a0..a1).zip(mean.chunks_exact_mut(l)) {
+                for (i, row) in r.clone().zip(mean.chunks_exact_mut(l)) {
                     let (b, e) = (starts[i] as usize, starts[i + 1] as usize);
                     for &p in &members[b..e] {
                         let g = &msg[p as usize * l..(p as usize + 1) * l];
@@ -247,9 +241,8 @@ impl GnnNetwork {
                         row.iter_mut().for_each(|r| *r *= inv);
                     }
                 }
-                let z = unsafe { zs.range(a0 * l, a1 * l) };
                 l1.forward(mean, z, Activation::None);
-                for (i, row) in (a0..a1).zip(z.chunks_exact_mut(l)) {
+                for (i, row) in r.zip(z.chunks_exact_mut(l)) {
                     if starts[i] == starts[i + 1] {
                         row.fill(0.0);
                     }
@@ -262,14 +255,9 @@ impl GnnNetwork {
         {
             let grid = &bufs.grid;
             let (apos, nb, d2) = (&bufs.positions, &mut bufs.neighbors, &mut bufs.neighbor_d2);
-            let nbs = SharedMut::new(&mut nb[..a * k]);
-            let ds = SharedMut::new(&mut d2[..a * k]);
-            pool.run(a.div_ceil(TILE), &|t, _| {
-                let (a0, a1) = (t * TILE, ((t + 1) * TILE).min(a));
-                let (ni, di) = unsafe { (nbs.range(a0 * k, a1 * k), ds.range(a0 * k, a1 * k)) };
-                for (i, (nr, dr)) in
-                    (a0..a1).zip(ni.chunks_exact_mut(k).zip(di.chunks_exact_mut(k)))
-                {
+            let (nbs, ds) = ((&mut nb[..a * k], k), (&mut d2[..a * k], k));
+            for_each_row_tile2(pool, a, TILE, nbs, ds, &|r, ni, di| {
+                for (i, (nr, dr)) in r.zip(ni.chunks_exact_mut(k).zip(di.chunks_exact_mut(k))) {
                     grid.knn(apos[i], k, nr, dr);
                 }
             });
@@ -282,25 +270,20 @@ impl GnnNetwork {
         {
             let wz = self.from_abstract.block(l..2 * l);
             let zs = &bufs.z;
-            let tj = SharedMut::new(&mut bufs.term_j[..a * l]);
-            pool.run(a.div_ceil(TILE), &|t, _| {
-                let (a0, a1) = (t * TILE, ((t + 1) * TILE).min(a));
-                let o = unsafe { tj.range(a0 * l, a1 * l) };
-                gemm(&zs[a0 * l..a1 * l], l, wz, o, Accum::Replace);
+            for_each_chunk(pool, &mut bufs.term_j[..a * l], TILE * l, &|t, o, _| {
+                let a0 = t * TILE;
+                gemm(&zs[a0 * l..a0 * l + o.len()], l, wz, o, Accum::Replace);
             });
         }
         let (term, near, apos) = (&bufs.term_j, &bufs.nearest, &bufs.positions);
         let wh = self.from_abstract.block(0..l);
         let wr = &self.from_abstract.l0.w[2 * l * l..];
         let rows = update.len();
-        let hs = SharedMut::new(&mut h[update.start * l..update.end * l]);
-        pool.run(rows.div_ceil(TILE), &|t, thread| {
-            let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(rows));
-            let s = unsafe { scratch.get(thread) };
-            let hr = unsafe { hs.range(r0 * l, r1 * l) };
-            let hid = &mut s.a[..(r1 - r0) * l];
+        let hs = (&mut h[update.start * l..update.end * l], l);
+        for_each_row_tile(pool, rows, TILE, hs, scratch, &|r, hr, s| {
+            let hid = &mut s.a[..r.len() * l];
             gemm(hr, l, wh, hid, Accum::Replace);
-            for (i, row) in (r0..r1).zip(hid.chunks_exact_mut(l)) {
+            for (i, row) in r.zip(hid.chunks_exact_mut(l)) {
                 let p = update.start + i;
                 let ai = near[p] as usize;
                 let xa = apos[ai];
@@ -331,12 +314,12 @@ impl GnnNetwork {
         let l = self.latent;
         {
             let zs = &bufs.z;
-            let ti = SharedMut::new(&mut bufs.term_i[..a * l]);
-            let tj = SharedMut::new(&mut bufs.term_j[..a * l]);
-            pool.run(a.div_ceil(TILE), &|t, _| {
-                let (a0, a1) = (t * TILE, ((t + 1) * TILE).min(a));
-                let (oi, oj) = unsafe { (ti.range(a0 * l, a1 * l), tj.range(a0 * l, a1 * l)) };
-                let z = &zs[a0 * l..a1 * l];
+            let (ti, tj) = (
+                (&mut bufs.term_i[..a * l], l),
+                (&mut bufs.term_j[..a * l], l),
+            );
+            for_each_row_tile2(pool, a, TILE, ti, tj, &|r, oi, oj| {
+                let z = &zs[r.start * l..r.end * l];
                 gemm(z, l, edge.block(0..l), oi, Accum::Replace);
                 bias_activation(oi, &edge.l0.b, Activation::None);
                 gemm(z, l, edge.block(l..2 * l), oj, Accum::Replace);
@@ -351,15 +334,15 @@ impl GnnNetwork {
         );
         let wd = &edge.l0.w[2 * l * l..(2 * l + 3) * l];
         let wn = &edge.l0.w[(2 * l + 3) * l..(2 * l + 4) * l];
-        let zs = SharedMut::new(&mut bufs.z[..a * l]);
-        pool.run(a.div_ceil(TILE), &|t, thread| {
-            let (a0, a1) = (t * TILE, ((t + 1) * TILE).min(a));
-            let rows = a1 - a0;
-            let s = unsafe { scratch.get(thread) };
+        let zs = (&mut bufs.z[..a * l], l);
+        // Other tiles read only term_i / term_j (and the positions): each tile's z
+        // rows are its own.
+        for_each_row_tile(pool, a, TILE, zs, scratch, &|r, z, s| {
+            let rows = r.len();
             let (mean, rest) = s.a.split_at_mut(rows * l);
             let hid = &mut rest[..l];
             mean.fill(0.0);
-            for (i, mrow) in (a0..a1).zip(mean.chunks_exact_mut(l)) {
+            for (i, mrow) in r.zip(mean.chunks_exact_mut(l)) {
                 let xi = apos[i];
                 for e in 0..k {
                     let j = nb[i * k + e] as usize;
@@ -385,8 +368,6 @@ impl GnnNetwork {
             // msg = W2e·mean + b2e → node MLP: z += W2n·GELU(z·Wz + msg·Wm + b) + b2n.
             let msg = &mut s.b[..rows * l];
             edge.l1.forward(mean, msg, Activation::None);
-            // SAFETY: tile rows are disjoint; other tasks read only term_i/term_j.
-            let z = unsafe { zs.range(a0 * l, a1 * l) };
             let hidn = &mut s.c[..rows * l];
             gemm(z, l, node.block(0..l), hidn, Accum::Replace);
             gemm(msg, l, node.block(l..2 * l), hidn, Accum::Add);

@@ -316,6 +316,9 @@ impl NeighborAttender {
             let half_rows = half_logits.then_some(&rows_buf[..]);
             pool.run(r.div_ceil(ANCHOR_TILE), &|t, thread| {
                 let (a0, a1) = (t * ANCHOR_TILE, ((t + 1) * ANCHOR_TILE).min(r));
+                // SAFETY: `thread` is this task's index from `pool.run` (unique among its
+                // running tasks; the layer's scratch is used on this pool only); `s` ends
+                // with the task.
                 let s = unsafe { scratch.get(thread) };
                 let (fagg, rest) = s.a.split_at_mut((a1 - a0) * ew);
                 let pre = &mut rest[..d];
@@ -368,6 +371,7 @@ impl NeighborAttender {
             let (agrid, cells, member) = (&ix.anchor_grid, grid.cell_order(), &ix.slot_anchor[..p]);
             let slot_of = &ix.slot_of[..r];
             pool.run(p.div_ceil(TILE), &|t, thread| {
+                // SAFETY: as in stage 2: this task's own scratch slot.
                 let s = unsafe { scratch.get(thread) };
                 // The grids were rebuilt for this call: no stale block.
                 s.nearest.reset();
@@ -391,6 +395,7 @@ impl NeighborAttender {
             let (near, aterm, apos) = (&bufs.nearest[..p], &bufs.anchor_term, &ix.slot_pos[..r]);
             pool.run(p.div_ceil(TILE), &|t, thread| {
                 let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(p));
+                // SAFETY: as in stage 2: this task's own scratch slot.
                 let s = unsafe { scratch.get(thread) };
                 let hid = &mut s.a[..(r1 - r0) * d];
                 self.update_h
@@ -589,6 +594,8 @@ mod tests {
                 let mut buf = AlignedVec::<u16>::zeroed(rows * stride + offset);
                 buf.iter_mut().for_each(|v| *v = 0xFFFF);
                 let got = &mut buf[offset..];
+                // SAFETY: AVX512-FP16 asserted above; D ∈ {32, 64, 128} is a multiple of 32
+                // and `stride` is `half_row(D, din)`; `got` holds rows × stride values.
                 unsafe { half_edge_rows(&base, &x, &w, &h, din, got, stride) };
                 assert_eq!(
                     &got[..],

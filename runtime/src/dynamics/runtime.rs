@@ -454,9 +454,11 @@ impl Runtime {
                         &mut sorted_f.range(t, t + 1)[0],
                     )
                 };
+                // SAFETY: task t (of 2) owns half t of `inverse`: disjoint from the other task's.
                 let inv = unsafe { inverse.range(t * n, (t + 1) * n) };
                 let (x, feats) = states[t];
                 if let Err(e) = grid.build(x) {
+                    // SAFETY: error slot t is task t's own.
                     unsafe { errs.range(t, t + 1)[0] = Some(e) };
                     return;
                 }
@@ -475,12 +477,16 @@ impl Runtime {
                     // Not `copy_from_slice`: a memmove call per short row.
                     copy_row(&mut sf[i * f..(i + 1) * f], &feats[o * f..(o + 1) * f]);
                 }
+                // SAFETY: internal anchor list t is task t's own (slot 2, the kinematic
+                // one, is filled after the run).
                 let out = unsafe { &mut internal.range(t, t + 1)[0] };
                 for (dst, &a) in out.iter_mut().zip(&anchors[t][..counts[t]]) {
                     *dst = inv[a as usize];
                 }
                 // The trunk's half for this state: positions and tie-break ids.
+                // SAFETY: half t of the trunk's positions and ids is task t's own.
                 unsafe { positions.range(t * n, (t + 1) * n) }.copy_from_slice(&sx[..n]);
+                // SAFETY: as for `positions`: half t is task t's.
                 let ids = unsafe { trunk_ids.range(t * n, (t + 1) * n) };
                 for (dst, &o) in ids.iter_mut().zip(&perm[..n]) {
                     *dst = (t * n) as u32 + o;
@@ -828,6 +834,9 @@ impl HeadContext<'_> {
         self.pool.run(n.div_ceil(TILE), &|t, thread| {
             let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(n));
             let rows = r1 - r0;
+            // SAFETY: `thread` is this task's index from `self.pool.run` (unique among
+            // its running tasks); this scratch is used on that pool only, and `s` does
+            // not outlive the task.
             let s = unsafe { self.scratch.get(thread) };
             let u = &mut s.a[..rows * d];
             head.ln.forward(&tokens[r0 * d..r1 * d], u);

@@ -197,6 +197,7 @@ mod tests {
             let mut g = [0f32; 16];
             let mut x = [0f32; 16];
             x[..8].copy_from_slice(&big);
+            // SAFETY: AVX-512 is present (checked); `x` and `g` are 16 values each.
             unsafe {
                 use std::arch::x86_64::*;
                 let v = avx512::gelu_ps(_mm512_loadu_ps(x.as_ptr()));

@@ -134,6 +134,8 @@ mod tests {
                 let qk = uniform(rows * 2 * KEYS, 0.001);
                 let u = uniform(rows * width, -0.5);
                 let mut out = vec![f32::NAN; KEYS * width];
+                // SAFETY: AVX-512 F asserted above; `fits(16, width)` for these widths; `qk`
+                // holds rows × 32, `u` rows × width and `out` 16 × width values.
                 unsafe { key_value_sum(&qk, &u, width, &mut out) };
                 let mut want = vec![0f64; KEYS * width];
                 for r in 0..rows {
@@ -153,6 +155,8 @@ mod tests {
                 let bias = uniform(width, -0.5);
                 let h0 = uniform(rows * width, -0.5);
                 let mut h = h0.clone();
+                // SAFETY: as above; `h` holds rows × width, `q` rows × 16, `kvo` 16 × width,
+                // `z` 16 and `bias` width values.
                 unsafe { add_attention_rows(&mut h, &q, &kvo, &z, &bias) };
                 let mut want = vec![0f64; rows * width];
                 for r in 0..rows {

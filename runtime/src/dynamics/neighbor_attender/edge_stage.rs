@@ -618,6 +618,9 @@ mod tests {
                     din,
                 };
                 let mut got = vec![f32::NAN; 10 + din];
+                // SAFETY: AVX512-FP16 asserted above; `got` holds 10 + din values; `idx`,
+                // `d2` and `w` have m entries each and `idx` < p indexes rows of `x` and of
+                // `rows` (p rows of `stride`).
                 unsafe { half::aggregate(xi, &x, &feats, &idx, &d2, &w, &mut got) };
                 let mut want = vec![0f64; 10 + din];
                 for (k, &j) in idx.iter().enumerate() {
@@ -659,6 +662,8 @@ mod tests {
             let vals: Vec<f32> = (0..256)
                 .map(|_| (rng.next_f64() * 2000.0).floor() as f32 - 1000.0)
                 .collect();
+            // SAFETY (both blocks): AVX-512 F asserted above; each load reads 16 of
+            // `vals`' 256 values (16·e + 16 ≤ 256) and the store writes `got`'s 16.
             let v: [__m512; 16] =
                 std::array::from_fn(|e| unsafe { _mm512_loadu_ps(vals[16 * e..].as_ptr()) });
             let mut got = [0f32; 16];
