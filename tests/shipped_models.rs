@@ -10,12 +10,20 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 /// (weights, episode, start, measured workspace PSNR at t0, t1, t+1 when shipped).
-const SHIPPED: &[(&str, &str, usize, [f64; 3])] = &[(
-    "weights/mujoco-small-interlacer.safetensors",
-    "data/sample/episodes/push_00001.safetensors",
-    0,
-    [15.82, 15.67, 15.59],
-)];
+const SHIPPED: &[(&str, &str, usize, [f64; 3])] = &[
+    (
+        "weights/mujoco-16k-interlacer.safetensors",
+        "data/sample/episodes/push_00001.safetensors",
+        0,
+        [16.54, 16.33, 16.71],
+    ),
+    (
+        "weights/mujoco-small-interlacer.safetensors",
+        "data/sample/episodes/push_00001.safetensors",
+        0,
+        [15.82, 15.67, 15.59],
+    ),
+];
 
 /// How far under the shipped value a score may fall.
 const MARGIN_DB: f64 = 0.7;
