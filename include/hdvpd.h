@@ -30,8 +30,17 @@
  *   plus those workers, and returns when all of its work is done. A handle may move
  *   between threads but serves one call at a time; distinct handles are independent.
  *   Nothing else is started, no signal handler installed.
- * - State left on the calling thread: none with HDVPD_PRECISION_F32 (the default);
- *   with HDVPD_PRECISION_BF16 the AMX tile configuration stays loaded (see there).
+ * - Process-wide state: no call of this header changes anything another handle
+ *   computes. The runtime crate's process-wide switches (kernels::
+ *   set_portable_kernels, set_streaming_stores, half::set_enabled and
+ *   set_trunk_stage1_ahead, for tests and measurement from Rust) are not exposed
+ *   here; every handle runs with their defaults (fastest kernels the CPU has,
+ *   streaming stores on, fp16 elementwise beside bf16 matmuls, stage 1 ahead).
+ *   The first three are read inside kernels shared by all instances and stay
+ *   process-wide; stage 1 ahead is also a per-runtime option in Rust
+ *   (Runtime::set_trunk_stage1_ahead).
+ * - State left on the calling thread: none. With HDVPD_PRECISION_BF16 a call loads
+ *   an AMX tile configuration on it and releases it before returning (see there).
  */
 
 #ifndef HDVPD_H
@@ -107,9 +116,12 @@ enum HdvpdPrecision
   // f32 operands and accumulation: the reference, on every CPU.
   HDVPD_PRECISION_F32 = 0,
   // bf16 operands, f32 accumulation, on Intel AMX tiles (Sapphire Rapids or
-  // later, Linux); `HDVPD_STATUS_UNSUPPORTED` elsewhere. The calling thread keeps
-  // an AMX tile configuration loaded after the first such call (the process asks
-  // Linux for AMX permission once); f32 leaves no such state.
+  // later, Linux); `HDVPD_STATUS_UNSUPPORTED` elsewhere. The process asks Linux
+  // for AMX permission once. A call's AMX matmuls on the calling thread (pool
+  // thread 0) load a tile configuration, which the call releases
+  // (`tilerelease`) before it returns: no AMX state stays on the caller's thread
+  // (the pool's workers keep theirs between calls). Not verifiable on CPUs
+  // without AMX, where this path never runs.
   HDVPD_PRECISION_BF16 = 1,
 };
 #ifndef __cplusplus
@@ -565,6 +577,40 @@ HdvpdStatus hdvpd_planner_rollout(struct HdvpdPlanner *planner,
                                   size_t plan_len,
                                   uint64_t seed,
                                   struct HdvpdStateOut out);
+
+// Pins the runtime's workers to CPUs (Linux, `pthread_setaffinity_np`): worker k
+// (pool thread k, 1 ≤ k < threads) to `cpus[(k − 1) % len]`, or with `len` 0 (then
+// `cpus` may be NULL) to CPU k mod the CPUs online, leaving CPU 0 to the caller.
+// The calling thread (pool thread 0 of every call) is not pinned: that is the
+// caller's choice (`pthread_setaffinity_np(pthread_self(), ...)`). Optional; call
+// after create, before the loop. No allocation. `HDVPD_STATUS_INVALID_ARGUMENT`
+// for a CPU the process may not use (the workers before it stay pinned),
+// `HDVPD_STATUS_UNSUPPORTED` off Linux (for a pool with workers).
+//
+// # Safety
+// `runtime` is NULL or live and not used by another thread during the call; `cpus`
+// is NULL or valid for `len` elements.
+HdvpdStatus hdvpd_runtime_pin_workers(struct HdvpdRuntime *runtime, const size_t *cpus, size_t len);
+
+// As `hdvpd_runtime_pin_workers`, for the encoder's pool.
+//
+// # Safety
+// As `hdvpd_runtime_pin_workers`.
+HdvpdStatus hdvpd_encoder_pin_workers(struct HdvpdEncoder *encoder, const size_t *cpus, size_t len);
+
+// As `hdvpd_runtime_pin_workers`, for the renderer's pool.
+//
+// # Safety
+// As `hdvpd_runtime_pin_workers`.
+HdvpdStatus hdvpd_renderer_pin_workers(struct HdvpdRenderer *renderer,
+                                       const size_t *cpus,
+                                       size_t len);
+
+// As `hdvpd_runtime_pin_workers`, for the planner's pool.
+//
+// # Safety
+// As `hdvpd_runtime_pin_workers`.
+HdvpdStatus hdvpd_planner_pin_workers(struct HdvpdPlanner *planner, const size_t *cpus, size_t len);
 
 // A synthetic RGB-D view of a table-top scene (a checkered table and a box) from
 // camera `index` of a fixed rig (0 and 1 look from the front-left and front-right),
