@@ -508,6 +508,11 @@ pub fn for_each_chunk<T: Send>(
     });
 }
 
+/// What [`for_each_row_tile`] runs per tile: `f(rows, out_rows, scratch)`.
+pub type RowTileTask<'a, T, S> = dyn Fn(Range<usize>, &mut [T], &mut S) + Sync + 'a;
+/// What [`for_each_row_tile2`] runs per tile: `f(rows, a_rows, b_rows)`.
+pub type RowTileTask2<'a, T, U> = dyn Fn(Range<usize>, &mut [T], &mut [U]) + Sync + 'a;
+
 /// Runs `f(rows, out_rows, scratch)` for each tile of `tile` rows of `out`, in
 /// parallel: `out` is `rows` rows of `width` values; the task for tile t gets the row
 /// range `t·tile .. min((t+1)·tile, rows)`, those rows of `out` and the scratch slot of
@@ -527,7 +532,7 @@ pub fn for_each_row_tile<T: Send, S: Send>(
     tile: usize,
     (out, width): (&mut [T], usize),
     scratch: &PerThread<S>,
-    f: &(dyn Fn(Range<usize>, &mut [T], &mut S) + Sync),
+    f: &RowTileTask<'_, T, S>,
 ) {
     assert_eq!(out.len(), rows * width, "output of {rows} rows × {width}");
     let tile = tile.max(1);
@@ -557,7 +562,7 @@ pub fn for_each_row_tile2<T: Send, U: Send>(
     tile: usize,
     (a, width_a): (&mut [T], usize),
     (b, width_b): (&mut [U], usize),
-    f: &(dyn Fn(Range<usize>, &mut [T], &mut [U]) + Sync),
+    f: &RowTileTask2<'_, T, U>,
 ) {
     assert_eq!(
         a.len(),

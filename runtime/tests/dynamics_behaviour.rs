@@ -245,11 +245,9 @@ fn earlier_steps_on_other_clouds_do_not_change_the_bits() {
     squeeze(&mut dense.x_last);
     for precision in [MatmulPrecision::F32, MatmulPrecision::Bf16] {
         if !precision.available() {
-            // Reported by name where the CPU could run it (build.rs cfg).
-            assert!(
-                !cfg!(hdvpd_host_amx_bf16),
-                "the CPU has AMX-BF16 but {precision:?} is unavailable"
-            );
+            // Where the CPU has it (build.rs cfg), unavailable is a failure.
+            #[cfg(hdvpd_host_amx_bf16)]
+            panic!("the CPU has AMX-BF16 but {precision:?} is unavailable");
             eprintln!("skipped: the {precision:?} half of this test (this CPU lacks AMX-BF16)");
             continue;
         }

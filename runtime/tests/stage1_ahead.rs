@@ -66,11 +66,15 @@ fn per_runtime_choice_overrides_the_switch() {
     own.set_trunk_stage1_ahead(Some(false));
     ahead.set_trunk_stage1_ahead(Some(true));
     assert!(!own.trunk_stage1_ahead() && ahead.trunk_stage1_ahead());
-    if !MatmulPrecision::Bf16.available() || !half::available() {
-        eprintln!("bits not compared: this CPU/OS lacks AMX-BF16 or AVX512-FP16");
+    if !cfg!(all(hdvpd_host_amx_bf16, hdvpd_host_avx512fp16)) {
+        eprintln!("bits not compared: this CPU lacks AMX-BF16 or AVX512-FP16");
         return;
     }
-    let mut run = |rt: &mut Runtime| {
+    assert!(
+        MatmulPrecision::Bf16.available() && half::available(),
+        "the CPU has AMX-BF16 and AVX512-FP16 but the runtime does not use them"
+    );
+    let run = |rt: &mut Runtime| {
         rt.set_matmul_precision(MatmulPrecision::Bf16).unwrap();
         let (mut x, mut fe) = (vec![[0f32; 3]; n], vec![0f32; n * c.feature_dim]);
         rt.step(&input, AnchorChoice::Seeded(4), &mut x, &mut fe)
