@@ -56,6 +56,47 @@ fn same_seed_same_bits_for_any_thread_count() {
     assert_ne!(reference.unwrap(), bits(&c.0, &c.1), "seed has no effect");
 }
 
+/// A step's bits do not depend on what the runtime computed before: a runtime that
+/// first stepped another scene (other extent, other particle count) gives the bits of
+/// a fresh one.
+///
+/// Known to fail (2026-12-17: 18 170 of 22 800 values differ, max |Δ| 1.0e-6): the
+/// neighbour grid starts its cell-size search from the previous build's cell edge
+/// (`KnnGrid::last_cell`, a speed hint), so the cell size — and with it the grid-cell
+/// order the step processes particles in, hence the summation order — depends on the
+/// previous input. The neighbours themselves are exact either way. Fix: make the cell
+/// size a function of the current points only (or reset the hint per step) and
+/// measure the cost; then drop the `ignore`.
+#[test]
+#[ignore = "known bug: the grid's cell-size hint carries over between steps (see doc)"]
+fn a_step_does_not_depend_on_earlier_steps() {
+    let (w, s) = setup(1200);
+    let f = w.config().feature_dim;
+    let other = table_scene(900, f, 77);
+    let mut fresh = Runtime::new(&w, 1200, 2).unwrap();
+    let want = run(&mut fresh, &s, AnchorChoice::Seeded(5));
+    let mut used = Runtime::new(&w, 1200, 2).unwrap();
+    let _ = run(&mut used, &other, AnchorChoice::Seeded(9));
+    let got = run(&mut used, &s, AnchorChoice::Seeded(5));
+    let (a, b) = (bits(&want.0, &want.1), bits(&got.0, &got.1));
+    let differ = a.iter().zip(&b).filter(|(x, y)| x != y).count();
+    let worst = want
+        .0
+        .iter()
+        .flatten()
+        .chain(&want.1)
+        .zip(got.0.iter().flatten().chain(&got.1))
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    eprintln!("{differ} values differ, max |Δ| {worst:e}");
+    assert_eq!(
+        differ,
+        0,
+        "{differ} of {} values differ after an earlier step",
+        a.len()
+    );
+}
+
 #[test]
 fn given_anchors_reproduce_seeded_and_order_does_not_matter() {
     let (w, s) = setup(800);
