@@ -57,6 +57,15 @@ fn nonempty(what: &str, selection: &[u32]) -> Result<(), InputError> {
     Ok(())
 }
 
+/// A cost's selection replaced by `selection` and its per-particle scratch sized to
+/// it, in the buffers it has (no allocation within their capacity).
+fn retarget(own: &mut Vec<u32>, scratch: &mut Vec<f32>, selection: &[u32]) {
+    own.clear();
+    own.extend_from_slice(selection);
+    scratch.clear();
+    scratch.resize(selection.len(), 0.0);
+}
+
 /// Median of `v` (mean of the two middle values for an even count), reordering `v`;
 /// NaN for an empty slice. No allocation (`select_nth_unstable`).
 pub fn median_in_place(v: &mut [f32]) -> f32 {
@@ -129,10 +138,7 @@ impl PushCost {
         nonempty("push cost", selection)?;
         self.axis = Self::unit_axis(axis, goal)?;
         self.goal = goal;
-        self.selection.clear();
-        self.selection.extend_from_slice(selection);
-        self.scratch.clear();
-        self.scratch.resize(selection.len(), 0.0);
+        retarget(&mut self.selection, &mut self.scratch, selection);
         Ok(())
     }
 
@@ -201,10 +207,7 @@ impl GraspCost {
         nonempty("grasp cost", selection)?;
         Self::check_goal(goal)?;
         self.goal = goal;
-        self.selection.clear();
-        self.selection.extend_from_slice(selection);
-        self.scratch.clear();
-        self.scratch.resize(selection.len(), 0.0);
+        retarget(&mut self.selection, &mut self.scratch, selection);
         Ok(())
     }
 
