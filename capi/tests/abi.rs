@@ -10,39 +10,21 @@ use std::ptr;
 
 use common::*;
 use hdvpd_capi::*;
-use hdvpd_runtime::dynamics::{AnchorChoice, Skeleton, StepInput};
+use hdvpd_runtime::dynamics::{AnchorChoice, StepInput};
 use hdvpd_runtime::encode::{render_view, rig_camera, Encoder};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::{Renderer, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::{Runtime, Weights};
 
-const H: usize = 48;
-const W: usize = 64;
-const THREADS: usize = 2;
+const H: usize = TEST_H;
+const W: usize = TEST_W;
+const THREADS: usize = TEST_THREADS;
 
 fn runtime(w: *const HdvpdWeights, capacity: usize) -> *mut HdvpdRuntime {
     let mut rt = ptr::null_mut();
     // SAFETY: a live weights handle and a writable out-parameter.
     ok(unsafe { hdvpd_runtime_create(w, capacity, THREADS, HdvpdPrecision::F32 as i32, &mut rt) });
     rt
-}
-
-fn encoder(w: *const HdvpdWeights, particles: usize) -> *mut HdvpdEncoder {
-    let mut e = ptr::null_mut();
-    // SAFETY: as above.
-    ok(unsafe {
-        hdvpd_encoder_create(
-            w,
-            H,
-            W,
-            2,
-            particles,
-            THREADS,
-            HdvpdPrecision::F32 as i32,
-            &mut e,
-        )
-    });
-    e
 }
 
 fn renderer(w: *const HdvpdWeights, particles: usize) -> *mut HdvpdRenderer {
@@ -575,12 +557,6 @@ fn a_panic_becomes_a_status_and_poisons_the_handle() {
         hdvpd_encoder_free(e);
         hdvpd_weights_free(w);
     }
-}
-
-fn skeleton_array(flat: &[f32]) -> Vec<Skeleton> {
-    flat.chunks_exact(78)
-        .map(|c| std::array::from_fn(|j| [c[3 * j], c[3 * j + 1], c[3 * j + 2]]))
-        .collect()
 }
 
 #[test]

@@ -8,15 +8,14 @@ use std::ptr;
 
 use common::*;
 use hdvpd_capi::*;
-use hdvpd_runtime::dynamics::Skeleton;
 use hdvpd_runtime::encode::{render_view, rig_camera, Encoder};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::plan::{centroid, GraspCost, Planner, Plans, PushCost, Region};
 use hdvpd_runtime::Weights;
 
-const H: usize = 48;
-const W: usize = 64;
-const THREADS: usize = 2;
+const H: usize = TEST_H;
+const W: usize = TEST_W;
+const THREADS: usize = TEST_THREADS;
 const M: usize = 4;
 const HORIZON: usize = 2;
 
@@ -35,30 +34,6 @@ fn planner(w: *const HdvpdWeights, capacity: usize) -> *mut HdvpdPlanner {
         )
     });
     p
-}
-
-fn encoder(w: *const HdvpdWeights, particles: usize) -> *mut HdvpdEncoder {
-    let mut e = ptr::null_mut();
-    // SAFETY: as above.
-    ok(unsafe {
-        hdvpd_encoder_create(
-            w,
-            H,
-            W,
-            2,
-            particles,
-            THREADS,
-            HdvpdPrecision::F32 as i32,
-            &mut e,
-        )
-    });
-    e
-}
-
-fn skeleton_array(flat: &[f32]) -> Vec<Skeleton> {
-    flat.chunks_exact(78)
-        .map(|c| std::array::from_fn(|j| [c[3 * j], c[3 * j + 1], c[3 * j + 2]]))
-        .collect()
 }
 
 /// Candidate plans that differ: the input pair's last skeleton with the "hand"

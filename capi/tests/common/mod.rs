@@ -136,3 +136,34 @@ pub fn skeletons(seed: u64, count: usize) -> Vec<f32> {
     ok(unsafe { hdvpd_synthetic_skeletons(seed, s.as_mut_ptr(), s.len()) });
     s
 }
+
+/// Image size and threads of the ABI tests' encoders.
+pub const TEST_H: usize = 48;
+pub const TEST_W: usize = 64;
+pub const TEST_THREADS: usize = 2;
+
+/// A 2-camera encoder handle for `TEST_H × TEST_W` images.
+pub fn encoder(w: *const HdvpdWeights, particles: usize) -> *mut HdvpdEncoder {
+    let mut e = ptr::null_mut();
+    // SAFETY: a live weights handle and a writable out-parameter.
+    ok(unsafe {
+        hdvpd_encoder_create(
+            w,
+            TEST_H,
+            TEST_W,
+            2,
+            particles,
+            TEST_THREADS,
+            HdvpdPrecision::F32 as i32,
+            &mut e,
+        )
+    });
+    e
+}
+
+/// Flat skeleton floats (78 per step) as runtime skeletons.
+pub fn skeleton_array(flat: &[f32]) -> Vec<hdvpd_runtime::dynamics::Skeleton> {
+    flat.chunks_exact(78)
+        .map(|c| std::array::from_fn(|j| [c[3 * j], c[3 * j + 1], c[3 * j + 2]]))
+        .collect()
+}
