@@ -203,10 +203,8 @@ fn evaluation_agrees_exactly_with_the_rust_planner() {
     r_enc.encode(&pool, &r_obs, 31, &mut xl, &mut fl).unwrap();
     let ps = skeleton_array(&pair_skel);
     let mut rp = Planner::new(&rust_w, n, M, THREADS).unwrap();
-    // The same history as the C planner, which warms up at create: a runtime's
-    // later steps differ from a fresh one's in the last bits of some particles
-    // (seen here: 309 of 2048 particles, ≤ 3e-8 m, in the rollout below).
-    rp.warm_up().unwrap();
+    // No warm-up here although the C planner warms up at create: a step's bits do
+    // not depend on earlier steps, so the costs must match bit for bit anyway.
     rp.set_state(&xp, &fp, &xl, &fl, [ps[0], ps[1]]).unwrap();
     rp.set_seed(seed);
     let plan_skel = skeleton_array(&plan_floats);

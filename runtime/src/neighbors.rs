@@ -4,7 +4,9 @@
 //! Build: a counting sort of the points by cell (O(n), no allocation). The cell size
 //! starts as the smallest that keeps the cell count within budget (8 cells per point
 //! of capacity) and grows until occupied cells hold a target number of points on average (≈ k/2), whether
-//! the cloud is volumetric or a surface (what depth cameras produce).
+//! the cloud is volumetric or a surface (what depth cameras produce). It depends on
+//! the points alone, never on an earlier build, so results and their order are a
+//! function of the input.
 //!
 //! Query: Chebyshev rings of cells around the query's cell; after each ring, stop
 //! once the k-th best distance is below the distance from the query to the nearest
@@ -60,8 +62,10 @@ pub struct KnnGrid {
     /// Tie-break key per sorted slot: the point's index, or the caller's id for it.
     sorted_tie: Vec<u32>,
     point_cell: Vec<u32>,
-    /// Cell edge of the last build (the next build's first guess).
-    last_cell: Option<f32>,
+    /// One bit per cell: the cell-size search's occupancy passes (a bitmap stays in
+    /// cache where the counts in `start` do not, so a pass costs little more than the
+    /// cell arithmetic).
+    occupied_bits: Vec<u64>,
     /// Queries with k ≤ 16 keep their selection in AVX-512 registers.
     avx512: bool,
     /// Builds so far: caches of a grid's points ([`RayKnn`]) notice a rebuild.
@@ -95,7 +99,7 @@ impl KnnGrid {
             sorted_index: vec![0; max_points],
             sorted_tie: vec![0; max_points],
             point_cell: vec![0; max_points],
-            last_cell: None,
+            occupied_bits: vec![0; max_cells.div_ceil(64)],
             avx512: crate::kernels::avx512_available(),
             build_count: 0,
         }
@@ -163,23 +167,11 @@ impl KnnGrid {
         let extent = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
         self.origin = lo;
         let budget = (8 * n).min(self.max_cells);
-        let smallest = smallest_cell(extent, budget);
-        // Start from the last build's cell edge when it is usable: consecutive
-        // builds of one grid see similar clouds (the same scene a step later), and
-        // each adaptation round below is a full counting pass. Exactness does not
-        // depend on the cell size, only speed.
-        let mut cell = match self.last_cell {
-            Some(h) if h > smallest => h,
-            _ => smallest,
-        };
-        self.set_cell(cell, extent, budget);
-        let mut occupied = self.count_cells(points);
-        if cell > smallest && (n as f32 / occupied.max(1) as f32) > 2.5 * self.occupancy {
-            // The hint is far too coarse for this cloud: adapt from the bottom.
-            cell = smallest;
-            self.set_cell(cell, extent, budget);
-            occupied = self.count_cells(points);
-        }
+        // The cell size is a function of these points alone, never of an earlier
+        // build: it fixes the cell order, hence the order in which a step sums over
+        // particles, and a step's bits must not depend on what ran before it.
+        self.set_cell(smallest_cell(extent, budget), extent, budget);
+        let mut occupied = self.count_occupied(points);
         // Grow cells until occupied cells hold ~TARGET points: a 16-NN query then
         // usually ends after the first ring (27 cells). Occupancy grows like h² on
         // surfaces and h³ in volumes; the square root is the cautious step.
@@ -188,11 +180,11 @@ impl KnnGrid {
             if mean >= self.occupancy * 0.6 {
                 break;
             }
-            cell = self.cell * (self.occupancy / mean).sqrt();
+            let cell = self.cell * (self.occupancy / mean).sqrt();
             self.set_cell(cell, extent, budget);
-            occupied = self.count_cells(points);
+            occupied = self.count_occupied(points);
         }
-        self.last_cell = Some(self.cell);
+        self.count_cells(points);
         self.scatter(points, ids);
         Ok(())
     }
@@ -257,18 +249,29 @@ impl KnnGrid {
         }
     }
 
-    /// Assigns cells and counts points per cell into `start`; returns occupied cells.
-    fn count_cells(&mut self, points: &[[f32; 3]]) -> usize {
+    /// Number of occupied cells at the current cell size (bitmap only).
+    fn count_occupied(&mut self, points: &[[f32; 3]]) -> usize {
+        let words = self.cells().div_ceil(64);
+        self.occupied_bits[..words].fill(0);
+        for p in points {
+            let c = self.cell_of(p);
+            self.occupied_bits[c / 64] |= 1u64 << (c % 64);
+        }
+        self.occupied_bits[..words]
+            .iter()
+            .map(|w| w.count_ones() as usize)
+            .sum()
+    }
+
+    /// Assigns cells and counts points per cell into `start`.
+    fn count_cells(&mut self, points: &[[f32; 3]]) {
         let cells = self.cells();
         self.start[..=cells].fill(0);
-        let mut occupied = 0;
         for (i, p) in points.iter().enumerate() {
             let c = self.cell_of(p);
             self.point_cell[i] = c as u32;
-            occupied += (self.start[c] == 0) as usize;
             self.start[c] += 1;
         }
-        occupied
     }
 
     #[inline]

@@ -60,15 +60,10 @@ fn same_seed_same_bits_for_any_thread_count() {
 /// first stepped another scene (other extent, other particle count) gives the bits of
 /// a fresh one.
 ///
-/// Known to fail (2026-12-17: 18 170 of 22 800 values differ, max |Δ| 1.0e-6): the
-/// neighbour grid starts its cell-size search from the previous build's cell edge
-/// (`KnnGrid::last_cell`, a speed hint), so the cell size — and with it the grid-cell
-/// order the step processes particles in, hence the summation order — depends on the
-/// previous input. The neighbours themselves are exact either way. Fix: make the cell
-/// size a function of the current points only (or reset the hint per step) and
-/// measure the cost; then drop the `ignore`.
+/// Guards the neighbour grid's cell size being a function of the current points only
+/// (until 2026-12-17 it started from the previous build's cell edge, and 18 170 of
+/// 22 800 values here differed by up to 1.0e-6).
 #[test]
-#[ignore = "known bug: the grid's cell-size hint carries over between steps (see doc)"]
 fn a_step_does_not_depend_on_earlier_steps() {
     let (w, s) = setup(1200);
     let f = w.config().feature_dim;
