@@ -7,11 +7,13 @@ use std::any::Any;
 use std::ops::{Add, AddAssign, Div, DivAssign, Mul, MulAssign, Neg, Sub};
 use std::sync::Mutex;
 
-use candle_core::{CpuStorage, Layout, Result, WithDType};
+use candle_core::{CpuStorage, Layout, Result, Tensor, WithDType};
 use faer::linalg::matmul::matmul;
 use faer::traits::ComplexField;
 use faer::{Accum, MatMut, MatRef, Par};
 use hdvpd_runtime::kernels::fast_exp;
+
+use super::pool::{Pool, Pooled};
 
 /// f32 or f64.
 pub trait Real:
@@ -126,13 +128,31 @@ impl Real for f64 {
 }
 
 /// The dtypes the fused ops compute in, with typed access to candle's storage.
-pub trait Float: Real + WithDType {
+pub trait Float: Real + WithDType + Pooled {
     fn storage(v: Vec<Self>) -> CpuStorage;
     fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [Self]>;
 }
 
+/// Runs `f` on a tensor's values in place, as `T` (no copy when the tensor is
+/// contiguous: the backward passes read their inputs this way instead of `to_vec1`).
+pub fn with_values<T: Float, R>(t: &Tensor, f: impl FnOnce(&[T]) -> Result<R>) -> Result<R> {
+    let t = t.contiguous()?;
+    let (s, l) = t.storage_and_layout();
+    match &*s {
+        candle_core::Storage::Cpu(cs) => f(T::slice(cs, l)?),
+        _ => candle_core::bail!("fused op: CPU tensors only"),
+    }
+}
+
 macro_rules! float {
     ($t:ty, $v:ident) => {
+        impl Pooled for $t {
+            fn pool() -> &'static Pool<Self> {
+                static POOL: Pool<$t> = Pool::new();
+                &POOL
+            }
+            const POISON: Self = <$t>::NAN;
+        }
         impl Float for $t {
             fn storage(v: Vec<Self>) -> CpuStorage {
                 CpuStorage::$v(v)

@@ -9,7 +9,8 @@
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
-use super::dense::{gelu, gelu_backward, linear, linear_backward, Float, Tape};
+use super::dense::{gelu, gelu_backward, linear, linear_backward, with_values, Float, Tape};
+use super::pool::{stale, Buf};
 
 /// The op for an MLP of input width `inp`, hidden width `hidden`, output width `out`.
 pub struct GeluMlp {
@@ -19,10 +20,10 @@ pub struct GeluMlp {
     tape: Tape,
 }
 
-struct Saved<T> {
+struct Saved<T: Float> {
     rows: usize,
-    pre: Vec<T>,
-    act: Vec<T>,
+    pre: Buf<T>,
+    act: Buf<T>,
 }
 
 impl GeluMlp {
@@ -47,9 +48,9 @@ impl GeluMlp {
         let [a, b, c, end] = self.layout();
         let rows = x.len() / self.inp;
         let z = T::default();
-        let mut pre = vec![z; rows * self.hidden];
+        let mut pre = stale::<T>(rows * self.hidden);
         linear(&mut pre, x, &wp[..a], &wp[a..b], rows, self.inp);
-        let mut act = vec![z; rows * self.hidden];
+        let mut act = stale::<T>(rows * self.hidden);
         gelu(&pre, &mut act);
         let mut y = vec![z; rows * self.out];
         linear(&mut y, &act, &wp[b..c], &wp[c..end], rows, self.hidden);
@@ -61,7 +62,7 @@ impl GeluMlp {
         let rows = sv.rows;
         let z = T::default();
         let mut gw = vec![z; end];
-        let mut dact = vec![z; rows * self.hidden];
+        let mut dact = stale::<T>(rows * self.hidden);
         {
             let (gw1, gb1) = gw[b..].split_at_mut(c - b);
             linear_backward(
@@ -127,14 +128,18 @@ impl GeluMlp {
         wp_t: &Tensor,
         grad: &Tensor,
     ) -> Result<(Tensor, Tensor)> {
-        let v = |t: &Tensor| t.contiguous()?.flatten_all()?.to_vec1::<T>();
-        let (x, wp, g) = (v(x_t)?, v(wp_t)?, v(grad)?);
-        let rows = x.len() / self.inp;
-        let saved = match self.tape.take::<Saved<T>>().filter(|s| s.rows == rows) {
-            Some(s) => s,
-            None => self.forward(&x, &wp).1,
-        };
-        let (dx, gw) = self.backward(&x, &wp, &g, &saved);
+        let (dx, gw) = with_values::<T, _>(x_t, |x| {
+            with_values::<T, _>(wp_t, |wp| {
+                with_values::<T, _>(grad, |g| {
+                    let rows = x.len() / self.inp;
+                    let saved = match self.tape.take::<Saved<T>>().filter(|s| s.rows == rows) {
+                        Some(s) => s,
+                        None => self.forward(x, wp).1,
+                    };
+                    Ok(self.backward(x, wp, g, &saved))
+                })
+            })
+        })?;
         Ok((
             Tensor::from_vec(dx, x_t.shape(), x_t.device())?,
             Tensor::from_vec(gw, wp_t.shape(), wp_t.device())?,

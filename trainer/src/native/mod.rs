@@ -16,6 +16,7 @@ pub mod mlp;
 pub mod na_edges;
 pub mod neighbor_attender;
 pub mod performer;
+pub mod pool;
 pub mod render_features;
 mod storage;
 pub mod unet;

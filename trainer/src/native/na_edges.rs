@@ -21,6 +21,7 @@
 use candle_core::Result;
 
 use super::dense::{column_sums, gelu, gelu_backward, linear, linear_backward, mm, mm_tn, Float};
+use super::pool::{stale, zeroed, Buf};
 
 const EPS: f64 = 1e-6;
 const GEOMETRY: usize = 10;
@@ -36,15 +37,15 @@ pub struct NaEdges {
 }
 
 /// What the backward reads of one forward.
-pub(crate) struct Saved<T> {
+pub(crate) struct Saved<T: Float> {
     din: usize,
     /// Edge vectors `[r·s, 10+Din]`.
-    e: Vec<T>,
+    e: Buf<T>,
     /// Hidden pre-activations and activations `[r·s, width]`.
-    pre: Vec<T>,
-    act: Vec<T>,
+    pre: Buf<T>,
+    act: Buf<T>,
     /// Softmax weights `[r·s]`.
-    w: Vec<T>,
+    w: Buf<T>,
 }
 
 impl NaEdges {
@@ -84,14 +85,14 @@ impl NaEdges {
         h: &[T],
         wp: &[T],
         din: usize,
-    ) -> (Vec<T>, Saved<T>) {
+    ) -> (Buf<T>, Saved<T>) {
         let (ew, s, wd, r) = (GEOMETRY + din, self.s, self.width, self.anchors.len());
         let edges = r * s;
         let (w0, rest) = wp.split_at(wd * ew);
         let (b0, rest) = rest.split_at(wd);
         let (w1, b1) = (&rest[..wd], rest[wd]);
         let z = T::default();
-        let mut e = vec![z; edges * ew];
+        let mut e = stale::<T>(edges * ew);
         let eps = T::of(EPS);
         for (a, &i) in self.anchors.iter().enumerate() {
             let i = i as usize;
@@ -110,13 +111,13 @@ impl NaEdges {
                 ej[GEOMETRY..].copy_from_slice(&h[nj * din..(nj + 1) * din]);
             }
         }
-        let mut pre = vec![z; edges * wd];
+        let mut pre = stale::<T>(edges * wd);
         linear(&mut pre, &e, w0, b0, edges, ew);
-        let mut act = vec![z; edges * wd];
+        let mut act = stale::<T>(edges * wd);
         gelu(&pre, &mut act);
-        let mut w = vec![z; edges];
+        let mut w = stale::<T>(edges);
         linear(&mut w, &act, w1, &[b1], edges, wd);
-        let mut out = vec![z; r * ew];
+        let mut out = zeroed::<T>(r * ew);
         for ((wa, ea), oa) in w
             .chunks_exact_mut(s)
             .zip(e.chunks_exact(s * ew))
@@ -157,17 +158,17 @@ impl NaEdges {
         g: &[T],
         p: usize,
         sv: &Saved<T>,
-    ) -> (Vec<T>, Vec<T>, Vec<T>) {
+    ) -> (Buf<T>, Buf<T>, Buf<T>) {
         let din = sv.din;
         let (ew, s, wd, r) = (GEOMETRY + din, self.s, self.width, self.anchors.len());
         let edges = r * s;
         let (w0, rest) = wp.split_at(wd * ew);
         let w1 = &rest[wd..2 * wd];
         let z = T::default();
-        let mut gw = vec![z; wp.len()];
+        let mut gw = zeroed::<T>(wp.len());
         // ∂L/∂ℓ per edge, and ∂L/∂e_j ⊇ w_j G.
-        let mut dlogit = vec![z; edges];
-        let mut de = vec![z; edges * ew];
+        let mut dlogit = stale::<T>(edges);
+        let mut de = stale::<T>(edges * ew);
         for a in 0..r {
             let ga = &g[a * ew..(a + 1) * ew];
             let ea = &sv.e[a * s * ew..(a + 1) * s * ew];
@@ -196,7 +197,7 @@ impl NaEdges {
             }
         }
         // Through the MLP: ℓ = W1·GELU(pre) + b1, pre = E·W0ᵀ + b0.
-        let mut dpre = vec![z; edges * wd];
+        let mut dpre = stale::<T>(edges * wd);
         {
             let (gw0, rest) = gw.split_at_mut(wd * ew);
             let (gb0, rest) = rest.split_at_mut(wd);
@@ -218,7 +219,7 @@ impl NaEdges {
         }
         mm(&mut de, &dpre, w0, edges, wd, ew, true);
         // From the edge vectors to positions and features.
-        let (mut gx, mut gh) = (vec![z; p * 3], vec![z; p * din]);
+        let (mut gx, mut gh) = (zeroed::<T>(p * 3), zeroed::<T>(p * din));
         for (a, &i) in self.anchors.iter().enumerate() {
             let i = i as usize;
             for ((dej, ej), &nj) in de[a * s * ew..(a + 1) * s * ew]

@@ -13,8 +13,9 @@
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::dense::{gelu, gelu_backward, linear, linear_backward, Float, Tape};
+use super::dense::{gelu, gelu_backward, linear, linear_backward, with_values, Float, Tape};
 use super::na_edges::{self, NaEdges};
+use super::pool::{stale, zeroed, Buf};
 
 const GEOMETRY: usize = 10;
 
@@ -29,12 +30,12 @@ pub struct NeighborAttender {
     tape: Tape,
 }
 
-struct Saved<T> {
+struct Saved<T: Float> {
     din: usize,
     edges: na_edges::Saved<T>,
-    u: Vec<T>,
-    pre: Vec<T>,
-    act: Vec<T>,
+    u: Buf<T>,
+    pre: Buf<T>,
+    act: Buf<T>,
 }
 
 impl NeighborAttender {
@@ -89,7 +90,7 @@ impl NeighborAttender {
         let (agg, edges) = self.edges.forward(x, h, &wp[..e], din);
         let ew = GEOMETRY + din;
         let z = T::default();
-        let mut u = vec![z; p * ui];
+        let mut u = stale::<T>(p * ui);
         for (q, (row, &n)) in u.chunks_exact_mut(ui).zip(&self.nearest).enumerate() {
             let n = n as usize;
             let anchor = self.edges.anchors[n] as usize;
@@ -99,9 +100,9 @@ impl NeighborAttender {
                 row[din + ew + k] = x[3 * q + k] - x[3 * anchor + k];
             }
         }
-        let mut pre = vec![z; p * w];
+        let mut pre = stale::<T>(p * w);
         linear(&mut pre, &u, &wp[e..a], &wp[a..b], p, ui);
-        let mut act = vec![z; p * w];
+        let mut act = stale::<T>(p * w);
         gelu(&pre, &mut act);
         let mut out = vec![z; p * dout];
         linear(&mut out, &act, &wp[b..c], &wp[c..end], p, w);
@@ -131,7 +132,7 @@ impl NeighborAttender {
         let ew = GEOMETRY + din;
         let z = T::default();
         let mut gw = vec![z; end];
-        let mut dact = vec![z; p * w];
+        let mut dact = stale::<T>(p * w);
         {
             let (gu1, gb1) = gw[b..end].split_at_mut(c - b);
             linear_backward(
@@ -146,7 +147,7 @@ impl NeighborAttender {
             );
         }
         gelu_backward(&sv.pre, &mut dact);
-        let mut du = vec![z; p * ui];
+        let mut du = stale::<T>(p * ui);
         {
             let (gu0, gb0) = gw[e..b].split_at_mut(a - e);
             linear_backward(
@@ -162,7 +163,7 @@ impl NeighborAttender {
         }
         let mut gh = vec![z; p * din];
         let mut gx = vec![z; p * 3];
-        let mut dagg = vec![z; r * ew];
+        let mut dagg = zeroed::<T>(r * ew);
         for (q, (row, &n)) in du.chunks_exact(ui).zip(&self.nearest).enumerate() {
             let n = n as usize;
             let anchor = self.edges.anchors[n] as usize;
@@ -187,10 +188,10 @@ impl NeighborAttender {
             }
         }
         let (ex, eh, ew_grad) = self.edges.backward(&wp[..e], &dagg, p, &sv.edges);
-        for (o, v) in gx.iter_mut().zip(ex) {
+        for (o, &v) in gx.iter_mut().zip(&ex) {
             *o += v;
         }
-        for (o, v) in gh.iter_mut().zip(eh) {
+        for (o, &v) in gh.iter_mut().zip(&eh) {
             *o += v;
         }
         gw[..e].copy_from_slice(&ew_grad);
@@ -224,15 +225,19 @@ impl NeighborAttender {
         wp_t: &Tensor,
         grad: &Tensor,
     ) -> Result<(Tensor, Tensor, Tensor)> {
-        let v = |t: &Tensor| t.contiguous()?.flatten_all()?.to_vec1::<T>();
-        let (wp, g) = (v(wp_t)?, v(grad)?);
         let (p, din) = h_t.dims2()?;
-        self.check(p, din, wp.len())?;
-        let saved = match self.tape.take::<Saved<T>>().filter(|s| s.din == din) {
-            Some(s) => s,
-            None => self.forward(&v(x_t)?, &v(h_t)?, &wp, din).1,
-        };
-        let (gx, gh, gw) = self.backward(&wp, &g, &saved);
+        let (gx, gh, gw) = with_values::<T, _>(wp_t, |wp| {
+            with_values::<T, _>(grad, |g| {
+                self.check(p, din, wp.len())?;
+                let saved = match self.tape.take::<Saved<T>>().filter(|s| s.din == din) {
+                    Some(s) => s,
+                    None => with_values::<T, _>(x_t, |x| {
+                        with_values::<T, _>(h_t, |h| Ok(self.forward(x, h, wp, din).1))
+                    })?,
+                };
+                Ok(self.backward(wp, g, &saved))
+            })
+        })?;
         let d = x_t.device();
         Ok((
             Tensor::from_vec(gx, x_t.shape(), d)?,

@@ -24,8 +24,9 @@ use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
 use super::dense::{
     column_sums, gelu, gelu_backward, layer_norm, layer_norm_backward, linear, linear_backward, mm,
-    mm_nt, mm_tn, Float, Real, Tape,
+    mm_nt, mm_tn, with_values, Float, Real, Tape,
 };
+use super::pool::{stale, zeroed, Buf};
 
 const PHI_FLOOR: f64 = 1e-3;
 
@@ -100,25 +101,25 @@ const F1_W: usize = 14;
 const F1_B: usize = 15;
 
 /// What the backward reads of one forward.
-struct Saved<T> {
+struct Saved<T: Float> {
     m: usize,
-    xhat1: Vec<T>,
-    inv1: Vec<T>,
-    u1: Vec<T>,
-    q: Vec<T>,
-    k: Vec<T>,
-    phq: Vec<T>,
-    phk: Vec<T>,
-    v: Vec<T>,
-    s: Vec<T>,
-    z: Vec<T>,
-    den: Vec<T>,
-    a: Vec<T>,
-    xhat2: Vec<T>,
-    inv2: Vec<T>,
-    u2: Vec<T>,
-    pre: Vec<T>,
-    act: Vec<T>,
+    xhat1: Buf<T>,
+    inv1: Buf<T>,
+    u1: Buf<T>,
+    q: Buf<T>,
+    k: Buf<T>,
+    phq: Buf<T>,
+    phk: Buf<T>,
+    v: Buf<T>,
+    s: Buf<T>,
+    z: Buf<T>,
+    den: Buf<T>,
+    a: Buf<T>,
+    xhat2: Buf<T>,
+    inv2: Buf<T>,
+    u2: Buf<T>,
+    pre: Buf<T>,
+    act: Buf<T>,
 }
 
 impl PerformerBlock {
@@ -171,26 +172,25 @@ impl PerformerBlock {
         let m = h.len() / d;
         let pk = Packed::new(self);
         let w = |i| pk.get(p, i);
-        let z0 = T::default();
         let mut sv = Saved {
             m,
-            xhat1: vec![z0; m * d],
-            inv1: vec![z0; m],
-            u1: vec![z0; m * d],
-            q: vec![z0; m * kd],
-            k: vec![z0; m * kd],
-            phq: vec![z0; m * kd],
-            phk: vec![z0; m * kd],
-            v: vec![z0; m * vd],
-            s: vec![z0; kd * vd],
-            z: vec![z0; kd],
-            den: vec![z0; m],
-            a: vec![z0; m * vd],
-            xhat2: vec![z0; m * d],
-            inv2: vec![z0; m],
-            u2: vec![z0; m * d],
-            pre: vec![z0; m * fd],
-            act: vec![z0; m * fd],
+            xhat1: stale(m * d),
+            inv1: stale(m),
+            u1: stale(m * d),
+            q: stale(m * kd),
+            k: stale(m * kd),
+            phq: stale(m * kd),
+            phk: stale(m * kd),
+            v: stale(m * vd),
+            s: stale(kd * vd),
+            z: zeroed(kd),
+            den: stale(m),
+            a: stale(m * vd),
+            xhat2: stale(m * d),
+            inv2: stale(m),
+            u2: stale(m * d),
+            pre: stale(m * fd),
+            act: stale(m * fd),
         };
         layer_norm(
             h,
@@ -264,7 +264,7 @@ impl PerformerBlock {
         }
         let mut dh1 = g.to_vec();
         // FFN: out = h1 + act·W1ᵀ + b1, act = GELU(pre), pre = u2·W0ᵀ + b0.
-        let mut dact = vec![z0; m * fd];
+        let mut dact = stale::<T>(m * fd);
         {
             let (a, b) = slots.split_at_mut(F1_B);
             linear_backward(
@@ -279,7 +279,7 @@ impl PerformerBlock {
             );
         }
         gelu_backward(&sv.pre, &mut dact);
-        let mut du = vec![z0; m * d];
+        let mut du = stale::<T>(m * d);
         {
             let (a, b) = slots.split_at_mut(F0_B);
             linear_backward(
@@ -307,7 +307,7 @@ impl PerformerBlock {
             );
         }
         // Attention output projection: h1 = h + a·Woᵀ + bo.
-        let mut da = vec![z0; m * vd];
+        let mut da = stale::<T>(m * vd);
         {
             let (a, b) = slots.split_at_mut(O_B);
             linear_backward(
@@ -323,7 +323,7 @@ impl PerformerBlock {
         }
         // a = num / den.
         let mut dnum = da;
-        let mut dden = vec![z0; m];
+        let mut dden = stale::<T>(m);
         for (((dn, dd), ar), &den) in dnum
             .chunks_exact_mut(vd)
             .zip(dden.iter_mut())
@@ -340,26 +340,26 @@ impl PerformerBlock {
             }
         }
         // num = φq·S, den = φq·z.
-        let mut dq = vec![z0; m * kd];
+        let mut dq = stale::<T>(m * kd);
         mm_nt(&mut dq, &dnum, &sv.s, m, vd, kd, false);
         for (row, &dd) in dq.chunks_exact_mut(kd).zip(&dden) {
             for (x, &zk) in row.iter_mut().zip(&sv.z) {
                 *x += dd * zk;
             }
         }
-        let mut ds = vec![z0; kd * vd];
+        let mut ds = stale::<T>(kd * vd);
         mm_tn(&mut ds, &sv.phq, &dnum, m, kd, vd, false);
-        let mut dz = vec![z0; kd];
+        let mut dz = stale::<T>(kd);
         mm_tn(&mut dz, &sv.phq, &dden, m, kd, 1, false);
         // S = φkᵀ v, z = Σ φk.
-        let mut dk = vec![z0; m * kd];
+        let mut dk = stale::<T>(m * kd);
         mm_nt(&mut dk, &sv.v, &ds, m, vd, kd, false);
         for row in dk.chunks_exact_mut(kd) {
             for (x, &g) in row.iter_mut().zip(&dz) {
                 *x += g;
             }
         }
-        let mut dv = vec![z0; m * vd];
+        let mut dv = stale::<T>(m * vd);
         mm(&mut dv, &sv.phk, &ds, m, kd, vd, false);
         for (x, &pre) in dq.iter_mut().zip(&sv.q).chain(dk.iter_mut().zip(&sv.k)) {
             if pre <= z0 {
@@ -402,18 +402,21 @@ impl PerformerBlock {
     }
 
     fn bwd_typed<T: Float>(&self, h: &Tensor, p: &Tensor, g: &Tensor) -> Result<(Tensor, Tensor)> {
-        let hv = h.flatten_all()?.to_vec1::<T>()?;
-        let pv = p.flatten_all()?.to_vec1::<T>()?;
-        let gv = g.contiguous()?.flatten_all()?.to_vec1::<T>()?;
-        let saved = self
-            .tape
-            .take::<Saved<T>>()
-            .filter(|s| s.m * self.d == hv.len());
-        let saved = match saved {
-            Some(s) => s,
-            None => self.forward(&hv, &pv).1,
-        };
-        let (dh, dp) = self.backward(&pv, &gv, &saved);
+        let (dh, dp) = with_values::<T, _>(h, |hv| {
+            with_values::<T, _>(p, |pv| {
+                with_values::<T, _>(g, |gv| {
+                    let saved = self
+                        .tape
+                        .take::<Saved<T>>()
+                        .filter(|s| s.m * self.d == hv.len());
+                    let saved = match saved {
+                        Some(s) => s,
+                        None => self.forward(hv, pv).1,
+                    };
+                    Ok(self.backward(pv, gv, &saved))
+                })
+            })
+        })?;
         Ok((
             Tensor::from_vec(dh, h.shape(), h.device())?,
             Tensor::from_vec(dp, p.shape(), p.device())?,

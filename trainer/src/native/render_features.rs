@@ -21,6 +21,8 @@
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
+use super::dense::with_values;
+
 const EPS: f32 = 1e-6;
 
 /// The op over one render plan: `(x [N,3], f [N,F]) → [Q, M·(F+1) + 1]`.
@@ -138,9 +140,29 @@ impl CustomOp2 for KernelFeatures {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (n, f) = feats.dims2()?;
-        let xv: Vec<f32> = x.flatten_all()?.to_vec1()?;
-        let fv: Vec<f32> = feats.flatten_all()?.to_vec1()?;
-        let gv: Vec<f32> = grad.flatten_all()?.to_vec1()?;
+        let (gx, gf) = with_values::<f32, _>(x, |xv| {
+            with_values::<f32, _>(feats, |fv| {
+                with_values::<f32, _>(grad, |gv| Ok(self.backward(n, f, xv, fv, gv)))
+            })
+        })?;
+        let dev = x.device();
+        Ok((
+            Some(Tensor::from_vec(gx, (n, 3), dev)?),
+            Some(Tensor::from_vec(gf, (n, f), dev)?),
+        ))
+    }
+}
+
+impl KernelFeatures {
+    /// Gradients of the positions and features for upstream `gv [Q, width]`.
+    fn backward(
+        &self,
+        n: usize,
+        f: usize,
+        xv: &[f32],
+        fv: &[f32],
+        gv: &[f32],
+    ) -> (Vec<f32>, Vec<f32>) {
         let (m_count, k, width) = (self.kernels.len(), self.k, self.width(f));
         let mut gx = vec![0.0f32; n * 3];
         let mut gf = vec![0.0f32; n * f];
@@ -149,7 +171,7 @@ impl CustomOp2 for KernelFeatures {
         let mut row = vec![0.0f32; width];
         for q in 0..self.positions.len() {
             // Recompute the weights (cheaper than storing Q·k·M of them).
-            let sums = self.sample(q, &xv, &fv, f, &mut row, &mut w, &mut d);
+            let sums = self.sample(q, xv, fv, f, &mut row, &mut w, &mut d);
             let out = &row[..];
             let g = &gv[q * width..(q + 1) * width];
             let g_total = g[m_count * (f + 1)];
@@ -186,10 +208,6 @@ impl CustomOp2 for KernelFeatures {
                 }
             }
         }
-        let dev = x.device();
-        Ok((
-            Some(Tensor::from_vec(gx, (n, 3), dev)?),
-            Some(Tensor::from_vec(gf, (n, f), dev)?),
-        ))
+        (gx, gf)
     }
 }
