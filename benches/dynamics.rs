@@ -3,7 +3,7 @@
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics};
 use hdvpd_runtime::neighbors::KnnGrid;
 use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
@@ -16,7 +16,7 @@ fn step(c: &mut Criterion) {
         let w = Weights::init(&config, 0, true);
         for n in [4096usize, 16384] {
             let s = table_scene(n, config.feature_dim, 1);
-            let mut rt = Runtime::new(&w, n, 2).unwrap();
+            let mut rt = Dynamics::new(&w, n, 2).unwrap();
             let input = s.step_input();
             let mut x = vec![[0f32; 3]; n];
             let mut f = vec![0f32; n * config.feature_dim];

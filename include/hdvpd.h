@@ -361,7 +361,7 @@ void hdvpd_runtime_free(struct HdvpdRuntime *runtime);
 // and the skeletons at T−2, T−1, T (`skeletons`: 3 × 26 × xyz = 234 floats,
 // step-major) predicts the state at T into `next` (N particles). Anchors are
 // sampled from `seed`; the same inputs and seed give the same bits for any thread
-// count (and the same bits as `Runtime::step` with `AnchorChoice::Seeded(seed)`).
+// count (and the same bits as `Dynamics::step` with `AnchorChoice::Seeded(seed)`).
 // No allocation; runs on the calling thread and the runtime's workers; the caller
 // waits. Outputs must not overlap inputs. On an error `next` may be partly written.
 //
@@ -379,7 +379,7 @@ HdvpdStatus hdvpd_runtime_step(struct HdvpdRuntime *runtime,
 // Rolls out H steps from `prev` and `last` (N particles each) along `skeletons`
 // (H + 2 skeletons, (H + 2) × 78 floats, H ≥ 1): step h predicts state h into
 // `out.x[h·3N ..]` and `out.f[h·N·F ..]` (`out` holds H·N particles), reading
-// skeletons h, h+1, h+2; anchors seeded from `(seed, h)` as `Runtime::rollout`.
+// skeletons h, h+1, h+2; anchors seeded from `(seed, h)` as `Dynamics::rollout`.
 // No allocation; threads as `hdvpd_runtime_step`.
 //
 // # Safety

@@ -6,7 +6,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use hdvpd_runtime::dynamics::flops::step_flops;
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, STAGES};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics, STAGES};
 use hdvpd_runtime::kernels::peak::matmul_peak_gflops;
 use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::measure::{peak_rss_mb, percentiles, process_cpu_seconds};
@@ -60,7 +60,7 @@ pub fn run(
     }
     for &n in particles {
         let s = table_scene(n, c.feature_dim, 7);
-        let mut rt = Runtime::new(&w, n, threads)?;
+        let mut rt = Dynamics::new(&w, n, threads)?;
         rt.set_matmul_precision(precision)?;
         let input = s.step_input();
         let mut x_next = vec![[0f32; 3]; n];

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use hdvpd_runtime::atomic_file::{check_target, Prepared};
 use hdvpd_runtime::config::SKELETON_STEPS;
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, Skeleton, StepInput};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics, Skeleton, StepInput};
 use hdvpd_runtime::encode::bench::{bench_encode, synthetic_views, BenchRow};
 use hdvpd_runtime::encode::files::{
     load_observations, read_skeleton_plan, save_observations, LoadedView,
@@ -321,7 +321,7 @@ pub fn rollout(
     let (h, wd) = (h.max(hl), wd.max(wl));
     let pool = ThreadPool::try_new(threads)?;
     let mut enc = Encoder::try_new(&w, h, wd, vp.len().max(vl.len()), particles, pool.threads())?;
-    let mut rt = Runtime::new(&w, particles, pool.threads())?;
+    let mut rt = Dynamics::new(&w, particles, pool.threads())?;
     let mut r = Renderer::try_new(&w, particles, pool.threads(), DEFAULT_GRID_CELLS)?;
     let mut prev = encode_dir(&mut enc, &pool, &vp, particles, seed)?;
     let mut last = encode_dir(&mut enc, &pool, &vl, particles, seed.wrapping_add(1))?;

@@ -6,7 +6,7 @@
 use std::path::Path;
 use std::time::Instant;
 
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics};
 use hdvpd_runtime::encode::bench::synthetic_views;
 use hdvpd_runtime::encode::{Encoder, Observation};
 use hdvpd_runtime::kernels::MatmulPrecision;
@@ -36,7 +36,7 @@ pub fn run(
     let obs: Vec<Observation<'_>> = views.iter().map(|v| v.observation()).collect();
     let mut enc = Encoder::new(&w, HEIGHT, WIDTH, 2, PARTICLES, pool.threads());
     enc.set_matmul_precision(precision)?;
-    let mut rt = Runtime::new(&w, PARTICLES, threads)?;
+    let mut rt = Dynamics::new(&w, PARTICLES, threads)?;
     rt.set_matmul_precision(precision)?;
     // Skeletons from the synthetic scene; the previous state starts as an encode.
     let scene = table_scene(16, f, 1);

@@ -7,7 +7,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use hdvpd_runtime::dynamics::{Runtime, StateFile};
+use hdvpd_runtime::dynamics::{Dynamics, StateFile};
 use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::tensor_file::{self, MappedFile, TensorData, TensorOut};
 use hdvpd_runtime::Weights;
@@ -29,7 +29,7 @@ pub fn run(
     let file = MappedFile::open(input)?;
     let state = StateFile::parse(&input.display().to_string(), file.bytes(), f)?;
     let n = state.x_last.len();
-    let mut rt = Runtime::new(&w, n, threads)?;
+    let mut rt = Dynamics::new(&w, n, threads)?;
     rt.set_matmul_precision(precision)?;
     let mut x_next = vec![[0f32; 3]; n];
     let mut f_next = vec![0f32; n * f];

@@ -14,7 +14,7 @@ use std::time::Instant;
 
 use hdvpd_data::Episode;
 use hdvpd_runtime::atomic_file::{check_target, prepare};
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics};
 use hdvpd_runtime::encode::{
     depth_is_valid, target_color, workspace_mask, Camera, Depth, Encoder, Intrinsics, Observation,
 };
@@ -227,7 +227,7 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
     let pool = ThreadPool::try_new(a.threads)?;
     let mut enc = Encoder::try_new(&w, h, wd, cams, n, pool.threads())?;
     enc.set_matmul_precision(a.precision)?;
-    let mut rt = Runtime::new(&w, n, pool.threads())?;
+    let mut rt = Dynamics::new(&w, n, pool.threads())?;
     rt.set_matmul_precision(a.precision)?;
     let mut renderer = Renderer::try_new(&w, n, pool.threads(), DEFAULT_GRID_CELLS)?;
     let mut state = |t: usize, seed: u64| -> CliResult<(State, f64)> {

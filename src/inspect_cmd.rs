@@ -24,7 +24,7 @@ use std::path::Path;
 
 use hdvpd_data::{Dataset, Episode, SnippetSpec};
 use hdvpd_runtime::atomic_file::{check_target, prepare, Prepared};
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics};
 use hdvpd_runtime::encode::{Encoder, Observation};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::{Renderer, RgbImage, DEFAULT_GRID_CELLS};
@@ -227,7 +227,7 @@ pub fn run(a: &InspectArgs) -> CliResult {
     let fdim = config.feature_dim;
     let max_depth = config.encoder.max_depth;
     let pool = ThreadPool::try_new(a.threads)?;
-    let mut rt = Runtime::new(&w, n, pool.threads())?;
+    let mut rt = Dynamics::new(&w, n, pool.threads())?;
     let mut renderer = Renderer::try_new(&w, n, pool.threads(), DEFAULT_GRID_CELLS)?;
     // Encoders are sized per image size / camera count (datasets may mix them).
     let mut encoders: Vec<((usize, usize, usize), Encoder)> = Vec::new();

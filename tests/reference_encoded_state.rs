@@ -9,7 +9,7 @@
 use std::path::Path;
 
 use hdvpd_data::Episode;
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics, StepInput};
 use hdvpd_runtime::encode::{Camera, Depth, Encoder, Intrinsics, Observation};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::reference::{dynamics_step, RefInput};
@@ -79,7 +79,7 @@ fn step_on_an_encoded_state_matches_the_reference() {
         f_last: &states[1].1,
         skeletons: &skeletons,
     };
-    let mut rt = Runtime::new(&w, n, 2).unwrap();
+    let mut rt = Dynamics::new(&w, n, 2).unwrap();
     let (mut x_next, mut f_next) = (vec![[0f32; 3]; n], vec![0f32; n * f]);
     rt.step(&input, AnchorChoice::Seeded(5), &mut x_next, &mut f_next)
         .unwrap();

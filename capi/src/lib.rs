@@ -25,7 +25,7 @@ use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::plan::{centroid, Cost, GraspCost, Planner, Plans, PushCost, Region};
 use hdvpd_runtime::render::{Renderer, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::rng::SplitMix64;
-use hdvpd_runtime::{Runtime, Weights};
+use hdvpd_runtime::{Dynamics, Weights};
 
 #[cfg(feature = "count-allocations")]
 mod alloc;
@@ -124,7 +124,7 @@ pub struct HdvpdWeights {
 /// The dynamics runtime (opaque): buffers for a fixed particle capacity and a pool
 /// of `threads` threads (the caller's included), all made at create.
 pub struct HdvpdRuntime {
-    runtime: Runtime,
+    runtime: Dynamics,
     poisoned: bool,
 }
 
@@ -445,7 +445,7 @@ pub unsafe extern "C" fn hdvpd_runtime_create(
         let w = unsafe { weights_ref(weights) }?;
         let p = self::precision(precision)?;
         let rt = || {
-            let mut runtime = Runtime::new(w, capacity, threads)?;
+            let mut runtime = Dynamics::new(w, capacity, threads)?;
             runtime.set_matmul_precision(p)?;
             Ok(HdvpdRuntime {
                 runtime,
@@ -517,7 +517,7 @@ fn in_spans(
 /// and the skeletons at T−2, T−1, T (`skeletons`: 3 × 26 × xyz = 234 floats,
 /// step-major) predicts the state at T into `next` (N particles). Anchors are
 /// sampled from `seed`; the same inputs and seed give the same bits for any thread
-/// count (and the same bits as `Runtime::step` with `AnchorChoice::Seeded(seed)`).
+/// count (and the same bits as `Dynamics::step` with `AnchorChoice::Seeded(seed)`).
 /// No allocation; runs on the calling thread and the runtime's workers; the caller
 /// waits. Outputs must not overlap inputs. On an error `next` may be partly written.
 ///
@@ -578,7 +578,7 @@ pub unsafe extern "C" fn hdvpd_runtime_step(
 /// Rolls out H steps from `prev` and `last` (N particles each) along `skeletons`
 /// (H + 2 skeletons, (H + 2) × 78 floats, H ≥ 1): step h predicts state h into
 /// `out.x[h·3N ..]` and `out.f[h·N·F ..]` (`out` holds H·N particles), reading
-/// skeletons h, h+1, h+2; anchors seeded from `(seed, h)` as `Runtime::rollout`.
+/// skeletons h, h+1, h+2; anchors seeded from `(seed, h)` as `Dynamics::rollout`.
 /// No allocation; threads as `hdvpd_runtime_step`.
 ///
 /// # Safety

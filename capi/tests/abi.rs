@@ -14,7 +14,7 @@ use hdvpd_runtime::dynamics::{AnchorChoice, StepInput};
 use hdvpd_runtime::encode::{render_view, rig_camera, Encoder};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::{Renderer, DEFAULT_GRID_CELLS};
-use hdvpd_runtime::{Runtime, Weights};
+use hdvpd_runtime::{Dynamics, Weights};
 
 const H: usize = TEST_H;
 const W: usize = TEST_W;
@@ -646,7 +646,7 @@ fn round_trip_agrees_exactly_with_the_rust_api() {
     assert_eq!(last.points(), xl);
     assert_eq!(last.f, fl);
     let skeletons = skeleton_array(&skel);
-    let mut r_rt = Runtime::new(&rust_w, n, THREADS).unwrap();
+    let mut r_rt = Dynamics::new(&rust_w, n, THREADS).unwrap();
     let mut xn = vec![[0f32; 3]; n];
     let mut fnx = vec![0f32; n * f];
     let input = StepInput {

@@ -29,7 +29,7 @@ fn checkpoint_converts_to_valid_weights_in_f32_and_f16() {
         assert_eq!(w.config(), &c);
         assert_eq!(w.metadata.get("hdvpd_step").map(String::as_str), Some("42"));
         // The runtime accepts what the exporter wrote.
-        hdvpd_runtime::Runtime::new(&w, 64, 1).unwrap();
+        hdvpd_runtime::Dynamics::new(&w, 64, 1).unwrap();
 
         let out16 = dir.join("w16.safetensors");
         let r = convert(&ck, &out16, StorageDtype::F16).unwrap();

@@ -6,7 +6,7 @@
 //! process, so a busy host's slow phases hit both arms alike; the summary gives each
 //! arm's median and the median of the paired differences B − A.
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics};
 use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
@@ -19,7 +19,7 @@ fn main() {
     let c = ModelConfig::preset(Preset::Paper, Variant::Interlacer);
     let w = Weights::init(&c, 0, false);
     let s = table_scene(n, c.feature_dim, 1);
-    let mut rt = Runtime::new(&w, n, threads).unwrap();
+    let mut rt = Dynamics::new(&w, n, threads).unwrap();
     rt.set_matmul_precision(precision).unwrap();
     let input = s.step_input();
     let (mut x, mut f) = (vec![[0f32; 3]; n], vec![0f32; n * c.feature_dim]);
@@ -31,7 +31,7 @@ fn main() {
         Some("half") => hdvpd_runtime::kernels::half::set_enabled(on),
         Some("portable") => hdvpd_runtime::kernels::set_portable_kernels(on),
         Some("stream") => hdvpd_runtime::kernels::set_streaming_stores(!on),
-        Some("ahead") => hdvpd_runtime::dynamics::runtime::set_trunk_stage1_ahead(on),
+        Some("ahead") => hdvpd_runtime::dynamics::step::set_trunk_stage1_ahead(on),
         Some(other) => panic!("unknown switch {other}"),
         None => {}
     };

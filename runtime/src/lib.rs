@@ -1,7 +1,7 @@
 //! hdvpd-runtime: the HD-VPD world model for robot control loops.
 //!
 //! Pipeline: observations → particles (encoder) → dynamics (Interlacer) → images
-//! (renderer). Weights are memory-mapped and validated up front, every buffer is
+//! (renderer); [`Pipeline`] runs the three over one thread pool. Weights are memory-mapped and validated up front, every buffer is
 //! sized at construction for a fixed particle capacity, and a step makes no heap
 //! allocation after warm-up.
 
@@ -20,6 +20,7 @@ pub mod measure;
 pub mod metrics;
 pub mod neighbors;
 pub mod parallel;
+pub mod pipeline;
 pub mod plan;
 pub mod reference;
 pub mod render;
@@ -31,6 +32,7 @@ pub mod tensor_file;
 pub mod weights;
 
 pub use config::{ModelConfig, Preset, Variant};
-pub use dynamics::{AnchorChoice, Runtime, Skeleton, StepInput};
+pub use dynamics::{AnchorChoice, Dynamics, Skeleton, StepInput};
 pub use error::{Error, InputError, Result, WeightsError};
+pub use pipeline::{Pipeline, PipelineOptions};
 pub use weights::{StorageDtype, Weights};

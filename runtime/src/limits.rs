@@ -8,7 +8,7 @@
 /// overflow squared distances to infinity and came back as NaN outputs.
 pub const MAX_ABS_COORDINATE: f32 = 1.0e4;
 
-/// Largest feature magnitude accepted by `Runtime::step` and `Renderer::prepare`:
+/// Largest feature magnitude accepted by `Dynamics::step` and `Renderer::prepare`:
 /// beyond it the networks' activations can overflow f32 (found by the fuzz harness,
 /// docs/fuzzing.md: features of 1e38 rendered NaN pixels).
 pub const MAX_ABS_FEATURE: f32 = 1.0e4;

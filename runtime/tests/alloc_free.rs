@@ -3,7 +3,7 @@
 //! allocates meanwhile).
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics, StepInput};
 use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::measure::{allocations, CountingAllocator};
 use hdvpd_runtime::synthetic::table_scene;
@@ -28,7 +28,7 @@ fn steps_and_rollouts_do_not_allocate_after_warm_up() {
         let f = config.feature_dim;
         let n = 1500;
         let s = table_scene(n, f, 4);
-        let mut rt = Runtime::new(&w, 2000, 2).unwrap();
+        let mut rt = Dynamics::new(&w, 2000, 2).unwrap();
         rt.set_matmul_precision(precision).unwrap();
         let input = s.step_input();
         let mut x = vec![[0f32; 3]; n];

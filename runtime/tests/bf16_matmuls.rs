@@ -4,7 +4,7 @@
 //! Skipped (with a message) on CPUs without AMX-BF16.
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics};
 use hdvpd_runtime::encode::{render_view, rig_camera, Encoder, Observation};
 use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::parallel::ThreadPool;
@@ -43,13 +43,13 @@ fn bf16_step_matches_f32_within_bound_and_is_deterministic() {
         let (n, f) = (3000, c.feature_dim);
         let s = table_scene(n, f, 6);
         let input = s.step_input();
-        let run = |rt: &mut Runtime| {
+        let run = |rt: &mut Dynamics| {
             let (mut x, mut fe) = (vec![[0f32; 3]; n], vec![0f32; n * f]);
             rt.step(&input, AnchorChoice::Seeded(3), &mut x, &mut fe)
                 .unwrap();
             (x, fe)
         };
-        let mut rt = Runtime::new(&w, n, 2).unwrap();
+        let mut rt = Dynamics::new(&w, n, 2).unwrap();
         let (x32, f32_) = run(&mut rt);
         rt.set_matmul_precision(MatmulPrecision::Bf16).unwrap();
         assert_eq!(rt.matmul_precision(), MatmulPrecision::Bf16);

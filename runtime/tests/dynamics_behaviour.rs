@@ -1,7 +1,7 @@
 //! Determinism, rollout semantics and input validation of the dynamics runtime.
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics, StepInput};
 use hdvpd_runtime::error::{Error, InputError};
 use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::synthetic::{table_scene, Scene};
@@ -18,7 +18,7 @@ fn input(s: &Scene) -> StepInput<'_> {
     s.step_input()
 }
 
-fn run(rt: &mut Runtime, s: &Scene, choice: AnchorChoice<'_>) -> (Vec<[f32; 3]>, Vec<f32>) {
+fn run(rt: &mut Dynamics, s: &Scene, choice: AnchorChoice<'_>) -> (Vec<[f32; 3]>, Vec<f32>) {
     let n = s.x_last.len();
     let f = rt.config().feature_dim;
     let mut x = vec![[0f32; 3]; n];
@@ -36,7 +36,7 @@ fn same_seed_same_bits_for_any_thread_count() {
     let (w, s) = setup(1200);
     let mut reference = None;
     for threads in [1, 2, 3] {
-        let mut rt = Runtime::new(&w, 1200, threads).unwrap();
+        let mut rt = Dynamics::new(&w, 1200, threads).unwrap();
         let a = run(&mut rt, &s, AnchorChoice::Seeded(5));
         let b = run(&mut rt, &s, AnchorChoice::Seeded(5));
         assert_eq!(
@@ -51,7 +51,7 @@ fn same_seed_same_bits_for_any_thread_count() {
             "threads {threads} differs from 1 thread"
         );
     }
-    let mut rt = Runtime::new(&w, 1200, 2).unwrap();
+    let mut rt = Dynamics::new(&w, 1200, 2).unwrap();
     let c = run(&mut rt, &s, AnchorChoice::Seeded(6));
     assert_ne!(reference.unwrap(), bits(&c.0, &c.1), "seed has no effect");
 }
@@ -68,9 +68,9 @@ fn a_step_does_not_depend_on_earlier_steps() {
     let (w, s) = setup(1200);
     let f = w.config().feature_dim;
     let other = table_scene(900, f, 77);
-    let mut fresh = Runtime::new(&w, 1200, 2).unwrap();
+    let mut fresh = Dynamics::new(&w, 1200, 2).unwrap();
     let want = run(&mut fresh, &s, AnchorChoice::Seeded(5));
-    let mut used = Runtime::new(&w, 1200, 2).unwrap();
+    let mut used = Dynamics::new(&w, 1200, 2).unwrap();
     let _ = run(&mut used, &other, AnchorChoice::Seeded(9));
     let got = run(&mut used, &s, AnchorChoice::Seeded(5));
     let (a, b) = (bits(&want.0, &want.1), bits(&got.0, &got.1));
@@ -95,7 +95,7 @@ fn a_step_does_not_depend_on_earlier_steps() {
 #[test]
 fn given_anchors_reproduce_seeded_and_order_does_not_matter() {
     let (w, s) = setup(800);
-    let mut rt = Runtime::new(&w, 800, 2).unwrap();
+    let mut rt = Dynamics::new(&w, 800, 2).unwrap();
     let a = run(&mut rt, &s, AnchorChoice::Seeded(3));
     let used = rt.used_anchors();
     let mut prev = used.prev.to_vec();
@@ -119,7 +119,7 @@ fn rollout_equals_chained_steps() {
     let (w, s) = setup(600);
     let f = w.config().feature_dim;
     let n = 600;
-    let mut rt = Runtime::new(&w, n, 2).unwrap();
+    let mut rt = Dynamics::new(&w, n, 2).unwrap();
     let skels = vec![
         s.skeletons[0],
         s.skeletons[1],
@@ -180,7 +180,7 @@ fn expect_input_error(r: Result<(), Error>, what: &str) {
 fn bad_inputs_are_typed_errors() {
     let (w, s) = setup(300);
     let f = w.config().feature_dim;
-    let mut rt = Runtime::new(&w, 300, 2).unwrap();
+    let mut rt = Dynamics::new(&w, 300, 2).unwrap();
     let mut x = vec![[0f32; 3]; 300];
     let mut fe = vec![0f32; 300 * f];
     let seeded = AnchorChoice::Seeded(0);
@@ -211,7 +211,7 @@ fn bad_inputs_are_typed_errors() {
     expect_input_error(rt.step(&inp, seeded, &mut x, &mut fe), "x_prev");
     expect_input_error(rt.step(&input(&s), seeded, &mut x[..10], &mut fe), "x_next");
 
-    let mut small = Runtime::new(&w, 100, 1).unwrap();
+    let mut small = Dynamics::new(&w, 100, 1).unwrap();
     expect_input_error(small.step(&input(&s), seeded, &mut x, &mut fe), "capacity");
     let tiny = StepInput {
         x_prev: &s.x_prev[..5],
@@ -287,10 +287,10 @@ fn earlier_steps_on_other_clouds_do_not_change_the_bits() {
             eprintln!("skipped: the {precision:?} half of this test (this CPU lacks AMX-BF16)");
             continue;
         }
-        let mut fresh = Runtime::new(&w, 1200, 2).unwrap();
+        let mut fresh = Dynamics::new(&w, 1200, 2).unwrap();
         fresh.set_matmul_precision(precision).unwrap();
         let want = run(&mut fresh, &s, AnchorChoice::Seeded(9));
-        let mut warm = Runtime::new(&w, 1200, 2).unwrap();
+        let mut warm = Dynamics::new(&w, 1200, 2).unwrap();
         warm.set_matmul_precision(precision).unwrap();
         run(&mut warm, &dense, AnchorChoice::Seeded(1));
         run(&mut warm, &sparse, AnchorChoice::Seeded(2));

@@ -1,4 +1,4 @@
-//! Fuzz harness of the runtime's readers and of `Runtime::step` / `Renderer` on
+//! Fuzz harness of the runtime's readers and of `Dynamics::step` / `Renderer` on
 //! arbitrary states (docs/fuzzing.md): every mutated input must give `Ok` or a typed
 //! error, never a panic, an abort or a hang.
 //!
@@ -14,7 +14,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use fuzz_common::{replay_corpus, run, scratch_dir, Mutator, Outcome};
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, Skeleton, StateFile, StepInput};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics, Skeleton, StateFile, StepInput};
 use hdvpd_runtime::encode::files::{load_observations, read_skeleton_plan, save_observations};
 use hdvpd_runtime::encode::{render_view, rig_camera, Camera};
 use hdvpd_runtime::parallel::ThreadPool;
@@ -45,7 +45,7 @@ fn err(e: impl std::fmt::Display) -> String {
 /// One step on a runtime of capacity [`CAPACITY`]; Err for a typed error. A step that
 /// succeeds must give finite outputs.
 fn step(
-    rt: &mut Runtime,
+    rt: &mut Dynamics,
     input: &StepInput<'_>,
     choice: AnchorChoice<'_>,
     f: usize,
@@ -70,7 +70,7 @@ fn weights_case(seed: &[u8], m: &mut Mutator) -> Outcome {
         .and_then(|w| {
             // A file that loads must build a runtime (or refuse it, typed) and step.
             if m.chance(4) {
-                let mut rt = Runtime::new(&w, CAPACITY, 1).map_err(err)?;
+                let mut rt = Dynamics::new(&w, CAPACITY, 1).map_err(err)?;
                 let s = table_scene(N, w.config().feature_dim, 3);
                 step(
                     &mut rt,
@@ -99,7 +99,7 @@ fn fuzz_weights() {
 // ---------------------------------------------------------------- dynamics input
 
 struct DynState {
-    rt: Runtime,
+    rt: Dynamics,
     f: usize,
     seeds: [Vec<u8>; 2],
 }
@@ -154,7 +154,7 @@ fn dynamics_seed(f: usize, anchors: Option<[&[u32]; 3]>) -> Vec<u8> {
 fn dynamics_state() -> DynState {
     let w = weights();
     let f = w.config().feature_dim;
-    let mut rt = Runtime::new(&w, CAPACITY, 1).unwrap();
+    let mut rt = Dynamics::new(&w, CAPACITY, 1).unwrap();
     let s = table_scene(N, f, 7);
     step(&mut rt, &s.step_input(), AnchorChoice::Seeded(5), f).unwrap();
     let u = rt.used_anchors();
@@ -164,7 +164,7 @@ fn dynamics_state() -> DynState {
 }
 
 /// The reader of `hdvpd dynamics` (`dynamics::StateFile`, the CLI's), then one step.
-fn read_dynamics_input(rt: &mut Runtime, f: usize, bytes: &[u8]) -> Result<(), String> {
+fn read_dynamics_input(rt: &mut Dynamics, f: usize, bytes: &[u8]) -> Result<(), String> {
     let state = StateFile::parse("fuzz.safetensors", bytes, f)?;
     step(rt, &state.input(), state.anchor_choice(3), f).map(|_| ())
 }
@@ -184,7 +184,7 @@ fn fuzz_dynamics_input() {
 // ---------------------------------------------------------------- step and render
 
 struct StepState {
-    rt: Runtime,
+    rt: Dynamics,
     renderer: Renderer,
     pool: ThreadPool,
     f: usize,
@@ -194,7 +194,7 @@ struct StepState {
 fn step_state() -> StepState {
     let w = weights();
     let f = w.config().feature_dim;
-    let mut rt = Runtime::new(&w, CAPACITY, 1).unwrap();
+    let mut rt = Dynamics::new(&w, CAPACITY, 1).unwrap();
     let s = table_scene(N, f, 11);
     step(&mut rt, &s.step_input(), AnchorChoice::Seeded(5), f).unwrap();
     let u = rt.used_anchors();
@@ -467,7 +467,7 @@ fn fuzz_png() {
 struct PlanState {
     path: PathBuf,
     seed: String,
-    rt: Runtime,
+    rt: Dynamics,
     f: usize,
 }
 
@@ -485,7 +485,7 @@ fn plan_state() -> PlanState {
     PlanState {
         path: scratch_dir("plan").join("plan.json"),
         seed: json,
-        rt: Runtime::new(&w, CAPACITY, 1).unwrap(),
+        rt: Dynamics::new(&w, CAPACITY, 1).unwrap(),
         f,
     }
 }
@@ -551,7 +551,7 @@ fn fuzz_corpus_replays() {
 }
 
 /// Finding of the recorded campaign (step_render, case 229): finite features of 1e38
-/// rendered NaN pixels; now `Runtime::step` and `Renderer::prepare` refuse features
+/// rendered NaN pixels; now `Dynamics::step` and `Renderer::prepare` refuse features
 /// beyond `limits::MAX_ABS_FEATURE` with a typed error naming the particle.
 #[test]
 fn fuzz_regression_huge_features_are_refused() {

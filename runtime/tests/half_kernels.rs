@@ -5,7 +5,7 @@
 //! AVX512-FP16. One test per process: the switch is process-wide.
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics};
 use hdvpd_runtime::kernels::{half, MatmulPrecision};
 use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
@@ -47,7 +47,7 @@ fn fp16_elementwise_stays_within_bound_of_f32_elementwise() {
         let (n, f) = (3000, c.feature_dim);
         let s = table_scene(n, f, 4);
         let input = s.step_input();
-        let mut rt = Runtime::new(&w, n, 2).unwrap();
+        let mut rt = Dynamics::new(&w, n, 2).unwrap();
         rt.set_matmul_precision(MatmulPrecision::Bf16).unwrap();
         let mut run = || {
             let (mut x, mut fe) = (vec![[0f32; 3]; n], vec![0f32; n * f]);

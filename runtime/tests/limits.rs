@@ -6,7 +6,7 @@ use hdvpd_runtime::encode::Encoder;
 use hdvpd_runtime::error::{Error, InputError};
 use hdvpd_runtime::limits::set_memory_limit;
 use hdvpd_runtime::render::{Renderer, DEFAULT_GRID_CELLS};
-use hdvpd_runtime::{Runtime, Weights};
+use hdvpd_runtime::{Dynamics, Weights};
 
 fn too_large(r: Result<impl Sized, Error>) -> String {
     match r {
@@ -24,11 +24,11 @@ fn sizes_and_memory_are_checked_before_allocation() {
         0,
         true,
     );
-    let e = too_large(Runtime::new(&w, 1 << 62, 2));
+    let e = too_large(Dynamics::new(&w, 1 << 62, 2));
     assert!(e.contains("capacity"), "{e}");
-    let e = too_large(Runtime::new(&w, 1_000_000_000_000, 2));
+    let e = too_large(Dynamics::new(&w, 1_000_000_000_000, 2));
     assert!(e.contains("16777216"), "{e}");
-    let e = too_large(Runtime::new(&w, 1024, 1_000_000_000_000));
+    let e = too_large(Dynamics::new(&w, 1024, 1_000_000_000_000));
     assert!(e.contains("threads"), "{e}");
     let e = too_large(Renderer::try_new(&w, 1 << 62, 2, DEFAULT_GRID_CELLS));
     assert!(e.contains("renderer particles"), "{e}");
@@ -41,7 +41,7 @@ fn sizes_and_memory_are_checked_before_allocation() {
     );
 
     set_memory_limit(Some(64 << 20));
-    let e = Runtime::new(&w, 1 << 20, 2).err().expect("over the limit");
+    let e = Dynamics::new(&w, 1 << 20, 2).err().expect("over the limit");
     assert!(
         matches!(e, Error::Input(InputError::Memory { limit, .. }) if limit == 64 << 20),
         "{e}"
@@ -49,7 +49,7 @@ fn sizes_and_memory_are_checked_before_allocation() {
     assert!(e.to_string().contains("HDVPD_MEMORY_LIMIT"), "{e}");
     assert!(Encoder::try_new(&w, 8192, 8192, 4, 1000, 2).is_err());
     // Normal sizes fit.
-    Runtime::new(&w, 4096, 2).unwrap();
+    Dynamics::new(&w, 4096, 2).unwrap();
     Encoder::try_new(&w, 240, 320, 2, 4096, 2).unwrap();
     Renderer::try_new(&w, 4096, 2, 1 << 20).unwrap();
     set_memory_limit(None);

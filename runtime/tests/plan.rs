@@ -4,7 +4,7 @@
 use std::time::{Duration, Instant};
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, Skeleton, StepInput};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics, Skeleton, StepInput};
 use hdvpd_runtime::plan::{Planner, Plans, PushCost, Rolled};
 use hdvpd_runtime::synthetic::{table_scene, Scene};
 use hdvpd_runtime::Weights;
@@ -95,7 +95,7 @@ fn one_step_plan_equals_a_runtime_step_and_same_plans_cost_the_same() {
     // A one-step plan is one dynamics step with the inputs' skeletons before it; any
     // anchors give a state of the same shape, and the planner's own state is finite
     // and near the input (a random network moves particles a little).
-    let mut rt = Runtime::new(&w, N, 2).unwrap();
+    let mut rt = Dynamics::new(&w, N, 2).unwrap();
     let f = w.config().feature_dim;
     let (mut x, mut fe) = (vec![[0f32; 3]; N], vec![0f32; N * f]);
     let skel = s.skeletons;

@@ -5,8 +5,8 @@
 //! reads it; the other sets each runtime's own choice.
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::dynamics::runtime::set_trunk_stage1_ahead;
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime};
+use hdvpd_runtime::dynamics::step::set_trunk_stage1_ahead;
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics};
 use hdvpd_runtime::kernels::{half, MatmulPrecision};
 use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
@@ -28,7 +28,7 @@ fn stage1_ahead_gives_the_same_bits() {
         let s = table_scene(n, f, 9);
         let input = s.step_input();
         // Capacity above the count: buffers are longer than the rows used.
-        let mut rt = Runtime::new(&w, n + 300, 2).unwrap();
+        let mut rt = Dynamics::new(&w, n + 300, 2).unwrap();
         rt.set_matmul_precision(MatmulPrecision::Bf16).unwrap();
         let mut run = |ahead: bool| {
             set_trunk_stage1_ahead(ahead);
@@ -61,8 +61,8 @@ fn per_runtime_choice_overrides_the_switch() {
     let n = 1000;
     let s = table_scene(n, c.feature_dim, 9);
     let input = s.step_input();
-    let mut own = Runtime::new(&w, n, 2).unwrap();
-    let mut ahead = Runtime::new(&w, n, 2).unwrap();
+    let mut own = Dynamics::new(&w, n, 2).unwrap();
+    let mut ahead = Dynamics::new(&w, n, 2).unwrap();
     own.set_trunk_stage1_ahead(Some(false));
     ahead.set_trunk_stage1_ahead(Some(true));
     assert!(!own.trunk_stage1_ahead() && ahead.trunk_stage1_ahead());
@@ -74,7 +74,7 @@ fn per_runtime_choice_overrides_the_switch() {
         MatmulPrecision::Bf16.available() && half::available(),
         "the CPU has AMX-BF16 and AVX512-FP16 but the runtime does not use them"
     );
-    let run = |rt: &mut Runtime| {
+    let run = |rt: &mut Dynamics| {
         rt.set_matmul_precision(MatmulPrecision::Bf16).unwrap();
         let (mut x, mut fe) = (vec![[0f32; 3]; n], vec![0f32; n * c.feature_dim]);
         rt.step(&input, AnchorChoice::Seeded(4), &mut x, &mut fe)

@@ -80,7 +80,7 @@ pub struct Plans {
 
 /// Rolls the dynamics from two states over the kinematic points of each predicted
 /// step; `kin[i]` holds the 78 points of the step predicting the i-th new state.
-/// Step i draws its anchors from `rollout_step_seed(seed, i)`, as `Runtime::rollout`
+/// Step i draws its anchors from `rollout_step_seed(seed, i)`, as `Dynamics::rollout`
 /// does with the same seed.
 pub fn rollout(
     p: &Params,

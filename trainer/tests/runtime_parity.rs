@@ -8,7 +8,7 @@
 
 use candle_core::{DType, Device, Tensor};
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::dynamics::{AnchorChoice, Runtime, StepInput};
+use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics, StepInput};
 use hdvpd_runtime::reference::{dynamics_step as reference_step, RefInput};
 use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
@@ -65,7 +65,7 @@ fn one_step_matches_reference_and_runtime() {
         let out = dynamics_step(&p, &s0, &s1, &kin, &plan).unwrap();
         let (dx, df) = deltas(&out, &s1);
 
-        let mut rt = Runtime::new(&w, n, 1).unwrap();
+        let mut rt = Dynamics::new(&w, n, 1).unwrap();
         let input = StepInput {
             x_prev: &s.x_prev,
             f_prev: &s.f_prev,
@@ -165,7 +165,7 @@ fn rollout_matches_runtime_rollout_with_the_same_seed() {
     );
     let states = rollout(&p, s0, s1.clone(), &kin, seed).unwrap();
 
-    let mut rt = Runtime::new(&w, n, 1).unwrap();
+    let mut rt = Dynamics::new(&w, n, 1).unwrap();
     let (mut xo, mut fo) = (vec![[0f32; 3]; 2 * n], vec![0f32; 2 * n * fd]);
     rt.rollout(
         &s.x_prev, &s.f_prev, &s.x_last, &s.f_last, &skel, seed, &mut xo, &mut fo,

@@ -9,9 +9,9 @@ pub mod gnn;
 pub mod kinematic;
 pub mod neighbor_attender;
 pub mod network;
-pub mod runtime;
 pub mod state_file;
+pub mod step;
 
 pub use kinematic::Skeleton;
-pub use runtime::{anchor_count, AnchorChoice, Runtime, StepInput, UsedAnchors, STAGES};
 pub use state_file::StateFile;
+pub use step::{anchor_count, AnchorChoice, Dynamics, StepInput, UsedAnchors, STAGES};

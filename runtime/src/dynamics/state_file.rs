@@ -5,7 +5,7 @@
 //! fuzz harness (`tests/fuzz_readers.rs`), so what is fuzzed is what users run.
 
 use super::kinematic::Skeleton;
-use super::runtime::{AnchorChoice, StepInput};
+use super::step::{AnchorChoice, StepInput};
 use crate::tensor_file::{parse_bytes, read_f32, read_indices};
 
 /// A parsed state file.

@@ -40,7 +40,7 @@ pub mod select;
 use std::time::Instant;
 
 use crate::config::SKELETON_STEPS;
-use crate::dynamics::{AnchorChoice, Runtime, Skeleton, StepInput};
+use crate::dynamics::{AnchorChoice, Dynamics, Skeleton, StepInput};
 use crate::encode::{Encoder, Observation};
 use crate::error::{Error, InputError};
 use crate::kernels::MatmulPrecision;
@@ -146,7 +146,7 @@ impl Evaluation<'_> {
 
 /// Rolls candidate plans from one shared encoded state; see the module docs.
 pub struct Planner {
-    rt: Runtime,
+    rt: Dynamics,
     feature_dim: usize,
     capacity: usize,
     max_candidates: usize,
@@ -176,7 +176,7 @@ impl Planner {
         if max_candidates == 0 {
             return Err(InputError::Other("planner: need room for ≥ 1 candidate".into()).into());
         }
-        let rt = Runtime::new(weights, capacity, threads)?;
+        let rt = Dynamics::new(weights, capacity, threads)?;
         let f = rt.config().feature_dim;
         Ok(Planner {
             rt,
@@ -195,7 +195,7 @@ impl Planner {
         })
     }
 
-    /// Matmul arithmetic of the dynamics (see [`Runtime::set_matmul_precision`]).
+    /// Matmul arithmetic of the dynamics (see [`Dynamics::set_matmul_precision`]).
     pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<(), Error> {
         self.rt.set_matmul_precision(p)
     }
@@ -218,7 +218,7 @@ impl Planner {
     }
 
     /// The dynamics runtime (config, per-stage timings of the last step).
-    pub fn runtime(&self) -> &Runtime {
+    pub fn runtime(&self) -> &Dynamics {
         &self.rt
     }
 

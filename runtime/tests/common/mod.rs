@@ -1,7 +1,7 @@
 //! Shared by the step-vs-reference tests (AVX-512 kernels and portable kernels).
 
 use hdvpd_runtime::config::{ModelConfig, Variant};
-use hdvpd_runtime::dynamics::{anchor_count, AnchorChoice, Runtime};
+use hdvpd_runtime::dynamics::{anchor_count, AnchorChoice, Dynamics};
 use hdvpd_runtime::reference::{dynamics_step, RefInput};
 use hdvpd_runtime::synthetic::table_scene as scene;
 use hdvpd_runtime::Weights;
@@ -18,7 +18,7 @@ pub fn check_against_reference(config: ModelConfig, n: usize, seed: u64) {
     let f = config.feature_dim;
     let s = scene(n, f, seed + 1);
     let input = s.step_input();
-    let mut rt = Runtime::new(&w, n + 7, 2).unwrap();
+    let mut rt = Dynamics::new(&w, n + 7, 2).unwrap();
     let mut x_next = vec![[0f32; 3]; n];
     let mut f_next = vec![0f32; n * f];
     rt.step(&input, AnchorChoice::Seeded(seed), &mut x_next, &mut f_next)

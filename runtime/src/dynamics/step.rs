@@ -69,7 +69,7 @@ pub struct UsedAnchors<'a> {
     pub trunk: &'a [u32],
 }
 
-pub struct Runtime {
+pub struct Dynamics {
     config: ModelConfig,
     network: Network,
     head: Head,
@@ -114,7 +114,7 @@ static TRUNK_STAGE1_AHEAD: std::sync::atomic::AtomicBool = std::sync::atomic::At
 /// Process-wide: let the step encoders' last passes do the trunk NA's stage 1 and
 /// build its index (default), or leave both to the trunk NA; the results are the
 /// same bits either way. For tests and measurement. A runtime whose own choice is
-/// set ([`Runtime::set_trunk_stage1_ahead`]) ignores this switch.
+/// set ([`Dynamics::set_trunk_stage1_ahead`]) ignores this switch.
 pub fn set_trunk_stage1_ahead(on: bool) {
     TRUNK_STAGE1_AHEAD.store(on, std::sync::atomic::Ordering::Relaxed);
 }
@@ -128,7 +128,7 @@ pub fn anchor_count(p: usize, divisor: usize) -> usize {
     p.div_ceil(divisor)
 }
 
-impl Runtime {
+impl Dynamics {
     /// Packs the weights and allocates every buffer for up to `capacity` particles
     /// per state, with a pool of `threads` threads (the caller's thread included).
     pub fn new(weights: &Weights, capacity: usize, threads: usize) -> Result<Self, Error> {
@@ -173,7 +173,7 @@ impl Runtime {
             .max(TILE * (3 + f).max(width))
             .max(KINEMATIC_PARTICLES * (KINEMATIC_PARTICLES + 256));
         let k = config.dynamics.neighbors;
-        Ok(Runtime {
+        Ok(Dynamics {
             network,
             head,
             pool: ThreadPool::try_new(threads)?,
@@ -798,7 +798,7 @@ fn fill_tokens(pool: &ThreadPool, x: &[[f32; 3]], feats: &[f32], f: usize, out: 
 }
 
 /// Anchor divisor of the trunk set: abstract nodes for `gnn`.
-/// Upper-bound estimate (bytes, f64: no overflow) of what [`Runtime::new`] allocates
+/// Upper-bound estimate (bytes, f64: no overflow) of what [`Dynamics::new`] allocates
 /// for `capacity` particles and `threads` threads, checked against the memory limit
 /// before anything is allocated. Paper preset, 131072 particles, 2 threads: 685 MB
 /// (interlacer) / 1055 MB (gnn) estimated; `hdvpd bench` measured a peak RSS of
