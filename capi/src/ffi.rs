@@ -81,6 +81,8 @@ impl CapiError {
                 Error::Input(_) => S::Input,
                 Error::Unsupported(_) => S::Unsupported,
                 Error::Output { .. } | Error::Read { .. } => S::Io,
+                // A kind added to the runtime later: an input the model cannot take.
+                _ => S::Input,
             },
         }
     }

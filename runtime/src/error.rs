@@ -3,6 +3,7 @@
 use thiserror::Error;
 
 #[derive(Debug, Error)]
+#[non_exhaustive]
 pub enum ConfigError {
     #[error("config JSON: {0}")]
     Json(String),
@@ -12,6 +13,7 @@ pub enum ConfigError {
 
 /// Problems with a weights or checkpoint file.
 #[derive(Debug, Error)]
+#[non_exhaustive]
 pub enum WeightsError {
     #[error("cannot open {path}: {source}")]
     Io {
@@ -49,6 +51,7 @@ pub enum WeightsError {
 
 /// Problems with the inputs of a call (never a panic).
 #[derive(Debug, Error)]
+#[non_exhaustive]
 pub enum InputError {
     #[error("{what}: {count} particles exceed the runtime's capacity of {capacity}")]
     OverCapacity {
@@ -158,6 +161,7 @@ pub enum InputError {
 }
 
 #[derive(Debug, Error)]
+#[non_exhaustive]
 pub enum Error {
     #[error(transparent)]
     Config(#[from] ConfigError),
