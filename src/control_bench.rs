@@ -16,7 +16,7 @@ use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
 
 use crate::alloc_counter::allocations;
-use crate::cli_vision::{CliResult, State};
+use crate::state::{CliResult, State};
 
 const HEIGHT: usize = 240;
 const WIDTH: usize = 320;

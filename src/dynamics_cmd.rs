@@ -7,6 +7,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
+use hdvpd_runtime::dynamics::seeds::AnchorSet;
 use hdvpd_runtime::dynamics::{Dynamics, StateFile};
 use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::tensor_file::{self, MappedFile, TensorData, TensorOut};
@@ -55,17 +56,17 @@ pub fn run(
             data: TensorData::F32(&f_next),
         },
         TensorOut {
-            name: "anchors_prev".into(),
+            name: AnchorSet::Prev.label().into(),
             shape: vec![used.prev.len()],
             data: TensorData::U32(used.prev),
         },
         TensorOut {
-            name: "anchors_last".into(),
+            name: AnchorSet::Last.label().into(),
             shape: vec![used.last.len()],
             data: TensorData::U32(used.last),
         },
         TensorOut {
-            name: "anchors_trunk".into(),
+            name: AnchorSet::Trunk.label().into(),
             shape: vec![used.trunk.len()],
             data: TensorData::U32(used.trunk),
         },

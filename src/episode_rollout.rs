@@ -26,9 +26,9 @@ use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::render::{Renderer, RgbImage, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::Weights;
 
-use crate::cli_vision::State;
+use crate::state::State;
 
-use crate::cli_vision::CliResult;
+use crate::state::CliResult;
 
 /// What `rollout_episode` reads and writes.
 pub struct EpisodeRollout<'a> {
@@ -207,7 +207,7 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         .into());
     }
     let n = a.particles.unwrap_or(config.particles);
-    crate::cli_vision::check_particles(n, config.min_particles())?;
+    crate::state::check_particles(n, config.min_particles())?;
     let fdim = config.feature_dim;
     let cams = ep.cameras();
     let (h, wd) = (ep.height(), ep.width());

@@ -31,9 +31,9 @@ use hdvpd_runtime::render::{Renderer, RgbImage, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::Weights;
 use serde_json::json;
 
-use crate::cli_vision::{check_particles, CliResult, State};
 use crate::episode_rollout::{frames, target, Frame};
 use crate::plan_cmd::render_view;
+use crate::state::{check_particles, CliResult, State};
 
 pub struct InspectArgs<'a> {
     pub weights: &'a Path,

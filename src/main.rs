@@ -11,6 +11,7 @@ mod inspect_cmd;
 mod plan_bench;
 mod plan_cmd;
 mod plot;
+mod state;
 
 use std::path::PathBuf;
 

@@ -11,7 +11,7 @@ use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
 
 use crate::alloc_counter::allocations;
-use crate::cli_vision::{check_particles, CliResult};
+use crate::state::{check_particles, CliResult};
 
 /// Steps per candidate: the planning sets' horizon (10-step episodes, inputs at 0).
 pub const HORIZON: usize = 9;

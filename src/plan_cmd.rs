@@ -28,9 +28,9 @@ use hdvpd_runtime::render::{Renderer, RgbImage, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::Weights;
 use serde_json::{json, Value};
 
-use crate::cli_vision::{check_particles, CliResult};
 use crate::episode_rollout::{frames, target, Frame};
 use crate::plot::{line_plot, Series, BLUE, RED};
+use crate::state::{check_particles, CliResult};
 
 /// Success thresholds of the generator (docs/data.md "Success").
 const GRASP_SUCCESS_LIFT: f64 = 0.05;

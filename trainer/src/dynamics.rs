@@ -4,23 +4,20 @@
 
 use candle_core::{DType, Device, Result, Tensor, D};
 use hdvpd_runtime::config::{SKELETON_POINTS, SKELETON_STEPS};
-use hdvpd_runtime::rng::{sample_without_replacement, SplitMix64};
+use hdvpd_runtime::rng::sample_without_replacement;
 use hdvpd_runtime::schema::{step_prefix, trunk_block_prefix};
 use hdvpd_runtime::{InputError, Variant};
 
-use crate::gnn::{gnn_step, merged_points, GnnPlan};
+pub use crate::dynamics_io::{head, kinematic_input, merged_points, SceneState};
+pub use hdvpd_runtime::dynamics::seeds::rollout_step_seed;
+use hdvpd_runtime::dynamics::seeds::{anchor_seed, AnchorSet};
+
+use crate::gnn::{gnn_step, GnnPlan};
 use crate::knn::grid;
 use crate::native::neighbor_attender::NeighborAttender;
 use crate::native::performer::PerformerBlock;
 use crate::nn::{layer_norm, linear, mlp_gelu, safe_norm};
 use crate::params::Params;
-
-/// Particles of one timestep: positions [N,3] and features [N,F].
-#[derive(Clone, Debug)]
-pub struct SceneState {
-    pub x: Tensor,
-    pub f: Tensor,
-}
 
 /// The fixed graph of one Neighbor-Attender call over P points.
 pub struct NaPlan {
@@ -97,17 +94,6 @@ impl StepPlan {
     }
 }
 
-/// Seed of the anchors of one NA layer within a dynamics step seeded `seed`; labels
-/// `anchors_prev` (T−2), `anchors_last` (T−1), `anchors_trunk`, as in the runtime.
-pub fn anchor_seed(seed: u64, label: &str) -> u64 {
-    SplitMix64::derived(seed, label).next_u64()
-}
-
-/// Seed of rollout step `h` of a rollout seeded `seed` (the runtime's rule).
-pub fn rollout_step_seed(seed: u64, h: usize) -> u64 {
-    SplitMix64::derived(seed, "rollout").next_u64() ^ (h as u64)
-}
-
 /// Positions of a tensor [P,3] as f32 triples (for graph building).
 pub fn points_of(x: &Tensor) -> Result<Vec<[f32; 3]>> {
     // One flat copy (to_vec2 would allocate a row per point).
@@ -148,13 +134,13 @@ impl StepPlan {
                 })
             }
         }
-        let na = |pts: &[[f32; 3]], label: &str| {
-            NaPlan::build(pts, d.anchor_divisor, d.neighbors, anchor_seed(seed, label))
+        let na = |pts: &[[f32; 3]], set: AnchorSet| {
+            NaPlan::build(pts, d.anchor_divisor, d.neighbors, anchor_seed(seed, set))
         };
-        let all: Vec<[f32; 3]> = x0.iter().chain(x1).chain(kin).cloned().collect();
+        let all = merged_points(x0, x1, kin);
         Ok(StepPlan {
-            step: vec![na(x0, "anchors_prev")?, na(x1, "anchors_last")?],
-            trunk: Some(na(&all, "anchors_trunk")?),
+            step: vec![na(x0, AnchorSet::Prev)?, na(x1, AnchorSet::Last)?],
+            trunk: Some(na(&all, AnchorSet::Trunk)?),
             gnn: None,
             native_blocks: false,
         })
@@ -298,20 +284,6 @@ fn performer(p: &Params, prefix: &str, h: &Tensor, plan: &StepPlan) -> Result<Te
     }
 }
 
-/// Kinematic token inputs [78, 32]: onehot(joint, 26) ⊕ onehot(step, 3) ⊕ x, in
-/// order (step, joint) with step 0 = T−2; `kin` holds the 78 points in that order.
-pub fn kinematic_input(kin: &[[f32; 3]], dtype: DType) -> Result<Tensor> {
-    let width = SKELETON_POINTS + SKELETON_STEPS + 3;
-    let mut v = vec![0f32; kin.len() * width];
-    for (i, x) in kin.iter().enumerate() {
-        let row = &mut v[i * width..(i + 1) * width];
-        row[i % SKELETON_POINTS] = 1.0;
-        row[SKELETON_POINTS + i / SKELETON_POINTS] = 1.0;
-        row[SKELETON_POINTS + SKELETON_STEPS..].copy_from_slice(x);
-    }
-    Tensor::from_vec(v, (kin.len(), width), &Device::Cpu)?.to_dtype(dtype)
-}
-
 /// One dynamics step: states at T−2 and T−1 and the kinematic points of T−2, T−1, T
 /// → state at T (docs/model.md §4.2 steps 1–5).
 pub fn dynamics_step(
@@ -355,20 +327,4 @@ pub fn dynamics_step(
 
 fn kin_input_positions(kin_in: &Tensor) -> Result<Tensor> {
     kin_in.narrow(1, SKELETON_POINTS + SKELETON_STEPS, 3)
-}
-
-/// docs/model.md §4.2 step 5: `y = Linear(LN(h))`, Δx = bound·tanh(y[0:3]), Δf = y[3:].
-pub fn head(p: &Params, h: &Tensor, prev: &SceneState) -> Result<SceneState> {
-    let c = p.config();
-    let y = linear(
-        p,
-        "dynamics.head.linear",
-        &layer_norm(p, "dynamics.head.ln", h)?,
-    )?;
-    let dx = (y.narrow(1, 0, 3)?.tanh()? * c.dynamics.max_displacement as f64)?;
-    let df = y.narrow(1, 3, c.feature_dim)?;
-    Ok(SceneState {
-        x: (&prev.x + dx)?,
-        f: (&prev.f + df)?,
-    })
 }

@@ -7,7 +7,9 @@ use hdvpd_runtime::rng::sample_without_replacement;
 use hdvpd_runtime::schema::gnn_process_prefix;
 use hdvpd_runtime::InputError;
 
-use crate::dynamics::{anchor_seed, head, kinematic_input, SceneState};
+use hdvpd_runtime::dynamics::seeds::{anchor_seed, AnchorSet};
+
+use crate::dynamics_io::{head, kinematic_input, SceneState};
 use crate::knn::grid;
 use crate::nn::{mlp_gelu, safe_norm};
 use crate::params::Params;
@@ -40,7 +42,7 @@ impl GnnPlan {
         let mut scratch = vec![0u32; m];
         let mut nodes = vec![0u32; a];
         sample_without_replacement(
-            anchor_seed(seed, "anchors_trunk"),
+            anchor_seed(seed, AnchorSet::Trunk),
             m,
             &mut scratch,
             &mut nodes,
@@ -143,9 +145,4 @@ pub fn gnn_step(
     )?;
     let hl = (&last + mlp_gelu(p, "dynamics.gnn.from_abstract", &back)?)?;
     head(p, &hl, s1)
-}
-
-/// Merged positions `[x0 | x1 | kin]` for graph building.
-pub fn merged_points(x0: &[[f32; 3]], x1: &[[f32; 3]], kin: &[[f32; 3]]) -> Vec<[f32; 3]> {
-    x0.iter().chain(x1).chain(kin).cloned().collect()
 }

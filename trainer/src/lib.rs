@@ -5,6 +5,7 @@
 pub mod checkpoint;
 pub mod data;
 pub mod dynamics;
+pub mod dynamics_io;
 pub mod encoder;
 pub mod episodes;
 pub mod error;

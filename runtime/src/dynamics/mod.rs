@@ -9,6 +9,7 @@ pub mod gnn;
 pub mod kinematic;
 pub mod neighbor_attender;
 pub mod network;
+pub mod seeds;
 pub mod state_file;
 pub mod step;
 

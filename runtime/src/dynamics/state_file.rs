@@ -54,9 +54,9 @@ impl StateFile {
         for (i, c) in skel.chunks_exact(3).enumerate() {
             skeletons[i / 26][i % 26] = [c[0], c[1], c[2]];
         }
-        let given: Vec<Option<Vec<u32>>> = ["anchors_prev", "anchors_last", "anchors_trunk"]
+        let given: Vec<Option<Vec<u32>>> = super::seeds::AnchorSet::ALL
             .iter()
-            .map(|name| read_indices(&st, name).map(|o| o.map(|(_, v)| v)))
+            .map(|set| read_indices(&st, set.label()).map(|o| o.map(|(_, v)| v)))
             .collect::<Result<_, _>>()?;
         let anchors = match <[Option<Vec<u32>>; 3]>::try_from(given).expect("three names") {
             [Some(p), Some(l), Some(t)] => Some([p, l, t]),

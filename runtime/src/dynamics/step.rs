@@ -10,7 +10,7 @@ use crate::kernels::{copy_row, Activation, MatmulPrecision, TILE};
 use crate::limits::{check_features, check_max, check_memory, check_positions, MAX_PARTICLES};
 use crate::neighbors::KnnGrid;
 use crate::parallel::{SharedMut, ThreadPool};
-use crate::rng::{sample_without_replacement, SplitMix64};
+use crate::rng::sample_without_replacement;
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
 
@@ -358,7 +358,7 @@ impl Dynamics {
                 f_last: fl,
                 skeletons: skel,
             };
-            let step_seed = SplitMix64::derived(seed, "rollout").next_u64() ^ (h as u64);
+            let step_seed = super::seeds::rollout_step_seed(seed, h);
             self.step(
                 &input,
                 AnchorChoice::Seeded(step_seed),
@@ -405,32 +405,31 @@ impl Dynamics {
         let m = 2 * n + KINEMATIC_PARTICLES;
         let sizes = [n, n, m];
         let divisors = [div, div, trunk_divisor(&self.config)];
-        let names = ["anchors_prev", "anchors_last", "anchors_trunk"];
         for i in 0..3 {
             let r = anchor_count(sizes[i], divisors[i]);
             let out = &mut self.anchors[i][..r];
             match choice {
                 AnchorChoice::Seeded(seed) => {
-                    let s = SplitMix64::derived(seed, names[i]).next_u64();
+                    let s = super::seeds::anchor_seed(seed, super::seeds::AnchorSet::ALL[i]);
                     sample_without_replacement(s, sizes[i], &mut self.sample_scratch, out);
                 }
                 AnchorChoice::Given { prev, last, trunk } => {
                     let given = [prev, last, trunk][i];
-                    check_len(names[i], given.len(), r)?;
+                    check_len(super::seeds::AnchorSet::ALL[i].label(), given.len(), r)?;
                     // Distinctness via a marker pass over the sample scratch.
                     let mark = &mut self.sample_scratch[..sizes[i]];
                     mark.fill(0);
                     for (slot, &a) in out.iter_mut().zip(given) {
                         if a as usize >= sizes[i] {
                             return Err(InputError::IndexOutOfRange {
-                                what: names[i],
+                                what: super::seeds::AnchorSet::ALL[i].label(),
                                 index: a as usize,
                                 count: sizes[i],
                             });
                         }
                         if mark[a as usize] != 0 {
                             return Err(InputError::DuplicateIndex {
-                                what: names[i],
+                                what: super::seeds::AnchorSet::ALL[i].label(),
                                 index: a as usize,
                             });
                         }

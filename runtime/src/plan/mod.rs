@@ -46,7 +46,6 @@ use crate::error::{Error, InputError};
 use crate::kernels::MatmulPrecision;
 use crate::limits::check_max;
 use crate::parallel::ThreadPool;
-use crate::rng::SplitMix64;
 use crate::weights::Weights;
 
 pub use cost::{median_in_place, Cost, GraspCost, PushCost, Rolled};
@@ -341,7 +340,7 @@ impl Planner {
 
     /// Anchor seed of step h: the same for every candidate.
     fn step_seed(&self, h: usize) -> u64 {
-        SplitMix64::derived(self.seed, "plan").next_u64() ^ (h as u64)
+        crate::dynamics::seeds::plan_step_seed(self.seed, h)
     }
 
     /// Rolls one plan (H skeletons) from the input pair; the final state is then
