@@ -40,6 +40,29 @@ impl KernelFeatures {
         self.kernels.len() * (f + 1) + 1
     }
 
+    /// Kernel weights of sample q into `w` (`k·M`) and its k distances into `d`;
+    /// returns s_m. The arithmetic of [`Self::sample`], so the backward, which reads
+    /// the forward's output instead of recomputing it, sees the same values.
+    fn weights(&self, q: usize, x: &[f32], w: &mut [f32], d: &mut [f32]) -> [f32; 8] {
+        let m_count = self.kernels.len();
+        let p = self.positions[q];
+        let nb = &self.neighbors[q * self.k..(q + 1) * self.k];
+        let mut s = [0.0f32; 8];
+        for (j, &i) in nb.iter().enumerate() {
+            let i = i as usize;
+            let v = [p[0] - x[3 * i], p[1] - x[3 * i + 1], p[2] - x[3 * i + 2]];
+            let dist = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + EPS * EPS).sqrt() - EPS;
+            d[j] = dist;
+            for (m, kr) in self.kernels.iter().enumerate() {
+                let z = (dist - kr[0]) / kr[1];
+                let wt = (-(z * z)).exp();
+                w[j * m_count + m] = wt;
+                s[m] += wt;
+            }
+        }
+        s
+    }
+
     /// Forward of sample q into `out` (width floats); `w` gets `k·M` kernel weights,
     /// `d` the k distances; returns s_m.
     #[allow(clippy::too_many_arguments)]
@@ -54,21 +77,14 @@ impl KernelFeatures {
         d: &mut [f32],
     ) -> [f32; 8] {
         let m_count = self.kernels.len();
-        let p = self.positions[q];
-        let nb = &self.neighbors[q * self.k..(q + 1) * self.k];
+        let s = self.weights(q, x, w, d);
         out.fill(0.0);
-        let mut s = [0.0f32; 8];
+        let nb = &self.neighbors[q * self.k..(q + 1) * self.k];
         for (j, &i) in nb.iter().enumerate() {
             let i = i as usize;
-            let v = [p[0] - x[3 * i], p[1] - x[3 * i + 1], p[2] - x[3 * i + 2]];
-            let dist = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + EPS * EPS).sqrt() - EPS;
-            d[j] = dist;
             let fj = &feats[i * f..(i + 1) * f];
-            for (m, kr) in self.kernels.iter().enumerate() {
-                let z = (dist - kr[0]) / kr[1];
-                let wt = (-(z * z)).exp();
-                w[j * m_count + m] = wt;
-                s[m] += wt;
+            for m in 0..m_count {
+                let wt = w[j * m_count + m];
                 for (a, &fv) in out[m * (f + 1)..m * (f + 1) + f].iter_mut().zip(fj) {
                     *a += wt * fv;
                 }
@@ -136,13 +152,15 @@ impl CustomOp2 for KernelFeatures {
         &self,
         x: &Tensor,
         feats: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (n, f) = feats.dims2()?;
         let (gx, gf) = with_values::<f32, _>(x, |xv| {
             with_values::<f32, _>(feats, |fv| {
-                with_values::<f32, _>(grad, |gv| Ok(self.backward(n, f, xv, fv, gv)))
+                with_values::<f32, _>(res, |out| {
+                    with_values::<f32, _>(grad, |gv| Ok(self.backward(n, f, xv, fv, out, gv)))
+                })
             })
         })?;
         let dev = x.device();
@@ -154,13 +172,16 @@ impl CustomOp2 for KernelFeatures {
 }
 
 impl KernelFeatures {
-    /// Gradients of the positions and features for upstream `gv [Q, width]`.
+    /// Gradients of the positions and features for upstream `gv [Q, width]`, given
+    /// the forward's output `res [Q, width]`.
+    #[allow(clippy::too_many_arguments)]
     fn backward(
         &self,
         n: usize,
         f: usize,
         xv: &[f32],
         fv: &[f32],
+        res: &[f32],
         gv: &[f32],
     ) -> (Vec<f32>, Vec<f32>) {
         let (m_count, k, width) = (self.kernels.len(), self.k, self.width(f));
@@ -168,11 +189,11 @@ impl KernelFeatures {
         let mut gf = vec![0.0f32; n * f];
         let mut w = vec![0.0f32; k * m_count];
         let mut d = vec![0.0f32; k];
-        let mut row = vec![0.0f32; width];
         for q in 0..self.positions.len() {
-            // Recompute the weights (cheaper than storing Q·k·M of them).
-            let sums = self.sample(q, xv, fv, f, &mut row, &mut w, &mut d);
-            let out = &row[..];
+            // Recompute the weights (cheaper than storing Q·k·M of them); the
+            // normalized features g_m are the forward's output.
+            let sums = self.weights(q, xv, &mut w, &mut d);
+            let out = &res[q * width..(q + 1) * width];
             let g = &gv[q * width..(q + 1) * width];
             let g_total = g[m_count * (f + 1)];
             let mut inv = [0.0f32; 8];
