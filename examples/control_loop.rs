@@ -19,6 +19,7 @@ use std::time::Instant;
 
 use hdvpd_data::Episode;
 use hdvpd_runtime::encode::{target_color, workspace_mask, Camera, Depth, Intrinsics, Observation};
+use hdvpd_runtime::metrics::masked_psnr;
 use hdvpd_runtime::{Pipeline, PipelineOptions, Weights};
 
 /// One camera's frame buffers, filled in place every period.
@@ -28,30 +29,50 @@ struct Frame {
     depth: Vec<f32>,
 }
 
-fn load(ep: &Episode, t: usize, c: usize, into: &mut Frame) -> Result<(), Box<dyn Error>> {
+impl Frame {
+    /// Camera `c` of step `t`, in new buffers.
+    fn read(ep: &Episode, t: usize, c: usize) -> Result<Frame, Box<dyn Error>> {
+        let mut f = Frame {
+            camera: camera(ep, t, c)?,
+            rgb: vec![0; ep.height() * ep.width() * 3],
+            depth: vec![0.0; ep.height() * ep.width()],
+        };
+        f.load(ep, t, c)?;
+        Ok(f)
+    }
+
+    /// Camera `c` of step `t`, into these buffers.
+    fn load(&mut self, ep: &Episode, t: usize, c: usize) -> Result<(), Box<dyn Error>> {
+        self.camera = camera(ep, t, c)?;
+        self.rgb.copy_from_slice(ep.rgb(t, c)?);
+        ep.depth_m_into(t, c, &mut self.depth)?;
+        Ok(())
+    }
+
+    fn observation(&self) -> Observation<'_> {
+        Observation {
+            camera: self.camera,
+            rgb: &self.rgb,
+            depth: Depth::Meters(&self.depth),
+        }
+    }
+
+    /// The frame as the model is scored against it (docs/model.md §8).
+    fn target(&self, max_depth: f32) -> Vec<f32> {
+        (0..self.depth.len())
+            .flat_map(|i| target_color(&self.rgb, self.depth[i], i, max_depth))
+            .collect()
+    }
+}
+
+fn camera(ep: &Episode, t: usize, c: usize) -> Result<Camera, Box<dyn Error>> {
     let cam = ep.camera(t, c)?;
-    into.camera = Camera {
+    Ok(Camera {
         width: ep.width(),
         height: ep.height(),
         intrinsics: Intrinsics::from_matrix(c, cam.k)?,
         camera_to_world: cam.cam_to_world,
-    };
-    into.rgb.copy_from_slice(ep.rgb(t, c)?);
-    ep.depth_m_into(t, c, &mut into.depth)?;
-    Ok(())
-}
-
-/// PSNR of `rgb` against the frame's target on its workspace pixels.
-fn workspace_psnr(rgb: &[f32], truth: &Frame, mask: &[bool], max_depth: f32) -> f64 {
-    let (mut se, mut n) = (0.0f64, 0usize);
-    for (i, _) in mask.iter().enumerate().filter(|(_, &m)| m) {
-        let want = target_color(&truth.rgb, truth.depth[i], i, max_depth);
-        for (k, w) in want.iter().enumerate() {
-            se += ((rgb[3 * i + k] - w) as f64).powi(2);
-        }
-        n += 3;
-    }
-    10.0 * (1.0 / (se / n.max(1) as f64).max(1e-12)).log10()
+    })
 }
 
 fn main() -> Result<(), Box<dyn Error>> {
@@ -70,27 +91,10 @@ fn main() -> Result<(), Box<dyn Error>> {
     let ep = Episode::open(Path::new(episode))?;
     let (h, wd, cams) = (ep.height(), ep.width(), ep.cameras());
     let mut pipeline = Pipeline::new(&w, &PipelineOptions::new(cfg.particles, h, wd, cams))?;
-    let blank = || Frame {
-        camera: Camera {
-            width: wd,
-            height: h,
-            intrinsics: Intrinsics::from_matrix(
-                0,
-                [[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]],
-            )
-            .expect("a valid placeholder"),
-            camera_to_world: [
-                [1.0, 0.0, 0.0, 0.0],
-                [0.0, 1.0, 0.0, 0.0],
-                [0.0, 0.0, 1.0, 0.0],
-                [0.0, 0.0, 0.0, 1.0],
-            ],
-        },
-        rgb: vec![0; h * wd * 3],
-        depth: vec![0.0; h * wd],
-    };
-    let mut frames: Vec<Frame> = (0..cams).map(|_| blank()).collect();
-    let mut future = blank();
+    let mut frames: Vec<Frame> = (0..cams)
+        .map(|c| Frame::read(&ep, 0, c))
+        .collect::<Result<_, _>>()?;
+    let mut future = Frame::read(&ep, 0, 0)?;
     let (mut rgb, mut depth) = (vec![0f32; h * wd * 3], vec![0f32; h * wd]);
     println!(
         "{} particles, {} cameras {}×{}, horizon {horizon}; per period: encode, predict, render ms; \
@@ -100,16 +104,9 @@ fn main() -> Result<(), Box<dyn Error>> {
 
     for t in 0..ep.steps() {
         for (c, fr) in frames.iter_mut().enumerate() {
-            load(&ep, t, c, fr)?;
+            fr.load(&ep, t, c)?;
         }
-        let obs: Vec<Observation<'_>> = frames
-            .iter()
-            .map(|f| Observation {
-                camera: f.camera,
-                rgb: &f.rgb,
-                depth: Depth::Meters(&f.depth),
-            })
-            .collect();
+        let obs: Vec<Observation<'_>> = frames.iter().map(Frame::observation).collect();
         let t0 = Instant::now();
         pipeline.observe(&obs, &ep.skeleton(t)?, t as u64)?;
         let encode_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -124,7 +121,8 @@ fn main() -> Result<(), Box<dyn Error>> {
         }
         let predict_ms = t1.elapsed().as_secs_f64() * 1e3;
         // What the overhead camera (camera 0) will see at t + horizon, and what it sees.
-        load(&ep, t + horizon, 0, &mut future)?;
+        future.load(&ep, t + horizon, 0)?;
+        let truth = future.target(cfg.encoder.max_depth);
         let mask = workspace_mask(
             &future.camera,
             Depth::Meters(&future.depth),
@@ -135,10 +133,10 @@ fn main() -> Result<(), Box<dyn Error>> {
         let t2 = Instant::now();
         pipeline.render(&future.camera, &mut rgb, &mut depth)?;
         let render_ms = t2.elapsed().as_secs_f64() * 1e3;
-        let model = workspace_psnr(&rgb, &future, &mask, cfg.encoder.max_depth);
+        let model = masked_psnr(&rgb, &truth, Some(&mask), wd, h)?.unwrap_or(f64::NAN);
         pipeline.clear_prediction();
         pipeline.render(&future.camera, &mut rgb, &mut depth)?;
-        let stat = workspace_psnr(&rgb, &future, &mask, cfg.encoder.max_depth);
+        let stat = masked_psnr(&rgb, &truth, Some(&mask), wd, h)?.unwrap_or(f64::NAN);
         println!(
             "t {t:2}: {encode_ms:7.1} {predict_ms:7.1} {render_ms:7.1}   {model:5.2} vs {stat:5.2} dB"
         );

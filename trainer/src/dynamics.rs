@@ -8,8 +8,9 @@ use hdvpd_runtime::rng::sample_without_replacement;
 use hdvpd_runtime::schema::{step_prefix, trunk_block_prefix};
 use hdvpd_runtime::{InputError, Variant};
 
-pub use crate::dynamics_io::{head, kinematic_input, merged_points, SceneState};
-pub use hdvpd_runtime::dynamics::seeds::rollout_step_seed;
+// The state type is part of this module's API (`dynamics_step` takes and returns it).
+pub use crate::dynamics_io::SceneState;
+use crate::dynamics_io::{head, kinematic_input, merged_points};
 use hdvpd_runtime::dynamics::seeds::{anchor_seed, AnchorSet};
 
 use crate::gnn::{gnn_step, GnnPlan};

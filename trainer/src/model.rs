@@ -3,10 +3,11 @@
 //! particles, mean squared RGB error.
 
 use candle_core::{Device, Result, Tensor};
+use hdvpd_runtime::dynamics::seeds::rollout_step_seed;
 use hdvpd_runtime::rng::SplitMix64;
 
 use crate::data::{CameraFrame, Snippet};
-use crate::dynamics::{dynamics_step, points_of, rollout_step_seed, SceneState, StepPlan};
+use crate::dynamics::{dynamics_step, points_of, SceneState, StepPlan};
 use crate::encoder::{encode, EncodePlan};
 use crate::params::Params;
 use crate::render::{render, Ray, RenderPlan};

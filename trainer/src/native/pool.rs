@@ -44,13 +44,6 @@ pub struct Buf<T: Pooled> {
     v: Vec<T>,
 }
 
-impl<T: Pooled> Buf<T> {
-    /// The values as a plain vector (leaves the pool; e.g. for a tensor's storage).
-    pub fn into_vec(mut self) -> Vec<T> {
-        std::mem::take(&mut self.v)
-    }
-}
-
 impl<T: Pooled> Deref for Buf<T> {
     type Target = [T];
     fn deref(&self) -> &[T] {
@@ -131,13 +124,6 @@ pub fn zeroed<T: Pooled>(len: usize) -> Buf<T> {
     Buf { v }
 }
 
-/// A buffer holding a copy of `src`.
-pub fn copied<T: Pooled>(src: &[T]) -> Buf<T> {
-    let mut v = take(src.len());
-    v.copy_from_slice(src);
-    Buf { v }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -157,8 +143,5 @@ mod tests {
         let c = zeroed::<f64>(2000);
         assert_eq!(c.len(), 2000);
         assert!(c.iter().all(|&x| x == 0.0));
-        let d = copied(&[1.0f64, 2.0, 3.0]);
-        assert_eq!(&d[..], &[1.0, 2.0, 3.0]);
-        assert_eq!(d.into_vec(), vec![1.0, 2.0, 3.0]);
     }
 }
