@@ -15,7 +15,9 @@ use crate::aligned::AlignedVec;
 use crate::config::EDGE_GEOMETRY;
 use crate::error::InputError;
 use crate::kernels::amx::Start;
-use crate::kernels::{avx512_available, prefetch, Activation, Linear, MatmulPrecision, TILE};
+use crate::kernels::{
+    avx2_fma_available, avx512_available, prefetch, Activation, Linear, MatmulPrecision, TILE,
+};
 use crate::neighbors::KnnGrid;
 
 mod edge_stage;
@@ -331,6 +333,7 @@ impl NeighborAttender {
                     half_rows,
                     half_row: self.half_row(),
                     simd: d.is_multiple_of(16) && avx512_available(),
+                    avx2: d.is_multiple_of(8) && avx2_fma_available(),
                 };
                 // The tile's kNN first, so that each anchor's edge rows can be
                 // requested while the previous anchor's edges are computed.

@@ -162,6 +162,14 @@ pub fn avx512_available() -> bool {
     !PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed) && avx512_detected()
 }
 
+/// Whether the AVX2 + FMA intrinsics kernels run (GELU, the edge logits): the CPU
+/// has AVX2 and FMA and [`set_portable_kernels`] has not turned them off. They serve
+/// CPUs without AVX-512 (an AVX-512 CPU takes its own kernels first); they agree with
+/// the portable ones within the stated bounds.
+pub fn avx2_fma_available() -> bool {
+    !PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed) && avx2_fma_detected()
+}
+
 /// The CPU has AVX-512 F, BW, VL and DQ (checked once), whatever the switch says.
 pub(crate) fn avx512_detected() -> bool {
     static DETECTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();

@@ -28,6 +28,9 @@ pub(super) struct EdgeInputs<'a> {
     /// The AVX-512 kernels for logits, softmax and aggregation (the CPU has them,
     /// D is a multiple of 16).
     pub simd: bool,
+    /// Where not `simd`: the AVX2 + FMA kernel for the logits (the CPU has them, D is
+    /// a multiple of 8).
+    pub avx2: bool,
 }
 
 impl EdgeInputs<'_> {
@@ -101,7 +104,7 @@ pub(super) fn anchor_aggregate(
         prefetch(&e.h[j * din..(j + 1) * din]);
         let point = &e.point_term[j * d..(j + 1) * d];
         let norm = d2[k].sqrt();
-        logits[k] = logit(e.simd, point, pre, norm, &na.edge_norm, &na.edge_out) + na.edge_out_bias;
+        logits[k] = logit(e, point, pre, norm, &na.edge_norm, &na.edge_out) + na.edge_out_bias;
     }
     softmax_weights(e.simd, &mut logits[..m]);
     #[cfg(target_arch = "x86_64")]
@@ -163,16 +166,67 @@ fn anchor_pre(pre: &mut [f32], xi: &[f32; 3], wxi: &[f32], b: &[f32]) {
     add_xw(pre, xi, wxi);
 }
 
-/// [`edge_logit`], by the AVX-512 kernel where `simd` (see [`EdgeInputs::simd`]).
+/// [`edge_logit`], by the AVX-512 kernel where `simd`, the AVX2 one where `avx2`
+/// (see [`EdgeInputs`]).
 #[inline(always)]
-fn logit(simd: bool, point: &[f32], anchor: &[f32], norm: f32, wn: &[f32], wo: &[f32]) -> f32 {
+fn logit(
+    e: &EdgeInputs<'_>,
+    point: &[f32],
+    anchor: &[f32],
+    norm: f32,
+    wn: &[f32],
+    wo: &[f32],
+) -> f32 {
     #[cfg(target_arch = "x86_64")]
-    if simd {
-        // SAFETY: `simd` says the CPU has AVX-512 and D is a multiple of 16.
-        return unsafe { avx512::edge_logit(point, anchor, norm, wn, wo) };
+    {
+        if e.simd {
+            // SAFETY: `simd` says the CPU has AVX-512 and D is a multiple of 16.
+            return unsafe { avx512::edge_logit(point, anchor, norm, wn, wo) };
+        }
+        if e.avx2 {
+            // SAFETY: `avx2` says the CPU has AVX2 + FMA and D is a multiple of 8.
+            return unsafe { avx2::edge_logit(point, anchor, norm, wn, wo) };
+        }
     }
-    let _ = simd;
+    let _ = e;
     edge_logit(point, anchor, norm, wn, wo)
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(super) mod avx2 {
+    use crate::kernels::activation::avx2::gelu_ps;
+    use std::arch::x86_64::*;
+
+    /// [`super::edge_logit`] on 8 lanes (two accumulators, so consecutive GELUs
+    /// overlap), the lane sums added at the end.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA; `anchor`, `wn` and `wo` hold at least
+    /// `point.len()` values, a multiple of 8.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn edge_logit(
+        point: &[f32],
+        anchor: &[f32],
+        norm: f32,
+        wn: &[f32],
+        wo: &[f32],
+    ) -> f32 {
+        let d = point.len();
+        debug_assert!(d.is_multiple_of(8) && anchor.len() >= d && wn.len() >= d && wo.len() >= d);
+        let nv = _mm256_set1_ps(norm);
+        let mut acc = [_mm256_setzero_ps(); 2];
+        for (i, c) in (0..d).step_by(8).enumerate() {
+            // SAFETY: c + 8 ≤ d ≤ every slice's length (the caller's contract).
+            let ld = |s: &[f32]| unsafe { _mm256_loadu_ps(s.as_ptr().add(c)) };
+            let z = _mm256_fmadd_ps(nv, ld(wn), _mm256_add_ps(ld(point), ld(anchor)));
+            acc[i & 1] = _mm256_fmadd_ps(gelu_ps(z), ld(wo), acc[i & 1]);
+        }
+        let v = _mm256_add_ps(acc[0], acc[1]);
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps::<1>(s, s)))
+    }
 }
 
 /// fp16 copies of the edge MLP's per-edge weights for [`half::edge_logits`].
