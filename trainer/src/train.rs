@@ -174,6 +174,13 @@ pub struct RunConfig {
     /// How the gradients are computed (docs: trainer/README.md).
     #[serde(default)]
     pub engine: Engine,
+    /// Stops the run (with a checkpoint) once it has trained this many minutes, counted
+    /// as the process's CPU time over the cores it uses: on an idle machine that is
+    /// wall time, and a machine shared with other work does not shrink the budget
+    /// (equal-budget comparisons, docs/results.md "Quality vs particles"). Counted
+    /// across resumes from the log's `cpu_seconds`. None (the default): `steps` only.
+    #[serde(default)]
+    pub budget_minutes: Option<f64>,
     pub model: ModelChoice,
     pub data: DataChoice,
 }
@@ -207,6 +214,11 @@ impl RunConfig {
     pub fn threads_per_snippet(&self) -> usize {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         (cores / self.concurrent_snippets()).max(1)
+    }
+
+    /// The cores the run keeps busy: concurrent snippets × their threads.
+    pub fn cores_used(&self) -> usize {
+        self.concurrent_snippets() * self.threads_per_snippet()
     }
 }
 
@@ -285,6 +297,11 @@ impl RunConfig {
             ));
         }
         int("schedule.reference_steps", sc.reference_steps, 1, u64::MAX)?;
+        if let Some(b) = self.budget_minutes {
+            if !(b.is_finite() && b > 0.0) {
+                return bad(format!("budget_minutes = {b} must be finite and > 0"));
+            }
+        }
         match &self.data {
             DataChoice::Synthetic {
                 count,
@@ -708,7 +725,10 @@ impl Trainer {
         };
         std::fs::create_dir_all(&self.run.out_dir).map_err(io)?;
         let log_path = self.run.out_dir.join(format!("{}.jsonl", self.run.name));
-        trim_log(&log_path, self.step).map_err(io)?;
+        let mut spent_cpu = trim_log(&log_path, self.step).map_err(io)?;
+        let cores = self.run.cores_used() as f64;
+        let budget_s = self.run.budget_minutes.map(|m| m * 60.0);
+        let spent = |cpu: f64| budget_s.is_some_and(|b| cpu / cores >= b);
         let mut log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -728,7 +748,7 @@ impl Trainer {
         bar.set_position(self.step);
         let start = Instant::now();
         let first = self.step;
-        while self.step < self.run.steps {
+        while self.step < self.run.steps && !spent(spent_cpu) {
             let s = self.train_step()?;
             // One write per line: a crash leaves whole lines (or one partial line,
             // which `trim_log` drops on resume).
@@ -741,8 +761,19 @@ impl Trainer {
                 s.loss, s.lr, s.grad_norm, rate
             ));
             bar.set_position(self.step);
-            if self.step.is_multiple_of(self.run.checkpoint_every) || self.step == self.run.steps {
+            spent_cpu += s.cpu_seconds;
+            let over_budget = spent(spent_cpu);
+            if self.step.is_multiple_of(self.run.checkpoint_every)
+                || self.step == self.run.steps
+                || over_budget
+            {
                 self.save(&self.run.checkpoint_path(self.step))?;
+            }
+            if over_budget {
+                bar.println(format!(
+                    "time budget reached at step {} ({:.0} CPU s over {cores} cores)",
+                    self.step, spent_cpu
+                ));
             }
         }
         bar.finish();
@@ -753,30 +784,38 @@ impl Trainer {
 /// Makes the JSONL log end at `step` before a run (re)starts there: drops a partial
 /// last line (a crash mid-write) and the lines of steps after `step` (logged after the
 /// checkpoint a resumed run starts from, so they would appear twice). Rewritten
-/// atomically, only where something is dropped.
-fn trim_log(path: &Path, step: u64) -> std::io::Result<()> {
+/// atomically, only where something is dropped. Returns the CPU seconds the kept
+/// steps logged (what a time budget has spent).
+fn trim_log(path: &Path, step: u64) -> std::io::Result<f64> {
     let text = match std::fs::read_to_string(path) {
         Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0.0),
         Err(e) => return Err(e),
     };
     let mut keep = String::with_capacity(text.len());
+    let mut cpu = 0.0;
     for line in text.split_inclusive('\n') {
         if !line.ends_with('\n') {
             break;
         }
-        let logged = serde_json::from_str::<serde_json::Value>(line)
-            .ok()
-            .and_then(|v| v.get("step")?.as_u64());
-        if logged.is_some_and(|s| s > step) {
+        let logged = serde_json::from_str::<serde_json::Value>(line).ok();
+        if logged
+            .as_ref()
+            .and_then(|v| v.get("step")?.as_u64())
+            .is_some_and(|s| s > step)
+        {
             break;
         }
+        cpu += logged
+            .as_ref()
+            .and_then(|v| v.get("cpu_seconds")?.as_f64())
+            .unwrap_or(0.0);
         keep.push_str(line);
     }
-    if keep.len() == text.len() {
-        return Ok(());
+    if keep.len() != text.len() {
+        hdvpd_runtime::atomic_file::write_bytes(path, keep.as_bytes())?;
     }
-    hdvpd_runtime::atomic_file::write_bytes(path, keep.as_bytes())
+    Ok(cpu)
 }
 
 #[cfg(test)]

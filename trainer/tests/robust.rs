@@ -44,6 +44,7 @@ fn run_config(tag: &str) -> RunConfig {
         checkpoint_every: 1,
         threads: 1,
         engine: Engine::default(),
+        budget_minutes: None,
         model: ModelChoice {
             preset: "small".into(),
             variant: "performer-pct".into(),

@@ -41,6 +41,7 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
         checkpoint_every: every,
         threads: 1,
         engine: Engine::default(),
+        budget_minutes: None,
         model: ModelChoice {
             preset: "small".into(),
             variant: "interlacer".into(),
@@ -138,6 +139,33 @@ fn resume_continues_with_the_same_next_step_loss() {
         next_b.loss
     );
     assert_eq!(next_a.grad_norm.to_bits(), next_b.grad_norm.to_bits());
+    std::fs::remove_dir_all(&run.out_dir).ok();
+}
+
+/// A run with a time budget stops at the first step that spends it, checkpoints
+/// there, and a resumed run counts the budget already spent from the log.
+#[test]
+fn time_budget_stops_the_run_with_a_checkpoint() {
+    let mut run = run_config("budget", 1000, 1000, 1e-3);
+    // Tiny: the first step's CPU time over the run's cores exceeds it.
+    run.budget_minutes = Some(1e-6);
+    let mut t = Trainer::new(run.clone()).unwrap();
+    t.run(true).unwrap();
+    assert_eq!(t.step, 1, "stopped after the step that spent the budget");
+    assert!(run.checkpoint_path(1).exists(), "checkpoint at the stop");
+    // Resumed, the log already holds the spent budget: no further step.
+    let mut r = Trainer::resume(run.clone(), &run.checkpoint_path(1)).unwrap();
+    r.run(true).unwrap();
+    assert_eq!(r.step, 1);
+    let log = std::fs::read_to_string(run.out_dir.join("budget.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 1);
+    // A larger budget on resume trains on.
+    let mut more = run.clone();
+    more.budget_minutes = Some(1e-6 + 1e-3);
+    more.steps = 2;
+    let mut m = Trainer::resume(more, &run.checkpoint_path(1)).unwrap();
+    m.run(true).unwrap();
+    assert_eq!(m.step, 2);
     std::fs::remove_dir_all(&run.out_dir).ok();
 }
 
