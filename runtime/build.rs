@@ -8,7 +8,7 @@
 
 fn main() {
     println!("cargo::rerun-if-changed=build.rs");
-    for name in ["avx512", "avx512fp16", "avx512bf16", "amx_bf16"] {
+    for name in ["avx2", "avx512", "avx512fp16", "avx512bf16", "amx_bf16"] {
         println!("cargo::rustc-check-cfg=cfg(hdvpd_host_{name})");
     }
     let host = std::env::var("HOST").unwrap_or_default();
@@ -25,6 +25,10 @@ fn main() {
 fn host_features() -> Vec<&'static str> {
     use std::arch::is_x86_feature_detected as has;
     let mut out = Vec::new();
+    // The AVX2 kernels' set (kernels::avx2_fma_available, the kNN's POPCNT).
+    if has!("avx2") && has!("fma") && has!("popcnt") {
+        out.push("avx2");
+    }
     // The subsets the runtime's AVX-512 kernels need (kernels::avx512_available).
     let avx512 = has!("avx512f") && has!("avx512bw") && has!("avx512vl") && has!("avx512dq");
     if avx512 {

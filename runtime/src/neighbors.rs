@@ -14,7 +14,10 @@
 //! far outliers) stay correct and only get slower.
 
 use crate::error::InputError;
+use crate::kernels::KernelSet;
 
+#[cfg(target_arch = "x86_64")]
+mod knn_block_avx2;
 #[cfg(target_arch = "x86_64")]
 mod knn_block_avx512;
 mod nearest_block;
@@ -32,6 +35,18 @@ pub const DEFAULT_OCCUPANCY: f32 = 8.0;
 
 /// Largest k a query supports.
 pub const MAX_K: usize = 64;
+
+/// The CPU has POPCNT (the AVX2 batched search counts lanes with it).
+fn popcnt_detected() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("popcnt")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
 
 /// Neighbours are ordered by (squared distance, index).
 #[inline]
@@ -68,6 +83,8 @@ pub struct KnnGrid {
     occupied_bits: Vec<u64>,
     /// Queries with k ≤ 16 keep their selection in AVX-512 registers.
     avx512: bool,
+    /// Where not `avx512`: queries with 8 ≤ k ≤ 16 run the AVX2 batched search.
+    avx2: bool,
     /// Builds so far: caches of a grid's points ([`RayKnn`]) notice a rebuild.
     build_count: u64,
 }
@@ -101,6 +118,9 @@ impl KnnGrid {
             point_cell: vec![0; max_points],
             occupied_bits: vec![0; max_cells.div_ceil(64)],
             avx512: crate::kernels::avx512_available(),
+            avx2: !crate::kernels::avx512_available()
+                && crate::kernels::avx2_fma_available()
+                && popcnt_detected(),
             build_count: 0,
         }
     }
@@ -324,16 +344,39 @@ impl KnnGrid {
                     return top16_avx512::knn16(self, q, k, index, dist2);
                 }
             }
+            if (8..=16).contains(&k) && self.avx2 {
+                // SAFETY: AVX2, FMA and POPCNT were detected at construction;
+                // 8 ≤ k ≤ min(n, outputs' lengths).
+                if let Some(m) = unsafe { knn_block_avx2::knn_block(self, q, k, index, dist2) } {
+                    return m;
+                }
+            }
         }
         knn_dispatch(self, q, k, index, dist2)
     }
 
-    /// Turns the AVX-512 kernels (k ≤ 16 selection, nearest-member blocks) off or
-    /// back on (they are on where the CPU has them): the portable code, compiled for
-    /// the CPU by `multiversion`, gives the same answers; tests and benchmarks
-    /// compare the two.
+    /// Turns the SIMD kernels (k ≤ 16 selection, nearest-member blocks) off or back
+    /// on (they are on where the CPU has them): the portable code, compiled for the
+    /// CPU by `multiversion`, gives the same answers; tests and benchmarks compare
+    /// the two.
     pub fn set_portable(&mut self, portable: bool) {
-        self.avx512 = !portable && crate::kernels::avx512_available();
+        self.set_kernel_set(if portable {
+            KernelSet::Portable
+        } else {
+            KernelSet::Avx512
+        });
+    }
+
+    /// Caps the kernels the queries use at `set` (and at what the CPU has): e.g.
+    /// [`KernelSet::Avx2Fma`] on an AVX-512 machine runs what an AVX2 CPU runs. The
+    /// answers are the same bits in every set (tested).
+    pub fn set_kernel_set(&mut self, set: KernelSet) {
+        let on = |s: KernelSet| set as usize <= s as usize;
+        self.avx512 = on(KernelSet::Avx512) && crate::kernels::avx512_available();
+        self.avx2 = on(KernelSet::Avx2Fma)
+            && !self.avx512
+            && crate::kernels::avx2_fma_available()
+            && popcnt_detected();
     }
 
     #[inline(always)]

@@ -1,5 +1,6 @@
 //! The grid kNN against brute force on random, clustered and degenerate clouds.
 
+use hdvpd_runtime::kernels::KernelSet;
 use hdvpd_runtime::neighbors::{brute_force_knn, KnnGrid};
 use hdvpd_runtime::rng::SplitMix64;
 
@@ -218,6 +219,21 @@ fn simd_selection_gives_the_portable_answers() {
         hdvpd_runtime::kernels::avx512_available(),
         "the CPU has AVX-512 but the runtime does not use it"
     );
+    same_answers_as_portable(KernelSet::Avx512);
+}
+
+/// The AVX2 batch selection (k ≥ 8; forced on an AVX-512 CPU too) gives the portable
+/// kernels' answers bit for bit on the same clouds.
+#[test]
+#[cfg_attr(
+    not(hdvpd_host_avx2),
+    ignore = "needs AVX2 + FMA + POPCNT (this CPU lacks them)"
+)]
+fn avx2_selection_gives_the_portable_answers() {
+    same_answers_as_portable(KernelSet::Avx2Fma);
+}
+
+fn same_answers_as_portable(set: KernelSet) {
     let mut rng = SplitMix64::new(9);
     let mut clouds = vec![uniform(&mut rng, 3000, -1.0, 1.0)];
     // A thin surface with many exact duplicates (ties broken by index).
@@ -253,7 +269,7 @@ fn simd_selection_gives_the_portable_answers() {
             let (mut ia, mut da) = ([0u32; 16], [0f32; 16]);
             let (mut ib, mut db) = ([0u32; 16], [0f32; 16]);
             for q in &queries {
-                grid.set_portable(false);
+                grid.set_kernel_set(set);
                 let m = grid.knn(*q, k, &mut ia, &mut da);
                 grid.set_portable(true);
                 assert_eq!(m, grid.knn(*q, k, &mut ib, &mut db));

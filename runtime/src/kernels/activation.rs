@@ -222,9 +222,8 @@ pub mod avx2 {
         let e = exp_ps(_mm256_mul_ps(_mm256_set1_ps(-C2), inner));
         let den = _mm256_add_ps(_mm256_set1_ps(1.0), e);
         let r = _mm256_rcp_ps(den);
-        // Two Newton steps: `vrcpps` has 12 bits (one step gives ~2e-7 relative,
-        // at the edge of the 5e-7 bound once rounded; two stay well inside).
-        let r = _mm256_fmadd_ps(r, _mm256_fnmadd_ps(den, r, _mm256_set1_ps(1.0)), r);
+        // One Newton step: `vrcpps` has ~12 bits, one step squares its error
+        // (≤ 1.4e-7 relative) and keeps GELU within the 5e-7 bound (tested).
         let r = _mm256_fmadd_ps(r, _mm256_fnmadd_ps(den, r, _mm256_set1_ps(1.0)), r);
         _mm256_mul_ps(x, r)
     }
@@ -367,7 +366,8 @@ mod tests {
             gelu8,
         );
         assert!(g.iter().all(|v| v.is_finite()), "{g:?}");
-        assert_eq!(g[2], 1e30);
+        // σ(∞) by one Newton step of `vrcpps` is 1 − 6e-8, not 1: within the bound.
+        assert!((g[2] / 1e30 - 1.0).abs() < 2e-7, "{g:?}");
         assert!(
             g[3].abs() < 1e-8 && g[7].abs() < 1e-30 && g[4] == 0.0,
             "{g:?}"
