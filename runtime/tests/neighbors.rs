@@ -17,7 +17,7 @@ fn check(points: &[[f32; 3]], queries: &[[f32; 3]], k: usize) {
     grid.build(points).unwrap();
     let mut idx = vec![0u32; k];
     let mut d2 = vec![0f32; k];
-    // Both kernel sets (AVX-512 where present, and the portable code).
+    // The CPU's SIMD set (AVX-512 or AVX2 where present) and the portable code.
     for (q, portable) in queries.iter().flat_map(|q| [(q, false), (q, true)]) {
         grid.set_portable(portable);
         let m = grid.knn(*q, k, &mut idx, &mut d2);
@@ -186,7 +186,7 @@ fn block_cached_nearest_member_is_exact() {
             grid.cell_order().iter().map(|&i| pts[i as usize]).collect();
         queries.extend(uniform(&mut rng, 500, -1.5, 1.5));
         queries.extend([[5000.0, 0.0, 0.0], [0.3, -0.2, 1.0]]);
-        // Both kernel sets (AVX-512 where present, and the portable code).
+        // The CPU's SIMD set (AVX-512 or AVX2 where present) and the portable code.
         for portable in [false, true] {
             grid.set_portable(portable);
             plain.set_portable(portable);

@@ -90,6 +90,11 @@ impl KnnGrid {
             // SAFETY: AVX-512 was detected when the grid was made.
             return unsafe { nearest_in_avx512(cache, q) };
         }
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: AVX2 was detected when the grid was made (or its set capped).
+            return unsafe { nearest_in_avx2(cache, q) };
+        }
         let (best, d) = nearest_in(cache, q);
         (cache.id[best], d)
     }
@@ -226,6 +231,68 @@ unsafe fn nearest_in_avx512(cache: &NearestCache, q: [f32; 3]) -> (u32, f32) {
     let d = _mm512_reduce_min_ps(best_d);
     let at = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(best_d, _mm512_set1_ps(d));
     (_mm512_mask_reduce_min_epu32(at, best_id), d)
+}
+
+/// [`nearest_in`] on 8 lanes (AVX2), returning the member id: lane-wise minima by
+/// (distance², id), then the smallest distance and the smallest id among the lanes
+/// that hold it. The order is total, so the answer is [`nearest_in`]'s; the same
+/// distance arithmetic.
+///
+/// # Safety
+/// The CPU has AVX2; the cache holds `n ≥ 1` candidates padded to 16 (so to 8).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn nearest_in_avx2(cache: &NearestCache, q: [f32; 3]) -> (u32, f32) {
+    use std::arch::x86_64::*;
+    let (qx, qy, qz) = (
+        _mm256_set1_ps(q[0]),
+        _mm256_set1_ps(q[1]),
+        _mm256_set1_ps(q[2]),
+    );
+    // Ids compare unsigned: flipped sign bits make the signed compare do it.
+    let flip = _mm256_set1_epi32(i32::MIN);
+    let (mut best_d, mut best_id) = (_mm256_set1_ps(f32::INFINITY), _mm256_set1_epi32(-1));
+    for c in (0..cache.n).step_by(8) {
+        // SAFETY: c + 8 ≤ n rounded up to 16 ≤ the cache's padded length.
+        let (x, y, z, id) = unsafe {
+            (
+                _mm256_loadu_ps(cache.x.as_ptr().add(c)),
+                _mm256_loadu_ps(cache.y.as_ptr().add(c)),
+                _mm256_loadu_ps(cache.z.as_ptr().add(c)),
+                _mm256_loadu_si256(cache.id.as_ptr().add(c).cast()),
+            )
+        };
+        let (dx, dy, dz) = (
+            _mm256_sub_ps(x, qx),
+            _mm256_sub_ps(y, qy),
+            _mm256_sub_ps(z, qz),
+        );
+        // (dx² + dy²) + dz², unfused: `nearest_in`'s arithmetic.
+        let d = _mm256_add_ps(
+            _mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)),
+            _mm256_mul_ps(dz, dz),
+        );
+        let closer = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LT_OQ>(d, best_d));
+        let same = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_EQ_OQ>(d, best_d));
+        let lower_id =
+            _mm256_cmpgt_epi32(_mm256_xor_si256(best_id, flip), _mm256_xor_si256(id, flip));
+        let better = _mm256_or_si256(closer, _mm256_and_si256(same, lower_id));
+        best_d = _mm256_blendv_ps(best_d, d, _mm256_castsi256_ps(better));
+        best_id = _mm256_blendv_epi8(best_id, id, better);
+    }
+    let (mut ds, mut ids) = ([0f32; 8], [0u32; 8]);
+    // SAFETY: 8 values each.
+    unsafe {
+        _mm256_storeu_ps(ds.as_mut_ptr(), best_d);
+        _mm256_storeu_si256(ids.as_mut_ptr().cast(), best_id);
+    }
+    let mut j = 0;
+    for l in 1..8 {
+        if before(ds[l], ids[l], ds[j], ids[j]) {
+            j = l;
+        }
+    }
+    (ids[j], ds[j])
 }
 
 /// Nearest cached candidate by (distance², tie key): its slot and distance².
