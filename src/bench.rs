@@ -49,9 +49,10 @@ pub fn run(
     let variant = c.dynamics.variant.name();
     if !json {
         println!(
-            "variant {variant}, D {}, threads {threads}, matmuls {}, f32 matmul peak {peak:.0} GFLOP/s",
+            "variant {variant}, D {}, threads {threads}, matmuls {}, kernels {}, f32 matmul peak {peak:.0} GFLOP/s",
             c.dynamics.width,
-            precision.name()
+            precision.name(),
+            kernel_set_name(precision)
         );
         println!(
             "{:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>8} {:>7} {:>6}",
@@ -99,7 +100,8 @@ pub fn run(
             .collect();
         if json {
             println!(
-                "{{\"variant\": \"{variant}\", \"precision\": \"{}\", \"particles\": {n}, \"threads\": {threads}, \"p50_ms\": {p50:.2}, \"p99_ms\": {p99:.2}, \"max_ms\": {max:.2}, \"allocs_per_step\": {allocs}, \"peak_rss_mb\": {:.1}, \"flops_per_step\": {flops}, \"gflops\": {gflops:.1}, \"matmul_peak_gflops\": {peak:.1}, \"cpu_ms_per_step\": {cpu_ms:.1}, \"stage_ms\": {{{}}}}}",
+                "{{\"kernel_set\": \"{}\", \"variant\": \"{variant}\", \"precision\": \"{}\", \"particles\": {n}, \"threads\": {threads}, \"p50_ms\": {p50:.2}, \"p99_ms\": {p99:.2}, \"max_ms\": {max:.2}, \"allocs_per_step\": {allocs}, \"peak_rss_mb\": {:.1}, \"flops_per_step\": {flops}, \"gflops\": {gflops:.1}, \"matmul_peak_gflops\": {peak:.1}, \"cpu_ms_per_step\": {cpu_ms:.1}, \"stage_ms\": {{{}}}}}",
+                kernel_set_name(precision),
                 precision.name(),
                 peak_rss_mb(),
                 stage_ms.join(", ")
@@ -118,4 +120,15 @@ pub fn run(
         }
     }
     Ok(())
+}
+
+/// The kernel set the runtime's element-wise, neighbour and convolution kernels use
+/// now (`avx512`, `avx2`, `portable`; `--kernel-set` caps it), with `-amx` where the
+/// matmuls run on AMX tiles (bf16).
+pub fn kernel_set_name(precision: MatmulPrecision) -> String {
+    let set = hdvpd_runtime::kernels::KernelSet::best().name();
+    match precision {
+        MatmulPrecision::F32 => set.to_string(),
+        MatmulPrecision::Bf16 => format!("{set}-amx"),
+    }
 }

@@ -1,7 +1,8 @@
 //! `hdvpd bench --stage control`: the robot's control step as one measured unit —
 //! encode the two new camera images (2 × 240×320) into the latest particle state,
-//! then one dynamics step from the previous and latest states (65536 particles).
-//! The budget of issue 4 is 500 ms for the pair on 2 threads.
+//! then one dynamics step from the previous and latest states (65536 particles by
+//! default; `--particles` lists others). The budget is 500 ms for the pair on 2
+//! threads.
 
 use std::path::Path;
 use std::time::Instant;
@@ -20,29 +21,54 @@ use crate::state::{CliResult, State};
 
 const HEIGHT: usize = 240;
 const WIDTH: usize = 320;
-const PARTICLES: usize = 65536;
+/// The particle count when `--particles` is not given.
+pub const DEFAULT_PARTICLES: usize = 65536;
 
 pub fn run(
     weights: &Path,
+    particles: &[usize],
     threads: usize,
     iterations: usize,
     json: bool,
     precision: MatmulPrecision,
 ) -> CliResult {
     let w = Weights::load(weights)?;
+    for &n in particles {
+        if n == 0 || n > hdvpd_runtime::limits::MAX_PARTICLES {
+            return Err(format!(
+                "--particles {n}: need 1 to {}",
+                hdvpd_runtime::limits::MAX_PARTICLES
+            )
+            .into());
+        }
+    }
+    for &n in particles {
+        run_one(&w, n, threads, iterations, json, precision)?;
+    }
+    Ok(())
+}
+
+fn run_one(
+    w: &Weights,
+    particles: usize,
+    threads: usize,
+    iterations: usize,
+    json: bool,
+    precision: MatmulPrecision,
+) -> CliResult {
     let f = w.config().feature_dim;
     let pool = ThreadPool::try_new(threads)?;
     let views = synthetic_views(2, HEIGHT, WIDTH);
     let obs: Vec<Observation<'_>> = views.iter().map(|v| v.observation()).collect();
-    let mut enc = Encoder::new(&w, HEIGHT, WIDTH, 2, PARTICLES, pool.threads());
+    let mut enc = Encoder::new(&w, HEIGHT, WIDTH, 2, particles, pool.threads());
     enc.set_matmul_precision(precision)?;
-    let mut rt = Dynamics::new(&w, PARTICLES, threads)?;
+    let mut rt = Dynamics::new(&w, particles, threads)?;
     rt.set_matmul_precision(precision)?;
     // Skeletons from the synthetic scene; the previous state starts as an encode.
     let scene = table_scene(16, f, 1);
-    let mut prev = State::zeros(PARTICLES, f);
-    let mut last = State::zeros(PARTICLES, f);
-    let mut next = State::zeros(PARTICLES, f);
+    let mut prev = State::zeros(particles, f);
+    let mut last = State::zeros(particles, f);
+    let mut next = State::zeros(particles, f);
     enc.encode(&pool, &obs, 0, &mut prev.x, &mut prev.f)?;
     let mut control_step =
         |i: u64, prev: &State, last: &mut State, next: &mut State| -> CliResult<(f64, f64)> {
@@ -78,15 +104,17 @@ pub fn run(
     let (d50, d99) = percentiles(&mut dyn_ms);
     if json {
         println!(
-            "{{\"stage\": \"control\", \"cameras\": 2, \"height\": {HEIGHT}, \"width\": {WIDTH}, \"particles\": {PARTICLES}, \"threads\": {threads}, \"precision\": \"{}\", \"iterations\": {iterations}, \"p50_ms\": {p50:.2}, \"p99_ms\": {p99:.2}, \"encode_p50_ms\": {e50:.2}, \"encode_p99_ms\": {e99:.2}, \"dynamics_p50_ms\": {d50:.2}, \"dynamics_p99_ms\": {d99:.2}, \"allocs_per_call\": {allocs}, \"cpu_ms_per_call\": {cpu_ms:.1}, \"budget_ms\": 500}}",
+            "{{\"stage\": \"control\", \"kernel_set\": \"{}\", \"cameras\": 2, \"height\": {HEIGHT}, \"width\": {WIDTH}, \"particles\": {particles}, \"threads\": {threads}, \"precision\": \"{}\", \"iterations\": {iterations}, \"p50_ms\": {p50:.2}, \"p99_ms\": {p99:.2}, \"encode_p50_ms\": {e50:.2}, \"encode_p99_ms\": {e99:.2}, \"dynamics_p50_ms\": {d50:.2}, \"dynamics_p99_ms\": {d99:.2}, \"allocs_per_call\": {allocs}, \"cpu_ms_per_call\": {cpu_ms:.1}, \"budget_ms\": 500}}",
+            crate::bench::kernel_set_name(precision),
             precision.name()
         );
     } else {
         println!(
-            "control step (encode 2×{HEIGHT}×{WIDTH} + dynamics {PARTICLES}, {threads} threads, {} matmuls): \
+            "control step (encode 2×{HEIGHT}×{WIDTH} + dynamics {particles}, {threads} threads, {} matmuls, kernels {}): \
              p50 {p50:.1} ms, p99 {p99:.1} ms (encode {e50:.1}/{e99:.1}, dynamics {d50:.1}/{d99:.1}), \
              {allocs} allocations, {cpu_ms:.0} ms CPU; budget 500 ms",
-            precision.name()
+            precision.name(),
+            crate::bench::kernel_set_name(precision)
         );
     }
     Ok(())

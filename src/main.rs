@@ -61,7 +61,7 @@ enum Command {
         #[arg(long, default_value = "dynamics")]
         stage: String,
         /// Particle counts, comma-separated (default 4096,16384,32768,65536,131072;
-        /// 16384,65536 for `plan`).
+        /// 16384,65536 for `plan`; 65536 for `control`).
         #[arg(long, value_delimiter = ',')]
         particles: Option<Vec<usize>>,
         #[arg(long, default_value_t = 2)]
@@ -76,7 +76,7 @@ enum Command {
         /// Rapids or later).
         #[arg(long, default_value = "f32")]
         precision: MatmulPrecision,
-        /// Fastest kernel set the encoder's convolutions may use: avx512, avx2 or
+        /// Fastest kernel set the kernels may use: avx512, avx2 or
         /// portable (default: the fastest this CPU has). Lets an AVX-512 machine
         /// measure what an AVX2 + FMA CPU runs.
         #[arg(long)]
@@ -333,7 +333,14 @@ fn main() {
                         json,
                         precision,
                     ),
-                    "control" => control_bench::run(&weights, threads, steps, json, precision),
+                    "control" => control_bench::run(
+                        &weights,
+                        &particles.unwrap_or_else(|| vec![control_bench::DEFAULT_PARTICLES]),
+                        threads,
+                        steps,
+                        json,
+                        precision,
+                    ),
                     other => cli_vision::bench(
                         other,
                         &weights,

@@ -159,7 +159,9 @@ static PORTABLE_ONLY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicB
 /// their portable versions' bits (LayerNorm, kNN), the rest agree within stated
 /// bounds (GELU, exp; see docs/model.md); all are tested against the references.
 pub fn avx512_available() -> bool {
-    !PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed) && avx512_detected()
+    !PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed)
+        && KERNEL_SET_LIMIT.load(std::sync::atomic::Ordering::Relaxed) == 0
+        && avx512_detected()
 }
 
 /// Whether the AVX2 + FMA intrinsics kernels run (GELU, the edge logits): the CPU
@@ -167,7 +169,9 @@ pub fn avx512_available() -> bool {
 /// CPUs without AVX-512 (an AVX-512 CPU takes its own kernels first); they agree with
 /// the portable ones within the stated bounds.
 pub fn avx2_fma_available() -> bool {
-    !PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed) && avx2_fma_detected()
+    !PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed)
+        && KERNEL_SET_LIMIT.load(std::sync::atomic::Ordering::Relaxed) <= 1
+        && avx2_fma_detected()
 }
 
 /// The CPU has AVX-512 F, BW, VL and DQ (checked once), whatever the switch says.
@@ -273,10 +277,10 @@ impl KernelSet {
 /// Index into [`KernelSet::ALL`] of the fastest set [`KernelSet::best`] may pick.
 static KERNEL_SET_LIMIT: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
 
-/// Process-wide: layers built after the call use no set faster than `fastest` (e.g.
-/// `Avx2Fma` on an AVX-512 machine, to measure what an AVX2 robot computer runs).
-/// Today only the encoder's convolutions hold a [`KernelSet`]; the other kernels
-/// still follow [`avx512_available`].
+/// Process-wide: kernels use no set faster than `fastest` (e.g. `Avx2Fma` on an
+/// AVX-512 machine, to measure what an AVX2 robot computer runs): the encoder's
+/// convolutions and kNN grids built after the call, and the element-wise and edge
+/// kernels from the next call on ([`avx512_available`], [`avx2_fma_available`]).
 pub fn limit_kernel_set(fastest: KernelSet) {
     let i = KernelSet::ALL
         .iter()
