@@ -82,8 +82,9 @@ enum Command {
         #[arg(long)]
         kernel_set: Option<String>,
         /// `--stage render`: stop a ray once its transmittance falls below this
-        /// (docs/model.md, "Early ray termination (runtime option, off by default)"; 0 = off, the default).
-        #[arg(long, default_value_t = 0.0)]
+        /// (docs/model.md, "Early ray termination"; the renderer's default 1e-3;
+        /// 0 = off, the exact composite).
+        #[arg(long, default_value_t = hdvpd_runtime::render::DEFAULT_TRANSMITTANCE_CUTOFF)]
         transmittance_cutoff: f32,
     },
     /// Evaluate a planning set's candidate plans (docs/data.md "Planning sets"):

@@ -6,7 +6,9 @@
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::encode::{look_at, Camera, Intrinsics};
 use hdvpd_runtime::parallel::ThreadPool;
-use hdvpd_runtime::render::{Renderer, SampleParams, SamplePlacement};
+use hdvpd_runtime::render::{
+    Renderer, SampleParams, SamplePlacement, DEFAULT_TRANSMITTANCE_CUTOFF,
+};
 use hdvpd_runtime::rng::SplitMix64;
 use hdvpd_runtime::{InputError, Weights};
 
@@ -233,6 +235,8 @@ fn render_matches_naive_reference_and_is_thread_count_independent() {
     for threads in [1, 2] {
         let pool = ThreadPool::new(threads);
         let mut r = Renderer::new(&weights, 1000, threads, 1 << 20);
+        // The exact composite (early termination off): the reference sums every sample.
+        r.set_transmittance_cutoff(0.0).unwrap();
         let (mut rgb, mut depth) = (vec![0f32; h * w * 3], vec![0f32; h * w]);
         let stats = r
             .render(&pool, &cam, &pts, &feats, &mut rgb, &mut depth)
@@ -337,12 +341,19 @@ fn early_termination_stays_within_its_bound() {
     let cam = camera(h, w);
     let pool = ThreadPool::new(2);
     let mut r = Renderer::new(&weights, pts.len(), 2, 1 << 20);
+    assert_eq!(
+        r.transmittance_cutoff(),
+        DEFAULT_TRANSMITTANCE_CUTOFF,
+        "on by default"
+    );
+    r.set_transmittance_cutoff(0.0).unwrap();
     let (mut rgb, mut depth) = (vec![0f32; h * w * 3], vec![0f32; h * w]);
     let full = r
         .render(&pool, &cam, &pts, &feats, &mut rgb, &mut depth)
         .unwrap();
-    assert_eq!(full.terminated_rays, 0, "off by default");
-    for cutoff in [1e-1f32, 1e-2, 1e-4] {
+    assert_eq!(full.terminated_rays, 0, "0 turns it off");
+    // The default (1e-3) among them.
+    for cutoff in [1e-1f32, 1e-2, DEFAULT_TRANSMITTANCE_CUTOFF, 1e-4] {
         r.set_transmittance_cutoff(cutoff).unwrap();
         let (mut rgb2, mut depth2) = (vec![0f32; h * w * 3], vec![0f32; h * w]);
         let cut = r

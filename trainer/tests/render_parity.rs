@@ -57,6 +57,8 @@ fn trainer_and_runtime_render_the_same_image() {
     let occ = Occupancy::new(&pos, r.cell);
     let pool = ThreadPool::new(1);
     let mut renderer = Renderer::new(&w, n, 1, DEFAULT_GRID_CELLS);
+    // The trainer composites every sample: compare with the runtime's exact path.
+    renderer.set_transmittance_cutoff(0.0).unwrap();
     for fr in &sn.frames[0] {
         // Placement: same kept candidates for every pixel's ray.
         let mut kept = vec![0u32; r.max_samples];

@@ -13,4 +13,6 @@ pub use composite::{composite, Compositor, RayResult};
 pub use features::sample_features;
 pub use image::{write_ply, RgbImage};
 pub use occupancy::{SampleParams, SamplePlacement};
-pub use renderer::{RenderStats, Renderer, DEFAULT_GRID_CELLS, RAYS_PER_TASK};
+pub use renderer::{
+    RenderStats, Renderer, DEFAULT_GRID_CELLS, DEFAULT_TRANSMITTANCE_CUTOFF, RAYS_PER_TASK,
+};

@@ -69,6 +69,12 @@ struct Tile {
     samples: usize,
 }
 
+/// The renderer's default early-termination threshold: each colour channel within
+/// 1e-3 of the full composite (a quarter of an 8-bit level), depth within
+/// 2ε·far/(1 − ε) (4 mm at 2 m); 1.8× less render time on the shipped model
+/// (docs/perf.md, "Renderer"). `set_transmittance_cutoff(0.0)` renders exactly.
+pub const DEFAULT_TRANSMITTANCE_CUTOFF: f32 = 1e-3;
+
 pub struct Renderer {
     params: SampleParams,
     kernels: Vec<[f32; 2]>,
@@ -179,15 +185,16 @@ impl Renderer {
             }),
             threads: threads.max(1),
             max_particles,
-            transmittance_cutoff: 0.0,
+            transmittance_cutoff: DEFAULT_TRANSMITTANCE_CUTOFF,
         }
     }
 
     /// Early ray termination: compositing of a ray stops after the first sample that
     /// leaves its transmittance below `cutoff`, and its later samples are not
     /// evaluated. Each colour channel then differs from the full composite by at
-    /// most `cutoff` (docs/model.md, "Early ray termination"). 0 (the default) turns
-    /// it off: every kept sample is composited, as docs/model.md §5.5 and the trainer do.
+    /// most `cutoff` (docs/model.md, "Early ray termination"); the default is
+    /// [`DEFAULT_TRANSMITTANCE_CUTOFF`]. 0 turns it off: every kept sample is
+    /// composited, as docs/model.md §5.5 and the trainer do (the exact function).
     /// Values outside [0, 1) are an error.
     pub fn set_transmittance_cutoff(&mut self, cutoff: f32) -> Result<(), InputError> {
         if !(0.0..1.0).contains(&cutoff) {
@@ -197,6 +204,11 @@ impl Renderer {
         }
         self.transmittance_cutoff = cutoff;
         Ok(())
+    }
+
+    /// The early-termination threshold in use (0: off).
+    pub fn transmittance_cutoff(&self) -> f32 {
+        self.transmittance_cutoff
     }
 
     pub fn sample_params(&self) -> &SampleParams {
