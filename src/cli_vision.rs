@@ -466,6 +466,11 @@ pub enum VisionCommand {
         /// (the reconstruction), write them to frames/ and score them.
         #[arg(long, requires = "episode")]
         reconstruct: bool,
+        /// With --episode: the renderer's early ray termination (docs/model.md
+        /// "Early ray termination"; each colour channel within this of the exact
+        /// composite); 0 renders exactly.
+        #[arg(long, requires = "episode", default_value_t = hdvpd_runtime::render::DEFAULT_TRANSMITTANCE_CUTOFF)]
+        transmittance_cutoff: f32,
         #[arg(long)]
         output: PathBuf,
     },
@@ -517,6 +522,7 @@ pub fn run(cmd: VisionCommand) -> CliResult {
             threads,
             precision,
             reconstruct,
+            transmittance_cutoff,
             output,
         } => match (episode, obs_prev, obs_last, plan) {
             (Some(episode), ..) => {
@@ -530,6 +536,7 @@ pub fn run(cmd: VisionCommand) -> CliResult {
                     threads,
                     precision,
                     reconstruct,
+                    transmittance_cutoff,
                     out_dir: &output,
                 })
             }

@@ -60,9 +60,9 @@ fn run_one(
     let pool = ThreadPool::try_new(threads)?;
     let views = synthetic_views(2, HEIGHT, WIDTH);
     let obs: Vec<Observation<'_>> = views.iter().map(|v| v.observation()).collect();
-    let mut enc = Encoder::new(&w, HEIGHT, WIDTH, 2, particles, pool.threads());
+    let mut enc = Encoder::new(w, HEIGHT, WIDTH, 2, particles, pool.threads());
     enc.set_matmul_precision(precision)?;
-    let mut rt = Dynamics::new(&w, particles, threads)?;
+    let mut rt = Dynamics::new(w, particles, threads)?;
     rt.set_matmul_precision(precision)?;
     // Skeletons from the synthetic scene; the previous state starts as an encode.
     let scene = table_scene(16, f, 1);

@@ -45,6 +45,8 @@ pub struct EpisodeRollout<'a> {
     pub precision: MatmulPrecision,
     /// Also render and score the two input steps (the reconstruction).
     pub reconstruct: bool,
+    /// The renderer's early-termination threshold (0 = exact).
+    pub transmittance_cutoff: f32,
     pub out_dir: &'a Path,
 }
 
@@ -230,6 +232,7 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
     let mut rt = Dynamics::new(&w, n, pool.threads())?;
     rt.set_matmul_precision(a.precision)?;
     let mut renderer = Renderer::try_new(&w, n, pool.threads(), DEFAULT_GRID_CELLS)?;
+    renderer.set_transmittance_cutoff(a.transmittance_cutoff)?;
     let mut state = |t: usize, seed: u64| -> CliResult<(State, f64)> {
         let frames = frames(&ep, t)?;
         let obs: Vec<Observation> = frames.iter().map(Frame::observation).collect();
