@@ -10,7 +10,9 @@ use crate::aligned::AlignedVec;
 use crate::kernels::amx::Start;
 use crate::kernels::linear::gemm;
 use crate::kernels::norm::dot;
-use crate::kernels::{avx512_available, Activation, LayerNorm, Linear, MatmulPrecision, TILE};
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::avx512_available;
+use crate::kernels::{Activation, LayerNorm, Linear, MatmulPrecision, TILE};
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
@@ -385,6 +387,7 @@ pub fn performer_chain_after_keys(
             last_update.clone()
         };
         let kvo = MatRef::from_row_major_slice(&bufs.kvo, k, d);
+        #[cfg(target_arch = "x86_64")]
         let bufs_kvo = &bufs.kvo;
         let fused_attention = key_kernels(k, d);
         let z = &bufs.ku[k * d..];

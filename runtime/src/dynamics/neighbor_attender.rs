@@ -53,6 +53,7 @@ pub struct NeighborAttender {
     edge_out: Vec<f32>,
     edge_out_bias: f32,
     /// fp16 copies of `edge_norm` and `edge_out` for the fp16 edge logits.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     edge_half: EdgeHalf,
     /// Update MLP first layer, h_p block (with the layer's bias).
     update_h: Linear,

@@ -16,6 +16,9 @@
 //! The instructions are written as inline assembly: Rust's AMX intrinsics are not
 //! stable. Linux hands out AMX state only on request (`arch_prctl`), once per process.
 
+// Off x86-64 only the portable fallbacks of this module are reached.
+#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code, unused_variables))]
+
 use std::sync::OnceLock;
 
 use crate::aligned::AlignedVec;

@@ -100,6 +100,7 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
 const LN_GROUP: usize = 16;
 
 /// Rows ahead the AVX-512 version prefetches.
+#[cfg(target_arch = "x86_64")]
 const LN_PREFETCH: usize = 8;
 
 /// `out` rows = LN(`x` rows), `gamma.len()` columns. Where AVX-512 is present and

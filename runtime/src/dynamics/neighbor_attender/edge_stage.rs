@@ -30,6 +30,7 @@ pub(super) struct EdgeInputs<'a> {
     pub simd: bool,
     /// Where not `simd`: the AVX2 + FMA kernel for the logits (the CPU has them, D is
     /// a multiple of 8).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub avx2: bool,
 }
 
@@ -230,6 +231,7 @@ pub(super) mod avx2 {
 }
 
 /// fp16 copies of the edge MLP's per-edge weights for [`half::edge_logits`].
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub(super) struct EdgeHalf {
     /// w_n, `[D]`.
     pub norm: Vec<u16>,
