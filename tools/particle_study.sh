@@ -8,7 +8,8 @@
 # is skipped, an interrupted training run resumes from its latest checkpoint.
 #
 #   bash tools/particle_study.sh            # BUDGET=9 VARIANTS=... PARTICLES=... to change
-#   python3 tools/particle_study_plot.py    # panels + table from the results
+#   python3 tools/particle_study_plot.py --runs trainer/runs/out/study \
+#       --bench trainer/runs/out/study/bench.jsonl --output docs/results/study
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -91,4 +92,14 @@ for n in $PARTICLES; do
     done
 done
 for p in "${evals[@]}"; do wait "$p"; done
+# Panel (b): the runtime's dynamics step of each trained variant (2 threads, the
+# machine otherwise idle by now) at the study's counts and beyond.
+if [ ! -s "$OUT/bench.jsonl" ]; then
+    for v in $VARIANTS; do
+        w=$(ls "$OUT"/study-"$v"-*/weights.safetensors | head -1)
+        "$HDVPD" bench --weights "$w" --particles "$(echo $PARTICLES | tr ' ' ','),32768,65536" \
+            --threads 2 --steps 10 --json >> "$OUT/bench.jsonl.tmp"
+    done
+    mv "$OUT/bench.jsonl.tmp" "$OUT/bench.jsonl"
+fi
 echo "$(date +%T) study done"
