@@ -8,10 +8,10 @@ use faer::{Accum, MatMut, MatRef, Par};
 
 use crate::aligned::AlignedVec;
 use crate::kernels::amx::Start;
-use crate::kernels::linear::gemm;
-use crate::kernels::norm::dot;
 #[cfg(target_arch = "x86_64")]
 use crate::kernels::avx512_available;
+use crate::kernels::linear::gemm;
+use crate::kernels::norm::dot;
 use crate::kernels::{Activation, LayerNorm, Linear, MatmulPrecision, TILE};
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::scratch::{PerThread, Scratch};
