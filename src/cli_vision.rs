@@ -313,7 +313,12 @@ pub fn bench(
                     transmittance_cutoff,
                     &count,
                 )?);
-                print_row(rows.last().expect("row"), json, rows.len() == 1);
+                print_render_row(
+                    rows.last().expect("row"),
+                    json,
+                    rows.len() == 1,
+                    transmittance_cutoff,
+                );
             }
         }
         other => {
@@ -335,6 +340,21 @@ fn print_encode_row(r: &BenchRow, json: bool, header: bool) {
         let fields = row.strip_prefix('{').expect("a JSON object");
         println!(
             "{{\"kernel_set\":\"{}\",{fields}",
+            hdvpd_runtime::kernels::KernelSet::best().name()
+        );
+        return;
+    }
+    print_row(r, json, header);
+}
+
+/// [`print_row`] with, in JSON, the kernel set and the early-termination threshold
+/// the renders ran with (`kernel_set`, `transmittance_cutoff`: first keys).
+fn print_render_row(r: &BenchRow, json: bool, header: bool, cutoff: f32) {
+    if json {
+        let row = r.to_json();
+        let fields = row.strip_prefix('{').expect("a JSON object");
+        println!(
+            "{{\"kernel_set\":\"{}\",\"transmittance_cutoff\":{cutoff},{fields}",
             hdvpd_runtime::kernels::KernelSet::best().name()
         );
         return;
