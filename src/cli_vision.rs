@@ -296,7 +296,7 @@ pub fn bench(
                 rows.push(bench_encode(
                     &pool, &w, 2, h, wd, 65536, iterations, precision, &count,
                 )?);
-                print_encode_row(rows.last().expect("row"), json, rows.len() == 1);
+                print_set_row(rows.last().expect("row"), json, rows.len() == 1, "");
             }
         }
         "render" => {
@@ -313,11 +313,11 @@ pub fn bench(
                     transmittance_cutoff,
                     &count,
                 )?);
-                print_render_row(
+                print_set_row(
                     rows.last().expect("row"),
                     json,
                     rows.len() == 1,
-                    transmittance_cutoff,
+                    &format!("\"transmittance_cutoff\":{transmittance_cutoff}"),
                 );
             }
         }
@@ -331,32 +331,15 @@ pub fn bench(
     Ok(())
 }
 
-/// [`print_row`] with, in JSON, the kernel set the encoder's convolutions ran
-/// (`kernel_set`, first key; the row type is shared with the renderer's bench, whose
-/// kernels do not hold a set yet).
-fn print_encode_row(r: &BenchRow, json: bool, header: bool) {
+/// [`print_row`] with, in JSON, the kernel set the kernels ran (`kernel_set`, first
+/// key) and the stage's own settings (`extra`: `"key":value` pairs, or empty).
+fn print_set_row(r: &BenchRow, json: bool, header: bool, extra: &str) {
     if json {
         let row = r.to_json();
         let fields = row.strip_prefix('{').expect("a JSON object");
-        println!(
-            "{{\"kernel_set\":\"{}\",{fields}",
-            hdvpd_runtime::kernels::KernelSet::best().name()
-        );
-        return;
-    }
-    print_row(r, json, header);
-}
-
-/// [`print_row`] with, in JSON, the kernel set and the early-termination threshold
-/// the renders ran with (`kernel_set`, `transmittance_cutoff`: first keys).
-fn print_render_row(r: &BenchRow, json: bool, header: bool, cutoff: f32) {
-    if json {
-        let row = r.to_json();
-        let fields = row.strip_prefix('{').expect("a JSON object");
-        println!(
-            "{{\"kernel_set\":\"{}\",\"transmittance_cutoff\":{cutoff},{fields}",
-            hdvpd_runtime::kernels::KernelSet::best().name()
-        );
+        let set = hdvpd_runtime::kernels::KernelSet::best().name();
+        let sep = if extra.is_empty() { "" } else { "," };
+        println!("{{\"kernel_set\":\"{set}\"{sep}{extra},{fields}");
         return;
     }
     print_row(r, json, header);
