@@ -17,6 +17,8 @@ use crate::error::InputError;
 use crate::kernels::KernelSet;
 
 #[cfg(target_arch = "x86_64")]
+mod knn_block;
+#[cfg(target_arch = "x86_64")]
 mod knn_block_avx2;
 #[cfg(target_arch = "x86_64")]
 mod knn_block_avx512;

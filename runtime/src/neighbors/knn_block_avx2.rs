@@ -11,6 +11,7 @@
 use std::arch::x86_64::*;
 use std::mem::MaybeUninit;
 
+use super::knn_block::BlockCandidates;
 use super::KnnGrid;
 
 /// Candidates a batch may hold (27 cells of ~8 points, with room for dense ones).
@@ -19,8 +20,6 @@ const MAX_CANDIDATES: usize = 1024;
 const MAX_RANKED: usize = 32;
 /// The bisection stops at this many candidates or fewer.
 const STOP: usize = 20;
-/// A query's cell with at least this many times k points is searched alone first.
-const DENSE_CELL: usize = 2;
 /// Slack past the last element: whole 8-lane stores and the padding vector.
 const SLACK: usize = 16;
 
@@ -45,11 +44,13 @@ const fn compress_table() -> [[u32; 8]; 256] {
     t
 }
 
-/// Squared distances and sorted-array slots of the candidates, packed.
+/// Squared distances and sorted-array slots of the candidates, packed, and the
+/// query broadcast.
 struct Candidates {
     d2: MaybeUninit<[f32; MAX_CANDIDATES + SLACK]>,
     slot: MaybeUninit<[u32; MAX_CANDIDATES + SLACK]>,
     n: usize,
+    q: [__m256; 3],
 }
 
 /// The lanes below `len` (≤ 8) as an all-ones mask.
@@ -93,16 +94,11 @@ impl Candidates {
     /// AVX2 + FMA; `a ≤ b ≤ grid.n`.
     #[inline]
     #[target_feature(enable = "avx2,fma,popcnt")]
-    unsafe fn push_run(
-        &mut self,
-        grid: &KnnGrid,
-        (a, b): (usize, usize),
-        q: [__m256; 3],
-        limit: __m256,
-    ) -> bool {
+    unsafe fn push_run(&mut self, grid: &KnnGrid, (a, b): (usize, usize), limit: f32) -> bool {
         if self.n + (b - a) > MAX_CANDIDATES {
             return false;
         }
+        let (q, limit) = (self.q, _mm256_set1_ps(limit));
         let lane_ids = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
         let (d2p, slotp) = (self.d2p(), self.slotp());
         let mut s = a;
@@ -277,8 +273,38 @@ impl Candidates {
     }
 }
 
-/// `KnnGrid::knn` for `8 ≤ k ≤ 16` by batches, or `None` where a batch cannot
-/// decide (the caller then runs the ring search).
+impl BlockCandidates for Candidates {
+    #[inline(always)]
+    unsafe fn push_run(&mut self, grid: &KnnGrid, run: (usize, usize), limit: f32) -> bool {
+        // SAFETY: the trait's contract is the method's.
+        unsafe { Candidates::push_run(self, grid, run, limit) }
+    }
+
+    #[inline(always)]
+    unsafe fn select(&mut self, grid: &KnnGrid, k: usize) -> bool {
+        // SAFETY: the trait's contract is the method's.
+        unsafe { Candidates::select(self, grid, k) }
+    }
+
+    #[inline(always)]
+    fn len(&self) -> usize {
+        self.n
+    }
+
+    #[inline(always)]
+    unsafe fn get(&self, i: usize) -> (f32, u32) {
+        // SAFETY: i < n, and elements 0..n are initialized.
+        unsafe {
+            (
+                *self.d2.as_ptr().cast::<f32>().add(i),
+                *self.slot.as_ptr().cast::<u32>().add(i),
+            )
+        }
+    }
+}
+
+/// `KnnGrid::knn` for `8 ≤ k ≤ 16` by batches (`super::knn_block`), or `None` where a
+/// batch cannot decide (the caller then runs the ring search).
 ///
 /// # Safety
 /// The CPU has AVX2, FMA and POPCNT; `1 ≤ k ≤ 16`, `k ≤ grid.n`,
@@ -291,63 +317,12 @@ pub(super) unsafe fn knn_block(
     index: &mut [u32],
     dist2: &mut [f32],
 ) -> Option<usize> {
-    let c = [grid.coord(&q, 0), grid.coord(&q, 1), grid.coord(&q, 2)];
-    let qv = q.map(|v| _mm256_set1_ps(v));
     let mut cand = Candidates {
         d2: MaybeUninit::uninit(),
         slot: MaybeUninit::uninit(),
         n: 0,
+        q: q.map(|v| _mm256_set1_ps(v)),
     };
-    // The first batch: the query's cell alone where it is dense (it then usually
-    // holds the answer, and ring 1 joins pruned to the k-th distance below), else
-    // rings 0 and 1 (the 3×3×3 block).
-    let centre = grid.run(c[0] as isize, c[0] as isize, c[1] as isize, c[2] as isize);
-    let first = if centre.1 - centre.0 >= DENSE_CELL * k {
-        1
-    } else {
-        2
-    };
-    let (mut fits, all) = (true, _mm256_set1_ps(f32::INFINITY));
-    // SAFETY (push_run, select): the features are the caller's; runs come from the
-    // grid, so their slots are below n.
-    for r in 0..first {
-        for (x0, x1, y, z) in grid.ring_rows(c, r) {
-            fits &= unsafe { cand.push_run(grid, grid.run(x0, x1, y, z), qv, all) };
-        }
-    }
-    if !fits || cand.n < k || !unsafe { cand.select(grid, k) } {
-        return None;
-    }
-    // Further rings until nothing unvisited can come before the k-th; only their
-    // points within the k-th distance join (rows pruned as the ring search does).
-    let max_ring = grid.dims.into_iter().max().unwrap_or(0) as isize;
-    for r in first..=max_ring + 1 {
-        // SAFETY: select left k ≥ 1 initialized elements.
-        let worst = unsafe { *cand.d2.as_ptr().cast::<f32>().add(k - 1) };
-        match grid.unvisited_bound(q, c, r as usize - 1) {
-            Some(b) if worst >= b * b => {}
-            _ => break,
-        }
-        let limit = _mm256_set1_ps(worst);
-        for (x0, x1, y, z) in grid.ring_rows(c, r) {
-            if let Some((x0, x1)) = grid.pruned_row(x0, x1, y, z, q, worst) {
-                fits &= unsafe { cand.push_run(grid, grid.run(x0, x1, y, z), qv, limit) };
-            }
-        }
-        if !fits || (cand.n > k && !unsafe { cand.select(grid, k) }) {
-            return None;
-        }
-    }
-    // SAFETY: the first k elements are initialized (select ran, or n == k).
-    let (d2, slot) = unsafe {
-        (
-            std::slice::from_raw_parts(cand.d2.as_ptr().cast::<f32>(), k),
-            std::slice::from_raw_parts(cand.slot.as_ptr().cast::<u32>(), k),
-        )
-    };
-    for i in 0..k {
-        dist2[i] = d2[i];
-        index[i] = grid.sorted_index[slot[i] as usize];
-    }
-    Some(k)
+    // SAFETY: the caller's contract.
+    unsafe { super::knn_block::knn_block(grid, q, k, &mut cand, index, dist2) }
 }
