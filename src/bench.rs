@@ -33,14 +33,7 @@ pub fn run(
         return Err("--particles: give at least one particle count".into());
     }
     for &n in particles {
-        if n < c.min_particles() || n > hdvpd_runtime::limits::MAX_PARTICLES {
-            return Err(format!(
-                "--particles {n}: need {}..={} particles",
-                c.min_particles(),
-                hdvpd_runtime::limits::MAX_PARTICLES
-            )
-            .into());
-        }
+        crate::state::check_particles(n, c.min_particles())?;
     }
     if steps == 0 {
         return Err("--steps 0: need at least one timed step".into());

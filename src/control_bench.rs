@@ -17,7 +17,7 @@ use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
 
 use crate::alloc_counter::allocations;
-use crate::state::{CliResult, State};
+use crate::state::{check_particles, CliResult, State};
 
 const HEIGHT: usize = 240;
 const WIDTH: usize = 320;
@@ -33,14 +33,11 @@ pub fn run(
     precision: MatmulPrecision,
 ) -> CliResult {
     let w = Weights::load(weights)?;
+    if particles.is_empty() {
+        return Err("--particles: give at least one particle count".into());
+    }
     for &n in particles {
-        if n == 0 || n > hdvpd_runtime::limits::MAX_PARTICLES {
-            return Err(format!(
-                "--particles {n}: need 1 to {}",
-                hdvpd_runtime::limits::MAX_PARTICLES
-            )
-            .into());
-        }
+        check_particles(n, w.config().min_particles())?;
     }
     for &n in particles {
         run_one(&w, n, threads, iterations, json, precision)?;

@@ -38,18 +38,6 @@ pub const DEFAULT_OCCUPANCY: f32 = 8.0;
 /// Largest k a query supports.
 pub const MAX_K: usize = 64;
 
-/// The CPU has POPCNT (the AVX2 batched search counts lanes with it).
-fn popcnt_detected() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("popcnt")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
 /// Neighbours are ordered by (squared distance, index).
 #[inline]
 fn before(d2a: f32, ia: u32, d2b: f32, ib: u32) -> bool {
@@ -101,7 +89,7 @@ impl KnnGrid {
     /// (≈ k/2 for k-NN queries; ~2 for nearest-point queries).
     pub fn with_occupancy(max_points: usize, occupancy: f32) -> Self {
         let max_cells = (8 * max_points).max(8);
-        KnnGrid {
+        let mut grid = KnnGrid {
             max_points,
             occupancy: occupancy.max(1.0),
             max_cells,
@@ -119,12 +107,13 @@ impl KnnGrid {
             sorted_tie: vec![0; max_points],
             point_cell: vec![0; max_points],
             occupied_bits: vec![0; max_cells.div_ceil(64)],
-            avx512: crate::kernels::avx512_available(),
-            avx2: !crate::kernels::avx512_available()
-                && crate::kernels::avx2_fma_available()
-                && popcnt_detected(),
+            avx512: false,
+            avx2: false,
             build_count: 0,
-        }
+        };
+        // The fastest set the CPU has (and the process-wide cap allows).
+        grid.set_kernel_set(KernelSet::Avx512);
+        grid
     }
 
     pub fn capacity(&self) -> usize {
@@ -375,10 +364,7 @@ impl KnnGrid {
     pub fn set_kernel_set(&mut self, set: KernelSet) {
         let on = |s: KernelSet| set as usize <= s as usize;
         self.avx512 = on(KernelSet::Avx512) && crate::kernels::avx512_available();
-        self.avx2 = on(KernelSet::Avx2Fma)
-            && !self.avx512
-            && crate::kernels::avx2_fma_available()
-            && popcnt_detected();
+        self.avx2 = on(KernelSet::Avx2Fma) && !self.avx512 && crate::kernels::avx2_fma_available();
     }
 
     #[inline(always)]

@@ -268,7 +268,7 @@ impl KernelSet {
     pub fn requirement(self) -> &'static str {
         match self {
             KernelSet::Avx512 => "AVX-512 F/BW/VL/DQ",
-            KernelSet::Avx2Fma => "AVX2 + FMA",
+            KernelSet::Avx2Fma => "AVX2 + FMA + POPCNT",
             KernelSet::Portable => "nothing",
         }
     }
@@ -289,7 +289,8 @@ pub fn limit_kernel_set(fastest: KernelSet) {
     KERNEL_SET_LIMIT.store(i as u8, std::sync::atomic::Ordering::Relaxed);
 }
 
-/// The CPU has AVX2 and FMA (checked once).
+/// The CPU has AVX2, FMA and POPCNT (checked once; every AVX2 CPU has POPCNT, which
+/// the AVX2 kNN counts lanes with).
 pub(crate) fn avx2_fma_detected() -> bool {
     static DETECTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *DETECTED.get_or_init(|| {
@@ -297,6 +298,7 @@ pub(crate) fn avx2_fma_detected() -> bool {
         {
             std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("fma")
+                && std::arch::is_x86_feature_detected!("popcnt")
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
