@@ -34,22 +34,90 @@ pub fn sample_rays(
     let mut rays = Vec::with_capacity(count);
     let mut target = Vec::with_capacity(3 * count);
     for _ in 0..count {
-        let mut i = rng.below(total);
-        let fr = frames
-            .iter()
-            .find(|f| {
-                let n = f.width * f.height;
-                if i < n {
-                    true
-                } else {
-                    i -= n;
-                    false
+        let (ray, t) = pixel_ray(frames, rng.below(total), max_depth);
+        rays.push(ray);
+        target.extend(t);
+    }
+    (rays, target)
+}
+
+/// The ray and target colour of pixel `i`, counted over all cameras in order.
+fn pixel_ray(frames: &[CameraFrame], mut i: usize, max_depth: f32) -> (Ray, [f32; 3]) {
+    let fr = frames
+        .iter()
+        .find(|f| {
+            let n = f.width * f.height;
+            if i < n {
+                true
+            } else {
+                i -= n;
+                false
+            }
+        })
+        .expect("pixel index within frames");
+    let (dir, origin) = fr.ray(i % fr.width, i / fr.width);
+    (Ray { origin, dir }, fr.target(i, max_depth))
+}
+
+/// Colour change (max over the channels, targets in [0,1]) above which a pixel of a
+/// static camera counts as moving for [`moving_pixels`]: 0.1 ≈ 26/255, well above
+/// the renderer-free noise of simulated or compressed images, below any object edge.
+pub const MOTION_COLOR_THRESHOLD: f32 = 0.1;
+
+/// Largest difference of a `cam_to_world` entry (metres / rotation entries) at which a
+/// camera counts as not having moved between two timesteps.
+pub const STATIC_CAMERA_TOLERANCE: f32 = 1e-4;
+
+/// The pixels (indices over all cameras, as [`sample_rays`] counts them) of the cameras
+/// that did not move between `reference` and `frames` whose target colour changed by
+/// more than [`MOTION_COLOR_THRESHOLD`]. Uses only the images and poses a robot logs.
+pub fn moving_pixels(
+    frames: &[CameraFrame],
+    reference: &[CameraFrame],
+    max_depth: f32,
+) -> Vec<usize> {
+    let mut moving = Vec::new();
+    let mut base = 0;
+    for (f, r) in frames.iter().zip(reference) {
+        let n = f.width * f.height;
+        let same_pose = f.width == r.width
+            && f.height == r.height
+            && f.cam_to_world
+                .iter()
+                .flatten()
+                .zip(r.cam_to_world.iter().flatten())
+                .all(|(a, b)| (a - b).abs() <= STATIC_CAMERA_TOLERANCE);
+        if same_pose {
+            for i in 0..n {
+                let (a, b) = (f.target(i, max_depth), r.target(i, max_depth));
+                let d = (0..3).map(|c| (a[c] - b[c]).abs()).fold(0.0f32, f32::max);
+                if d > MOTION_COLOR_THRESHOLD {
+                    moving.push(base + i);
                 }
-            })
-            .expect("pixel index within frames");
-        let (dir, origin) = fr.ray(i % fr.width, i / fr.width);
-        rays.push(Ray { origin, dir });
-        target.extend(fr.target(i, max_depth));
+            }
+        }
+        base += n;
+    }
+    moving
+}
+
+/// `count` rays drawn uniformly (with replacement) from `pixels` (indices over all
+/// cameras of `frames`), with their targets; none if `pixels` is empty.
+pub fn sample_rays_from(
+    frames: &[CameraFrame],
+    pixels: &[usize],
+    count: usize,
+    max_depth: f32,
+    seed: u64,
+) -> (Vec<Ray>, Vec<f32>) {
+    let mut rng = SplitMix64::new(seed);
+    let count = if pixels.is_empty() { 0 } else { count };
+    let mut rays = Vec::with_capacity(count);
+    let mut target = Vec::with_capacity(3 * count);
+    for _ in 0..count {
+        let (ray, t) = pixel_ray(frames, pixels[rng.below(pixels.len())], max_depth);
+        rays.push(ray);
+        target.extend(t);
     }
     (rays, target)
 }
@@ -77,6 +145,10 @@ pub struct Plans {
     pub native_na: bool,
     /// With `native`: the Performer blocks (`native::performer`; off only for A/B runs).
     pub native_blocks: bool,
+    /// Of the rays of every predicted timestep, this many are drawn from its moving
+    /// pixels ([`moving_pixels`] against the last input) instead of all pixels
+    /// (docs/model.md §7, "motion rays"; 0 = all uniform, the paper's rule).
+    pub motion_rays: usize,
 }
 
 /// Rolls the dynamics from two states over the kinematic points of each predicted
@@ -161,13 +233,35 @@ pub fn render_loss_planned(
     }
     let mut losses = Vec::new();
     let mut per_step = Vec::new();
+    let max_depth = c.encoder.max_depth;
     for (t, (s, fr)) in states.iter().zip(frames).enumerate() {
-        let (ray, target) = sample_rays(
+        let motion = if t >= 2 {
+            plans.motion_rays.min(rays)
+        } else {
+            0
+        };
+        let moving = if motion > 0 {
+            moving_pixels(fr, &frames[1], max_depth)
+        } else {
+            Vec::new()
+        };
+        // Without moving pixels the step's rays are all uniform (same count).
+        let motion = if moving.is_empty() { 0 } else { motion };
+        let (mut ray, mut target) = sample_rays(
             fr,
-            rays,
-            c.encoder.max_depth,
+            rays - motion,
+            max_depth,
             sub_seed(seed, &format!("rays{t}")),
         );
+        let (mray, mtarget) = sample_rays_from(
+            fr,
+            &moving,
+            motion,
+            max_depth,
+            sub_seed(seed, &format!("motion_rays{t}")),
+        );
+        ray.extend(mray);
+        target.extend(mtarget);
         if !plans.frozen {
             let mut rng = SplitMix64::new(sub_seed(seed, &format!("jitter{t}")));
             let plan = RenderPlan::build(

@@ -16,7 +16,7 @@ use crate::checkpoint::{self, Checkpoint};
 use crate::data::{synthetic_snippet, Snippet, SnippetSource};
 use crate::episodes::EpisodeSource;
 use crate::error::{Result, TrainError};
-use crate::model::{encode_plan, snippet_loss, snippet_loss_from_states, Plans};
+use crate::model::{encode_plan, snippet_loss_from_states, snippet_loss_planned, Plans};
 use crate::native::NativeEncoder;
 use crate::optim::{clip_global_norm, AdamW, Schedule};
 use crate::params::Params;
@@ -154,6 +154,12 @@ pub struct RunConfig {
     /// Rays per timestep (paper 128).
     #[serde(default = "default_rays")]
     pub rays: usize,
+    /// Fraction of every predicted timestep's rays drawn from its moving pixels (static
+    /// cameras' pixels whose colour changed since the last input) instead of from all
+    /// pixels: weights the loss towards what moves (docs/model.md §7, "motion rays").
+    /// 0 (the default) = all uniform, the paper's rule.
+    #[serde(default)]
+    pub motion_rays: f64,
     #[serde(default)]
     pub schedule: Schedule,
     #[serde(default = "default_wd")]
@@ -201,6 +207,11 @@ pub enum Engine {
 }
 
 impl RunConfig {
+    /// Rays of each predicted timestep drawn from its moving pixels.
+    pub fn motion_ray_count(&self) -> usize {
+        (self.motion_rays * self.rays as f64).round() as usize
+    }
+
     /// Snippets computed at once: `threads` (0 = one per core), at most the batch.
     pub fn concurrent_snippets(&self) -> usize {
         let threads = match self.threads {
@@ -280,6 +291,7 @@ impl RunConfig {
         int("checkpoint_every", self.checkpoint_every, 1, u64::MAX)?;
         int("threads", self.threads as u64, 0, MAX_THREADS as u64)?;
         float("weight_decay", self.weight_decay, 0.0, 1.0)?;
+        float("motion_rays", self.motion_rays, 0.0, 1.0)?;
         if !(self.grad_clip.is_finite() && self.grad_clip > 0.0) {
             return bad(format!(
                 "grad_clip = {} must be finite and > 0",
@@ -498,6 +510,7 @@ fn snippet_grads(
                 native: true,
                 native_na: !off.contains("na"),
                 native_blocks: !off.contains("attn"),
+                motion_rays: r.motion_ray_count(),
                 ..Plans::default()
             };
             snippet_loss_from_states(
@@ -512,7 +525,13 @@ fn snippet_grads(
                 s1,
             )?
         }
-        None => snippet_loss(params, sn, r.predicted, r.rays, seed, true)?,
+        None => {
+            let mut plans = Plans {
+                motion_rays: r.motion_ray_count(),
+                ..Plans::default()
+            };
+            snippet_loss_planned(params, sn, r.predicted, r.rays, seed, true, &mut plans)?
+        }
     };
     let scaled = (out.loss / r.batch as f64)?;
     let loss = scaled.to_scalar::<f32>()? as f64;

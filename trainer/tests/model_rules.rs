@@ -176,3 +176,78 @@ fn episodes_of_the_shipped_sample_train() {
     assert!(EpisodeSource::open(&dir, "no-such-split", 3, 1).is_err());
     assert!(src.get(10_000).is_err());
 }
+
+#[test]
+fn motion_rays_come_from_the_moving_pixels_of_static_cameras() {
+    use hdvpd_trainer::model::{moving_pixels, sample_rays_from, MOTION_COLOR_THRESHOLD};
+    let max_depth = 3.0;
+    let moved = synthetic_snippet(3, 32, 24, 0.05, 3);
+    let still = synthetic_snippet(3, 32, 24, 0.0, 3);
+    assert!(moving_pixels(&still.frames[2], &still.frames[1], max_depth).is_empty());
+    let moving = moving_pixels(&moved.frames[2], &moved.frames[1], max_depth);
+    assert!(!moving.is_empty(), "a pushed box changes pixels");
+    let n = 32 * 24;
+    // Brute force over both cameras: exactly the pixels whose target changed.
+    let mut expect = Vec::new();
+    for (c, (f, r)) in moved.frames[2].iter().zip(&moved.frames[1]).enumerate() {
+        for i in 0..n {
+            let (a, b) = (f.target(i, max_depth), r.target(i, max_depth));
+            if (0..3).any(|k| (a[k] - b[k]).abs() > MOTION_COLOR_THRESHOLD) {
+                expect.push(c * n + i);
+            }
+        }
+    }
+    assert_eq!(moving, expect);
+    // A camera that moved contributes none: its pixels changed because it moved.
+    let mut shifted = moved.frames[2].clone();
+    shifted[0].cam_to_world[0][3] += 0.01;
+    let only_second = moving_pixels(&shifted, &moved.frames[1], max_depth);
+    assert!(only_second.iter().all(|&i| i >= n));
+    assert_eq!(
+        only_second,
+        expect
+            .iter()
+            .copied()
+            .filter(|&i| i >= n)
+            .collect::<Vec<_>>()
+    );
+
+    // Drawn rays are those pixels' rays with their targets; none from an empty set.
+    let (rays, target) = sample_rays_from(&moved.frames[2], &moving, 50, max_depth, 9);
+    assert_eq!((rays.len(), target.len()), (50, 150));
+    for (ray, t) in rays.iter().zip(target.chunks(3)) {
+        let hit = moving.iter().any(|&i| {
+            let f = &moved.frames[2][i / n];
+            let p = i % n;
+            let (dir, origin) = f.ray(p % f.width, p / f.width);
+            dir == ray.dir && origin == ray.origin && f.target(p, max_depth)[..] == t[..]
+        });
+        assert!(hit, "ray not from a moving pixel");
+    }
+    assert!(sample_rays_from(&moved.frames[2], &[], 50, max_depth, 9)
+        .0
+        .is_empty());
+}
+
+#[test]
+fn motion_rays_change_only_the_predicted_steps_loss() {
+    use hdvpd_trainer::model::{snippet_loss_planned, Plans};
+    let p = params(&tiny(Variant::Interlacer), DType::F32);
+    let sn = synthetic_snippet(4, 16, 16, 0.05, 2);
+    let loss = |motion| {
+        let mut plans = Plans {
+            motion_rays: motion,
+            ..Plans::default()
+        };
+        snippet_loss_planned(&p, &sn, 2, 24, 7, false, &mut plans)
+            .unwrap()
+            .per_step
+    };
+    let (uniform, weighted) = (loss(0), loss(12));
+    assert_eq!(
+        uniform,
+        snippet_loss(&p, &sn, 2, 24, 7, false).unwrap().per_step
+    );
+    assert_eq!(uniform[..2], weighted[..2], "inputs keep uniform rays");
+    assert_ne!(uniform[2..], weighted[2..]);
+}

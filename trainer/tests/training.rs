@@ -31,6 +31,7 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
         batch: 1,
         predicted: 1,
         rays: 128,
+        motion_rays: 0.0,
         schedule: Schedule {
             rates: [rate; 3],
             breakpoints: [0, 0],
