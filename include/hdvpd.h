@@ -30,15 +30,12 @@
  *   plus those workers, and returns when all of its work is done. A handle may move
  *   between threads but serves one call at a time; distinct handles are independent.
  *   Nothing else is started, no signal handler installed.
- * - Process-wide state: no call of this header changes anything another handle
- *   computes. The runtime crate's process-wide switches (kernels::
- *   set_portable_kernels, set_streaming_stores, half::set_enabled and
- *   set_trunk_stage1_ahead, for tests and measurement from Rust) are not exposed
- *   here; every handle runs with their defaults (fastest kernels the CPU has,
- *   streaming stores on, fp16 elementwise beside bf16 matmuls, stage 1 ahead).
- *   The first three are read inside kernels shared by all instances and stay
- *   process-wide; stage 1 ahead is also a per-runtime option in Rust
- *   (Runtime::set_trunk_stage1_ahead).
+ * - Process-wide state: none; no call of this header changes anything another handle
+ *   computes. Each handle runs the default kernel choice of the Rust crate (the fastest
+ *   kernels the CPU has, streaming stores on, fp16 elementwise beside bf16 matmuls,
+ *   trunk stage 1 ahead); in Rust that choice is per instance (kernels::KernelChoice,
+ *   kept from the thread that creates the instance and handed to its pool's workers for
+ *   each call), and this header does not expose it.
  * - State left on the calling thread: none. With HDVPD_PRECISION_BF16 a call loads
  *   an AMX tile configuration on it and releases it before returning (see there).
  */

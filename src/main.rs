@@ -16,7 +16,7 @@ mod state;
 use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
-use hdvpd_runtime::kernels::{KernelSet, MatmulPrecision};
+use hdvpd_runtime::kernels::{KernelChoice, KernelSet, MatmulPrecision};
 
 #[global_allocator]
 static ALLOCATOR: alloc_counter::CountingAllocator = alloc_counter::CountingAllocator;
@@ -314,9 +314,11 @@ fn main() {
             )
             .into()),
             limit => {
-                if let Some((_, Some(set))) = limit {
-                    hdvpd_runtime::kernels::limit_kernel_set(set);
-                }
+                // Every stage the bench builds on this thread keeps this choice.
+                let _kernels = match limit {
+                    Some((_, Some(set))) => Some(KernelChoice::DEFAULT.with_fastest(set).enter()),
+                    _ => None,
+                };
                 match stage.as_str() {
                     "dynamics" => bench::run(
                         &weights,

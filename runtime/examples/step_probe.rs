@@ -2,12 +2,14 @@
 //! step (`perf record`, `valgrind --tool=callgrind`): paper-preset Interlacer steps
 //! and nothing else (no matmul-peak measurement as in `hdvpd bench`).
 //! Args: `[N=16384] [threads=1] [steps=1] [f32|bf16] [ab:half|ab:portable|ab:stream|ab:ahead]`.
-//! With `ab:SWITCH` steps alternate between the switch off (A) and on (B) in one
-//! process, so a busy host's slow phases hit both arms alike; the summary gives each
-//! arm's median and the median of the paired differences B − A.
+//! With `ab:SWITCH` steps alternate between two runtimes in one process, A with the
+//! switch off and B with it on (half: fp16 kernels; portable: the portable kernels;
+//! stream: streaming stores *off*; ahead: trunk stage 1 ahead), so a busy host's slow
+//! phases hit both arms alike; the summary gives each arm's median and the median of
+//! the paired differences B − A.
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics};
-use hdvpd_runtime::kernels::MatmulPrecision;
+use hdvpd_runtime::kernels::{KernelChoice, MatmulPrecision};
 use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
 
@@ -19,26 +21,39 @@ fn main() {
     let c = ModelConfig::preset(Preset::Paper, Variant::Interlacer);
     let w = Weights::init(&c, 0, false);
     let s = table_scene(n, c.feature_dim, 1);
-    let mut rt = Dynamics::new(&w, n, threads).unwrap();
-    rt.set_matmul_precision(precision).unwrap();
     let input = s.step_input();
     let (mut x, mut f) = (vec![[0f32; 3]; n], vec![0f32; n * c.feature_dim]);
     let switch = args
         .get(4)
         .and_then(|s| s.strip_prefix("ab:"))
         .map(str::to_owned);
-    let set = |on: bool| match switch.as_deref() {
-        Some("half") => hdvpd_runtime::kernels::half::set_enabled(on),
-        Some("portable") => hdvpd_runtime::kernels::set_portable_kernels(on),
-        Some("stream") => hdvpd_runtime::kernels::set_streaming_stores(!on),
-        Some("ahead") => hdvpd_runtime::dynamics::step::set_trunk_stage1_ahead(on),
+    let d = KernelChoice::DEFAULT;
+    let (choice_a, choice_b) = match switch.as_deref() {
+        Some("half") => (KernelChoice { fp16: false, ..d }, d),
+        Some("portable") => (d, KernelChoice::PORTABLE),
+        Some("stream") => (
+            d,
+            KernelChoice {
+                streaming_stores: false,
+                ..d
+            },
+        ),
+        Some("ahead") | None => (d, d),
         Some(other) => panic!("unknown switch {other}"),
-        None => {}
     };
+    let build = |choice: KernelChoice, ahead: bool| {
+        let _choice = choice.enter();
+        let mut rt = Dynamics::new(&w, n, threads).unwrap();
+        rt.set_matmul_precision(precision).unwrap();
+        rt.set_trunk_stage1_ahead(ahead);
+        rt
+    };
+    let ahead_ab = switch.as_deref() == Some("ahead");
+    let mut arms = [build(choice_a, !ahead_ab), build(choice_b, true)];
     let mut times = [Vec::new(), Vec::new()];
     for i in 0..steps {
         let arm = i % 2;
-        set(switch.is_some() && arm == 1);
+        let rt = &mut arms[if switch.is_some() { arm } else { 0 }];
         let t = std::time::Instant::now();
         rt.step(&input, AnchorChoice::Seeded(1), &mut x, &mut f)
             .unwrap();

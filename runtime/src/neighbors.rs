@@ -111,7 +111,7 @@ impl KnnGrid {
             avx2: false,
             build_count: 0,
         };
-        // The fastest set the CPU has (and the process-wide cap allows).
+        // The fastest set the CPU has and the active `KernelChoice` allows.
         grid.set_kernel_set(KernelSet::Avx512);
         grid
     }

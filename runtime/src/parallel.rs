@@ -18,6 +18,10 @@
 //! checks out, and only then does `run` re-raise the first panic on the caller's thread.
 //! The pool stays usable afterwards. Catching costs nothing on the non-panicking path
 //! (no allocation: the payload box exists only once a panic has happened).
+//!
+//! Kernels: every job runs under the caller's active [`KernelChoice`] on every thread
+//! (each worker makes it active for the job), so a stage's choice reaches the kernels
+//! its tasks call whichever pool runs them.
 
 use std::any::Any;
 use std::cell::Cell;
@@ -27,6 +31,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 
+use crate::kernels::KernelChoice;
 use crate::scratch::PerThread;
 
 type Task<'a> = dyn Fn(usize, usize) + Sync + 'a;
@@ -75,6 +80,8 @@ struct State {
     active: usize,
     /// The first panic a worker caught in the current job.
     panic: Option<PanicPayload>,
+    /// The caller's kernel choice, active on every worker for the current job.
+    kernels: KernelChoice,
     shutdown: bool,
 }
 
@@ -135,6 +142,7 @@ impl ThreadPool {
                 tasks: 0,
                 active: 0,
                 panic: None,
+                kernels: KernelChoice::DEFAULT,
                 shutdown: false,
             }),
             wake: Condvar::new(),
@@ -304,6 +312,7 @@ impl ThreadPool {
             st.tasks = tasks;
             st.active = self.threads - 1;
             st.panic = None;
+            st.kernels = KernelChoice::active();
         }
         self.shared.wake.notify_all();
         let mine = {
@@ -388,7 +397,7 @@ fn worker(shared: &Shared, id: usize) {
     let mut seen = 0u64;
     let me = shared as *const Shared as usize;
     loop {
-        let (job, tasks) = {
+        let (job, tasks, kernels) = {
             let mut st = shared.state();
             while st.epoch == seen && !st.shutdown {
                 st = shared.wake.wait(st).unwrap_or_else(|e| e.into_inner());
@@ -398,7 +407,7 @@ fn worker(shared: &Shared, id: usize) {
             }
             seen = st.epoch;
             match st.job {
-                Some(job) => (job, st.tasks),
+                Some(job) => (job, st.tasks, st.kernels),
                 // Unreachable: `run` publishes the job with the epoch. Check out anyway.
                 None => {
                     st.active -= 1;
@@ -414,6 +423,7 @@ fn worker(shared: &Shared, id: usize) {
         let f: &Task<'_> = unsafe { &*job.0 };
         let outcome = {
             let _mark = TaskMark::enter(me);
+            let _kernels = kernels.enter();
             catch_unwind(AssertUnwindSafe(|| drain(&shared.next, tasks, f, id)))
         };
         if outcome.is_err() {
@@ -593,6 +603,32 @@ pub fn for_each_row_tile2<T: Send, U: Send>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every thread of a job runs under the caller's kernel choice, and a worker
+    /// returns to the default between jobs (a later caller's choice, not the last one).
+    #[test]
+    fn jobs_run_under_the_callers_kernel_choice() {
+        use crate::kernels::KernelSet;
+        let pool = ThreadPool::new(3);
+        let seen = || {
+            let out: Vec<Mutex<Option<KernelChoice>>> = (0..32).map(|_| Mutex::new(None)).collect();
+            pool.run(32, &|t, _| {
+                std::thread::sleep(std::time::Duration::from_micros(200));
+                *out[t].lock().unwrap() = Some(KernelChoice::active());
+            });
+            out.into_iter()
+                .map(|m| m.into_inner().unwrap().unwrap())
+                .collect::<Vec<_>>()
+        };
+        let portable = {
+            let _choice = KernelChoice::DEFAULT
+                .with_fastest(KernelSet::Portable)
+                .enter();
+            seen()
+        };
+        assert!(portable.iter().all(|c| c.fastest == KernelSet::Portable));
+        assert!(seen().iter().all(|&c| c == KernelChoice::DEFAULT));
+    }
 
     #[cfg(target_os = "linux")]
     #[test]

@@ -16,7 +16,7 @@ use crate::config::SKELETON_STEPS;
 use crate::dynamics::{AnchorChoice, Skeleton, StepInput};
 use crate::encode::{Camera, EncodeStats, Encoder, Observation};
 use crate::error::{Error, InputError};
-use crate::kernels::MatmulPrecision;
+use crate::kernels::{KernelChoice, MatmulPrecision};
 use crate::render::{RenderStats, Renderer, DEFAULT_GRID_CELLS};
 use crate::weights::Weights;
 use crate::Dynamics;
@@ -35,6 +35,9 @@ pub struct PipelineOptions {
     pub max_cameras: usize,
     /// Matmul arithmetic of the encoder and the dynamics (f32 by default; bf16 needs AMX).
     pub precision: MatmulPrecision,
+    /// The kernels of every stage (default: the fastest this CPU has). Per pipeline:
+    /// other instances in the process keep their own.
+    pub kernels: KernelChoice,
 }
 
 impl PipelineOptions {
@@ -48,6 +51,7 @@ impl PipelineOptions {
             max_width,
             max_cameras,
             precision: MatmulPrecision::F32,
+            kernels: KernelChoice::DEFAULT,
         }
     }
 }
@@ -89,7 +93,10 @@ impl Pipeline {
             max_width,
             max_cameras,
             precision,
+            kernels,
         } = *options;
+        // The stages keep the choice active at their construction.
+        let _kernels = kernels.enter();
         let mut dynamics = Dynamics::new(weights, n, threads)?;
         dynamics.set_matmul_precision(precision)?;
         let threads = dynamics.pool().threads();

@@ -1,12 +1,13 @@
 //! The fp16 (AVX512-FP16) elementwise kernels of the bf16 path: whole dynamics steps
 //! with them agree with the same bf16 steps in f32 elementwise math within the bound
-//! stated in docs/model.md, are deterministic, and switching them off gives the
-//! f32-elementwise bits back. Skipped (with a message) on CPUs without AMX-BF16 or
-//! AVX512-FP16. One test per process: the switch is process-wide.
+//! stated in docs/model.md, are deterministic, and a runtime built with them off
+//! ([`KernelChoice`] `fp16: false`) gives the f32-elementwise bits, whatever the
+//! other runtime in the process does. Skipped (with a message) on CPUs without
+//! AMX-BF16 or AVX512-FP16.
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics};
-use hdvpd_runtime::kernels::{half, MatmulPrecision};
+use hdvpd_runtime::kernels::{half, KernelChoice, MatmulPrecision};
 use hdvpd_runtime::synthetic::table_scene;
 use hdvpd_runtime::Weights;
 
@@ -47,11 +48,20 @@ fn fp16_elementwise_stays_within_bound_of_f32_elementwise() {
         let (n, f) = (3000, c.feature_dim);
         let s = table_scene(n, f, 4);
         let input = s.step_input();
-        let mut rt = Dynamics::new(&w, n, 2).unwrap();
-        rt.set_matmul_precision(MatmulPrecision::Bf16).unwrap();
-        let mut run = || {
+        let build = |choice: KernelChoice| {
+            let _choice = choice.enter();
+            let mut rt = Dynamics::new(&w, n, 2).unwrap();
+            rt.set_matmul_precision(MatmulPrecision::Bf16).unwrap();
+            rt
+        };
+        let mut with_fp16 = build(KernelChoice::DEFAULT);
+        let mut without = build(KernelChoice {
+            fp16: false,
+            ..KernelChoice::DEFAULT
+        });
+        let run = |rt: &mut Dynamics| {
             let (mut x, mut fe) = (vec![[0f32; 3]; n], vec![0f32; n * f]);
-            rt.step(&input, AnchorChoice::Seeded(2), &mut x, &mut fe)
+            rt.step(&input, AnchorChoice::Seeded(4), &mut x, &mut fe)
                 .unwrap();
             let mut delta: Vec<f32> = x
                 .iter()
@@ -61,11 +71,13 @@ fn fp16_elementwise_stays_within_bound_of_f32_elementwise() {
             delta.extend(fe.iter().zip(&s.f_last).map(|(a, b)| a - b));
             delta
         };
-        half::set_enabled(false);
-        let elementwise_f32 = run();
-        half::set_enabled(true);
-        let fp16 = run();
-        assert_eq!(fp16, run(), "{variant:?}: fp16 path not deterministic");
+        let elementwise_f32 = run(&mut without);
+        let fp16 = run(&mut with_fp16);
+        assert_eq!(
+            fp16,
+            run(&mut with_fp16),
+            "{variant:?}: fp16 path not deterministic"
+        );
         let err = normalized_error(&fp16, &elementwise_f32);
         eprintln!(
             "{preset:?} {variant:?}: fp16 vs f32 elementwise (both bf16 matmuls): Δ {err:.2e}"
@@ -73,12 +85,10 @@ fn fp16_elementwise_stays_within_bound_of_f32_elementwise() {
         // Measured 2.4e-3 … 3.2e-3 (paper preset, random weights; the bf16 matmuls
         // vs f32 are 4e-3 … 4.6e-3 with or without fp16); bound ≈ 3×.
         assert!(err < 1e-2, "{variant:?}: {err}");
-        half::set_enabled(false);
         assert_eq!(
-            run(),
+            run(&mut without),
             elementwise_f32,
-            "{variant:?}: switch off must restore the bits"
+            "{variant:?}: the fp16 runtime changed the other's bits"
         );
-        half::set_enabled(true);
     }
 }

@@ -1,32 +1,26 @@
-//! One harness over the kernel sets: for each set the CPU has (capped with
-//! `limit_kernel_set`, so an AVX-512 machine runs the AVX2 and portable sets too), the
+//! One harness over the kernel sets: for each set the CPU has (capped with a
+//! [`KernelChoice`], so an AVX-512 machine runs the AVX2 and portable sets too), the
 //! element-wise GELU against the f64 reference, the kNN against brute force, and the
 //! three variants' dynamics step against the naive f64 reference, each with its stated
 //! bound (docs/model.md): GELU 5e-7 (relative to 1 + |y|), kNN exact, the step's
 //! normalized error 1e-5. A set the CPU lacks is reported *ignored* by name (the
-//! `hdvpd_host_*` cfgs of build.rs). The cap is process-wide, so the tests of this
-//! binary take turns (a lock) and restore it.
+//! `hdvpd_host_*` cfgs of build.rs). The cap is per thread (and per instance built
+//! under it), so the tests of this binary run side by side.
 
 mod common;
-
-use std::sync::Mutex;
 
 use common::check_against_reference;
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::kernels::activation::{bias_activation, Activation};
-use hdvpd_runtime::kernels::{limit_kernel_set, KernelSet};
+use hdvpd_runtime::kernels::{KernelChoice, KernelSet};
 use hdvpd_runtime::neighbors::{brute_force_knn, KnnGrid};
 use hdvpd_runtime::rng::SplitMix64;
 
-static TURN: Mutex<()> = Mutex::new(());
-
 fn with_set(set: KernelSet, body: impl FnOnce()) {
-    let _turn = TURN.lock().unwrap_or_else(|e| e.into_inner());
     assert!(set.supported(), "the CPU lacks {}", set.requirement());
-    limit_kernel_set(set);
+    let _choice = KernelChoice::DEFAULT.with_fastest(set).enter();
     assert_eq!(KernelSet::best(), set, "the cap did not take");
     body();
-    limit_kernel_set(KernelSet::Avx512);
 }
 
 fn gelu_within_bound() {
@@ -107,4 +101,52 @@ fn avx2_set_matches_the_references() {
 #[test]
 fn portable_set_matches_the_references() {
     with_set(KernelSet::Portable, all_ops);
+}
+
+/// Two runtimes in one process, one on the portable kernels and one on the fastest
+/// set, stepping side by side on two threads: each gives the bits it gives alone.
+/// (A process-wide switch could not do this; the choice is per instance.)
+#[test]
+fn runtimes_with_different_kernel_sets_do_not_change_each_other() {
+    use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics};
+    use hdvpd_runtime::synthetic::table_scene;
+    use hdvpd_runtime::Weights;
+    let c = ModelConfig::preset(Preset::Small, Variant::Interlacer);
+    let w = Weights::init(&c, 3, false);
+    let (n, f) = (1500, c.feature_dim);
+    let s = table_scene(n, f, 6);
+    let build = |choice: KernelChoice| {
+        let _choice = choice.enter();
+        Dynamics::new(&w, n, 2).unwrap()
+    };
+    let mut fast = build(KernelChoice::DEFAULT);
+    let mut portable = build(KernelChoice::PORTABLE);
+    assert_eq!(portable.kernel_choice(), KernelChoice::PORTABLE);
+    let step = |rt: &mut Dynamics| {
+        let (mut x, mut fe) = (vec![[0f32; 3]; n], vec![0f32; n * f]);
+        rt.step(&s.step_input(), AnchorChoice::Seeded(1), &mut x, &mut fe)
+            .unwrap();
+        (x, fe)
+    };
+    let (alone_fast, alone_portable) = (step(&mut fast), step(&mut portable));
+    if KernelSet::best() != KernelSet::Portable {
+        // Different arithmetic (FMA, GELU approximations): the test can tell them apart.
+        assert_ne!(alone_fast, alone_portable);
+    }
+    std::thread::scope(|scope| {
+        let a = scope.spawn(|| (0..4).map(|_| step(&mut fast)).collect::<Vec<_>>());
+        let b = scope.spawn(|| (0..4).map(|_| step(&mut portable)).collect::<Vec<_>>());
+        for r in a.join().unwrap() {
+            assert!(
+                r == alone_fast,
+                "the fast runtime changed beside the portable one"
+            );
+        }
+        for r in b.join().unwrap() {
+            assert!(
+                r == alone_portable,
+                "the portable runtime changed beside the fast one"
+            );
+        }
+    });
 }

@@ -1,11 +1,10 @@
 //! The trunk NA's stage 1 and spatial index done ahead by the step encoders' last
 //! passes (bf16 matmuls with fp16 gather rows) give the bits of the trunk doing
 //! them itself — with a particle count whose tiles straddle the two states and the
-//! kinematic rows. The test that flips the process-wide switch is the only one that
-//! reads it; the other sets each runtime's own choice.
+//! kinematic rows. The choice is per runtime: two runtimes in one process keep their
+//! own.
 
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
-use hdvpd_runtime::dynamics::step::set_trunk_stage1_ahead;
 use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics};
 use hdvpd_runtime::kernels::{half, MatmulPrecision};
 use hdvpd_runtime::synthetic::table_scene;
@@ -31,7 +30,7 @@ fn stage1_ahead_gives_the_same_bits() {
         let mut rt = Dynamics::new(&w, n + 300, 2).unwrap();
         rt.set_matmul_precision(MatmulPrecision::Bf16).unwrap();
         let mut run = |ahead: bool| {
-            set_trunk_stage1_ahead(ahead);
+            rt.set_trunk_stage1_ahead(ahead);
             let (mut x, mut fe) = (vec![[0f32; 3]; n], vec![0f32; n * f]);
             rt.step(&input, AnchorChoice::Seeded(4), &mut x, &mut fe)
                 .unwrap();
@@ -48,14 +47,12 @@ fn stage1_ahead_gives_the_same_bits() {
             "{preset:?}: switching back changed the step"
         );
     }
-    set_trunk_stage1_ahead(true);
 }
 
-/// The per-runtime choice overrides the process-wide switch (which the test above
-/// flips; this one never reads it): two runtimes in one process keep their own
-/// setting, and both give the same bits (where the path exists: AMX + AVX512-FP16).
+/// Two runtimes in one process keep their own setting (on by default), and both give
+/// the same bits (where the path exists: AMX + AVX512-FP16).
 #[test]
-fn per_runtime_choice_overrides_the_switch() {
+fn each_runtime_keeps_its_own_choice() {
     let c = ModelConfig::preset(Preset::Small, Variant::Interlacer);
     let w = Weights::init(&c, 5, false);
     let n = 1000;
@@ -63,8 +60,9 @@ fn per_runtime_choice_overrides_the_switch() {
     let input = s.step_input();
     let mut own = Dynamics::new(&w, n, 2).unwrap();
     let mut ahead = Dynamics::new(&w, n, 2).unwrap();
-    own.set_trunk_stage1_ahead(Some(false));
-    ahead.set_trunk_stage1_ahead(Some(true));
+    assert!(own.trunk_stage1_ahead(), "on by default");
+    own.set_trunk_stage1_ahead(false);
+    ahead.set_trunk_stage1_ahead(true);
     assert!(!own.trunk_stage1_ahead() && ahead.trunk_stage1_ahead());
     if !cfg!(all(hdvpd_host_amx_bf16, hdvpd_host_avx512fp16)) {
         eprintln!("bits not compared: this CPU lacks AMX-BF16 or AVX512-FP16");

@@ -6,7 +6,7 @@ use crate::config::{ModelConfig, Variant, KINEMATIC_INPUT, KINEMATIC_PARTICLES, 
 use crate::error::{Error, InputError};
 use crate::kernels::activation::fast_tanh;
 use crate::kernels::linear::too_wide;
-use crate::kernels::{copy_row, Activation, MatmulPrecision, TILE};
+use crate::kernels::{copy_row, Activation, KernelChoice, MatmulPrecision, TILE};
 use crate::limits::{check_features, check_max, check_memory, check_positions, MAX_PARTICLES};
 use crate::neighbors::KnnGrid;
 use crate::parallel::{SharedMut, ThreadPool};
@@ -104,23 +104,10 @@ pub struct Dynamics {
     /// Seconds spent per stage in the last step (see [`STAGES`]).
     stage_seconds: [f64; 7],
     precision: MatmulPrecision,
-    /// This instance's trunk stage-1-ahead choice; None follows the process-wide
-    /// [`set_trunk_stage1_ahead`].
-    stage1_ahead: Option<bool>,
-}
-
-static TRUNK_STAGE1_AHEAD: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
-
-/// Process-wide: let the step encoders' last passes do the trunk NA's stage 1 and
-/// build its index (default), or leave both to the trunk NA; the results are the
-/// same bits either way. For tests and measurement. A runtime whose own choice is
-/// set ([`Dynamics::set_trunk_stage1_ahead`]) ignores this switch.
-pub fn set_trunk_stage1_ahead(on: bool) {
-    TRUNK_STAGE1_AHEAD.store(on, std::sync::atomic::Ordering::Relaxed);
-}
-
-fn trunk_stage1_ahead() -> bool {
-    TRUNK_STAGE1_AHEAD.load(std::sync::atomic::Ordering::Relaxed)
+    /// This instance's trunk stage-1-ahead choice.
+    stage1_ahead: bool,
+    /// The kernels this instance runs (active on its creator's thread at `new`).
+    kernels: KernelChoice,
 }
 
 /// Number of anchors of a set of `p` points.
@@ -131,7 +118,10 @@ pub fn anchor_count(p: usize, divisor: usize) -> usize {
 impl Dynamics {
     /// Packs the weights and allocates every buffer for up to `capacity` particles
     /// per state, with a pool of `threads` threads (the caller's thread included).
+    /// The instance runs the kernels of the [`KernelChoice`] active on the calling
+    /// thread (the default: the fastest this CPU has) for its whole life.
     pub fn new(weights: &Weights, capacity: usize, threads: usize) -> Result<Self, Error> {
+        let kernels = KernelChoice::active();
         let config = weights.config().clone();
         config.validate()?;
         check_max("runtime capacity (particles)", capacity, MAX_PARTICLES)?;
@@ -212,7 +202,8 @@ impl Dynamics {
             ],
             stage_seconds: [0.0; 7],
             precision: MatmulPrecision::F32,
-            stage1_ahead: None,
+            stage1_ahead: true,
+            kernels,
             config,
         })
     }
@@ -243,17 +234,21 @@ impl Dynamics {
         self.precision
     }
 
-    /// This instance's choice of the trunk NA's stage 1 done ahead (see the
-    /// process-wide [`set_trunk_stage1_ahead`], which `None`, the default, follows):
-    /// the same bits either way, read at every step, so that one runtime can be
-    /// measured both ways while another in the process keeps its own setting.
-    pub fn set_trunk_stage1_ahead(&mut self, on: Option<bool>) {
+    /// Whether the step encoders' last passes do the trunk NA's stage 1 and build its
+    /// index (on by default), or leave both to the trunk NA: the same bits either
+    /// way, read at every step (for tests and measurement).
+    pub fn set_trunk_stage1_ahead(&mut self, on: bool) {
         self.stage1_ahead = on;
     }
 
     /// Whether the next step does the trunk's stage 1 ahead where it can.
     pub fn trunk_stage1_ahead(&self) -> bool {
-        self.stage1_ahead.unwrap_or_else(trunk_stage1_ahead)
+        self.stage1_ahead
+    }
+
+    /// The kernels this instance runs.
+    pub fn kernel_choice(&self) -> KernelChoice {
+        self.kernels
     }
 
     /// The runtime's thread pool (e.g. to pin its workers, [`ThreadPool::pin_workers`]).
@@ -296,6 +291,7 @@ impl Dynamics {
         x_next: &mut [[f32; 3]],
         f_next: &mut [f32],
     ) -> Result<(), Error> {
+        let _kernels = self.kernels.enter();
         let start = std::time::Instant::now();
         self.stage_seconds = [0.0; 7];
         let n = self.validate(input)?;
@@ -323,6 +319,7 @@ impl Dynamics {
         x_out: &mut [[f32; 3]],
         f_out: &mut [f32],
     ) -> Result<(), Error> {
+        let _kernels = self.kernels.enter();
         let n = x_last.len();
         let f = self.config.feature_dim;
         let horizon = skeletons.len().saturating_sub(2);
@@ -560,7 +557,7 @@ impl Dynamics {
         // cache (the trunk's own stage 1 read the 67 MB of tokens cold, at the read
         // bandwidth), and its spatial index as a side task of state 1's last pass
         // (it overlapped that stage 1 before).
-        let stage1_ahead = self.stage1_ahead.unwrap_or_else(trunk_stage1_ahead);
+        let stage1_ahead = self.stage1_ahead;
         let trunk_ahead = net.trunk_na.as_ref().filter(|na| {
             na.rows_ahead()
                 && stage1_ahead

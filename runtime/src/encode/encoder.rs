@@ -13,7 +13,7 @@ use super::observation::{depth_is_valid, Depth, Observation};
 use super::unet::UNet;
 use crate::error::{Error, InputError};
 use crate::kernels::linear::too_wide;
-use crate::kernels::MatmulPrecision;
+use crate::kernels::{KernelChoice, MatmulPrecision};
 use crate::parallel::{for_each_chunk, ThreadPool};
 use crate::rng::{sample_without_replacement, SplitMix64};
 use crate::weights::Weights;
@@ -89,6 +89,8 @@ pub struct Encoder {
     count: usize,
     scratch: Vec<u32>,
     chosen: Vec<u32>,
+    /// The kernels this encoder runs (active on its creator's thread at construction).
+    kernel_choice: KernelChoice,
 }
 
 impl Encoder {
@@ -114,7 +116,8 @@ impl Encoder {
     /// `max_particles` particles per call and pools of up to `threads` threads.
     /// Every size is checked against `crate::limits` (image sides and pixels,
     /// cameras, particles, threads) and the buffers' estimated size against the
-    /// memory limit before anything is allocated.
+    /// memory limit before anything is allocated. The encoder runs the kernels of the
+    /// [`KernelChoice`] active on the calling thread for its whole life.
     pub fn try_new(
         weights: &Weights,
         max_h: usize,
@@ -178,11 +181,17 @@ impl Encoder {
             count: 0,
             scratch: vec![0; pixels],
             chosen: vec![0; max_particles],
+            kernel_choice: KernelChoice::active(),
         }
     }
 
     pub fn feature_dim(&self) -> usize {
         self.unet.feature_dim()
+    }
+
+    /// The kernels this encoder runs.
+    pub fn kernel_choice(&self) -> KernelChoice {
+        self.kernel_choice
     }
 
     /// Arithmetic of the U-Net's Winograd GEMMs (the bulk of its FLOPs; the RGB
@@ -207,6 +216,7 @@ impl Encoder {
         positions: &mut [[f32; 3]],
         features: &mut [f32],
     ) -> Result<EncodeStats, InputError> {
+        let _kernels = self.kernel_choice.enter();
         let n = positions.len();
         let f = self.feature_dim();
         if pool.threads() > self.unet.max_threads() {

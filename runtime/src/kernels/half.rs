@@ -11,21 +11,10 @@
 //! coefficients) and `vscalefph`, 1/(1+e) by `vrcpph`.
 
 /// Whether the fp16 kernels run: the CPU has AVX512-FP16 (with the AVX-512 subsets
-/// of [`super::avx512_available`]), the portable switch is off and
-/// [`set_enabled`] has not turned them off.
+/// of [`super::avx512_available`]) and the active [`super::KernelChoice`] allows
+/// AVX-512 and has `fp16` on.
 pub fn available() -> bool {
-    ENABLED.load(std::sync::atomic::Ordering::Relaxed) && super::avx512_available() && detected()
-}
-
-static ENABLED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
-
-/// Process-wide: let the bf16 path use the fp16 kernels (default) or keep its
-/// elementwise math in f32 (for comparisons and tests); read at every call. It
-/// stays process-wide for the reason given at [`super::set_portable_kernels`]
-/// (read inside shared kernels with no instance at hand); it only matters beside
-/// bf16 matmuls on AVX512-FP16 CPUs, and the C ABI does not expose it.
-pub fn set_enabled(on: bool) {
-    ENABLED.store(on, std::sync::atomic::Ordering::Relaxed);
+    super::KernelChoice::active().fp16 && super::avx512_available() && detected()
 }
 
 fn detected() -> bool {

@@ -7,12 +7,14 @@
 
 pub mod activation;
 pub mod amx;
+mod choice;
 pub mod half;
 pub mod linear;
 pub mod norm;
 pub mod peak;
 
 pub use activation::{fast_exp, gelu, Activation};
+pub use choice::{KernelChoice, KernelScope};
 pub use linear::{Linear, MatmulPrecision};
 pub use norm::{layer_norm_rows, LayerNorm};
 
@@ -24,8 +26,8 @@ pub const TILE: usize = 256;
 /// `copy_from_slice` nor an element loop will do: LLVM turns both into a `memcpy`
 /// call per row (seen in profiles: 2 % of the step for 16-value rows), so the copy
 /// is written as masked AVX-512 moves, or as volatile element stores (which the
-/// compiler may not merge into a call) without AVX-512 or with the portable kernels
-/// selected (`set_portable_kernels`).
+/// compiler may not merge into a call) without AVX-512 or where the active
+/// [`KernelChoice`] excludes it.
 #[inline(always)]
 pub fn copy_row(dst: &mut [f32], src: &[f32]) {
     let n = dst.len().min(src.len());
@@ -57,22 +59,10 @@ unsafe fn copy_row_avx512(dst: &mut [f32], src: &[f32]) {
     }
 }
 
-static STREAMING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
-
-/// Turns non-temporal stores of write-once rows ([`stream_row`], the NA's fp16 edge
-/// terms) off or back on (on by default); the results are the same bits either way.
-/// For measurement on a given machine: with a large shared L3 a normal store may
-/// leave rows there for the next pass to find. Process-wide (read inside the shared
-/// row kernels, like [`set_portable_kernels`]); since it cannot change any result
-/// it cannot change another instance's arithmetic, only its memory traffic.
-pub fn set_streaming_stores(on: bool) {
-    STREAMING.store(on, std::sync::atomic::Ordering::Relaxed);
-}
-
-/// Whether [`set_streaming_stores`] left them on.
+/// Whether the active [`KernelChoice`] has streaming stores on.
 #[inline(always)]
 pub fn streaming_stores() -> bool {
-    STREAMING.load(std::sync::atomic::Ordering::Relaxed)
+    KernelChoice::active().streaming_stores
 }
 
 /// [`copy_row`] for rows that will not be read again soon: where the CPU has
@@ -152,26 +142,22 @@ pub fn prefetch_raw(p: *const f32, floats: usize) {
     let _ = (p, floats);
 }
 
-static PORTABLE_ONLY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
 /// Whether the AVX-512 intrinsics kernels run: the CPU has the subsets they use
-/// (F, BW, VL, DQ) and [`set_portable_kernels`] has not turned them off. Some give
-/// their portable versions' bits (LayerNorm, kNN), the rest agree within stated
-/// bounds (GELU, exp; see docs/model.md); all are tested against the references.
+/// (F, BW, VL, DQ) and the active [`KernelChoice`] allows them. Some give their
+/// portable versions' bits (LayerNorm, kNN), the rest agree within stated bounds
+/// (GELU, exp; see docs/model.md); all are tested against the references.
+#[inline]
 pub fn avx512_available() -> bool {
-    !PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed)
-        && KERNEL_SET_LIMIT.load(std::sync::atomic::Ordering::Relaxed) == 0
-        && avx512_detected()
+    KernelChoice::active().allows(KernelSet::Avx512) && avx512_detected()
 }
 
-/// Whether the AVX2 + FMA intrinsics kernels run (GELU, the edge logits): the CPU
-/// has AVX2 and FMA and [`set_portable_kernels`] has not turned them off. They serve
-/// CPUs without AVX-512 (an AVX-512 CPU takes its own kernels first); they agree with
-/// the portable ones within the stated bounds.
+/// Whether the AVX2 + FMA intrinsics kernels may run (GELU, the edge logits, kNN):
+/// the CPU has AVX2, FMA and POPCNT and the active [`KernelChoice`] allows them.
+/// They serve CPUs without AVX-512 (an AVX-512 CPU takes its own kernels first); they
+/// agree with the portable ones within the stated bounds.
+#[inline]
 pub fn avx2_fma_available() -> bool {
-    !PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed)
-        && KERNEL_SET_LIMIT.load(std::sync::atomic::Ordering::Relaxed) <= 1
-        && avx2_fma_detected()
+    KernelChoice::active().allows(KernelSet::Avx2Fma) && avx2_fma_detected()
 }
 
 /// The CPU has AVX-512 F, BW, VL and DQ (checked once), whatever the switch says.
@@ -190,21 +176,6 @@ pub(crate) fn avx512_detected() -> bool {
             false
         }
     })
-}
-
-/// Process-wide: run the portable kernels even where AVX-512 is present (for tests
-/// of the code other CPUs run, and comparisons). Affects kernels chosen after the
-/// call; grids made earlier keep their choice (see `KnnGrid::set_portable`).
-///
-/// Why process-wide and not a runtime option: the choice is read inside ~15
-/// element-wise and attention kernels (`avx512_available`) that runtimes, encoders
-/// and renderers share and call from their pools' threads, with no instance at
-/// hand; a per-instance choice would have to travel through every kernel signature
-/// (or a thread-local, read on every kernel call, set by each pool task). Changing
-/// it changes results within the stated bounds (not bits), so set it before
-/// creating instances; the C ABI does not expose it.
-pub fn set_portable_kernels(portable: bool) {
-    PORTABLE_ONLY.store(portable, std::sync::atomic::Ordering::Relaxed);
 }
 
 /// The instruction-set family a kernel was compiled for, chosen once when a layer is
@@ -226,22 +197,26 @@ impl KernelSet {
     /// Every set, fastest first (tests iterate over it and skip what the CPU lacks).
     pub const ALL: [KernelSet; 3] = [KernelSet::Avx512, KernelSet::Avx2Fma, KernelSet::Portable];
 
-    /// The fastest set this CPU runs, no faster than [`limit_kernel_set`] allows, or
-    /// `Portable` after [`set_portable_kernels`]`(true)`.
+    /// The fastest set this CPU runs that the active [`KernelChoice`] allows.
     pub fn best() -> KernelSet {
-        if PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed) {
-            return KernelSet::Portable;
-        }
-        let limit = KERNEL_SET_LIMIT.load(std::sync::atomic::Ordering::Relaxed) as usize;
-        KernelSet::ALL[limit.min(KernelSet::ALL.len() - 1)..]
-            .iter()
-            .copied()
-            .find(|s| s.supported())
+        let choice = KernelChoice::active();
+        KernelSet::ALL
+            .into_iter()
+            .find(|&s| choice.allows(s) && s.supported())
             .unwrap_or(KernelSet::Portable)
     }
 
-    /// Whether this CPU has the instructions the set's kernels use (whatever
-    /// [`set_portable_kernels`] says: tests force a set explicitly).
+    /// Position in [`KernelSet::ALL`] (0 = fastest).
+    pub(crate) const fn rank(self) -> u8 {
+        match self {
+            KernelSet::Avx512 => 0,
+            KernelSet::Avx2Fma => 1,
+            KernelSet::Portable => 2,
+        }
+    }
+
+    /// Whether this CPU has the instructions the set's kernels use (whatever the
+    /// active [`KernelChoice`] says: tests force a set explicitly).
     pub fn supported(self) -> bool {
         match self {
             KernelSet::Avx512 => avx512_detected(),
@@ -272,21 +247,6 @@ impl KernelSet {
             KernelSet::Portable => "nothing",
         }
     }
-}
-
-/// Index into [`KernelSet::ALL`] of the fastest set [`KernelSet::best`] may pick.
-static KERNEL_SET_LIMIT: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
-
-/// Process-wide: kernels use no set faster than `fastest` (e.g. `Avx2Fma` on an
-/// AVX-512 machine, to measure what an AVX2 robot computer runs): the encoder's
-/// convolutions and kNN grids built after the call, and the element-wise and edge
-/// kernels from the next call on ([`avx512_available`], [`avx2_fma_available`]).
-pub fn limit_kernel_set(fastest: KernelSet) {
-    let i = KernelSet::ALL
-        .iter()
-        .position(|&s| s == fastest)
-        .unwrap_or(0);
-    KERNEL_SET_LIMIT.store(i as u8, std::sync::atomic::Ordering::Relaxed);
 }
 
 /// The CPU has AVX2, FMA and POPCNT (checked once; every AVX2 CPU has POPCNT, which
@@ -325,7 +285,11 @@ mod tests {
     #[test]
     fn stream_row_copies_every_length_on_and_off_lines() {
         for on in [true, false] {
-            super::set_streaming_stores(on);
+            let _choice = super::KernelChoice {
+                streaming_stores: on,
+                ..Default::default()
+            }
+            .enter();
             for offset in [0, 1, 16] {
                 for n in 0..70 {
                     let src: Vec<f32> = (0..n).map(|i| i as f32 - 7.25).collect();
@@ -343,6 +307,5 @@ mod tests {
                 }
             }
         }
-        super::set_streaming_stores(true);
     }
 }

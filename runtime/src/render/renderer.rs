@@ -15,7 +15,7 @@ use super::features::sample_features;
 use super::occupancy::{SampleParams, SamplePlacement};
 use crate::encode::Camera;
 use crate::error::InputError;
-use crate::kernels::{Activation, Linear};
+use crate::kernels::{Activation, KernelChoice, Linear};
 use crate::neighbors::{KnnGrid, RayKnn, RayKnnStats, DEFAULT_RAY_CANDIDATES};
 use crate::parallel::{SharedMut, ThreadPool};
 use crate::schema::nerf_input_dim;
@@ -91,6 +91,8 @@ pub struct Renderer {
     max_particles: usize,
     /// Early ray termination threshold ε (0: off, the default; docs/model.md).
     transmittance_cutoff: f32,
+    /// The kernels this renderer runs (active on its creator's thread at construction).
+    kernel_choice: KernelChoice,
 }
 
 impl Renderer {
@@ -108,7 +110,8 @@ impl Renderer {
     /// Buffers for up to `max_particles` particles, `threads` pool threads and an
     /// occupancy grid of up to `max_cells` cells; sizes are checked against
     /// `crate::limits` and the buffers' estimated size against the memory limit
-    /// before anything is allocated.
+    /// before anything is allocated. The renderer runs the kernels of the
+    /// [`KernelChoice`] active on the calling thread for its whole life.
     pub fn try_new(
         weights: &Weights,
         max_particles: usize,
@@ -186,6 +189,7 @@ impl Renderer {
             threads: threads.max(1),
             max_particles,
             transmittance_cutoff: DEFAULT_TRANSMITTANCE_CUTOFF,
+            kernel_choice: KernelChoice::active(),
         }
     }
 
@@ -206,6 +210,11 @@ impl Renderer {
         Ok(())
     }
 
+    /// The kernels this renderer runs.
+    pub fn kernel_choice(&self) -> KernelChoice {
+        self.kernel_choice
+    }
+
     /// The early-termination threshold in use (0: off).
     pub fn transmittance_cutoff(&self) -> f32 {
         self.transmittance_cutoff
@@ -222,6 +231,7 @@ impl Renderer {
 
     /// Validates a particle state and indexes it (occupancy and kNN grids).
     pub fn prepare(&mut self, positions: &[[f32; 3]], features: &[f32]) -> Result<(), InputError> {
+        let _kernels = self.kernel_choice.enter();
         let n = positions.len();
         if n > self.max_particles {
             return Err(InputError::OverCapacity {
@@ -253,6 +263,7 @@ impl Renderer {
         rgb: &mut [f32],
         depth: &mut [f32],
     ) -> Result<RenderStats, InputError> {
+        let _kernels = self.kernel_choice.enter();
         camera.validate(0)?;
         let pixels = camera.width * camera.height;
         for (what, expected, found) in [
