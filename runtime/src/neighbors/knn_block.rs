@@ -69,6 +69,7 @@ pub(super) unsafe fn knn_block<C: BlockCandidates>(
             fits &= unsafe { cand.push_run(grid, grid.run(x0, x1, y, z), f32::INFINITY) };
         }
     }
+    // SAFETY: as above; select needs len ≥ k (checked first).
     if !fits || cand.len() < k || !unsafe { cand.select(grid, k) } {
         return None;
     }
@@ -76,6 +77,7 @@ pub(super) unsafe fn knn_block<C: BlockCandidates>(
     // points within the k-th distance join (rows pruned as the ring search does).
     let max_ring = grid.dims.into_iter().max().unwrap_or(0) as isize;
     for r in first..=max_ring + 1 {
+        // SAFETY: k − 1 < len: the last select succeeded.
         let worst = unsafe { cand.get(k - 1) }.0;
         match grid.unvisited_bound(q, c, r as usize - 1) {
             Some(b) if worst >= b * b => {}
@@ -83,14 +85,17 @@ pub(super) unsafe fn knn_block<C: BlockCandidates>(
         }
         for (x0, x1, y, z) in grid.ring_rows(c, r) {
             if let Some((x0, x1)) = grid.pruned_row(x0, x1, y, z, q, worst) {
+                // SAFETY: the caller's features; the run comes from the grid.
                 fits &= unsafe { cand.push_run(grid, grid.run(x0, x1, y, z), worst) };
             }
         }
+        // SAFETY: as above; select needs len ≥ k (checked first).
         if !fits || (cand.len() > k && !unsafe { cand.select(grid, k) }) {
             return None;
         }
     }
     for i in 0..k {
+        // SAFETY: i < k ≤ len after the last successful select.
         let (d, slot) = unsafe { cand.get(i) };
         dist2[i] = d;
         index[i] = grid.sorted_index[slot as usize];
