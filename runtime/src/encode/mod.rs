@@ -1,6 +1,7 @@
 //! Observations → particles (docs/model.md §2). Kinematic particles (§2) live in
 //! `crate::dynamics::kinematic`.
 
+#[cfg(any(test, feature = "dev-tools"))]
 pub mod bench;
 pub mod camera;
 pub mod conv;
@@ -9,6 +10,7 @@ pub mod files;
 #[cfg(target_arch = "x86_64")]
 mod fma_avx2;
 pub mod observation;
+#[cfg(any(test, feature = "dev-tools"))]
 pub mod synthetic;
 pub mod unet;
 pub mod winograd;
@@ -16,4 +18,5 @@ pub mod winograd;
 pub use camera::{validate_pose, Camera, Intrinsics, Pose};
 pub use encoder::{in_box, workspace_mask, EncodeStats, Encoder};
 pub use observation::{depth_is_valid, target_color, Depth, Observation, SIDE_MULTIPLE};
+#[cfg(any(test, feature = "dev-tools"))]
 pub use synthetic::{look_at, render_view, rig_camera, SyntheticView};

@@ -2,6 +2,7 @@
 //! occupancy grid, 16-NN annular kernel features, the NeRF MLP, compositing against
 //! white; PNG and PLY output.
 
+#[cfg(any(test, feature = "dev-tools"))]
 pub mod bench;
 pub mod composite;
 pub mod features;
