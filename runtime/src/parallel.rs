@@ -499,6 +499,35 @@ impl<'a, T> SharedMut<'a, T> {
     }
 }
 
+/// Runs `f(i, items[i])` for every item in parallel (one task each) and returns the
+/// results in item order: the safe form of "task i owns slot i of several buffers"
+/// (build the items from disjoint borrows — `split_at_mut`, array patterns — and hand
+/// each task its own). No allocation: the items and results live in arrays on the
+/// caller's stack, each behind an uncontended lock taken once.
+///
+/// # Panics
+/// Where `f` panics (re-raised on the caller's thread, as [`ThreadPool::run`]).
+pub fn run_each<T: Send, R: Send, const N: usize>(
+    pool: &ThreadPool,
+    items: [T; N],
+    f: &(dyn Fn(usize, T) -> R + Sync),
+) -> [R; N] {
+    let items = items.map(|t| Mutex::new(Some(t)));
+    let results: [Mutex<Option<R>>; N] = std::array::from_fn(|_| Mutex::new(None));
+    let take = |m: &Mutex<Option<T>>| m.lock().unwrap_or_else(|e| e.into_inner()).take();
+    pool.run(N, &|i, _| {
+        if let Some(item) = take(&items[i]) {
+            let r = f(i, item);
+            *results[i].lock().unwrap_or_else(|e| e.into_inner()) = Some(r);
+        }
+    });
+    results.map(|m| {
+        m.into_inner()
+            .unwrap_or_else(|e| e.into_inner())
+            .expect("every task ran (a panic would have been re-raised)")
+    })
+}
+
 /// Runs `f(chunk_index, chunk)` over `data` split into `chunk`-sized pieces.
 pub fn for_each_chunk<T: Send>(
     pool: &ThreadPool,

@@ -264,9 +264,8 @@ impl NeighborAttender {
         // nature; the other tasks meanwhile: stage 1, the per-point edge term
         // h_j·E + x_j(B−C), which does not need the index.
         {
-            let mut failed: Option<InputError> = None;
-            let index = SharedMut::new(std::slice::from_mut(&mut bufs.index));
-            let fail = SharedMut::new(std::slice::from_mut(&mut failed));
+            // Task 0's own: the index and its error (a lock taken once, by task 0).
+            let index = std::sync::Mutex::new((&mut bufs.index, None::<InputError>));
             let pt = SharedMut::new(&mut bufs.point_term[..p * d]);
             let ph = SharedMut::new(&mut *rows_buf);
             let index_ahead = !done.is_empty();
@@ -275,10 +274,10 @@ impl NeighborAttender {
                     if index_ahead {
                         return;
                     }
-                    // SAFETY: only task 0 touches the index and the error slot.
-                    let ix = unsafe { &mut index.range(0, 1)[0] };
+                    let mut own = index.lock().unwrap_or_else(|e| e.into_inner());
+                    let (ix, failed) = &mut *own;
                     if let Err(e) = ix.prepare(x, ids, anchors, grid) {
-                        unsafe { fail.range(0, 1)[0] = Some(e) };
+                        *failed = Some(e);
                     }
                     return;
                 }
@@ -302,6 +301,7 @@ impl NeighborAttender {
                     add_xw_rows(o, &x[r0..r1], &self.edge_xj);
                 }
             });
+            let (_, failed) = index.into_inner().unwrap_or_else(|e| e.into_inner());
             if let Some(e) = failed {
                 return Err(e);
             }

@@ -9,7 +9,7 @@ use crate::kernels::linear::too_wide;
 use crate::kernels::{copy_row, Activation, KernelChoice, MatmulPrecision, TILE};
 use crate::limits::{check_features, check_max, check_memory, check_positions, MAX_PARTICLES};
 use crate::neighbors::KnnGrid;
-use crate::parallel::{SharedMut, ThreadPool};
+use crate::parallel::{run_each, SharedMut, ThreadPool};
 use crate::rng::sample_without_replacement;
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
@@ -451,36 +451,24 @@ impl Dynamics {
         // the sorted points (it then serves as the step's Neighbor-Attender grid —
         // no second build), gather the state in cell order, map its anchors.
         {
-            let grids = SharedMut::new(&mut self.sort_grids[..]);
-            let perms = SharedMut::new(&mut self.perm[..]);
-            let sorted_x = SharedMut::new(&mut self.sorted_x[..]);
-            let sorted_f = SharedMut::new(&mut self.sorted_f[..]);
-            let inverse = SharedMut::new(&mut self.inverse[..2 * n]);
-            let internal = SharedMut::new(&mut self.internal_anchors[..2]);
-            let positions = SharedMut::new(&mut self.positions[..2 * n]);
-            let trunk_ids = SharedMut::new(&mut self.trunk_ids[..2 * n]);
+            // Task t's own slot of every per-state buffer and its half of the joint ones.
+            let [g0, g1] = &mut self.sort_grids;
+            let [p0, p1] = &mut self.perm;
+            let [sx0, sx1] = &mut self.sorted_x;
+            let [sf0, sf1] = &mut self.sorted_f;
+            let [i0, i1, _] = &mut self.internal_anchors;
+            let (inv0, inv1) = self.inverse[..2 * n].split_at_mut(n);
+            let (pos0, pos1) = self.positions[..2 * n].split_at_mut(n);
+            let (ids0, ids1) = self.trunk_ids[..2 * n].split_at_mut(n);
+            let items = [
+                (g0, p0, sx0, sf0, i0, inv0, pos0, ids0),
+                (g1, p1, sx1, sf1, i1, inv1, pos1, ids1),
+            ];
             let (anchors, counts) = (&self.anchors, &self.anchor_counts);
-            let mut errors: [Option<InputError>; 2] = [None, None];
-            let errs = SharedMut::new(&mut errors[..]);
-            self.pool.run(2, &|t, _| {
-                // SAFETY: task t owns slot t of every per-state buffer, its half of
-                // `inverse` and error slot t.
-                let (grid, perm) =
-                    unsafe { (&mut grids.range(t, t + 1)[0], &mut perms.range(t, t + 1)[0]) };
-                let (sx, sf) = unsafe {
-                    (
-                        &mut sorted_x.range(t, t + 1)[0],
-                        &mut sorted_f.range(t, t + 1)[0],
-                    )
-                };
-                // SAFETY: task t (of 2) owns half t of `inverse`: disjoint from the other task's.
-                let inv = unsafe { inverse.range(t * n, (t + 1) * n) };
+            let results = run_each(&self.pool, items, &|t, item| {
+                let (grid, perm, sx, sf, internal, inv, positions, ids) = item;
                 let (x, feats) = states[t];
-                if let Err(e) = grid.build(x) {
-                    // SAFETY: error slot t is task t's own.
-                    unsafe { errs.range(t, t + 1)[0] = Some(e) };
-                    return;
-                }
+                grid.build(x)?;
                 perm[..n].copy_from_slice(grid.cell_order());
                 grid.renumber_in_cell_order();
                 for (i, &o) in perm[..n].iter().enumerate() {
@@ -496,23 +484,19 @@ impl Dynamics {
                     // Not `copy_from_slice`: a memmove call per short row.
                     copy_row(&mut sf[i * f..(i + 1) * f], &feats[o * f..(o + 1) * f]);
                 }
-                // SAFETY: internal anchor list t is task t's own (slot 2, the kinematic
-                // one, is filled after the run).
-                let out = unsafe { &mut internal.range(t, t + 1)[0] };
-                for (dst, &a) in out.iter_mut().zip(&anchors[t][..counts[t]]) {
+                // Internal anchor list t (slot 2, the kinematic one, is filled after).
+                for (dst, &a) in internal.iter_mut().zip(&anchors[t][..counts[t]]) {
                     *dst = inv[a as usize];
                 }
                 // The trunk's half for this state: positions and tie-break ids.
-                // SAFETY: half t of the trunk's positions and ids is task t's own.
-                unsafe { positions.range(t * n, (t + 1) * n) }.copy_from_slice(&sx[..n]);
-                // SAFETY: as for `positions`: half t is task t's.
-                let ids = unsafe { trunk_ids.range(t * n, (t + 1) * n) };
+                positions.copy_from_slice(&sx[..n]);
                 for (dst, &o) in ids.iter_mut().zip(&perm[..n]) {
                     *dst = (t * n) as u32 + o;
                 }
+                Ok::<(), InputError>(())
             });
-            if let Some(e) = errors.into_iter().flatten().next() {
-                return Err(e);
+            for r in results {
+                r?;
             }
         }
         let m = 2 * n + KINEMATIC_PARTICLES;
@@ -621,18 +605,17 @@ impl Dynamics {
                     let out = unsafe { rows.range(g0 * hr, (g0 + k) * hr) };
                     trunk.edge_rows(&positions[g0..g0 + k], tokens, out, s);
                 };
-                let na_index = SharedMut::new(std::slice::from_mut(&mut self.na.index));
-                let failed = SharedMut::new(std::slice::from_mut(&mut side_error));
+                // The side task's own: the NA index and its error (one lock, once).
+                let side = std::sync::Mutex::new((&mut self.na.index, &mut side_error));
                 let (ids, anchors) = (
                     &self.trunk_ids[..m],
                     &self.internal_anchors[2][..self.anchor_counts[2]],
                 );
                 let index = |_: &mut Scratch| {
-                    // SAFETY: the side task is the only user of the NA index and of
-                    // the error slot during this pass.
-                    let ix = unsafe { &mut na_index.range(0, 1)[0] };
+                    let mut own = side.lock().unwrap_or_else(|e| e.into_inner());
+                    let (ix, failed) = &mut *own;
                     if let Err(e) = ix.prepare(positions, ids, anchors, None) {
-                        unsafe { failed.range(0, 1)[0] = Some(e) };
+                        **failed = Some(e);
                     }
                 };
                 let last = LastPass {
