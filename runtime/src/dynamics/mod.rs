@@ -10,6 +10,7 @@ pub mod kinematic;
 pub mod neighbor_attender;
 pub mod network;
 pub mod seeds;
+pub mod stages;
 pub mod state_file;
 pub mod step;
 

@@ -1,6 +1,8 @@
 //! The dynamics runtime: buffers planned for a particle capacity at construction, one
 //! step or an H-step rollout per call, no heap allocation after construction.
 
+use std::sync::Arc;
+
 use crate::aligned::AlignedVec;
 use crate::config::{ModelConfig, Variant, KINEMATIC_INPUT, KINEMATIC_PARTICLES, SKELETON_STEPS};
 use crate::error::{Error, InputError};
@@ -21,10 +23,13 @@ use super::gnn::{GnnBuffers, GnnNetwork};
 use super::kinematic::{kinematic_particles, Skeleton};
 use super::neighbor_attender::{AfterTile, Ahead, NaBuffers};
 use super::network::{AttentionNetwork, Head, StepEncoder};
+use super::stages::{Stage, Stages};
 
 /// The packed dynamics network of a weights file.
 enum Network {
-    Attention(Box<AttentionNetwork>),
+    /// Shared with `forward` for the length of a step (an `Arc` clone, no allocation),
+    /// so that its stages can borrow the buffers mutably beside it.
+    Attention(Arc<AttentionNetwork>),
     Gnn(Box<GnnNetwork>, Box<GnnBuffers>),
 }
 
@@ -51,9 +56,11 @@ pub enum AnchorChoice<'a> {
     },
 }
 
-/// Stages of a step, for the per-stage timing breakdown.
+/// Stages of a step, for the per-stage timing breakdown (the attention variants'
+/// planned stages map onto them by `Stage::timing_slot`: the spatial sort counts in
+/// the first, each state's token fill in the step encoders').
 pub const STAGES: [&str; 7] = [
-    "validate+anchors",
+    "validate+anchors+sort",
     "step encoders",
     "step Performer",
     "kinematic",
@@ -106,6 +113,8 @@ pub struct Dynamics {
     precision: MatmulPrecision,
     /// This instance's trunk stage-1-ahead choice.
     stage1_ahead: bool,
+    /// The attention variants' step, stage by stage (see `stages`); empty for gnn.
+    stages: Option<Stages>,
     /// The kernels this instance runs (active on its creator's thread at `new`).
     kernels: KernelChoice,
 }
@@ -146,7 +155,7 @@ impl Dynamics {
         } else {
             let net = AttentionNetwork::load(weights);
             let floats = net.scratch_floats();
-            (Network::Attention(Box::new(net)), floats)
+            (Network::Attention(Arc::new(net)), floats)
         };
         let trunk_rows = match &network {
             Network::Attention(net) => net.trunk_na.as_ref().map_or(0, |na| m * na.half_row()),
@@ -163,6 +172,10 @@ impl Dynamics {
             .max(TILE * (3 + f).max(width))
             .max(KINEMATIC_PARTICLES * (KINEMATIC_PARTICLES + 256));
         let k = config.dynamics.neighbors;
+        let stages = match &network {
+            Network::Attention(net) => Some(Stages::attention(net, true)),
+            Network::Gnn(..) => None,
+        };
         Ok(Dynamics {
             network,
             head,
@@ -203,6 +216,7 @@ impl Dynamics {
             stage_seconds: [0.0; 7],
             precision: MatmulPrecision::F32,
             stage1_ahead: true,
+            stages,
             kernels,
             config,
         })
@@ -217,7 +231,8 @@ impl Dynamics {
     pub fn set_matmul_precision(&mut self, p: MatmulPrecision) -> Result<(), Error> {
         p.require()?;
         let ok = match &mut self.network {
-            Network::Attention(net) => net.set_precision(p),
+            // No step is running (`&mut self`): the network is not shared.
+            Network::Attention(net) => Arc::get_mut(net).is_some_and(|net| net.set_precision(p)),
             Network::Gnn(net, _) => net.set_precision(p),
         };
         let ok = ok && self.head.linear.set_precision(p);
@@ -227,6 +242,8 @@ impl Dynamics {
             return Err(too_wide());
         }
         self.precision = p;
+        // The trunk's stage 1 ahead depends on the NAs' row format (fp16 with bf16).
+        self.set_trunk_stage1_ahead(self.stage1_ahead);
         Ok(())
     }
 
@@ -239,6 +256,17 @@ impl Dynamics {
     /// way, read at every step (for tests and measurement).
     pub fn set_trunk_stage1_ahead(&mut self, on: bool) {
         self.stage1_ahead = on;
+        if let Network::Attention(net) = &self.network {
+            // Under this instance's kernels: whether the fp16 rows exist depends on them.
+            let _kernels = self.kernels.enter();
+            self.stages = Some(Stages::attention(net, on));
+        }
+    }
+
+    /// The stages a step of the attention variants runs, in order (None for gnn):
+    /// what each reads and writes, and which fusions are on (`dynamics::stages`).
+    pub fn stages(&self) -> Option<&[Stage]> {
+        self.stages.as_ref().map(Stages::as_slice)
     }
 
     /// Whether the next step does the trunk's stage 1 ahead where it can.
@@ -518,176 +546,228 @@ impl Dynamics {
     }
 
     /// Runs the network up to the head; returns whether the final tokens are in
-    /// `tokens_alt` (after the trunk NA's ping-pong) rather than `tokens`.
+    /// `tokens_alt` (after the trunk NA's ping-pong) rather than `tokens`. The
+    /// attention variants run their planned stages in order (`dynamics::stages`).
     fn forward(&mut self, input: &StepInput<'_>, n: usize) -> Result<bool, Error> {
-        let f = self.config.feature_dim;
-        let d = self.config.dynamics.width;
-        let m = 2 * n + KINEMATIC_PARTICLES;
-        let tf = f + 3;
-        self.sort_spatially(input, n)?;
-        let net = match &self.network {
-            Network::Attention(net) => net,
-            Network::Gnn(..) => return self.forward_gnn(input, n).map(|()| false),
+        let (net, stages) = match (&self.network, self.stages) {
+            (Network::Attention(net), Some(stages)) => (Arc::clone(net), stages),
+            _ => {
+                let start = std::time::Instant::now();
+                self.sort_spatially(input, n)?;
+                self.stage_seconds[0] += start.elapsed().as_secs_f64();
+                return self.forward_gnn(input, n).map(|()| false);
+            }
         };
-        // Kinematic positions first: the trunk's index may be built during the step
-        // encoders.
-        kinematic_particles(
-            input.skeletons,
-            &mut self.positions[2 * n..m],
-            &mut self.kin_in,
-        );
-        // The trunk NA's stage 1 done ahead, where it reads fp16 gather rows: each
-        // state's rows by the last pass over that state's tokens, while they are in
-        // cache (the trunk's own stage 1 read the 67 MB of tokens cold, at the read
-        // bandwidth), and its spatial index as a side task of state 1's last pass
-        // (it overlapped that stage 1 before).
-        let stage1_ahead = self.stage1_ahead;
-        let trunk_ahead = net.trunk_na.as_ref().filter(|na| {
-            na.rows_ahead()
-                && stage1_ahead
-                && net
-                    .steps
-                    .iter()
-                    .all(|s| matches!(s.encoder, StepEncoder::NeighborAttender(_)))
-        });
-        let mut side_error: Option<InputError> = None;
-        for t in 0..2 {
-            fill_tokens(
-                &self.pool,
-                &self.sorted_x[t][..n],
-                &self.sorted_f[t],
-                f,
-                &mut self.token_in[..n * tf],
-            );
-            let x = &self.sorted_x[t][..n];
-            let t0 = std::time::Instant::now();
-            let stage = &net.steps[t];
-            let out = &mut self.tokens[t * n * d..(t + 1) * n * d];
-            // With an NA, the block's pass 1 runs inside the NA's update pass.
-            let mut keys_done = false;
-            match &stage.encoder {
-                StepEncoder::NeighborAttender(na) => {
-                    let keys = KeysPass::new(&stage.block, &mut self.performer, n);
-                    na.forward(
-                        &self.pool,
-                        x,
-                        &self.perm[t][..n],
-                        &self.token_in[..n * tf],
-                        &self.internal_anchors[t][..self.anchor_counts[t]],
-                        out,
-                        &mut self.na,
-                        &self.scratch,
-                        Some(&self.sort_grids[t]),
-                        Some(&|tile, rows, s| keys.tile(tile, rows, s)),
-                        None,
-                    )?;
-                    keys_done = true;
-                }
-                StepEncoder::Embed(lin) => {
-                    let tokens_in = &self.token_in[..n * tf];
-                    crate::parallel::for_each_chunk(&self.pool, out, TILE * d, &|c, o, _| {
-                        let r0 = c * TILE;
-                        let rows = o.len() / d;
-                        lin.forward(&tokens_in[r0 * tf..(r0 + rows) * tf], o, Activation::None);
-                    });
+        for &stage in stages.as_slice() {
+            let start = std::time::Instant::now();
+            match stage {
+                Stage::Sort => self.sort_spatially(input, n)?,
+                Stage::KinematicPositions => kinematic_particles(
+                    input.skeletons,
+                    &mut self.positions[2 * n..2 * n + KINEMATIC_PARTICLES],
+                    &mut self.kin_in,
+                ),
+                Stage::StepEncoder { state, keys } => self.step_encoder(&net, n, state, keys)?,
+                Stage::StepBlock {
+                    state,
+                    after_keys,
+                    trunk_rows,
+                    trunk_index,
+                } => self.step_block(&net, n, state, after_keys, trunk_rows, trunk_index)?,
+                Stage::Kinematic => self.kinematic(&net, n),
+                Stage::TrunkNa { keys, rows_ahead } => self.trunk_na(&net, n, keys, rows_ahead)?,
+                Stage::TrunkBlocks { after_keys, in_alt } => {
+                    self.trunk_blocks(&net, n, after_keys, in_alt)
                 }
             }
-            let t1 = std::time::Instant::now();
-            let block = std::slice::from_ref(&stage.block);
-            let (pool, bufs, scratch) = (&self.pool, &mut self.performer, &self.scratch);
-            if let (true, Some(trunk)) = (keys_done, trunk_ahead) {
-                let hr = trunk.half_row();
-                let rows = SharedMut::new(&mut self.trunk_rows[..m * hr]);
-                let positions = &self.positions[..m];
-                let after_rows = |r0: usize, tokens: &[f32], s: &mut Scratch| {
-                    let (g0, k) = (t * n + r0, tokens.len() / d);
-                    // SAFETY: row ranges of the pass's tiles are disjoint.
-                    let out = unsafe { rows.range(g0 * hr, (g0 + k) * hr) };
-                    trunk.edge_rows(&positions[g0..g0 + k], tokens, out, s);
-                };
-                // The side task's own: the NA index and its error (one lock, once).
-                let side = std::sync::Mutex::new((&mut self.na.index, &mut side_error));
-                let (ids, anchors) = (
-                    &self.trunk_ids[..m],
-                    &self.internal_anchors[2][..self.anchor_counts[2]],
-                );
-                let index = |_: &mut Scratch| {
-                    let mut own = side.lock().unwrap_or_else(|e| e.into_inner());
-                    let (ix, failed) = &mut *own;
-                    if let Err(e) = ix.prepare(positions, ids, anchors, None) {
-                        **failed = Some(e);
-                    }
-                };
-                let last = LastPass {
-                    after_rows: &after_rows,
-                    side_task: (t == 1).then_some(&index as &(dyn Fn(&mut Scratch) + Sync)),
-                };
-                performer_chain_after_keys(block, pool, out, 0..n, bufs, scratch, Some(&last));
-            } else if keys_done {
+            self.stage_seconds[stage.timing_slot()] += start.elapsed().as_secs_f64();
+        }
+        Ok(stages.ends_in_alt())
+    }
+
+    /// [`Stage::StepEncoder`].
+    fn step_encoder(
+        &mut self,
+        net: &AttentionNetwork,
+        n: usize,
+        t: usize,
+        keys: bool,
+    ) -> Result<(), Error> {
+        let (f, d) = (self.config.feature_dim, self.config.dynamics.width);
+        let tf = f + 3;
+        fill_tokens(
+            &self.pool,
+            &self.sorted_x[t][..n],
+            &self.sorted_f[t],
+            f,
+            &mut self.token_in[..n * tf],
+        );
+        let stage = &net.steps[t];
+        let out = &mut self.tokens[t * n * d..(t + 1) * n * d];
+        match &stage.encoder {
+            StepEncoder::NeighborAttender(na) => {
+                // The block's pass 1 (key sums) inside the NA's update pass.
+                let pass = keys.then(|| KeysPass::new(&stage.block, &mut self.performer, n));
+                let after = pass.as_ref().map(|k| {
+                    move |tile: usize, rows: &[f32], s: &mut Scratch| k.tile(tile, rows, s)
+                });
+                na.forward(
+                    &self.pool,
+                    &self.sorted_x[t][..n],
+                    &self.perm[t][..n],
+                    &self.token_in[..n * tf],
+                    &self.internal_anchors[t][..self.anchor_counts[t]],
+                    out,
+                    &mut self.na,
+                    &self.scratch,
+                    Some(&self.sort_grids[t]),
+                    after.as_ref().map(|f| f as &AfterTile<'_>),
+                    None,
+                )?;
+            }
+            StepEncoder::Embed(lin) => {
+                let tokens_in = &self.token_in[..n * tf];
+                crate::parallel::for_each_chunk(&self.pool, out, TILE * d, &|c, o, _| {
+                    let r0 = c * TILE;
+                    let rows = o.len() / d;
+                    lin.forward(&tokens_in[r0 * tf..(r0 + rows) * tf], o, Activation::None);
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// [`Stage::StepBlock`].
+    fn step_block(
+        &mut self,
+        net: &AttentionNetwork,
+        n: usize,
+        t: usize,
+        after_keys: bool,
+        trunk_rows: bool,
+        trunk_index: bool,
+    ) -> Result<(), Error> {
+        let d = self.config.dynamics.width;
+        let m = 2 * n + KINEMATIC_PARTICLES;
+        let block = std::slice::from_ref(&net.steps[t].block);
+        let out = &mut self.tokens[t * n * d..(t + 1) * n * d];
+        let (pool, bufs, scratch) = (&self.pool, &mut self.performer, &self.scratch);
+        let trunk = net.trunk_na.as_ref().filter(|_| trunk_rows);
+        let Some(trunk) = trunk else {
+            if after_keys {
                 performer_chain_after_keys(block, pool, out, 0..n, bufs, scratch, None);
             } else {
                 performer_chain(block, pool, out, 0..n, bufs, scratch);
             }
-            self.stage_seconds[1] += (t1 - t0).as_secs_f64();
-            self.stage_seconds[2] += t1.elapsed().as_secs_f64();
-        }
-        if let Some(e) = side_error {
-            return Err(e.into());
-        }
-        let t2 = std::time::Instant::now();
-        // Kinematic particles (positions above) → embedding → softmax block.
-        {
-            let kin = &mut self.tokens[2 * n * d..m * d];
-            net.kinematic_embed
-                .forward(&self.kin_in, kin, Activation::None);
-            // SAFETY: sequential use of thread 0's scratch outside any pool task.
-            let s = unsafe { self.scratch.get(0) };
-            net.kinematic_block.softmax(kin, s);
-        }
-        let t3 = std::time::Instant::now();
-        self.stage_seconds[3] = (t3 - t2).as_secs_f64();
-        // Trunk: NA over the merged set (ping-pong into tokens_alt), then blocks.
-        let (cur, keys_done) = if let Some(na) = &net.trunk_na {
-            // The first trunk block's pass 1 inside the NA's update pass.
-            let keys = net
-                .trunk
-                .first()
-                .map(|b| KeysPass::new(b, &mut self.performer, m));
-            let after = keys
-                .as_ref()
-                .map(|k| move |tile: usize, rows: &[f32], s: &mut Scratch| k.tile(tile, rows, s));
-            na.forward(
-                &self.pool,
-                &self.positions[..m],
-                &self.trunk_ids[..m],
-                &self.tokens[..m * d],
-                &self.internal_anchors[2][..self.anchor_counts[2]],
-                &mut self.tokens_alt[..m * d],
-                &mut self.na,
-                &self.scratch,
-                None,
-                after.as_ref().map(|f| f as &AfterTile<'_>),
-                trunk_ahead.map(|na| Ahead {
-                    rows: &mut self.trunk_rows[..m * na.half_row()],
-                    done: 0..2 * n,
-                }),
-            )?;
-            (&mut self.tokens_alt[..m * d], keys.is_some())
-        } else {
-            (&mut self.tokens[..m * d], false)
+            return Ok(());
         };
-        let t4 = std::time::Instant::now();
-        self.stage_seconds[4] = (t4 - t3).as_secs_f64();
-        // The last block's outputs are needed only for the T−1 tokens.
+        debug_assert!(
+            after_keys,
+            "trunk rows ahead come from an NA step encoder's chain"
+        );
+        let hr = trunk.half_row();
+        let rows = SharedMut::new(&mut self.trunk_rows[..m * hr]);
+        let positions = &self.positions[..m];
+        let after_rows = |r0: usize, tokens: &[f32], s: &mut Scratch| {
+            let (g0, k) = (t * n + r0, tokens.len() / d);
+            // SAFETY: row ranges of the pass's tiles are disjoint.
+            let out = unsafe { rows.range(g0 * hr, (g0 + k) * hr) };
+            trunk.edge_rows(&positions[g0..g0 + k], tokens, out, s);
+        };
+        // The side task's own: the NA index and its error (one lock, once).
+        let side = std::sync::Mutex::new((&mut self.na.index, None::<InputError>));
+        let (ids, anchors) = (
+            &self.trunk_ids[..m],
+            &self.internal_anchors[2][..self.anchor_counts[2]],
+        );
+        let index = |_: &mut Scratch| {
+            let mut own = side.lock().unwrap_or_else(|e| e.into_inner());
+            let (ix, failed) = &mut *own;
+            if let Err(e) = ix.prepare(positions, ids, anchors, None) {
+                *failed = Some(e);
+            }
+        };
+        let last = LastPass {
+            after_rows: &after_rows,
+            side_task: trunk_index.then_some(&index as &(dyn Fn(&mut Scratch) + Sync)),
+        };
+        performer_chain_after_keys(block, pool, out, 0..n, bufs, scratch, Some(&last));
+        let (_, failed) = side.into_inner().unwrap_or_else(|e| e.into_inner());
+        match failed {
+            Some(e) => Err(e.into()),
+            None => Ok(()),
+        }
+    }
+
+    /// [`Stage::Kinematic`]: kinematic inputs → embedding → softmax block.
+    fn kinematic(&mut self, net: &AttentionNetwork, n: usize) {
+        let d = self.config.dynamics.width;
+        let m = 2 * n + KINEMATIC_PARTICLES;
+        let kin = &mut self.tokens[2 * n * d..m * d];
+        net.kinematic_embed
+            .forward(&self.kin_in, kin, Activation::None);
+        // SAFETY: sequential use of thread 0's scratch outside any pool task.
+        let s = unsafe { self.scratch.get(0) };
+        net.kinematic_block.softmax(kin, s);
+    }
+
+    /// [`Stage::TrunkNa`]: the NA over the merged set, into `tokens_alt`.
+    fn trunk_na(
+        &mut self,
+        net: &AttentionNetwork,
+        n: usize,
+        keys: bool,
+        rows_ahead: bool,
+    ) -> Result<(), Error> {
+        let d = self.config.dynamics.width;
+        let m = 2 * n + KINEMATIC_PARTICLES;
+        let Some(na) = &net.trunk_na else {
+            return Ok(());
+        };
+        // The first trunk block's pass 1 inside the NA's update pass.
+        let pass = net
+            .trunk
+            .first()
+            .filter(|_| keys)
+            .map(|b| KeysPass::new(b, &mut self.performer, m));
+        let after = pass
+            .as_ref()
+            .map(|k| move |tile: usize, rows: &[f32], s: &mut Scratch| k.tile(tile, rows, s));
+        na.forward(
+            &self.pool,
+            &self.positions[..m],
+            &self.trunk_ids[..m],
+            &self.tokens[..m * d],
+            &self.internal_anchors[2][..self.anchor_counts[2]],
+            &mut self.tokens_alt[..m * d],
+            &mut self.na,
+            &self.scratch,
+            None,
+            after.as_ref().map(|f| f as &AfterTile<'_>),
+            rows_ahead.then(|| Ahead {
+                rows: &mut self.trunk_rows[..m * na.half_row()],
+                done: 0..2 * n,
+            }),
+        )?;
+        Ok(())
+    }
+
+    /// [`Stage::TrunkBlocks`]: only the T−1 rows' outputs are needed (the head's).
+    fn trunk_blocks(&mut self, net: &AttentionNetwork, n: usize, after_keys: bool, in_alt: bool) {
+        let d = self.config.dynamics.width;
+        let m = 2 * n + KINEMATIC_PARTICLES;
+        let cur = if in_alt {
+            &mut self.tokens_alt[..m * d]
+        } else {
+            &mut self.tokens[..m * d]
+        };
         let (blocks, pool, bufs, scratch) =
             (&net.trunk, &self.pool, &mut self.performer, &self.scratch);
-        if keys_done {
+        if after_keys {
             performer_chain_after_keys(blocks, pool, cur, n..2 * n, bufs, scratch, None);
         } else {
             performer_chain(blocks, pool, cur, n..2 * n, bufs, scratch);
         }
-        self.stage_seconds[5] = t4.elapsed().as_secs_f64();
-        Ok(net.trunk_na.is_some())
     }
 
     /// The head on the T−1 tokens of the final token buffer, into caller order.
