@@ -3,12 +3,12 @@
 //! steps and rollouts.
 
 mod anchor_index;
-pub mod attention;
+pub(crate) mod attention;
 pub mod flops;
-pub mod gnn;
+pub(crate) mod gnn;
 pub mod kinematic;
-pub mod neighbor_attender;
-pub mod network;
+pub(crate) mod neighbor_attender;
+pub(crate) mod network;
 pub mod seeds;
 pub mod stages;
 pub mod state_file;

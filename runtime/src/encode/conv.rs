@@ -14,7 +14,7 @@
 //!
 //! Kernel: a tile of 8 output pixels × 32 (or 16) output channels kept in AVX-512
 //! registers while the 9 taps × C_in inputs stream past; on AVX2 + FMA the same tile
-//! in strips of ≤ 12 eight-lane accumulators ([`crate::encode::fma_avx2`]); a portable
+//! in strips of ≤ 12 eight-lane accumulators (`encode/fma_avx2.rs`); a portable
 //! version of the same loop serves other CPUs. The kernel set is chosen once at
 //! construction ([`KernelSet`]). Results depend only on the pixel, never on the thread.
 

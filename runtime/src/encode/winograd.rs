@@ -10,7 +10,7 @@
 //! the f64 direct convolution with the same tolerance as the direct kernel).
 //!
 //! Kernel sets ([`KernelSet`], chosen at construction): AVX-512 (16 lanes, masked
-//! tails), AVX2 + FMA ([`super::fma_avx2`]: 8 lanes, the GEMMs as 12-accumulator
+//! tails), AVX2 + FMA (`encode/fma_avx2.rs`: 8 lanes, the GEMMs as 12-accumulator
 //! tiles over all of a chunk's rows at once), portable. The transforms are the same
 //! additions in every set (same bits); the GEMMs' FMAs round once per step where the
 //! portable loop rounds twice.

@@ -116,7 +116,7 @@ pub fn gelu_in_place(out: &mut [f32]) {
 /// the rest of the function). Within 5e-7 of the f64 reference like [`gelu`]
 /// (tested), not bit-equal to it.
 #[cfg(target_arch = "x86_64")]
-pub mod avx512 {
+pub(crate) mod avx512 {
     use std::arch::x86_64::*;
 
     /// # Safety
@@ -180,7 +180,7 @@ pub mod avx512 {
 /// step: the divide took half the portable loop's time). Within 5e-7 of the f64
 /// reference (tested), not bit-equal to [`gelu`].
 #[cfg(target_arch = "x86_64")]
-pub mod avx2 {
+pub(crate) mod avx2 {
     use std::arch::x86_64::*;
 
     /// e^x, clamped to [-87, 88] as [`super::fast_exp`].

@@ -74,7 +74,7 @@ fn bf16_detected() -> bool {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub mod avx512fp16 {
+pub(crate) mod avx512fp16 {
     use std::arch::x86_64::*;
 
     /// A vector of 32 copies of the fp16 value nearest `X` (folded at compile time).

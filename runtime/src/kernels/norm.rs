@@ -150,7 +150,7 @@ fn layer_norm_portable(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32]) 
 }
 
 #[cfg(target_arch = "x86_64")]
-pub mod avx512 {
+pub(crate) mod avx512 {
     use super::{LN_EPS, LN_GROUP, LN_PREFETCH};
     use std::arch::x86_64::*;
 
