@@ -43,6 +43,11 @@ enum Cmd {
         /// Overrides the run file's engine.
         #[arg(long, value_enum)]
         engine: Option<Engine>,
+        /// Stops after this step (writing its checkpoint) without changing the run's
+        /// learning-rate schedule, which stays that of `steps`: for a branch that
+        /// continues a run part of the way (an A/B arm, an anneal's starting point).
+        #[arg(long)]
+        until: Option<u64>,
     },
     /// PSNR/SSIM per timestep vs the static baseline on snippets of the run's data
     /// source (indices from --first), on workspace, moving-object and full-frame pixels
@@ -111,6 +116,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             resume,
             quiet,
             engine,
+            until,
         } => {
             let mut run = RunConfig::load(&config)?;
             if let Some(e) = engine {
@@ -121,7 +127,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                 Some(ck) => Trainer::resume(run, &ck)?,
                 None => Trainer::new(run)?,
             };
-            t.run(quiet)
+            t.run_until(quiet, until.unwrap_or(u64::MAX))
         }
         Cmd::Eval {
             config,

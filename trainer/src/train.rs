@@ -737,6 +737,13 @@ impl Trainer {
 
     /// Trains to `run.steps` with a progress bar and a JSONL log in `out_dir`.
     pub fn run(&mut self, quiet: bool) -> Result<()> {
+        self.run_until(quiet, self.run.steps)
+    }
+
+    /// Trains to `min(until, run.steps)` (the schedule stays that of `run.steps`),
+    /// checkpointing the last step, with a progress bar and a JSONL log in `out_dir`.
+    pub fn run_until(&mut self, quiet: bool, until: u64) -> Result<()> {
+        let last = until.min(self.run.steps);
         let dir = self.run.out_dir.display().to_string();
         let io = |e: std::io::Error| TrainError::File {
             path: dir.clone(),
@@ -767,7 +774,7 @@ impl Trainer {
         bar.set_position(self.step);
         let start = Instant::now();
         let first = self.step;
-        while self.step < self.run.steps && !spent(spent_cpu) {
+        while self.step < last && !spent(spent_cpu) {
             let s = self.train_step()?;
             // One write per line: a crash leaves whole lines (or one partial line,
             // which `trim_log` drops on resume).
@@ -783,7 +790,7 @@ impl Trainer {
             spent_cpu += s.cpu_seconds;
             let over_budget = spent(spent_cpu);
             if self.step.is_multiple_of(self.run.checkpoint_every)
-                || self.step == self.run.steps
+                || self.step == last
                 || over_budget
             {
                 self.save(&self.run.checkpoint_path(self.step))?;

@@ -160,13 +160,54 @@ fn time_budget_stops_the_run_with_a_checkpoint() {
     assert_eq!(r.step, 1);
     let log = std::fs::read_to_string(run.out_dir.join("budget.jsonl")).unwrap();
     assert_eq!(log.lines().count(), 1);
-    // A larger budget on resume trains on.
+    // A larger budget on resume trains on. (Generous: a step's CPU seconds are the
+    // process's, which include the other tests' threads when they run beside it.)
     let mut more = run.clone();
-    more.budget_minutes = Some(1e-6 + 1e-3);
+    more.budget_minutes = Some(1e3);
     more.steps = 2;
     let mut m = Trainer::resume(more, &run.checkpoint_path(1)).unwrap();
     m.run(true).unwrap();
     assert_eq!(m.step, 2);
+    std::fs::remove_dir_all(&run.out_dir).ok();
+}
+
+/// `run_until` stops at its step with a checkpoint there, on the schedule of the run's
+/// full length (an A/B arm stopped part-way must train exactly like the run it
+/// branches from), and a resumed `run` finishes the remaining steps.
+#[test]
+fn run_until_stops_early_on_the_full_runs_schedule() {
+    let mut run = run_config("until", 4, 1000, 1e-3);
+    run.schedule = Schedule {
+        rates: [1e-3, 3e-4, 1e-4],
+        breakpoints: [1, 3],
+        reference_steps: 4,
+    };
+    let mut full = run.clone();
+    full.name = "until-full".into();
+    let mut f = Trainer::new(full).unwrap();
+    let full_lr: Vec<f64> = (0..4).map(|_| f.train_step().unwrap().lr).collect();
+    assert!(
+        full_lr[0] > full_lr[1] && full_lr[2] > full_lr[3],
+        "{full_lr:?}"
+    );
+
+    let mut t = Trainer::new(run.clone()).unwrap();
+    t.run_until(true, 2).unwrap();
+    assert_eq!(t.step, 2);
+    assert!(run.checkpoint_path(2).exists(), "checkpoint at the stop");
+    let mut r = Trainer::resume(run.clone(), &run.checkpoint_path(2)).unwrap();
+    r.run_until(true, 99).unwrap();
+    assert_eq!(r.step, 4, "an `until` past the run's end stops at its end");
+    let log = std::fs::read_to_string(run.out_dir.join("until.jsonl")).unwrap();
+    let lr: Vec<f64> = log
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["lr"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(lr, full_lr, "learning rates of the stopped-and-resumed run");
     std::fs::remove_dir_all(&run.out_dir).ok();
 }
 
