@@ -41,6 +41,8 @@ impl<T: Zeroable> AlignedVec<T> {
         std::alloc::Layout::from_size_align(bytes, 16).expect("buffer size overflow")
     }
 
+    /// `len` zeros, allocated here (zeroed pages, untouched until used); aborts via
+    /// `handle_alloc_error` if the allocation fails.
     pub fn zeroed(len: usize) -> Self {
         let layout = Self::layout(len);
         // SAFETY: the layout has a non-zero size.

@@ -40,6 +40,8 @@ pub enum Variant {
 }
 
 impl Variant {
+    /// The variant's name in configs and on the command line: `interlacer`, `performer-pct` or
+    /// `gnn`.
     pub fn name(self) -> &'static str {
         match self {
             Variant::Interlacer => "interlacer",
@@ -66,6 +68,7 @@ impl std::str::FromStr for Variant {
 /// Dynamics network hyper-parameters (docs/model.md §4).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DynamicsConfig {
+    /// Which dynamics network.
     pub variant: Variant,
     /// Token width D.
     pub width: usize,
@@ -117,7 +120,9 @@ pub struct EncoderConfig {
 /// Point-NeRF renderer (docs/model.md §5).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RendererConfig {
+    /// Camera depth (metres) where candidate samples along a ray start.
     pub near: f32,
+    /// Camera depth (metres) candidate samples do not go beyond (> `near`).
     pub far: f32,
     /// Candidate sample spacing δ along camera z, metres.
     pub step: f32,
@@ -142,8 +147,11 @@ pub struct ModelConfig {
     pub feature_dim: usize,
     /// Particles per state N used in training (the runtime accepts any N ≤ capacity).
     pub particles: usize,
+    /// The U-Net encoder and the unprojection.
     pub encoder: EncoderConfig,
+    /// The dynamics network.
     pub dynamics: DynamicsConfig,
+    /// The renderer.
     pub renderer: RendererConfig,
 }
 
@@ -170,6 +178,8 @@ impl std::str::FromStr for Preset {
 }
 
 impl ModelConfig {
+    /// The config of `preset` with the dynamics network `variant` (not validated here; the presets
+    /// pass [`ModelConfig::validate`]).
     pub fn preset(preset: Preset, variant: Variant) -> Self {
         let (width, value_dim, channels, particles, mlp_width, latent) = match preset {
             Preset::Paper => (
@@ -390,10 +400,13 @@ impl ModelConfig {
         Ok(())
     }
 
+    /// The config as compact JSON (the form stored in a weights file's metadata).
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("config serializes")
     }
 
+    /// Parses and validates a JSON config: [`ConfigError::Json`] for malformed JSON or missing
+    /// fields, [`ConfigError::Invalid`] for values [`ModelConfig::validate`] rejects.
     pub fn from_json(s: &str) -> Result<Self, ConfigError> {
         let c: ModelConfig =
             serde_json::from_str(s).map_err(|e| ConfigError::Json(e.to_string()))?;

@@ -14,6 +14,7 @@
 //! benchmark helpers (`encode::bench`, `render::bench`), which the tests, benchmarks,
 //! the CLI and the C ABI's demo functions use. A robot's crate needs none of them.
 
+#![deny(missing_docs)]
 // Index loops mirror the formulas of docs/model.md in kernels and the f64 reference.
 #![allow(clippy::needless_range_loop)]
 

@@ -25,6 +25,7 @@ pub const MSE_FLOOR: f64 = 1e-12;
 pub const PSNR_MAX_DB: f64 = 120.0;
 /// SSIM window radius (11×11) and Gaussian σ.
 pub const SSIM_RADIUS: usize = 5;
+/// σ of the SSIM window's Gaussian, in pixels.
 pub const SSIM_SIGMA: f64 = 1.5;
 const C1: f64 = 0.01 * 0.01;
 const C2: f64 = 0.03 * 0.03;
@@ -143,6 +144,7 @@ pub struct RegionSums {
     pub squared_error: f64,
     /// Σ over the region's pixels of the SSIM map.
     pub ssim: f64,
+    /// Pixels in the region.
     pub pixels: usize,
 }
 
@@ -157,6 +159,7 @@ impl RegionSums {
         (self.pixels > 0).then(|| self.ssim / self.pixels as f64)
     }
 
+    /// Adds another region's sums (e.g. the same region of another camera).
     pub fn add(&mut self, o: &RegionSums) {
         self.squared_error += o.squared_error;
         self.ssim += o.ssim;
@@ -230,16 +233,23 @@ pub fn masked_ssim(
 /// evaluation-only ids and poses (then the moving-object scores are absent).
 #[derive(Clone, Debug, PartialEq)]
 pub struct FrameMasks {
+    /// Image width, in pixels.
     pub width: usize,
+    /// Image height, in pixels.
     pub height: usize,
+    /// Workspace pixels, row-major `H·W`: valid depth that unprojects inside the encoder's
+    /// workspace box.
     pub workspace: Vec<bool>,
+    /// Moving-object pixels, row-major `H·W` (see [`moving_object_mask`]).
     pub moving: Option<Vec<bool>>,
 }
 
 /// Full frame, workspace and moving-object sums of one or more frames.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Scores {
+    /// Sums over every pixel.
     pub full: RegionSums,
+    /// Sums over the workspace pixels.
     pub workspace: RegionSums,
     /// `None` when no frame had moving-object labels.
     pub moving: Option<RegionSums>,

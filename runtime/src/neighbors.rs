@@ -44,6 +44,8 @@ fn before(d2a: f32, ia: u32, d2b: f32, ib: u32) -> bool {
     d2a < d2b || (d2a == d2b && ia < ib)
 }
 
+/// Exact k-NN (k ≤ [`MAX_K`]) over up to a fixed number of points on a uniform grid of
+/// cells; every buffer is allocated at construction, so a build makes no allocation.
 pub struct KnnGrid {
     max_points: usize,
     occupancy: f32,
@@ -116,14 +118,17 @@ impl KnnGrid {
         grid
     }
 
+    /// The most points a build takes (set at construction).
     pub fn capacity(&self) -> usize {
         self.max_points
     }
 
+    /// Points of the last build.
     pub fn len(&self) -> usize {
         self.n
     }
 
+    /// Whether the last build had no point.
     pub fn is_empty(&self) -> bool {
         self.n == 0
     }

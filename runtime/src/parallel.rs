@@ -46,21 +46,33 @@ pub const MAX_THREADS: usize = 1024;
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum PoolError {
+    /// The thread count exceeds [`MAX_THREADS`].
     #[error("thread count {threads} is out of range 1..={MAX_THREADS}")]
-    ThreadCount { threads: usize },
+    ThreadCount {
+        /// The thread count asked for.
+        threads: usize,
+    },
+    /// The OS refused to spawn a worker thread.
     #[error("spawning worker thread {id}: {source}")]
     Spawn {
+        /// The worker's index (1 ≤ id < threads).
         id: usize,
+        /// The OS error.
         #[source]
         source: std::io::Error,
     },
+    /// Pinning a worker to a CPU failed (CPU out of range or refused by the OS).
     #[error("pinning worker thread {id} to CPU {cpu}: {source}")]
     Pin {
+        /// The worker's index (1 ≤ id < threads).
         id: usize,
+        /// The CPU it was to be pinned to.
         cpu: usize,
+        /// The OS error.
         #[source]
         source: std::io::Error,
     },
+    /// Pinning was asked for on a platform other than Linux.
     #[error("pinning threads to CPUs is supported on Linux only")]
     PinUnsupported,
 }
@@ -465,6 +477,7 @@ unsafe impl<T: Send> Sync for SharedMut<'_, T> {}
 unsafe impl<T: Send> Send for SharedMut<'_, T> {}
 
 impl<'a, T> SharedMut<'a, T> {
+    /// Borrows `slice` mutably for as long as this value lives; no allocation.
     pub fn new(slice: &'a mut [T]) -> Self {
         SharedMut {
             ptr: slice.as_mut_ptr(),
@@ -485,6 +498,7 @@ impl<'a, T> SharedMut<'a, T> {
         std::slice::from_raw_parts_mut(self.ptr.add(start), end - start)
     }
 
+    /// The slice's length, in elements.
     pub fn len(&self) -> usize {
         self.len
     }
@@ -494,6 +508,7 @@ impl<'a, T> SharedMut<'a, T> {
         self.ptr
     }
 
+    /// Whether the slice has no element.
     pub fn is_empty(&self) -> bool {
         self.len == 0
     }

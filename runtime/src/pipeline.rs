@@ -30,6 +30,7 @@ pub struct PipelineOptions {
     pub threads: usize,
     /// Largest camera image the encoder takes (sides multiples of 8).
     pub max_height: usize,
+    /// Largest camera image width the encoder takes, in pixels (a multiple of 8).
     pub max_width: usize,
     /// Cameras per observation, at most.
     pub max_cameras: usize,

@@ -12,12 +12,16 @@ use crate::weights::Weights;
 /// A row-major f64 matrix.
 #[derive(Clone, Debug)]
 pub struct Mat {
+    /// Number of rows.
     pub rows: usize,
+    /// Number of columns.
     pub cols: usize,
+    /// The values, row-major: `rows·cols` of them.
     pub data: Vec<f64>,
 }
 
 impl Mat {
+    /// A `rows × cols` matrix of zeros.
     pub fn zeros(rows: usize, cols: usize) -> Self {
         Mat {
             rows,
@@ -25,14 +29,17 @@ impl Mat {
             data: vec![0.0; rows * cols],
         }
     }
+    /// Row `r` (panics when out of range).
     pub fn row(&self, r: usize) -> &[f64] {
         &self.data[r * self.cols..(r + 1) * self.cols]
     }
+    /// Row `r`, writable (panics when out of range).
     pub fn row_mut(&mut self, r: usize) -> &mut [f64] {
         &mut self.data[r * self.cols..(r + 1) * self.cols]
     }
 }
 
+/// GELU, tanh approximation: `½x(1 + tanh(√(2/π)(x + 0.044715x³)))`.
 pub fn gelu(x: f64) -> f64 {
     0.5 * x * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x.powi(3))).tanh())
 }
@@ -56,6 +63,8 @@ pub fn linear(w: &Weights, prefix: &str, x: &Mat) -> Mat {
     y
 }
 
+/// LayerNorm of every row of `x` (ε 1e-5) with the file's `prefix.weight` (γ) and `prefix.bias`
+/// (β).
 pub fn layer_norm(w: &Weights, prefix: &str, x: &Mat) -> Mat {
     let g = w.get(&format!("{prefix}.weight"));
     let b = w.get(&format!("{prefix}.bias"));
@@ -98,7 +107,7 @@ fn rank_key(p: [f64; 3], q: [f64; 3]) -> f32 {
     (dx * dx + dy * dy) + dz * dz
 }
 
-/// Indices of the k nearest points to `q`, by ([`rank_key`], index), as the runtime
+/// Indices of the k nearest points to `q`, by (the f32 squared distance `(dx·dx + dy·dy) + dz·dz`, index), as the runtime
 /// and the trainer rank them.
 pub fn knn(x: &[[f64; 3]], q: [f64; 3], k: usize) -> Vec<usize> {
     let mut all: Vec<(f32, usize)> = x
@@ -217,10 +226,15 @@ pub fn neighbor_attender(
 
 /// Inputs of one reference step (f32 as the runtime receives them).
 pub struct RefInput<'a> {
+    /// Positions of state T−2 (metres), `[N]`.
     pub x_prev: &'a [[f32; 3]],
+    /// Features of state T−2, row-major `[N, F]`.
     pub f_prev: &'a [f32],
+    /// Positions of state T−1 (metres), `[N]`.
     pub x_last: &'a [[f32; 3]],
+    /// Features of state T−1, row-major `[N, F]`.
     pub f_last: &'a [f32],
+    /// The robot's skeletons at T−2, T−1 and T.
     pub skeletons: &'a [Skeleton; SKELETON_STEPS],
     /// Sorted anchor indices for the T−2 set, the T−1 set and the trunk set.
     pub anchors: [&'a [u32]; 3],

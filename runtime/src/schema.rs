@@ -14,20 +14,28 @@ use crate::config::{
 pub enum Init {
     /// U(−1/√fan_in, 1/√fan_in) — PyTorch's default for Linear/Conv weight and bias.
     Uniform {
+        /// Fan-in: the layer's inputs (× kernel taps for a convolution).
         fan_in: usize,
     },
+    /// All zeros.
     Zeros,
+    /// All ones.
     Ones,
 }
 
+/// One tensor of the schema: its name, shape and initialization.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TensorSpec {
+    /// The tensor's name, e.g. `dynamics.head.linear.weight`.
     pub name: String,
+    /// The tensor's shape, row-major (PyTorch layout).
     pub shape: Vec<usize>,
+    /// How the trainer initializes it.
     pub init: Init,
 }
 
 impl TensorSpec {
+    /// Number of elements: the product of the shape.
     pub fn numel(&self) -> usize {
         self.shape.iter().product()
     }

@@ -26,6 +26,8 @@ pub fn resident_vec<T: Copy + Default>(n: usize) -> Vec<T> {
     v
 }
 
+/// One value of `T` per pool thread, indexed by the thread index a [`crate::parallel::ThreadPool`]
+/// task receives; slots are made once at construction.
 pub struct PerThread<T> {
     slots: Vec<UnsafeCell<T>>,
     /// Set while [`crate::parallel::for_each_row_tile`] hands the slots out, so that a
@@ -39,6 +41,7 @@ pub struct PerThread<T> {
 unsafe impl<T: Send> Sync for PerThread<T> {}
 
 impl<T> PerThread<T> {
+    /// `threads` slots, each made by `make` (called once per slot, in order).
     pub fn new(threads: usize, mut make: impl FnMut() -> T) -> Self {
         PerThread {
             slots: (0..threads).map(|_| UnsafeCell::new(make())).collect(),
@@ -78,13 +81,18 @@ impl Drop for Lent<'_> {
 
 /// Float scratch vectors of one thread.
 pub struct Scratch {
+    /// Float scratch, `floats` values long (see [`Scratch::new`]).
     pub a: AlignedVec<f32>,
+    /// Float scratch, `floats` values long (see [`Scratch::new`]).
     pub b: AlignedVec<f32>,
+    /// Float scratch, `floats` values long (see [`Scratch::new`]).
     pub c: AlignedVec<f32>,
     /// bf16 activations between bf16 matmuls (twice as many values as `a`: an
     /// MLP's input and hidden rows).
     pub h16: AlignedVec<u16>,
+    /// Neighbour indices, `neighbors` long.
     pub idx: Vec<u32>,
+    /// Neighbour squared distances, `neighbors` long.
     pub d2: Vec<f32>,
     /// The last nearest-anchor block (reset per task).
     pub nearest: NearestCache,

@@ -5,11 +5,17 @@
 use crate::dynamics::{Skeleton, StepInput};
 use crate::rng::SplitMix64;
 
+/// A synthetic input pair and three skeletons, owned (see [`table_scene`]).
 pub struct Scene {
+    /// Positions of state T−2 (metres), `[N]`.
     pub x_prev: Vec<[f32; 3]>,
+    /// Features of state T−2, row-major `[N, F]`.
     pub f_prev: Vec<f32>,
+    /// Positions of state T−1 (metres), `[N]`.
     pub x_last: Vec<[f32; 3]>,
+    /// Features of state T−1, row-major `[N, F]`.
     pub f_last: Vec<f32>,
+    /// Skeletons at T−2, T−1 and T.
     pub skeletons: [Skeleton; 3],
 }
 
@@ -26,6 +32,10 @@ impl Scene {
     }
 }
 
+/// A scene of `n` particles with `f` features each, a function of `seed`: every third particle in a
+/// 10 cm box at x 0.4–0.5, y 0.5–0.6, z 0.02–0.12 m, the rest on the unit table square (z ≤ 1 cm);
+/// state T−1 moves each particle by < 1 cm in x and y; features uniform in [−1, 1]; skeleton joints
+/// uniform over [0, 1]² × [0, 0.3] m.
 pub fn table_scene(n: usize, f: usize, seed: u64) -> Scene {
     let mut rng = SplitMix64::new(seed);
     let mut u = || rng.next_f64() as f32;

@@ -20,17 +20,25 @@ pub const PAD_PREFIX: &str = "__pad.";
 
 /// Element storage of a tensor to write.
 pub enum TensorData<'a> {
+    /// f32 values, written as F32.
     F32(&'a [f32]),
     /// f32 values written as f16 (round to nearest even).
     F16(&'a [f32]),
+    /// Written as U32.
     U32(&'a [u32]),
+    /// Written as I64.
     I64(&'a [i64]),
+    /// Written as U8.
     U8(&'a [u8]),
 }
 
+/// One named tensor to write.
 pub struct TensorOut<'a> {
+    /// The tensor's name in the file.
     pub name: String,
+    /// The tensor's shape, row-major; its product must be the data's length.
     pub shape: Vec<usize>,
+    /// The values, row-major, and the dtype to store them in.
     pub data: TensorData<'a>,
 }
 
@@ -158,6 +166,9 @@ pub struct MappedFile {
 }
 
 impl MappedFile {
+    /// Memory-maps the regular file at `path`, read-only; [`WeightsError::Corrupt`] for a
+    /// non-regular file, [`WeightsError::Io`] where it cannot be opened or mapped. Nothing is
+    /// parsed yet.
     pub fn open(path: &Path) -> Result<Self, WeightsError> {
         let p = path.display().to_string();
         // Only regular files are mapped: a device maps nothing useful and opening a
@@ -184,10 +195,12 @@ impl MappedFile {
         Ok(MappedFile { path: p, mmap })
     }
 
+    /// The path, as given to [`MappedFile::open`] (for error messages).
     pub fn path(&self) -> &str {
         &self.path
     }
 
+    /// The file's bytes (the mapping).
     pub fn bytes(&self) -> &[u8] {
         &self.mmap
     }
@@ -199,6 +212,8 @@ impl MappedFile {
     }
 }
 
+/// Parses safetensors `bytes` (header offsets and lengths validated) into the tensor views and the
+/// `__metadata__` map (empty if absent); `path` names them in errors ([`WeightsError::Corrupt`]).
 pub fn parse_bytes<'a>(
     path: &str,
     bytes: &'a [u8],

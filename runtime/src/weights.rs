@@ -18,7 +18,9 @@ use crate::tensor_file::{self, read_f32, MappedFile, TensorData, TensorOut, PAD_
 /// Storage precision of a weights file.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum StorageDtype {
+    /// IEEE half precision (2 bytes per value); values are rounded to nearest even when saved.
     F16,
+    /// IEEE single precision (4 bytes per value), exact.
     F32,
 }
 
@@ -157,6 +159,7 @@ impl Weights {
         }
     }
 
+    /// The model's config (from the file's metadata, or as given).
     pub fn config(&self) -> &ModelConfig {
         &self.config
     }

@@ -17,6 +17,7 @@ pub enum AnchorSet {
 }
 
 impl AnchorSet {
+    /// The three sets, in the order Prev, Last, Trunk.
     pub const ALL: [AnchorSet; 3] = [AnchorSet::Prev, AnchorSet::Last, AnchorSet::Trunk];
 
     /// The stream label, also the tensor name of given anchors in a dynamics input file.

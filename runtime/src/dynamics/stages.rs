@@ -29,16 +29,25 @@ pub enum Stage {
     /// the Neighbor-Attender or the linear embedding writes the state's rows of
     /// `tokens`. With `keys`, the following block's first pass (the key sums) runs
     /// inside the NA's update pass and leaves its sums in `performer`.
-    StepEncoder { state: usize, keys: bool },
+    StepEncoder {
+        /// The input state: 0 for T−2, 1 for T−1.
+        state: usize,
+        /// Whether the following block's key sums run inside the NA's update pass.
+        keys: bool,
+    },
     /// State `state`'s Performer block, in place on its rows of `tokens`
     /// (`after_keys`: the key sums are already in `performer`). With `trunk_rows` its
     /// last pass also writes the trunk NA's stage-1 rows of the state into
     /// `trunk_rows` while the tokens are in cache; with `trunk_index` it also builds
     /// the trunk NA's spatial index (`na.index`) as a side task.
     StepBlock {
+        /// The input state: 0 for T−2, 1 for T−1.
         state: usize,
+        /// Whether the key sums are already in `performer`.
         after_keys: bool,
+        /// Whether the last pass also writes the state's trunk NA stage-1 rows.
         trunk_rows: bool,
+        /// Whether it also builds the trunk NA's spatial index, as a side task.
         trunk_index: bool,
     },
     /// Reads the kinematic inputs; writes the kinematic rows of `tokens`
@@ -47,10 +56,20 @@ pub enum Stage {
     /// The trunk Neighbor-Attender over the merged set: reads `tokens`, `positions`,
     /// the trunk anchors (and `trunk_rows` where `rows_ahead`), writes `tokens_alt`;
     /// with `keys` the first trunk block's key sums run inside its update pass.
-    TrunkNa { keys: bool, rows_ahead: bool },
+    TrunkNa {
+        /// Whether the first trunk block's key sums run inside the NA's update pass.
+        keys: bool,
+        /// Whether the step blocks already wrote the stage-1 rows into `trunk_rows`.
+        rows_ahead: bool,
+    },
     /// The trunk's Performer blocks on the T−1 rows of `tokens_alt` (`in_alt`) or of
     /// `tokens`, in place (`after_keys`: the first block's key sums are done).
-    TrunkBlocks { after_keys: bool, in_alt: bool },
+    TrunkBlocks {
+        /// Whether the first block's key sums are already done.
+        after_keys: bool,
+        /// Whether the blocks run on `tokens_alt` (else on `tokens`).
+        in_alt: bool,
+    },
 }
 
 impl Stage {
@@ -124,6 +143,7 @@ impl Stages {
         self.len += 1;
     }
 
+    /// The stages, in execution order.
     pub fn as_slice(&self) -> &[Stage] {
         &self.list[..self.len]
     }

@@ -11,10 +11,15 @@ use crate::tensor_file::{parse_bytes, read_f32, read_indices};
 /// A parsed state file.
 #[derive(Clone, Debug)]
 pub struct StateFile {
+    /// `x_prev`: positions of state T−2 (metres), one per particle.
     pub x_prev: Vec<[f32; 3]>,
+    /// `f_prev`: features of state T−2, row-major `[N, F]`.
     pub f_prev: Vec<f32>,
+    /// `x_last`: positions of state T−1 (metres), one per particle.
     pub x_last: Vec<[f32; 3]>,
+    /// `f_last`: features of state T−1, row-major `[N, F]`.
     pub f_last: Vec<f32>,
+    /// `skeleton`: the robot's skeletons at T−2, T−1 and T.
     pub skeletons: [Skeleton; 3],
     /// `anchors_prev`, `anchors_last`, `anchors_trunk` where the file gives them.
     pub anchors: Option<[Vec<u32>; 3]>,

@@ -35,10 +35,16 @@ enum Network {
 
 /// Two particle states and the three skeletons (T−2, T−1, T) of one step.
 pub struct StepInput<'a> {
+    /// Positions of state T−2 (world frame, metres), one per particle: `[N]`, the same
+    /// N as `x_last`.
     pub x_prev: &'a [[f32; 3]],
+    /// Features of state T−2, row-major `[N, F]`.
     pub f_prev: &'a [f32],
+    /// Positions of state T−1 (world frame, metres), `[N]`.
     pub x_last: &'a [[f32; 3]],
+    /// Features of state T−1, row-major `[N, F]`.
     pub f_last: &'a [f32],
+    /// The robot's skeletons at T−2, T−1 and T.
     pub skeletons: &'a [Skeleton; SKELETON_STEPS],
 }
 
@@ -50,8 +56,12 @@ pub enum AnchorChoice<'a> {
     /// Given by the caller: point indices for the T−2 set, the T−1 set and the merged
     /// trunk set (`[x_prev | x_last | 78 kinematic]`). Order does not matter.
     Given {
+        /// Distinct indices into `x_prev`, exactly ⌈N / anchor_divisor⌉ of them.
         prev: &'a [u32],
+        /// Distinct indices into `x_last`, as many as `prev`.
         last: &'a [u32],
+        /// Distinct indices into the merged trunk set, ⌈(2N + 78) / d⌉ of them (d: the
+        /// anchor divisor; for `gnn`, the abstract divisor).
         trunk: &'a [u32],
     },
 }
@@ -71,11 +81,17 @@ pub const STAGES: [&str; 7] = [
 
 /// The anchors a step used (sorted ascending), readable after the call.
 pub struct UsedAnchors<'a> {
+    /// Indices into the T−2 state.
     pub prev: &'a [u32],
+    /// Indices into the T−1 state.
     pub last: &'a [u32],
+    /// Indices into the merged trunk set `[x_prev | x_last | 78 kinematic]`.
     pub trunk: &'a [u32],
 }
 
+/// The dynamics runtime: a model's network, its own thread pool and every buffer for
+/// up to [`Dynamics::capacity`] particles per state, allocated by [`Dynamics::new`];
+/// [`Dynamics::step`] and [`Dynamics::rollout`] make no heap allocation after warm-up.
 pub struct Dynamics {
     config: ModelConfig,
     network: Network,
@@ -247,6 +263,7 @@ impl Dynamics {
         Ok(())
     }
 
+    /// The matmul arithmetic in use (see [`Dynamics::set_matmul_precision`]).
     pub fn matmul_precision(&self) -> MatmulPrecision {
         self.precision
     }
@@ -284,14 +301,17 @@ impl Dynamics {
         &self.pool
     }
 
+    /// The model's config (from the weights).
     pub fn config(&self) -> &ModelConfig {
         &self.config
     }
 
+    /// The most particles per state a step takes (set at construction).
     pub fn capacity(&self) -> usize {
         self.capacity
     }
 
+    /// Threads of the runtime's pool, the calling thread included.
     pub fn threads(&self) -> usize {
         self.pool.threads()
     }

@@ -18,27 +18,39 @@ use crate::weights::Weights;
 /// One line of the benchmark table (`--json` prints it as an object).
 #[derive(Clone, Debug, Serialize)]
 pub struct BenchRow {
+    /// The stage timed: `encode` or `render`.
     pub stage: &'static str,
+    /// Cameras per call.
     pub cameras: usize,
+    /// Image height, in pixels.
     pub height: usize,
+    /// Image width, in pixels.
     pub width: usize,
+    /// Particles per state (encoder output or renderer input).
     pub particles: usize,
+    /// Threads of the pool, the caller's included.
     pub threads: usize,
     /// Arithmetic of the stage's matmuls (`f32` or `bf16`).
     pub precision: &'static str,
+    /// Timed calls (after one untimed warm-up call).
     pub iterations: usize,
+    /// Median wall time per call, in milliseconds.
     pub p50_ms: f64,
+    /// 99th-percentile wall time per call, in milliseconds.
     pub p99_ms: f64,
+    /// Heap allocations per timed call, from the counter the caller passed in.
     pub allocs_per_call: f64,
     /// CPU time of all threads per call (ms): on a shared machine, cpu_ms / threads
     /// estimates the unloaded latency better than wall time.
     pub cpu_ms_per_call: f64,
+    /// FLOPs of one call, as the stage counts them.
     pub flops: u64,
     /// FLOPs / p50 wall time.
     pub gflops: f64,
 }
 
 impl BenchRow {
+    /// The row as one JSON object.
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("bench row serializes")
     }

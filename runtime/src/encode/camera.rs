@@ -7,9 +7,13 @@ use crate::error::InputError;
 /// Pinhole intrinsics in pixels.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Intrinsics {
+    /// Focal length along x, pixels (> 0).
     pub fx: f32,
+    /// Focal length along y, pixels (> 0).
     pub fy: f32,
+    /// Principal point x, pixels (pixel u's centre is at u + ½).
     pub cx: f32,
+    /// Principal point y, pixels (pixel v's centre is at v + ½).
     pub cy: f32,
 }
 
@@ -32,6 +36,8 @@ impl Intrinsics {
         Ok(i)
     }
 
+    /// Checks that every value is finite and both focal lengths are > 0; `camera` is the index
+    /// named in the error ([`InputError::Intrinsics`]).
     pub fn validate(&self, camera: usize) -> Result<(), InputError> {
         let v = [self.fx, self.fy, self.cx, self.cy];
         if v.iter().any(|x| !x.is_finite()) {
@@ -113,13 +119,19 @@ pub fn rotate(pose: &Pose, v: [f32; 3]) -> [f32; 3] {
 /// A camera: image size, intrinsics and pose.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Camera {
+    /// Image width, in pixels.
     pub width: usize,
+    /// Image height, in pixels.
     pub height: usize,
+    /// The pinhole intrinsics.
     pub intrinsics: Intrinsics,
+    /// Camera-to-world rigid transform (camera frame: x right, y down, z forward; metres).
     pub camera_to_world: Pose,
 }
 
 impl Camera {
+    /// Checks the intrinsics ([`Intrinsics::validate`]) and that the pose is finite and rigid
+    /// ([`validate_pose`]); `camera` is the index named in errors. Image size is not checked here.
     pub fn validate(&self, camera: usize) -> Result<(), InputError> {
         self.intrinsics.validate(camera)?;
         validate_pose(camera, &self.camera_to_world)

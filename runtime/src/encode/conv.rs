@@ -66,10 +66,12 @@ impl FeatureMap {
         }
     }
 
+    /// Interior height (pixels, border ring excluded).
     pub fn height(&self) -> usize {
         self.h
     }
 
+    /// Interior width (pixels, border ring excluded).
     pub fn width(&self) -> usize {
         self.w
     }
@@ -116,6 +118,7 @@ impl FeatureMap {
         &self.data[o..o + self.cs]
     }
 
+    /// Channels of interior pixel (y, x), writable (`stride()` floats).
     #[inline]
     pub fn pixel_mut(&mut self, y: usize, x: usize) -> &mut [f32] {
         let o = self.offset(y, x);
@@ -196,10 +199,12 @@ impl Conv3x3 {
         self.kernels
     }
 
+    /// Input channels read.
     pub fn cin(&self) -> usize {
         self.cin
     }
 
+    /// Output channels written.
     pub fn cout(&self) -> usize {
         self.cout
     }
@@ -287,17 +292,29 @@ impl Conv3x3 {
 
 /// Where a conv writes its ReLU'd output.
 pub enum Output<'a> {
+    /// Into channels `[channel, channel + cout)` of `map`, resized to the input's size.
     Plain {
+        /// The map written (its stride must hold `channel + cout`).
         map: &'a mut FeatureMap,
+        /// The first channel written.
         channel: usize,
     },
+    /// As `Plain`, and the 2×2 max of the output into channels `[0, cout)` of
+    /// `pooled`, resized to half the input's size (both sides must be even).
     Pooled {
+        /// The full-size map written.
         map: &'a mut FeatureMap,
+        /// The first channel written in `map`.
         channel: usize,
+        /// The half-size map that receives the 2×2 max.
         pooled: &'a mut FeatureMap,
     },
+    /// Each output pixel into its 2×2 block (nearest upsampling) of `map`, resized to
+    /// twice the input's size, channels `[channel, channel + cout)`.
     Upsampled {
+        /// The double-size map written.
         map: &'a mut FeatureMap,
+        /// The first channel written.
         channel: usize,
     },
 }

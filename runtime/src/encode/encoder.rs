@@ -185,6 +185,7 @@ impl Encoder {
         }
     }
 
+    /// F, the features per particle the encoder writes.
     pub fn feature_dim(&self) -> usize {
         self.unet.feature_dim()
     }

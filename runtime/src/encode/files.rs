@@ -17,25 +17,39 @@ use super::observation::{Depth, Observation};
 use crate::dynamics::Skeleton;
 use crate::error::{Error, InputError};
 
+/// One camera of `cameras.json`: its image size, intrinsics, pose and image files.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct CameraEntry {
+    /// Image width, in pixels.
     pub width: usize,
+    /// Image height, in pixels.
     pub height: usize,
+    /// Focal length along x, pixels.
     pub fx: f32,
+    /// Focal length along y, pixels.
     pub fy: f32,
+    /// Principal point x, pixels.
     pub cx: f32,
+    /// Principal point y, pixels.
     pub cy: f32,
+    /// Camera-to-world rigid transform, row-major 4×4 (metres).
     pub camera_to_world: Pose,
+    /// Path of the 8-bit RGB (or RGBA) PNG, relative to the observation directory.
     pub rgb: String,
+    /// Path of the 16-bit grayscale depth PNG (millimetres, 0 = invalid), relative to the
+    /// observation directory.
     pub depth: String,
 }
 
+/// The contents of `cameras.json`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct CamerasFile {
+    /// The cameras, in observation order.
     pub cameras: Vec<CameraEntry>,
 }
 
 impl CameraEntry {
+    /// The entry as a [`Camera`] (no validation).
     pub fn camera(&self) -> Camera {
         Camera {
             width: self.width,
@@ -53,12 +67,16 @@ impl CameraEntry {
 
 /// Owned images of one camera.
 pub struct LoadedView {
+    /// The camera the images were taken with.
     pub camera: Camera,
+    /// RGB pixels, row-major `H×W×3` (an alpha channel is dropped).
     pub rgb: Vec<u8>,
+    /// Depth in millimetres, row-major `H×W`; 0 = invalid.
     pub depth_mm: Vec<u16>,
 }
 
 impl LoadedView {
+    /// The view as an [`Observation`] that borrows these images.
     pub fn observation(&self) -> Observation<'_> {
         Observation {
             camera: self.camera,

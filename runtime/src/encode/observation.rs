@@ -17,6 +17,7 @@ pub enum Depth<'a> {
 }
 
 impl Depth<'_> {
+    /// Number of depth values (`H·W` for a valid image).
     pub fn len(&self) -> usize {
         match self {
             Depth::Meters(d) => d.len(),
@@ -24,6 +25,7 @@ impl Depth<'_> {
         }
     }
 
+    /// Whether there is no depth value.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
@@ -59,17 +61,21 @@ pub fn target_color(rgb: &[u8], depth_m: f32, pixel: usize, max_depth: f32) -> [
 /// One camera's images at one timestep.
 #[derive(Clone, Copy, Debug)]
 pub struct Observation<'a> {
+    /// The camera the images were taken with.
     pub camera: Camera,
     /// Row-major `H×W×3` RGB.
     pub rgb: &'a [u8],
+    /// The depth image, row-major `H×W`.
     pub depth: Depth<'a>,
 }
 
 impl Observation<'_> {
+    /// Image height, in pixels (the camera's).
     pub fn height(&self) -> usize {
         self.camera.height
     }
 
+    /// Image width, in pixels (the camera's).
     pub fn width(&self) -> usize {
         self.camera.width
     }

@@ -5,8 +5,11 @@ use super::camera::{Camera, Intrinsics, Pose};
 
 /// One rendered view: the camera and its images.
 pub struct SyntheticView {
+    /// The camera the view was rendered from.
     pub camera: Camera,
+    /// RGB pixels, row-major `H×W×3`; white where nothing is hit.
     pub rgb: Vec<u8>,
+    /// Camera depth in metres, row-major `H×W`; 0 where nothing is hit within 3 m.
     pub depth: Vec<f32>,
 }
 

@@ -59,6 +59,7 @@ impl OutConv {
         }
     }
 
+    /// F, the features written per pixel.
     pub fn features(&self) -> usize {
         self.f
     }
@@ -120,6 +121,8 @@ impl ConvLayer {
     }
 }
 
+/// The encoder's U-Net (docs/model.md §2): packed weights and every feature map, sized at
+/// construction for images up to a maximum size and a thread count.
 pub struct UNet {
     convs: Vec<ConvLayer>,
     scratch: PerThread<WinogradScratch>,
@@ -380,6 +383,7 @@ impl UNet {
         self.out.apply(self.cat[0].pixel(y, x), out);
     }
 
+    /// F, the features per pixel of the output.
     pub fn feature_dim(&self) -> usize {
         self.out.f
     }

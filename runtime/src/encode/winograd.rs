@@ -30,6 +30,8 @@ struct Block {
     width: usize,
 }
 
+/// A 3×3 conv (padding 1, fused bias + ReLU) by Winograd F(2×2, 3×3), weights transformed and
+/// packed once at construction.
 pub struct Winograd3x3 {
     cin: usize,
     cout: usize,
@@ -54,6 +56,7 @@ pub struct WinogradScratch {
 }
 
 impl WinogradScratch {
+    /// Scratch for layers of up to `max_cin` input and `max_cout` output channels (allocated here).
     pub fn new(max_cin: usize, max_cout: usize) -> Self {
         WinogradScratch {
             v: AlignedVec::zeroed(16 * CHUNK * max_cin),
@@ -179,10 +182,12 @@ impl Winograd3x3 {
         self.kernels
     }
 
+    /// Input channels read.
     pub fn cin(&self) -> usize {
         self.cin
     }
 
+    /// Output channels written.
     pub fn cout(&self) -> usize {
         self.cout
     }

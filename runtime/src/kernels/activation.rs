@@ -2,9 +2,12 @@
 
 use multiversion::multiversion;
 
+/// The activation fused after a linear layer's bias.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Activation {
+    /// Identity.
     None,
+    /// `max(x, 0)`.
     Relu,
     /// tanh approximation (docs/model.md §4).
     Gelu,

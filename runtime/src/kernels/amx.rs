@@ -89,6 +89,7 @@ pub fn to_bf16(v: f32) -> u16 {
     ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
 }
 
+/// bf16 → f32 (exact).
 #[inline(always)]
 pub fn from_bf16(v: u16) -> f32 {
     f32::from_bits((v as u32) << 16)
@@ -97,7 +98,9 @@ pub fn from_bf16(v: u16) -> f32 {
 /// A `[k, n]` weight in bf16 B-tile layout, k padded to 32 and n to 32.
 #[derive(Clone, Debug)]
 pub struct PackedBf16 {
+    /// Rows of the weight (the inputs), before padding.
     pub k: usize,
+    /// Columns of the weight (the outputs), before padding.
     pub n: usize,
     kp: usize,
     np: usize,
@@ -176,8 +179,11 @@ pub fn matmul_onto(x: &[f32], w: &PackedBf16, base: &[f32], out: &mut [f32]) {
 /// What the accumulators start from: zero, `out`'s values, or a separate base.
 #[derive(Clone, Copy)]
 pub enum Start<'a> {
+    /// From zero: `out = a · W`.
     Zero,
+    /// From `out`'s values: `out += a · W`.
     Out,
+    /// From this slice (`rows × n`, row-major): `out = base + a · W`.
     Base(&'a [f32]),
 }
 

@@ -22,6 +22,7 @@ pub enum MatmulPrecision {
 }
 
 impl MatmulPrecision {
+    /// Whether this precision runs on this machine (`Bf16`: AMX detected).
     pub fn available(self) -> bool {
         match self {
             MatmulPrecision::F32 => true,
@@ -41,6 +42,7 @@ impl MatmulPrecision {
         )))
     }
 
+    /// The precision's name: `f32` or `bf16`.
     pub fn name(self) -> &'static str {
         match self {
             MatmulPrecision::F32 => "f32",
@@ -73,9 +75,13 @@ impl std::str::FromStr for MatmulPrecision {
 /// PyTorch's `[output, input]`).
 #[derive(Clone, Debug)]
 pub struct Linear {
+    /// Input width (rows of `w`).
     pub input: usize,
+    /// Output width (columns of `w`).
     pub output: usize,
+    /// The weight, `[input, output]` row-major, f32.
     pub w: Vec<f32>,
+    /// The bias, `[output]`.
     pub b: Vec<f32>,
     /// The bf16 AMX copy of `w`, present while the layer runs in bf16.
     packed: Option<PackedBf16>,
@@ -126,6 +132,7 @@ impl Linear {
         true
     }
 
+    /// The matmul arithmetic this layer runs (`Bf16` once [`Linear::set_precision`] accepted it).
     pub fn precision(&self) -> MatmulPrecision {
         if self.packed.is_some() {
             MatmulPrecision::Bf16
@@ -154,6 +161,7 @@ impl Linear {
         )
     }
 
+    /// The whole `[input, output]` weight as a matrix view (no copy).
     pub fn weight(&self) -> MatRef<'_, f32> {
         self.rows(0..self.input)
     }

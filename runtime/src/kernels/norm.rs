@@ -2,15 +2,20 @@
 
 use multiversion::multiversion;
 
+/// The ε added to the variance before its square root.
 pub const LN_EPS: f32 = 1e-5;
 
+/// A LayerNorm's learned scale and shift: `y = (x − mean) / √(var + ε) · γ + β` per row.
 #[derive(Clone, Debug)]
 pub struct LayerNorm {
+    /// The scale γ, one per column.
     pub gamma: Vec<f32>,
+    /// The shift β, one per column.
     pub beta: Vec<f32>,
 }
 
 impl LayerNorm {
+    /// From the scale `gamma` and the shift `beta`, one per column each (copied).
     pub fn new(gamma: &[f32], beta: &[f32]) -> Self {
         LayerNorm {
             gamma: gamma.to_vec(),
@@ -18,6 +23,7 @@ impl LayerNorm {
         }
     }
 
+    /// The row width (columns normalized).
     pub fn width(&self) -> usize {
         self.gamma.len()
     }

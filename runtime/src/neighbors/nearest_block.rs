@@ -28,6 +28,7 @@ pub struct NearestCache {
 const OVERFLOW: usize = usize::MAX;
 
 impl NearestCache {
+    /// A cache for blocks of up to `capacity` candidates (allocated here, once).
     pub fn new(capacity: usize) -> Self {
         // 16 slots of slack: the vector compaction stores whole 16-lane chunks.
         let len = capacity + 16;

@@ -34,17 +34,21 @@ pub const DEFAULT_RAY_CANDIDATES: usize = 4096;
 /// What the cache did (for tuning and tests).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct RayKnnStats {
+    /// Queries answered.
     pub queries: u64,
     /// Answered from the box that was already there.
     pub cached: u64,
-    /// Boxes gathered, and the non-empty rows listed for them.
+    /// Boxes gathered.
     pub boxes: u64,
+    /// Non-empty rows listed for the gathered boxes.
     pub gathered: u64,
     /// Answered by [`KnnGrid::knn`] instead.
     pub fallbacks: u64,
-    /// Rows and points the cached scans measured, and candidates buffered.
+    /// Rows the cached scans measured.
     pub rows_scanned: u64,
+    /// Points the cached scans measured.
     pub points_scanned: u64,
+    /// Candidates the cached scans buffered.
     pub inserted: u64,
 }
 
@@ -76,6 +80,7 @@ pub struct RayKnn {
     scan: Box<[(u64, u32); SCAN_BUFFER]>,
     /// The last answer's query and k-th distance, where `prev` is unknown.
     last: Option<([f32; 3], f32)>,
+    /// What this cache did since it was made or its stats were reset.
     pub stats: RayKnnStats,
 }
 
@@ -100,6 +105,7 @@ impl RayKnn {
         }
     }
 
+    /// The most non-empty rows the cache holds (set at construction).
     pub fn capacity(&self) -> usize {
         self.capacity
     }

@@ -23,6 +23,7 @@ pub struct Rolled<'a> {
 /// A candidate's cost (lower is better). Called once per evaluated candidate, inside
 /// the control loop: it must not allocate (keep scratch in `self`, sized up front).
 pub trait Cost {
+    /// The candidate's cost; lower is better. Must not allocate.
     fn cost(&mut self, rolled: &Rolled<'_>) -> f32;
 
     /// Checked once per evaluation before any rollout: can this cost read states of
@@ -151,10 +152,12 @@ impl PushCost {
         median_in_place(&mut self.scratch)
     }
 
+    /// The signed goal distance along the axis, in metres.
     pub fn goal(&self) -> f32 {
         self.goal
     }
 
+    /// The selected particles' indices.
     pub fn selection(&self) -> &[u32] {
         &self.selection
     }
@@ -180,6 +183,9 @@ pub struct GraspCost {
 }
 
 impl GraspCost {
+    /// A cost for the particles `selection` (indices into the last input state) and a goal point
+    /// (metres, the particles' frame); an error for an empty selection or a non-finite goal.
+    /// Allocates its scratch here.
     pub fn new(selection: Vec<u32>, goal: [f32; 3]) -> Result<Self, InputError> {
         nonempty("grasp cost", &selection)?;
         Self::check_goal(goal)?;
@@ -220,10 +226,12 @@ impl GraspCost {
         median_in_place(&mut self.scratch)
     }
 
+    /// The goal point, in metres.
     pub fn goal(&self) -> [f32; 3] {
         self.goal
     }
 
+    /// The selected particles' indices.
     pub fn selection(&self) -> &[u32] {
         &self.selection
     }

@@ -15,7 +15,12 @@ pub enum Edit {
     Translate([f32; 3]),
     /// Rotate by `radians` about `axis` (world, need not be unit) through the
     /// selection's centroid (right-hand rule).
-    Rotate { axis: [f32; 3], radians: f32 },
+    Rotate {
+        /// The rotation axis (world frame; non-zero, need not be unit length).
+        axis: [f32; 3],
+        /// The angle, in radians (right-hand rule about `axis`).
+        radians: f32,
+    },
     /// Remove the selected particles (the others keep their order).
     Delete,
     /// Append a copy of the selected particles moved by this offset (m).

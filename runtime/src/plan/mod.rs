@@ -79,14 +79,17 @@ impl<'a> Plans<'a> {
         Ok(Plans { skeletons, horizon })
     }
 
+    /// H, the steps of each plan.
     pub fn horizon(&self) -> usize {
         self.horizon
     }
 
+    /// M, the number of candidate plans.
     pub fn len(&self) -> usize {
         self.skeletons.len() / self.horizon
     }
 
+    /// Whether there is no candidate (never, for plans made by [`Plans::new`]).
     pub fn is_empty(&self) -> bool {
         self.skeletons.is_empty()
     }
@@ -204,14 +207,17 @@ impl Planner {
         self.seed = seed;
     }
 
+    /// The most particles an input state may have (set at construction).
     pub fn capacity(&self) -> usize {
         self.capacity
     }
 
+    /// The most candidates one evaluation takes (set at construction).
     pub fn max_candidates(&self) -> usize {
         self.max_candidates
     }
 
+    /// Features per particle, F (from the config).
     pub fn feature_dim(&self) -> usize {
         self.feature_dim
     }
@@ -319,6 +325,7 @@ impl Planner {
         &self.inputs[1].x[..self.n]
     }
 
+    /// The last input state's features, row-major `[N, F]`.
     pub fn initial_f(&self) -> &[f32] {
         &self.inputs[1].f[..self.n * self.feature_dim]
     }

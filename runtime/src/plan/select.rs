@@ -16,9 +16,19 @@ use crate::error::InputError;
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Region {
     /// Axis-aligned box, `min ≤ p ≤ max` per axis (inclusive).
-    Box { min: [f32; 3], max: [f32; 3] },
+    Box {
+        /// The low corner (x, y, z), metres.
+        min: [f32; 3],
+        /// The high corner (x, y, z), metres.
+        max: [f32; 3],
+    },
     /// Ball, `|p − center| ≤ radius`.
-    Sphere { center: [f32; 3], radius: f32 },
+    Sphere {
+        /// The centre (x, y, z), metres.
+        center: [f32; 3],
+        /// The radius, metres.
+        radius: f32,
+    },
 }
 
 impl Region {
@@ -46,6 +56,7 @@ impl Region {
         Ok(())
     }
 
+    /// Whether point `p` (metres) lies in the region, boundary included.
     pub fn contains(&self, p: [f32; 3]) -> bool {
         match *self {
             Region::Box { min, max } => (0..3).all(|a| p[a] >= min[a] && p[a] <= max[a]),
@@ -83,6 +94,7 @@ impl Region {
 
 /// One camera's per-pixel object ids and depth at the input step (evaluation only).
 pub struct IdView<'a> {
+    /// The camera the ids and depth were seen from.
     pub camera: Camera,
     /// `[H·W]`, the episode's `object_ids` of this camera and step.
     pub ids: &'a [u8],

@@ -9,6 +9,7 @@ pub fn softplus(x: f32) -> f32 {
     x.max(0.0) + fast_exp(-x.abs()).ln_1p()
 }
 
+/// The logistic function `1 / (1 + e⁻ˣ)`, with [`fast_exp`] for the exponential.
 #[inline]
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + fast_exp(-x))
@@ -17,6 +18,7 @@ pub fn sigmoid(x: f32) -> f32 {
 /// One ray's composited colour and expected depth.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RayResult {
+    /// The composited colour against white, each channel in [0, 1].
     pub rgb: [f32; 3],
     /// Expected camera depth; 0 where the accumulated opacity is below 1e-3.
     pub depth: f32,
@@ -28,6 +30,7 @@ pub struct RayResult {
 /// the same order, as [`composite`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Compositor {
+    /// The transmittance T left after the samples added so far (1 before any).
     pub transmittance: f32,
     rgb: [f32; 3],
     opacity: f32,

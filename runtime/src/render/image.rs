@@ -9,8 +9,11 @@ use crate::error::{Error, InputError};
 /// An 8-bit RGB image, row-major.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RgbImage {
+    /// Width in pixels.
     pub width: usize,
+    /// Height in pixels.
     pub height: usize,
+    /// The pixels, row-major, R, G, B bytes each: `height·width·3` bytes.
     pub data: Vec<u8>,
 }
 

@@ -24,12 +24,15 @@ use crate::error::InputError;
 /// Parameters of the candidate samples along a ray.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SampleParams {
+    /// Camera depth (metres) from which candidate samples start.
     pub near: f32,
+    /// Camera depth (metres) no candidate sample goes beyond: `near + (k+1)·δ ≤ far`.
     pub far: f32,
     /// δ (metres of camera depth).
     pub step: f32,
     /// Offset u within a step (½ at inference).
     pub offset: f32,
+    /// Most samples kept per ray, S_max.
     pub max_samples: usize,
 }
 
@@ -60,6 +63,8 @@ pub struct SamplePlacement {
 }
 
 impl SamplePlacement {
+    /// An empty grid of `cell`-metre cells with buffers for up to `max_cells` cells,
+    /// allocated here once.
     pub fn with_capacity(cell: f32, max_cells: usize) -> Self {
         SamplePlacement {
             cell,

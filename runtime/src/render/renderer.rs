@@ -39,7 +39,9 @@ pub const DEFAULT_GRID_CELLS: usize = 1 << 24;
 /// What one render did.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct RenderStats {
+    /// Rays cast: one per pixel.
     pub rays: usize,
+    /// Rays with at least one kept sample.
     pub rays_with_samples: usize,
     /// Kept samples whose features and MLP ran (fewer than kept with a cutoff).
     pub samples: usize,
@@ -75,6 +77,9 @@ struct Tile {
 /// (docs/perf.md, "Renderer"). `set_transmittance_cutoff(0.0)` renders exactly.
 pub const DEFAULT_TRANSMITTANCE_CUTOFF: f32 = 1e-3;
 
+/// The Point-NeRF renderer: particles → RGB and expected-depth images, on buffers sized
+/// at construction ([`Renderer::try_new`]); a render makes no heap allocation after
+/// warm-up.
 pub struct Renderer {
     params: SampleParams,
     kernels: Vec<[f32; 2]>,
@@ -220,6 +225,7 @@ impl Renderer {
         self.transmittance_cutoff
     }
 
+    /// The candidate-sample parameters along each ray (from the config; offset ½).
     pub fn sample_params(&self) -> &SampleParams {
         &self.params
     }
