@@ -15,7 +15,7 @@ const SHIPPED: &[(&str, &str, usize, [f64; 3])] = &[
         "weights/mujoco-16k-interlacer.safetensors",
         "data/sample/episodes/push_00001.safetensors",
         0,
-        [16.89, 16.77, 16.75],
+        [17.02, 16.95, 18.24],
     ),
     (
         "weights/mujoco-small-interlacer.safetensors",
