@@ -82,19 +82,31 @@ fn encode_step_render_allocate_nothing_and_fault_nothing_after_warm_up() {
     for k in 0..8 {
         iteration(k);
     }
-    let f0 = faults();
-    let a0 = allocations();
+    // Up to three windows of STEPS iterations: every window must allocate nothing, and
+    // one must fault nothing. Why not every window: the kernel can fault a page of the
+    // process at any time on its own (NUMA balancing, THP collapse, compaction migrate
+    // pages; seen once as 1 minor fault in 5 iterations under load), while memory the
+    // step itself touched for the first time would fault again in each later window.
     const STEPS: u64 = 5;
-    for k in 0..STEPS {
-        iteration(10 + k);
+    let mut windows = Vec::new();
+    for window in 0..3 {
+        let f0 = faults();
+        let a0 = allocations();
+        for k in 0..STEPS {
+            iteration(10 + window * STEPS + k);
+        }
+        let a1 = allocations();
+        let f1 = faults();
+        assert_eq!(a1 - a0, 0, "allocations in {STEPS} steady-state iterations");
+        windows.push((f1.0 - f0.0, f1.1 - f0.1));
+        if windows.last() == Some(&(0, 0)) {
+            break;
+        }
     }
-    let a1 = allocations();
-    let f1 = faults();
-    assert_eq!(a1 - a0, 0, "allocations in {STEPS} steady-state iterations");
     assert_eq!(
-        (f1.0 - f0.0, f1.1 - f0.1),
-        (0, 0),
-        "(minor, major) page faults in {STEPS} iterations"
+        windows.last(),
+        Some(&(0, 0)),
+        "(minor, major) page faults in each window of {STEPS} iterations: {windows:?}"
     );
     // SAFETY: live handles, not used afterwards.
     unsafe {
