@@ -85,8 +85,9 @@ fn encode_step_render_allocate_nothing_and_fault_nothing_after_warm_up() {
     // Up to three windows of STEPS iterations: every window must allocate nothing, and
     // one must fault nothing. Why not every window: the kernel can fault a page of the
     // process at any time on its own (NUMA balancing, THP collapse, compaction migrate
-    // pages; seen once as 1 minor fault in 5 iterations under load), while memory the
-    // step itself touched for the first time would fault again in each later window.
+    // pages; seen once as 1 minor fault in 5 iterations under load). What this still
+    // catches is a step that maps or touches fresh memory every time (it faults in every
+    // window); a single late first touch looks like the kernel's fault and passes.
     const STEPS: u64 = 5;
     let mut windows = Vec::new();
     for window in 0..3 {

@@ -763,7 +763,7 @@ impl Trainer {
         let bar = if quiet {
             indicatif::ProgressBar::hidden()
         } else {
-            indicatif::ProgressBar::new(self.run.steps)
+            indicatif::ProgressBar::new(last)
         };
         bar.set_style(
             indicatif::ProgressStyle::with_template(
