@@ -14,7 +14,7 @@ use crate::dynamics_io::{head, kinematic_input, merged_points};
 use hdvpd_runtime::dynamics::seeds::{anchor_seed, AnchorSet};
 
 use crate::gnn::{gnn_step, GnnPlan};
-use crate::knn::grid;
+use crate::knn::{grid, nearest_members};
 use crate::native::neighbor_attender::NeighborAttender;
 use crate::native::performer::PerformerBlock;
 use crate::nn::{layer_norm, linear, mlp_gelu, safe_norm};
@@ -57,12 +57,7 @@ impl NaPlan {
         for (i, &a) in anchors.iter().enumerate() {
             points_grid.knn(points[a as usize], s, &mut nbr[i * s..(i + 1) * s], &mut d2);
         }
-        let anchor_pts: Vec<[f32; 3]> = anchors.iter().map(|&a| points[a as usize]).collect();
-        let agrid = grid(&anchor_pts)?;
-        let nearest: Vec<u32> = points
-            .iter()
-            .map(|&q| agrid.nearest(q).map_or(0, |(i, _)| i))
-            .collect();
+        let nearest = nearest_members(&points_grid, points, &anchors)?;
         let dev = &Device::Cpu;
         let t = |v: Vec<u32>| Tensor::from_vec(v.clone(), v.len(), dev).expect("u32 tensor");
         Ok(NaPlan {

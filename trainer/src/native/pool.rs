@@ -11,18 +11,22 @@
 //! In debug builds (the test suite) a stale buffer is filled with NaN, so an op that
 //! reads an element before writing it poisons its result and the gradient tests fail.
 
+use std::collections::BTreeMap;
 use std::ops::{Deref, DerefMut};
 use std::sync::Mutex;
 
-/// Buffers a pool keeps at most; more are freed (a step uses a few dozen at a time).
-const MAX_POOLED: usize = 256;
+/// Buffers a pool keeps at most; more are freed. A step holds every fused op's saved
+/// activations until its backward: at N 16384, K 4 with two snippets at once that is
+/// more than 256 buffers, and a cap of 256 freed the rest at every step (each then
+/// came back as a fresh `malloc` + `memset`: ~2.6 % of a step by `perf`).
+const MAX_POOLED: usize = 8192;
 
-/// Free buffers of one dtype.
-pub struct Pool<T>(Mutex<Vec<Vec<T>>>);
+/// Free buffers of one dtype by capacity (smallest fit in O(log n)), and their count.
+pub struct Pool<T>(Mutex<(BTreeMap<usize, Vec<Vec<T>>>, usize)>);
 
 impl<T> Pool<T> {
     pub const fn new() -> Self {
-        Pool(Mutex::new(Vec::new()))
+        Pool(Mutex::new((BTreeMap::new(), 0)))
     }
 }
 
@@ -78,9 +82,12 @@ impl<T: Pooled> Drop for Buf<T> {
         if self.v.capacity() == 0 {
             return;
         }
-        if let Ok(mut free) = T::pool().0.lock() {
-            if free.len() < MAX_POOLED {
-                free.push(std::mem::take(&mut self.v));
+        if let Ok(mut guard) = T::pool().0.lock() {
+            let (free, count) = &mut *guard;
+            if *count < MAX_POOLED {
+                let v = std::mem::take(&mut self.v);
+                free.entry(v.capacity()).or_default().push(v);
+                *count += 1;
             }
         }
     }
@@ -88,14 +95,16 @@ impl<T: Pooled> Drop for Buf<T> {
 
 /// The smallest pooled buffer that holds `len` values, resized to `len`, or a new one.
 fn take<T: Pooled>(len: usize) -> Vec<T> {
-    let found = T::pool().0.lock().ok().and_then(|mut free| {
-        let best = free
-            .iter()
-            .enumerate()
-            .filter(|(_, v)| v.capacity() >= len)
-            .min_by_key(|(_, v)| v.capacity())
-            .map(|(i, _)| i)?;
-        Some(free.swap_remove(best))
+    let found = T::pool().0.lock().ok().and_then(|mut guard| {
+        let (free, count) = &mut *guard;
+        let entry = free.range_mut(len..).next()?;
+        let v = entry.1.pop().expect("no empty capacity lists");
+        if entry.1.is_empty() {
+            let cap = *entry.0;
+            free.remove(&cap);
+        }
+        *count -= 1;
+        Some(v)
     });
     match found {
         Some(mut v) => {
