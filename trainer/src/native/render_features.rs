@@ -43,6 +43,7 @@ impl KernelFeatures {
     /// Kernel weights of sample q into `w` (`k·M`) and its k distances into `d`;
     /// returns s_m. The arithmetic of [`Self::sample`], so the backward, which reads
     /// the forward's output instead of recomputing it, sees the same values.
+    #[inline(always)]
     fn weights(&self, q: usize, x: &[f32], w: &mut [f32], d: &mut [f32]) -> [f32; 8] {
         let m_count = self.kernels.len();
         let p = self.positions[q];
@@ -184,15 +185,37 @@ impl KernelFeatures {
         res: &[f32],
         gv: &[f32],
     ) -> (Vec<f32>, Vec<f32>) {
-        let (m_count, k, width) = (self.kernels.len(), self.k, self.width(f));
+        backward_dispatch(self, n, f, xv, fv, res, gv)
+    }
+}
+
+/// [`KernelFeatures::backward`] compiled for the CPU's vector width (no fused
+/// multiply-adds are written, so every target gives the same bits).
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+#[allow(clippy::too_many_arguments)]
+fn backward_dispatch(
+    this: &KernelFeatures,
+    n: usize,
+    f: usize,
+    xv: &[f32],
+    fv: &[f32],
+    res: &[f32],
+    gv: &[f32],
+) -> (Vec<f32>, Vec<f32>) {
+    {
+        let (m_count, k, width) = (this.kernels.len(), this.k, this.width(f));
         let mut gx = vec![0.0f32; n * 3];
         let mut gf = vec![0.0f32; n * f];
         let mut w = vec![0.0f32; k * m_count];
         let mut d = vec![0.0f32; k];
-        for q in 0..self.positions.len() {
+        for q in 0..this.positions.len() {
             // Recompute the weights (cheaper than storing Q·k·M of them); the
             // normalized features g_m are the forward's output.
-            let sums = self.weights(q, xv, &mut w, &mut d);
+            let sums = this.weights(q, xv, &mut w, &mut d);
             let out = &res[q * width..(q + 1) * width];
             let g = &gv[q * width..(q + 1) * width];
             let g_total = g[m_count * (f + 1)];
@@ -203,23 +226,34 @@ impl KernelFeatures {
                 inv[m] = 1.0 / (s + 1e-6);
                 let gg = &g[m * (f + 1)..m * (f + 1) + f];
                 let gm = &out[m * (f + 1)..m * (f + 1) + f];
-                let dot: f32 = gg.iter().zip(gm).map(|(a, b)| a * b).sum();
-                ds[m] = -dot * inv[m] + g[m * (f + 1) + f] / (1.0 + s) + g_total;
+                ds[m] = -dot(gg, gm) * inv[m] + g[m * (f + 1) + f] / (1.0 + s) + g_total;
             }
-            let p = self.positions[q];
-            for (j, &i) in self.neighbors[q * k..(q + 1) * k].iter().enumerate() {
+            let p = this.positions[q];
+            for (j, &i) in this.neighbors[q * k..(q + 1) * k].iter().enumerate() {
                 let i = i as usize;
                 let fj = &fv[i * f..(i + 1) * f];
                 let mut dd = 0.0f32; // ∂L/∂d_j
-                for (m, kr) in self.kernels.iter().enumerate() {
+                let gfi = &mut gf[i * f..(i + 1) * f];
+                // Σ_m w_jm G_g,m/(s_m + 1e-6), one pass over the row per kernel pair.
+                let mut pending: Option<(f32, &[f32])> = None;
+                for (m, kr) in this.kernels.iter().enumerate() {
                     let wt = w[j * m_count + m];
                     let gg = &g[m * (f + 1)..m * (f + 1) + f];
-                    let dot: f32 = gg.iter().zip(fj).map(|(a, b)| a * b).sum();
-                    let dw = dot * inv[m] + ds[m];
+                    let dw = dot(gg, fj) * inv[m] + ds[m];
                     dd += dw * wt * (-2.0 * (d[j] - kr[0]) / (kr[1] * kr[1]));
                     let scale = wt * inv[m];
-                    for (o, &gvv) in gf[i * f..(i + 1) * f].iter_mut().zip(gg) {
-                        *o += scale * gvv;
+                    match pending.take() {
+                        None => pending = Some((scale, gg)),
+                        Some((s0, g0)) => {
+                            for ((o, &a), &b) in gfi.iter_mut().zip(g0).zip(gg) {
+                                *o += s0 * a + scale * b;
+                            }
+                        }
+                    }
+                }
+                if let Some((s0, g0)) = pending {
+                    for (o, &a) in gfi.iter_mut().zip(g0) {
+                        *o += s0 * a;
                     }
                 }
                 let v = [p[0] - xv[3 * i], p[1] - xv[3 * i + 1], p[2] - xv[3 * i + 2]];
@@ -231,4 +265,30 @@ impl KernelFeatures {
         }
         (gx, gf)
     }
+}
+
+/// `a · b` with 8 partial sums (the loop vectorizes; a single running sum cannot be
+/// reordered by the compiler).
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a[..n].chunks_exact(8), b[..n].chunks_exact(8));
+    let (ta, tb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let mut tail = 0.0f32;
+    for (x, y) in ta.iter().zip(tb) {
+        tail += x * y;
+    }
+    let pairs = [
+        acc[0] + acc[4],
+        acc[1] + acc[5],
+        acc[2] + acc[6],
+        acc[3] + acc[7],
+    ];
+    (pairs[0] + pairs[2]) + (pairs[1] + pairs[3]) + tail
 }
