@@ -21,8 +21,11 @@ use std::sync::Mutex;
 /// came back as a fresh `malloc` + `memset`: ~2.6 % of a step by `perf`).
 const MAX_POOLED: usize = 8192;
 
-/// Free buffers of one dtype by capacity (smallest fit in O(log n)), and their count.
-pub struct Pool<T>(Mutex<(BTreeMap<usize, Vec<Vec<T>>>, usize)>);
+/// Free buffers by capacity (smallest fit in O(log n)), and how many there are.
+type Free<T> = (BTreeMap<usize, Vec<Vec<T>>>, usize);
+
+/// Free buffers of one dtype.
+pub struct Pool<T>(Mutex<Free<T>>);
 
 impl<T> Pool<T> {
     pub const fn new() -> Self {
