@@ -297,13 +297,32 @@ pub fn sample_fields(
     plan: &RenderPlan,
 ) -> Result<(Tensor, Tensor)> {
     let (input, total) = sample_features(p, state, plan)?;
-    let h = linear(p, "renderer.mlp.0", &input)?.relu()?;
-    let h = linear(p, "renderer.mlp.1", &h)?.relu()?;
-    let o = linear(p, "renderer.mlp.2", &h)?;
+    let o = if plan.native {
+        nerf_mlp_native(p, &input)?
+    } else {
+        let h = linear(p, "renderer.mlp.0", &input)?.relu()?;
+        let h = linear(p, "renderer.mlp.1", &h)?.relu()?;
+        linear(p, "renderer.mlp.2", &h)?
+    };
     let occupancy = (total.neg()?.exp()?.neg()? + 1.0)?;
     let sigma = (softplus(&o.narrow(1, 0, 1)?)? * occupancy)?
         .affine(p.config().renderer.sigma_scale as f64, 0.0)?;
     Ok((sigma, sigmoid(&o.narrow(1, 1, 3)?)?))
+}
+
+/// The NeRF MLP (`renderer.mlp.{0,1,2}`, ReLU between) as one fused op
+/// (`native::relu_mlp`): the same function as the three candle layers.
+fn nerf_mlp_native(p: &Params, input: &Tensor) -> Result<Tensor> {
+    let mut parts = Vec::with_capacity(6);
+    let mut widths = vec![input.dim(1)?];
+    for l in 0..3 {
+        let w = p.get(&format!("renderer.mlp.{l}.weight"))?;
+        widths.push(w.dim(0)?);
+        parts.push(w.flatten_all()?);
+        parts.push(p.get(&format!("renderer.mlp.{l}.bias"))?.flatten_all()?);
+    }
+    let op = crate::native::relu_mlp::ReluMlp::new(widths);
+    input.contiguous()?.apply_op2(&Tensor::cat(&parts, 0)?, op)
 }
 
 /// Rendered colours [rays, 3] (docs/model.md §5.5 compositing against white).

@@ -5,9 +5,9 @@
 //! forward's activations for their backward. Today: the encoder U-Net (`unet`,
 //! `encode`), whole Neighbor-Attender layers (`neighbor_attender` over `na_edges`),
 //! Performer blocks (`performer`), the renderer's kernel features
-//! (`render_features`), GELU and LayerNorm (`elementwise`), on the row-major maths of
-//! `dense`. The kinematic (softmax) block, the head, the `gnn` variant, the NeRF MLP,
-//! compositing, the loss and AdamW still run in candle.
+//! (`render_features`), the renderer's NeRF MLP (`relu_mlp`), GELU and LayerNorm
+//! (`elementwise`), on the row-major maths of `dense`. The kinematic (softmax) block,
+//! the head, the `gnn` variant, compositing, the loss and AdamW still run in candle.
 
 pub mod dense;
 pub mod elementwise;
@@ -17,6 +17,7 @@ pub mod na_edges;
 pub mod neighbor_attender;
 pub mod performer;
 pub mod pool;
+pub mod relu_mlp;
 pub mod render_features;
 mod storage;
 pub mod unet;
