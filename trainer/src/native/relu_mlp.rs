@@ -65,9 +65,7 @@ impl ReluMlp {
                 let mut h = stale::<T>(rows * self.widths[l + 1]);
                 linear(&mut h, inp, &wp[wa..ba], &wp[ba..be], rows, self.widths[l]);
                 for v in h.iter_mut() {
-                    if !(*v > T::default()) {
-                        *v = T::default();
-                    }
+                    *v = if *v > T::default() { *v } else { T::default() };
                 }
                 act.push(h);
             }
@@ -113,9 +111,7 @@ impl ReluMlp {
                 );
                 // ReLU': 1 where the activation is positive.
                 for (d, &a) in din.iter_mut().zip(&sv.act[l - 1][..]) {
-                    if !(a > z) {
-                        *d = z;
-                    }
+                    *d = if a > z { *d } else { z };
                 }
                 up = Some(din);
             }
