@@ -13,11 +13,27 @@ use hdvpd_capi::*;
 /// (minor, major) page faults of this process so far.
 #[cfg(target_os = "linux")]
 fn faults() -> (u64, u64) {
-    let stat = std::fs::read_to_string("/proc/self/stat").expect("/proc/self/stat");
+    use std::io::Read;
+    // Read into a buffer on the stack: the measurement itself must not allocate (a
+    // heap allocation between the windows could touch a fresh page and fault).
+    let mut buf = [0u8; 4096];
+    let mut file = std::fs::File::open("/proc/self/stat").expect("/proc/self/stat");
+    let mut len = 0;
+    loop {
+        let n = file.read(&mut buf[len..]).expect("read /proc/self/stat");
+        if n == 0 || len + n == buf.len() {
+            len += n;
+            break;
+        }
+        len += n;
+    }
+    let stat = std::str::from_utf8(&buf[..len]).expect("utf-8 stat");
     // Fields after the parenthesized command name: state is field 3, minflt 10, majflt 12.
     let rest = &stat[stat.rfind(')').expect("comm") + 2..];
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    (f[7].parse().unwrap(), f[9].parse().unwrap())
+    let mut fields = rest.split_whitespace();
+    let minor = fields.nth(7).expect("minflt").parse().expect("minflt");
+    let major = fields.nth(1).expect("majflt").parse().expect("majflt");
+    (minor, major)
 }
 
 #[cfg(not(target_os = "linux"))]
@@ -85,7 +101,8 @@ fn encode_step_render_allocate_nothing_and_fault_nothing_after_warm_up() {
     // Up to three windows of STEPS iterations: every window must allocate nothing, and
     // one must fault nothing. Why not every window: the kernel can fault a page of the
     // process at any time on its own (NUMA balancing, THP collapse, compaction migrate
-    // pages; seen once as 1 minor fault in 5 iterations under load). What this still
+    // pages; seen once as 1 minor fault in 5 iterations under load, when the fault
+    // counter was still read through a heap String). What this still
     // catches is a step that maps or touches fresh memory every time (it faults in every
     // window); a single late first touch looks like the kernel's fault and passes.
     const STEPS: u64 = 5;
@@ -104,6 +121,7 @@ fn encode_step_render_allocate_nothing_and_fault_nothing_after_warm_up() {
             break;
         }
     }
+    eprintln!("(minor, major) page faults per window of {STEPS} iterations: {windows:?}");
     assert_eq!(
         windows.last(),
         Some(&(0, 0)),
