@@ -644,6 +644,55 @@ pub fn for_each_row_tile2<T: Send, U: Send>(
     });
 }
 
+/// What [`for_each_row_tile2_with_scratch`] runs per tile: `f(rows, a_rows, b_rows, scratch)`.
+pub type RowTileScratchTask2<'a, T, U, S> =
+    dyn Fn(Range<usize>, &mut [T], &mut [U], &mut S) + Sync + 'a;
+
+/// [`for_each_row_tile2`] with the scratch slot of the thread that runs each tile, as
+/// [`for_each_row_tile`] hands it out: `f(rows, a_rows, b_rows, scratch)`.
+///
+/// # Panics
+/// If an output's length is not `rows` times its width, if `scratch` has fewer slots
+/// than the pool has threads or is already handed out, or where `f` panics.
+pub fn for_each_row_tile2_with_scratch<T: Send, U: Send, S: Send>(
+    pool: &ThreadPool,
+    rows: usize,
+    tile: usize,
+    (a, width_a): (&mut [T], usize),
+    (b, width_b): (&mut [U], usize),
+    scratch: &PerThread<S>,
+    f: &RowTileScratchTask2<'_, T, U, S>,
+) {
+    assert_eq!(
+        a.len(),
+        rows * width_a,
+        "first output of {rows} rows × {width_a}"
+    );
+    assert_eq!(
+        b.len(),
+        rows * width_b,
+        "second output of {rows} rows × {width_b}"
+    );
+    let tile = tile.max(1);
+    let _lent = scratch.lend();
+    let (a, b) = (SharedMut::new(a), SharedMut::new(b));
+    pool.run(rows.div_ceil(tile), &|t, thread| {
+        let r = t * tile..((t + 1) * tile).min(rows);
+        // SAFETY: task t's rows are its own in both outputs (tiles are disjoint) and
+        // lie inside them (`range` checks the bounds too).
+        let (oa, ob) = unsafe {
+            (
+                a.range(r.start * width_a, r.end * width_a),
+                b.range(r.start * width_b, r.end * width_b),
+            )
+        };
+        // SAFETY: as in `for_each_row_tile`: `thread` is unique among the running
+        // tasks and `_lent` keeps other safe users of `scratch` out until `run` returns.
+        let s = unsafe { scratch.get(thread) };
+        f(r, oa, ob, s);
+    });
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -922,6 +971,32 @@ mod tests {
             });
             assert!(a.iter().enumerate().all(|(i, &x)| i == x));
             assert!(b.iter().all(|&x| x == 7));
+            let tiles = PerThread::new(threads, || 0usize);
+            let (mut a, mut b) = (vec![0usize; rows * 3], vec![0u8; rows]);
+            for_each_row_tile2_with_scratch(
+                &pool,
+                rows,
+                50,
+                (&mut a, 3),
+                (&mut b, 1),
+                &tiles,
+                &|r, oa, ob, s| {
+                    assert_eq!((oa.len(), ob.len()), (3 * r.len(), r.len()));
+                    *s += r.len();
+                    for (i, x) in oa.iter_mut().enumerate() {
+                        *x = r.start * 3 + i;
+                    }
+                    ob.fill(9);
+                },
+            );
+            assert!(a.iter().enumerate().all(|(i, &x)| i == x));
+            assert!(b.iter().all(|&x| x == 9));
+            // SAFETY: no task is running.
+            let counted: usize = (0..threads).map(|t| unsafe { *tiles.get(t) }).sum();
+            assert_eq!(
+                counted, rows,
+                "every row counted once, in some thread's slot"
+            );
         }
     }
 

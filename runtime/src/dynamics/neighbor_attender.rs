@@ -23,7 +23,7 @@ use crate::neighbors::KnnGrid;
 mod edge_stage;
 
 use super::anchor_index::AnchorIndex;
-use crate::parallel::{SharedMut, ThreadPool};
+use crate::parallel::{for_each_row_tile, SharedMut, ThreadPool};
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
 use edge_stage::{anchor_aggregate, EdgeHalf, EdgeInputs};
@@ -314,15 +314,11 @@ impl NeighborAttender {
         let s_nb = self.neighbors.min(p);
         let ew = EDGE_GEOMETRY + din;
         {
-            let at = SharedMut::new(&mut bufs.anchor_term[..r * d]);
             let (point_term, slot_pos) = (&bufs.point_term, &ix.slot_pos[..r]);
             let half_rows = half_logits.then_some(&rows_buf[..]);
-            pool.run(r.div_ceil(ANCHOR_TILE), &|t, thread| {
-                let (a0, a1) = (t * ANCHOR_TILE, ((t + 1) * ANCHOR_TILE).min(r));
-                // SAFETY: `thread` is this task's index from `pool.run` (unique among its
-                // running tasks; the layer's scratch is used on this pool only); `s` ends
-                // with the task.
-                let s = unsafe { scratch.get(thread) };
+            let at = (&mut bufs.anchor_term[..r * d], d);
+            for_each_row_tile(pool, r, ANCHOR_TILE, at, scratch, &|rows, at, s| {
+                let (a0, a1) = (rows.start, rows.end);
                 let (fagg, rest) = s.a.split_at_mut((a1 - a0) * ew);
                 let pre = &mut rest[..d];
                 let edges = EdgeInputs {
@@ -361,8 +357,7 @@ impl NeighborAttender {
                 // cache, stored past it (read only in stage 3, after every tile).
                 let staged = &mut s.b[..(a1 - a0) * d];
                 self.update_f.matmul(fagg, staged, Accum::Replace);
-                // SAFETY: tile t owns slots a0..a1.
-                crate::kernels::stream_row(unsafe { at.range(a0 * d, a1 * d) }, staged);
+                crate::kernels::stream_row(at, staged);
                 crate::kernels::stream_fence();
             });
         }
@@ -395,12 +390,10 @@ impl NeighborAttender {
         let residual = self.din == self.dout;
         let dout = self.dout;
         {
-            let outs = SharedMut::new(&mut out[..p * dout]);
             let (near, aterm, apos) = (&bufs.nearest[..p], &bufs.anchor_term, &ix.slot_pos[..r]);
-            pool.run(p.div_ceil(TILE), &|t, thread| {
-                let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(p));
-                // SAFETY: as in stage 2: this task's own scratch slot.
-                let s = unsafe { scratch.get(thread) };
+            let outs = (&mut out[..p * dout], dout);
+            for_each_row_tile(pool, p, TILE, outs, scratch, &|rows, out_rows, s| {
+                let (r0, r1) = (rows.start, rows.end);
                 let hid = &mut s.a[..(r1 - r0) * d];
                 self.update_h
                     .matmul(&h[r0 * din..r1 * din], hid, Accum::Replace);
@@ -436,10 +429,9 @@ impl NeighborAttender {
                     }
                 }
                 if let Some(f) = after_tile {
-                    f(t, o, s);
+                    f(r0 / TILE, o, s);
                 }
-                // SAFETY: tile t owns these rows of `out`.
-                crate::kernels::stream_row(unsafe { outs.range(r0 * dout, r1 * dout) }, o);
+                crate::kernels::stream_row(out_rows, o);
                 crate::kernels::stream_fence();
                 s.c = stage;
             });

@@ -17,7 +17,7 @@ use crate::encode::Camera;
 use crate::error::InputError;
 use crate::kernels::{Activation, KernelChoice, Linear};
 use crate::neighbors::{KnnGrid, RayKnn, RayKnnStats, DEFAULT_RAY_CANDIDATES};
-use crate::parallel::{SharedMut, ThreadPool};
+use crate::parallel::{for_each_row_tile2_with_scratch, ThreadPool};
 use crate::schema::nerf_input_dim;
 use crate::scratch::{resident_vec, PerThread};
 use crate::weights::Weights;
@@ -300,22 +300,19 @@ impl Renderer {
             tile.terminated = 0;
             tile.ray_knn.stats = RayKnnStats::default();
         }
-        let rgb_out = SharedMut::new(rgb);
-        let depth_out = SharedMut::new(depth);
         let this = &*self;
-        pool.run(pixels.div_ceil(RAYS_PER_TASK), &|task, thread| {
-            let start = task * RAYS_PER_TASK;
-            let end = (start + RAYS_PER_TASK).min(pixels);
-            // SAFETY: task `task` owns pixels [start, end); `thread` is this task's slot.
-            let (rgb, depth, tile) = unsafe {
-                (
-                    rgb_out.range(start * 3, end * 3),
-                    depth_out.range(start, end),
-                    this.tiles.get(thread),
-                )
-            };
-            this.render_pixels(camera, features, start, end, tile, rgb, depth);
-        });
+        let (rgb, depth) = ((rgb, 3), (depth, 1));
+        for_each_row_tile2_with_scratch(
+            pool,
+            pixels,
+            RAYS_PER_TASK,
+            rgb,
+            depth,
+            &this.tiles,
+            &|rays, rgb, depth, tile| {
+                this.render_pixels(camera, features, rays.start, rays.end, tile, rgb, depth);
+            },
+        );
         let mut stats = RenderStats {
             rays: pixels,
             ..Default::default()
