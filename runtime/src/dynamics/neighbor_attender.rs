@@ -221,32 +221,25 @@ impl NeighborAttender {
         edge.max(TILE * self.width.max(self.dout))
     }
 
-    /// `out = NA(x, h)`: `x` `[P]`, `h` `[P, Din]`, `out` `[P, Dout]`; `anchors`
-    /// distinct point indices, listed in the order of their ids; `ids[i]` is point
-    /// i's index in the caller's numbering, which breaks distance ties (docs/model.md
-    /// §4.4) when points are stored permuted. `grid`: a grid over `x`
-    /// with these ids if the caller has one (see
-    /// [`KnnGrid::renumber_in_cell_order`]); else the layer builds its own.
-    /// `after_tile(t, rows, scratch)`: run on each finished output tile (`TILE`
-    /// rows from `t·TILE`) while it is in cache, by the task that wrote it (the
-    /// next Performer block's pass 1: [`super::attention::KeysPass`]). `ahead`:
-    /// stage 1 and the index done ahead by the caller (only where
-    /// [`NeighborAttender::rows_ahead`]).
-    #[allow(clippy::too_many_arguments)]
+    /// `out = NA(x, h)` (`out` `[P, Dout]`) for the points and anchors of `input`
+    /// (see [`NaInput`]), with the cross-stage work of `fusion` (see [`NaFusion`]).
     pub fn forward(
         &self,
         pool: &ThreadPool,
-        x: &[[f32; 3]],
-        ids: &[u32],
-        h: &[f32],
-        anchors: &[u32],
+        input: NaInput<'_>,
         out: &mut [f32],
         bufs: &mut NaBuffers,
         scratch: &PerThread<Scratch>,
-        grid: Option<&KnnGrid>,
-        after_tile: Option<&AfterTile<'_>>,
-        ahead: Option<Ahead<'_>>,
+        fusion: NaFusion<'_, '_>,
     ) -> Result<(), InputError> {
+        let NaInput {
+            x,
+            ids,
+            h,
+            anchors,
+            grid,
+        } = input;
+        let NaFusion { after_tile, ahead } = fusion;
         let (p, d, din) = (x.len(), self.width, self.din);
         let r = anchors.len();
         let half_logits = self.half_logits();
@@ -438,6 +431,33 @@ impl NeighborAttender {
         }
         Ok(())
     }
+}
+
+/// What [`NeighborAttender::forward`] reads: `x` `[P]`, `h` `[P, Din]`.
+pub struct NaInput<'a> {
+    pub x: &'a [[f32; 3]],
+    /// `ids[i]` is point i's index in the caller's numbering, which breaks distance
+    /// ties (docs/model.md §4.4) when points are stored permuted.
+    pub ids: &'a [u32],
+    pub h: &'a [f32],
+    /// Distinct point indices, listed in the order of their ids.
+    pub anchors: &'a [u32],
+    /// A grid over `x` with these ids if the caller has one (see
+    /// [`KnnGrid::renumber_in_cell_order`]); else the layer builds its own.
+    pub grid: Option<&'a KnnGrid>,
+}
+
+/// The cross-stage work [`NeighborAttender::forward`] does for its caller (none by
+/// default): the fusions of the step's plan, declared rather than threaded through.
+#[derive(Default)]
+pub struct NaFusion<'a, 'f> {
+    /// Run on each finished output tile (`TILE` rows from `t·TILE`) while it is in
+    /// cache, by the task that wrote it (the next Performer block's pass 1:
+    /// [`super::attention::KeysPass`]).
+    pub after_tile: Option<&'a AfterTile<'f>>,
+    /// Stage 1 and the index done ahead by the caller (only where
+    /// [`NeighborAttender::rows_ahead`]).
+    pub ahead: Option<Ahead<'a>>,
 }
 
 /// A consumer of the NA's finished output tiles: `(tile, rows, scratch)`. The rows

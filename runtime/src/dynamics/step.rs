@@ -21,7 +21,7 @@ use super::attention::{
 };
 use super::gnn::{GnnBuffers, GnnNetwork};
 use super::kinematic::{kinematic_particles, Skeleton};
-use super::neighbor_attender::{AfterTile, Ahead, NaBuffers};
+use super::neighbor_attender::{AfterTile, Ahead, NaBuffers, NaFusion, NaInput};
 use super::network::{AttentionNetwork, Head, StepEncoder};
 use super::stages::{Stage, Stages};
 
@@ -631,19 +631,18 @@ impl Dynamics {
                 let after = pass.as_ref().map(|k| {
                     move |tile: usize, rows: &[f32], s: &mut Scratch| k.tile(tile, rows, s)
                 });
-                na.forward(
-                    &self.pool,
-                    &self.sorted_x[t][..n],
-                    &self.perm[t][..n],
-                    &self.token_in[..n * tf],
-                    &self.internal_anchors[t][..self.anchor_counts[t]],
-                    out,
-                    &mut self.na,
-                    &self.scratch,
-                    Some(&self.sort_grids[t]),
-                    after.as_ref().map(|f| f as &AfterTile<'_>),
-                    None,
-                )?;
+                let input = NaInput {
+                    x: &self.sorted_x[t][..n],
+                    ids: &self.perm[t][..n],
+                    h: &self.token_in[..n * tf],
+                    anchors: &self.internal_anchors[t][..self.anchor_counts[t]],
+                    grid: Some(&self.sort_grids[t]),
+                };
+                let fusion = NaFusion {
+                    after_tile: after.as_ref().map(|f| f as &AfterTile<'_>),
+                    ahead: None,
+                };
+                na.forward(&self.pool, input, out, &mut self.na, &self.scratch, fusion)?;
             }
             StepEncoder::Embed(lin) => {
                 let tokens_in = &self.token_in[..n * tf];
@@ -753,22 +752,22 @@ impl Dynamics {
         let after = pass
             .as_ref()
             .map(|k| move |tile: usize, rows: &[f32], s: &mut Scratch| k.tile(tile, rows, s));
-        na.forward(
-            &self.pool,
-            &self.positions[..m],
-            &self.trunk_ids[..m],
-            &self.tokens[..m * d],
-            &self.internal_anchors[2][..self.anchor_counts[2]],
-            &mut self.tokens_alt[..m * d],
-            &mut self.na,
-            &self.scratch,
-            None,
-            after.as_ref().map(|f| f as &AfterTile<'_>),
-            rows_ahead.then(|| Ahead {
+        let input = NaInput {
+            x: &self.positions[..m],
+            ids: &self.trunk_ids[..m],
+            h: &self.tokens[..m * d],
+            anchors: &self.internal_anchors[2][..self.anchor_counts[2]],
+            grid: None,
+        };
+        let fusion = NaFusion {
+            after_tile: after.as_ref().map(|f| f as &AfterTile<'_>),
+            ahead: rows_ahead.then(|| Ahead {
                 rows: &mut self.trunk_rows[..m * na.half_row()],
                 done: 0..2 * n,
             }),
-        )?;
+        };
+        let out = &mut self.tokens_alt[..m * d];
+        na.forward(&self.pool, input, out, &mut self.na, &self.scratch, fusion)?;
         Ok(())
     }
 
