@@ -581,19 +581,38 @@ fn zero_ring(m: &mut FeatureMap) {
     }
 }
 
-/// `pre = gout ⊙ [out > 0]` over the first `n` channels, same size.
+/// `pre = gout ⊙ [out > 0]` over the first `n` channels, same size. Row slices of
+/// the padded layout (no per-pixel offset arithmetic or bounds checks in the loop).
 fn mask_plain(pre: &mut FeatureMap, gout: &FeatureMap, out: &FeatureMap, n: usize) {
     let (h, w) = (out.height(), out.width());
+    debug_assert_eq!((gout.height(), gout.width()), (h, w));
     pre.set_size(h, w);
+    let (cp, cg, co) = (pre.stride(), gout.stride(), out.stride());
+    let (g, o) = (gout.padded_data(), out.padded_data());
+    let p = pre.padded_data_mut();
     for y in 0..h {
-        for x in 0..w {
-            let (g, o) = (gout.pixel(y, x), out.pixel(y, x));
-            let p = pre.pixel_mut(y, x);
-            for k in 0..n {
-                p[k] = if o[k] > 0.0 { g[k] } else { 0.0 };
+        let (gr, or, pr) = (
+            &g[interior_row(y, w, cg)],
+            &o[interior_row(y, w, co)],
+            &mut p[interior_row(y, w, cp)],
+        );
+        let pixels = pr
+            .chunks_exact_mut(cp)
+            .zip(gr.chunks_exact(cg).zip(or.chunks_exact(co)));
+        for (pp, (gg, oo)) in pixels {
+            for ((p, &g), &o) in pp[..n].iter_mut().zip(&gg[..n]).zip(&oo[..n]) {
+                *p = if o > 0.0 { g } else { 0.0 };
             }
         }
     }
+}
+
+/// The values of interior row `y` (all `w` pixels, `cs` floats each) in a padded map's
+/// data.
+#[inline]
+fn interior_row(y: usize, w: usize, cs: usize) -> std::ops::Range<usize> {
+    let start = ((y + 1) * (w + 2) + 1) * cs;
+    start..start + w * cs
 }
 
 /// For a conv whose output was upsampled into the first `n` channels of `cat`:
@@ -626,7 +645,7 @@ fn mask_upsampled(pre: &mut FeatureMap, gcat: &FeatureMap, cat: &FeatureMap, n: 
 /// For a down block's second conv, whose output `b` is the tail of `cat` (from channel
 /// `c0`, `n` channels) and the input of the 2×2 max pool `p`:
 /// `pre = (gcat_tail + pool_backward(gp)) ⊙ [b > 0]`, the pooled gradient split evenly
-/// among tied maxima.
+/// among tied maxima. Per 2×2 window, its four pixels' channel slices are taken once.
 #[allow(clippy::too_many_arguments)]
 fn mask_skip(
     pre: &mut FeatureMap,
@@ -638,25 +657,53 @@ fn mask_skip(
     n: usize,
 ) {
     let (h, w) = (cat.height(), cat.width());
+    debug_assert_eq!((gcat.height(), gcat.width()), (h, w));
+    debug_assert_eq!((p.height(), p.width()), (h / 2, w / 2));
     pre.set_size(h, w);
+    let (cp, cc) = (pre.stride(), cat.stride());
+    let (cd, gd) = (cat.padded_data(), gcat.padded_data());
+    let pd = pre.padded_data_mut();
     for py in 0..h / 2 {
+        let (y0, y1) = (2 * py, 2 * py + 1);
+        let (r0, r1) = (interior_row(y0, w, cp), interior_row(y1, w, cp));
+        let (top, bottom) = pd.split_at_mut(r1.start);
+        let (pre0, pre1) = (&mut top[r0], &mut bottom[..w * cp]);
+        let (b0, b1) = (&cd[interior_row(y0, w, cc)], &cd[interior_row(y1, w, cc)]);
+        let (g0, g1) = (&gd[interior_row(y0, w, cc)], &gd[interior_row(y1, w, cc)]);
         for px in 0..w / 2 {
-            let (pm, pg) = (p.pixel(py, px), gp.pixel(py, px));
-            let at = [(0, 0), (0, 1), (1, 0), (1, 1)].map(|(i, j)| (2 * py + i, 2 * px + j));
+            let (pm, pg) = (&p.pixel(py, px)[..n], &gp.pixel(py, px)[..n]);
+            let (x0, x1) = (2 * px * cc + c0, (2 * px + 1) * cc + c0);
+            let b = [
+                &b0[x0..x0 + n],
+                &b0[x1..x1 + n],
+                &b1[x0..x0 + n],
+                &b1[x1..x1 + n],
+            ];
+            let g = [
+                &g0[x0..x0 + n],
+                &g0[x1..x1 + n],
+                &g1[x0..x0 + n],
+                &g1[x1..x1 + n],
+            ];
+            let (q0, q1) = (2 * px * cp, (2 * px + 1) * cp);
+            let (p00, p01) = pre0.split_at_mut(q1);
+            let (p10, p11) = pre1.split_at_mut(q1);
+            let o = [
+                &mut p00[q0..q0 + n],
+                &mut p01[..n],
+                &mut p10[q0..q0 + n],
+                &mut p11[..n],
+            ];
             for k in 0..n {
-                let ties = at
-                    .iter()
-                    .filter(|&&(y, x)| cat.pixel(y, x)[c0 + k] == pm[k])
-                    .count()
-                    .max(1);
+                let ties = b.iter().filter(|v| v[k] == pm[k]).count().max(1);
                 let share = pg[k] / ties as f32;
-                for &(y, x) in &at {
-                    let b = cat.pixel(y, x)[c0 + k];
-                    let mut g = gcat.pixel(y, x)[c0 + k];
-                    if b == pm[k] {
-                        g += share;
+                for i in 0..4 {
+                    let v = b[i][k];
+                    let mut gi = g[i][k];
+                    if v == pm[k] {
+                        gi += share;
                     }
-                    pre.pixel_mut(y, x)[k] = if b > 0.0 { g } else { 0.0 };
+                    o[i][k] = if v > 0.0 { gi } else { 0.0 };
                 }
             }
         }
@@ -752,5 +799,80 @@ mod tests {
                 }
             }
         }
+    }
+    /// The ReLU masks of the backward pass against per-pixel statements of their
+    /// definitions (bit-equal: the same operations in the same order), with ties in
+    /// the pooled windows and channel strides wider than the masked channels.
+    #[test]
+    fn relu_masks_match_their_definitions() {
+        let (h, w, n, c0) = (6, 10, 5, 3);
+        let (gout, out) = (random_map(h, w, n + 2, 11), random_map(h, w, n + 1, 12));
+        let mut pre = FeatureMap::with_capacity(h, w, n + 3);
+        mask_plain(&mut pre, &gout, &out, n);
+        for y in 0..h {
+            for x in 0..w {
+                for k in 0..n {
+                    let o = out.pixel(y, x)[k];
+                    let want = if o > 0.0 { gout.pixel(y, x)[k] } else { 0.0 };
+                    assert_eq!(
+                        pre.pixel(y, x)[k].to_bits(),
+                        want.to_bits(),
+                        "({y},{x},{k})"
+                    );
+                }
+            }
+        }
+        let (gcat, mut cat) = (random_map(h, w, c0 + n, 13), random_map(h, w, c0 + n, 14));
+        // Ties: copy a window's max to a second pixel of the window in some channels.
+        for (py, px, k) in [(0, 0, 0), (1, 2, 3), (2, 4, 1)] {
+            let v = (0..4)
+                .map(|i| cat.pixel(2 * py + i / 2, 2 * px + i % 2)[c0 + k])
+                .fold(f32::NEG_INFINITY, f32::max)
+                .abs();
+            cat.pixel_mut(2 * py, 2 * px)[c0 + k] = v;
+            cat.pixel_mut(2 * py + 1, 2 * px + 1)[c0 + k] = v;
+        }
+        let mut pooled = FeatureMap::with_capacity(h / 2, w / 2, n);
+        pooled.set_size(h / 2, w / 2);
+        for py in 0..h / 2 {
+            for px in 0..w / 2 {
+                for k in 0..n {
+                    pooled.pixel_mut(py, px)[k] = (0..4)
+                        .map(|i| cat.pixel(2 * py + i / 2, 2 * px + i % 2)[c0 + k])
+                        .fold(f32::NEG_INFINITY, f32::max);
+                }
+            }
+        }
+        let gp = random_map(h / 2, w / 2, n, 15);
+        let mut pre = FeatureMap::with_capacity(h, w, n + 1);
+        mask_skip(&mut pre, &gcat, &cat, c0, &gp, &pooled, n);
+        let mut tied = 0;
+        for y in 0..h {
+            for x in 0..w {
+                let (py, px) = (y / 2, x / 2);
+                for k in 0..n {
+                    let pm = pooled.pixel(py, px)[k];
+                    let window = [(0, 0), (0, 1), (1, 0), (1, 1)];
+                    let ties = window
+                        .iter()
+                        .filter(|&&(i, j)| cat.pixel(2 * py + i, 2 * px + j)[c0 + k] == pm)
+                        .count()
+                        .max(1);
+                    tied += (ties > 1) as usize;
+                    let b = cat.pixel(y, x)[c0 + k];
+                    let mut g = gcat.pixel(y, x)[c0 + k];
+                    if b == pm {
+                        g += gp.pixel(py, px)[k] / ties as f32;
+                    }
+                    let want = if b > 0.0 { g } else { 0.0 };
+                    assert_eq!(
+                        pre.pixel(y, x)[k].to_bits(),
+                        want.to_bits(),
+                        "({y},{x},{k})"
+                    );
+                }
+            }
+        }
+        assert!(tied >= 3 * 4, "the test has tied windows ({tied})");
     }
 }
