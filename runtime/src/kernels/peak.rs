@@ -3,7 +3,7 @@
 use faer::Accum;
 
 use super::linear::gemm;
-use crate::parallel::ThreadPool;
+use crate::parallel::{for_each_chunk, ThreadPool};
 
 /// GFLOP/s of `[4096 × 64]·[64 × 64]` tiles (the dynamics' dominant shape), run on
 /// every thread of `pool` for about `seconds`.
@@ -18,13 +18,11 @@ pub fn matmul_peak_gflops(pool: &ThreadPool, seconds: f64) -> f64 {
     let flops_per_call = 2.0 * (ROWS * K * K) as f64;
     let mut reps = 4usize;
     loop {
-        let shared = crate::parallel::SharedMut::new(&mut outs[..]);
         let t = std::time::Instant::now();
-        pool.run(threads, &|task, _| {
-            // SAFETY: one output buffer per task.
-            let out = unsafe { &mut shared.range(task, task + 1)[0] };
+        // One task per thread, each with its own output buffer.
+        for_each_chunk(pool, &mut outs, 1, &|_, out, _| {
             for _ in 0..reps {
-                gemm(&x, K, wm, out, Accum::Replace);
+                gemm(&x, K, wm, &mut out[0], Accum::Replace);
             }
         });
         let dt = t.elapsed().as_secs_f64();
