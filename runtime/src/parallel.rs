@@ -614,34 +614,13 @@ pub fn for_each_row_tile2<T: Send, U: Send>(
     pool: &ThreadPool,
     rows: usize,
     tile: usize,
-    (a, width_a): (&mut [T], usize),
-    (b, width_b): (&mut [U], usize),
+    a: (&mut [T], usize),
+    b: (&mut [U], usize),
     f: &RowTileTask2<'_, T, U>,
 ) {
-    assert_eq!(
-        a.len(),
-        rows * width_a,
-        "first output of {rows} rows × {width_a}"
-    );
-    assert_eq!(
-        b.len(),
-        rows * width_b,
-        "second output of {rows} rows × {width_b}"
-    );
-    let tile = tile.max(1);
-    let (a, b) = (SharedMut::new(a), SharedMut::new(b));
-    pool.run(rows.div_ceil(tile), &|t, _| {
-        let r = t * tile..((t + 1) * tile).min(rows);
-        // SAFETY: task t's rows are its own in both outputs (tiles are disjoint) and
-        // lie inside them (`range` checks the bounds too).
-        let (oa, ob) = unsafe {
-            (
-                a.range(r.start * width_a, r.end * width_a),
-                b.range(r.start * width_b, r.end * width_b),
-            )
-        };
-        f(r, oa, ob);
-    });
+    // Zero-sized slots: no allocation.
+    let none = PerThread::new(pool.threads(), || ());
+    for_each_row_tile2_with_scratch(pool, rows, tile, a, b, &none, &|r, oa, ob, _| f(r, oa, ob));
 }
 
 /// What [`for_each_row_tile2_with_scratch`] runs per tile: `f(rows, a_rows, b_rows, scratch)`.
