@@ -371,6 +371,113 @@ pub fn gelu_backward<T: Real>(z: &[T], dg: &mut [T]) {
     T::gelu_backward_slice(z, dg)
 }
 
+/// A fused op over rows `x [R, In]` and one packed weight vector (the MLP ops): what
+/// the shared candle glue ([`packed_rows_fwd`], [`packed_rows_bwd`]) needs of it.
+pub trait PackedRowsOp {
+    /// What the forward keeps for the backward.
+    type Saved<T: Float>: Any + Send;
+    /// The op's name in error messages.
+    const WHAT: &'static str;
+    fn in_width(&self) -> usize;
+    fn out_width(&self) -> usize;
+    fn packed_len(&self) -> usize;
+    fn tape(&self) -> &Tape;
+    /// The rows the saved values are of.
+    fn saved_rows<T: Float>(saved: &Self::Saved<T>) -> usize;
+    fn forward<T: Float>(&self, x: &[T], wp: &[T]) -> (Vec<T>, Self::Saved<T>);
+    /// `(∂x, ∂wp)` for upstream `g [R, Out]`.
+    fn backward<T: Float>(
+        &self,
+        x: &[T],
+        wp: &[T],
+        g: &[T],
+        saved: &Self::Saved<T>,
+    ) -> (Vec<T>, Vec<T>);
+}
+
+fn packed_rows_fwd_typed<O: PackedRowsOp, T: Float>(
+    op: &O,
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> Result<(CpuStorage, candle_core::Shape)> {
+    let (x, wp) = (T::slice(s1, l1)?, T::slice(s2, l2)?);
+    let (rows, cols) = l1.shape().dims2()?;
+    if cols != op.in_width() || wp.len() != op.packed_len() {
+        candle_core::bail!(
+            "{}: rows of width {cols} or {} packed weights do not fit (input width {}, {} weights)",
+            O::WHAT,
+            wp.len(),
+            op.in_width(),
+            op.packed_len()
+        );
+    }
+    let (y, saved) = op.forward(x, wp);
+    op.tape().put(saved);
+    Ok((
+        T::storage(y),
+        candle_core::Shape::from((rows, op.out_width())),
+    ))
+}
+
+/// `CustomOp2::cpu_fwd` of a [`PackedRowsOp`]: checks the shapes, runs the forward in
+/// the tensors' dtype (f32 or f64) and keeps its saved values on the op's tape.
+pub fn packed_rows_fwd<O: PackedRowsOp>(
+    op: &O,
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> Result<(CpuStorage, candle_core::Shape)> {
+    match s1 {
+        CpuStorage::F32(_) => packed_rows_fwd_typed::<O, f32>(op, s1, l1, s2, l2),
+        CpuStorage::F64(_) => packed_rows_fwd_typed::<O, f64>(op, s1, l1, s2, l2),
+        _ => candle_core::bail!("{}: f32 or f64 tensors only", O::WHAT),
+    }
+}
+
+fn packed_rows_bwd_typed<O: PackedRowsOp, T: Float>(
+    op: &O,
+    x_t: &Tensor,
+    wp_t: &Tensor,
+    grad: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let (dx, gw) = with_values::<T, _>(x_t, |x| {
+        with_values::<T, _>(wp_t, |wp| {
+            with_values::<T, _>(grad, |g| {
+                let rows = x.len() / op.in_width();
+                // The tape holds the last forward's values; another call's are recomputed.
+                let saved = match op.tape().take::<O::Saved<T>>() {
+                    Some(s) if O::saved_rows(&s) == rows => s,
+                    _ => op.forward(x, wp).1,
+                };
+                Ok(op.backward(x, wp, g, &saved))
+            })
+        })
+    })?;
+    Ok((
+        Tensor::from_vec(dx, x_t.shape(), x_t.device())?,
+        Tensor::from_vec(gw, wp_t.shape(), wp_t.device())?,
+    ))
+}
+
+/// `CustomOp2::bwd` of a [`PackedRowsOp`]: the gradients of `x` and of the packed
+/// weights, in the tensors' dtype.
+pub fn packed_rows_bwd<O: PackedRowsOp>(
+    op: &O,
+    x: &Tensor,
+    wp: &Tensor,
+    grad: &Tensor,
+) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    let (dx, gw) = match x.dtype() {
+        candle_core::DType::F32 => packed_rows_bwd_typed::<O, f32>(op, x, wp, grad)?,
+        candle_core::DType::F64 => packed_rows_bwd_typed::<O, f64>(op, x, wp, grad)?,
+        dt => candle_core::bail!("{}: {dt:?} tensors", O::WHAT),
+    };
+    Ok((Some(dx), Some(gw)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

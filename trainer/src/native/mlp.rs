@@ -9,7 +9,10 @@
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
-use super::dense::{gelu, gelu_backward, linear, linear_backward, with_values, Float, Tape};
+use super::dense::{
+    gelu, gelu_backward, linear, linear_backward, packed_rows_bwd, packed_rows_fwd, Float,
+    PackedRowsOp, Tape,
+};
 use super::pool::{stale, Buf};
 
 /// The op for an MLP of input width `inp`, hidden width `hidden`, output width `out`.
@@ -20,7 +23,7 @@ pub struct GeluMlp {
     tape: Tape,
 }
 
-struct Saved<T: Float> {
+pub struct Saved<T: Float> {
     rows: usize,
     pre: Buf<T>,
     act: Buf<T>,
@@ -42,6 +45,31 @@ impl GeluMlp {
         let b = a + self.hidden;
         let c = b + self.out * self.hidden;
         [a, b, c, c + self.out]
+    }
+}
+
+impl PackedRowsOp for GeluMlp {
+    type Saved<T: Float> = Saved<T>;
+    const WHAT: &'static str = "GELU MLP";
+
+    fn in_width(&self) -> usize {
+        self.inp
+    }
+
+    fn out_width(&self) -> usize {
+        self.out
+    }
+
+    fn packed_len(&self) -> usize {
+        self.layout()[3]
+    }
+
+    fn tape(&self) -> &Tape {
+        &self.tape
+    }
+
+    fn saved_rows<T: Float>(saved: &Saved<T>) -> usize {
+        saved.rows
     }
 
     fn forward<T: Float>(&self, x: &[T], wp: &[T]) -> (Vec<T>, Saved<T>) {
@@ -93,58 +121,6 @@ impl GeluMlp {
         }
         (dx, gw)
     }
-
-    fn check(&self, cols: usize, packed: usize) -> Result<()> {
-        if cols != self.inp || packed != self.layout()[3] {
-            candle_core::bail!(
-                "GELU MLP: rows of width {cols} or {packed} packed weights do not fit \
-                 {} → {} → {}",
-                self.inp,
-                self.hidden,
-                self.out
-            );
-        }
-        Ok(())
-    }
-
-    fn fwd_typed<T: Float>(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (x, wp) = (T::slice(s1, l1)?, T::slice(s2, l2)?);
-        let (rows, cols) = l1.shape().dims2()?;
-        self.check(cols, wp.len())?;
-        let (y, saved) = self.forward(x, wp);
-        self.tape.put(saved);
-        Ok((T::storage(y), Shape::from((rows, self.out))))
-    }
-
-    fn bwd_typed<T: Float>(
-        &self,
-        x_t: &Tensor,
-        wp_t: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Tensor, Tensor)> {
-        let (dx, gw) = with_values::<T, _>(x_t, |x| {
-            with_values::<T, _>(wp_t, |wp| {
-                with_values::<T, _>(grad, |g| {
-                    let rows = x.len() / self.inp;
-                    let saved = match self.tape.take::<Saved<T>>().filter(|s| s.rows == rows) {
-                        Some(s) => s,
-                        None => self.forward(x, wp).1,
-                    };
-                    Ok(self.backward(x, wp, g, &saved))
-                })
-            })
-        })?;
-        Ok((
-            Tensor::from_vec(dx, x_t.shape(), x_t.device())?,
-            Tensor::from_vec(gw, wp_t.shape(), wp_t.device())?,
-        ))
-    }
 }
 
 impl CustomOp2 for GeluMlp {
@@ -159,11 +135,7 @@ impl CustomOp2 for GeluMlp {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        match s1 {
-            CpuStorage::F32(_) => self.fwd_typed::<f32>(s1, l1, s2, l2),
-            CpuStorage::F64(_) => self.fwd_typed::<f64>(s1, l1, s2, l2),
-            _ => candle_core::bail!("GELU MLP: f32 or f64 tensors only"),
-        }
+        packed_rows_fwd(self, s1, l1, s2, l2)
     }
 
     fn bwd(
@@ -173,11 +145,6 @@ impl CustomOp2 for GeluMlp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (dx, gw) = match x.dtype() {
-            candle_core::DType::F32 => self.bwd_typed::<f32>(x, wp, grad)?,
-            candle_core::DType::F64 => self.bwd_typed::<f64>(x, wp, grad)?,
-            dt => candle_core::bail!("GELU MLP: {dt:?} tensors"),
-        };
-        Ok((Some(dx), Some(gw)))
+        packed_rows_bwd(self, x, wp, grad)
     }
 }

@@ -10,7 +10,9 @@
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
-use super::dense::{linear, linear_backward, with_values, Float, Tape};
+use super::dense::{
+    linear, linear_backward, packed_rows_bwd, packed_rows_fwd, Float, PackedRowsOp, Tape,
+};
 use super::pool::{stale, Buf};
 
 /// The op for an MLP with layer widths `widths` (input first, output last; ≥ 2).
@@ -19,7 +21,7 @@ pub struct ReluMlp {
     tape: Tape,
 }
 
-struct Saved<T: Float> {
+pub struct Saved<T: Float> {
     rows: usize,
     /// Post-ReLU activations of each hidden layer.
     act: Vec<Buf<T>>,
@@ -45,6 +47,27 @@ impl ReluMlp {
                 (wa, ba, at)
             })
             .collect()
+    }
+}
+
+impl PackedRowsOp for ReluMlp {
+    type Saved<T: Float> = Saved<T>;
+    const WHAT: &'static str = "ReLU MLP";
+
+    fn in_width(&self) -> usize {
+        self.widths[0]
+    }
+
+    fn out_width(&self) -> usize {
+        *self.widths.last().expect("widths")
+    }
+
+    fn tape(&self) -> &Tape {
+        &self.tape
+    }
+
+    fn saved_rows<T: Float>(saved: &Saved<T>) -> usize {
+        saved.rows
     }
 
     fn packed_len(&self) -> usize {
@@ -118,52 +141,6 @@ impl ReluMlp {
         }
         (dx, gw)
     }
-
-    fn fwd_typed<T: Float>(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (x, wp) = (T::slice(s1, l1)?, T::slice(s2, l2)?);
-        let (rows, cols) = l1.shape().dims2()?;
-        if cols != self.widths[0] || wp.len() != self.packed_len() {
-            candle_core::bail!(
-                "ReLU MLP: rows of width {cols} or {} packed weights do not fit {:?}",
-                wp.len(),
-                self.widths
-            );
-        }
-        let (y, saved) = self.forward(x, wp);
-        self.tape.put(saved);
-        let out = *self.widths.last().expect("widths");
-        Ok((T::storage(y), Shape::from((rows, out))))
-    }
-
-    fn bwd_typed<T: Float>(
-        &self,
-        x_t: &Tensor,
-        wp_t: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Tensor, Tensor)> {
-        let (dx, gw) = with_values::<T, _>(x_t, |x| {
-            with_values::<T, _>(wp_t, |wp| {
-                with_values::<T, _>(grad, |g| {
-                    let rows = x.len() / self.widths[0];
-                    let saved = match self.tape.take::<Saved<T>>().filter(|s| s.rows == rows) {
-                        Some(s) => s,
-                        None => self.forward(x, wp).1,
-                    };
-                    Ok(self.backward(x, wp, g, &saved))
-                })
-            })
-        })?;
-        Ok((
-            Tensor::from_vec(dx, x_t.shape(), x_t.device())?,
-            Tensor::from_vec(gw, wp_t.shape(), wp_t.device())?,
-        ))
-    }
 }
 
 impl CustomOp2 for ReluMlp {
@@ -178,11 +155,7 @@ impl CustomOp2 for ReluMlp {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        match s1 {
-            CpuStorage::F32(_) => self.fwd_typed::<f32>(s1, l1, s2, l2),
-            CpuStorage::F64(_) => self.fwd_typed::<f64>(s1, l1, s2, l2),
-            _ => candle_core::bail!("ReLU MLP: f32 or f64 tensors only"),
-        }
+        packed_rows_fwd(self, s1, l1, s2, l2)
     }
 
     fn bwd(
@@ -192,12 +165,7 @@ impl CustomOp2 for ReluMlp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (dx, gw) = match x.dtype() {
-            candle_core::DType::F32 => self.bwd_typed::<f32>(x, wp, grad)?,
-            candle_core::DType::F64 => self.bwd_typed::<f64>(x, wp, grad)?,
-            dt => candle_core::bail!("ReLU MLP: {dt:?} tensors"),
-        };
-        Ok((Some(dx), Some(gw)))
+        packed_rows_bwd(self, x, wp, grad)
     }
 }
 
