@@ -149,6 +149,10 @@ pub struct Plans {
     /// pixels ([`moving_pixels`] against the last input) instead of all pixels
     /// (docs/model.md §7, "motion rays"; 0 = all uniform, the paper's rule).
     pub motion_rays: usize,
+    /// Weight of every timestep's MSE in the loss (inputs first, `2 + K` of them):
+    /// loss = Σ w_t·MSE_t / Σ w_t. Empty (the default) = all equal, the mean of
+    /// docs/model.md §7.
+    pub step_weights: Vec<f64>,
 }
 
 /// Rolls the dynamics from two states over the kinematic points of each predicted
@@ -282,7 +286,22 @@ pub fn render_loss_planned(
         per_step.push(mse.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?);
         losses.push(mse);
     }
-    let loss = (Tensor::stack(&losses, 0)?.mean_all())?;
+    let stacked = Tensor::stack(&losses, 0)?;
+    let loss = if plans.step_weights.is_empty() {
+        stacked.mean_all()?
+    } else {
+        if plans.step_weights.len() != losses.len() {
+            return Err(candle_core::Error::Msg(format!(
+                "{} step weights for {} timesteps",
+                plans.step_weights.len(),
+                losses.len()
+            )));
+        }
+        let total: f64 = plans.step_weights.iter().sum();
+        let w: Vec<f64> = plans.step_weights.iter().map(|w| w / total).collect();
+        let w = Tensor::from_vec(w, losses.len(), &Device::Cpu)?.to_dtype(stacked.dtype())?;
+        (stacked * w)?.sum_all()?
+    };
     Ok(SnippetLoss { loss, per_step })
 }
 

@@ -160,6 +160,11 @@ pub struct RunConfig {
     /// 0 (the default) = all uniform, the paper's rule.
     #[serde(default)]
     pub motion_rays: f64,
+    /// Weight of every timestep's MSE in the loss, inputs first (`2 + predicted`
+    /// numbers, ≥ 0, not all 0): loss = Σ w_t·MSE_t / Σ w_t (docs/model.md §7, "step
+    /// weights"). None (the default) = all equal, the paper's mean.
+    #[serde(default)]
+    pub step_weights: Option<Vec<f64>>,
     #[serde(default)]
     pub schedule: Schedule,
     #[serde(default = "default_wd")]
@@ -292,6 +297,21 @@ impl RunConfig {
         int("threads", self.threads as u64, 0, MAX_THREADS as u64)?;
         float("weight_decay", self.weight_decay, 0.0, 1.0)?;
         float("motion_rays", self.motion_rays, 0.0, 1.0)?;
+        if let Some(w) = &self.step_weights {
+            if w.len() != 2 + self.predicted {
+                return bad(format!(
+                    "step_weights has {} numbers: need 2 + predicted = {}",
+                    w.len(),
+                    2 + self.predicted
+                ));
+            }
+            for (i, &x) in w.iter().enumerate() {
+                float(&format!("step_weights[{i}]"), x, 0.0, 1e6)?;
+            }
+            if w.iter().sum::<f64>() <= 0.0 {
+                return bad("step_weights are all 0".to_string());
+            }
+        }
         if !(self.grad_clip.is_finite() && self.grad_clip > 0.0) {
             return bad(format!(
                 "grad_clip = {} must be finite and > 0",
@@ -511,6 +531,7 @@ fn snippet_grads(
                 native_na: !off.contains("na"),
                 native_blocks: !off.contains("attn"),
                 motion_rays: r.motion_ray_count(),
+                step_weights: r.step_weights.clone().unwrap_or_default(),
                 ..Plans::default()
             };
             snippet_loss_from_states(
@@ -528,6 +549,7 @@ fn snippet_grads(
         None => {
             let mut plans = Plans {
                 motion_rays: r.motion_ray_count(),
+                step_weights: r.step_weights.clone().unwrap_or_default(),
                 ..Plans::default()
             };
             snippet_loss_planned(params, sn, r.predicted, r.rays, seed, true, &mut plans)?

@@ -251,3 +251,38 @@ fn motion_rays_change_only_the_predicted_steps_loss() {
     assert_eq!(uniform[..2], weighted[..2], "inputs keep uniform rays");
     assert_ne!(uniform[2..], weighted[2..]);
 }
+
+#[test]
+fn step_weights_weight_each_timesteps_mse() {
+    use hdvpd_trainer::model::{snippet_loss_planned, Plans};
+    let p = params(&tiny(Variant::Interlacer), DType::F64);
+    let sn = synthetic_snippet(4, 16, 16, 0.05, 2);
+    let loss = |w: &[f64]| {
+        let mut plans = Plans {
+            step_weights: w.to_vec(),
+            ..Plans::default()
+        };
+        let l = snippet_loss_planned(&p, &sn, 2, 24, 7, false, &mut plans).unwrap();
+        (l.loss.to_scalar::<f64>().unwrap(), l.per_step)
+    };
+    let (mean, per_step) = loss(&[]);
+    assert!(per_step.iter().all(|&m| m > 0.0));
+    let (equal, _) = loss(&[3.0; 4]);
+    assert!((mean - equal).abs() < 1e-12 * mean, "{mean} vs {equal}");
+    let w = [1.0, 0.5, 2.0, 4.0];
+    let (weighted, same_steps) = loss(&w);
+    assert_eq!(
+        per_step, same_steps,
+        "the weights change the loss, not the MSEs"
+    );
+    let want: f64 = w.iter().zip(&per_step).map(|(w, m)| w * m).sum::<f64>() / 7.5;
+    assert!(
+        (weighted - want).abs() < 1e-12 * want,
+        "{weighted} vs {want}"
+    );
+    let mut plans = Plans {
+        step_weights: vec![1.0; 3],
+        ..Plans::default()
+    };
+    assert!(snippet_loss_planned(&p, &sn, 2, 24, 7, false, &mut plans).is_err());
+}

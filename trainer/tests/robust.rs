@@ -39,6 +39,7 @@ fn run_config(tag: &str) -> RunConfig {
         predicted: 1,
         rays: 16,
         motion_rays: 0.0,
+        step_weights: None,
         schedule: Schedule::default(),
         weight_decay: 1e-3,
         grad_clip: 1.0,
@@ -95,6 +96,19 @@ fn run_files_with_absurd_values_are_refused_with_the_field() {
         (with("motion_rays = nan"), "motion_rays"),
         (with("motion_rays = 1.5"), "motion_rays"),
         (with("motion_rays = -0.1"), "motion_rays"),
+        (with("step_weights = [1.0, 1.0]"), "step_weights"),
+        (
+            with("step_weights = [1, 1, 1, 1, 1, 1, 1, -1]"),
+            "step_weights[7]",
+        ),
+        (
+            with("step_weights = [1, 1, 1, nan, 1, 1, 1, 1]"),
+            "step_weights[3]",
+        ),
+        (
+            with("step_weights = [0, 0, 0, 0, 0, 0, 0, 0]"),
+            "step_weights",
+        ),
         (with("grad_clip = inf"), "grad_clip"),
         (with("rays = 1000000000"), "rays"),
         (with("batch = 1000000000000"), "batch"),

@@ -32,6 +32,7 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
         predicted: 1,
         rays: 128,
         motion_rays: 0.0,
+        step_weights: None,
         schedule: Schedule {
             rates: [rate; 3],
             breakpoints: [0, 0],
