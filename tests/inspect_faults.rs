@@ -7,13 +7,17 @@
 //! ordering, and the exposure fault raises its snippet's score above its clean
 //! original with the darkened frame as the reason. `injected_faults_rank_at_the_top`
 //! is the paper's claim — every fault above every clean snippet — and is ignored:
-//! the shipped model's own errors are larger than these faults (docs/results.md,
-//! "Dataset inspection"); run it with `--ignored` on a better model.
+//! both shipped models' own errors are larger than these faults (docs/results.md,
+//! "Dataset inspection"); run it with `--ignored` on a better model
+//! (`HDVPD_INSPECT_WEIGHTS=PATH`; the default is the small model, for test time).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use serde_json::{json, Value};
+
+/// The model that inspects (`HDVPD_INSPECT_WEIGHTS` overrides it, relative to the repo).
+const WEIGHTS: &str = "weights/mujoco-small-interlacer.safetensors";
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -169,7 +173,7 @@ fn inspect_with_faults(tag: &str) -> Value {
     let out = d.join("out");
     let o = Command::new(env!("CARGO_BIN_EXE_hdvpd"))
         .args(["inspect", "--weights"])
-        .arg(root().join("weights/mujoco-small-interlacer.safetensors"))
+        .arg(root().join(std::env::var("HDVPD_INSPECT_WEIGHTS").unwrap_or_else(|_| WEIGHTS.into())))
         .arg("--dataset")
         .arg(&d)
         .arg("--output")
