@@ -6,7 +6,11 @@ use crate::config::{
     Variant, EDGE_GEOMETRY, KINEMATIC_INPUT, KINEMATIC_PARTICLES, SKELETON_POINTS, SKELETON_STEPS,
 };
 use crate::dynamics::Skeleton;
-use crate::schema::{step_prefix, trunk_block_prefix};
+use crate::schema::{
+    bias, gnn_encode_step, gnn_process_prefix, layer, mlp_layer, part, step_prefix,
+    trunk_block_prefix, weight, GNN_ENCODE_KINEMATIC, GNN_FROM_ABSTRACT, GNN_TO_ABSTRACT,
+    HEAD_LINEAR, HEAD_LN, KINEMATIC_BLOCK, KINEMATIC_EMBED, TRUNK_NA,
+};
 use crate::weights::Weights;
 
 /// A row-major f64 matrix.
@@ -46,8 +50,8 @@ pub fn gelu(x: f64) -> f64 {
 
 /// `y = x Wᵀ + b` with the file's `weight [out, in]`.
 pub fn linear(w: &Weights, prefix: &str, x: &Mat) -> Mat {
-    let wt = w.get(&format!("{prefix}.weight"));
-    let b = w.get(&format!("{prefix}.bias"));
+    let wt = w.get(&weight(prefix));
+    let b = w.get(&bias(prefix));
     let out = b.len();
     assert_eq!(wt.len(), out * x.cols, "{prefix}");
     let mut y = Mat::zeros(x.rows, out);
@@ -66,8 +70,8 @@ pub fn linear(w: &Weights, prefix: &str, x: &Mat) -> Mat {
 /// LayerNorm of every row of `x` (ε 1e-5) with the file's `prefix.weight` (γ) and `prefix.bias`
 /// (β).
 pub fn layer_norm(w: &Weights, prefix: &str, x: &Mat) -> Mat {
-    let g = w.get(&format!("{prefix}.weight"));
-    let b = w.get(&format!("{prefix}.bias"));
+    let g = w.get(&weight(prefix));
+    let b = w.get(&bias(prefix));
     let mut y = x.clone();
     for r in 0..x.rows {
         let row = x.row(r);
@@ -83,9 +87,9 @@ pub fn layer_norm(w: &Weights, prefix: &str, x: &Mat) -> Mat {
 
 /// Two-layer MLP with GELU.
 pub fn mlp(w: &Weights, prefix: &str, x: &Mat) -> Mat {
-    let mut h = linear(w, &format!("{prefix}.0"), x);
+    let mut h = linear(w, &mlp_layer(prefix, 0), x);
     h.data.iter_mut().for_each(|v| *v = gelu(*v));
-    linear(w, &format!("{prefix}.1"), &h)
+    linear(w, &mlp_layer(prefix, 1), &h)
 }
 
 fn add(a: &mut Mat, b: &Mat) {
@@ -121,10 +125,10 @@ pub fn knn(x: &[[f64; 3]], q: [f64; 3], k: usize) -> Vec<usize> {
 
 /// Pre-LN attention block; `softmax` selects quadratic attention, else Performer.
 pub fn attention_block(w: &Weights, prefix: &str, h: &Mat, softmax: bool) -> Mat {
-    let u = layer_norm(w, &format!("{prefix}.ln_attn"), h);
-    let q = linear(w, &format!("{prefix}.attn.q"), &u);
-    let k = linear(w, &format!("{prefix}.attn.k"), &u);
-    let v = linear(w, &format!("{prefix}.attn.v"), &u);
+    let u = layer_norm(w, &layer(prefix, part::LN_ATTN), h);
+    let q = linear(w, &layer(prefix, part::ATTN_Q), &u);
+    let k = linear(w, &layer(prefix, part::ATTN_K), &u);
+    let v = linear(w, &layer(prefix, part::ATTN_V), &u);
     let (n, kd, vd) = (h.rows, q.cols, v.cols);
     let mut a = Mat::zeros(n, vd);
     if softmax {
@@ -165,9 +169,9 @@ pub fn attention_block(w: &Weights, prefix: &str, h: &Mat, softmax: bool) -> Mat
         }
     }
     let mut out = h.clone();
-    add(&mut out, &linear(w, &format!("{prefix}.attn.o"), &a));
-    let u2 = layer_norm(w, &format!("{prefix}.ln_ffn"), &out);
-    add(&mut out, &mlp(w, &format!("{prefix}.ffn"), &u2));
+    add(&mut out, &linear(w, &layer(prefix, part::ATTN_O), &a));
+    let u2 = layer_norm(w, &layer(prefix, part::LN_FFN), &out);
+    add(&mut out, &mlp(w, &layer(prefix, part::FFN), &u2));
     out
 }
 
@@ -196,7 +200,7 @@ pub fn neighbor_attender(
             row[9] = dist(xi, xj);
             row[10..].copy_from_slice(h.row(j));
         }
-        let l = mlp(w, &format!("{prefix}.edge_mlp"), &edges);
+        let l = mlp(w, &layer(prefix, part::EDGE_MLP), &edges);
         let max = l.data.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         let ex: Vec<f64> = l.data.iter().map(|v| (v - max).exp()).collect();
         let sum: f64 = ex.iter().sum();
@@ -217,7 +221,7 @@ pub fn neighbor_attender(
             row[2 * din + EDGE_GEOMETRY + c] = x[p][c] - ax[a][c];
         }
     }
-    let mut out = mlp(w, &format!("{prefix}.update_mlp"), &u);
+    let mut out = mlp(w, &layer(prefix, part::UPDATE_MLP), &u);
     if out.cols == din {
         add(&mut out, h);
     }
@@ -269,11 +273,11 @@ pub fn dynamics_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
         let p = step_prefix(t);
         let anchors: Vec<usize> = inp.anchors[t].iter().map(|&a| a as usize).collect();
         let h = if interlacer {
-            neighbor_attender(w, &format!("{p}.na"), x, &tok, &anchors, s)
+            neighbor_attender(w, &layer(&p, part::NA), x, &tok, &anchors, s)
         } else {
-            linear(w, &format!("{p}.embed"), &tok)
+            linear(w, &layer(&p, part::EMBED), &tok)
         };
-        parts.push(attention_block(w, &format!("{p}.block"), &h, false));
+        parts.push(attention_block(w, &layer(&p, part::BLOCK), &h, false));
         positions.extend_from_slice(x);
     }
     let mut kin = Mat::zeros(KINEMATIC_PARTICLES, KINEMATIC_INPUT);
@@ -289,8 +293,8 @@ pub fn dynamics_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
             positions.push(pt.map(|v| v as f64));
         }
     }
-    let kin_h = linear(w, "dynamics.kinematic_embed", &kin);
-    parts.push(attention_block(w, "dynamics.kinematic_block", &kin_h, true));
+    let kin_h = linear(w, KINEMATIC_EMBED, &kin);
+    parts.push(attention_block(w, KINEMATIC_BLOCK, &kin_h, true));
     let d = parts[0].cols;
     let mut h = Mat::zeros(positions.len(), d);
     let mut r = 0;
@@ -300,18 +304,14 @@ pub fn dynamics_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
     }
     if interlacer {
         let anchors: Vec<usize> = inp.anchors[2].iter().map(|&a| a as usize).collect();
-        h = neighbor_attender(w, "dynamics.trunk.na", &positions, &h, &anchors, s);
+        h = neighbor_attender(w, TRUNK_NA, &positions, &h, &anchors, s);
     }
     for i in 0..c.dynamics.trunk_blocks {
         h = attention_block(w, &trunk_block_prefix(i), &h, false);
     }
     let mut last = Mat::zeros(n, d);
     last.data.copy_from_slice(&h.data[n * d..2 * n * d]);
-    let y = linear(
-        w,
-        "dynamics.head.linear",
-        &layer_norm(w, "dynamics.head.ln", &last),
-    );
+    let y = linear(w, HEAD_LINEAR, &layer_norm(w, HEAD_LN, &last));
     let bound = c.dynamics.max_displacement as f64;
     let x_last = &states[1].0;
     let x_next = (0..n)
@@ -347,7 +347,7 @@ fn gnn_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
             }
             positions.push(x[i].map(|v| v as f64));
         }
-        let h = mlp(w, &format!("dynamics.gnn.encode_step{t}"), &tok);
+        let h = mlp(w, &gnn_encode_step(t), &tok);
         rows.extend((0..n).map(|i| h.row(i).to_vec()));
     }
     let mut kin = Mat::zeros(KINEMATIC_PARTICLES, KINEMATIC_INPUT);
@@ -362,7 +362,7 @@ fn gnn_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
             positions.push(pt.map(|v| v as f64));
         }
     }
-    let hk = mlp(w, "dynamics.gnn.encode_kinematic", &kin);
+    let hk = mlp(w, GNN_ENCODE_KINEMATIC, &kin);
     rows.extend((0..KINEMATIC_PARTICLES).map(|i| hk.row(i).to_vec()));
     let l = g.latent;
     let m = positions.len();
@@ -383,7 +383,7 @@ fn gnn_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
                 inp_m.row_mut(r)[l + d] = positions[p][d] - apos[ai][d];
             }
         }
-        let msg = mlp(w, "dynamics.gnn.to_abstract", &inp_m);
+        let msg = mlp(w, GNN_TO_ABSTRACT, &inp_m);
         for r in 0..members.len() {
             for d in 0..l {
                 z.row_mut(ai)[d] += msg.row(r)[d] / members.len() as f64;
@@ -393,7 +393,7 @@ fn gnn_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
     let k = g.abstract_neighbors.min(a_count);
     let nbrs: Vec<Vec<usize>> = (0..a_count).map(|i| knn(&apos, apos[i], k)).collect();
     for s in 0..g.message_steps {
-        let p = crate::schema::gnn_process_prefix(s);
+        let p = gnn_process_prefix(s);
         let mut node_in = Mat::zeros(a_count, 2 * l);
         for i in 0..a_count {
             let mut e_in = Mat::zeros(k, 2 * l + 4);
@@ -406,13 +406,13 @@ fn gnn_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
                 }
                 row[2 * l + 3] = dist(apos[i], apos[j]);
             }
-            let e = mlp(w, &format!("{p}.edge"), &e_in);
+            let e = mlp(w, &layer(&p, part::GNN_EDGE), &e_in);
             node_in.row_mut(i)[..l].copy_from_slice(z.row(i));
             for d in 0..l {
                 node_in.row_mut(i)[l + d] = (0..k).map(|r| e.row(r)[d]).sum::<f64>() / k as f64;
             }
         }
-        let upd = mlp(w, &format!("{p}.node"), &node_in);
+        let upd = mlp(w, &layer(&p, part::GNN_NODE), &node_in);
         add(&mut z, &upd);
     }
     let mut last = Mat::zeros(n, l);
@@ -428,12 +428,8 @@ fn gnn_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
         }
         last.row_mut(i).copy_from_slice(&rows[pidx]);
     }
-    add(&mut last, &mlp(w, "dynamics.gnn.from_abstract", &back));
-    let y = linear(
-        w,
-        "dynamics.head.linear",
-        &layer_norm(w, "dynamics.head.ln", &last),
-    );
+    add(&mut last, &mlp(w, GNN_FROM_ABSTRACT, &back));
+    let y = linear(w, HEAD_LINEAR, &layer_norm(w, HEAD_LN, &last));
     let bound = c.dynamics.max_displacement as f64;
     let x_next = (0..n)
         .map(|i| [0, 1, 2].map(|a| inp.x_last[i][a] as f64 + bound * y.row(i)[a].tanh()))

@@ -133,7 +133,7 @@ impl Weights {
         for spec in schema(config) {
             let mut rng = SplitMix64::derived(seed, &spec.name);
             let init = match spec.init {
-                Init::Zeros if !zero_head && spec.name.starts_with("dynamics.head.linear") => {
+                Init::Zeros if !zero_head && spec.name.starts_with(crate::schema::HEAD_LINEAR) => {
                     Init::Uniform {
                         fan_in: config.head_width(),
                     }

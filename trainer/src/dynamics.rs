@@ -5,7 +5,10 @@
 use candle_core::{DType, Device, Result, Tensor, D};
 use hdvpd_runtime::config::{SKELETON_POINTS, SKELETON_STEPS};
 use hdvpd_runtime::rng::sample_without_replacement;
-use hdvpd_runtime::schema::{step_prefix, trunk_block_prefix};
+use hdvpd_runtime::schema::{
+    attention_block_tensors, layer, neighbor_attender_tensors, part, step_prefix,
+    trunk_block_prefix, KINEMATIC_BLOCK, KINEMATIC_EMBED, TRUNK_NA,
+};
 use hdvpd_runtime::{InputError, Variant};
 
 // The state type is part of this module's API (`dynamics_step` takes and returns it).
@@ -160,7 +163,7 @@ pub fn neighbor_attender(
     let fa = agg.index_select(&plan.nearest_anchor, 0)?;
     let xa = xi.index_select(&plan.nearest_anchor, 0)?;
     let u = Tensor::cat(&[h, &fa, &(x - xa)?], 1)?;
-    let out = mlp_gelu(p, &format!("{prefix}.update_mlp"), &u)?;
+    let out = mlp_gelu(p, &layer(prefix, part::UPDATE_MLP), &u)?;
     if out.dim(1)? == din {
         out + h
     } else {
@@ -177,29 +180,21 @@ fn neighbor_attender_native(
     h: &Tensor,
     plan: &NaPlan,
 ) -> Result<Tensor> {
-    let t = |n: &str| p.get(&format!("{prefix}.{n}"));
-    let names = [
-        "edge_mlp.0.weight",
-        "edge_mlp.0.bias",
-        "edge_mlp.1.weight",
-        "edge_mlp.1.bias",
-        "update_mlp.0.weight",
-        "update_mlp.0.bias",
-        "update_mlp.1.weight",
-        "update_mlp.1.bias",
-    ];
+    let names = neighbor_attender_tensors(prefix);
     let parts = names
         .iter()
-        .map(|n| t(n)?.flatten_all())
+        .map(|n| p.get(n)?.flatten_all())
         .collect::<Result<Vec<_>>>()?;
+    // The packing order: edge_mlp.0, edge_mlp.1, update_mlp.0, update_mlp.1 (w, b each).
+    let rows = |i: usize| p.get(&names[i])?.dim(0);
     let op = NeighborAttender::new(
         plan.anchors.to_vec1()?,
         plan.neighbors.to_vec1()?,
         plan.s,
         plan.nearest_anchor.to_vec1()?,
-        t("edge_mlp.0.weight")?.dim(0)?,
-        t("update_mlp.0.weight")?.dim(0)?,
-        t("update_mlp.1.weight")?.dim(0)?,
+        rows(0)?,
+        rows(4)?,
+        rows(6)?,
     );
     x.contiguous()?
         .apply_op3(&h.contiguous()?, &Tensor::cat(&parts, 0)?, op)
@@ -222,7 +217,7 @@ fn edge_aggregate(
     let dist = safe_norm(&diff)?;
     let hj = h.index_select(&plan.neighbors, 0)?.reshape((r, s, din))?;
     let e = Tensor::cat(&[&xi_b.contiguous()?, &xj, &diff, &dist, &hj], 2)?;
-    let logits = mlp_gelu(p, &format!("{prefix}.edge_mlp"), &e)?; // [r,s,1]
+    let logits = mlp_gelu(p, &layer(prefix, part::EDGE_MLP), &e)?; // [r,s,1]
     let w = candle_nn::ops::softmax(&logits, 1)?;
     e.broadcast_mul(&w)?.sum(1) // [r, 10+Din]
 }
@@ -230,10 +225,10 @@ fn edge_aggregate(
 /// Pre-LN attention block; `softmax` selects quadratic attention, otherwise the
 /// Performer's linear attention with φ(z) = ReLU(z) + 1e-3.
 pub fn attention_block(p: &Params, prefix: &str, h: &Tensor, softmax: bool) -> Result<Tensor> {
-    let u = layer_norm(p, &format!("{prefix}.ln_attn"), h)?;
-    let q = linear(p, &format!("{prefix}.attn.q"), &u)?;
-    let k = linear(p, &format!("{prefix}.attn.k"), &u)?;
-    let v = linear(p, &format!("{prefix}.attn.v"), &u)?;
+    let u = layer_norm(p, &layer(prefix, part::LN_ATTN), h)?;
+    let q = linear(p, &layer(prefix, part::ATTN_Q), &u)?;
+    let k = linear(p, &layer(prefix, part::ATTN_K), &u)?;
+    let v = linear(p, &layer(prefix, part::ATTN_V), &u)?;
     let a = if softmax {
         let scale = 1.0 / (q.dim(1)? as f64).sqrt();
         let logits = (q.matmul(&k.t()?)? * scale)?;
@@ -245,29 +240,27 @@ pub fn attention_block(p: &Params, prefix: &str, h: &Tensor, softmax: bool) -> R
         let ksum = phk.sum_keepdim(0)?.t()?; // [kd, 1]
         phq.matmul(&kv)?.broadcast_div(&phq.matmul(&ksum)?)?
     };
-    let h = (h + linear(p, &format!("{prefix}.attn.o"), &a)?)?;
+    let h = (h + linear(p, &layer(prefix, part::ATTN_O), &a)?)?;
     let f = mlp_gelu(
         p,
-        &format!("{prefix}.ffn"),
-        &layer_norm(p, &format!("{prefix}.ln_ffn"), &h)?,
+        &layer(prefix, part::FFN),
+        &layer_norm(p, &layer(prefix, part::LN_FFN), &h)?,
     )?;
     h + f
 }
 
 /// A Performer block (as [`attention_block`] with `softmax = false`) by the native fused
-/// op, its 16 tensors packed in [`PerformerBlock::TENSORS`] order.
+/// op, its 16 tensors packed in [`attention_block_tensors`] order.
 pub fn performer_block_native(p: &Params, prefix: &str, h: &Tensor) -> Result<Tensor> {
-    let t = |n: &str| p.get(&format!("{prefix}.{n}"));
-    let parts = PerformerBlock::TENSORS
+    let names = attention_block_tensors(prefix);
+    let parts = names
         .iter()
-        .map(|n| t(n)?.flatten_all())
+        .map(|n| p.get(n)?.flatten_all())
         .collect::<Result<Vec<_>>>()?;
-    let op = PerformerBlock::new(
-        h.dim(1)?,
-        t("attn.q.weight")?.dim(0)?,
-        t("attn.v.weight")?.dim(0)?,
-        t("ffn.0.weight")?.dim(0)?,
-    );
+    // Rows of attn.q, attn.v and ffn.0's weights (packing order: ln_attn, q, k, v, o,
+    // ln_ffn, ffn.0, ffn.1; weight then bias).
+    let rows = |i: usize| p.get(&names[i])?.dim(0);
+    let op = PerformerBlock::new(h.dim(1)?, rows(2)?, rows(6)?, rows(12)?);
     h.contiguous()?.apply_op2(&Tensor::cat(&parts, 0)?, op)
 }
 
@@ -300,20 +293,20 @@ pub fn dynamics_step(
         let pre = step_prefix(t);
         let h0 = Tensor::cat(&[&s.f, &s.x], 1)?;
         let h = if interlacer {
-            neighbor_attender(p, &format!("{pre}.na"), &s.x, &h0, &plan.step[t])?
+            neighbor_attender(p, &layer(&pre, part::NA), &s.x, &h0, &plan.step[t])?
         } else {
-            linear(p, &format!("{pre}.embed"), &h0)?
+            linear(p, &layer(&pre, part::EMBED), &h0)?
         };
-        tokens.push(performer(p, &format!("{pre}.block"), &h, plan)?);
+        tokens.push(performer(p, &layer(&pre, part::BLOCK), &h, plan)?);
     }
     let kin_in = kinematic_input(kin, p.dtype())?;
-    let hk = linear(p, "dynamics.kinematic_embed", &kin_in)?;
-    tokens.push(attention_block(p, "dynamics.kinematic_block", &hk, true)?);
+    let hk = linear(p, KINEMATIC_EMBED, &kin_in)?;
+    tokens.push(attention_block(p, KINEMATIC_BLOCK, &hk, true)?);
     let mut h = Tensor::cat(&tokens, 0)?;
     if interlacer {
         let kin_x = kin_input_positions(&kin_in)?;
         let x = Tensor::cat(&[&s0.x, &s1.x, &kin_x], 0)?;
-        h = neighbor_attender(p, "dynamics.trunk.na", &x, &h, plan.trunk.as_ref().unwrap())?;
+        h = neighbor_attender(p, TRUNK_NA, &x, &h, plan.trunk.as_ref().unwrap())?;
     }
     for i in 0..c.dynamics.trunk_blocks {
         h = performer(p, &trunk_block_prefix(i), &h, plan)?;

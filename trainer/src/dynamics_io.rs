@@ -39,8 +39,8 @@ pub fn head(p: &Params, h: &Tensor, prev: &SceneState) -> Result<SceneState> {
     let c = p.config();
     let y = linear(
         p,
-        "dynamics.head.linear",
-        &layer_norm(p, "dynamics.head.ln", h)?,
+        hdvpd_runtime::schema::HEAD_LINEAR,
+        &layer_norm(p, hdvpd_runtime::schema::HEAD_LN, h)?,
     )?;
     let dx = (y.narrow(1, 0, 3)?.tanh()? * c.dynamics.max_displacement as f64)?;
     let df = y.narrow(1, 3, c.feature_dim)?;

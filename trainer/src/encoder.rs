@@ -4,7 +4,7 @@
 
 use candle_core::{DType, Device, Result, Tensor};
 use hdvpd_runtime::rng::{sample_without_replacement, SplitMix64};
-use hdvpd_runtime::schema::unet_block_channels;
+use hdvpd_runtime::schema::{self, unet_block_channels};
 use hdvpd_runtime::{InputError, ModelConfig};
 
 use crate::data::CameraFrame;
@@ -12,15 +12,15 @@ use crate::dynamics::SceneState;
 use crate::params::Params;
 
 fn conv(p: &Params, prefix: &str, x: &Tensor, padding: usize) -> Result<Tensor> {
-    let w = p.get(&format!("{prefix}.weight"))?;
-    let b = p.get(&format!("{prefix}.bias"))?;
+    let w = p.get(&schema::weight(prefix))?;
+    let b = p.get(&schema::bias(prefix))?;
     x.conv2d(w, padding, 1, 1, 1)?
         .broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?)
 }
 
 fn block(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
-    let h = relu(&conv(p, &format!("{prefix}.conv0"), x, 1)?)?;
-    relu(&conv(p, &format!("{prefix}.conv1"), &h, 1)?)
+    let h = relu(&conv(p, &schema::unet_conv(prefix, 0), x, 1)?)?;
+    relu(&conv(p, &schema::unet_conv(prefix, 1), &h, 1)?)
 }
 
 /// ReLU with derivative 0 at 0 (PyTorch's convention, and the native engine's):
@@ -61,7 +61,7 @@ pub fn unet(p: &Params, img: &Tensor) -> Result<Tensor> {
     let u1 = block(p, &names[5], &Tensor::cat(&[&up2(&u0)?, &b2], 1)?)?;
     let u2 = block(p, &names[6], &Tensor::cat(&[&up2(&u1)?, &b1], 1)?)?;
     let u3 = block(p, &names[7], &Tensor::cat(&[&up2(&u2)?, &b0], 1)?)?;
-    conv(p, "encoder.out", &u3, 0)
+    conv(p, schema::ENCODER_OUT, &u3, 0)
 }
 
 /// Which pixels become particles, and where they are.

@@ -4,7 +4,7 @@
 
 use candle_core::{Device, Result, Tensor};
 use hdvpd_runtime::rng::sample_without_replacement;
-use hdvpd_runtime::schema::gnn_process_prefix;
+use hdvpd_runtime::schema::{self, gnn_process_prefix};
 use hdvpd_runtime::InputError;
 
 use hdvpd_runtime::dynamics::seeds::{anchor_seed, AnchorSet};
@@ -93,12 +93,12 @@ pub fn gnn_step(
     for (t, s) in [s0, s1].into_iter().enumerate() {
         tokens.push(mlp_gelu(
             p,
-            &format!("dynamics.gnn.encode_step{t}"),
+            &schema::gnn_encode_step(t),
             &Tensor::cat(&[&s.f, &s.x], 1)?,
         )?);
     }
     let kin_in = kinematic_input(kin, dt)?;
-    tokens.push(mlp_gelu(p, "dynamics.gnn.encode_kinematic", &kin_in)?);
+    tokens.push(mlp_gelu(p, schema::GNN_ENCODE_KINEMATIC, &kin_in)?);
     let h = Tensor::cat(&tokens, 0)?; // [M, L]
     let kin_x = kin_in.narrow(1, kin_in.dim(1)? - 3, 3)?;
     let x = Tensor::cat(&[&s0.x, &s1.x, &kin_x], 0)?;
@@ -106,7 +106,7 @@ pub fn gnn_step(
     let xa = x.index_select(&plan.nodes, 0)?; // [A,3]
                                               // particle → abstract: mean of messages over members
     let rel = (&x - xa.index_select(&plan.nearest, 0)?)?;
-    let msg = mlp_gelu(p, "dynamics.gnn.to_abstract", &Tensor::cat(&[&h, &rel], 1)?)?;
+    let msg = mlp_gelu(p, schema::GNN_TO_ABSTRACT, &Tensor::cat(&[&h, &rel], 1)?)?;
     let inv = Tensor::from_slice(&plan.inv_members, (a, 1), &Device::Cpu)?.to_dtype(dt)?;
     let mut z = Tensor::zeros((a, l), dt, &Device::Cpu)?
         .index_add(&plan.nearest, &msg, 0)?
@@ -122,12 +122,12 @@ pub fn gnn_step(
         let zj = z.index_select(&plan.neighbors, 0)?.reshape((a, k, l))?;
         let e = mlp_gelu(
             p,
-            &format!("{pre}.edge"),
+            &schema::layer(&pre, schema::part::GNN_EDGE),
             &Tensor::cat(&[&zi.contiguous()?, &zj, &geo], 2)?,
         )?;
         let upd = mlp_gelu(
             p,
-            &format!("{pre}.node"),
+            &schema::layer(&pre, schema::part::GNN_NODE),
             &Tensor::cat(&[&z, &e.mean(1)?], 1)?,
         )?;
         z = (z + upd)?;
@@ -143,6 +143,6 @@ pub fn gnn_step(
         ],
         1,
     )?;
-    let hl = (&last + mlp_gelu(p, "dynamics.gnn.from_abstract", &back)?)?;
+    let hl = (&last + mlp_gelu(p, schema::GNN_FROM_ABSTRACT, &back)?)?;
     head(p, &hl, s1)
 }

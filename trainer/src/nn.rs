@@ -4,13 +4,15 @@
 
 use candle_core::{Result, Tensor, D};
 
+use hdvpd_runtime::schema::{bias, mlp_layer, weight};
+
 use crate::native::elementwise;
 use crate::params::Params;
 
 /// `x·Wᵀ + b` over the last axis of `x` (any leading shape); `P.weight [out, in]`.
 pub fn linear(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
-    let w = p.get(&format!("{prefix}.weight"))?;
-    let b = p.get(&format!("{prefix}.bias"))?;
+    let w = p.get(&weight(prefix))?;
+    let b = p.get(&bias(prefix))?;
     let dims = x.dims().to_vec();
     let input = *dims.last().expect("linear input has an axis");
     let y = x.reshape(((), input))?.matmul(&w.t()?)?.broadcast_add(b)?;
@@ -21,8 +23,8 @@ pub fn linear(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
 
 /// LayerNorm over the last axis, eps 1e-5 (docs/model.md §4), from differentiable ops.
 pub fn layer_norm(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
-    let w = p.get(&format!("{prefix}.weight"))?;
-    let b = p.get(&format!("{prefix}.bias"))?;
+    let w = p.get(&weight(prefix))?;
+    let b = p.get(&bias(prefix))?;
     if elementwise::enabled() {
         return x
             .contiguous()?
@@ -51,9 +53,9 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
 /// ops are on: `native::mlp`).
 pub fn mlp_gelu(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
     if elementwise::enabled() {
-        let t = |n: &str| p.get(&format!("{prefix}.{n}"));
-        let (w0, w1) = (t("0.weight")?, t("1.weight")?);
-        let parts = [w0, t("0.bias")?, w1, t("1.bias")?]
+        let (l0, l1) = (mlp_layer(prefix, 0), mlp_layer(prefix, 1));
+        let (w0, w1) = (p.get(&weight(&l0))?, p.get(&weight(&l1))?);
+        let parts = [w0, p.get(&bias(&l0))?, w1, p.get(&bias(&l1))?]
             .iter()
             .map(|t| t.flatten_all())
             .collect::<Result<Vec<_>>>()?;
@@ -68,8 +70,8 @@ pub fn mlp_gelu(p: &Params, prefix: &str, x: &Tensor) -> Result<Tensor> {
         *out.last_mut().unwrap() = w1.dim(0)?;
         return y.reshape(out);
     }
-    let h = gelu(&linear(p, &format!("{prefix}.0"), x)?)?;
-    linear(p, &format!("{prefix}.1"), &h)
+    let h = gelu(&linear(p, &mlp_layer(prefix, 0), x)?)?;
+    linear(p, &mlp_layer(prefix, 1), &h)
 }
 
 /// Numerically safe softplus: max(x, 0) + log(1 + e^(−|x|)).

@@ -8,6 +8,7 @@ use std::collections::HashSet;
 use candle_core::{DType, Device, Result, Tensor, D};
 use hdvpd_runtime::neighbors::{RayKnn, DEFAULT_RAY_CANDIDATES};
 use hdvpd_runtime::rng::SplitMix64;
+use hdvpd_runtime::schema::{bias, renderer_mlp, weight, RENDERER_MLP_LAYERS};
 use hdvpd_runtime::{InputError, ModelConfig};
 
 use crate::dynamics::SceneState;
@@ -300,9 +301,9 @@ pub fn sample_fields(
     let o = if plan.native {
         nerf_mlp_native(p, &input)?
     } else {
-        let h = linear(p, "renderer.mlp.0", &input)?.relu()?;
-        let h = linear(p, "renderer.mlp.1", &h)?.relu()?;
-        linear(p, "renderer.mlp.2", &h)?
+        let h = linear(p, &renderer_mlp(0), &input)?.relu()?;
+        let h = linear(p, &renderer_mlp(1), &h)?.relu()?;
+        linear(p, &renderer_mlp(2), &h)?
     };
     let occupancy = (total.neg()?.exp()?.neg()? + 1.0)?;
     let sigma = (softplus(&o.narrow(1, 0, 1)?)? * occupancy)?
@@ -315,11 +316,11 @@ pub fn sample_fields(
 fn nerf_mlp_native(p: &Params, input: &Tensor) -> Result<Tensor> {
     let mut parts = Vec::with_capacity(6);
     let mut widths = vec![input.dim(1)?];
-    for l in 0..3 {
-        let w = p.get(&format!("renderer.mlp.{l}.weight"))?;
+    for l in 0..RENDERER_MLP_LAYERS {
+        let w = p.get(&weight(&renderer_mlp(l)))?;
         widths.push(w.dim(0)?);
         parts.push(w.flatten_all()?);
-        parts.push(p.get(&format!("renderer.mlp.{l}.bias"))?.flatten_all()?);
+        parts.push(p.get(&bias(&renderer_mlp(l)))?.flatten_all()?);
     }
     let op = crate::native::relu_mlp::ReluMlp::new(widths);
     input.contiguous()?.apply_op2(&Tensor::cat(&parts, 0)?, op)

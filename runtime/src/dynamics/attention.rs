@@ -14,6 +14,7 @@ use crate::kernels::linear::gemm;
 use crate::kernels::norm::dot;
 use crate::kernels::{Activation, LayerNorm, Linear, MatmulPrecision, TILE};
 use crate::parallel::{SharedMut, ThreadPool};
+use crate::schema::{self, part};
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
 
@@ -70,28 +71,23 @@ impl AttentionBlock {
     pub fn load(w: &Weights, prefix: &str) -> Self {
         let c = &w.config().dynamics;
         let (d, k, v, h) = (c.width, c.key_dim, c.value_dim, c.ffn_dim);
-        let lin = |name: &str, o: usize, i: usize| {
-            Linear::from_weights(
-                w.get(&format!("{prefix}.{name}.weight")),
-                w.get(&format!("{prefix}.{name}.bias")),
-                o,
-                i,
-            )
+        let lin = |l: &str, o: usize, i: usize| {
+            Linear::from_weights(w.get(&schema::weight(l)), w.get(&schema::bias(l)), o, i)
         };
-        let ln = |name: &str| {
-            LayerNorm::new(
-                w.get(&format!("{prefix}.{name}.weight")),
-                w.get(&format!("{prefix}.{name}.bias")),
-            )
+        let ln = |part: &str| {
+            let l = schema::layer(prefix, part);
+            LayerNorm::new(w.get(&schema::weight(&l)), w.get(&schema::bias(&l)))
         };
         let mut wqkv = Vec::with_capacity((2 * k + v) * d);
         let mut bqkv = Vec::with_capacity(2 * k + v);
-        for name in ["q", "k", "v"] {
-            wqkv.extend_from_slice(w.get(&format!("{prefix}.attn.{name}.weight")));
-            bqkv.extend_from_slice(w.get(&format!("{prefix}.attn.{name}.bias")));
+        for part in [part::ATTN_Q, part::ATTN_K, part::ATTN_V] {
+            let l = schema::layer(prefix, part);
+            wqkv.extend_from_slice(w.get(&schema::weight(&l)));
+            bqkv.extend_from_slice(w.get(&schema::bias(&l)));
         }
         let qkv = Linear::from_weights(&wqkv, &bqkv, 2 * k + v, d);
-        let o = lin("attn.o", d, v);
+        let o = lin(&schema::layer(prefix, part::ATTN_O), d, v);
+        let ffn = schema::layer(prefix, part::FFN);
         let qk = Linear::from_weights(&wqkv[..2 * k * d], &bqkv[..2 * k], 2 * k, d);
         // Wvo = Wv·Wo, bvo = bv·Wo in f64 (packed layouts: Wv [D,V], Wo [V,D]).
         let mut wvo = vec![0f32; d * d];
@@ -120,10 +116,10 @@ impl AttentionBlock {
             key_dim: k,
             value_dim: v,
             ffn_dim: h,
-            ln_attn: ln("ln_attn"),
-            ln_ffn: ln("ln_ffn"),
-            ffn0: lin("ffn.0", h, d),
-            ffn1: lin("ffn.1", d, h),
+            ln_attn: ln(part::LN_ATTN),
+            ln_ffn: ln(part::LN_FFN),
+            ffn0: lin(&schema::mlp_layer(&ffn, 0), h, d),
+            ffn1: lin(&schema::mlp_layer(&ffn, 1), d, h),
         }
     }
 

@@ -13,7 +13,7 @@ use crate::kernels::linear::gemm;
 use crate::kernels::{Activation, Linear, MatmulPrecision, TILE};
 use crate::neighbors::KnnGrid;
 use crate::parallel::{for_each_chunk, for_each_row_tile, for_each_row_tile2, ThreadPool};
-use crate::schema::gnn_process_prefix;
+use crate::schema::{self, gnn_process_prefix, part};
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
 
@@ -28,8 +28,8 @@ pub struct Mlp {
 impl Mlp {
     fn load(w: &Weights, prefix: &str, input: usize, latent: usize) -> Self {
         Mlp {
-            l0: linear(w, &format!("{prefix}.0"), latent, input),
-            l1: linear(w, &format!("{prefix}.1"), latent, latent),
+            l0: linear(w, &schema::mlp_layer(prefix, 0), latent, input),
+            l1: linear(w, &schema::mlp_layer(prefix, 1), latent, latent),
         }
     }
 
@@ -104,20 +104,19 @@ impl GnnNetwork {
         GnnNetwork {
             latent: l,
             abstract_neighbors: c.dynamics.gnn.abstract_neighbors,
-            encode_step: [0, 1]
-                .map(|t| Mlp::load(w, &format!("dynamics.gnn.encode_step{t}"), token, l)),
-            encode_kinematic: Mlp::load(w, "dynamics.gnn.encode_kinematic", KINEMATIC_INPUT, l),
-            to_abstract: Mlp::load(w, "dynamics.gnn.to_abstract", l + 3, l),
+            encode_step: [0, 1].map(|t| Mlp::load(w, &schema::gnn_encode_step(t), token, l)),
+            encode_kinematic: Mlp::load(w, schema::GNN_ENCODE_KINEMATIC, KINEMATIC_INPUT, l),
+            to_abstract: Mlp::load(w, schema::GNN_TO_ABSTRACT, l + 3, l),
             process: (0..c.dynamics.gnn.message_steps)
                 .map(|s| {
                     let p = gnn_process_prefix(s);
                     (
-                        Mlp::load(w, &format!("{p}.edge"), 2 * l + 4, l),
-                        Mlp::load(w, &format!("{p}.node"), 2 * l, l),
+                        Mlp::load(w, &schema::layer(&p, part::GNN_EDGE), 2 * l + 4, l),
+                        Mlp::load(w, &schema::layer(&p, part::GNN_NODE), 2 * l, l),
                     )
                 })
                 .collect(),
-            from_abstract: Mlp::load(w, "dynamics.gnn.from_abstract", 2 * l + 3, l),
+            from_abstract: Mlp::load(w, schema::GNN_FROM_ABSTRACT, 2 * l + 3, l),
         }
     }
 

@@ -24,6 +24,7 @@ mod edge_stage;
 
 use super::anchor_index::AnchorIndex;
 use crate::parallel::{for_each_row_tile, SharedMut, ThreadPool};
+use crate::schema;
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
 use edge_stage::{anchor_aggregate, EdgeHalf, EdgeInputs};
@@ -113,7 +114,9 @@ impl NeighborAttender {
         let c = &w.config().dynamics;
         let d = c.width;
         let g = EDGE_GEOMETRY;
-        let e0 = w.get(&format!("{prefix}.edge_mlp.0.weight"));
+        let [e0_w, e0_b, e1_w, e1_b, u0_w, u0_b, u1_w, u1_b] =
+            schema::neighbor_attender_tensors(prefix);
+        let e0 = w.get(&e0_w);
         let (ein, uin) = (g + din, 2 * din + g + 3);
         let a = block(e0, d, ein, 0..3);
         let b = block(e0, d, ein, 3..6);
@@ -122,8 +125,8 @@ impl NeighborAttender {
         let edge_xj = b.iter().zip(&cc).map(|(x, y)| x - y).collect();
         let zeros_d = vec![0.0; d];
         let edge_norm = block(e0, d, ein, 9..10);
-        let edge_out = w.get(&format!("{prefix}.edge_mlp.1.weight")).to_vec();
-        let u0 = w.get(&format!("{prefix}.update_mlp.0.weight"));
+        let edge_out = w.get(&e1_w).to_vec();
+        let u0 = w.get(&u0_w);
         let as_linear =
             |wt: Vec<f32>, bias: &[f32], rows: usize| Linear::new(rows, d, wt, bias.to_vec());
         NeighborAttender {
@@ -136,22 +139,13 @@ impl NeighborAttender {
             edge_xi,
             edge_half: EdgeHalf::new(&edge_norm, &edge_out),
             edge_norm,
-            edge_bias: w.get(&format!("{prefix}.edge_mlp.0.bias")).to_vec(),
+            edge_bias: w.get(&e0_b).to_vec(),
             edge_out,
-            edge_out_bias: w.get(&format!("{prefix}.edge_mlp.1.bias"))[0],
-            update_h: as_linear(
-                block(u0, d, uin, 0..din),
-                w.get(&format!("{prefix}.update_mlp.0.bias")),
-                din,
-            ),
+            edge_out_bias: w.get(&e1_b)[0],
+            update_h: as_linear(block(u0, d, uin, 0..din), w.get(&u0_b), din),
             update_f: as_linear(block(u0, d, uin, din..din + g + din), &zeros_d, g + din),
             update_offset: block(u0, d, uin, din + g + din..uin),
-            update_out: Linear::from_weights(
-                w.get(&format!("{prefix}.update_mlp.1.weight")),
-                w.get(&format!("{prefix}.update_mlp.1.bias")),
-                dout,
-                d,
-            ),
+            update_out: Linear::from_weights(w.get(&u1_w), w.get(&u1_b), dout, d),
         }
     }
 

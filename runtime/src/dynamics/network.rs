@@ -3,7 +3,7 @@
 
 use crate::config::{ModelConfig, Variant, KINEMATIC_INPUT};
 use crate::kernels::{LayerNorm, Linear, MatmulPrecision};
-use crate::schema::{step_prefix, trunk_block_prefix};
+use crate::schema::{self, part, step_prefix, trunk_block_prefix};
 use crate::weights::Weights;
 
 use super::attention::AttentionBlock;
@@ -39,8 +39,8 @@ pub struct AttentionNetwork {
 
 pub(crate) fn linear(w: &Weights, prefix: &str, out: usize, inp: usize) -> Linear {
     Linear::from_weights(
-        w.get(&format!("{prefix}.weight")),
-        w.get(&format!("{prefix}.bias")),
+        w.get(&schema::weight(prefix)),
+        w.get(&schema::bias(prefix)),
         out,
         inp,
     )
@@ -52,10 +52,10 @@ impl Head {
         let width = c.head_width();
         Head {
             ln: LayerNorm::new(
-                w.get("dynamics.head.ln.weight"),
-                w.get("dynamics.head.ln.bias"),
+                w.get(&schema::weight(schema::HEAD_LN)),
+                w.get(&schema::bias(schema::HEAD_LN)),
             ),
-            linear: linear(w, "dynamics.head.linear", 3 + c.feature_dim, width),
+            linear: linear(w, schema::HEAD_LINEAR, 3 + c.feature_dim, width),
             max_displacement: c.dynamics.max_displacement,
         }
     }
@@ -73,21 +73,21 @@ impl AttentionNetwork {
                 encoder: if interlacer {
                     StepEncoder::NeighborAttender(Box::new(NeighborAttender::load(
                         w,
-                        &format!("{p}.na"),
+                        &schema::layer(&p, part::NA),
                         token,
                         d,
                     )))
                 } else {
-                    StepEncoder::Embed(linear(w, &format!("{p}.embed"), d, token))
+                    StepEncoder::Embed(linear(w, &schema::layer(&p, part::EMBED), d, token))
                 },
-                block: AttentionBlock::load(w, &format!("{p}.block")),
+                block: AttentionBlock::load(w, &schema::layer(&p, part::BLOCK)),
             }
         };
         AttentionNetwork {
-            kinematic_embed: linear(w, "dynamics.kinematic_embed", d, KINEMATIC_INPUT),
-            kinematic_block: AttentionBlock::load(w, "dynamics.kinematic_block"),
+            kinematic_embed: linear(w, schema::KINEMATIC_EMBED, d, KINEMATIC_INPUT),
+            kinematic_block: AttentionBlock::load(w, schema::KINEMATIC_BLOCK),
             steps: [step(0), step(1)],
-            trunk_na: interlacer.then(|| NeighborAttender::load(w, "dynamics.trunk.na", d, d)),
+            trunk_na: interlacer.then(|| NeighborAttender::load(w, schema::TRUNK_NA, d, d)),
             trunk: (0..c.dynamics.trunk_blocks)
                 .map(|i| AttentionBlock::load(w, &trunk_block_prefix(i)))
                 .collect(),

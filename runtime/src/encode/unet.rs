@@ -19,6 +19,7 @@ use super::conv::{Conv3x3, FeatureMap, Output};
 use super::winograd::{Winograd3x3, WinogradScratch};
 use crate::kernels::MatmulPrecision;
 use crate::parallel::ThreadPool;
+use crate::schema;
 use crate::scratch::PerThread;
 use crate::weights::Weights;
 
@@ -150,32 +151,19 @@ impl UNet {
     pub fn new(weights: &Weights, max_h: usize, max_w: usize, threads: usize) -> Self {
         let cfg = weights.config();
         let c = cfg.encoder.channels;
-        let ins = [
-            3,
-            c[0],
-            c[1],
-            c[2],
-            c[3],
-            c[4] + c[2],
-            c[5] + c[1],
-            c[6] + c[0],
-        ];
-        let names = [
-            "down0", "down1", "down2", "down3", "up0", "up1", "up2", "up3",
-        ];
         let mut convs = Vec::new();
-        for (i, name) in names.iter().enumerate() {
-            for (j, cin) in [(0, ins[i]), (1, c[i])] {
-                let p = format!("encoder.{name}.conv{j}");
-                let w = weights.get(&format!("{p}.weight"));
-                let b = weights.get(&format!("{p}.bias"));
+        for (i, (block, cin, cout)) in schema::unet_block_channels(cfg).iter().enumerate() {
+            for (j, cin) in [(0, *cin), (1, *cout)] {
+                let conv = schema::unet_conv(block, j);
+                let w = weights.get(&schema::weight(&conv));
+                let b = weights.get(&schema::bias(&conv));
                 let level = if i < 4 { i } else { 7 - i };
-                convs.push(ConvLayer::new(w, b, cin, c[i], level));
+                convs.push(ConvLayer::new(w, b, cin, *cout, level));
             }
         }
         let out = OutConv::new(
-            weights.get("encoder.out.weight"),
-            weights.get("encoder.out.bias"),
+            weights.get(&schema::weight(schema::ENCODER_OUT)),
+            weights.get(&schema::bias(schema::ENCODER_OUT)),
             c[7],
             cfg.feature_dim,
         );

@@ -18,7 +18,7 @@ use crate::error::InputError;
 use crate::kernels::{Activation, KernelChoice, Linear};
 use crate::neighbors::{KnnGrid, RayKnn, RayKnnStats, DEFAULT_RAY_CANDIDATES};
 use crate::parallel::{for_each_row_tile2_with_scratch, ThreadPool};
-use crate::schema::nerf_input_dim;
+use crate::schema::{self, nerf_input_dim};
 use crate::scratch::{resident_vec, PerThread};
 use crate::weights::Weights;
 
@@ -145,10 +145,10 @@ impl Renderer {
         let in_dim = nerf_input_dim(cfg);
         let width = r.mlp_width;
         let lin = |i: usize, inp: usize, out: usize| {
-            let p = format!("renderer.mlp.{i}");
+            let l = schema::renderer_mlp(i);
             Linear::from_weights(
-                weights.get(&format!("{p}.weight")),
-                weights.get(&format!("{p}.bias")),
+                weights.get(&schema::weight(&l)),
+                weights.get(&schema::bias(&l)),
                 out,
                 inp,
             )

@@ -16,7 +16,7 @@
 //! ```
 //!
 //! Inputs: tokens `h [M, D]` and the block's 16 tensors packed into one vector in
-//! [`PerformerBlock::TENSORS`] order (their gradients flow back through candle's `cat`).
+//! `hdvpd_runtime::schema::attention_block_tensors` order (their gradients flow back through candle's `cat`).
 //! Arithmetic in the tensors' dtype (f32 to train, f64 for the checks); matmuls by faer
 //! on the calling thread (a snippet's thread: snippets of a batch run in parallel).
 
@@ -123,26 +123,6 @@ struct Saved<T: Float> {
 }
 
 impl PerformerBlock {
-    /// Names of the packed tensors under the block's prefix, in packing order.
-    pub const TENSORS: [&'static str; 16] = [
-        "ln_attn.weight",
-        "ln_attn.bias",
-        "attn.q.weight",
-        "attn.q.bias",
-        "attn.k.weight",
-        "attn.k.bias",
-        "attn.v.weight",
-        "attn.v.bias",
-        "attn.o.weight",
-        "attn.o.bias",
-        "ln_ffn.weight",
-        "ln_ffn.bias",
-        "ffn.0.weight",
-        "ffn.0.bias",
-        "ffn.1.weight",
-        "ffn.1.bias",
-    ];
-
     pub fn new(d: usize, k: usize, v: usize, f: usize) -> Self {
         PerformerBlock {
             d,

@@ -27,7 +27,7 @@ use hdvpd_runtime::encode::conv::{FeatureMap, Output};
 use hdvpd_runtime::encode::unet::ConvLayer;
 use hdvpd_runtime::encode::winograd::WinogradScratch;
 use hdvpd_runtime::parallel::ThreadPool;
-use hdvpd_runtime::schema::unet_block_channels;
+use hdvpd_runtime::schema::{bias, unet_block_channels, unet_conv, weight, ENCODER_OUT};
 use hdvpd_runtime::scratch::PerThread;
 use hdvpd_runtime::ModelConfig;
 
@@ -38,7 +38,7 @@ const ROWS_PER_TASK: usize = 8;
 pub fn conv_names(c: &ModelConfig) -> Vec<String> {
     unet_block_channels(c)
         .iter()
-        .flat_map(|(n, _, _)| [format!("{n}.conv0"), format!("{n}.conv1")])
+        .flat_map(|(n, _, _)| [unet_conv(n, 0), unet_conv(n, 1)])
         .collect()
 }
 
@@ -103,20 +103,16 @@ impl UnetGrads {
         for (i, n) in names.iter().enumerate() {
             let cout = self.bias[i].len();
             let cin = self.weight[i].len() / (9 * cout);
-            v.push((
-                format!("{n}.weight"),
-                vec![cout, cin, 3, 3],
-                &self.weight[i][..],
-            ));
-            v.push((format!("{n}.bias"), vec![cout], &self.bias[i][..]));
+            v.push((weight(n), vec![cout, cin, 3, 3], &self.weight[i][..]));
+            v.push((bias(n), vec![cout], &self.bias[i][..]));
         }
         let f = self.out_bias.len();
         v.push((
-            "encoder.out.weight".into(),
+            weight(ENCODER_OUT),
             vec![f, self.out_weight.len() / f, 1, 1],
             &self.out_weight[..],
         ));
-        v.push(("encoder.out.bias".into(), vec![f], &self.out_bias[..]));
+        v.push((bias(ENCODER_OUT), vec![f], &self.out_bias[..]));
         v
     }
 }
@@ -205,10 +201,10 @@ impl NativeUnet {
             // Down blocks run at levels 0..3, up blocks at 3..0.
             let level = if block < 4 { block } else { 7 - block };
             for (j, ci) in [(0, *cin), (1, *cout)] {
-                let p = format!("{name}.conv{j}");
+                let conv = unet_conv(name, j);
                 convs.push(Conv::new(
-                    get(&format!("{p}.weight")),
-                    get(&format!("{p}.bias")),
+                    get(&weight(&conv)),
+                    get(&bias(&conv)),
                     ci,
                     *cout,
                     level,
@@ -221,8 +217,8 @@ impl NativeUnet {
         let threads = threads.max(1);
         NativeUnet {
             convs,
-            out_weight: get("encoder.out.weight").to_vec(),
-            out_bias: get("encoder.out.bias").to_vec(),
+            out_weight: get(&weight(ENCODER_OUT)).to_vec(),
+            out_bias: get(&bias(ENCODER_OUT)).to_vec(),
             channels: c.encoder.channels,
             f: c.feature_dim,
             scratch: PerThread::new(threads, || WinogradScratch::new(max_cin, max_cout)),
