@@ -18,7 +18,7 @@
 // Index loops mirror the formulas of docs/model.md in kernels and the f64 reference.
 #![allow(clippy::needless_range_loop)]
 
-pub mod aligned;
+pub(crate) mod aligned;
 pub mod atomic_file;
 pub mod config;
 pub mod dynamics;
