@@ -276,6 +276,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                     "snippets_per_s": r.batch as f64 / (p50 / 1e3),
                     "forward_ms": median(&|l| l.phases.forward()),
                     "backward_ms": median(&|l| l.phases.backward()),
+                    "update_ms": median(&|l| l.update_seconds),
                     "snippet_phases_ms": {
                         "encode": median(&|l| l.phases.encode),
                         "dynamics_render": median(&|l| l.phases.dynamics_render),

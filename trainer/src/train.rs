@@ -458,6 +458,9 @@ pub struct StepLog {
     pub phases: Phases,
     /// CPU seconds of the whole process during the step (all threads).
     pub cpu_seconds: f64,
+    /// Wall seconds of the serial part after the snippets: summing their gradients,
+    /// the global-norm clip and the AdamW update.
+    pub update_seconds: f64,
 }
 
 /// Wall seconds of one snippet's phases (snippets of a batch run concurrently).
@@ -683,6 +686,7 @@ impl Trainer {
             self.native = (0..concurrent).map(|_| None).collect();
         }
         let params = &self.params;
+        let mut update_seconds = 0.0;
         for group in picked.chunks(threads.max(1)) {
             let outs: Vec<Result<SnippetGrads>> = std::thread::scope(|scope| {
                 let handles: Vec<_> = group
@@ -700,6 +704,7 @@ impl Trainer {
                     .collect()
             });
             // Summed in batch order whatever the thread count: same bits.
+            let sum_start = Instant::now();
             for out in outs {
                 let out = out?;
                 loss_sum += out.loss;
@@ -719,7 +724,9 @@ impl Trainer {
                     grads.insert(n, acc);
                 }
             }
+            update_seconds += sum_start.elapsed().as_secs_f64();
         }
+        let update_start = Instant::now();
         // A non-finite loss or gradient would turn every weight (and moment) NaN:
         // stop before the update, so the last checkpoint stays the last good state.
         if !loss_sum.is_finite() {
@@ -739,6 +746,7 @@ impl Trainer {
         }
         let lr = r.schedule.lr(self.step, r.steps);
         self.opt.step(&self.params, &grads, lr)?;
+        update_seconds += update_start.elapsed().as_secs_f64();
         self.step += 1;
         Ok(StepLog {
             step: self.step,
@@ -749,6 +757,7 @@ impl Trainer {
             seconds: t0.elapsed().as_secs_f64(),
             phases,
             cpu_seconds: hdvpd_runtime::measure::process_cpu_seconds_total() - cpu0,
+            update_seconds,
         })
     }
 
