@@ -28,6 +28,11 @@ impl Img {
 }
 
 fn conv_ref(x: &Img, w: &[f32], b: &[f32], cout: usize) -> Img {
+    conv_ref_act(x, w, b, cout, true)
+}
+
+/// [`conv_ref`] with or without the ReLU.
+fn conv_ref_act(x: &Img, w: &[f32], b: &[f32], cout: usize, relu: bool) -> Img {
     let mut v = vec![0.0; cout * x.h * x.w];
     for o in 0..cout {
         for y in 0..x.h {
@@ -45,7 +50,7 @@ fn conv_ref(x: &Img, w: &[f32], b: &[f32], cout: usize) -> Img {
                         }
                     }
                 }
-                v[(o * x.h + y) * x.w + xx] = s.max(0.0);
+                v[(o * x.h + y) * x.w + xx] = if relu { s.max(0.0) } else { s };
             }
         }
     }
@@ -300,6 +305,51 @@ fn unet_matches_naive_f64_and_is_thread_count_independent() {
             results[0], results[1],
             "bits differ between 1 and 2 threads"
         );
+    }
+}
+
+#[test]
+fn winograd_conv_without_relu_matches_naive_f64() {
+    use hdvpd_runtime::encode::winograd::{Winograd3x3, WinogradScratch};
+    use hdvpd_runtime::scratch::PerThread;
+    let mut rng = SplitMix64::new(13);
+    let pool = ThreadPool::new(2);
+    let scratch = PerThread::new(2, || WinogradScratch::new(64, 64));
+    for &(cin, cout, h, w) in &[(7, 5, 18, 10), (16, 40, 8, 36)] {
+        let x = Img {
+            c: cin,
+            h,
+            w,
+            v: random(&mut rng, cin * h * w, 1.0)
+                .iter()
+                .map(|&v| v as f64)
+                .collect(),
+        };
+        let wt = random(&mut rng, cout * cin * 9, 0.5);
+        let b = random(&mut rng, cout, 0.2);
+        let want = conv_ref_act(&x, &wt, &b, cout, false);
+        assert!(want.v.iter().any(|&v| v < -0.1), "negative outputs to keep");
+        for portable in [false, true] {
+            let conv = Winograd3x3::new(&wt, &b, cin, cout).without_relu();
+            let conv = if portable { conv.portable() } else { conv };
+            let mut input = FeatureMap::with_capacity(h, w, cin);
+            load(&mut input, &x);
+            let mut out = FeatureMap::with_capacity(h, w, cout);
+            conv.run(
+                &pool,
+                &scratch,
+                &input,
+                Output::Plain {
+                    map: &mut out,
+                    channel: 0,
+                },
+            );
+            let e = rel_err(&out, 0, &want);
+            assert!(
+                e < 1e-5,
+                "{cin}->{cout} {h}x{w} portable {portable}: rel err {e}"
+            );
+        }
     }
 }
 

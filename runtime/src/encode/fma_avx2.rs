@@ -215,13 +215,13 @@ pub unsafe fn input_transform(src: &[*const f32; 16], dst: &[*mut f32; 16], n: u
     }
 }
 
-/// `Aᵀ M A + bias`, ReLU, over `n` channels into the four output pixels `dst` (row
-/// major). Same operations as the portable `output_transform` (same bits).
+/// `Aᵀ M A + bias`, ReLU where `RELU`, over `n` channels into the four output pixels
+/// `dst` (row major). Same operations as the portable `output_transform` (same bits).
 ///
 /// # Safety
 /// AVX2; `src[ξ]`, `bias` and `dst[i]` valid for `n` floats.
 #[target_feature(enable = "avx2,fma")]
-pub unsafe fn output_transform(
+pub unsafe fn output_transform<const RELU: bool>(
     src: &[*const f32; 16],
     dst: &[*mut f32; 4],
     bias: *const f32,
@@ -252,7 +252,7 @@ pub unsafe fn output_transform(
             let y1 = _mm256_add_ps(_mm256_sub_ps(_mm256_sub_ps(q1, q2), q3), b);
             for (j, y) in [y0, y1].into_iter().enumerate() {
                 let p = dst[2 * r + j].add(c0);
-                let y = _mm256_max_ps(y, zero);
+                let y = if RELU { _mm256_max_ps(y, zero) } else { y };
                 if l == 8 {
                     _mm256_storeu_ps(p, y)
                 } else {

@@ -43,6 +43,9 @@ pub struct Winograd3x3 {
     /// `U_ξ` `[cin, cout_pad]` in bf16 AMX layout, one per ξ, while the layer runs
     /// in bf16.
     amx: Option<Vec<PackedBf16>>,
+    /// Whether the output goes through ReLU (the U-Net's layers) or not (the
+    /// trainer's input-gradient convolution).
+    relu: bool,
 }
 
 /// Per-thread scratch: transformed inputs and products for one chunk.
@@ -125,7 +128,15 @@ impl Winograd3x3 {
             bias: bias.to_vec(),
             kernels: KernelSet::best(),
             amx: None,
+            relu: true,
         }
+    }
+
+    /// This layer without the ReLU: `out = conv(input) + bias` (the same arithmetic up
+    /// to the activation).
+    pub fn without_relu(mut self) -> Self {
+        self.relu = false;
+        self
     }
 
     /// The 16 GEMMs in `p` (bf16 on AMX packs `U` once); false where unavailable.
@@ -346,10 +357,15 @@ impl Winograd3x3 {
                 // SAFETY: rows of M hold `cout` floats, outputs 512 ≥ cout; the set's
                 // instructions were checked against the CPU at construction.
                 unsafe {
-                    if self.kernels == KernelSet::Avx512 {
-                        avx512::output_transform(&src, &dst, bias, cout)
-                    } else {
-                        super::fma_avx2::output_transform(&src, &dst, bias, cout)
+                    match (self.kernels == KernelSet::Avx512, self.relu) {
+                        (true, true) => avx512::output_transform::<true>(&src, &dst, bias, cout),
+                        (true, false) => avx512::output_transform::<false>(&src, &dst, bias, cout),
+                        (false, true) => {
+                            super::fma_avx2::output_transform::<true>(&src, &dst, bias, cout)
+                        }
+                        (false, false) => {
+                            super::fma_avx2::output_transform::<false>(&src, &dst, bias, cout)
+                        }
                     }
                 };
                 true
@@ -365,7 +381,7 @@ impl Winograd3x3 {
                 }
                 let mut bias = [0f32; LANES];
                 bias[..l].copy_from_slice(&self.bias[c0..c0 + l]);
-                let out = output_transform(&x, &bias);
+                let out = output_transform(&x, &bias, self.relu);
                 for r in 0..2 {
                     for c in 0..2 {
                         y[r][c][c0..c0 + l].copy_from_slice(&out[r * 2 + c][..l]);
@@ -418,9 +434,10 @@ fn input_transform(d: &[[f32; LANES]; 16]) -> [[f32; LANES]; 16] {
     v
 }
 
-/// `Aᵀ M A + bias`, ReLU, for 16 channels: the 2×2 outputs in row-major order.
+/// `Aᵀ M A + bias`, ReLU where `relu`, for 16 channels: the 2×2 outputs in row-major order.
 #[inline(always)]
-fn output_transform(m: &[[f32; LANES]; 16], bias: &[f32; LANES]) -> [[f32; LANES]; 4] {
+fn output_transform(m: &[[f32; LANES]; 16], bias: &[f32; LANES], relu: bool) -> [[f32; LANES]; 4] {
+    let act = |v: f32| if relu { v.max(0.0) } else { v };
     let mut q = [[0f32; LANES]; 8];
     for c in 0..4 {
         for j in 0..LANES {
@@ -438,8 +455,8 @@ fn output_transform(m: &[[f32; LANES]; 16], bias: &[f32; LANES]) -> [[f32; LANES
                 q[4 * r + 2][j],
                 q[4 * r + 3][j],
             );
-            y[2 * r][j] = (q0 + q1 + q2 + bias[j]).max(0.0);
-            y[2 * r + 1][j] = (q1 - q2 - q3 + bias[j]).max(0.0);
+            y[2 * r][j] = act(q0 + q1 + q2 + bias[j]);
+            y[2 * r + 1][j] = act(q1 - q2 - q3 + bias[j]);
         }
     }
     y
@@ -555,12 +572,12 @@ mod avx512 {
         }
     }
 
-    /// `Aᵀ M A + bias`, ReLU over `n` channels into the four output pixels.
+    /// `Aᵀ M A + bias`, ReLU where `RELU`, over `n` channels into the four output pixels.
     ///
     /// # Safety
     /// `src[ξ]`, `bias` and `dst[i]` valid for `n` floats; AVX-512F.
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn output_transform(
+    pub unsafe fn output_transform<const RELU: bool>(
         src: &[*const f32; 16],
         dst: &[*mut f32; 4],
         bias: *const f32,
@@ -581,8 +598,9 @@ mod avx512 {
                 let (q0, q1, q2, q3) = (q[4 * r], q[4 * r + 1], q[4 * r + 2], q[4 * r + 3]);
                 let y0 = _mm512_add_ps(_mm512_add_ps(_mm512_add_ps(q0, q1), q2), b);
                 let y1 = _mm512_add_ps(_mm512_sub_ps(_mm512_sub_ps(q1, q2), q3), b);
-                _mm512_mask_storeu_ps(dst[2 * r].add(c0), k, _mm512_max_ps(y0, zero));
-                _mm512_mask_storeu_ps(dst[2 * r + 1].add(c0), k, _mm512_max_ps(y1, zero));
+                let relu = |y| if RELU { _mm512_max_ps(y, zero) } else { y };
+                _mm512_mask_storeu_ps(dst[2 * r].add(c0), k, relu(y0));
+                _mm512_mask_storeu_ps(dst[2 * r + 1].add(c0), k, relu(y1));
             }
             c0 += 16;
         }

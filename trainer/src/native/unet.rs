@@ -25,7 +25,7 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use hdvpd_runtime::encode::conv::{FeatureMap, Output};
 use hdvpd_runtime::encode::unet::ConvLayer;
-use hdvpd_runtime::encode::winograd::WinogradScratch;
+use hdvpd_runtime::encode::winograd::{Winograd3x3, WinogradScratch};
 use hdvpd_runtime::parallel::ThreadPool;
 use hdvpd_runtime::schema::{bias, unet_block_channels, unet_conv, weight, ENCODER_OUT};
 use hdvpd_runtime::scratch::PerThread;
@@ -50,6 +50,11 @@ struct Conv {
     cout: usize,
     /// `[tap][cout][cin]` (tap = 3·ky + kx).
     taps: Vec<f32>,
+    /// ∂in as a forward convolution of the output gradient with the flipped,
+    /// transposed kernel (`cout → cin`, no bias, no ReLU) on the runtime's Winograd
+    /// kernels: 2.25× fewer multiplies than the 9 shifted GEMMs, used where the
+    /// map's sides are even (Winograd F(2,3) tiles).
+    back: Winograd3x3,
 }
 
 impl Conv {
@@ -62,11 +67,21 @@ impl Conv {
                 }
             }
         }
+        // K[ci][co][r][c] = W[co][ci][2 − r][2 − c].
+        let mut flipped = vec![0.0; 9 * cout * cin];
+        for ci in 0..cin {
+            for co in 0..cout {
+                for t in 0..9 {
+                    flipped[(ci * cout + co) * 9 + t] = weight[(co * cin + ci) * 9 + (8 - t)];
+                }
+            }
+        }
         Conv {
             layer: ConvLayer::new(weight, bias, cin, cout, level),
             cin,
             cout,
             taps,
+            back: Winograd3x3::new(&flipped, &vec![0.0; cin], cout, cin).without_relu(),
         }
     }
 }
@@ -221,7 +236,11 @@ impl NativeUnet {
             out_bias: get(&bias(ENCODER_OUT)).to_vec(),
             channels: c.encoder.channels,
             f: c.feature_dim,
-            scratch: PerThread::new(threads, || WinogradScratch::new(max_cin, max_cout)),
+            // The input-gradient convs run cout → cin: one size for both directions.
+            scratch: PerThread::new(threads, || {
+                let m = max_cin.max(max_cout);
+                WinogradScratch::new(m, m)
+            }),
             threads,
         }
     }
@@ -467,7 +486,9 @@ impl NativeUnet {
         dx.set_size(h, w);
         let dcs = dx.stride();
         assert!(dcs >= cin);
-        {
+        if h.is_multiple_of(2) && w.is_multiple_of(2) {
+            conv.back.run(pool, &self.scratch, gpre, plain(dx));
+        } else {
             let data = dx.padded_data_mut();
             let mut parts: Vec<Mutex<&mut [f32]>> = Vec::with_capacity(tasks);
             let mut rest = &mut data[..];
@@ -728,7 +749,14 @@ mod tests {
     /// One conv's ∂W, ∂b, ∂in against naive f64 sums over the definition.
     #[test]
     fn conv_backward_matches_naive_sums() {
-        let (h, w, cin, cout) = (18, 10, 5, 7);
+        // Even sides: ∂in by the Winograd input-gradient conv; odd: by shifted GEMMs.
+        for (h, w) in [(18, 10), (15, 10)] {
+            conv_backward_case(h, w);
+        }
+    }
+
+    fn conv_backward_case(h: usize, w: usize) {
+        let (cin, cout) = (5, 7);
         let mut r = SplitMix64::new(3);
         let weight: Vec<f32> = (0..9 * cin * cout)
             .map(|_| r.next_f64() as f32 - 0.5)
@@ -749,7 +777,7 @@ mod tests {
             out_bias: vec![],
             channels: [0; 8],
             f: 0,
-            scratch: PerThread::new(1, || WinogradScratch::new(8, 8)),
+            scratch: PerThread::new(2, || WinogradScratch::new(8, 8)),
             threads: 2,
         };
         let mut dx = FeatureMap::with_capacity(h, w, cin + 1);
@@ -791,7 +819,10 @@ mod tests {
                         }
                     }
                     let got = dx.pixel(y as usize, x as usize)[ci] as f64;
-                    assert!((got - s).abs() < 1e-4, "dx ({y},{x},{ci}): {got} vs {s}");
+                    assert!(
+                        (got - s).abs() < 1e-4,
+                        "{h}x{w} dx ({y},{x},{ci}): {got} vs {s}"
+                    );
                 }
             }
         }
