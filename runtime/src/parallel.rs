@@ -672,9 +672,234 @@ pub fn for_each_row_tile2_with_scratch<T: Send, U: Send, S: Send>(
     });
 }
 
+/// An order of `0..len` that holds every index exactly once: the proof that a scatter
+/// through it writes each output row once. Built by [`Permutation::check`].
+#[derive(Clone, Copy, Debug)]
+pub struct Permutation<'a> {
+    order: &'a [u32],
+}
+
+impl<'a> Permutation<'a> {
+    /// `order` as a permutation, or `None` if an index is out of `0..order.len()` or
+    /// repeated. `seen` is the caller's scratch of at least `order.len().div_ceil(64)`
+    /// words (cleared here; no allocation).
+    ///
+    /// # Panics
+    /// If `seen` is too short.
+    pub fn check(order: &'a [u32], seen: &mut [u64]) -> Option<Self> {
+        let n = order.len();
+        let seen = &mut seen[..n.div_ceil(64)];
+        seen.fill(0);
+        for &i in order {
+            let i = i as usize;
+            if i >= n {
+                return None;
+            }
+            let (w, b) = (i / 64, 1u64 << (i % 64));
+            if seen[w] & b != 0 {
+                return None;
+            }
+            seen[w] |= b;
+        }
+        Some(Permutation { order })
+    }
+
+    /// The number of indices.
+    pub fn len(&self) -> usize {
+        self.order.len()
+    }
+
+    /// Whether it orders nothing.
+    pub fn is_empty(&self) -> bool {
+        self.order.is_empty()
+    }
+
+    /// The indices, in order.
+    pub fn as_slice(&self) -> &'a [u32] {
+        self.order
+    }
+}
+
+/// A task's view of a scatter ([`for_each_scatter_tile2`]): the output rows of the
+/// source rows of its tile, one at a time.
+pub struct ScatterRows<'s, T, U> {
+    rows: Range<usize>,
+    order: &'s [u32],
+    a: &'s SharedMut<'s, T>,
+    width_a: usize,
+    b: &'s SharedMut<'s, U>,
+    width_b: usize,
+}
+
+impl<T, U> ScatterRows<'_, T, U> {
+    /// The rows of both outputs that source row `i` (in this task's tile) goes to:
+    /// row `order[i]`. One pair at a time (the borrow of `self`).
+    ///
+    /// # Panics
+    /// If `i` is not in this task's tile.
+    pub fn rows(&mut self, i: usize) -> (&mut [T], &mut [U]) {
+        assert!(self.rows.contains(&i), "row {i} outside {:?}", self.rows);
+        let o = self.order[i] as usize;
+        // SAFETY: `order` is a permutation (`Permutation::check`) and the tiles'
+        // source ranges are disjoint, so output row `o` belongs to this task alone;
+        // the returned borrows end before the next call (`&mut self`).
+        unsafe {
+            (
+                self.a.range(o * self.width_a, (o + 1) * self.width_a),
+                self.b.range(o * self.width_b, (o + 1) * self.width_b),
+            )
+        }
+    }
+
+    /// Start addresses of the output rows of source row `i` (for prefetch hints,
+    /// which read nothing), or `None` past the permutation's end.
+    pub fn row_addresses(&self, i: usize) -> Option<(*const T, *const U)> {
+        let o = *self.order.get(i)? as usize;
+        Some((
+            self.a.as_ptr().wrapping_add(o * self.width_a),
+            self.b.as_ptr().wrapping_add(o * self.width_b),
+        ))
+    }
+}
+
+/// What [`for_each_scatter_tile`] runs per tile: `f(rows, scatter, scratch)`.
+pub type ScatterTask<'a, T, S> =
+    dyn Fn(Range<usize>, &mut ScatterRows<'_, T, ()>, &mut S) + Sync + 'a;
+
+/// [`for_each_scatter_tile2`] over one output (`scatter.rows(i).0`).
+///
+/// # Panics
+/// As [`for_each_scatter_tile2`].
+pub fn for_each_scatter_tile<T: Send, S: Send>(
+    pool: &ThreadPool,
+    order: Permutation<'_>,
+    tile: usize,
+    out: (&mut [T], usize),
+    scratch: &PerThread<S>,
+    f: &ScatterTask<'_, T, S>,
+) {
+    for_each_scatter_tile2(pool, order, tile, out, (&mut [], 0), scratch, f);
+}
+
+/// What [`for_each_scatter_tile2`] runs per tile: `f(rows, scatter, scratch)`.
+pub type ScatterTask2<'a, T, U, S> =
+    dyn Fn(Range<usize>, &mut ScatterRows<'_, T, U>, &mut S) + Sync + 'a;
+
+/// A parallel scatter through a permutation: for each tile of `tile` source rows of
+/// `0..order.len()`, `f(rows, scatter, scratch)` where `scatter.rows(i)` hands out
+/// rows `order[i]` of `a` (`width_a` values each) and `b` (`width_b`), and `scratch`
+/// is the running thread's slot (as [`for_each_row_tile`]). The safe form of
+/// writing `out[order[i]]` from many tasks.
+///
+/// # Panics
+/// If an output does not hold `order.len()` rows of its width, if `scratch` has fewer
+/// slots than the pool has threads or is already handed out, or where `f` panics.
+pub fn for_each_scatter_tile2<T: Send, U: Send, S: Send>(
+    pool: &ThreadPool,
+    order: Permutation<'_>,
+    tile: usize,
+    (a, width_a): (&mut [T], usize),
+    (b, width_b): (&mut [U], usize),
+    scratch: &PerThread<S>,
+    f: &ScatterTask2<'_, T, U, S>,
+) {
+    let n = order.len();
+    assert_eq!(a.len(), n * width_a, "first output of {n} rows × {width_a}");
+    assert_eq!(
+        b.len(),
+        n * width_b,
+        "second output of {n} rows × {width_b}"
+    );
+    let tile = tile.max(1);
+    let _lent = scratch.lend();
+    let (a, b) = (SharedMut::new(a), SharedMut::new(b));
+    pool.run(n.div_ceil(tile), &|t, thread| {
+        let mut scatter = ScatterRows {
+            rows: t * tile..((t + 1) * tile).min(n),
+            order: order.order,
+            a: &a,
+            width_a,
+            b: &b,
+            width_b,
+        };
+        // SAFETY: as in `for_each_row_tile`: `thread` is unique among the running
+        // tasks and `_lent` keeps other safe users of `scratch` out until `run` returns.
+        let s = unsafe { scratch.get(thread) };
+        f(scatter.rows.clone(), &mut scatter, s);
+    });
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn permutations_are_checked_and_scatters_write_each_row_once() {
+        let mut seen = [0u64; 2];
+        assert!(Permutation::check(&[2, 0, 1], &mut seen).is_some());
+        assert!(Permutation::check(&[], &mut seen).is_some());
+        assert!(
+            Permutation::check(&[0, 0, 1], &mut seen).is_none(),
+            "repeat"
+        );
+        assert!(
+            Permutation::check(&[0, 3, 1], &mut seen).is_none(),
+            "out of range"
+        );
+        // 100 rows through a scrambled order, tiles of 7, on 3 threads: row order[i]
+        // of `a` gets i, of `b` gets (i, −i).
+        let n = 100;
+        let order: Vec<u32> = (0..n as u32).map(|i| (i * 37) % n as u32).collect();
+        let p = Permutation::check(&order, &mut seen).unwrap();
+        let pool = ThreadPool::new(3);
+        let scratch = PerThread::new(3, || 0usize);
+        let (mut a, mut b) = (vec![usize::MAX; n], vec![0i64; 2 * n]);
+        for_each_scatter_tile2(
+            &pool,
+            p,
+            7,
+            (&mut a, 1),
+            (&mut b, 2),
+            &scratch,
+            &|rows, out, s| {
+                for i in rows {
+                    *s += 1;
+                    assert!(out.row_addresses(i).is_some());
+                    let (ra, rb) = out.rows(i);
+                    ra[0] = i;
+                    rb.copy_from_slice(&[i as i64, -(i as i64)]);
+                }
+            },
+        );
+        for (i, &o) in order.iter().enumerate() {
+            assert_eq!(a[o as usize], i);
+            assert_eq!(
+                b[2 * o as usize..2 * o as usize + 2],
+                [i as i64, -(i as i64)]
+            );
+        }
+        let mut one = vec![0u32; n];
+        for_each_scatter_tile(&pool, p, 16, (&mut one, 1), &scratch, &|rows, out, _| {
+            for i in rows {
+                out.rows(i).0[0] = i as u32 + 1;
+            }
+        });
+        assert!(one.iter().all(|&v| v > 0));
+    }
+
+    #[test]
+    #[should_panic(expected = "outside")]
+    fn a_scatter_task_gets_only_its_own_rows() {
+        let mut seen = [0u64; 1];
+        let order = [1u32, 0, 3, 2];
+        let p = Permutation::check(&order, &mut seen).unwrap();
+        let pool = ThreadPool::new(1);
+        let scratch = PerThread::new(1, || ());
+        let mut a = vec![0u8; 4];
+        for_each_scatter_tile(&pool, p, 2, (&mut a, 1), &scratch, &|rows, out, _| {
+            let _ = out.rows(rows.end % 4);
+        });
+    }
 
     /// Every thread of a job runs under the caller's kernel choice, and a worker
     /// returns to the default between jobs (a later caller's choice, not the last one).

@@ -23,7 +23,9 @@ use crate::neighbors::KnnGrid;
 mod edge_stage;
 
 use super::anchor_index::AnchorIndex;
-use crate::parallel::{for_each_row_tile, SharedMut, ThreadPool};
+use crate::parallel::{
+    for_each_row_tile, for_each_scatter_tile, Permutation, SharedMut, ThreadPool,
+};
 use crate::schema;
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
@@ -78,6 +80,9 @@ pub struct NaBuffers {
     anchor_term: AlignedVec<f32>,
     /// Nearest anchor (its cell-order slot) of every point.
     pub nearest: Vec<u32>,
+    /// Scratch bits for checking that the point grid's cell order is a permutation
+    /// before stage 2b scatters through it.
+    order_seen: Vec<u64>,
 }
 
 impl NaBuffers {
@@ -89,6 +94,7 @@ impl NaBuffers {
             half_rows: AlignedVec::zeroed(capacity * half_row(width, max_din)),
             anchor_term: AlignedVec::zeroed(max_anchors * width),
             nearest: vec![0; capacity],
+            order_seen: vec![0; capacity.div_ceil(64)],
         }
     }
 }
@@ -353,22 +359,23 @@ impl NeighborAttender {
         // that the points of a cell share one gathered block of anchors (the anchor
         // grid answers what a block cannot prove).
         {
-            let near = SharedMut::new(&mut bufs.nearest[..p]);
-            let (agrid, cells, member) = (&ix.anchor_grid, grid.cell_order(), &ix.slot_anchor[..p]);
+            let (agrid, member) = (&ix.anchor_grid, &ix.slot_anchor[..p]);
             let slot_of = &ix.slot_of[..r];
-            pool.run(p.div_ceil(TILE), &|t, thread| {
-                // SAFETY: as in stage 2: this task's own scratch slot.
-                let s = unsafe { scratch.get(thread) };
+            // The grid's counting sort lists each point once; checked (O(p), no
+            // allocation) because the scatter below relies on it.
+            let cells = Permutation::check(grid.cell_order(), &mut bufs.order_seen)
+                .expect("the point grid's cell order is a permutation");
+            let near = (&mut bufs.nearest[..p], 1);
+            for_each_scatter_tile(pool, cells, TILE, near, scratch, &|rows, out, s| {
                 // The grids were rebuilt for this call: no stale block.
                 s.nearest.reset();
-                for &pt in &cells[t * TILE..((t + 1) * TILE).min(p)] {
-                    let pt = pt as usize;
+                for i in rows {
+                    let pt = cells.as_slice()[i] as usize;
                     let (a, _) = grid
                         .nearest_member_cached(x[pt], member, &mut s.nearest)
                         .or_else(|| agrid.nearest(x[pt]))
                         .expect("anchors are non-empty");
-                    // SAFETY: each point appears once in the cell order.
-                    unsafe { near.range(pt, pt + 1)[0] = slot_of[a as usize] };
+                    out.rows(i).0[0] = slot_of[a as usize];
                 }
             });
         }

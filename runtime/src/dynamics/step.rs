@@ -11,7 +11,7 @@ use crate::kernels::linear::too_wide;
 use crate::kernels::{copy_row, Activation, KernelChoice, MatmulPrecision, TILE};
 use crate::limits::{check_features, check_max, check_memory, check_positions, MAX_PARTICLES};
 use crate::neighbors::KnnGrid;
-use crate::parallel::{run_each, SharedMut, ThreadPool};
+use crate::parallel::{for_each_scatter_tile2, run_each, Permutation, SharedMut, ThreadPool};
 use crate::rng::sample_without_replacement;
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
@@ -117,6 +117,9 @@ pub struct Dynamics {
     /// input set t; the step runs on particles sorted by grid cell so that
     /// neighbour gathers hit cache (results do not depend on it: ties use `ids`).
     perm: [Vec<u32>; 2],
+    /// Scratch bits for checking that `perm[1]` is a permutation before the head
+    /// scatters through it (`parallel::Permutation::check`).
+    perm_seen: Vec<u64>,
     inverse: Vec<u32>,
     sorted_x: [Vec<[f32; 3]>; 2],
     sorted_f: [Vec<f32>; 2],
@@ -220,6 +223,7 @@ impl Dynamics {
             ],
             anchor_counts: [0; 3],
             perm: [vec![0; capacity], vec![0; capacity]],
+            perm_seen: vec![0; capacity.div_ceil(64)],
             inverse: vec![0; 2 * capacity],
             sorted_x: [vec![[0.0; 3]; capacity], vec![[0.0; 3]; capacity]],
             sorted_f: [vec![0.0; capacity * f], vec![0.0; capacity * f]],
@@ -798,8 +802,12 @@ impl Dynamics {
         } else {
             &self.tokens
         };
+        // The spatial sort writes each index once; checked (O(n), no allocation)
+        // because the head's parallel scatter relies on it.
+        let perm = Permutation::check(&self.perm[1][..n], &mut self.perm_seen)
+            .expect("the spatial sort's order is a permutation");
         let ctx = HeadContext {
-            perm: &self.perm[1][..n],
+            perm,
             x_last: &self.sorted_x[1][..n],
             f_last: &self.sorted_f[1][..n * f],
             head: &self.head,
@@ -915,7 +923,7 @@ fn trunk_divisor(c: &ModelConfig) -> usize {
 /// What the head needs, borrowed apart from the token buffers.
 struct HeadContext<'a> {
     /// Internal → caller index of the T−1 particles, and their sorted inputs.
-    perm: &'a [u32],
+    perm: Permutation<'a>,
     x_last: &'a [[f32; 3]],
     f_last: &'a [f32],
     head: &'a Head,
@@ -929,45 +937,41 @@ impl HeadContext<'_> {
     /// Head on the T−1 tokens: x_T = x_{T−1} + bound·tanh(y₀..₂), f_T = f_{T−1} + y₃...
     fn apply(&self, tokens: &[f32], x_next: &mut [[f32; 3]], f_next: &mut [f32]) {
         let (d, f) = (self.width, self.features);
-        let n = x_next.len();
         let head = self.head;
-        let xs = SharedMut::new(x_next);
-        let fs = SharedMut::new(f_next);
-        self.pool.run(n.div_ceil(TILE), &|t, thread| {
-            let (r0, r1) = (t * TILE, ((t + 1) * TILE).min(n));
-            let rows = r1 - r0;
-            // SAFETY: `thread` is this task's index from `self.pool.run` (unique among
-            // its running tasks); this scratch is used on that pool only, and `s` does
-            // not outlive the task.
-            let s = unsafe { self.scratch.get(thread) };
-            let u = &mut s.a[..rows * d];
-            head.ln.forward(&tokens[r0 * d..r1 * d], u);
-            let y = &mut s.b[..rows * (3 + f)];
-            head.linear.forward(u, y, Activation::None);
-            for r in 0..rows {
-                let i = r0 + r;
-                // Rows are written in the caller's order (a scatter): ask for the
-                // lines a few rows ahead.
-                if let Some(&a) = self.perm[..n].get(i + 8) {
-                    let a = a as usize;
-                    crate::kernels::prefetch_raw(fs.as_ptr().wrapping_add(a * f), f);
-                    crate::kernels::prefetch_raw(xs.as_ptr().wrapping_add(a).cast(), 3);
+        for_each_scatter_tile2(
+            self.pool,
+            self.perm,
+            TILE,
+            (x_next, 1),
+            (f_next, f),
+            self.scratch,
+            &|rows, out, s| {
+                let (r0, r1) = (rows.start, rows.end);
+                let n = r1 - r0;
+                let u = &mut s.a[..n * d];
+                head.ln.forward(&tokens[r0 * d..r1 * d], u);
+                let y = &mut s.b[..n * (3 + f)];
+                head.linear.forward(u, y, Activation::None);
+                for i in rows {
+                    // Rows are written in the caller's order (a scatter): ask for the
+                    // lines a few rows ahead.
+                    if let Some((xa, fa)) = out.row_addresses(i + 8) {
+                        crate::kernels::prefetch_raw(fa, f);
+                        crate::kernels::prefetch_raw(xa.cast(), 3);
+                    }
+                    let (xo, fo) = out.rows(i);
+                    let yr = &y[(i - r0) * (3 + f)..(i - r0 + 1) * (3 + f)];
+                    let xl = self.x_last[i];
+                    for a in 0..3 {
+                        xo[0][a] = xl[a] + head.max_displacement * fast_tanh(yr[a]);
+                    }
+                    let fl = &self.f_last[i * f..(i + 1) * f];
+                    for c in 0..f {
+                        fo[c] = fl[c] + yr[3 + c];
+                    }
                 }
-                let o = self.perm[i] as usize;
-                let yr = &y[r * (3 + f)..(r + 1) * (3 + f)];
-                // SAFETY: `perm` is a permutation: each output row is written once.
-                let xo = unsafe { xs.range(o, o + 1) };
-                let fo = unsafe { fs.range(o * f, (o + 1) * f) };
-                let xl = self.x_last[i];
-                for a in 0..3 {
-                    xo[0][a] = xl[a] + head.max_displacement * fast_tanh(yr[a]);
-                }
-                let fl = &self.f_last[i * f..(i + 1) * f];
-                for c in 0..f {
-                    fo[c] = fl[c] + yr[3 + c];
-                }
-            }
-        });
+            },
+        );
     }
 }
 
