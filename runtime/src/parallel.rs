@@ -637,9 +637,43 @@ pub fn for_each_row_tile2_with_scratch<T: Send, U: Send, S: Send>(
     pool: &ThreadPool,
     rows: usize,
     tile: usize,
+    a: (&mut [T], usize),
+    b: (&mut [U], usize),
+    scratch: &PerThread<S>,
+    f: &RowTileScratchTask2<'_, T, U, S>,
+) {
+    row_tiles2(pool, rows, tile, a, b, scratch, None, f);
+}
+
+/// [`for_each_row_tile2_with_scratch`] with `side()` run as one more task of the same
+/// job, beside the tiles (first, so that a long serial task does not finish last): work
+/// that needs neither output, e.g. building an index the next stage reads.
+///
+/// # Panics
+/// As [`for_each_row_tile2_with_scratch`], or where `side` panics.
+#[allow(clippy::too_many_arguments)]
+pub fn for_each_row_tile2_beside<T: Send, U: Send, S: Send>(
+    pool: &ThreadPool,
+    rows: usize,
+    tile: usize,
+    a: (&mut [T], usize),
+    b: (&mut [U], usize),
+    scratch: &PerThread<S>,
+    side: &(dyn Fn() + Sync),
+    f: &RowTileScratchTask2<'_, T, U, S>,
+) {
+    row_tiles2(pool, rows, tile, a, b, scratch, Some(side), f);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn row_tiles2<T: Send, U: Send, S: Send>(
+    pool: &ThreadPool,
+    rows: usize,
+    tile: usize,
     (a, width_a): (&mut [T], usize),
     (b, width_b): (&mut [U], usize),
     scratch: &PerThread<S>,
+    side: Option<&(dyn Fn() + Sync)>,
     f: &RowTileScratchTask2<'_, T, U, S>,
 ) {
     assert_eq!(
@@ -655,7 +689,12 @@ pub fn for_each_row_tile2_with_scratch<T: Send, U: Send, S: Send>(
     let tile = tile.max(1);
     let _lent = scratch.lend();
     let (a, b) = (SharedMut::new(a), SharedMut::new(b));
-    pool.run(rows.div_ceil(tile), &|t, thread| {
+    let extra = side.is_some() as usize;
+    pool.run(rows.div_ceil(tile) + extra, &|task, thread| {
+        let t = match (side, task) {
+            (Some(side), 0) => return side(),
+            _ => task - extra,
+        };
         let r = t * tile..((t + 1) * tile).min(rows);
         // SAFETY: task t's rows are its own in both outputs (tiles are disjoint) and
         // lie inside them (`range` checks the bounds too).

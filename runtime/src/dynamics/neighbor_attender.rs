@@ -24,7 +24,7 @@ mod edge_stage;
 
 use super::anchor_index::AnchorIndex;
 use crate::parallel::{
-    for_each_row_tile, for_each_scatter_tile, Permutation, SharedMut, ThreadPool,
+    for_each_row_tile, for_each_row_tile2_beside, for_each_scatter_tile, Permutation, ThreadPool,
 };
 use crate::schema;
 use crate::scratch::{PerThread, Scratch};
@@ -259,41 +259,39 @@ impl NeighborAttender {
         {
             // Task 0's own: the index and its error (a lock taken once, by task 0).
             let index = std::sync::Mutex::new((&mut bufs.index, None::<InputError>));
-            let pt = SharedMut::new(&mut bufs.point_term[..p * d]);
-            let ph = SharedMut::new(&mut *rows_buf);
             let index_ahead = !done.is_empty();
-            pool.run(p.div_ceil(TILE) + 1, &|t, thread| {
-                if t == 0 {
-                    if index_ahead {
-                        return;
-                    }
-                    let mut own = index.lock().unwrap_or_else(|e| e.into_inner());
-                    let (ix, failed) = &mut *own;
-                    if let Err(e) = ix.prepare(x, ids, anchors, grid) {
-                        *failed = Some(e);
-                    }
+            let build_index = || {
+                if index_ahead {
                     return;
                 }
-                let (r0, r1) = ((t - 1) * TILE, (t * TILE).min(p));
-                // SAFETY: `thread` is this task's slot (the pool's contract).
-                let s = unsafe { scratch.get(thread) };
+                let mut own = index.lock().unwrap_or_else(|e| e.into_inner());
+                let (ix, failed) = &mut *own;
+                if let Err(e) = ix.prepare(x, ids, anchors, grid) {
+                    *failed = Some(e);
+                }
+            };
+            let terms = (&mut bufs.point_term[..p * d], d);
+            let halves = (&mut *rows_buf, hr);
+            let stage1 = |rows: std::ops::Range<usize>,
+                          term_rows: &mut [f32],
+                          half_rows: &mut [u16],
+                          s: &mut Scratch| {
+                let (r0, r1) = (rows.start, rows.end);
                 if half_logits {
                     // The rows not done ahead: below and above `done`.
                     for (a, b) in [(r0, r1.min(done.start)), (r0.max(done.end), r1)] {
                         if a < b {
-                            // SAFETY: tile t − 1 owns these rows.
-                            let rows = unsafe { ph.range(a * hr, b * hr) };
+                            let rows = &mut half_rows[(a - r0) * hr..(b - r0) * hr];
                             self.edge_rows(&x[a..b], &h[a * din..b * din], rows, s);
                         }
                     }
                 } else {
-                    // SAFETY: tile t − 1 owns these rows of the edge term.
-                    let o = unsafe { pt.range(r0 * d, r1 * d) };
                     self.edge_h
-                        .matmul(&h[r0 * din..r1 * din], o, Accum::Replace);
-                    add_xw_rows(o, &x[r0..r1], &self.edge_xj);
+                        .matmul(&h[r0 * din..r1 * din], term_rows, Accum::Replace);
+                    add_xw_rows(term_rows, &x[r0..r1], &self.edge_xj);
                 }
-            });
+            };
+            for_each_row_tile2_beside(pool, p, TILE, terms, halves, scratch, &build_index, &stage1);
             let (_, failed) = index.into_inner().unwrap_or_else(|e| e.into_inner());
             if let Some(e) = failed {
                 return Err(e);
