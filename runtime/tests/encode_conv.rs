@@ -109,6 +109,29 @@ fn random(rng: &mut SplitMix64, n: usize, scale: f64) -> Vec<f32> {
         .collect()
 }
 
+/// A random `cin × h × w` image (values in ±1), 3×3 weights (±0.5) and bias (±0.2)
+/// for `cout` channels, drawn in that order.
+fn random_case(
+    rng: &mut SplitMix64,
+    cin: usize,
+    cout: usize,
+    h: usize,
+    w: usize,
+) -> (Img, Vec<f32>, Vec<f32>) {
+    let x = Img {
+        c: cin,
+        h,
+        w,
+        v: random(rng, cin * h * w, 1.0)
+            .iter()
+            .map(|&v| v as f64)
+            .collect(),
+    };
+    let wt = random(rng, cout * cin * 9, 0.5);
+    let b = random(rng, cout, 0.2);
+    (x, wt, b)
+}
+
 fn load(map: &mut FeatureMap, x: &Img) {
     map.set_size(x.h, x.w);
     for y in 0..x.h {
@@ -150,17 +173,7 @@ fn conv_pool_and_upsample_match_naive_f64() {
             (7, 40, 8, 6),
             (16, 64, 2, 18),
         ] {
-            let x = Img {
-                c: cin,
-                h,
-                w,
-                v: random(&mut rng, cin * h * w, 1.0)
-                    .iter()
-                    .map(|&v| v as f64)
-                    .collect(),
-            };
-            let wt = random(&mut rng, cout * cin * 9, 0.5);
-            let b = random(&mut rng, cout, 0.2);
+            let (x, wt, b) = random_case(&mut rng, cin, cout, h, w);
             for portable in [false, true] {
                 let conv = Conv3x3::new(&wt, &b, cin, cout);
                 let conv = if portable { conv.portable() } else { conv };
@@ -316,17 +329,7 @@ fn winograd_conv_without_relu_matches_naive_f64() {
     let pool = ThreadPool::new(2);
     let scratch = PerThread::new(2, || WinogradScratch::new(64, 64));
     for &(cin, cout, h, w) in &[(7, 5, 18, 10), (16, 40, 8, 36)] {
-        let x = Img {
-            c: cin,
-            h,
-            w,
-            v: random(&mut rng, cin * h * w, 1.0)
-                .iter()
-                .map(|&v| v as f64)
-                .collect(),
-        };
-        let wt = random(&mut rng, cout * cin * 9, 0.5);
-        let b = random(&mut rng, cout, 0.2);
+        let (x, wt, b) = random_case(&mut rng, cin, cout, h, w);
         let want = conv_ref_act(&x, &wt, &b, cout, false);
         assert!(want.v.iter().any(|&v| v < -0.1), "negative outputs to keep");
         for portable in [false, true] {
@@ -368,17 +371,7 @@ fn winograd_conv_matches_naive_f64() {
             (7, 40, 8, 6),
             (64, 48, 2, 70),
         ] {
-            let x = Img {
-                c: cin,
-                h,
-                w,
-                v: random(&mut rng, cin * h * w, 1.0)
-                    .iter()
-                    .map(|&v| v as f64)
-                    .collect(),
-            };
-            let wt = random(&mut rng, cout * cin * 9, 0.5);
-            let b = random(&mut rng, cout, 0.2);
+            let (x, wt, b) = random_case(&mut rng, cin, cout, h, w);
             let want = conv_ref(&x, &wt, &b, cout);
             for portable in [false, true] {
                 let conv = Winograd3x3::new(&wt, &b, cin, cout);
@@ -454,17 +447,7 @@ fn every_kernel_set_matches_portable_and_naive_f64() {
         ran.push(set.name());
         let (mut worst_ref, mut worst_portable) = (0.0f64, 0.0f64);
         for &(cin, cout, h, w) in &shapes {
-            let x = Img {
-                c: cin,
-                h,
-                w,
-                v: random(&mut rng, cin * h * w, 1.0)
-                    .iter()
-                    .map(|&v| v as f64)
-                    .collect(),
-            };
-            let wt = random(&mut rng, cout * cin * 9, 0.5);
-            let b = random(&mut rng, cout, 0.2);
+            let (x, wt, b) = random_case(&mut rng, cin, cout, h, w);
             let want = conv_ref(&x, &wt, &b, cout);
             let mut input = FeatureMap::with_capacity(h, w, cin + 1);
             load(&mut input, &x);
