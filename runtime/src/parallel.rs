@@ -665,6 +665,29 @@ pub fn for_each_row_tile2_beside<T: Send, U: Send, S: Send>(
     row_tiles2(pool, rows, tile, a, b, scratch, Some(side), f);
 }
 
+/// Two outputs of `rows` rows each (of `width_a` and `width_b` values) as shared
+/// slices for disjoint per-task writes.
+///
+/// # Panics
+/// If an output's length is not `rows` times its width.
+fn shared_outputs2<'a, T, U>(
+    rows: usize,
+    (a, width_a): (&'a mut [T], usize),
+    (b, width_b): (&'a mut [U], usize),
+) -> (SharedMut<'a, T>, SharedMut<'a, U>) {
+    assert_eq!(
+        a.len(),
+        rows * width_a,
+        "first output of {rows} rows × {width_a}"
+    );
+    assert_eq!(
+        b.len(),
+        rows * width_b,
+        "second output of {rows} rows × {width_b}"
+    );
+    (SharedMut::new(a), SharedMut::new(b))
+}
+
 #[allow(clippy::too_many_arguments)]
 fn row_tiles2<T: Send, U: Send, S: Send>(
     pool: &ThreadPool,
@@ -676,19 +699,9 @@ fn row_tiles2<T: Send, U: Send, S: Send>(
     side: Option<&(dyn Fn() + Sync)>,
     f: &RowTileScratchTask2<'_, T, U, S>,
 ) {
-    assert_eq!(
-        a.len(),
-        rows * width_a,
-        "first output of {rows} rows × {width_a}"
-    );
-    assert_eq!(
-        b.len(),
-        rows * width_b,
-        "second output of {rows} rows × {width_b}"
-    );
+    let (a, b) = shared_outputs2(rows, (a, width_a), (b, width_b));
     let tile = tile.max(1);
     let _lent = scratch.lend();
-    let (a, b) = (SharedMut::new(a), SharedMut::new(b));
     let extra = side.is_some() as usize;
     pool.run(rows.div_ceil(tile) + extra, &|task, thread| {
         let t = match (side, task) {
@@ -843,15 +856,9 @@ pub fn for_each_scatter_tile2<T: Send, U: Send, S: Send>(
     f: &ScatterTask2<'_, T, U, S>,
 ) {
     let n = order.len();
-    assert_eq!(a.len(), n * width_a, "first output of {n} rows × {width_a}");
-    assert_eq!(
-        b.len(),
-        n * width_b,
-        "second output of {n} rows × {width_b}"
-    );
+    let (a, b) = shared_outputs2(n, (a, width_a), (b, width_b));
     let tile = tile.max(1);
     let _lent = scratch.lend();
-    let (a, b) = (SharedMut::new(a), SharedMut::new(b));
     pool.run(n.div_ceil(tile), &|t, thread| {
         let mut scatter = ScatterRows {
             rows: t * tile..((t + 1) * tile).min(n),
