@@ -29,7 +29,11 @@ fn main() {
     };
     let mut placement = SamplePlacement::with_capacity(r.cell, 1 << 24);
     placement.build(&x).expect("placement");
-    let mut grid = KnnGrid::with_capacity(x.len());
+    let occupancy: f32 = std::env::var("OCC")
+        .map_or(hdvpd_runtime::neighbors::DEFAULT_OCCUPANCY, |v| {
+            v.parse().expect("OCC")
+        });
+    let mut grid = KnnGrid::with_occupancy(x.len(), occupancy);
     grid.build(&x).expect("grid");
     let cam = rig_camera(0, h, wd);
     // Samples of every ray, with the ray's ahead offset.

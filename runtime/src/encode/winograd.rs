@@ -92,14 +92,18 @@ impl Winograd3x3 {
         for o in 0..cout {
             for i in 0..cin {
                 let k = |r: usize, c: usize| weight[((o * cin + i) * 3 + r) * 3 + c] as f64;
+                // Separably: t = g Gᵀ (3×4), then U = G t. The entries of G are 0,
+                // ±½ and 1, so every product is exact and the f64 sums of a few f32
+                // values are too: the same values as the 3×3-term sum per entry.
+                let mut t = [[0.0f64; 4]; 3];
+                for (r, row) in t.iter_mut().enumerate() {
+                    for (b, v) in row.iter_mut().enumerate() {
+                        *v = k(r, 0) * g[b][0] + k(r, 1) * g[b][1] + k(r, 2) * g[b][2];
+                    }
+                }
                 for a in 0..4 {
                     for b in 0..4 {
-                        let mut s = 0.0;
-                        for r in 0..3 {
-                            for c in 0..3 {
-                                s += g[a][r] * k(r, c) * g[b][c];
-                            }
-                        }
+                        let s = g[a][0] * t[0][b] + g[a][1] * t[1][b] + g[a][2] * t[2][b];
                         u[((a * 4 + b) * cin + i) * cout + o] = s;
                     }
                 }
@@ -634,5 +638,56 @@ mod avx512 {
                 _mm512_storeu_ps(out.add(p * ldo + 16 * v), *x);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::SplitMix64;
+
+    /// The separable transform gives the bits of the direct 3×3-term sum
+    /// `U[a][b] = Σ_r Σ_c G[a][r]·g[r][c]·G[b][c]` it replaced.
+    #[test]
+    fn separable_weight_transform_matches_the_direct_sum_bit_for_bit() {
+        let (cin, cout) = (13, 37);
+        let mut r = SplitMix64::new(11);
+        let weight: Vec<f32> = (0..9 * cin * cout)
+            .map(|i| (r.next_f64() as f32 - 0.5) * [1e-3, 0.1, 3.0][i % 3])
+            .collect();
+        let w = Winograd3x3::new(&weight, &vec![0.0; cout], cin, cout);
+        let g = [
+            [1.0, 0.0, 0.0],
+            [0.5, 0.5, 0.5],
+            [0.5, -0.5, 0.5],
+            [0.0, 0.0, 1.0],
+        ];
+        let mut checked = 0;
+        for xi in 0..16 {
+            let (a, b) = (xi / 4, xi % 4);
+            let mut p = xi * cin * w.blocks.iter().map(|b| b.width).sum::<usize>();
+            for blk in &w.blocks {
+                for i in 0..cin {
+                    for j in 0..blk.width {
+                        let o = blk.co0 + j;
+                        if o < cout {
+                            let k = |rr: usize, c: usize| {
+                                weight[((o * cin + i) * 3 + rr) * 3 + c] as f64
+                            };
+                            let mut s = 0.0f64;
+                            for rr in 0..3 {
+                                for c in 0..3 {
+                                    s += g[a][rr] * k(rr, c) * g[b][c];
+                                }
+                            }
+                            assert_eq!(w.packed[p].to_bits(), (s as f32).to_bits());
+                            checked += 1;
+                        }
+                        p += 1;
+                    }
+                }
+            }
+        }
+        assert_eq!(checked, 16 * cin * cout);
     }
 }

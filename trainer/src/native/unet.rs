@@ -440,24 +440,28 @@ impl NativeUnet {
             |tap: usize| (tap / 3) as isize * pw as isize + (tap % 3) as isize - pw as isize - 1;
         let (ics, gcs) = (input.stride(), gpre.stride());
         let (idata, gdata) = (input.padded_data(), gpre.padded_data());
-        // ∂W and ∂b: per-task partials, summed in task order.
-        let per = 9 * cout * cin + cout;
+        // ∂W and ∂b: per-task partials, summed in task order. The three taps of a
+        // kernel row (kx = 0, 1, 2) read pixel rows 1 apart, i.e. channel columns
+        // `ics` apart of one overlapping view of the input (`cols` = 2·ics + cin
+        // columns, row stride ics): one GEMM per kernel row instead of three.
+        let cols = 2 * ics + cin;
+        let per = 3 * cout * cols + cout;
         let mut partial = vec![0.0f32; tasks * per];
         {
             let slots: Vec<Mutex<&mut [f32]>> = partial.chunks_mut(per).map(Mutex::new).collect();
             pool.run(tasks, &|t, _| {
                 let mut slot = slots[t].lock().unwrap_or_else(|e| e.into_inner());
-                let (dw, db) = slot.split_at_mut(9 * cout * cin);
+                let (dw, db) = slot.split_at_mut(3 * cout * cols);
                 let (first, last) = span(t);
                 let n = last - first;
                 let g = rows(gdata, gcs, first, n, cout);
-                for tap in 0..9 {
-                    let start = (first as isize + shift(tap)) as usize;
-                    let x = rows(idata, ics, start, n, cin);
+                for ky in 0..3 {
+                    let start = (first as isize + shift(3 * ky)) as usize;
+                    let x = rows(idata, ics, start, n, cols);
                     let dst = MatMut::from_row_major_slice_mut(
-                        &mut dw[tap * cout * cin..(tap + 1) * cout * cin],
+                        &mut dw[ky * cout * cols..(ky + 1) * cout * cols],
                         cout,
-                        cin,
+                        cols,
                     );
                     matmul(dst, Accum::Replace, g.transpose(), x, 1.0, Par::Seq);
                 }
@@ -470,14 +474,18 @@ impl NativeUnet {
         }
         let (gw, gb) = (&mut grads.weight[i], &mut grads.bias[i]);
         for part in partial.chunks(per) {
-            for tap in 0..9 {
+            for ky in 0..3 {
                 for co in 0..cout {
-                    for ci in 0..cin {
-                        gw[(co * cin + ci) * 9 + tap] += part[(tap * cout + co) * cin + ci];
+                    let src = &part[(ky * cout + co) * cols..(ky * cout + co + 1) * cols];
+                    for kx in 0..3 {
+                        let tap = 3 * ky + kx;
+                        for ci in 0..cin {
+                            gw[(co * cin + ci) * 9 + tap] += src[kx * ics + ci];
+                        }
                     }
                 }
             }
-            for (b, v) in gb.iter_mut().zip(&part[9 * cout * cin..]) {
+            for (b, v) in gb.iter_mut().zip(&part[3 * cout * cols..]) {
                 *b += v;
             }
         }
