@@ -36,6 +36,14 @@ impl SplitMix64 {
         z ^ (z >> 31)
     }
 
+    /// Moves on as `n` calls of [`SplitMix64::next_u64`] would (the state is a
+    /// counter), without computing their outputs.
+    pub fn skip(&mut self, n: u64) {
+        self.state = self
+            .state
+            .wrapping_add(0x9e37_79b9_7f4a_7c15u64.wrapping_mul(n));
+    }
+
     /// Uniform in [0, 1) with 53 bits.
     pub fn next_f64(&mut self) -> f64 {
         (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)

@@ -100,6 +100,45 @@ impl Occupancy {
         p.map(|v| (v / cell).floor() as i64)
     }
 
+    /// Candidate indices `k0..k1` (of `count`, at depths `near + (k + u)·step`,
+    /// 0 ≤ u < 1) outside of which no candidate of `ray` lies in an occupied cell:
+    /// a slab test against the dense cells' box grown by one more cell, two
+    /// candidates wider on each side (f32 rounding of depths and positions is far
+    /// below both margins). The sparse grid, or a ray the test cannot bound
+    /// (non-finite values), gets every candidate.
+    pub fn candidate_span(&self, ray: &Ray, near: f32, step: f32, count: usize) -> (usize, usize) {
+        let Cells::Dense { lo, dims, .. } = &self.cells else {
+            return (0, count);
+        };
+        let (mut t0, mut t1) = (f32::NEG_INFINITY, f32::INFINITY);
+        for a in 0..3 {
+            let lo_w = (lo[a] - 1) as f32 * self.cell;
+            let hi_w = (lo[a] + dims[a] as i64 + 1) as f32 * self.cell;
+            let (o, d) = (ray.origin[a], ray.dir[a]);
+            if d == 0.0 {
+                if !(lo_w <= o && o <= hi_w) {
+                    // Parallel to the slab and outside it (or NaN): none inside,
+                    // unless NaN, which the full range handles as before.
+                    return if o.is_nan() { (0, count) } else { (0, 0) };
+                }
+                continue;
+            }
+            let (ta, tb) = ((lo_w - o) / d, (hi_w - o) / d);
+            t0 = t0.max(ta.min(tb));
+            t1 = t1.min(ta.max(tb));
+        }
+        if !(t0.is_finite() || t0 == f32::NEG_INFINITY) || t1.is_nan() {
+            return (0, count);
+        }
+        if t0 > t1 {
+            return (0, 0);
+        }
+        let k0 = ((t0 - near) / step).floor() - 2.0;
+        let k1 = ((t1 - near) / step).ceil() + 2.0;
+        let clamp = |k: f32| k.clamp(0.0, count as f32) as usize;
+        (clamp(k0), clamp(k1 + 1.0))
+    }
+
     pub fn contains(&self, p: &[f32; 3]) -> bool {
         let c = Self::index(p, self.cell);
         match &self.cells {
@@ -137,8 +176,15 @@ pub fn place_samples(
     mut jitter: Option<&mut SplitMix64>,
 ) -> Vec<f32> {
     let r = &c.renderer;
+    let count = candidate_count(c);
+    // Candidates outside the span are never kept; their jitter draws are skipped
+    // so that the stream moves on exactly as one draw per candidate.
+    let (k0, k1) = occ.candidate_span(ray, r.near, r.step, count);
+    if let Some(rng) = jitter.as_deref_mut() {
+        rng.skip(k0 as u64);
+    }
     let mut kept = Vec::new();
-    for k in 0..candidate_count(c) {
+    for k in k0..k1 {
         let u = match jitter.as_deref_mut() {
             Some(rng) => rng.next_f64() as f32,
             None => 0.5,
@@ -148,9 +194,12 @@ pub fn place_samples(
         if occ.contains(&p) {
             kept.push(t);
             if kept.len() == r.max_samples {
-                break;
+                return kept;
             }
         }
+    }
+    if let Some(rng) = jitter {
+        rng.skip((count - k1) as u64);
     }
     kept
 }
@@ -362,6 +411,7 @@ pub fn render(p: &Params, state: &SceneState, plan: &RenderPlan) -> Result<Tenso
 #[cfg(test)]
 mod tests {
     use super::*;
+    use hdvpd_runtime::config::{Preset, Variant};
 
     /// The dense grid and the hash set hold the same cells: every query of a random
     /// cloud (points near particles, far away, on cell borders) agrees.
@@ -389,5 +439,91 @@ mod tests {
         }
         assert!(inside > 1000, "the test probes occupied cells ({inside})");
         assert!(!Occupancy::new(&[], 0.02).contains(&[0.0; 3]));
+    }
+
+    /// Every candidate, one draw each (the rule of docs/model.md §5.2 as written).
+    fn place_every_candidate(
+        c: &ModelConfig,
+        occ: &Occupancy,
+        ray: &Ray,
+        mut jitter: Option<&mut SplitMix64>,
+    ) -> Vec<f32> {
+        let r = &c.renderer;
+        let mut kept = Vec::new();
+        for k in 0..candidate_count(c) {
+            let u = match jitter.as_deref_mut() {
+                Some(rng) => rng.next_f64() as f32,
+                None => 0.5,
+            };
+            let t = r.near + (k as f32 + u) * r.step;
+            let p = [0, 1, 2].map(|a| ray.origin[a] + t * ray.dir[a]);
+            if occ.contains(&p) {
+                kept.push(t);
+                if kept.len() == r.max_samples {
+                    break;
+                }
+            }
+        }
+        kept
+    }
+
+    #[test]
+    fn skip_moves_the_stream_as_draws_do() {
+        let (mut a, mut b) = (SplitMix64::new(9), SplitMix64::new(9));
+        for _ in 0..1000 {
+            a.next_u64();
+        }
+        b.skip(1000);
+        assert_eq!(a.next_u64(), b.next_u64());
+    }
+
+    /// Placement clipped to the occupied box keeps the same depths and leaves the
+    /// jitter stream where one draw per candidate leaves it: rays through the cloud,
+    /// beside it, parallel to the axes, from inside it, and with NaN directions.
+    #[test]
+    fn clipped_placement_matches_every_candidate() {
+        let c = ModelConfig::preset(Preset::Small, Variant::Interlacer);
+        let mut r = SplitMix64::new(5);
+        let pts: Vec<[f32; 3]> = (0..400)
+            .map(|_| {
+                [
+                    (r.next_f64() * 0.5 - 0.25) as f32,
+                    (r.next_f64() * 0.5 - 0.25) as f32,
+                    (r.next_f64() * 0.1) as f32,
+                ]
+            })
+            .collect();
+        let occ = Occupancy::new(&pts, c.renderer.cell);
+        let mut rays = Vec::new();
+        for i in 0..400 {
+            let origin = [0, 1, 2].map(|_| (r.next_f64() * 2.0 - 1.0) as f32);
+            let origin = if i % 5 == 0 { [0.0, 0.0, 0.05] } else { origin };
+            let target = [0, 1, 2].map(|_| (r.next_f64() * 0.6 - 0.3) as f32);
+            let mut dir = [0, 1, 2].map(|a| target[a] - origin[a]);
+            if i % 7 == 0 {
+                dir[i % 3] = 0.0;
+                dir[(i + 1) % 3] = 0.0;
+            }
+            rays.push(Ray { origin, dir });
+        }
+        rays.push(Ray {
+            origin: [0.0, 0.0, 1.0],
+            dir: [f32::NAN, 0.0, -1.0],
+        });
+        let mut kept = 0;
+        for jitter in [false, true] {
+            let (mut ra, mut rb) = (SplitMix64::new(77), SplitMix64::new(77));
+            for ray in &rays {
+                let a = place_samples(&c, &occ, ray, jitter.then_some(&mut ra));
+                let b = place_every_candidate(&c, &occ, ray, jitter.then_some(&mut rb));
+                assert_eq!(a, b, "{ray:?}");
+                kept += a.len();
+            }
+            assert_eq!(ra.next_u64(), rb.next_u64());
+        }
+        assert!(
+            kept > 1000,
+            "the rays cross occupied cells ({kept} samples)"
+        );
     }
 }

@@ -81,45 +81,35 @@ impl Winograd3x3 {
             co0 += width;
         }
         let cout_pad = co0;
-        // U = G g Gᵀ in f64.
         let g = [
             [1.0, 0.0, 0.0],
             [0.5, 0.5, 0.5],
             [0.5, -0.5, 0.5],
             [0.0, 0.0, 1.0],
         ];
-        let mut u = vec![0.0f64; 16 * cin * cout];
-        for o in 0..cout {
-            for i in 0..cin {
-                let k = |r: usize, c: usize| weight[((o * cin + i) * 3 + r) * 3 + c] as f64;
-                // Separably: t = g Gᵀ (3×4), then U = G t. The entries of G are 0,
-                // ±½ and 1, so every product is exact and the f64 sums of a few f32
-                // values are too: the same values as the 3×3-term sum per entry.
-                let mut t = [[0.0f64; 4]; 3];
-                for (r, row) in t.iter_mut().enumerate() {
-                    for (b, v) in row.iter_mut().enumerate() {
-                        *v = k(r, 0) * g[b][0] + k(r, 1) * g[b][1] + k(r, 2) * g[b][2];
-                    }
-                }
-                for a in 0..4 {
-                    for b in 0..4 {
-                        let s = g[a][0] * t[0][b] + g[a][1] * t[1][b] + g[a][2] * t[2][b];
-                        u[((a * 4 + b) * cin + i) * cout + o] = s;
-                    }
-                }
-            }
-        }
-        let mut packed = Vec::with_capacity(16 * cin * cout_pad);
-        for xi in 0..16 {
-            for b in &blocks {
+        // U = G g Gᵀ per (o, i), in f64, written straight into the packed layout
+        // `[xi][block][i][j]` (zero for the padding outputs of the last block).
+        let mut packed = vec![0.0f32; 16 * cin * cout_pad];
+        for blk in &blocks {
+            for j in 0..blk.width.min(cout - blk.co0) {
+                let o = blk.co0 + j;
                 for i in 0..cin {
-                    for j in 0..b.width {
-                        let o = b.co0 + j;
-                        packed.push(if o < cout {
-                            u[(xi * cin + i) * cout + o] as f32
-                        } else {
-                            0.0
-                        });
+                    let k = |r: usize, c: usize| weight[((o * cin + i) * 3 + r) * 3 + c] as f64;
+                    // Separably: t = g Gᵀ (3×4), then U = G t. The entries of G are 0,
+                    // ±½ and 1, so every product is exact and the f64 sums of a few
+                    // f32 values are too: the same values as the 3×3-term sum per entry.
+                    let mut t = [[0.0f64; 4]; 3];
+                    for (r, row) in t.iter_mut().enumerate() {
+                        for (b, v) in row.iter_mut().enumerate() {
+                            *v = k(r, 0) * g[b][0] + k(r, 1) * g[b][1] + k(r, 2) * g[b][2];
+                        }
+                    }
+                    let at = blk.co0 * cin + i * blk.width + j;
+                    for a in 0..4 {
+                        for b in 0..4 {
+                            let s = g[a][0] * t[0][b] + g[a][1] * t[1][b] + g[a][2] * t[2][b];
+                            packed[(a * 4 + b) * cin * cout_pad + at] = s as f32;
+                        }
                     }
                 }
             }
