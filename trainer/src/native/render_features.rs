@@ -15,11 +15,14 @@
 //!   ∂L/∂x_j −= Σ_m ∂L/∂w_jm · w_jm · (−2(d_j − r_m)/b_m²) · (p_q − x_j)/√(‖·‖² + ε²).
 //! The scatter to x and f runs in sample order on one thread (deterministic bits).
 //!
-//! This is the trainer's arithmetic (safe norm, exact exp), not the runtime's
-//! `render::features` (exact norm, fast exp): the derivative of the norm at a
-//! coincident particle needs the safe form; the two agree to ~1e-6 (render parity test).
+//! The norm is the trainer's safe form, not the runtime's exact norm (its derivative
+//! at a coincident particle needs it); the exponentials are the runtime's
+//! `kernels::fast_exp` (|rel err| < 5e-7), vectorized over a sample's k·M weights. The
+//! two renderers agree to ~1e-6 (render parity test).
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+
+use hdvpd_runtime::kernels::fast_exp;
 
 use super::dense::with_values;
 
@@ -48,17 +51,30 @@ impl KernelFeatures {
         let m_count = self.kernels.len();
         let p = self.positions[q];
         let nb = &self.neighbors[q * self.k..(q + 1) * self.k];
-        let mut s = [0.0f32; 8];
         for (j, &i) in nb.iter().enumerate() {
             let i = i as usize;
             let v = [p[0] - x[3 * i], p[1] - x[3 * i + 1], p[2] - x[3 * i + 2]];
-            let dist = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + EPS * EPS).sqrt() - EPS;
-            d[j] = dist;
-            for (m, kr) in self.kernels.iter().enumerate() {
-                let z = (dist - kr[0]) / kr[1];
-                let wt = (-(z * z)).exp();
-                w[j * m_count + m] = wt;
-                s[m] += wt;
+            d[j] = v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + EPS * EPS;
+        }
+        for dj in d[..nb.len()].iter_mut() {
+            *dj = dj.sqrt() - EPS;
+        }
+        // The exponents first, then all k·M exponentials in one loop (it vectorizes;
+        // the runtime's `fast_exp`, as its renderer uses).
+        let w = &mut w[..nb.len() * m_count];
+        for (wj, &dj) in w.chunks_exact_mut(m_count).zip(d.iter()) {
+            for (wt, kr) in wj.iter_mut().zip(&self.kernels) {
+                let z = (dj - kr[0]) / kr[1];
+                *wt = -(z * z);
+            }
+        }
+        for wt in w.iter_mut() {
+            *wt = fast_exp(*wt);
+        }
+        let mut s = [0.0f32; 8];
+        for wj in w.chunks_exact(m_count) {
+            for (s, &wt) in s.iter_mut().zip(wj) {
+                *s += wt;
             }
         }
         s
@@ -67,6 +83,7 @@ impl KernelFeatures {
     /// Forward of sample q into `out` (width floats); `w` gets `k·M` kernel weights,
     /// `d` the k distances; returns s_m.
     #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn sample(
         &self,
         q: usize,
@@ -130,8 +147,10 @@ impl CustomOp2 for KernelFeatures {
     ) -> Result<(CpuStorage, Shape)> {
         let (x, feats) = (f32_data(s1, l1)?, f32_data(s2, l2)?);
         let (n, f) = l2.shape().dims2()?;
-        if l1.shape().dims2()? != (n, 3) || self.kernels.len() > 8 {
-            candle_core::bail!("kernel features: x must be [N,3] beside f [N,F], ≤ 8 kernels");
+        if l1.shape().dims2()? != (n, 3) || self.kernels.len() > 8 || self.k > 16 {
+            candle_core::bail!(
+                "kernel features: x must be [N,3] beside f [N,F], ≤ 8 kernels, ≤ 16 neighbours"
+            );
         }
         if self.neighbors.iter().any(|&i| i as usize >= n)
             || self.neighbors.len() != self.positions.len() * self.k
@@ -143,9 +162,7 @@ impl CustomOp2 for KernelFeatures {
         let mut out = vec![0.0f32; q * width];
         let mut w = vec![0.0f32; self.k * self.kernels.len()];
         let mut d = vec![0.0f32; self.k];
-        for (qi, row) in out.chunks_mut(width).enumerate() {
-            self.sample(qi, x, feats, f, row, &mut w, &mut d);
-        }
+        forward_dispatch(self, x, feats, f, &mut out, &mut w, &mut d);
         Ok((CpuStorage::F32(out), Shape::from((q, width))))
     }
 
@@ -157,6 +174,9 @@ impl CustomOp2 for KernelFeatures {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (n, f) = feats.dims2()?;
+        if self.kernels.len() > 8 || self.k > 16 {
+            candle_core::bail!("kernel features: ≤ 8 kernels, ≤ 16 neighbours");
+        }
         let (gx, gf) = with_values::<f32, _>(x, |xv| {
             with_values::<f32, _>(feats, |fv| {
                 with_values::<f32, _>(res, |out| {
@@ -189,6 +209,28 @@ impl KernelFeatures {
     }
 }
 
+/// The forward of every sample, compiled for the CPU's vector width (no fused
+/// multiply-adds are written, so every target gives the same bits).
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512vl+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+fn forward_dispatch(
+    this: &KernelFeatures,
+    x: &[f32],
+    feats: &[f32],
+    f: usize,
+    out: &mut [f32],
+    w: &mut [f32],
+    d: &mut [f32],
+) {
+    let width = this.width(f);
+    for (qi, row) in out.chunks_mut(width).enumerate() {
+        this.sample(qi, x, feats, f, row, w, d);
+    }
+}
+
 /// [`KernelFeatures::backward`] compiled for the CPU's vector width (no fused
 /// multiply-adds are written, so every target gives the same bits).
 #[multiversion::multiversion(targets(
@@ -212,6 +254,16 @@ fn backward_dispatch(
         let mut gf = vec![0.0f32; n * f];
         let mut w = vec![0.0f32; k * m_count];
         let mut d = vec![0.0f32; k];
+        // The k neighbours' features transposed, `[F][16]` (k ≤ 16): the M·k dot
+        // products G_g,m · f_j then run over whole 16-lane neighbour vectors instead
+        // of one short reduction each.
+        let mut ft = vec![0.0f32; f * 16];
+        let mut row = vec![0.0f32; f];
+        // −2/b_m², the derivative of −((d − r_m)/b_m)² per unit of (d − r_m).
+        let mut slopes = [0.0f32; 8];
+        for (s, kr) in slopes.iter_mut().zip(&this.kernels) {
+            *s = -2.0 / (kr[1] * kr[1]);
+        }
         for q in 0..this.positions.len() {
             // Recompute the weights (cheaper than storing Q·k·M of them); the
             // normalized features g_m are the forward's output.
@@ -228,38 +280,52 @@ fn backward_dispatch(
                 let gm = &out[m * (f + 1)..m * (f + 1) + f];
                 ds[m] = -dot(gg, gm) * inv[m] + g[m * (f + 1) + f] / (1.0 + s) + g_total;
             }
-            let p = this.positions[q];
-            for (j, &i) in this.neighbors[q * k..(q + 1) * k].iter().enumerate() {
-                let i = i as usize;
-                let fj = &fv[i * f..(i + 1) * f];
-                let mut dd = 0.0f32; // ∂L/∂d_j
-                let gfi = &mut gf[i * f..(i + 1) * f];
-                // Σ_m w_jm G_g,m/(s_m + 1e-6), one pass over the row per kernel pair.
-                let mut pending: Option<(f32, &[f32])> = None;
-                for (m, kr) in this.kernels.iter().enumerate() {
+            let nb = &this.neighbors[q * k..(q + 1) * k];
+            for (j, &i) in nb.iter().enumerate() {
+                let fj = &fv[i as usize * f..(i as usize + 1) * f];
+                for (c, &v) in fj.iter().enumerate() {
+                    ft[c * 16 + j] = v;
+                }
+            }
+            // ∂L/∂d_j = Σ_m ∂L/∂w_jm · w_jm · (−2(d_j − r_m)/b_m²), m in order.
+            let mut dd = [0.0f32; 16];
+            for (m, (kr, &slope)) in this.kernels.iter().zip(&slopes).enumerate() {
+                let gg = &g[m * (f + 1)..m * (f + 1) + f];
+                let mut dots = [0.0f32; 16];
+                for (c, &gc) in gg.iter().enumerate() {
+                    let col: &[f32; 16] = ft[c * 16..c * 16 + 16].try_into().expect("16");
+                    for l in 0..16 {
+                        dots[l] += gc * col[l];
+                    }
+                }
+                for j in 0..k {
+                    let dw = dots[j] * inv[m] + ds[m];
                     let wt = w[j * m_count + m];
+                    dd[j] += dw * wt * ((d[j] - kr[0]) * slope);
+                }
+            }
+            // ∂d_j/∂x_j = −(p_q − x_j)/(d_j + ε): the factor per neighbour, at once.
+            let mut along = [0.0f32; 16];
+            for j in 0..k {
+                along[j] = dd[j] / (d[j] + EPS);
+            }
+            let p = this.positions[q];
+            for (j, &i) in nb.iter().enumerate() {
+                let i = i as usize;
+                // ∂L/∂f_j += Σ_m (w_jm / (s_m + 1e-6)) G_g,m.
+                row.fill(0.0);
+                for m in 0..m_count {
+                    let scale = w[j * m_count + m] * inv[m];
                     let gg = &g[m * (f + 1)..m * (f + 1) + f];
-                    let dw = dot(gg, fj) * inv[m] + ds[m];
-                    dd += dw * wt * (-2.0 * (d[j] - kr[0]) / (kr[1] * kr[1]));
-                    let scale = wt * inv[m];
-                    match pending.take() {
-                        None => pending = Some((scale, gg)),
-                        Some((s0, g0)) => {
-                            for ((o, &a), &b) in gfi.iter_mut().zip(g0).zip(gg) {
-                                *o += s0 * a + scale * b;
-                            }
-                        }
+                    for (r, &v) in row.iter_mut().zip(gg) {
+                        *r += scale * v;
                     }
                 }
-                if let Some((s0, g0)) = pending {
-                    for (o, &a) in gfi.iter_mut().zip(g0) {
-                        *o += s0 * a;
-                    }
+                for (o, &r) in gf[i * f..(i + 1) * f].iter_mut().zip(&row) {
+                    *o += r;
                 }
-                let v = [p[0] - xv[3 * i], p[1] - xv[3 * i + 1], p[2] - xv[3 * i + 2]];
-                let norm = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + EPS * EPS).sqrt();
                 for a in 0..3 {
-                    gx[3 * i + a] -= dd * v[a] / norm;
+                    gx[3 * i + a] -= along[j] * (p[a] - xv[3 * i + a]);
                 }
             }
         }
