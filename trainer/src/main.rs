@@ -80,6 +80,22 @@ enum Cmd {
         #[arg(long)]
         png: Option<PathBuf>,
     },
+    /// The run's training loss (forward only) of each checkpoint on the same snippets
+    /// of a split (default the generator's `val` episodes, never trained on): for
+    /// choosing a run's checkpoint by a held-out curve. One JSON line per checkpoint.
+    Validate {
+        #[arg(long)]
+        config: PathBuf,
+        /// Checkpoints to score (repeat, or pass a shell glob).
+        #[arg(long, required = true, num_args = 1..)]
+        checkpoint: Vec<PathBuf>,
+        /// Snippets, spread evenly over the split.
+        #[arg(long, default_value_t = 32)]
+        count: usize,
+        /// The episodes' split to read (episode sources only).
+        #[arg(long, default_value = "val")]
+        split: String,
+    },
     /// Training curve of a run's JSONL log as a PNG (MSE per step, log scale):
     /// reconstructions blue, predicted steps red, 20-step moving averages.
     Plot {
@@ -128,6 +144,43 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                 None => Trainer::new(run)?,
             };
             t.run_until(quiet, until.unwrap_or(u64::MAX))
+        }
+        Cmd::Validate {
+            config,
+            checkpoint,
+            count,
+            split,
+        } => {
+            let mut run = RunConfig::load(&config)?;
+            if let hdvpd_trainer::train::DataChoice::Episodes { split: s, .. } = &mut run.data {
+                *s = split;
+            }
+            configure_candle_threads(&run);
+            let source = run.source()?;
+            for ck in checkpoint {
+                let t0 = std::time::Instant::now();
+                let c = Checkpoint::load(&ck)?;
+                if c.config != run.model.resolve()? {
+                    return Err(TrainError::RunConfig(format!(
+                        "{}: checkpoint model config differs from the run config's",
+                        ck.display()
+                    )));
+                }
+                let p = Params::from_weights(&c.weights()?, candle_core::DType::F32)?;
+                let v = hdvpd_trainer::train::validation_loss(&p, &run, source.as_ref(), count)?;
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "checkpoint": ck.display().to_string(),
+                        "step": c.step,
+                        "loss": v.loss,
+                        "per_step": v.per_step,
+                        "snippets": v.snippets,
+                        "seconds": t0.elapsed().as_secs_f64(),
+                    })
+                );
+            }
+            Ok(())
         }
         Cmd::Eval {
             config,

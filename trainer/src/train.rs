@@ -495,6 +495,8 @@ struct SnippetGrads {
     phases: Phases,
 }
 
+/// The loss and, with `backward`, the parameter gradients of one snippet (without,
+/// `grads` is empty and no backward pass runs: validation).
 fn snippet_grads(
     params: &Params,
     r: &RunConfig,
@@ -502,6 +504,7 @@ fn snippet_grads(
     seed: u64,
     native_threads: usize,
     slot: &mut Option<NativeEncoder>,
+    backward: bool,
 ) -> Result<SnippetGrads> {
     // GELU and LayerNorm as fused ops on this (the snippet's) thread. For A/B runs,
     // HDVPD_NATIVE_OFF=elem,na,attn turns fused ops of the native engine off (docs/perf.md).
@@ -561,6 +564,15 @@ fn snippet_grads(
     let scaled = (out.loss / r.batch as f64)?;
     let loss = scaled.to_scalar::<f32>()? as f64;
     phases.dynamics_render = t0.elapsed().as_secs_f64() - phases.encode;
+    if !backward {
+        *slot = native;
+        return Ok(SnippetGrads {
+            loss,
+            per_step: out.per_step,
+            grads: Vec::new(),
+            phases,
+        });
+    }
     let t1 = Instant::now();
     let g = scaled.backward()?;
     phases.graph_backward = t1.elapsed().as_secs_f64();
@@ -590,6 +602,78 @@ fn snippet_grads(
         per_step: out.per_step,
         grads,
         phases,
+    })
+}
+
+/// The training loss of `params` on `count` snippets of `source` spread evenly over
+/// it (index `i·len/count`), each with the rays and jitter of a fixed seed per index
+/// (`validate{index}` from the run's seed): the same draws for every checkpoint, so
+/// that a run's checkpoints compare on the same samples. Forward passes only.
+#[derive(Clone, Debug, Serialize)]
+pub struct ValidationLoss {
+    /// Mean over snippets of the loss the run trains (its step weights included).
+    pub loss: f64,
+    /// Mean MSE per timestep (inputs first, then the predicted steps).
+    pub per_step: Vec<f64>,
+    pub snippets: usize,
+}
+
+pub fn validation_loss(
+    params: &Params,
+    r: &RunConfig,
+    source: &dyn SnippetSource,
+    count: usize,
+) -> Result<ValidationLoss> {
+    let len = source.len();
+    let count = count.min(len);
+    if count == 0 {
+        return Err(TrainError::Data(
+            "validation: the data source has no snippets".into(),
+        ));
+    }
+    let indices: Vec<usize> = (0..count).map(|i| i * len / count).collect();
+    let concurrent = r.concurrent_snippets();
+    let native_threads = r.threads_per_snippet();
+    let mut slots: Vec<Option<NativeEncoder>> = (0..concurrent).map(|_| None).collect();
+    let (mut loss, mut per_step) = (0.0, vec![0.0; 2 + r.predicted]);
+    for group in indices.chunks(concurrent) {
+        let mut picked = Vec::with_capacity(group.len());
+        for &i in group {
+            let sn = source.get(i)?;
+            sn.check(2 + r.predicted)?;
+            let seed = SplitMix64::derived(r.seed, &format!("validate{i}")).next_u64();
+            picked.push((sn, seed));
+        }
+        let outs: Vec<Result<SnippetGrads>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = picked
+                .iter()
+                .zip(slots.iter_mut())
+                .map(|((sn, seed), slot)| {
+                    scope.spawn(move || {
+                        snippet_grads(params, r, sn, *seed, native_threads, slot, false)
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("validation thread panicked"))
+                .collect()
+        });
+        // Summed in index order whatever the thread count.
+        for out in outs {
+            let out = out?;
+            // `snippet_grads` scales the loss by 1/batch (a step's mean).
+            loss += out.loss * r.batch as f64;
+            for (a, v) in per_step.iter_mut().zip(&out.per_step) {
+                *a += v;
+            }
+        }
+    }
+    let n = count as f64;
+    Ok(ValidationLoss {
+        loss: loss / n,
+        per_step: per_step.into_iter().map(|v| v / n).collect(),
+        snippets: count,
     })
 }
 
@@ -694,7 +778,7 @@ impl Trainer {
                     .zip(self.native.iter_mut())
                     .map(|((sn, seed), slot)| {
                         scope.spawn(move || {
-                            snippet_grads(params, r, sn, *seed, native_threads, slot)
+                            snippet_grads(params, r, sn, *seed, native_threads, slot, true)
                         })
                     })
                     .collect();

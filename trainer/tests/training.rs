@@ -284,3 +284,44 @@ fn native_and_candle_engines_follow_the_same_loss_curve() {
     eprintln!("engines: worst relative loss difference over {steps} steps {worst:.2e}");
     std::fs::remove_dir_all(&run.out_dir).ok();
 }
+
+/// The validation loss is a function of the parameters and the snippets only (same
+/// bits on a second call, with two concurrent snippets, with another batch size), and
+/// it measures what training lowers: after steps on its one snippet it falls.
+#[test]
+fn validation_loss_is_deterministic_and_tracks_training() {
+    use hdvpd_trainer::train::validation_loss;
+    let mut run = run_config("validate", 40, 1000, 3e-3);
+    run.data = DataChoice::Synthetic {
+        count: 3,
+        width: 32,
+        height: 24,
+        push: 0.01,
+    };
+    let mut t = Trainer::new(run.clone()).unwrap();
+    let source = run.source().unwrap();
+    let before = validation_loss(&t.params, &run, source.as_ref(), 3).unwrap();
+    assert_eq!(before.snippets, 3);
+    assert_eq!(before.per_step.len(), 2 + run.predicted);
+    assert!(before.loss.is_finite() && before.loss > 0.0);
+    let again = validation_loss(&t.params, &run, source.as_ref(), 3).unwrap();
+    assert_eq!(before.loss.to_bits(), again.loss.to_bits());
+    let mut wide = run.clone();
+    (wide.threads, wide.batch) = (2, 2);
+    let paired = validation_loss(&t.params, &wide, source.as_ref(), 3).unwrap();
+    assert_eq!(before.loss.to_bits(), paired.loss.to_bits());
+    for (a, b) in before.per_step.iter().zip(&paired.per_step) {
+        assert_eq!(a.to_bits(), b.to_bits());
+    }
+    for _ in 0..40 {
+        t.train_step().unwrap();
+    }
+    let after = validation_loss(&t.params, &run, source.as_ref(), 3).unwrap();
+    eprintln!("validation loss {:.5} -> {:.5}", before.loss, after.loss);
+    assert!(
+        after.loss < 0.8 * before.loss,
+        "40 steps on these snippets lower their validation loss ({} -> {})",
+        before.loss,
+        after.loss
+    );
+}
