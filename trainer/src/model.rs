@@ -4,6 +4,7 @@
 
 use candle_core::{Device, Result, Tensor};
 use hdvpd_runtime::dynamics::seeds::rollout_step_seed;
+use hdvpd_runtime::encode::{workspace_mask, Camera, Depth, Intrinsics};
 use hdvpd_runtime::rng::SplitMix64;
 
 use crate::data::{CameraFrame, Snippet};
@@ -122,6 +123,43 @@ pub fn sample_rays_from(
     (rays, target)
 }
 
+/// The workspace pixels of one timestep's cameras (valid depth that unprojects inside
+/// the workspace box, the metrics' rule), as indices counted over all cameras in order
+/// (as [`sample_rays_from`] takes them).
+pub fn workspace_pixels(
+    c: &hdvpd_runtime::ModelConfig,
+    frames: &[CameraFrame],
+) -> Result<Vec<usize>> {
+    let e = &c.encoder;
+    let mut out = Vec::new();
+    let mut offset = 0;
+    for (ci, fr) in frames.iter().enumerate() {
+        let camera = Camera {
+            width: fr.width,
+            height: fr.height,
+            intrinsics: Intrinsics::from_matrix(ci, fr.k)
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))?,
+            camera_to_world: fr.cam_to_world,
+        };
+        let mask = workspace_mask(
+            &camera,
+            Depth::Meters(&fr.depth),
+            e.max_depth,
+            e.workspace_min,
+            e.workspace_max,
+        )
+        .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        out.extend(
+            mask.iter()
+                .enumerate()
+                .filter(|(_, &m)| m)
+                .map(|(i, _)| offset + i),
+        );
+        offset += fr.width * fr.height;
+    }
+    Ok(out)
+}
+
 /// Encodes timestep `t` of a snippet with the seed rule of the trainer.
 pub fn encode_step(p: &Params, sn: &Snippet, t: usize, seed: u64) -> Result<SceneState> {
     let plan = encode_plan(p, sn, t, seed)?;
@@ -153,6 +191,11 @@ pub struct Plans {
     /// loss = Σ w_t·MSE_t / Σ w_t. Empty (the default) = all equal, the mean of
     /// docs/model.md §7.
     pub step_weights: Vec<f64>,
+    /// Draw the uniform rays from the workspace pixels only (valid depth that
+    /// unprojects inside the workspace box: docs/model.md §8, the pixels particles can
+    /// represent and the headline metrics score) instead of every pixel; a timestep
+    /// without workspace pixels falls back to every pixel.
+    pub workspace_rays: bool,
 }
 
 /// Rolls the dynamics from two states over the kinematic points of each predicted
@@ -251,12 +294,17 @@ pub fn render_loss_planned(
         };
         // Without moving pixels the step's rays are all uniform (same count).
         let motion = if moving.is_empty() { 0 } else { motion };
-        let (mut ray, mut target) = sample_rays(
-            fr,
-            rays - motion,
-            max_depth,
-            sub_seed(seed, &format!("rays{t}")),
-        );
+        let ray_seed = sub_seed(seed, &format!("rays{t}"));
+        let workspace = if plans.workspace_rays {
+            workspace_pixels(c, fr)?
+        } else {
+            Vec::new()
+        };
+        let (mut ray, mut target) = if workspace.is_empty() {
+            sample_rays(fr, rays - motion, max_depth, ray_seed)
+        } else {
+            sample_rays_from(fr, &workspace, rays - motion, max_depth, ray_seed)
+        };
         let (mray, mtarget) = sample_rays_from(
             fr,
             &moving,

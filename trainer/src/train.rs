@@ -160,6 +160,11 @@ pub struct RunConfig {
     /// 0 (the default) = all uniform, the paper's rule.
     #[serde(default)]
     pub motion_rays: f64,
+    /// Draw the uniform rays from the workspace pixels only (valid depth inside the
+    /// workspace box, the pixels the headline metrics score) instead of every pixel.
+    /// false (the default) = every pixel, the paper's rule.
+    #[serde(default)]
+    pub workspace_rays: bool,
     /// Weight of every timestep's MSE in the loss, inputs first (`2 + predicted`
     /// numbers, ≥ 0, not all 0): loss = Σ w_t·MSE_t / Σ w_t (docs/model.md §7, "step
     /// weights"). None (the default) = all equal, the paper's mean.
@@ -537,6 +542,7 @@ fn snippet_grads(
                 native_na: !off.contains("na"),
                 native_blocks: !off.contains("attn"),
                 motion_rays: r.motion_ray_count(),
+                workspace_rays: r.workspace_rays,
                 step_weights: r.step_weights.clone().unwrap_or_default(),
                 ..Plans::default()
             };
@@ -555,6 +561,7 @@ fn snippet_grads(
         None => {
             let mut plans = Plans {
                 motion_rays: r.motion_ray_count(),
+                workspace_rays: r.workspace_rays,
                 step_weights: r.step_weights.clone().unwrap_or_default(),
                 ..Plans::default()
             };

@@ -39,6 +39,7 @@ fn run_config(tag: &str) -> RunConfig {
         predicted: 1,
         rays: 16,
         motion_rays: 0.0,
+        workspace_rays: false,
         step_weights: None,
         schedule: Schedule::default(),
         weight_decay: 1e-3,

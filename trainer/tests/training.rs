@@ -32,6 +32,7 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
         predicted: 1,
         rays: 128,
         motion_rays: 0.0,
+        workspace_rays: false,
         step_weights: None,
         schedule: Schedule {
             rates: [rate; 3],
@@ -324,4 +325,51 @@ fn validation_loss_is_deterministic_and_tracks_training() {
         before.loss,
         after.loss
     );
+}
+
+/// Workspace rays: the pixel list holds exactly the workspace pixels of every camera
+/// (indices counted over the cameras in order), and a run that draws its rays there
+/// trains (finite loss) and sees another loss than the uniform run.
+#[test]
+fn workspace_rays_draw_from_the_workspace_pixels() {
+    use hdvpd_runtime::encode::{workspace_mask, Camera, Depth, Intrinsics};
+    use hdvpd_trainer::model::workspace_pixels;
+    let run = run_config("wsrays", 2, 1000, 1e-3);
+    let t = Trainer::new(run.clone()).unwrap();
+    let c = t.params.config().clone();
+    let sn = run.source().unwrap().get(0).unwrap();
+    let frames = &sn.frames[0];
+    let pixels = workspace_pixels(&c, frames).unwrap();
+    let mut expected = Vec::new();
+    let mut offset = 0;
+    for (ci, fr) in frames.iter().enumerate() {
+        let cam = Camera {
+            width: fr.width,
+            height: fr.height,
+            intrinsics: Intrinsics::from_matrix(ci, fr.k).unwrap(),
+            camera_to_world: fr.cam_to_world,
+        };
+        let e = &c.encoder;
+        let m = workspace_mask(
+            &cam,
+            Depth::Meters(&fr.depth),
+            e.max_depth,
+            e.workspace_min,
+            e.workspace_max,
+        )
+        .unwrap();
+        expected.extend((0..m.len()).filter(|&i| m[i]).map(|i| offset + i));
+        offset += fr.width * fr.height;
+    }
+    assert_eq!(pixels, expected);
+    assert!(
+        !pixels.is_empty() && pixels.len() < offset,
+        "{} of {offset}",
+        pixels.len()
+    );
+    let mut ws = run.clone();
+    ws.workspace_rays = true;
+    let (mut a, mut b) = (Trainer::new(run).unwrap(), Trainer::new(ws).unwrap());
+    let (la, lb) = (a.train_step().unwrap().loss, b.train_step().unwrap().loss);
+    assert!(la.is_finite() && lb.is_finite() && la != lb, "{la} vs {lb}");
 }
