@@ -197,6 +197,15 @@ pub struct RunConfig {
     /// across resumes from the log's `cpu_seconds`. None (the default): `steps` only.
     #[serde(default)]
     pub budget_minutes: Option<f64>,
+    /// Every this many steps (and at the last), the run's loss on `validate_count`
+    /// snippets of the episodes' `val` split ([`validation_loss`]: forward only, the
+    /// same snippets and rays each time) goes to `OUT/NAME-validation.jsonl`: the
+    /// held-back curve to stop a run by. None (the default): no validation.
+    #[serde(default)]
+    pub validate_every: Option<u64>,
+    /// Snippets per validation (spread evenly over the `val` split).
+    #[serde(default = "default_validate_count")]
+    pub validate_count: usize,
     pub model: ModelChoice,
     pub data: DataChoice,
 }
@@ -302,6 +311,16 @@ impl RunConfig {
         int("threads", self.threads as u64, 0, MAX_THREADS as u64)?;
         float("weight_decay", self.weight_decay, 0.0, 1.0)?;
         float("motion_rays", self.motion_rays, 0.0, 1.0)?;
+        if let Some(every) = self.validate_every {
+            int("validate_every", every, 1, u64::MAX)?;
+            int("validate_count", self.validate_count as u64, 1, 100_000)?;
+            if !matches!(self.data, DataChoice::Episodes { .. }) {
+                return bad(
+                    "validate_every needs kind = \"episodes\" data (it reads their val split)"
+                        .into(),
+                );
+            }
+        }
         if let Some(w) = &self.step_weights {
             if w.len() != 2 + self.predicted {
                 return bad(format!(
@@ -373,6 +392,15 @@ impl RunConfig {
             TrainError::RunConfig(m) => TrainError::RunConfig(format!("{}: {m}", path.display())),
             e => e,
         })
+    }
+
+    /// The episodes' `val` split with this run's window settings (for validation).
+    pub fn validation_source(&self) -> Result<Box<dyn SnippetSource>> {
+        let mut v = self.clone();
+        if let DataChoice::Episodes { split, .. } = &mut v.data {
+            *split = "val".into();
+        }
+        v.source()
     }
 
     pub fn source(&self) -> Result<Box<dyn SnippetSource>> {
@@ -498,6 +526,10 @@ struct SnippetGrads {
     per_step: Vec<f64>,
     grads: Vec<(String, Tensor)>,
     phases: Phases,
+}
+
+fn default_validate_count() -> usize {
+    32
 }
 
 /// The loss and, with `backward`, the parameter gradients of one snippet (without,
@@ -894,6 +926,24 @@ impl Trainer {
             .expect("valid template"),
         );
         bar.set_position(self.step);
+        // Validation: its own log, trimmed to this step on resume like the main one.
+        let validation = match self.run.validate_every {
+            Some(every) => {
+                let path = self
+                    .run
+                    .out_dir
+                    .join(format!("{}-validation.jsonl", self.run.name));
+                trim_log(&path, self.step).map_err(io)?;
+                let file = std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(&path)
+                    .map_err(io)?;
+                Some((every, self.run.validation_source()?, file))
+            }
+            None => None,
+        };
+        let mut validation = validation;
         let start = Instant::now();
         let first = self.step;
         while self.step < last && !spent(spent_cpu) {
@@ -916,6 +966,31 @@ impl Trainer {
                 || over_budget
             {
                 self.save(&self.run.checkpoint_path(self.step))?;
+            }
+            if let Some((every, source, file)) = validation.as_mut() {
+                if self.step.is_multiple_of(*every) || self.step == last || over_budget {
+                    let t0 = Instant::now();
+                    let v = validation_loss(
+                        &self.params,
+                        &self.run,
+                        source.as_ref(),
+                        self.run.validate_count,
+                    )?;
+                    let mut line = serde_json::json!({
+                        "step": self.step,
+                        "loss": v.loss,
+                        "per_step": v.per_step,
+                        "snippets": v.snippets,
+                        "seconds": t0.elapsed().as_secs_f64(),
+                    })
+                    .to_string();
+                    line.push('\n');
+                    file.write_all(line.as_bytes()).map_err(io)?;
+                    bar.println(format!(
+                        "step {}: validation loss {:.5} ({} snippets)",
+                        self.step, v.loss, v.snippets
+                    ));
+                }
             }
             if over_budget {
                 bar.println(format!(

@@ -40,6 +40,8 @@ fn run_config(tag: &str) -> RunConfig {
         rays: 16,
         motion_rays: 0.0,
         workspace_rays: false,
+        validate_every: None,
+        validate_count: 32,
         step_weights: None,
         schedule: Schedule::default(),
         weight_decay: 1e-3,

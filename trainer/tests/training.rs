@@ -33,6 +33,8 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
         rays: 128,
         motion_rays: 0.0,
         workspace_rays: false,
+        validate_every: None,
+        validate_count: 32,
         step_weights: None,
         schedule: Schedule {
             rates: [rate; 3],
@@ -372,4 +374,37 @@ fn workspace_rays_draw_from_the_workspace_pixels() {
     let (mut a, mut b) = (Trainer::new(run).unwrap(), Trainer::new(ws).unwrap());
     let (la, lb) = (a.train_step().unwrap().loss, b.train_step().unwrap().loss);
     assert!(la.is_finite() && lb.is_finite() && la != lb, "{la} vs {lb}");
+}
+
+/// `validate_every` writes the validation loss of the `val` split to its own log at
+/// every such step and the last; it needs an episodes source.
+#[test]
+fn validate_every_logs_the_val_split_during_training() {
+    let mut run = run_config("validate-every", 2, 1000, 1e-3);
+    run.data = DataChoice::Episodes {
+        dir: std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/sample"),
+        split: "train".into(),
+        stride: 1,
+    };
+    run.validate_every = Some(1);
+    run.validate_count = 2;
+    let _ = std::fs::remove_file(run.out_dir.join("validate-every-validation.jsonl"));
+    let mut t = Trainer::new(run.clone()).unwrap();
+    t.run_until(true, 2).unwrap();
+    let text =
+        std::fs::read_to_string(run.out_dir.join("validate-every-validation.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2, "{text}");
+    for (i, l) in lines.iter().enumerate() {
+        assert_eq!(l["step"].as_u64(), Some(i as u64 + 1));
+        assert!(l["loss"].as_f64().unwrap().is_finite());
+        assert_eq!(l["snippets"].as_u64(), Some(2), "{l}");
+    }
+    let mut synthetic = run_config("validate-synthetic", 2, 1000, 1e-3);
+    synthetic.validate_every = Some(1);
+    let e = Trainer::new(synthetic).err().expect("refused").to_string();
+    assert!(e.contains("validate_every"), "{e}");
 }
