@@ -23,6 +23,29 @@ pub struct CameraFrame {
 }
 
 impl CameraFrame {
+    /// The workspace pixels of this frame as camera `index` (docs/model.md §8: valid
+    /// depth that unprojects inside `e`'s workspace box), row-major.
+    pub fn workspace_mask(
+        &self,
+        index: usize,
+        e: &hdvpd_runtime::config::EncoderConfig,
+    ) -> std::result::Result<Vec<bool>, hdvpd_runtime::InputError> {
+        use hdvpd_runtime::encode::{workspace_mask, Camera, Depth, Intrinsics};
+        let camera = Camera {
+            width: self.width,
+            height: self.height,
+            intrinsics: Intrinsics::from_matrix(index, self.k)?,
+            camera_to_world: self.cam_to_world,
+        };
+        workspace_mask(
+            &camera,
+            Depth::Meters(&self.depth),
+            e.max_depth,
+            e.workspace_min,
+            e.workspace_max,
+        )
+    }
+
     /// The unnormalized ray direction `R·((u+½−cx)/fx, (v+½−cy)/fy, 1)` of a pixel
     /// (docs/model.md §5.1), and the camera centre.
     pub fn ray(&self, u: usize, v: usize) -> ([f32; 3], [f32; 3]) {

@@ -6,7 +6,6 @@
 //! rollout` and `hdvpd render`.
 
 use candle_core::DType;
-use hdvpd_runtime::encode::{workspace_mask, Camera, Depth, Intrinsics};
 use hdvpd_runtime::metrics::{
     moved_objects, moving_object_mask, region_sums, ssim_map, FrameMasks, RegionSums,
 };
@@ -106,20 +105,7 @@ fn frame_masks(
     t: usize,
     ci: usize,
 ) -> Result<(FrameMasks, Option<Vec<bool>>)> {
-    let e = &c.encoder;
-    let camera = Camera {
-        width: fr.width,
-        height: fr.height,
-        intrinsics: Intrinsics::from_matrix(ci, fr.k)?,
-        camera_to_world: fr.cam_to_world,
-    };
-    let workspace = workspace_mask(
-        &camera,
-        Depth::Meters(&fr.depth),
-        e.max_depth,
-        e.workspace_min,
-        e.workspace_max,
-    )?;
+    let workspace = fr.workspace_mask(ci, &c.encoder)?;
     let (mut moving, mut robot) = (None, None);
     if let Some(l) = labels {
         let moved = moved_objects(&l.poses[1], &l.poses[t])?;

@@ -4,7 +4,6 @@
 
 use candle_core::{Device, Result, Tensor};
 use hdvpd_runtime::dynamics::seeds::rollout_step_seed;
-use hdvpd_runtime::encode::{workspace_mask, Camera, Depth, Intrinsics};
 use hdvpd_runtime::rng::SplitMix64;
 
 use crate::data::{CameraFrame, Snippet};
@@ -130,31 +129,11 @@ pub fn workspace_pixels(
     c: &hdvpd_runtime::ModelConfig,
     frames: &[CameraFrame],
 ) -> Result<Vec<usize>> {
-    let e = &c.encoder;
     let mut out = Vec::new();
     let mut offset = 0;
     for (ci, fr) in frames.iter().enumerate() {
-        let camera = Camera {
-            width: fr.width,
-            height: fr.height,
-            intrinsics: Intrinsics::from_matrix(ci, fr.k)
-                .map_err(|e| candle_core::Error::Msg(e.to_string()))?,
-            camera_to_world: fr.cam_to_world,
-        };
-        let mask = workspace_mask(
-            &camera,
-            Depth::Meters(&fr.depth),
-            e.max_depth,
-            e.workspace_min,
-            e.workspace_max,
-        )
-        .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-        out.extend(
-            mask.iter()
-                .enumerate()
-                .filter(|(_, &m)| m)
-                .map(|(i, _)| offset + i),
-        );
+        let mask = fr.workspace_mask(ci, &c.encoder).map_err(input_err)?;
+        out.extend((0..mask.len()).filter(|&i| mask[i]).map(|i| offset + i));
         offset += fr.width * fr.height;
     }
     Ok(out)
