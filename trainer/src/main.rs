@@ -151,12 +151,9 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             count,
             split,
         } => {
-            let mut run = RunConfig::load(&config)?;
-            if let hdvpd_trainer::train::DataChoice::Episodes { split: s, .. } = &mut run.data {
-                *s = split;
-            }
+            let run = RunConfig::load(&config)?;
             configure_candle_threads(&run);
-            let source = run.source()?;
+            let source = run.split_source(&split)?;
             for ck in checkpoint {
                 let t0 = std::time::Instant::now();
                 let c = Checkpoint::load(&ck)?;

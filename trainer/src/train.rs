@@ -394,11 +394,12 @@ impl RunConfig {
         })
     }
 
-    /// The episodes' `val` split with this run's window settings (for validation).
-    pub fn validation_source(&self) -> Result<Box<dyn SnippetSource>> {
+    /// The episodes' split `name` with this run's window settings (validation reads
+    /// `val`); a synthetic source is the run's own.
+    pub fn split_source(&self, name: &str) -> Result<Box<dyn SnippetSource>> {
         let mut v = self.clone();
         if let DataChoice::Episodes { split, .. } = &mut v.data {
-            *split = "val".into();
+            *split = name.into();
         }
         v.source()
     }
@@ -644,6 +645,34 @@ fn snippet_grads(
     })
 }
 
+/// [`snippet_grads`] of each `(snippet, seed)` on its own thread, with the native
+/// encoder of the slot beside it (`slots` has at least one per snippet); results in
+/// input order.
+fn concurrent_snippets(
+    params: &Params,
+    r: &RunConfig,
+    picked: &[(Snippet, u64)],
+    slots: &mut [Option<NativeEncoder>],
+    native_threads: usize,
+    backward: bool,
+) -> Vec<Result<SnippetGrads>> {
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = picked
+            .iter()
+            .zip(slots.iter_mut())
+            .map(|((sn, seed), slot)| {
+                scope.spawn(move || {
+                    snippet_grads(params, r, sn, *seed, native_threads, slot, backward)
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("snippet thread panicked"))
+            .collect()
+    })
+}
+
 /// The training loss of `params` on `count` snippets of `source` spread evenly over
 /// it (index `i·len/count`), each with the rays and jitter of a fixed seed per index
 /// (`validate{index}` from the run's seed): the same draws for every checkpoint, so
@@ -683,21 +712,7 @@ pub fn validation_loss(
             let seed = SplitMix64::derived(r.seed, &format!("validate{i}")).next_u64();
             picked.push((sn, seed));
         }
-        let outs: Vec<Result<SnippetGrads>> = std::thread::scope(|scope| {
-            let handles: Vec<_> = picked
-                .iter()
-                .zip(slots.iter_mut())
-                .map(|((sn, seed), slot)| {
-                    scope.spawn(move || {
-                        snippet_grads(params, r, sn, *seed, native_threads, slot, false)
-                    })
-                })
-                .collect();
-            handles
-                .into_iter()
-                .map(|h| h.join().expect("validation thread panicked"))
-                .collect()
-        });
+        let outs = concurrent_snippets(params, r, &picked, &mut slots, native_threads, false);
         // Summed in index order whatever the thread count.
         for out in outs {
             let out = out?;
@@ -811,21 +826,8 @@ impl Trainer {
         let params = &self.params;
         let mut update_seconds = 0.0;
         for group in picked.chunks(threads.max(1)) {
-            let outs: Vec<Result<SnippetGrads>> = std::thread::scope(|scope| {
-                let handles: Vec<_> = group
-                    .iter()
-                    .zip(self.native.iter_mut())
-                    .map(|((sn, seed), slot)| {
-                        scope.spawn(move || {
-                            snippet_grads(params, r, sn, *seed, native_threads, slot, true)
-                        })
-                    })
-                    .collect();
-                handles
-                    .into_iter()
-                    .map(|h| h.join().expect("snippet thread panicked"))
-                    .collect()
-            });
+            let outs =
+                concurrent_snippets(params, r, group, &mut self.native, native_threads, true);
             // Summed in batch order whatever the thread count: same bits.
             let sum_start = Instant::now();
             for out in outs {
@@ -939,7 +941,7 @@ impl Trainer {
                     .append(true)
                     .open(&path)
                     .map_err(io)?;
-                Some((every, self.run.validation_source()?, file))
+                Some((every, self.run.split_source("val")?, file))
             }
             None => None,
         };
