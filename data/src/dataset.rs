@@ -76,11 +76,12 @@ impl Dataset {
             reason,
         };
         let text =
-            hdvpd_runtime::limits::read_text(&path, hdvpd_runtime::limits::MAX_TEXT_FILE_BYTES)
-                .map_err(|e| DataError::Io {
+            hdvpd_format::read_text(&path, hdvpd_format::MAX_TEXT_FILE_BYTES).map_err(|e| {
+                DataError::Io {
                     path: p.clone(),
                     reason: e.to_string(),
-                })?;
+                }
+            })?;
         let manifest: Manifest =
             serde_json::from_str(&text).map_err(|e| bad(format!("invalid JSON: {e}")))?;
         if manifest.format != MANIFEST_FORMAT {

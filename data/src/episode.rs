@@ -4,8 +4,8 @@ use std::collections::HashMap;
 use std::ops::Range;
 use std::path::Path;
 
-use hdvpd_runtime::tensor_file::{parse_bytes, MappedFile};
-use hdvpd_runtime::WeightsError;
+use hdvpd_format::tensor_file::{parse_bytes, MappedFile};
+use hdvpd_format::WeightsError;
 use safetensors::tensor::Dtype;
 
 use crate::camera::Camera;

@@ -1,7 +1,7 @@
 //! The model description: one source of truth for trainer, exporter and runtime.
 //!
 //! A [`ModelConfig`] is serialized as JSON under the key `hdvpd_config` in a
-//! safetensors file's `__metadata__`; the tensor schema ([`crate::schema`]) is derived
+//! safetensors file's `__metadata__`; the tensor schema (names, shapes, initialization) is derived
 //! from it, so a weights file is self-describing. See `docs/model.md`.
 
 use serde::{Deserialize, Serialize};

@@ -69,9 +69,7 @@ pub const MAX_BATCH: usize = 4096;
 /// Most predicted steps per snippet, K (paper: 6).
 pub const MAX_PREDICTED: usize = 256;
 
-/// Most bytes read from a JSON or TOML file (configs, run files, manifests,
-/// cameras.json, plans); larger files — or `/dev/zero` — are refused while reading.
-pub const MAX_TEXT_FILE_BYTES: u64 = 64 << 20;
+pub use hdvpd_format::MAX_TEXT_FILE_BYTES;
 
 /// Most bytes read from a training log (JSONL) by `hdvpd-train plot`.
 pub const MAX_LOG_FILE_BYTES: u64 = 1 << 30;
@@ -188,23 +186,7 @@ pub fn check_image_size(
     Ok(())
 }
 
-/// Reads a text file of at most `max` bytes; a longer file (or an endless one such
-/// as `/dev/zero`) is an error after reading `max + 1` bytes, never an unbounded
-/// allocation.
-pub fn read_text(path: &std::path::Path, max: u64) -> std::io::Result<String> {
-    use std::io::Read;
-    let f = std::fs::File::open(path)?;
-    let mut buf = Vec::new();
-    f.take(max + 1).read_to_end(&mut buf)?;
-    if buf.len() as u64 > max {
-        return Err(std::io::Error::new(
-            std::io::ErrorKind::InvalidData,
-            format!("larger than the limit of {max} bytes for this kind of file"),
-        ));
-    }
-    String::from_utf8(buf)
-        .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()))
-}
+pub use hdvpd_format::read_text;
 
 /// Index of the first value that is NaN, infinite or larger than `bound` in magnitude.
 /// Branch-free per chunk (a `position` search is a scalar loop with a branch per

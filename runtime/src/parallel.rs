@@ -27,7 +27,7 @@ use std::any::Any;
 use std::cell::Cell;
 use std::ops::Range;
 use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 
@@ -514,6 +514,119 @@ impl<'a, T> SharedMut<'a, T> {
     }
 }
 
+/// `pool.run(tasks, ..)` with each task handed its thread's slot of `scratch`:
+/// `f(task, scratch)`. The safe form of a per-thread scratch lookup.
+///
+/// # Panics
+/// If `scratch` is handed out already (a nested call on the same scratch), or where
+/// `f` panics.
+pub fn run_with_scratch<S: Send>(
+    pool: &ThreadPool,
+    tasks: usize,
+    scratch: &PerThread<S>,
+    f: &(dyn Fn(usize, &mut S) + Sync),
+) {
+    let _lent = scratch.lend();
+    pool.run(tasks, &|task, thread| {
+        // SAFETY: `thread` is unique among this pool's running tasks (`run`), and
+        // `_lent` keeps any other safe user of `scratch` out until `run` returns, so
+        // slot `thread` has no other live reference; the borrow ends with the task.
+        f(task, unsafe { scratch.get(thread) });
+    });
+}
+
+/// Claim bits for [`DisjointChunks`]: one bit per chunk, allocated once at
+/// construction (a buffer set sized for its largest use), reset by every
+/// [`DisjointChunks::new`].
+#[derive(Debug, Default)]
+pub struct ClaimSet {
+    bits: Vec<AtomicU64>,
+}
+
+impl ClaimSet {
+    /// Room for `chunks` chunks.
+    pub fn new(chunks: usize) -> Self {
+        ClaimSet {
+            bits: (0..chunks.div_ceil(64)).map(|_| AtomicU64::new(0)).collect(),
+        }
+    }
+
+    /// How many chunks it can track.
+    pub fn capacity(&self) -> usize {
+        self.bits.len() * 64
+    }
+}
+
+/// A slice cut into chunks of `chunk` elements (the last may be shorter) that
+/// concurrent tasks each claim by index, at most once: the safe form of "task t
+/// writes tile t of a shared output" where the claim happens deep inside a callback
+/// (a fused pass) rather than at the fan-out, so that the output cannot be split up
+/// front. A second claim of one chunk panics instead of aliasing; a claim costs one
+/// atomic `fetch_or`. No allocation.
+pub struct DisjointChunks<'a, T> {
+    ptr: *mut T,
+    len: usize,
+    chunk: usize,
+    claims: &'a ClaimSet,
+    _life: std::marker::PhantomData<&'a mut [T]>,
+}
+
+// SAFETY: every chunk is handed out at most once (the claim bits), so no two threads
+// ever hold overlapping borrows; `T: Send` because chunks move to other threads.
+unsafe impl<T: Send> Sync for DisjointChunks<'_, T> {}
+// SAFETY: as above; the value owns only the unique borrow of the slice.
+unsafe impl<T: Send> Send for DisjointChunks<'_, T> {}
+
+impl<'a, T> DisjointChunks<'a, T> {
+    /// Borrows `data` for as long as this value lives, in chunks of `chunk` (≥ 1)
+    /// elements, every chunk unclaimed.
+    ///
+    /// # Panics
+    /// If `claims` has room for fewer chunks than `data` has.
+    pub fn new(data: &'a mut [T], chunk: usize, claims: &'a mut ClaimSet) -> Self {
+        let chunk = chunk.max(1);
+        assert!(
+            data.len().div_ceil(chunk) <= claims.capacity(),
+            "{} chunks of {chunk} for {} claim bits",
+            data.len().div_ceil(chunk),
+            claims.capacity()
+        );
+        for b in &mut claims.bits {
+            *b.get_mut() = 0;
+        }
+        DisjointChunks {
+            ptr: data.as_mut_ptr(),
+            len: data.len(),
+            chunk,
+            claims,
+            _life: std::marker::PhantomData,
+        }
+    }
+
+    /// Chunk `i`: elements `i·chunk .. min((i+1)·chunk, len)`.
+    ///
+    /// # Panics
+    /// If chunk `i` does not exist or was claimed before.
+    #[allow(clippy::mut_from_ref)]
+    pub fn claim(&self, i: usize) -> &'a mut [T] {
+        let start = i * self.chunk;
+        assert!(start < self.len, "chunk {i} of a {}-element slice", self.len);
+        let bit = 1u64 << (i % 64);
+        let before = self.claims.bits[i / 64].fetch_or(bit, Ordering::Relaxed);
+        assert!(before & bit == 0, "chunk {i} claimed twice");
+        let end = (start + self.chunk).min(self.len);
+        // SAFETY: `start..end` lies inside the borrowed slice (checked above), and
+        // the claim bit (set just now, never cleared while `self` lives: `new` takes
+        // the claim set by `&mut` for 'a) makes this the only borrow of those elements.
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(start), end - start) }
+    }
+
+    /// The number of chunks.
+    pub fn chunks(&self) -> usize {
+        self.len.div_ceil(self.chunk)
+    }
+}
+
 /// Runs `f(i, items[i])` for every item in parallel (one task each) and returns the
 /// results in item order: the safe form of "task i owns slot i of several buffers"
 /// (build the items from disjoint borrows — `split_at_mut`, array patterns — and hand
@@ -590,17 +703,12 @@ pub fn for_each_row_tile<T: Send, S: Send>(
 ) {
     assert_eq!(out.len(), rows * width, "output of {rows} rows × {width}");
     let tile = tile.max(1);
-    let _lent = scratch.lend();
     let out = SharedMut::new(out);
-    pool.run(rows.div_ceil(tile), &|t, thread| {
+    run_with_scratch(pool, rows.div_ceil(tile), scratch, &|t, s| {
         let r = t * tile..((t + 1) * tile).min(rows);
         // SAFETY: task t's rows are its own (tiles are disjoint) and lie inside `out`
         // (`range` checks the bounds too).
         let o = unsafe { out.range(r.start * width, r.end * width) };
-        // SAFETY: `thread` is unique among this pool's running tasks (`run`), and
-        // `_lent` keeps any other safe user of `scratch` out until `run` returns, so
-        // slot `thread` has no other live reference; the borrow ends with the task.
-        let s = unsafe { scratch.get(thread) };
         f(r, o, s);
     });
 }
@@ -701,9 +809,8 @@ fn row_tiles2<T: Send, U: Send, S: Send>(
 ) {
     let (a, b) = shared_outputs2(rows, (a, width_a), (b, width_b));
     let tile = tile.max(1);
-    let _lent = scratch.lend();
     let extra = side.is_some() as usize;
-    pool.run(rows.div_ceil(tile) + extra, &|task, thread| {
+    run_with_scratch(pool, rows.div_ceil(tile) + extra, scratch, &|task, s| {
         let t = match (side, task) {
             (Some(side), 0) => return side(),
             _ => task - extra,
@@ -717,9 +824,6 @@ fn row_tiles2<T: Send, U: Send, S: Send>(
                 b.range(r.start * width_b, r.end * width_b),
             )
         };
-        // SAFETY: as in `for_each_row_tile`: `thread` is unique among the running
-        // tasks and `_lent` keeps other safe users of `scratch` out until `run` returns.
-        let s = unsafe { scratch.get(thread) };
         f(r, oa, ob, s);
     });
 }
@@ -858,8 +962,7 @@ pub fn for_each_scatter_tile2<T: Send, U: Send, S: Send>(
     let n = order.len();
     let (a, b) = shared_outputs2(n, (a, width_a), (b, width_b));
     let tile = tile.max(1);
-    let _lent = scratch.lend();
-    pool.run(n.div_ceil(tile), &|t, thread| {
+    run_with_scratch(pool, n.div_ceil(tile), scratch, &|t, s| {
         let mut scatter = ScatterRows {
             rows: t * tile..((t + 1) * tile).min(n),
             order: order.order,
@@ -868,9 +971,6 @@ pub fn for_each_scatter_tile2<T: Send, U: Send, S: Send>(
             b: &b,
             width_b,
         };
-        // SAFETY: as in `for_each_row_tile`: `thread` is unique among the running
-        // tasks and `_lent` keeps other safe users of `scratch` out until `run` returns.
-        let s = unsafe { scratch.get(thread) };
         f(scatter.rows.clone(), &mut scatter, s);
     });
 }
@@ -878,6 +978,38 @@ pub fn for_each_scatter_tile2<T: Send, U: Send, S: Send>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn disjoint_chunks_hand_each_chunk_out_once() {
+        let pool = ThreadPool::new(2);
+        let mut data = vec![0u32; 103];
+        let mut claims = ClaimSet::new(11);
+        {
+            let chunks = DisjointChunks::new(&mut data, 10, &mut claims);
+            assert_eq!(chunks.chunks(), 11);
+            pool.run(11, &|t, _| {
+                let c = chunks.claim(t);
+                assert_eq!(c.len(), if t == 10 { 3 } else { 10 });
+                c.iter_mut().for_each(|v| *v = t as u32 + 1);
+            });
+        }
+        assert!(data.iter().enumerate().all(|(i, &v)| v == i as u32 / 10 + 1));
+        // A new borrow resets the claims; a second claim of one chunk panics.
+        let chunks = DisjointChunks::new(&mut data, 10, &mut claims);
+        chunks.claim(3)[0] = 7;
+        let again = std::panic::catch_unwind(AssertUnwindSafe(|| chunks.claim(3).len()));
+        assert!(again.is_err(), "second claim of chunk 3");
+        let outside = std::panic::catch_unwind(AssertUnwindSafe(|| chunks.claim(11).len()));
+        assert!(outside.is_err(), "chunk past the end");
+    }
+
+    #[test]
+    #[should_panic(expected = "claim bits")]
+    fn disjoint_chunks_need_room_for_every_chunk() {
+        let mut data = [0u8; 65 * 2];
+        let mut claims = ClaimSet::new(64);
+        let _ = DisjointChunks::new(&mut data, 2, &mut claims);
+    }
 
     #[test]
     fn permutations_are_checked_and_scatters_write_each_row_once() {

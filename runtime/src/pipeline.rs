@@ -70,6 +70,18 @@ const SLOTS: usize = 5;
 
 /// Encoder, dynamics and renderer over one pool, with the two latest observed states
 /// and the rollout predicted from them.
+///
+/// - **Allocation**: every buffer (the stages' and the five state slots) is made by
+///   [`Pipeline::new`], sized by [`PipelineOptions`]; [`observe`](Pipeline::observe),
+///   [`predict`](Pipeline::predict) and [`render`](Pipeline::render) make no heap
+///   allocation after the first call of each (`runtime/tests/pipeline.rs` counts them
+///   over three control periods).
+/// - **Threading**: one pool of `threads − 1` parked workers, shared by the three
+///   stages; a call runs on the calling thread plus those workers and returns when all
+///   its work is done. Methods take `&mut self`: one control loop drives a pipeline;
+///   several pipelines in one process share neither threads nor kernel choices.
+/// - **Errors**: bad sizes, non-finite inputs and poses come back as typed
+///   [`Error`]s; nothing panics on input.
 pub struct Pipeline {
     encoder: Encoder,
     dynamics: Dynamics,

@@ -30,7 +30,7 @@ pub fn resident_vec<T: Copy + Default>(n: usize) -> Vec<T> {
 /// task receives; slots are made once at construction.
 pub struct PerThread<T> {
     slots: Vec<UnsafeCell<T>>,
-    /// Set while [`crate::parallel::for_each_row_tile`] hands the slots out, so that a
+    /// Set while [`crate::parallel::run_with_scratch`] hands the slots out, so that a
     /// second such call on the same scratch (nested in a task, or on another thread's
     /// pool) panics instead of handing a slot out twice.
     lent: AtomicBool,
@@ -53,10 +53,16 @@ impl<T> PerThread<T> {
     /// No other reference to slot `thread` may be live while the returned one is:
     /// `thread` is the index a pool passed to the running task, every concurrent user
     /// of this scratch runs on that same pool, and the reference does not outlive the
-    /// task. (The safe way: [`crate::parallel::for_each_row_tile`].)
+    /// task. (The safe way: [`crate::parallel::run_with_scratch`].)
     #[allow(clippy::mut_from_ref)]
     pub unsafe fn get(&self, thread: usize) -> &mut T {
         &mut *self.slots[thread].get()
+    }
+
+    /// Slot `thread`, through the unique borrow of the whole set: for sequential work
+    /// outside any pool task.
+    pub fn get_mut(&mut self, thread: usize) -> &mut T {
+        self.slots[thread].get_mut()
     }
 
     /// Marks the slots as handed out until the guard drops.

@@ -125,7 +125,7 @@ impl Weights {
         })
     }
 
-    /// Random initialization with the trainer's rules (schema [`Init`]), seeded.
+    /// Random initialization with the trainer's rules (each tensor's schema initializer), seeded.
     /// `zero_head: false` replaces the zero-initialized head with uniform values, so
     /// that tests and benchmarks see non-trivial displacements.
     pub fn init(config: &ModelConfig, seed: u64, zero_head: bool) -> Self {

@@ -5,7 +5,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use hdvpd_runtime::tensor_file::{parse_bytes, write_tensors, TensorData, TensorOut};
+use hdvpd_format::tensor_file::{parse_bytes, write_tensors, TensorData, TensorOut};
 use safetensors::tensor::Dtype;
 
 pub fn sample_dir() -> PathBuf {

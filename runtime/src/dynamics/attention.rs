@@ -13,7 +13,7 @@ use crate::kernels::avx512_available;
 use crate::kernels::linear::gemm;
 use crate::kernels::norm::dot;
 use crate::kernels::{Activation, LayerNorm, Linear, MatmulPrecision, TILE};
-use crate::parallel::{SharedMut, ThreadPool};
+use crate::parallel::{run_with_scratch, ClaimSet, DisjointChunks, ThreadPool};
 use crate::schema::{self, part};
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
@@ -53,6 +53,9 @@ pub struct PerformerBuffers {
     ku: Vec<f32>,
     /// (Σφ(k)ᵀu)·Wvo + (Σφ(k))ᵀ·bvo, `[K, D]`.
     kvo: Vec<f32>,
+    /// Per-tile claims of the token rows, their φ(q) rows and their partials (one
+    /// bit per tile each, for the passes' [`DisjointChunks`]).
+    claims: [ClaimSet; 3],
 }
 
 impl PerformerBuffers {
@@ -63,6 +66,11 @@ impl PerformerBuffers {
             partials: vec![0.0; tiles * (key_dim * width + key_dim)],
             ku: vec![0.0; key_dim * width + key_dim],
             kvo: vec![0.0; key_dim * width],
+            claims: [
+                ClaimSet::new(tiles),
+                ClaimSet::new(tiles),
+                ClaimSet::new(tiles),
+            ],
         }
     }
 }
@@ -145,25 +153,15 @@ impl AttentionBlock {
             .max(self.ffn_dim))
     }
 
-    /// Pass 1 on tile `t` of `h` (rows from `t·TILE`): LN → q, k → φ, writing the
-    /// tile's φ(q) rows and its partial sums Σφ(k)ᵀu, Σφ(k).
-    fn keys_tile(
-        &self,
-        tile: &[f32],
-        t: usize,
-        phi_q: &SharedMut<'_, f32>,
-        partials: &SharedMut<'_, f32>,
-        s: &mut Scratch,
-    ) {
+    /// Pass 1 on a tile of `h`: LN → q, k → φ, writing the tile's φ(q) rows
+    /// (`q_out`, `[rows, K]`) and its partial sums Σφ(k)ᵀu, Σφ(k) (`out`, K·D + K).
+    fn keys_tile(&self, tile: &[f32], q_out: &mut [f32], out: &mut [f32], s: &mut Scratch) {
         let (d, k) = (self.width, self.key_dim);
         let rows = tile.len() / d;
-        let (r0, part) = (t * TILE, k * d + k);
+        debug_assert_eq!((q_out.len(), out.len()), (rows * k, k * d + k));
         let (u, qk) = (&mut s.a[..rows * d], &mut s.b[..rows * 2 * k]);
         self.ln_attn.forward(tile, u);
         self.qk.forward(u, qk, Activation::None);
-        // SAFETY: tile t owns its φ(q) rows and partial t.
-        let q_out = unsafe { phi_q.range(r0 * k, (r0 + rows) * k) };
-        let out = unsafe { partials.range(t * part, (t + 1) * part) };
         let (ku_part, z_part) = out.split_at_mut(k * d);
         feature_maps(qk, q_out, z_part);
         #[cfg(target_arch = "x86_64")]
@@ -307,10 +305,9 @@ pub fn performer_chain(
         let keys = KeysPass::new(first, bufs, p);
         let h: &[f32] = h;
         let d = first.width;
-        pool.run(p.div_ceil(TILE), &|t, thread| {
+        run_with_scratch(pool, p.div_ceil(TILE), scratch, &|t, s| {
             let tile = &h[t * TILE * d..((t + 1) * TILE).min(p) * d];
-            // SAFETY: per-thread scratch slot.
-            keys.tile(t, tile, unsafe { scratch.get(thread) });
+            keys.tile(t, tile, s);
         });
     }
     performer_chain_after_keys(blocks, pool, h, last_update, bufs, scratch, None);
@@ -333,25 +330,29 @@ pub struct LastPass<'a> {
 /// [`performer_chain_after_keys`]. Tiles are `TILE` rows from row 0.
 pub struct KeysPass<'a> {
     block: &'a AttentionBlock,
-    phi_q: SharedMut<'a, f32>,
-    partials: SharedMut<'a, f32>,
+    phi_q: DisjointChunks<'a, f32>,
+    partials: DisjointChunks<'a, f32>,
 }
 
 impl<'a> KeysPass<'a> {
     pub fn new(block: &'a AttentionBlock, bufs: &'a mut PerformerBuffers, tokens: usize) -> Self {
         let (d, k) = (block.width, block.key_dim);
-        let tiles = tokens.div_ceil(TILE);
+        let (part, tiles) = (k * d + k, tokens.div_ceil(TILE));
+        let [_, claims_q, claims_p] = &mut bufs.claims;
         KeysPass {
             block,
-            phi_q: SharedMut::new(&mut bufs.phi_q[..tokens * k]),
-            partials: SharedMut::new(&mut bufs.partials[..tiles * (k * d + k)]),
+            phi_q: DisjointChunks::new(&mut bufs.phi_q[..tokens * k], TILE * k, claims_q),
+            partials: DisjointChunks::new(&mut bufs.partials[..tiles * part], part, claims_p),
         }
     }
 
-    /// Tile `t`'s rows (`[rows, D]`, rows from `t·TILE`). Each tile once.
+    /// Tile `t`'s rows (`[rows, D]`, rows from `t·TILE`).
+    ///
+    /// # Panics
+    /// If tile `t` was passed before (each tile once per pass).
     pub fn tile(&self, t: usize, rows: &[f32], s: &mut Scratch) {
-        self.block
-            .keys_tile(rows, t, &self.phi_q, &self.partials, s);
+        let (q, part) = (self.phi_q.claim(t), self.partials.claim(t));
+        self.block.keys_tile(rows, q, part, s);
     }
 }
 
@@ -382,24 +383,29 @@ pub fn performer_chain_after_keys(
         } else {
             last_update.clone()
         };
-        let kvo = MatRef::from_row_major_slice(&bufs.kvo, k, d);
-        #[cfg(target_arch = "x86_64")]
-        let bufs_kvo = &bufs.kvo;
+        let PerformerBuffers {
+            phi_q,
+            partials,
+            ku,
+            kvo: bufs_kvo,
+            claims: [claims_h, claims_q, claims_p],
+        } = &mut *bufs;
+        let kvo = MatRef::from_row_major_slice(bufs_kvo, k, d);
         let fused_attention = key_kernels(k, d);
-        let z = &bufs.ku[k * d..];
-        let phi_q = SharedMut::new(&mut bufs.phi_q[..p * k]);
-        let partials = SharedMut::new(&mut bufs.partials[..tiles * (k * d + k)]);
+        let z = &ku[k * d..];
+        let part = k * d + k;
+        let phi_q = DisjointChunks::new(&mut phi_q[..p * k], TILE * k, claims_q);
+        let partials = DisjointChunks::new(&mut partials[..tiles * part], part, claims_p);
         let (t0, t1) = (update.start / TILE, update.end.div_ceil(TILE));
-        let hs = SharedMut::new(&mut *h);
+        let hs = DisjointChunks::new(&mut *h, TILE * d, claims_h);
         let last = if next.is_none() { last } else { None };
         // The side task first (task 0): a long serial task started last would
         // finish after the tiles.
         let side = last.and_then(|l| l.side_task);
         let extra = side.is_some() as usize;
-        pool.run(t1 - t0 + extra, &|i, thread| {
+        run_with_scratch(pool, t1 - t0 + extra, scratch, &|i, s| {
             if let (Some(f), 0) = (side, i) {
-                // SAFETY: per-thread scratch slot.
-                f(unsafe { scratch.get(thread) });
+                f(s);
                 return;
             }
             let t = t0 + i - extra;
@@ -408,13 +414,10 @@ pub fn performer_chain_after_keys(
                 ((t + 1) * TILE).min(update.end),
             );
             let rows = r1 - r0;
-            // SAFETY: `thread` is this task's index from `pool.run` (unique among its
-            // running tasks; the chain's scratch is used on this pool only); `s` ends
-            // with the task.
-            let s = unsafe { scratch.get(thread) };
-            // SAFETY: tile rows (and their φ(q) rows) are disjoint across tasks.
-            let hr = unsafe { hs.range(r0 * d, r1 * d) };
-            let q = unsafe { phi_q.range(r0 * k, r1 * k) };
+            // Tile t's rows, from the update's first row where it starts inside t.
+            let lo = r0 - t * TILE;
+            let hr = &mut hs.claim(t)[lo * d..(lo + rows) * d];
+            let q = &mut phi_q.claim(t)[lo * k..(lo + rows) * k];
             if fused_attention {
                 // SAFETY: `fused_attention` checked the CPU and the shape.
                 #[cfg(target_arch = "x86_64")]
@@ -433,7 +436,7 @@ pub fn performer_chain_after_keys(
             if let Some(next) = next {
                 // Whole tiles here (update is 0..p): this tile's φ(q) rows of
                 // `block` are consumed above, so `next` may overwrite them.
-                next.keys_tile(hr, t, &phi_q, &partials, s);
+                next.keys_tile(hr, q, partials.claim(t), s);
             }
         });
     }

@@ -4,15 +4,15 @@
 
 mod anchor_index;
 pub(crate) mod attention;
-pub mod flops;
+internal_mod!(flops);
 pub(crate) mod gnn;
-pub mod kinematic;
+internal_mod!(kinematic);
 pub(crate) mod neighbor_attender;
 pub(crate) mod network;
-pub mod seeds;
-pub mod stages;
-pub mod state_file;
-pub mod step;
+internal_mod!(seeds);
+internal_mod!(stages);
+internal_mod!(state_file);
+internal_mod!(step);
 
 pub use kinematic::Skeleton;
 pub use state_file::StateFile;

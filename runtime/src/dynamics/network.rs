@@ -22,7 +22,7 @@ pub struct StepStage {
     pub block: AttentionBlock,
 }
 
-/// LN → Linear(D → 3+F); Δx = bound·tanh(y[0:3]), Δf = y[3:].
+/// LN → Linear(D → 3+F); Δx = bound·tanh(y\[0:3\]), Δf = y\[3:\].
 pub struct Head {
     pub ln: LayerNorm,
     pub linear: Linear,

@@ -11,7 +11,9 @@ use crate::kernels::linear::too_wide;
 use crate::kernels::{copy_row, Activation, KernelChoice, MatmulPrecision, TILE};
 use crate::limits::{check_features, check_max, check_memory, check_positions, MAX_PARTICLES};
 use crate::neighbors::KnnGrid;
-use crate::parallel::{for_each_scatter_tile2, run_each, Permutation, SharedMut, ThreadPool};
+use crate::parallel::{
+    for_each_scatter_tile2, run_each, ClaimSet, DisjointChunks, Permutation, ThreadPool,
+};
 use crate::rng::sample_without_replacement;
 use crate::scratch::{PerThread, Scratch};
 use crate::weights::Weights;
@@ -108,6 +110,9 @@ pub struct Dynamics {
     /// The trunk NA's fp16 gather rows, written ahead by the step encoders' last
     /// passes (see `forward`); empty where the trunk does not use them.
     trunk_rows: AlignedVec<u16>,
+    /// Per-tile claims of one timestep's `trunk_rows` (the Performer pass that writes
+    /// them ahead).
+    trunk_claims: ClaimSet,
     performer: PerformerBuffers,
     /// Anchors in the caller's numbering (sorted) and in internal numbering.
     anchors: [Vec<u32>; 3],
@@ -210,6 +215,7 @@ impl Dynamics {
             kin_in: vec![0.0; KINEMATIC_PARTICLES * KINEMATIC_INPUT],
             na: NaBuffers::new(m, anchor_count(m, div), d, d.max(f + 3)),
             trunk_rows: AlignedVec::zeroed(trunk_rows),
+            trunk_claims: ClaimSet::new(capacity.div_ceil(TILE)),
             performer: PerformerBuffers::new(m, config.dynamics.key_dim, d),
             anchors: [
                 vec![0; anchor_count(capacity, div)],
@@ -689,12 +695,13 @@ impl Dynamics {
             "trunk rows ahead come from an NA step encoder's chain"
         );
         let hr = trunk.half_row();
-        let rows = SharedMut::new(&mut self.trunk_rows[..m * hr]);
+        // This timestep's rows, in the chain's tiles (its update covers 0..n).
+        let own = &mut self.trunk_rows[t * n * hr..(t + 1) * n * hr];
+        let rows = DisjointChunks::new(own, TILE * hr, &mut self.trunk_claims);
         let positions = &self.positions[..m];
         let after_rows = |r0: usize, tokens: &[f32], s: &mut Scratch| {
-            let (g0, k) = (t * n + r0, tokens.len() / d);
-            // SAFETY: row ranges of the pass's tiles are disjoint.
-            let out = unsafe { rows.range(g0 * hr, (g0 + k) * hr) };
+            let (g0, k, lo) = (t * n + r0, tokens.len() / d, r0 % TILE);
+            let out = &mut rows.claim(r0 / TILE)[lo * hr..(lo + k) * hr];
             trunk.edge_rows(&positions[g0..g0 + k], tokens, out, s);
         };
         // The side task's own: the NA index and its error (one lock, once).
@@ -729,9 +736,7 @@ impl Dynamics {
         let kin = &mut self.tokens[2 * n * d..m * d];
         net.kinematic_embed
             .forward(&self.kin_in, kin, Activation::None);
-        // SAFETY: sequential use of thread 0's scratch outside any pool task.
-        let s = unsafe { self.scratch.get(0) };
-        net.kinematic_block.softmax(kin, s);
+        net.kinematic_block.softmax(kin, self.scratch.get_mut(0));
     }
 
     /// [`Stage::TrunkNa`]: the NA over the merged set, into `tokens_alt`.
@@ -849,8 +854,7 @@ impl Dynamics {
             &mut self.positions[2 * n..m],
             &mut self.kin_in,
         );
-        // SAFETY: sequential use of thread 0's scratch outside any pool task.
-        let s = unsafe { self.scratch.get(0) };
+        let s = self.scratch.get_mut(0);
         net.encode_kinematic(&self.kin_in, &mut self.tokens[2 * n * l..m * l], s);
         let t1 = std::time::Instant::now();
         self.stage_seconds[1] = (t1 - t0).as_secs_f64();

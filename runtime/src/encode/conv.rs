@@ -461,6 +461,10 @@ unsafe fn kernel<const P: usize, const V: usize>(
 }
 
 /// The same loop in plain Rust (any CPU).
+///
+/// # Safety
+/// As the dispatching caller's contract: `inp` valid for the tile's P pixels × `cin`
+/// channels at stride `cs` / `pitch`, `acc` for P × 16·V accumulators.
 unsafe fn portable<const P: usize, const V: usize>(
     inp: *const f32,
     cs: usize,

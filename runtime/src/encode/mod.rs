@@ -3,17 +3,17 @@
 
 #[cfg(any(test, feature = "dev-tools"))]
 pub mod bench;
-pub mod camera;
-pub mod conv;
-pub mod encoder;
-pub mod files;
+internal_mod!(camera);
+internal_mod!(conv);
+internal_mod!(encoder);
+internal_mod!(files);
 #[cfg(target_arch = "x86_64")]
 mod fma_avx2;
-pub mod observation;
+internal_mod!(observation);
 #[cfg(any(test, feature = "dev-tools"))]
 pub mod synthetic;
-pub mod unet;
-pub mod winograd;
+internal_mod!(unet);
+internal_mod!(winograd);
 
 pub use camera::{validate_pose, Camera, Intrinsics, Pose};
 pub use encoder::{in_box, workspace_mask, EncodeStats, Encoder};

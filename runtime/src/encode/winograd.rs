@@ -19,7 +19,7 @@ use super::conv::{FeatureMap, Output, Sink};
 use crate::aligned::AlignedVec;
 use crate::kernels::amx::{self, PackedBf16};
 use crate::kernels::{KernelSet, MatmulPrecision};
-use crate::parallel::ThreadPool;
+use crate::parallel::{run_with_scratch, ThreadPool};
 use crate::scratch::PerThread;
 
 /// Output tiles per task.
@@ -215,11 +215,9 @@ impl Winograd3x3 {
         let sink = Sink::new(out, h, w, self.cout);
         let (trows, tcols) = (h / 2, w / 2);
         let chunks = tcols.div_ceil(CHUNK);
-        pool.run(trows * chunks, &|task, thread| {
+        run_with_scratch(pool, trows * chunks, scratch, &|task, s| {
             let (ty, tx0) = (task / chunks, (task % chunks) * CHUNK);
             let n = CHUNK.min(tcols - tx0);
-            // SAFETY: `thread` is this task's slot.
-            let s = unsafe { scratch.get(thread) };
             self.tile_row(input, ty, tx0, n, s, &sink);
         });
     }

@@ -234,6 +234,9 @@ fn matmul_with(x: &[f32], w: &PackedBf16, out: &mut [f32], start: Start<'_>) {
 }
 
 // `detect` checked the AVX-512 subsets the conversion and staging loops use.
+/// # Safety
+/// The CPU has AMX-BF16 and AVX-512 F/BW/VL/BF16 (`detect`), the thread may use AMX
+/// tiles, and `out` / the inputs have the shapes the safe callers check.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
 unsafe fn matmul_tiles(
@@ -386,6 +389,9 @@ thread_local! {
 /// encoder's Winograd GEMMs make ~40 k such calls per layer) — so the configuration
 /// stays loaded; the OS saves and restores tile state with the thread's other
 /// registers. Nothing else in the process uses AMX.
+///
+/// # Safety
+/// The CPU has AMX and the OS has granted this thread the tile state (`detect`).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 unsafe fn configure_tiles() {
@@ -421,6 +427,10 @@ pub fn tiles_configured() -> bool {
 /// C (32 × 32 at `c_ptr`, row stride `c_stride` bytes) = (0 or the C block at
 /// `c_load`, same stride) + A (32 rows at `a`, stride `a_stride` bytes) · W columns
 /// c0..c0+32.
+///
+/// # Safety
+/// Tiles configured on this thread ([`configure_tiles`]); every pointer is valid for
+/// the 32 rows × 32 columns (A: the packed K depth) it addresses at its stride.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -498,6 +508,9 @@ unsafe fn block_32x32(
 }
 
 /// As [`block_32x32`] for 16 rows (tiles 0, 1 = C, 4 = A, 6, 7 = B).
+///
+/// # Safety
+/// As [`block_32x32`], for 16 rows.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]

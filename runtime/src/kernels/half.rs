@@ -195,6 +195,10 @@ pub(crate) mod avx512fp16 {
 
     /// Stores two 16-lane fp16 halves as 32 values at `dst`, non-temporally where
     /// `stream` (then `dst` is on a line).
+    ///
+    /// # Safety
+    /// The CPU has AVX512-FP16 (and F/BW/DQ/VL); `dst` is valid for 32 writes (and
+    /// 64-byte aligned where `stream`).
     #[inline]
     #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq,avx512vl")]
     unsafe fn store_halves(dst: *mut u16, lo: __m256i, hi: __m256i, stream: bool) {

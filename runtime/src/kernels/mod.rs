@@ -43,6 +43,8 @@ pub fn copy_row(dst: &mut [f32], src: &[f32]) {
     }
 }
 
+/// # Safety
+/// The CPU has AVX-512 F; `dst.len() == src.len()`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
@@ -93,6 +95,8 @@ pub fn stream_fence() {
     };
 }
 
+/// # Safety
+/// The CPU has AVX-512 F; `dst.len() == src.len()`, `dst` starts on a 64-byte line.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]

@@ -230,6 +230,9 @@ pub(crate) mod avx512 {
     }
 
     /// `(x − mean)·inv·γ + β` for the 16 columns at c of row `xr`.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512 F; `c + 16` ≤ the lengths of `xr`, `g` and `b`.
     #[inline(always)]
     unsafe fn normalized(
         xr: &[f32],
@@ -300,6 +303,10 @@ pub(crate) mod avx512 {
     }
 
     /// Groups of 16 rows: statistics, then the normalized rows.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512 F (and BF16 for `u16` rows); the row width is a multiple of
+    /// `T::STEP` and `x`, `out`, `gamma`, `beta` agree on it (the safe caller checks).
     #[inline(always)]
     unsafe fn layer_norm_into<T: NormalizedRow>(
         x: &[f32],

@@ -42,6 +42,9 @@ impl Candidates {
 
     /// Appends the points of sorted slots a..b with d² ≤ `limit`; false (nothing
     /// appended past capacity) where they might not fit.
+    ///
+    /// # Safety
+    /// As [`BlockCandidates::push_run`] (the CPU has AVX-512 F/BW/VL/DQ).
     #[inline]
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,popcnt")]
     unsafe fn push_run(&mut self, grid: &KnnGrid, (a, b): (usize, usize), limit: f32) -> bool {
@@ -76,6 +79,9 @@ impl Candidates {
     /// Keeps the k smallest by (d², tie key), in that order, as elements 0..k;
     /// false where the batch cannot decide (more than 32 candidates tie at the k-th
     /// distance, or two share a tie key). Needs n ≥ k.
+    ///
+    /// # Safety
+    /// As [`BlockCandidates::select`] (the CPU has AVX-512 F/BW/VL/DQ).
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,popcnt")]
     unsafe fn select(&mut self, grid: &KnnGrid, k: usize) -> bool {
         let n = self.n;

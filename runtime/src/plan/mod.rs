@@ -1,5 +1,5 @@
 //! Plan evaluation (the paper's "Downstream robotic applications") and scene
-//! editing ([`edit`]). The planner encodes the scene
+//! editing ([`apply_edit`]). The planner encodes the scene
 //! once, roll every candidate plan out from the shared state, score each with a
 //! pluggable [`Cost`], rank them.
 //!
@@ -33,9 +33,9 @@
 //! evaluation makes no heap allocation per candidate (tested in
 //! `runtime/tests/plan_alloc.rs`; a [`Cost`] must keep its scratch in itself).
 
-pub mod cost;
-pub mod edit;
-pub mod select;
+internal_mod!(cost);
+internal_mod!(edit);
+internal_mod!(select);
 
 use std::time::Instant;
 
@@ -48,7 +48,8 @@ use crate::limits::check_max;
 use crate::parallel::ThreadPool;
 use crate::weights::Weights;
 
-pub use cost::{median_in_place, Cost, GraspCost, PushCost, Rolled};
+pub use cost::{Cost, GraspCost, PushCost, Rolled};
+internal_use!(cost::median_in_place);
 pub use edit::{apply_edit, Edit};
 pub use select::{centroid, select_by_object_id, IdView, Region};
 

@@ -107,8 +107,10 @@ pub struct IdView<'a> {
 /// is projected into every view; a view *sees* it when the pixel's depth is within
 /// `depth_tolerance` metres of the particle's camera depth (otherwise the pixel shows
 /// something in front of or behind it). The particle is selected when more of the
-/// views that see it say `id` than say something else. Reads evaluation-only labels:
-/// see the module docs.
+/// views that see it say `id` than say something else. Empty where no particle is
+/// seen with `id` (an occluded or absent object): callers that need particles (the
+/// costs, an edit) refuse an empty selection. Reads evaluation-only labels: see the
+/// module docs.
 pub fn select_by_object_id(
     x: &[[f32; 3]],
     views: &[IdView<'_>],
@@ -165,13 +167,6 @@ pub fn select_by_object_id(
         if yes > no {
             sel.push(i as u32);
         }
-    }
-    if sel.is_empty() {
-        return Err(InputError::Other(format!(
-            "object-id selection: no particle is seen with id {id} (of {} particles, {} views)",
-            x.len(),
-            views.len()
-        )));
     }
     Ok(sel)
 }
@@ -259,7 +254,7 @@ mod tests {
         }];
         let x = [p_table, p_visible, p_hidden];
         assert_eq!(select_by_object_id(&x, &views, 3, 0.02).unwrap(), vec![1]);
-        assert!(select_by_object_id(&x, &views, 7, 0.02).is_err());
+        assert!(select_by_object_id(&x, &views, 7, 0.02).unwrap().is_empty());
         assert!(select_by_object_id(&x, &views, 3, f32::NAN).is_err());
         let short = [IdView {
             camera,

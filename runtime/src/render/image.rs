@@ -120,7 +120,8 @@ impl RgbImage {
         })
     }
 
-    /// Writes the image as PNG, atomically ([`crate::atomic_file`]).
+    /// Writes the image as PNG, atomically (a temporary file renamed over `path`, so a
+    /// failed write leaves an existing file intact).
     pub fn write_png(&self, path: &Path) -> Result<(), Error> {
         self.prepare_png(path)?
             .commit()

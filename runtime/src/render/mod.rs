@@ -4,16 +4,16 @@
 
 #[cfg(any(test, feature = "dev-tools"))]
 pub mod bench;
-pub mod composite;
-pub mod features;
-pub mod image;
-pub mod occupancy;
-pub mod renderer;
+internal_mod!(composite);
+internal_mod!(features);
+internal_mod!(image);
+internal_mod!(occupancy);
+internal_mod!(renderer);
 
-pub use composite::{composite, Compositor, RayResult};
-pub use features::sample_features;
+internal_use!(composite::{composite, Compositor, RayResult});
+internal_use!(features::sample_features);
 pub use image::{write_ply, RgbImage};
-pub use occupancy::{SampleParams, SamplePlacement};
+internal_use!(occupancy::{SampleParams, SamplePlacement});
 pub use renderer::{
     RenderStats, Renderer, DEFAULT_GRID_CELLS, DEFAULT_TRANSMITTANCE_CUTOFF, RAYS_PER_TASK,
 };

@@ -67,6 +67,9 @@ pub unsafe fn add_attention_rows(h: &mut [f32], q: &[f32], kvo: &[f32], z: &[f32
 }
 
 /// [`add_attention_rows`] for D = 16·C (C accumulators per row, in registers).
+/// # Safety
+/// The CPU has AVX-512 F; `bias.len()` is 16·C, `h` and `q` hold the same rows (D and
+/// K = `z.len()` wide) and `kvo` is K × D (as [`add_attention_rows`] checks).
 #[target_feature(enable = "avx512f")]
 #[inline]
 unsafe fn add_rows<const C: usize>(h: &mut [f32], q: &[f32], kvo: &[f32], z: &[f32], bias: &[f32]) {

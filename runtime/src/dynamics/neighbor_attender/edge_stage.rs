@@ -292,6 +292,9 @@ pub(super) mod half {
 
     /// [`edge_logits`] for D = 32·V, the anchor's and the weights' vectors in
     /// registers.
+    /// # Safety
+    /// The CPU has AVX512-FP16 (and F/BW/DQ/VL); the arguments satisfy [`edge_logits`]'s
+    /// checks with D = 32·V.
     #[target_feature(enable = "avx512fp16,avx512f,avx512bw,avx512dq,avx512vl")]
     unsafe fn edge_logits_n<const V: usize>(
         point: &[u16],

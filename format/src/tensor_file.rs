@@ -11,7 +11,7 @@ use std::path::Path;
 use half::f16;
 use safetensors::tensor::{Dtype, SafeTensors};
 
-use crate::error::WeightsError;
+use crate::WeightsError;
 
 /// Alignment of tensor data within a file written by [`write_tensors`].
 pub const FILE_ALIGNMENT: usize = 64;
