@@ -19,8 +19,9 @@ use hdvpd_runtime::render::{Renderer, RgbImage, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::Weights;
 use serde_json::json;
 
-use crate::episode_rollout::{frames, target, Frame};
-use crate::plan_cmd::{render_view, select_object};
+use crate::episode_frames::select_object;
+use crate::episode_frames::{frames, target, Frame};
+use crate::plan_cmd::render_view;
 use crate::state::{check_particles, CliResult, State};
 
 pub struct EditArgs<'a> {

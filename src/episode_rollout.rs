@@ -7,6 +7,12 @@
 //! full-frame PSNR / SSIM); prints per-step latency and scores; writes one PNG strip,
 //! every frame as its own PNG (`frames/`) and a JSONL log. With `reconstruct`, the
 //! input steps are rendered from their own particles and scored too.
+//!
+//! Object motion: where the episode has the evaluation-only object ids and poses,
+//! each object's particles are picked at the last input (as `hdvpd plan` picks them)
+//! and, per predicted step, their median displacement (per axis) is logged beside the
+//! object's true displacement since the last input — whether the dynamics moves what
+//! the robot touches, which the pixel scores show only indirectly.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -15,17 +21,17 @@ use std::time::Instant;
 use hdvpd_data::Episode;
 use hdvpd_runtime::atomic_file::{check_target, prepare};
 use hdvpd_runtime::dynamics::{AnchorChoice, Dynamics};
-use hdvpd_runtime::encode::{
-    depth_is_valid, target_color, workspace_mask, Camera, Depth, Encoder, Intrinsics, Observation,
-};
+use hdvpd_runtime::encode::{depth_is_valid, workspace_mask, Camera, Depth, Encoder, Observation};
 use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::metrics::{
     moved_objects, moving_object_mask, score_frame, FrameMasks, RegionSums, Scores,
 };
 use hdvpd_runtime::parallel::ThreadPool;
+use hdvpd_runtime::plan::median_in_place;
 use hdvpd_runtime::render::{Renderer, RgbImage, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::Weights;
 
+use crate::episode_frames::{frame, frames, target, Frame};
 use crate::state::State;
 
 use crate::state::CliResult;
@@ -48,49 +54,6 @@ pub struct EpisodeRollout<'a> {
     /// The renderer's early-termination threshold (0 = exact).
     pub transmittance_cutoff: f32,
     pub out_dir: &'a Path,
-}
-
-/// One camera's view of an episode step, as the encoder and the scores read it.
-pub(crate) struct Frame {
-    pub camera: Camera,
-    pub rgb: Vec<u8>,
-    pub depth: Vec<f32>,
-}
-
-impl Frame {
-    pub fn observation(&self) -> Observation<'_> {
-        Observation {
-            camera: self.camera,
-            rgb: &self.rgb,
-            depth: Depth::Meters(&self.depth),
-        }
-    }
-}
-
-/// Every camera of step `t`.
-pub(crate) fn frames(ep: &Episode, t: usize) -> CliResult<Vec<Frame>> {
-    (0..ep.cameras()).map(|c| frame(ep, t, c)).collect()
-}
-
-pub(crate) fn frame(ep: &Episode, t: usize, c: usize) -> CliResult<Frame> {
-    let cam = ep.camera(t, c)?;
-    Ok(Frame {
-        camera: Camera {
-            width: ep.width(),
-            height: ep.height(),
-            intrinsics: Intrinsics::from_matrix(c, cam.k)?,
-            camera_to_world: cam.cam_to_world,
-        },
-        rgb: ep.rgb(t, c)?.to_vec(),
-        depth: ep.depth_m(t, c)?,
-    })
-}
-
-/// Ground truth as the trainer scores it (`target_color`).
-pub(crate) fn target(fr: &Frame, max_depth: f32) -> Vec<f32> {
-    (0..fr.depth.len())
-        .flat_map(|i| target_color(&fr.rgb, fr.depth[i], i, max_depth))
-        .collect()
 }
 
 /// The scoring regions of camera `c` at step `t` (docs/model.md "Metrics"): the
@@ -181,6 +144,53 @@ impl Mean {
     }
 }
 
+/// An object's particles at the last input, for the object-motion log.
+struct TrackedObject {
+    index: usize,
+    name: String,
+    particles: Vec<u32>,
+    /// The object's position at the last input (its pose's translation), metres.
+    at_ref: [f32; 3],
+}
+
+/// The objects the evaluation-only labels name, with their particles in `x` (encoded
+/// from step `t_ref`); empty where the episode has no ids or poses.
+fn tracked_objects(ep: &Episode, t_ref: usize, x: &[[f32; 3]]) -> CliResult<Vec<TrackedObject>> {
+    let Some(poses) = ep.object_poses(t_ref)? else {
+        return Ok(Vec::new());
+    };
+    if ep.object_ids(t_ref, 0)?.is_none() {
+        return Ok(Vec::new());
+    }
+    let frames = frames(ep, t_ref)?;
+    let mut out = Vec::new();
+    for (index, name) in ep.meta().objects.iter().enumerate() {
+        let (particles, _) = crate::episode_frames::object_particles(ep, t_ref, &frames, x, name)?;
+        let p = poses[index];
+        out.push(TrackedObject {
+            index,
+            name: name.clone(),
+            particles,
+            at_ref: [p[0], p[1], p[2]],
+        });
+    }
+    Ok(out)
+}
+
+/// Per-axis median displacement of `sel`'s particles from `x_ref` to `x`.
+fn median_displacement(
+    sel: &[u32],
+    x_ref: &[[f32; 3]],
+    x: &[[f32; 3]],
+    buf: &mut Vec<f32>,
+) -> [f32; 3] {
+    std::array::from_fn(|a| {
+        buf.clear();
+        buf.extend(sel.iter().map(|&i| x[i as usize][a] - x_ref[i as usize][a]));
+        median_in_place(buf)
+    })
+}
+
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
@@ -258,6 +268,8 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
     );
 
     let t_ref = a.start + 1;
+    let objects = tracked_objects(&ep, t_ref, &last.x)?;
+    let mut median_buf = Vec::new();
     let frames_dir = a.out_dir.join("frames");
     std::fs::create_dir_all(&frames_dir)?;
     let frame_png =
@@ -394,12 +406,49 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         println!("  t={t}: dynamics {dyn_ms:.1} ms, render {cams} views {render_ms:.0} ms");
         println!("    model:  {}", s_model.summary());
         println!("    static: {}", s_static.summary());
+        // Object motion since the last input: true (pose) and predicted (particles).
+        let poses = ep.object_poses(t)?;
+        let mut motion = Vec::new();
+        let mut line = Vec::new();
+        for o in &objects {
+            let Some(p) = poses.as_ref().map(|p| p[o.index]) else {
+                continue;
+            };
+            let truth: [f32; 3] = std::array::from_fn(|i| p[i] - o.at_ref[i]);
+            let model = if o.particles.is_empty() {
+                None
+            } else {
+                Some(median_displacement(
+                    &o.particles,
+                    &static_state.x,
+                    &next.x,
+                    &mut median_buf,
+                ))
+            };
+            let norm = |v: &[f32; 3]| 100.0 * (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            let v3 = |v: &[f32; 3]| format!("[{:.5},{:.5},{:.5}]", v[0], v[1], v[2]);
+            motion.push(format!(
+                "{{\"object\":\"{}\",\"particles\":{},\"true_m\":{},\"model_m\":{}}}",
+                o.name,
+                o.particles.len(),
+                v3(&truth),
+                model.as_ref().map_or("null".to_string(), v3)
+            ));
+            line.push(match model {
+                Some(m) => format!("{} {:.1} cm (model {:.1})", o.name, norm(&truth), norm(&m)),
+                None => format!("{} {:.1} cm (no particles)", o.name, norm(&truth)),
+            });
+        }
+        if !line.is_empty() {
+            println!("    objects moved since t={t_ref}: {}", line.join(", "));
+        }
         writeln!(
             &mut log,
-            "{{\"t\":{t},\"kind\":\"predicted\",\"dynamics_ms\":{dyn_ms:.3},\"render_ms\":{render_ms:.3},\"model\":{},\"static\":{},\"cameras\":{}}}",
+            "{{\"t\":{t},\"kind\":\"predicted\",\"dynamics_ms\":{dyn_ms:.3},\"render_ms\":{render_ms:.3},\"model\":{},\"static\":{},\"cameras\":{},\"objects\":[{}]}}",
             s_model.to_json(),
             s_static.to_json(),
-            camera_json(&per)
+            camera_json(&per),
+            motion.join(",")
         )?;
         std::mem::swap(&mut prev, &mut last);
         std::mem::swap(&mut last, &mut next);

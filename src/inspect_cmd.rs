@@ -31,7 +31,7 @@ use hdvpd_runtime::render::{Renderer, RgbImage, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::Weights;
 use serde_json::json;
 
-use crate::episode_rollout::{frames, target, Frame};
+use crate::episode_frames::{frames, target, Frame};
 use crate::plan_cmd::render_view;
 use crate::state::{check_particles, CliResult, State};
 
@@ -400,7 +400,7 @@ pub fn run(a: &InspectArgs) -> CliResult {
             states.push(next);
         }
         let s = &states[l.worst.step - l.start];
-        let fr = crate::episode_rollout::frame(&ep, l.worst.step, l.worst.camera)?;
+        let fr = crate::episode_frames::frame(&ep, l.worst.step, l.worst.camera)?;
         let pred = render_view(&mut renderer, &pool, &fr.camera, &s.x, &s.f)?;
         let truth = RgbImage::from_f32(fr.camera.width, fr.camera.height, &target(&fr, max_depth))?;
         let stem = Path::new(&ds.manifest().episodes[l.episode].file)

@@ -6,6 +6,7 @@ mod cli_vision;
 mod control_bench;
 mod dynamics_cmd;
 mod edit_cmd;
+mod episode_frames;
 mod episode_rollout;
 mod inspect_cmd;
 mod plan_bench;

@@ -20,56 +20,19 @@ use hdvpd_runtime::atomic_file::{check_target, prepare, Prepared};
 use hdvpd_runtime::encode::{Encoder, Observation};
 use hdvpd_runtime::kernels::MatmulPrecision;
 use hdvpd_runtime::parallel::ThreadPool;
-use hdvpd_runtime::plan::{
-    centroid, select_by_object_id, GraspCost, IdView, Planner, Plans, PushCost, Region, Rolled,
-};
+use hdvpd_runtime::plan::{centroid, GraspCost, Planner, Plans, PushCost, Region, Rolled};
 use hdvpd_runtime::render::image::prepare_ply;
 use hdvpd_runtime::render::{Renderer, RgbImage, DEFAULT_GRID_CELLS};
 use hdvpd_runtime::Weights;
 use serde_json::{json, Value};
 
-use crate::episode_rollout::{frames, target, Frame};
+use crate::episode_frames::{frames, select_object, target, Frame};
 use crate::plot::{line_plot, Series, BLUE, RED};
 use crate::state::{check_particles, CliResult};
 
 /// Success thresholds of the generator (docs/data.md "Success").
 const GRASP_SUCCESS_LIFT: f64 = 0.05;
 const PUSH_SUCCESS_ERROR: f64 = 0.02;
-/// A particle and a pixel agree when their depths are within this (m).
-const ID_DEPTH_TOLERANCE: f32 = 0.015;
-
-/// The particles of `x` (encoded from step `t` of `ep`, whose frames are `frames`)
-/// that the episode's evaluation-only `object_ids` label as object `name`; returns
-/// them and a description. The ids only choose indices: they never reach the model.
-pub(crate) fn select_object(
-    ep: &Episode,
-    t: usize,
-    frames: &[Frame],
-    x: &[[f32; 3]],
-    name: &str,
-) -> CliResult<(Vec<u32>, String)> {
-    let objects = &ep.meta().objects;
-    let o = objects.iter().position(|s| s == name).ok_or_else(|| {
-        format!("no object named `{name}` (objects: {objects:?}); or give --select-box / --select-sphere")
-    })?;
-    let id = u8::try_from(o + 1).map_err(|_| "object index beyond the u8 ids")?;
-    let mut views = Vec::new();
-    for (c, fr) in frames.iter().enumerate() {
-        let ids = ep
-            .object_ids(t, c)?
-            .ok_or("no object_ids in the episode; give --select-box or --select-sphere")?;
-        views.push(IdView {
-            camera: fr.camera,
-            ids,
-            depth_m: &fr.depth,
-        });
-    }
-    let sel = select_by_object_id(x, &views, id, ID_DEPTH_TOLERANCE)?;
-    Ok((
-        sel,
-        format!("object_ids == {id} (`{name}`, evaluation-only labels)"),
-    ))
-}
 
 /// `state` seen by `camera`.
 pub(crate) fn render_view(

@@ -246,6 +246,41 @@ fn rollout_of_a_sample_episode() {
         lines[3]["model"]["moving"]["pixels"].as_u64().unwrap() > 0,
         "{log}"
     );
+    // Object motion: every object, its particles picked at the last input (t=4), its
+    // true displacement since then from the episode's poses.
+    let ep = hdvpd_data::Episode::open(episode.as_ref()).unwrap();
+    let (names, ref_poses) = (&ep.meta().objects, ep.object_poses(4).unwrap().unwrap());
+    for l in &lines[2..] {
+        let t = l["t"].as_u64().unwrap() as usize;
+        let poses = ep.object_poses(t).unwrap().unwrap();
+        let objects = l["objects"].as_array().unwrap();
+        assert_eq!(objects.len(), names.len(), "{l}");
+        for (o, (obj, name)) in objects.iter().zip(names).enumerate() {
+            assert_eq!(obj["object"].as_str(), Some(name.as_str()), "{l}");
+            for a in 0..3 {
+                let truth = obj["true_m"][a].as_f64().unwrap();
+                let want = (poses[o][a] - ref_poses[o][a]) as f64;
+                assert!(
+                    (truth - want).abs() < 1e-4,
+                    "{name} axis {a}: {truth} vs {want}"
+                );
+            }
+            let n = obj["particles"].as_u64().unwrap();
+            assert_eq!(obj["model_m"].is_null(), n == 0, "{l}");
+            if name == "box" {
+                assert!(n > 0, "the pushed box has particles: {l}");
+                let m = &obj["model_m"];
+                assert!((0..3).all(|a| m[a].as_f64().unwrap().abs() < 1.0), "{l}");
+            }
+        }
+    }
+    let box_index = names.iter().position(|n| n == "box").unwrap();
+    let box_true = &lines[3]["objects"][box_index]["true_m"];
+    let moved = (0..3)
+        .map(|a| box_true[a].as_f64().unwrap().powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!(moved > 0.01, "push_00000's box moves > 1 cm by t=6: {log}");
 
     // The episode has 10 steps: inputs 8, 9 leave nothing to predict.
     let out = hdvpd()

@@ -6,7 +6,9 @@ of the dataset (and every start), reads each `rollout.jsonl` and aggregates the
 project's metric convention (docs/model.md "Metrics"): per step, PSNR / SSIM of the
 model and of the static baseline on workspace, moving-object and full-frame pixels;
 reconstruction per camera on workspace pixels; in how many windows the model beats
-static at each step. Writes `summary.json` and `summary.md` into --output.
+static at each step; and object motion: per step, how far the objects that moved
+really moved since the last input and how far the model moved their particles (the
+rollout's "objects" log). Writes `summary.json` and `summary.md` into --output.
 
     python3 tools/heldout_eval.py --weights W --dataset data/generated/heldout \
         --output out/heldout [--starts 0,4] [--horizon 4] [--hdvpd target/release/hdvpd]
@@ -35,6 +37,13 @@ def rollout(args, episode, start, out):
     if r.returncode != 0:
         sys.exit(f"{' '.join(cmd)} failed ({r.returncode}):\n{r.stderr}")
     return log
+
+
+MOVED_M = 0.01
+
+
+def norm(v):
+    return sum(x * x for x in v) ** 0.5
 
 
 def mean(xs):
@@ -110,6 +119,35 @@ def main():
             st[f"{reg}_model_better"] = sum(m > s for m, s in pairs)
         summary["steps"].append(st)
 
+    # Object motion (rollout.jsonl "objects": each object's true displacement since the
+    # last input and the median displacement of its particles picked at the last
+    # input): objects that moved more than MOVED_M by this step, and the others.
+    summary["objects"] = []
+    for h in range(args.horizon):
+        moved, still = [], []
+        for w in windows:
+            if len(w["rows"]) <= 2 + h:
+                continue
+            for o in w["rows"][2 + h].get("objects", []):
+                if o["model_m"] is None:
+                    continue
+                t, m = o["true_m"], o["model_m"]
+                (moved if norm(t) > MOVED_M else still).append((t, m))
+        st = {"step": f"t+{h + 1}", "moved": len(moved), "still": len(still)}
+        if moved:
+            st["moved_true_cm"] = mean([100 * norm(t) for t, _ in moved])
+            st["moved_model_cm"] = mean([100 * norm(m) for _, m in moved])
+            st["moved_model_along_true_cm"] = mean(
+                [100 * sum(a * b for a, b in zip(t, m)) / norm(t) for t, m in moved])
+            st["moved_error_model_cm"] = mean(
+                [100 * norm([a - b for a, b in zip(t, m)]) for t, m in moved])
+            st["moved_error_static_cm"] = mean([100 * norm(t) for t, _ in moved])
+            st["moved_model_better"] = sum(
+                norm([a - b for a, b in zip(t, m)]) < norm(t) for t, m in moved)
+        if still:
+            st["still_model_cm"] = mean([100 * norm(m) for _, m in still])
+        summary["objects"].append(st)
+
     with open(os.path.join(args.output, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     md = [f"{len(windows)} windows ({len(episodes)} episodes × starts {starts}), "
@@ -128,6 +166,23 @@ def main():
             f"| {fmt(st['moving_model_psnr'])} / {fmt(st['moving_static_psnr'])} "
             f"| {st['moving_model_better']}/{st['moving_windows']} "
             f"| {fmt(st['full_model_psnr'])} / {fmt(st['full_static_psnr'])} |")
+    if any(st["moved"] or st["still"] for st in summary["objects"]):
+        md += ["", f"Object motion since the last input (objects that moved > {100 * MOVED_M:g} cm "
+               "by that step; median displacement of the particles picked at the last input "
+               "by the evaluation-only ids; static = no motion):", "",
+               "| step | objects moved | true cm | model cm | model along true cm "
+               "| error model / static cm | model closer in | objects still: model drift cm |",
+               "|---|---|---|---|---|---|---|---|"]
+        for st in summary["objects"]:
+            if st["moved"]:
+                md.append(
+                    f"| {st['step']} | {st['moved']} | {fmt(st['moved_true_cm'])} "
+                    f"| {fmt(st['moved_model_cm'])} | {fmt(st['moved_model_along_true_cm'])} "
+                    f"| {fmt(st['moved_error_model_cm'])} / {fmt(st['moved_error_static_cm'])} "
+                    f"| {st['moved_model_better']}/{st['moved']} "
+                    f"| {fmt(st.get('still_model_cm'))} ({st['still']}) |")
+            else:
+                md.append(f"| {st['step']} | 0 | | | | | | {fmt(st.get('still_model_cm'))} ({st['still']}) |")
     text = "\n".join(md) + "\n"
     with open(os.path.join(args.output, "summary.md"), "w") as f:
         f.write(text)
