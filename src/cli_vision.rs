@@ -469,6 +469,13 @@ pub enum VisionCommand {
         /// (the reconstruction), write them to frames/ and score them.
         #[arg(long, requires = "episode")]
         reconstruct: bool,
+        /// With --episode: also score an evaluation-only upper baseline, the
+        /// "object oracle": the last input's particles with each labelled object's
+        /// particles moved rigidly by the object's true pose change (from the episode's
+        /// evaluation-only ids and poses), everything else static. It measures what
+        /// moving the objects is worth on the scores; it never enters the model.
+        #[arg(long, requires = "episode")]
+        object_oracle: bool,
         /// With --episode: the renderer's early ray termination (docs/model.md
         /// "Early ray termination"; each colour channel within this of the exact
         /// composite); 0 renders exactly.
@@ -525,6 +532,7 @@ pub fn run(cmd: VisionCommand) -> CliResult {
             threads,
             precision,
             reconstruct,
+            object_oracle,
             transmittance_cutoff,
             output,
         } => match (episode, obs_prev, obs_last, plan) {
@@ -539,6 +547,7 @@ pub fn run(cmd: VisionCommand) -> CliResult {
                     threads,
                     precision,
                     reconstruct,
+                    object_oracle,
                     transmittance_cutoff,
                     out_dir: &output,
                 })

@@ -13,6 +13,12 @@
 //! and, per predicted step, their median displacement (per axis) is logged beside the
 //! object's true displacement since the last input — whether the dynamics moves what
 //! the robot touches, which the pixel scores show only indirectly.
+//!
+//! Object oracle (`object_oracle`): an evaluation-only upper baseline scored beside
+//! the model and static — the last input's particles with each labelled object's
+//! particles moved rigidly by that object's true pose change, the rest (the arm
+//! included) static. What moving the objects is worth on the scores; it reads the
+//! evaluation-only labels and never enters the model.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -51,6 +57,8 @@ pub struct EpisodeRollout<'a> {
     pub precision: MatmulPrecision,
     /// Also render and score the two input steps (the reconstruction).
     pub reconstruct: bool,
+    /// Also score the object oracle (module docs); needs the evaluation-only labels.
+    pub object_oracle: bool,
     /// The renderer's early-termination threshold (0 = exact).
     pub transmittance_cutoff: f32,
     pub out_dir: &'a Path,
@@ -149,8 +157,48 @@ struct TrackedObject {
     index: usize,
     name: String,
     particles: Vec<u32>,
-    /// The object's position at the last input (its pose's translation), metres.
-    at_ref: [f32; 3],
+    /// The object's pose at the last input: position (m) and quaternion (w, x, y, z).
+    pose_ref: [f32; 7],
+}
+
+/// `v` rotated by the unit quaternion `q = (w, x, y, z)`.
+fn rotate(q: [f32; 4], v: [f32; 3]) -> [f32; 3] {
+    let [w, x, y, z] = q;
+    // v + 2w(u × v) + 2u × (u × v), u = (x, y, z).
+    let u = [x, y, z];
+    let cross = |a: [f32; 3], b: [f32; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let t = cross(u, v).map(|c| 2.0 * c);
+    let ut = cross(u, t);
+    std::array::from_fn(|i| v[i] + w * t[i] + ut[i])
+}
+
+/// The object oracle's positions: `x_ref` with each object's particles moved by the
+/// rigid motion from its pose at the last input to `poses[index]`
+/// (`p_t + R_t R_ref^T (x - p_ref)`).
+fn object_oracle_positions(
+    objects: &[TrackedObject],
+    poses: &[[f32; 7]],
+    x_ref: &[[f32; 3]],
+    out: &mut [[f32; 3]],
+) {
+    out.copy_from_slice(x_ref);
+    for o in objects {
+        let (r, t) = (o.pose_ref, poses[o.index]);
+        let conj_ref = [r[3], -r[4], -r[5], -r[6]];
+        let q_t = [t[3], t[4], t[5], t[6]];
+        for &i in &o.particles {
+            let p = x_ref[i as usize];
+            let local = rotate(conj_ref, std::array::from_fn(|a| p[a] - r[a]));
+            let world = rotate(q_t, local);
+            out[i as usize] = std::array::from_fn(|a| world[a] + t[a]);
+        }
+    }
 }
 
 /// The objects the evaluation-only labels name, with their particles in `x` (encoded
@@ -166,12 +214,11 @@ fn tracked_objects(ep: &Episode, t_ref: usize, x: &[[f32; 3]]) -> CliResult<Vec<
     let mut out = Vec::new();
     for (index, name) in ep.meta().objects.iter().enumerate() {
         let (particles, _) = crate::episode_frames::object_particles(ep, t_ref, &frames, x, name)?;
-        let p = poses[index];
         out.push(TrackedObject {
             index,
             name: name.clone(),
             particles,
-            at_ref: [p[0], p[1], p[2]],
+            pose_ref: poses[index],
         });
     }
     Ok(out)
@@ -269,6 +316,14 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
 
     let t_ref = a.start + 1;
     let objects = tracked_objects(&ep, t_ref, &last.x)?;
+    if a.object_oracle && objects.is_empty() {
+        return Err(format!(
+            "{}: --object-oracle needs the episode's evaluation-only object ids and poses (docs/data.md)",
+            a.episode.display()
+        )
+        .into());
+    }
+    let mut oracle_state = static_state.clone();
     let mut median_buf = Vec::new();
     let frames_dir = a.out_dir.join("frames");
     std::fs::create_dir_all(&frames_dir)?;
@@ -301,17 +356,20 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
     let log_path = a.out_dir.join("rollout.jsonl");
     // The log is kept in memory and written with the strip at the end, atomically.
     let mut log = String::new();
-    let camera_json = |per: &[(Scores, Option<Scores>)]| -> String {
+    // Per camera: the model, and for predicted steps static and the object oracle.
+    let camera_json = |per: &[(Scores, Option<Scores>, Option<Scores>)]| -> String {
         let items: Vec<String> = per
             .iter()
             .enumerate()
-            .map(|(c, (m, st))| match st {
-                Some(st) => format!(
-                    "{{\"camera\":{c},\"model\":{},\"static\":{}}}",
-                    m.to_json(),
-                    st.to_json()
-                ),
-                None => format!("{{\"camera\":{c},\"model\":{}}}", m.to_json()),
+            .map(|(c, (m, st, or))| {
+                let mut item = format!("{{\"camera\":{c},\"model\":{}", m.to_json());
+                if let Some(st) = st {
+                    item += &format!(",\"static\":{}", st.to_json());
+                }
+                if let Some(or) = or {
+                    item += &format!(",\"object_oracle\":{}", or.to_json());
+                }
+                item + "}"
             })
             .collect();
         format!("[{}]", items.join(","))
@@ -336,7 +394,7 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
                 img.write_png(&frame_png("model", c, t))?;
                 let sc = score_frame(&img.to_f32(), &RgbImage::from_f32(wd, h, &gt)?.to_f32(), &m)?;
                 total.add(&sc);
-                per.push((sc, None));
+                per.push((sc, None, None));
             }
         }
         if a.reconstruct {
@@ -356,7 +414,8 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
     let mut next = State::zeros(n, fdim);
     // Per camera: rows ground truth / prediction / static; a column per predicted step.
     let mut rows: Vec<Vec<RgbImage>> = (0..3 * cams).map(|_| Vec::new()).collect();
-    let mut means: Vec<[Mean; 3]> = vec![Default::default(), Default::default()];
+    // model, static, object oracle
+    let mut means: Vec<[Mean; 3]> = (0..3).map(|_| Default::default()).collect();
     let mut step_ms = Vec::new();
     for k in 0..horizon {
         let t = a.start + 2 + k;
@@ -371,9 +430,14 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         )?;
         let dyn_ms = ms(t0);
         step_ms.push(dyn_ms);
-        let (mut s_model, mut s_static, mut render_ms) =
-            (Scores::default(), Scores::default(), 0.0);
+        let (mut s_model, mut s_static, mut s_oracle, mut render_ms) =
+            (Scores::default(), Scores::default(), Scores::default(), 0.0);
         let mut per = Vec::new();
+        let poses = ep.object_poses(t)?;
+        let oracle_poses = poses.as_deref().filter(|_| a.object_oracle);
+        if let Some(p) = oracle_poses {
+            object_oracle_positions(&objects, p, &static_state.x, &mut oracle_state.x);
+        }
         for c in 0..cams {
             let fr = frame(&ep, t, c)?;
             let gt = target(&fr, max_depth);
@@ -388,7 +452,18 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
             let ss = score_frame(&base.to_f32(), &gt_f, &m)?;
             s_model.add(&sm);
             s_static.add(&ss);
-            per.push((sm, Some(ss)));
+            let so = match oracle_poses {
+                Some(_) => {
+                    let (img, _) = render(&mut renderer, &fr.camera, &oracle_state)?;
+                    let img = RgbImage::from_f32(wd, h, &img)?;
+                    img.write_png(&frame_png("oracle", c, t))?;
+                    let so = score_frame(&img.to_f32(), &gt_f, &m)?;
+                    s_oracle.add(&so);
+                    Some(so)
+                }
+                None => None,
+            };
+            per.push((sm, Some(ss), so));
             mask_image(&m, &fr, max_depth).write_png(&frame_png("masks", c, t))?;
             for (row, (kind, img)) in [("truth", gt), ("model", pred), ("static", base)]
                 .into_iter()
@@ -398,7 +473,7 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
                 rows[3 * c + row].push(img);
             }
         }
-        for (mean, sc) in means.iter_mut().zip([&s_model, &s_static]) {
+        for (mean, sc) in means.iter_mut().zip([&s_model, &s_static, &s_oracle]) {
             for (slot, (_, r)) in mean.iter_mut().zip(sc.regions()) {
                 slot.add(&r);
             }
@@ -406,15 +481,17 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         println!("  t={t}: dynamics {dyn_ms:.1} ms, render {cams} views {render_ms:.0} ms");
         println!("    model:  {}", s_model.summary());
         println!("    static: {}", s_static.summary());
+        if oracle_poses.is_some() {
+            println!("    object oracle: {}", s_oracle.summary());
+        }
         // Object motion since the last input: true (pose) and predicted (particles).
-        let poses = ep.object_poses(t)?;
         let mut motion = Vec::new();
         let mut line = Vec::new();
         for o in &objects {
             let Some(p) = poses.as_ref().map(|p| p[o.index]) else {
                 continue;
             };
-            let truth: [f32; 3] = std::array::from_fn(|i| p[i] - o.at_ref[i]);
+            let truth: [f32; 3] = std::array::from_fn(|i| p[i] - o.pose_ref[i]);
             let model = if o.particles.is_empty() {
                 None
             } else {
@@ -442,9 +519,14 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         if !line.is_empty() {
             println!("    objects moved since t={t_ref}: {}", line.join(", "));
         }
+        let oracle_json = if oracle_poses.is_some() {
+            format!(",\"object_oracle\":{}", s_oracle.to_json())
+        } else {
+            String::new()
+        };
         writeln!(
             &mut log,
-            "{{\"t\":{t},\"kind\":\"predicted\",\"dynamics_ms\":{dyn_ms:.3},\"render_ms\":{render_ms:.3},\"model\":{},\"static\":{},\"cameras\":{},\"objects\":[{}]}}",
+            "{{\"t\":{t},\"kind\":\"predicted\",\"dynamics_ms\":{dyn_ms:.3},\"render_ms\":{render_ms:.3},\"model\":{},\"static\":{}{oracle_json},\"cameras\":{},\"objects\":[{}]}}",
             s_model.to_json(),
             s_static.to_json(),
             camera_json(&per),
@@ -469,8 +551,13 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
     for (i, region) in ["workspace", "moving", "full"].iter().enumerate() {
         // `regions()` order: full, workspace, moving.
         let j = [1, 2, 0][i];
+        let oracle = if a.object_oracle {
+            format!(", object oracle {}", means[2][j].text())
+        } else {
+            String::new()
+        };
         println!(
-            "    {region:>9}: model {}, static {}",
+            "    {region:>9}: model {}, static {}{oracle}",
             means[0][j].text(),
             means[1][j].text()
         );
@@ -482,4 +569,60 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         log_path.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: [f32; 3], b: [f32; 3]) -> bool {
+        (0..3).all(|i| (a[i] - b[i]).abs() < 1e-6)
+    }
+
+    #[test]
+    fn quaternion_rotation_matches_the_rotation_matrix() {
+        // 90° about z: (w, x, y, z) = (cos 45°, 0, 0, sin 45°) takes x to y.
+        let h = std::f32::consts::FRAC_1_SQRT_2;
+        assert!(close(
+            rotate([h, 0.0, 0.0, h], [1.0, 0.0, 0.0]),
+            [0.0, 1.0, 0.0]
+        ));
+        assert!(close(
+            rotate([h, 0.0, 0.0, h], [0.0, 1.0, 0.5]),
+            [-1.0, 0.0, 0.5]
+        ));
+        // 180° about x takes y to -y, z to -z.
+        assert!(close(
+            rotate([0.0, 1.0, 0.0, 0.0], [0.2, 1.0, 2.0]),
+            [0.2, -1.0, -2.0]
+        ));
+        assert!(close(
+            rotate([1.0, 0.0, 0.0, 0.0], [0.3, -0.4, 0.5]),
+            [0.3, -0.4, 0.5]
+        ));
+    }
+
+    #[test]
+    fn the_object_oracle_moves_only_the_objects_particles_rigidly() {
+        let h = std::f32::consts::FRAC_1_SQRT_2;
+        let objects = [TrackedObject {
+            index: 1,
+            name: "box".into(),
+            particles: vec![0, 2],
+            // at (1, 0, 0), rotated 90° about z
+            pose_ref: [1.0, 0.0, 0.0, h, 0.0, 0.0, h],
+        }];
+        // Object 1 moves to (1, 1, 0) with its rotation undone.
+        let poses = [[9.0; 7], [1.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0]];
+        let x_ref = [[1.0, 0.1, 0.0], [5.0, 5.0, 5.0], [1.0, 0.0, 0.2]];
+        let mut out = [[0.0; 3]; 3];
+        object_oracle_positions(&objects, &poses, &x_ref, &mut out);
+        // (0, 0.1, 0) from the centre in the world = (0.1, 0, 0) in the body frame.
+        assert!(close(out[0], [1.1, 1.0, 0.0]), "{:?}", out[0]);
+        assert_eq!(out[1], x_ref[1]);
+        assert!(close(out[2], [1.0, 1.0, 0.2]), "{:?}", out[2]);
+        // The same pose at both steps leaves every particle where it was.
+        object_oracle_positions(&objects, &[[0.0; 7], objects[0].pose_ref], &x_ref, &mut out);
+        assert!((0..3).all(|i| close(out[i], x_ref[i])));
+    }
 }

@@ -297,3 +297,56 @@ fn rollout_of_a_sample_episode() {
         "{err}"
     );
 }
+
+/// The object oracle (evaluation-only upper baseline: labelled objects moved rigidly by
+/// their true pose change) with the shipped model on a sample push: where the box has
+/// moved (9.5 cm by t=7), moving its particles scores better on the overhead camera's
+/// moving-object pixels than leaving them (measured +3.2 dB) and on its workspace
+/// pixels (+0.5 dB); a wrong pose convention would smear the box instead.
+#[test]
+fn object_oracle_scores_the_true_object_motion() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let weights = format!("{root}/weights/mujoco-16k-interlacer.safetensors");
+    let episode = format!("{root}/data/sample/episodes/push_00000.safetensors");
+    let out_dir = tmp("object-oracle");
+    let stdout = ok(hdvpd()
+        .args([
+            "rollout",
+            "--horizon",
+            "3",
+            "--start",
+            "3",
+            "--object-oracle",
+        ])
+        .args([
+            "--particles",
+            "4096",
+            "--episode",
+            &episode,
+            "--weights",
+            &weights,
+        ])
+        .arg("--output")
+        .arg(&out_dir));
+    assert!(stdout.contains("object oracle"), "{stdout}");
+    let log = std::fs::read_to_string(out_dir.join("rollout.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 3, "{log}");
+    // The overhead camera (camera 0) is static: its moving pixels are the box's. (The
+    // wrist camera moves with the arm, so all its object pixels count as moving.)
+    let last = &lines[2]["cameras"][0];
+    let psnr = |who: &str, region: &str| last[who][region]["psnr"].as_f64().unwrap();
+    assert!(
+        psnr("object_oracle", "moving") > psnr("static", "moving") + 0.5,
+        "{last}"
+    );
+    assert!(
+        psnr("object_oracle", "workspace") > psnr("static", "workspace"),
+        "{last}"
+    );
+    assert!(lines[2]["object_oracle"]["moving"]["psnr"].is_number());
+    assert!(out_dir.join("frames/oracle_c0_t5.png").exists());
+}

@@ -8,7 +8,9 @@ model and of the static baseline on workspace, moving-object and full-frame pixe
 reconstruction per camera on workspace pixels; in how many windows the model beats
 static at each step; and object motion: per step, how far the objects that moved
 really moved since the last input and how far the model moved their particles (the
-rollout's "objects" log). Writes `summary.json` and `summary.md` into --output.
+rollout's "objects" log). With --object-oracle also the rollouts' object oracle (the
+last input with each labelled object's particles moved rigidly by its true pose change:
+what moving the objects is worth on the scores). Writes `summary.json` and `summary.md` into --output.
 
     python3 tools/heldout_eval.py --weights W --dataset data/generated/heldout \
         --output out/heldout [--starts 0,4] [--horizon 4] [--hdvpd target/release/hdvpd]
@@ -27,12 +29,14 @@ import sys
 def rollout(args, episode, start, out):
     log = os.path.join(out, "rollout.jsonl")
     if os.path.exists(log) and not args.force:
-        return log
+        # A log written without the oracle is rerun when the oracle is asked for.
+        if not args.object_oracle or '"object_oracle"' in open(log).read():
+            return log
     cmd = [
         args.hdvpd, "rollout", "--weights", args.weights, "--episode", episode,
         "--start", str(start), "--horizon", str(args.horizon), "--reconstruct",
         "--threads", str(args.threads), "--output", out,
-    ]
+    ] + (["--object-oracle"] if args.object_oracle else [])
     r = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     if r.returncode != 0:
         sys.exit(f"{' '.join(cmd)} failed ({r.returncode}):\n{r.stderr}")
@@ -66,6 +70,9 @@ def main():
     ap.add_argument("--limit", type=int, default=0, help="first N episodes only")
     ap.add_argument("--hdvpd", default="target/release/hdvpd")
     ap.add_argument("--force", action="store_true", help="rerun existing rollouts")
+    ap.add_argument("--object-oracle", action="store_true",
+                    help="also score the rollouts' object oracle (evaluation-only upper "
+                         "baseline: labelled objects moved rigidly by their true pose change)")
     args = ap.parse_args()
 
     manifest = json.load(open(os.path.join(args.dataset, "manifest.json")))
@@ -106,7 +113,7 @@ def main():
     for h in range(args.horizon):
         st = {"step": f"t+{h + 1}"}
         for reg in ("workspace", "moving", "full"):
-            for who in ("model", "static"):
+            for who in ("model", "static", "object_oracle"):
                 for k in ("psnr", "ssim"):
                     vals = [region(w["rows"][2 + h], who, reg, k) for w in windows
                             if len(w["rows"]) > 2 + h]
@@ -183,6 +190,18 @@ def main():
                     f"| {fmt(st.get('still_model_cm'))} ({st['still']}) |")
             else:
                 md.append(f"| {st['step']} | 0 | | | | | | {fmt(st.get('still_model_cm'))} ({st['still']}) |")
+    if args.object_oracle:
+        md += ["", "Object oracle (evaluation-only upper baseline: the last input with each "
+               "labelled object's particles moved rigidly by its true pose change, the arm "
+               "static), PSNR dB:", "",
+               "| step | workspace model / static / oracle | moving model / static / oracle |",
+               "|---|---|---|"]
+        for st in summary["steps"]:
+            md.append(
+                f"| {st['step']} | {fmt(st['workspace_model_psnr'])} / {fmt(st['workspace_static_psnr'])} "
+                f"/ {fmt(st['workspace_object_oracle_psnr'])} "
+                f"| {fmt(st['moving_model_psnr'])} / {fmt(st['moving_static_psnr'])} "
+                f"/ {fmt(st['moving_object_oracle_psnr'])} |")
     text = "\n".join(md) + "\n"
     with open(os.path.join(args.output, "summary.md"), "w") as f:
         f.write(text)

@@ -11,6 +11,7 @@ use crate::dynamics::{dynamics_step, points_of, SceneState, StepPlan};
 use crate::encoder::{encode, EncodePlan};
 use crate::params::Params;
 use crate::render::{render, Ray, RenderPlan};
+use hdvpd_runtime::config::SKELETON_POINTS;
 
 fn input_err(e: hdvpd_runtime::InputError) -> candle_core::Error {
     candle_core::Error::Msg(e.to_string())
@@ -101,6 +102,104 @@ pub fn moving_pixels(
     moving
 }
 
+/// One arm's skeleton chain as segments between its 13 points (docs/data.md "The
+/// 26-point skeleton"): base → j1 … j7 → gripper base, then the gripper base to each
+/// fingertip, the closed tip and the wrist-side point. The left arm is the same at +13.
+const ARM_SEGMENTS: [(usize, usize); 12] = [
+    (0, 1),
+    (1, 2),
+    (2, 3),
+    (3, 4),
+    (4, 5),
+    (5, 6),
+    (6, 7),
+    (7, 8),
+    (8, 9),
+    (8, 10),
+    (8, 11),
+    (8, 12),
+];
+
+/// Squared distance from `p` to the segment `a`–`b`.
+fn segment_dist2(p: [f32; 3], a: [f32; 3], b: [f32; 3]) -> f32 {
+    let ab: [f32; 3] = std::array::from_fn(|i| b[i] - a[i]);
+    let ap: [f32; 3] = std::array::from_fn(|i| p[i] - a[i]);
+    let len2: f32 = ab.iter().map(|v| v * v).sum();
+    let t = if len2 > 0.0 {
+        (ap.iter().zip(&ab).map(|(u, v)| u * v).sum::<f32>() / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (0..3).map(|i| (ap[i] - t * ab[i]).powi(2)).sum()
+}
+
+/// Whether `p` lies within `clearance` of a skeleton's chain (both arms).
+fn near_robot(p: [f32; 3], skeleton: &[[f32; 3]; SKELETON_POINTS], clearance: f32) -> bool {
+    let c2 = clearance * clearance;
+    (0..SKELETON_POINTS / 13).any(|arm| {
+        ARM_SEGMENTS
+            .iter()
+            .any(|&(i, j)| segment_dist2(p, skeleton[13 * arm + i], skeleton[13 * arm + j]) <= c2)
+    })
+}
+
+/// Depth change (m) above which a moving pixel's surface moved for
+/// [`object_motion_pixels`] (a shadow or a lighting change keeps the depth).
+pub const MOTION_DEPTH_CHANGE: f32 = 0.01;
+
+/// Of `moving` (pixel indices over all cameras, as [`moving_pixels`] returns them), the
+/// pixels whose depth changed by more than [`MOTION_DEPTH_CHANGE`] (or became valid or
+/// invalid) and whose surface points — at this timestep (`frames`) and at the
+/// reference, wherever the depth is valid — all lie farther than `clearance` from the
+/// robot's skeleton chain at both timesteps: the surfaces that moved that the robot's
+/// own body does not explain, i.e. the objects it moves (the robot's pixels are ~80 %
+/// of the moving pixels of a push, shadows most of the rest, the objects ~4 %:
+/// docs/results.md). Uses only what a robot logs (images, depth, cameras, its own
+/// joint positions); no object labels.
+pub fn object_motion_pixels(
+    moving: &[usize],
+    frames: &[CameraFrame],
+    reference: &[CameraFrame],
+    skeletons: [&[[f32; 3]; SKELETON_POINTS]; 2],
+    clearance: f32,
+    max_depth: f32,
+) -> Vec<usize> {
+    let valid = |z: f32| z.is_finite() && z > 0.0 && z <= max_depth;
+    let point = |fr: &CameraFrame, i: usize| -> Option<[f32; 3]> {
+        let z = fr.depth[i];
+        valid(z).then(|| {
+            let (dir, origin) = fr.ray(i % fr.width, i / fr.width);
+            std::array::from_fn(|a| origin[a] + z * dir[a])
+        })
+    };
+    let mut out = Vec::with_capacity(moving.len());
+    let mut base = 0;
+    let mut camera = 0;
+    for &pixel in moving {
+        while pixel >= base + frames[camera].width * frames[camera].height {
+            base += frames[camera].width * frames[camera].height;
+            camera += 1;
+        }
+        let i = pixel - base;
+        let (z, z_ref) = (frames[camera].depth[i], reference[camera].depth[i]);
+        let surface_moved = match (valid(z), valid(z_ref)) {
+            (true, true) => (z - z_ref).abs() > MOTION_DEPTH_CHANGE,
+            (a, b) => a != b,
+        };
+        if !surface_moved {
+            continue;
+        }
+        let explained = [point(&frames[camera], i), point(&reference[camera], i)]
+            .into_iter()
+            .flatten()
+            .any(|p| skeletons.iter().any(|s| near_robot(p, s, clearance)));
+        if !explained {
+            out.push(pixel);
+        }
+    }
+    out
+}
+
 /// `count` rays drawn uniformly (with replacement) from `pixels` (indices over all
 /// cameras of `frames`), with their targets; none if `pixels` is empty.
 pub fn sample_rays_from(
@@ -175,6 +274,14 @@ pub struct Plans {
     /// represent and the headline metrics score) instead of every pixel; a timestep
     /// without workspace pixels falls back to every pixel.
     pub workspace_rays: bool,
+    /// With motion rays: draw them only from the moving pixels farther than this (m)
+    /// from the robot's skeleton chain whose depth changed ([`object_motion_pixels`]:
+    /// the objects the robot moves rather than the robot itself or shadows); 0 = from
+    /// every moving pixel.
+    pub motion_clearance: f32,
+    /// The snippet's skeleton per timestep, for `motion_clearance` (set by
+    /// [`snippet_loss_from_states`]).
+    pub skeletons: Vec<[[f32; 3]; SKELETON_POINTS]>,
 }
 
 /// Rolls the dynamics from two states over the kinematic points of each predicted
@@ -266,11 +373,28 @@ pub fn render_loss_planned(
         } else {
             0
         };
-        let moving = if motion > 0 {
+        let mut moving = if motion > 0 {
             moving_pixels(fr, &frames[1], max_depth)
         } else {
             Vec::new()
         };
+        if plans.motion_clearance > 0.0 && !moving.is_empty() {
+            if plans.skeletons.len() <= t {
+                return Err(candle_core::Error::Msg(format!(
+                    "motion_clearance needs the skeleton of timestep {t} ({} given)",
+                    plans.skeletons.len()
+                )));
+            }
+            let skeletons = [&plans.skeletons[t], &plans.skeletons[1]];
+            moving = object_motion_pixels(
+                &moving,
+                fr,
+                &frames[1],
+                skeletons,
+                plans.motion_clearance,
+                max_depth,
+            );
+        }
         // Without moving pixels the step's rays are all uniform (same count).
         let motion = if moving.is_empty() { 0 } else { motion };
         let ray_seed = sub_seed(seed, &format!("rays{t}"));
@@ -387,6 +511,10 @@ pub fn snippet_loss_from_states(
 ) -> Result<SnippetLoss> {
     let steps = 2 + predicted;
     let kin: Vec<Vec<[f32; 3]>> = (2..steps).map(|t| sn.kinematic_points(t)).collect();
+    if plans.motion_clearance > 0.0 {
+        plans.skeletons.clear();
+        plans.skeletons.extend_from_slice(&sn.skeleton[..steps]);
+    }
     let states = rollout_planned(p, s0, s1, &kin, sub_seed(seed, "rollout"), plans)?;
     render_loss_planned(p, &states, &sn.frames[..steps], rays, seed, jitter, plans)
 }

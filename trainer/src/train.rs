@@ -165,6 +165,13 @@ pub struct RunConfig {
     /// false (the default) = every pixel, the paper's rule.
     #[serde(default)]
     pub workspace_rays: bool,
+    /// With motion rays: draw them only from the moving pixels farther than this many
+    /// metres from the robot's skeleton chain at the last input and at the predicted
+    /// step (docs/model.md §7, "motion rays"): the objects the robot moves rather than
+    /// the robot's own body, which dominates the moving pixels. 0 (the default) = every
+    /// moving pixel.
+    #[serde(default)]
+    pub motion_clearance: f64,
     /// Weight of every timestep's MSE in the loss, inputs first (`2 + predicted`
     /// numbers, ≥ 0, not all 0): loss = Σ w_t·MSE_t / Σ w_t (docs/model.md §7, "step
     /// weights"). None (the default) = all equal, the paper's mean.
@@ -311,6 +318,10 @@ impl RunConfig {
         int("threads", self.threads as u64, 0, MAX_THREADS as u64)?;
         float("weight_decay", self.weight_decay, 0.0, 1.0)?;
         float("motion_rays", self.motion_rays, 0.0, 1.0)?;
+        float("motion_clearance", self.motion_clearance, 0.0, 1.0)?;
+        if self.motion_clearance > 0.0 && self.motion_rays == 0.0 {
+            return bad("motion_clearance needs motion_rays > 0".into());
+        }
         if let Some(every) = self.validate_every {
             int("validate_every", every, 1, u64::MAX)?;
             int("validate_count", self.validate_count as u64, 1, 100_000)?;
@@ -576,6 +587,7 @@ fn snippet_grads(
                 native_blocks: !off.contains("attn"),
                 motion_rays: r.motion_ray_count(),
                 workspace_rays: r.workspace_rays,
+                motion_clearance: r.motion_clearance as f32,
                 step_weights: r.step_weights.clone().unwrap_or_default(),
                 ..Plans::default()
             };
@@ -595,6 +607,7 @@ fn snippet_grads(
             let mut plans = Plans {
                 motion_rays: r.motion_ray_count(),
                 workspace_rays: r.workspace_rays,
+                motion_clearance: r.motion_clearance as f32,
                 step_weights: r.step_weights.clone().unwrap_or_default(),
                 ..Plans::default()
             };

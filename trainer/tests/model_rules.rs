@@ -286,3 +286,114 @@ fn step_weights_weight_each_timesteps_mse() {
     };
     assert!(snippet_loss_planned(&p, &sn, 2, 24, 7, false, &mut plans).is_err());
 }
+
+/// Object-motion rays: of the moving pixels, those whose depth changed and whose
+/// surface points lie farther than the clearance from the robot's skeleton chain (both
+/// timesteps). Checked against f64 distances to the chain's segments, away from the
+/// boundary.
+#[test]
+fn object_motion_pixels_drop_the_moving_pixels_near_the_skeleton_chain() {
+    use hdvpd_runtime::config::SKELETON_POINTS;
+    use hdvpd_trainer::model::{moving_pixels, object_motion_pixels, MOTION_DEPTH_CHANGE};
+    let max_depth = 3.0;
+    let sn = synthetic_snippet(3, 32, 24, 0.05, 3);
+    let (frames, reference) = (&sn.frames[2], &sn.frames[1]);
+    let moving = moving_pixels(frames, reference, max_depth);
+    let skeletons = [&sn.skeleton[2], &sn.skeleton[1]];
+    // A robot far away explains nothing.
+    let far: [[f32; 3]; SKELETON_POINTS] = std::array::from_fn(|j| {
+        let p = sn.skeleton[2][j];
+        [p[0] + 10.0, p[1], p[2]]
+    });
+    let all = object_motion_pixels(&moving, frames, reference, [&far, &far], 0.05, max_depth);
+    let depth_changed = |pixel: usize| {
+        let (c, i) = (pixel / (32 * 24), pixel % (32 * 24));
+        let (z, r) = (frames[c].depth[i], reference[c].depth[i]);
+        let (vz, vr) = (z > 0.0 && z <= max_depth, r > 0.0 && r <= max_depth);
+        if vz && vr {
+            (z - r).abs() > MOTION_DEPTH_CHANGE
+        } else {
+            vz != vr
+        }
+    };
+    let surfaces: Vec<usize> = moving
+        .iter()
+        .copied()
+        .filter(|&p| depth_changed(p))
+        .collect();
+    assert!(
+        !surfaces.is_empty() && surfaces.len() < moving.len(),
+        "the box's faces change colour where the depth stays"
+    );
+    assert_eq!(all, surfaces);
+
+    let clearance = 0.05f32;
+    let kept = object_motion_pixels(&moving, frames, reference, skeletons, clearance, max_depth);
+    assert!(
+        !kept.is_empty() && kept.len() < surfaces.len(),
+        "{} of {}",
+        kept.len(),
+        surfaces.len()
+    );
+    assert!(kept.windows(2).all(|w| w[0] < w[1]) && kept.iter().all(|i| moving.contains(i)));
+    // f64: the pixel's points at both timesteps, their distance to both chains.
+    let segments: &[(usize, usize)] = &[
+        (0, 1),
+        (1, 2),
+        (2, 3),
+        (3, 4),
+        (4, 5),
+        (5, 6),
+        (6, 7),
+        (7, 8),
+        (8, 9),
+        (8, 10),
+        (8, 11),
+        (8, 12),
+    ];
+    let dist = |p: [f64; 3], sk: &[[f32; 3]; SKELETON_POINTS]| -> f64 {
+        let mut best = f64::INFINITY;
+        for arm in 0..2 {
+            for &(i, j) in segments {
+                let a = sk[13 * arm + i].map(f64::from);
+                let b = sk[13 * arm + j].map(f64::from);
+                let ab: Vec<f64> = (0..3).map(|k| b[k] - a[k]).collect();
+                let ap: Vec<f64> = (0..3).map(|k| p[k] - a[k]).collect();
+                let len2: f64 = ab.iter().map(|v| v * v).sum();
+                let t = if len2 > 0.0 {
+                    (ap.iter().zip(&ab).map(|(u, v)| u * v).sum::<f64>() / len2).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
+                let d2: f64 = (0..3).map(|k| (ap[k] - t * ab[k]).powi(2)).sum();
+                best = best.min(d2.sqrt());
+            }
+        }
+        best
+    };
+    let n = 32 * 24;
+    let mut checked = 0;
+    for &pixel in &surfaces {
+        let (c, i) = (pixel / n, pixel % n);
+        let mut nearest = f64::INFINITY;
+        for fr in [&frames[c], &reference[c]] {
+            let z = fr.depth[i];
+            if z > 0.0 && z <= max_depth {
+                let (d, o) = fr.ray(i % fr.width, i / fr.width);
+                let p: [f64; 3] = std::array::from_fn(|k| o[k] as f64 + z as f64 * d[k] as f64);
+                nearest = nearest.min(dist(p, skeletons[0]).min(dist(p, skeletons[1])));
+            }
+        }
+        if (nearest - clearance as f64).abs() < 1e-4 {
+            continue;
+        }
+        checked += 1;
+        assert_eq!(
+            kept.contains(&pixel),
+            nearest > clearance as f64,
+            "pixel {pixel}: {nearest}"
+        );
+    }
+    assert!(checked > surfaces.len() / 2);
+    assert!(kept.iter().all(|&p| depth_changed(p)));
+}
