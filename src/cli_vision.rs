@@ -476,6 +476,12 @@ pub enum VisionCommand {
         /// moving the objects is worth on the scores; it never enters the model.
         #[arg(long, requires = "episode")]
         object_oracle: bool,
+        /// With --episode, a diagnostic: render every predicted state with its
+        /// predicted positions and the last input's features (the rollout itself is
+        /// unchanged), to measure how much of the prediction is motion (Δx) rather than
+        /// recolouring (Δf).
+        #[arg(long, requires = "episode")]
+        features_carried: bool,
         /// With --episode: the renderer's early ray termination (docs/model.md
         /// "Early ray termination"; each colour channel within this of the exact
         /// composite); 0 renders exactly.
@@ -533,6 +539,7 @@ pub fn run(cmd: VisionCommand) -> CliResult {
             precision,
             reconstruct,
             object_oracle,
+            features_carried,
             transmittance_cutoff,
             output,
         } => match (episode, obs_prev, obs_last, plan) {
@@ -548,6 +555,7 @@ pub fn run(cmd: VisionCommand) -> CliResult {
                     precision,
                     reconstruct,
                     object_oracle,
+                    features_carried,
                     transmittance_cutoff,
                     out_dir: &output,
                 })

@@ -59,6 +59,10 @@ pub struct EpisodeRollout<'a> {
     pub reconstruct: bool,
     /// Also score the object oracle (module docs); needs the evaluation-only labels.
     pub object_oracle: bool,
+    /// Diagnostic: render every predicted state with its predicted positions and the
+    /// last input's features (the rollout itself unchanged), to measure how much of a
+    /// prediction's image is motion (Δx) rather than recolouring (Δf).
+    pub features_carried: bool,
     /// The renderer's early-termination threshold (0 = exact).
     pub transmittance_cutoff: f32,
     pub out_dir: &'a Path,
@@ -324,6 +328,7 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         .into());
     }
     let mut oracle_state = static_state.clone();
+    let mut carried = static_state.clone();
     let mut median_buf = Vec::new();
     let frames_dir = a.out_dir.join("frames");
     std::fs::create_dir_all(&frames_dir)?;
@@ -430,6 +435,14 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         )?;
         let dyn_ms = ms(t0);
         step_ms.push(dyn_ms);
+        // Diagnostic: render the predicted positions with the last input's features
+        // (the rollout itself keeps its Δf: the features also carry its state).
+        let shown = if a.features_carried {
+            carried.x.copy_from_slice(&next.x);
+            &carried
+        } else {
+            &next
+        };
         let (mut s_model, mut s_static, mut s_oracle, mut render_ms) =
             (Scores::default(), Scores::default(), Scores::default(), 0.0);
         let mut per = Vec::new();
@@ -442,7 +455,7 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
             let fr = frame(&ep, t, c)?;
             let gt = target(&fr, max_depth);
             let m = masks(&ep, &fr, t, t_ref, c, &config)?;
-            let (pred, r_ms) = render(&mut renderer, &fr.camera, &next)?;
+            let (pred, r_ms) = render(&mut renderer, &fr.camera, shown)?;
             let (base, _) = render(&mut renderer, &fr.camera, &static_state)?;
             render_ms += r_ms;
             let [gt, pred, base] = [&gt, &pred, &base].map(|v| RgbImage::from_f32(wd, h, v));

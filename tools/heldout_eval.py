@@ -36,7 +36,8 @@ def rollout(args, episode, start, out):
         args.hdvpd, "rollout", "--weights", args.weights, "--episode", episode,
         "--start", str(start), "--horizon", str(args.horizon), "--reconstruct",
         "--threads", str(args.threads), "--output", out,
-    ] + (["--object-oracle"] if args.object_oracle else [])
+    ] + (["--object-oracle"] if args.object_oracle else []) \
+      + (["--features-carried"] if args.features_carried else [])
     r = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     if r.returncode != 0:
         sys.exit(f"{' '.join(cmd)} failed ({r.returncode}):\n{r.stderr}")
@@ -70,6 +71,8 @@ def main():
     ap.add_argument("--limit", type=int, default=0, help="first N episodes only")
     ap.add_argument("--hdvpd", default="target/release/hdvpd")
     ap.add_argument("--force", action="store_true", help="rerun existing rollouts")
+    ap.add_argument("--features-carried", action="store_true",
+                    help="diagnostic: render the predicted positions with the last input's features")
     ap.add_argument("--object-oracle", action="store_true",
                     help="also score the rollouts' object oracle (evaluation-only upper "
                          "baseline: labelled objects moved rigidly by their true pose change)")

@@ -282,6 +282,11 @@ pub struct Plans {
     /// The snippet's skeleton per timestep, for `motion_clearance` (set by
     /// [`snippet_loss_from_states`]).
     pub skeletons: Vec<[[f32; 3]; SKELETON_POINTS]>,
+    /// Weight λ of the feature-change penalty added to the loss by
+    /// [`snippet_loss_from_states`]: λ · mean over the predicted steps of mean(Δf²),
+    /// Δf the dynamics' feature change of that step (docs/model.md §7, "Feature-change
+    /// penalty"); 0 = none, the paper's pixel loss.
+    pub feature_change_penalty: f64,
 }
 
 /// Rolls the dynamics from two states over the kinematic points of each predicted
@@ -336,6 +341,9 @@ pub fn rollout_planned(
 pub struct SnippetLoss {
     pub loss: Tensor,
     pub per_step: Vec<f64>,
+    /// Mean over the predicted steps of mean(Δf²), the dynamics' feature change (0
+    /// where nothing is predicted, or from [`render_loss`] alone).
+    pub feature_change: f64,
 }
 
 /// Mean squared RGB error of rendered rays vs targets over states[t] and frames[t].
@@ -453,7 +461,11 @@ pub fn render_loss_planned(
         let w = Tensor::from_vec(w, losses.len(), &Device::Cpu)?.to_dtype(stacked.dtype())?;
         (stacked * w)?.sum_all()?
     };
-    Ok(SnippetLoss { loss, per_step })
+    Ok(SnippetLoss {
+        loss,
+        per_step,
+        feature_change: 0.0,
+    })
 }
 
 /// docs/model.md §7 on one snippet: 2 input + `predicted` steps, `rays` rays per timestep.
@@ -516,5 +528,19 @@ pub fn snippet_loss_from_states(
         plans.skeletons.extend_from_slice(&sn.skeleton[..steps]);
     }
     let states = rollout_planned(p, s0, s1, &kin, sub_seed(seed, "rollout"), plans)?;
-    render_loss_planned(p, &states, &sn.frames[..steps], rays, seed, jitter, plans)
+    let mut out = render_loss_planned(p, &states, &sn.frames[..steps], rays, seed, jitter, plans)?;
+    if predicted > 0 {
+        let mut change = Vec::with_capacity(predicted);
+        for t in 2..steps {
+            change.push((&states[t].f - &states[t - 1].f)?.sqr()?.mean_all()?);
+        }
+        let change = Tensor::stack(&change, 0)?.mean_all()?;
+        out.feature_change = change
+            .to_dtype(candle_core::DType::F64)?
+            .to_scalar::<f64>()?;
+        if plans.feature_change_penalty > 0.0 {
+            out.loss = (out.loss + (change * plans.feature_change_penalty)?)?;
+        }
+    }
+    Ok(out)
 }

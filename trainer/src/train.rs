@@ -172,6 +172,12 @@ pub struct RunConfig {
     /// moving pixel.
     #[serde(default)]
     pub motion_clearance: f64,
+    /// Weight λ of a penalty on the dynamics' feature change: the loss adds λ · mean
+    /// over the predicted steps of mean(Δf²) (docs/model.md §7, "Feature-change
+    /// penalty"), so that appearance change is explained by moving particles rather
+    /// than recolouring them in place. 0 (the default) = the paper's pixel loss.
+    #[serde(default)]
+    pub feature_change_penalty: f64,
     /// Weight of every timestep's MSE in the loss, inputs first (`2 + predicted`
     /// numbers, ≥ 0, not all 0): loss = Σ w_t·MSE_t / Σ w_t (docs/model.md §7, "step
     /// weights"). None (the default) = all equal, the paper's mean.
@@ -319,6 +325,12 @@ impl RunConfig {
         float("weight_decay", self.weight_decay, 0.0, 1.0)?;
         float("motion_rays", self.motion_rays, 0.0, 1.0)?;
         float("motion_clearance", self.motion_clearance, 0.0, 1.0)?;
+        float(
+            "feature_change_penalty",
+            self.feature_change_penalty,
+            0.0,
+            1e6,
+        )?;
         if self.motion_clearance > 0.0 && self.motion_rays == 0.0 {
             return bad("motion_clearance needs motion_rays > 0".into());
         }
@@ -498,6 +510,9 @@ pub struct StepLog {
     pub grad_norm: f64,
     /// MSE per timestep (2 inputs, then predictions), averaged over the batch.
     pub per_step: Vec<f64>,
+    /// Mean(Δf²) of the dynamics' feature change over the predicted steps, averaged
+    /// over the batch (what `feature_change_penalty` weights).
+    pub feature_change: f64,
     pub seconds: f64,
     /// Where a snippet's time went, seconds, averaged over the batch's snippets.
     pub phases: Phases,
@@ -536,6 +551,7 @@ impl Phases {
 struct SnippetGrads {
     loss: f64,
     per_step: Vec<f64>,
+    feature_change: f64,
     grads: Vec<(String, Tensor)>,
     phases: Phases,
 }
@@ -588,6 +604,7 @@ fn snippet_grads(
                 motion_rays: r.motion_ray_count(),
                 workspace_rays: r.workspace_rays,
                 motion_clearance: r.motion_clearance as f32,
+                feature_change_penalty: r.feature_change_penalty,
                 step_weights: r.step_weights.clone().unwrap_or_default(),
                 ..Plans::default()
             };
@@ -608,6 +625,7 @@ fn snippet_grads(
                 motion_rays: r.motion_ray_count(),
                 workspace_rays: r.workspace_rays,
                 motion_clearance: r.motion_clearance as f32,
+                feature_change_penalty: r.feature_change_penalty,
                 step_weights: r.step_weights.clone().unwrap_or_default(),
                 ..Plans::default()
             };
@@ -622,6 +640,7 @@ fn snippet_grads(
         return Ok(SnippetGrads {
             loss,
             per_step: out.per_step,
+            feature_change: out.feature_change,
             grads: Vec::new(),
             phases,
         });
@@ -653,6 +672,7 @@ fn snippet_grads(
     Ok(SnippetGrads {
         loss,
         per_step: out.per_step,
+        feature_change: out.feature_change,
         grads,
         phases,
     })
@@ -832,6 +852,7 @@ impl Trainer {
         let mut grads: HashMap<String, Tensor> = HashMap::new();
         let mut loss_sum = 0.0;
         let mut per_step = vec![0.0; 2 + r.predicted];
+        let mut feature_change = 0.0;
         let concurrent = r.concurrent_snippets();
         if self.native.len() != concurrent {
             self.native = (0..concurrent).map(|_| None).collect();
@@ -854,6 +875,7 @@ impl Trainer {
                 for (a, v) in per_step.iter_mut().zip(&out.per_step) {
                     *a += v / r.batch as f64;
                 }
+                feature_change += out.feature_change / r.batch as f64;
                 for (n, gi) in out.grads {
                     let acc = match grads.remove(&n) {
                         Some(a) => (a + gi)?,
@@ -892,6 +914,7 @@ impl Trainer {
             lr,
             grad_norm,
             per_step,
+            feature_change,
             seconds: t0.elapsed().as_secs_f64(),
             phases,
             cpu_seconds: hdvpd_runtime::measure::process_cpu_seconds_total() - cpu0,

@@ -397,3 +397,50 @@ fn object_motion_pixels_drop_the_moving_pixels_near_the_skeleton_chain() {
     assert!(checked > surfaces.len() / 2);
     assert!(kept.iter().all(|&p| depth_changed(p)));
 }
+
+/// The feature-change penalty: the snippet reports mean(Δf²) of the rollout's feature
+/// changes (checked against the states rolled out by hand, in f64), the loss adds
+/// exactly λ times it, and the pixel MSEs do not change.
+#[test]
+fn the_feature_change_penalty_adds_lambda_times_the_mean_squared_feature_change() {
+    use hdvpd_trainer::model::{encode_step, rollout, snippet_loss_planned, sub_seed, Plans};
+    let p = params(&tiny(Variant::Interlacer), DType::F64);
+    p.he_init_encoder().unwrap();
+    let sn = synthetic_snippet(4, 16, 16, 0.05, 2);
+    let (seed, predicted) = (7, 2);
+    let loss = |lambda: f64| {
+        let mut plans = Plans {
+            feature_change_penalty: lambda,
+            ..Plans::default()
+        };
+        snippet_loss_planned(&p, &sn, predicted, 24, seed, false, &mut plans).unwrap()
+    };
+    let (plain, penalized) = (loss(0.0), loss(2.5));
+    assert_eq!(plain.per_step, penalized.per_step);
+    assert_eq!(plain.feature_change, penalized.feature_change);
+    let (l0, l1) = (
+        plain.loss.to_scalar::<f64>().unwrap(),
+        penalized.loss.to_scalar::<f64>().unwrap(),
+    );
+    let want = l0 + 2.5 * plain.feature_change;
+    assert!((l1 - want).abs() <= 1e-12 * want, "{l1} vs {want}");
+
+    // By hand: the same encode and rollout, Δf of each predicted step.
+    let s0 = encode_step(&p, &sn, 0, seed).unwrap();
+    let s1 = encode_step(&p, &sn, 1, seed).unwrap();
+    let kin: Vec<_> = (2..2 + predicted).map(|t| sn.kinematic_points(t)).collect();
+    let states = rollout(&p, s0, s1, &kin, sub_seed(seed, "rollout")).unwrap();
+    let f = |t: usize| -> Vec<f64> { states[t].f.flatten_all().unwrap().to_vec1::<f64>().unwrap() };
+    let mut total = 0.0;
+    for t in 2..2 + predicted {
+        let (a, b) = (f(t), f(t - 1));
+        total += a.iter().zip(&b).map(|(x, y)| (x - y).powi(2)).sum::<f64>() / a.len() as f64;
+    }
+    let by_hand = total / predicted as f64;
+    assert!(by_hand > 0.0);
+    assert!(
+        (plain.feature_change - by_hand).abs() <= 1e-12 * by_hand,
+        "{} vs {by_hand}",
+        plain.feature_change
+    );
+}

@@ -41,6 +41,7 @@ fn run_config(tag: &str) -> RunConfig {
         motion_rays: 0.0,
         workspace_rays: false,
         motion_clearance: 0.0,
+        feature_change_penalty: 0.0,
         validate_every: None,
         validate_count: 32,
         step_weights: None,
