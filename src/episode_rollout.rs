@@ -327,8 +327,9 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         )
         .into());
     }
-    let mut oracle_state = static_state.clone();
-    let mut carried = static_state.clone();
+    // The diagnostics' states, only where asked for.
+    let mut oracle_state = a.object_oracle.then(|| static_state.clone());
+    let mut carried = a.features_carried.then(|| static_state.clone());
     let mut median_buf = Vec::new();
     let frames_dir = a.out_dir.join("frames");
     std::fs::create_dir_all(&frames_dir)?;
@@ -437,20 +438,24 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         step_ms.push(dyn_ms);
         // Diagnostic: render the predicted positions with the last input's features
         // (the rollout itself keeps its Δf: the features also carry its state).
-        let shown = if a.features_carried {
-            carried.x.copy_from_slice(&next.x);
-            &carried
-        } else {
-            &next
+        let shown = match carried.as_mut() {
+            Some(c) => {
+                c.x.copy_from_slice(&next.x);
+                &*c
+            }
+            None => &next,
         };
         let (mut s_model, mut s_static, mut s_oracle, mut render_ms) =
             (Scores::default(), Scores::default(), Scores::default(), 0.0);
         let mut per = Vec::new();
         let poses = ep.object_poses(t)?;
-        let oracle_poses = poses.as_deref().filter(|_| a.object_oracle);
-        if let Some(p) = oracle_poses {
-            object_oracle_positions(&objects, p, &static_state.x, &mut oracle_state.x);
-        }
+        let oracle = match (oracle_state.as_mut(), poses.as_deref()) {
+            (Some(o), Some(p)) => {
+                object_oracle_positions(&objects, p, &static_state.x, &mut o.x);
+                Some(&*o)
+            }
+            _ => None,
+        };
         for c in 0..cams {
             let fr = frame(&ep, t, c)?;
             let gt = target(&fr, max_depth);
@@ -465,9 +470,9 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
             let ss = score_frame(&base.to_f32(), &gt_f, &m)?;
             s_model.add(&sm);
             s_static.add(&ss);
-            let so = match oracle_poses {
-                Some(_) => {
-                    let (img, _) = render(&mut renderer, &fr.camera, &oracle_state)?;
+            let so = match oracle {
+                Some(o) => {
+                    let (img, _) = render(&mut renderer, &fr.camera, o)?;
                     let img = RgbImage::from_f32(wd, h, &img)?;
                     img.write_png(&frame_png("oracle", c, t))?;
                     let so = score_frame(&img.to_f32(), &gt_f, &m)?;
@@ -494,7 +499,7 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         println!("  t={t}: dynamics {dyn_ms:.1} ms, render {cams} views {render_ms:.0} ms");
         println!("    model:  {}", s_model.summary());
         println!("    static: {}", s_static.summary());
-        if oracle_poses.is_some() {
+        if oracle.is_some() {
             println!("    object oracle: {}", s_oracle.summary());
         }
         // Object motion since the last input: true (pose) and predicted (particles).
@@ -532,14 +537,18 @@ pub fn rollout_episode(a: &EpisodeRollout) -> CliResult {
         if !line.is_empty() {
             println!("    objects moved since t={t_ref}: {}", line.join(", "));
         }
-        let oracle_json = if oracle_poses.is_some() {
+        let mut extra_json = if oracle.is_some() {
             format!(",\"object_oracle\":{}", s_oracle.to_json())
         } else {
             String::new()
         };
+        if a.features_carried {
+            // Marks the model scores as the positions-only diagnostic's.
+            extra_json += ",\"positions_only\":true";
+        }
         writeln!(
             &mut log,
-            "{{\"t\":{t},\"kind\":\"predicted\",\"dynamics_ms\":{dyn_ms:.3},\"render_ms\":{render_ms:.3},\"model\":{},\"static\":{}{oracle_json},\"cameras\":{},\"objects\":[{}]}}",
+            "{{\"t\":{t},\"kind\":\"predicted\",\"dynamics_ms\":{dyn_ms:.3},\"render_ms\":{render_ms:.3},\"model\":{},\"static\":{}{extra_json},\"cameras\":{},\"objects\":[{}]}}",
             s_model.to_json(),
             s_static.to_json(),
             camera_json(&per),

@@ -29,8 +29,10 @@ import sys
 def rollout(args, episode, start, out):
     log = os.path.join(out, "rollout.jsonl")
     if os.path.exists(log) and not args.force:
-        # A log written without the oracle is rerun when the oracle is asked for.
-        if not args.object_oracle or '"object_oracle"' in open(log).read():
+        # Reused only when written with the same diagnostics (else rerun).
+        text = open(log).read()
+        if (not args.object_oracle or '"object_oracle"' in text) and \
+                args.features_carried == ('"positions_only":true' in text):
             return log
     cmd = [
         args.hdvpd, "rollout", "--weights", args.weights, "--episode", episode,

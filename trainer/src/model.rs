@@ -8,10 +8,11 @@ use hdvpd_runtime::rng::SplitMix64;
 
 use crate::data::{CameraFrame, Snippet};
 use crate::dynamics::{dynamics_step, points_of, SceneState, StepPlan};
-use crate::encoder::{encode, EncodePlan};
+use crate::encoder::{encode, unproject, EncodePlan};
 use crate::params::Params;
 use crate::render::{render, Ray, RenderPlan};
 use hdvpd_runtime::config::SKELETON_POINTS;
+use hdvpd_runtime::encode::depth_is_valid;
 
 fn input_err(e: hdvpd_runtime::InputError) -> candle_core::Error {
     candle_core::Error::Msg(e.to_string())
@@ -164,13 +165,10 @@ pub fn object_motion_pixels(
     clearance: f32,
     max_depth: f32,
 ) -> Vec<usize> {
-    let valid = |z: f32| z.is_finite() && z > 0.0 && z <= max_depth;
+    let valid = |z: f32| depth_is_valid(z, max_depth);
     let point = |fr: &CameraFrame, i: usize| -> Option<[f32; 3]> {
         let z = fr.depth[i];
-        valid(z).then(|| {
-            let (dir, origin) = fr.ray(i % fr.width, i / fr.width);
-            std::array::from_fn(|a| origin[a] + z * dir[a])
-        })
+        valid(z).then(|| unproject(fr, i % fr.width, i / fr.width, z))
     };
     let mut out = Vec::with_capacity(moving.len());
     let mut base = 0;
@@ -279,9 +277,6 @@ pub struct Plans {
     /// the objects the robot moves rather than the robot itself or shadows); 0 = from
     /// every moving pixel.
     pub motion_clearance: f32,
-    /// The snippet's skeleton per timestep, for `motion_clearance` (set by
-    /// [`snippet_loss_from_states`]).
-    pub skeletons: Vec<[[f32; 3]; SKELETON_POINTS]>,
     /// Weight λ of the feature-change penalty added to the loss by
     /// [`snippet_loss_from_states`]: λ · mean over the predicted steps of mean(Δf²),
     /// Δf the dynamics' feature change of that step (docs/model.md §7, "Feature-change
@@ -355,14 +350,26 @@ pub fn render_loss(
     seed: u64,
     jitter: bool,
 ) -> Result<SnippetLoss> {
-    render_loss_planned(p, states, frames, rays, seed, jitter, &mut Plans::default())
+    render_loss_planned(
+        p,
+        states,
+        frames,
+        &[],
+        rays,
+        seed,
+        jitter,
+        &mut Plans::default(),
+    )
 }
 
+/// [`render_loss`] with stored plans; `skeletons[t]` is timestep t's robot skeleton,
+/// needed only with `plans.motion_clearance` (may be empty otherwise).
 #[allow(clippy::too_many_arguments)]
 pub fn render_loss_planned(
     p: &Params,
     states: &[SceneState],
     frames: &[Vec<CameraFrame>],
+    skeletons: &[[[f32; 3]; SKELETON_POINTS]],
     rays: usize,
     seed: u64,
     jitter: bool,
@@ -387,18 +394,17 @@ pub fn render_loss_planned(
             Vec::new()
         };
         if plans.motion_clearance > 0.0 && !moving.is_empty() {
-            if plans.skeletons.len() <= t {
+            if skeletons.len() <= t {
                 return Err(candle_core::Error::Msg(format!(
                     "motion_clearance needs the skeleton of timestep {t} ({} given)",
-                    plans.skeletons.len()
+                    skeletons.len()
                 )));
             }
-            let skeletons = [&plans.skeletons[t], &plans.skeletons[1]];
             moving = object_motion_pixels(
                 &moving,
                 fr,
                 &frames[1],
-                skeletons,
+                [&skeletons[t], &skeletons[1]],
                 plans.motion_clearance,
                 max_depth,
             );
@@ -523,12 +529,17 @@ pub fn snippet_loss_from_states(
 ) -> Result<SnippetLoss> {
     let steps = 2 + predicted;
     let kin: Vec<Vec<[f32; 3]>> = (2..steps).map(|t| sn.kinematic_points(t)).collect();
-    if plans.motion_clearance > 0.0 {
-        plans.skeletons.clear();
-        plans.skeletons.extend_from_slice(&sn.skeleton[..steps]);
-    }
     let states = rollout_planned(p, s0, s1, &kin, sub_seed(seed, "rollout"), plans)?;
-    let mut out = render_loss_planned(p, &states, &sn.frames[..steps], rays, seed, jitter, plans)?;
+    let mut out = render_loss_planned(
+        p,
+        &states,
+        &sn.frames[..steps],
+        &sn.skeleton[..steps],
+        rays,
+        seed,
+        jitter,
+        plans,
+    )?;
     if predicted > 0 {
         let mut change = Vec::with_capacity(predicted);
         for t in 2..steps {

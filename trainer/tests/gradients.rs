@@ -277,7 +277,8 @@ fn rollout_loss_gradients_wrt_particle_positions_and_weights() {
         || {
             let mut pl = plans.borrow_mut();
             let states = rollout_planned(&p, scene(&x0, &f0), scene(&x1, &f1), &kin, 7, &mut pl)?;
-            let loss = render_loss_planned(&p, &states, &sn.frames, 16, 9, false, &mut pl)?.loss;
+            let loss =
+                render_loss_planned(&p, &states, &sn.frames, &[], 16, 9, false, &mut pl)?.loss;
             pl.frozen = true;
             Ok(loss)
         },
