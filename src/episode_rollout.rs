@@ -165,23 +165,6 @@ struct TrackedObject {
     pose_ref: [f32; 7],
 }
 
-/// `v` rotated by the unit quaternion `q = (w, x, y, z)`.
-fn rotate(q: [f32; 4], v: [f32; 3]) -> [f32; 3] {
-    let [w, x, y, z] = q;
-    // v + 2w(u × v) + 2u × (u × v), u = (x, y, z).
-    let u = [x, y, z];
-    let cross = |a: [f32; 3], b: [f32; 3]| {
-        [
-            a[1] * b[2] - a[2] * b[1],
-            a[2] * b[0] - a[0] * b[2],
-            a[0] * b[1] - a[1] * b[0],
-        ]
-    };
-    let t = cross(u, v).map(|c| 2.0 * c);
-    let ut = cross(u, t);
-    std::array::from_fn(|i| v[i] + w * t[i] + ut[i])
-}
-
 /// The object oracle's positions: `x_ref` with each object's particles moved by the
 /// rigid motion from its pose at the last input to `poses[index]`
 /// (`p_t + R_t R_ref^T (x - p_ref)`).
@@ -193,14 +176,9 @@ fn object_oracle_positions(
 ) {
     out.copy_from_slice(x_ref);
     for o in objects {
-        let (r, t) = (o.pose_ref, poses[o.index]);
-        let conj_ref = [r[3], -r[4], -r[5], -r[6]];
-        let q_t = [t[3], t[4], t[5], t[6]];
+        let to = poses[o.index];
         for &i in &o.particles {
-            let p = x_ref[i as usize];
-            let local = rotate(conj_ref, std::array::from_fn(|a| p[a] - r[a]));
-            let world = rotate(q_t, local);
-            out[i as usize] = std::array::from_fn(|a| world[a] + t[a]);
+            out[i as usize] = hdvpd_data::pose::move_with(o.pose_ref, to, x_ref[i as usize]);
         }
     }
 }
@@ -599,29 +577,6 @@ mod tests {
 
     fn close(a: [f32; 3], b: [f32; 3]) -> bool {
         (0..3).all(|i| (a[i] - b[i]).abs() < 1e-6)
-    }
-
-    #[test]
-    fn quaternion_rotation_matches_the_rotation_matrix() {
-        // 90° about z: (w, x, y, z) = (cos 45°, 0, 0, sin 45°) takes x to y.
-        let h = std::f32::consts::FRAC_1_SQRT_2;
-        assert!(close(
-            rotate([h, 0.0, 0.0, h], [1.0, 0.0, 0.0]),
-            [0.0, 1.0, 0.0]
-        ));
-        assert!(close(
-            rotate([h, 0.0, 0.0, h], [0.0, 1.0, 0.5]),
-            [-1.0, 0.0, 0.5]
-        ));
-        // 180° about x takes y to -y, z to -z.
-        assert!(close(
-            rotate([0.0, 1.0, 0.0, 0.0], [0.2, 1.0, 2.0]),
-            [0.2, -1.0, -2.0]
-        ));
-        assert!(close(
-            rotate([1.0, 0.0, 0.0, 0.0], [0.3, -0.4, 0.5]),
-            [0.3, -0.4, 0.5]
-        ));
     }
 
     #[test]

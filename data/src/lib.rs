@@ -11,6 +11,7 @@ pub mod dataset;
 pub mod episode;
 pub mod error;
 pub mod meta;
+pub mod pose;
 pub mod snippet;
 
 pub use camera::Camera;

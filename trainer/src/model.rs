@@ -282,6 +282,13 @@ pub struct Plans {
     /// Δf the dynamics' feature change of that step (docs/model.md §7, "Feature-change
     /// penalty"); 0 = none, the paper's pixel loss.
     pub feature_change_penalty: f64,
+    /// Weight μ of the simulator-only pose supervision added to the loss by
+    /// [`snippet_loss_from_states`] (docs/model.md §7, "Pose supervision"): μ · mean
+    /// over the predicted steps of (mean squared distance (m²) of the object particles
+    /// to where their object's true rigid motion takes them + the same for the
+    /// background particles to where they were). Needs the snippet's evaluation-only
+    /// labels; 0 = none, the paper's pixel loss.
+    pub pose_supervision: f64,
 }
 
 /// Rolls the dynamics from two states over the kinematic points of each predicted
@@ -339,6 +346,152 @@ pub struct SnippetLoss {
     /// Mean over the predicted steps of mean(Δf²), the dynamics' feature change (0
     /// where nothing is predicted, or from [`render_loss`] alone).
     pub feature_change: f64,
+    /// Where the snippet has labels: how far the predicted object particles are from
+    /// their true positions, against how far those moved (what pose supervision
+    /// weights; measured whether or not it is on).
+    pub object_motion: Option<ObjectMotion>,
+}
+
+/// Object particles' motion in one snippet, root mean square over the object
+/// particles and the predicted steps (m).
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct ObjectMotion {
+    /// Distance from the predicted to the true position.
+    pub error: f64,
+    /// Distance the true motion moves them (the error of leaving them in place).
+    pub displacement: f64,
+    /// The background particles' distance from where they were (they do not move).
+    pub background: f64,
+}
+
+/// The simulator's truth of how the last input's particles move (docs/model.md §7,
+/// "Pose supervision"): particles whose pixel carries an object's id move rigidly with
+/// that object's pose; background particles (id 0) stay; robot particles are not
+/// supervised (their motion is the skeleton's, which the pixel loss already sees).
+pub struct MotionTargets {
+    /// Per particle: 1 / (object particles) for an object's, 1 / (background
+    /// particles) for the background's, 0 for the robot's.
+    pub weights: Vec<f32>,
+    pub object: Vec<bool>,
+    pub background: Vec<bool>,
+    /// `targets[k][i]`: particle i's true position at predicted step k.
+    pub targets: Vec<Vec<[f32; 3]>>,
+}
+
+impl MotionTargets {
+    /// From the last input's encode plan (its particles' pixels and positions) and the
+    /// snippet's labels; None without labels or without object particles.
+    pub fn build(sn: &Snippet, plan: &EncodePlan, predicted: usize) -> Result<Option<Self>> {
+        let Some(labels) = sn.labels.as_ref() else {
+            return Ok(None);
+        };
+        let t_ref = 1;
+        let pixels = plan.pixels.to_vec1::<u32>()?;
+        let frames = &sn.frames[t_ref];
+        let mut object_of = Vec::with_capacity(pixels.len());
+        for &q in &pixels {
+            let (mut cam, mut px) = (0, q as usize);
+            while cam < frames.len() && px >= frames[cam].width * frames[cam].height {
+                px -= frames[cam].width * frames[cam].height;
+                cam += 1;
+            }
+            let id = labels
+                .ids
+                .get(t_ref)
+                .and_then(|c| c.get(cam))
+                .and_then(|ids| ids.get(px))
+                .copied()
+                .ok_or_else(|| candle_core::Error::Msg(format!("no object id for pixel {q}")))?;
+            // 0 background, o + 1 object o, anything else (the robot) unsupervised.
+            let objects = labels.poses[t_ref].len();
+            object_of.push(match id {
+                0 => Some(None),
+                i if (i as usize) <= objects && i != labels.robot_id => Some(Some(i as usize - 1)),
+                _ => None,
+            });
+        }
+        let n_obj = object_of
+            .iter()
+            .filter(|o| matches!(o, Some(Some(_))))
+            .count();
+        let n_bg = object_of.iter().filter(|o| matches!(o, Some(None))).count();
+        if n_obj == 0 || labels.poses.len() < 2 + predicted {
+            return Ok(None);
+        }
+        let weights = object_of
+            .iter()
+            .map(|o| match o {
+                Some(Some(_)) => 1.0 / n_obj as f32,
+                Some(None) => 1.0 / n_bg as f32,
+                None => 0.0,
+            })
+            .collect();
+        let targets = (2..2 + predicted)
+            .map(|t| {
+                object_of
+                    .iter()
+                    .zip(&plan.positions)
+                    .map(|(o, &x)| match o {
+                        Some(Some(k)) => hdvpd_data::pose::move_with(
+                            labels.poses[t_ref][*k],
+                            labels.poses[t][*k],
+                            x,
+                        ),
+                        _ => x,
+                    })
+                    .collect()
+            })
+            .collect();
+        Ok(Some(MotionTargets {
+            weights,
+            object: object_of
+                .iter()
+                .map(|o| matches!(o, Some(Some(_))))
+                .collect(),
+            background: object_of.iter().map(|o| matches!(o, Some(None))).collect(),
+            targets,
+        }))
+    }
+
+    /// Σ_i w_i |x_i − target_i|² of predicted step k (a scalar tensor in x's graph).
+    pub fn loss(&self, k: usize, x: &Tensor) -> Result<Tensor> {
+        let n = self.weights.len();
+        let flat: Vec<f32> = self.targets[k].iter().flatten().copied().collect();
+        let target = Tensor::from_vec(flat, (n, 3), x.device())?.to_dtype(x.dtype())?;
+        let w = Tensor::from_vec(self.weights.clone(), n, x.device())?.to_dtype(x.dtype())?;
+        ((x - target)?.sqr()?.sum(1)? * w)?.sum_all()
+    }
+
+    /// The object particles' error and true displacement over the predicted states.
+    pub fn object_motion(
+        &self,
+        predicted: &[Vec<[f32; 3]>],
+        reference: &[[f32; 3]],
+    ) -> ObjectMotion {
+        let d = |a: [f32; 3], b: [f32; 3]| -> f64 {
+            (0..3).map(|j| ((a[j] - b[j]) as f64).powi(2)).sum()
+        };
+        let (mut err, mut disp, mut n) = (0f64, 0f64, 0usize);
+        let (mut bg, mut n_bg) = (0f64, 0usize);
+        for (x, target) in predicted.iter().zip(&self.targets) {
+            for i in 0..x.len() {
+                if self.object[i] {
+                    err += d(x[i], target[i]);
+                    disp += d(reference[i], target[i]);
+                    n += 1;
+                } else if self.background[i] {
+                    bg += d(x[i], reference[i]);
+                    n_bg += 1;
+                }
+            }
+        }
+        let rms = |s: f64, n: usize| (s / n.max(1) as f64).sqrt();
+        ObjectMotion {
+            error: rms(err, n),
+            displacement: rms(disp, n),
+            background: rms(bg, n_bg),
+        }
+    }
 }
 
 /// Mean squared RGB error of rendered rays vs targets over states[t] and frames[t].
@@ -471,6 +624,7 @@ pub fn render_loss_planned(
         loss,
         per_step,
         feature_change: 0.0,
+        object_motion: None,
     })
 }
 
@@ -551,6 +705,29 @@ pub fn snippet_loss_from_states(
             .to_scalar::<f64>()?;
         if plans.feature_change_penalty > 0.0 {
             out.loss = (out.loss + (change * plans.feature_change_penalty)?)?;
+        }
+        // The particles' correspondence: every state has the last input's particles,
+        // in its encode plan's order (the dynamics moves them, never reorders them).
+        if sn.labels.is_some() {
+            let plan = encode_plan(p, sn, 1, seed)?;
+            if let Some(targets) = MotionTargets::build(sn, &plan, predicted)? {
+                let xs = states[2..steps]
+                    .iter()
+                    .map(|s| points_of(&s.x))
+                    .collect::<Result<Vec<_>>>()?;
+                out.object_motion = Some(targets.object_motion(&xs, &plan.positions));
+                if plans.pose_supervision > 0.0 {
+                    let terms = (0..predicted)
+                        .map(|k| targets.loss(k, &states[2 + k].x))
+                        .collect::<Result<Vec<_>>>()?;
+                    let term = Tensor::stack(&terms, 0)?.mean_all()?;
+                    out.loss = (out.loss + (term * plans.pose_supervision)?)?;
+                }
+            }
+        } else if plans.pose_supervision > 0.0 {
+            return Err(candle_core::Error::Msg(
+                "pose_supervision needs the episodes' evaluation-only labels (object_ids, object_poses)".into(),
+            ));
         }
     }
     Ok(out)

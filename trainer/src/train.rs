@@ -16,7 +16,9 @@ use crate::checkpoint::{self, Checkpoint};
 use crate::data::{synthetic_snippet, Snippet, SnippetSource};
 use crate::episodes::EpisodeSource;
 use crate::error::{Result, TrainError};
-use crate::model::{encode_plan, snippet_loss_from_states, snippet_loss_planned, Plans};
+use crate::model::{
+    encode_plan, snippet_loss_from_states, snippet_loss_planned, ObjectMotion, Plans,
+};
 use crate::native::NativeEncoder;
 use crate::optim::{clip_global_norm, AdamW, Schedule};
 use crate::params::Params;
@@ -178,6 +180,15 @@ pub struct RunConfig {
     /// than recolouring them in place. 0 (the default) = the paper's pixel loss.
     #[serde(default)]
     pub feature_change_penalty: f64,
+    /// Weight μ of the simulator-only pose supervision (docs/model.md §7, "Pose
+    /// supervision"): the loss adds μ · the mean squared distance (m²) of the object
+    /// particles from where their object's true pose takes them (and of the background
+    /// particles from where they were). It reads the episodes' evaluation-only labels,
+    /// so it is a diagnostic of what the dynamics can represent and a sim-only
+    /// pre-training aid, not something a robot's own logs can supply. 0 (the default) =
+    /// the paper's pixel loss.
+    #[serde(default)]
+    pub pose_supervision: f64,
     /// Weight of every timestep's MSE in the loss, inputs first (`2 + predicted`
     /// numbers, ≥ 0, not all 0): loss = Σ w_t·MSE_t / Σ w_t (docs/model.md §7, "step
     /// weights"). None (the default) = all equal, the paper's mean.
@@ -331,6 +342,7 @@ impl RunConfig {
             0.0,
             1e6,
         )?;
+        float("pose_supervision", self.pose_supervision, 0.0, 1e6)?;
         if self.motion_clearance > 0.0 && self.motion_rays == 0.0 {
             return bad("motion_clearance needs motion_rays > 0".into());
         }
@@ -513,6 +525,10 @@ pub struct StepLog {
     /// Mean(Δf²) of the dynamics' feature change over the predicted steps, averaged
     /// over the batch (what `feature_change_penalty` weights).
     pub feature_change: f64,
+    /// The object particles' RMS error and true displacement over the predicted steps
+    /// (m), averaged over the batch's labelled snippets (absent without labels).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub object_motion: Option<ObjectMotion>,
     pub seconds: f64,
     /// Where a snippet's time went, seconds, averaged over the batch's snippets.
     pub phases: Phases,
@@ -552,6 +568,7 @@ struct SnippetGrads {
     loss: f64,
     per_step: Vec<f64>,
     feature_change: f64,
+    object_motion: Option<ObjectMotion>,
     grads: Vec<(String, Tensor)>,
     phases: Phases,
 }
@@ -605,6 +622,7 @@ fn snippet_grads(
                 workspace_rays: r.workspace_rays,
                 motion_clearance: r.motion_clearance as f32,
                 feature_change_penalty: r.feature_change_penalty,
+                pose_supervision: r.pose_supervision,
                 step_weights: r.step_weights.clone().unwrap_or_default(),
                 ..Plans::default()
             };
@@ -626,6 +644,7 @@ fn snippet_grads(
                 workspace_rays: r.workspace_rays,
                 motion_clearance: r.motion_clearance as f32,
                 feature_change_penalty: r.feature_change_penalty,
+                pose_supervision: r.pose_supervision,
                 step_weights: r.step_weights.clone().unwrap_or_default(),
                 ..Plans::default()
             };
@@ -641,6 +660,7 @@ fn snippet_grads(
             loss,
             per_step: out.per_step,
             feature_change: out.feature_change,
+            object_motion: out.object_motion,
             grads: Vec::new(),
             phases,
         });
@@ -673,6 +693,7 @@ fn snippet_grads(
         loss,
         per_step: out.per_step,
         feature_change: out.feature_change,
+        object_motion: out.object_motion,
         grads,
         phases,
     })
@@ -853,6 +874,7 @@ impl Trainer {
         let mut loss_sum = 0.0;
         let mut per_step = vec![0.0; 2 + r.predicted];
         let mut feature_change = 0.0;
+        let (mut motion, mut labelled) = (ObjectMotion::default(), 0usize);
         let concurrent = r.concurrent_snippets();
         if self.native.len() != concurrent {
             self.native = (0..concurrent).map(|_| None).collect();
@@ -876,6 +898,12 @@ impl Trainer {
                     *a += v / r.batch as f64;
                 }
                 feature_change += out.feature_change / r.batch as f64;
+                if let Some(m) = out.object_motion {
+                    motion.error += m.error;
+                    motion.displacement += m.displacement;
+                    motion.background += m.background;
+                    labelled += 1;
+                }
                 for (n, gi) in out.grads {
                     let acc = match grads.remove(&n) {
                         Some(a) => (a + gi)?,
@@ -915,6 +943,11 @@ impl Trainer {
             grad_norm,
             per_step,
             feature_change,
+            object_motion: (labelled > 0).then(|| ObjectMotion {
+                error: motion.error / labelled as f64,
+                displacement: motion.displacement / labelled as f64,
+                background: motion.background / labelled as f64,
+            }),
             seconds: t0.elapsed().as_secs_f64(),
             phases,
             cpu_seconds: hdvpd_runtime::measure::process_cpu_seconds_total() - cpu0,

@@ -444,3 +444,155 @@ fn the_feature_change_penalty_adds_lambda_times_the_mean_squared_feature_change(
         plain.feature_change
     );
 }
+
+/// The synthetic push snippet with evaluation-only labels: the box's pixels (its
+/// colours) carry id 1, everything else 0, and the box's pose moves `push` along +y per
+/// step, unrotated.
+fn labelled_push(steps: usize, push: f32, seed: u64) -> hdvpd_trainer::data::Snippet {
+    use hdvpd_trainer::data::Labels;
+    let mut sn = synthetic_snippet(steps, 16, 16, push, seed);
+    let ids = sn
+        .frames
+        .iter()
+        .map(|row| {
+            row.iter()
+                .map(|fr| {
+                    fr.rgb
+                        .chunks_exact(3)
+                        .map(|c| u8::from(c[1] == 40 && c[2] == 30))
+                        .collect()
+                })
+                .collect()
+        })
+        .collect();
+    let poses = (0..steps)
+        .map(|t| vec![[0.0, push * t as f32, 0.0, 1.0, 0.0, 0.0, 0.0]])
+        .collect();
+    sn.labels = Some(Labels {
+        ids,
+        poses,
+        robot_id: 255,
+    });
+    sn
+}
+
+/// Pose supervision: object particles' targets are the last input's positions moved
+/// with the object's true pose (here `push` along +y per step), background particles'
+/// are where they were; the loss adds exactly μ · mean over the predicted steps of
+/// (object mean + background mean of |x − target|²), checked against the rolled-out
+/// states by hand in f64; the logged object motion is the RMS error and the RMS true
+/// displacement; without labels the option is refused.
+#[test]
+fn pose_supervision_adds_mu_times_the_particles_squared_distance_to_their_true_motion() {
+    use hdvpd_trainer::model::{
+        encode_plan, encode_step, rollout, snippet_loss_planned, sub_seed, MotionTargets, Plans,
+    };
+    let p = params(&tiny(Variant::Interlacer), DType::F64);
+    p.he_init_encoder().unwrap();
+    let (push, seed, predicted) = (0.03f32, 7, 2);
+    let sn = labelled_push(4, push, 2);
+    let plan = encode_plan(&p, &sn, 1, seed).unwrap();
+    let targets = MotionTargets::build(&sn, &plan, predicted)
+        .unwrap()
+        .unwrap();
+    let pixels = plan.pixels.to_vec1::<u32>().unwrap();
+    let labels = sn.labels.as_ref().unwrap();
+    let is_box = |q: u32| {
+        let (c, i) = (q as usize / 256, q as usize % 256);
+        labels.ids[1][c][i] == 1
+    };
+    let boxes = pixels.iter().filter(|&&q| is_box(q)).count();
+    assert!(boxes > 0 && boxes < pixels.len(), "{boxes} box particles");
+    for (i, &q) in pixels.iter().enumerate() {
+        let (w, x) = (targets.weights[i], plan.positions[i]);
+        let n = if is_box(q) {
+            boxes
+        } else {
+            pixels.len() - boxes
+        };
+        assert!(
+            (w - 1.0 / n as f32).abs() < 1e-9,
+            "weight {w} of particle {i}"
+        );
+        for k in 0..predicted {
+            let dy = if is_box(q) {
+                push * (k + 1) as f32
+            } else {
+                0.0
+            };
+            let want = [x[0], x[1] + dy, x[2]];
+            let got = targets.targets[k][i];
+            assert!(
+                (0..3).all(|a| (got[a] - want[a]).abs() < 1e-6),
+                "{got:?} vs {want:?}"
+            );
+        }
+    }
+
+    let loss = |mu: f64| {
+        let mut plans = Plans {
+            pose_supervision: mu,
+            ..Plans::default()
+        };
+        snippet_loss_planned(&p, &sn, predicted, 24, seed, false, &mut plans).unwrap()
+    };
+    let (plain, supervised) = (loss(0.0), loss(40.0));
+    assert_eq!(plain.per_step, supervised.per_step);
+    let s0 = encode_step(&p, &sn, 0, seed).unwrap();
+    let s1 = encode_step(&p, &sn, 1, seed).unwrap();
+    let kin: Vec<_> = (2..2 + predicted).map(|t| sn.kinematic_points(t)).collect();
+    let states = rollout(&p, s0, s1, &kin, sub_seed(seed, "rollout")).unwrap();
+    let (mut term, mut err, mut disp, mut still) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    for k in 0..predicted {
+        let x = states[2 + k].x.to_vec2::<f64>().unwrap();
+        let (mut obj, mut bg) = (0.0, 0.0);
+        for (i, &q) in pixels.iter().enumerate() {
+            let t = targets.targets[k][i];
+            let d: f64 = (0..3).map(|a| (x[i][a] - t[a] as f64).powi(2)).sum();
+            if is_box(q) {
+                obj += d;
+                err += d;
+                disp += (push as f64 * (k + 1) as f64).powi(2);
+            } else {
+                bg += d;
+                still += d;
+            }
+        }
+        term += obj / boxes as f64 + bg / (pixels.len() - boxes) as f64;
+    }
+    term /= predicted as f64;
+    assert!(term > 0.0);
+    let (l0, l1) = (
+        plain.loss.to_scalar::<f64>().unwrap(),
+        supervised.loss.to_scalar::<f64>().unwrap(),
+    );
+    let want = l0 + 40.0 * term;
+    assert!((l1 - want).abs() <= 1e-6 * want, "{l1} vs {want}");
+    let m = plain
+        .object_motion
+        .expect("a labelled snippet reports object motion");
+    let n = (boxes * predicted) as f64;
+    // Positions pass through f32 in the targets: 1e-6 relative.
+    assert!(
+        (m.error - (err / n).sqrt()).abs() <= 1e-5 * m.error,
+        "{m:?}"
+    );
+    assert!(
+        (m.displacement - (disp / n).sqrt()).abs() <= 1e-5 * m.displacement,
+        "{m:?}"
+    );
+    let n_bg = ((pixels.len() - boxes) * predicted) as f64;
+    assert!(
+        (m.background - (still / n_bg).sqrt()).abs() <= 1e-5 * m.background,
+        "{m:?}"
+    );
+
+    let mut unlabelled = labelled_push(4, push, 2);
+    unlabelled.labels = None;
+    let mut plans = Plans {
+        pose_supervision: 1.0,
+        ..Plans::default()
+    };
+    let refused = snippet_loss_planned(&p, &unlabelled, predicted, 24, seed, false, &mut plans);
+    assert!(refused.is_err_and(|e| e.to_string().contains("labels")));
+}

@@ -42,6 +42,7 @@ fn run_config(tag: &str) -> RunConfig {
         workspace_rays: false,
         motion_clearance: 0.0,
         feature_change_penalty: 0.0,
+        pose_supervision: 0.0,
         validate_every: None,
         validate_count: 32,
         step_weights: None,

@@ -35,6 +35,7 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
         workspace_rays: false,
         motion_clearance: 0.0,
         feature_change_penalty: 0.0,
+        pose_supervision: 0.0,
         validate_every: None,
         validate_count: 32,
         step_weights: None,
