@@ -86,6 +86,14 @@ pub struct DynamicsConfig {
     pub neighbors: usize,
     /// Bound on |Δx| per axis and step, metres (paper: 0.15).
     pub max_displacement: f32,
+    /// Kinematic neighbours of the trunk NA (docs/model.md §4.3 step 2, "kinematic
+    /// neighbours"): each trunk anchor's s nearest points are followed by its this
+    /// many nearest kinematic points not among them, so that every particle's anchor
+    /// sees the robot wherever it is (0 = the paper's graph). Interlacer only; the
+    /// trainer builds and trains this graph, the runtime refuses it until its kernels
+    /// do too.
+    #[serde(default)]
+    pub kinematic_neighbors: usize,
     /// Only for `gnn`: the hierarchical GNN's shape.
     pub gnn: GnnConfig,
 }
@@ -211,6 +219,7 @@ impl ModelConfig {
                 anchor_divisor: 4,
                 neighbors: 16,
                 max_displacement: 0.15,
+                kinematic_neighbors: 0,
                 gnn: GnnConfig {
                     latent,
                     abstract_divisor: 16,
@@ -292,6 +301,19 @@ impl ModelConfig {
             MAX_PARTICLES,
         )?;
         int("dynamics.neighbors", d.neighbors, 1, 64)?;
+        int(
+            "dynamics.kinematic_neighbors",
+            d.kinematic_neighbors,
+            0,
+            KINEMATIC_PARTICLES,
+        )?;
+        if d.kinematic_neighbors > 0 && d.variant != Variant::Interlacer {
+            return bad(format!(
+                "dynamics.kinematic_neighbors {} needs the interlacer (the {} has no trunk NA)",
+                d.kinematic_neighbors,
+                d.variant.name()
+            ));
+        }
         float(
             "dynamics.max_displacement",
             d.max_displacement,
@@ -439,7 +461,14 @@ mod tests {
         assert!(ModelConfig::from_json("{not json").is_err());
         assert!("transformer".parse::<Variant>().is_err());
         type Edit = fn(&mut ModelConfig);
-        let cases: [(&str, Edit); 20] = [
+        let cases: [(&str, Edit); 22] = [
+            ("kinematic_neighbors", |c| {
+                c.dynamics.kinematic_neighbors = 79
+            }),
+            ("kinematic_neighbors", |c| {
+                c.dynamics.variant = Variant::Gnn;
+                c.dynamics.kinematic_neighbors = 4;
+            }),
             ("renderer.step", |c| c.renderer.step = 1e-30),
             ("renderer.step", |c| c.renderer.step = f32::NAN),
             ("renderer.far", |c| c.renderer.far = f32::INFINITY),

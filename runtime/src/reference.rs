@@ -250,6 +250,10 @@ pub fn dynamics_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
     let f = c.feature_dim;
     let n = inp.x_last.len();
     let s = c.dynamics.neighbors;
+    assert_eq!(
+        c.dynamics.kinematic_neighbors, 0,
+        "the reference has no kinematic neighbours yet"
+    );
     let interlacer = c.dynamics.variant == Variant::Interlacer;
     if c.dynamics.variant == Variant::Gnn {
         return gnn_step(w, inp);

@@ -54,3 +54,18 @@ fn sizes_and_memory_are_checked_before_allocation() {
     Renderer::try_new(&w, 4096, 2, 1 << 20).unwrap();
     set_memory_limit(None);
 }
+
+/// A graph the runtime's kernels do not run yet (the trunk NA's kinematic neighbours,
+/// trainer only: docs/model.md §4.3) is refused with a config error, not run wrong.
+#[test]
+fn kinematic_neighbours_are_refused_by_the_runtime() {
+    let mut c = ModelConfig::preset(Preset::Small, Variant::Interlacer);
+    c.dynamics.kinematic_neighbors = 4;
+    c.validate().unwrap();
+    let w = Weights::init(&c, 0, true);
+    match Dynamics::new(&w, 1024, 1) {
+        Err(Error::Config(e)) => assert!(e.to_string().contains("kinematic_neighbors"), "{e}"),
+        Err(e) => panic!("unexpected error {e}"),
+        Ok(_) => panic!("accepted"),
+    }
+}

@@ -47,18 +47,52 @@ impl NaPlan {
         s: usize,
         seed: u64,
     ) -> std::result::Result<Self, InputError> {
+        Self::build_with_kinematic(points, divisor, s, seed, 0..0, 0)
+    }
+
+    /// [`NaPlan::build`] with each anchor's `k` nearest points of `kinematic` (a range
+    /// of point indices) that are not among its s nearest appended to its row, ranked
+    /// by the rule of §4.4 (docs/model.md §4.3 step 2, "kinematic neighbours"): rows
+    /// of s + k (fewer kinematic points than k: all of them that are not among the s).
+    pub fn build_with_kinematic(
+        points: &[[f32; 3]],
+        divisor: usize,
+        s: usize,
+        seed: u64,
+        kinematic: std::ops::Range<usize>,
+        k: usize,
+    ) -> std::result::Result<Self, InputError> {
         let p = points.len();
         let points_grid = grid(points)?;
         let r = p.div_ceil(divisor);
         let s = s.min(p);
+        let k = k.min(kinematic.len());
         let mut scratch = vec![0u32; p];
         let mut anchors = vec![0u32; r];
         sample_without_replacement(seed, p, &mut scratch, &mut anchors);
         anchors.sort_unstable();
-        let mut nbr = vec![0u32; r * s];
+        let row = s + k;
+        let mut nbr = vec![0u32; r * row];
         let mut d2 = vec![0f32; s];
+        let mut ranked: Vec<(f32, u32)> = Vec::with_capacity(kinematic.len());
         for (i, &a) in anchors.iter().enumerate() {
-            points_grid.knn(points[a as usize], s, &mut nbr[i * s..(i + 1) * s], &mut d2);
+            let q = points[a as usize];
+            let (near, extra) = nbr[i * row..(i + 1) * row].split_at_mut(s);
+            points_grid.knn(q, s, near, &mut d2);
+            if k == 0 {
+                continue;
+            }
+            ranked.clear();
+            ranked.extend(
+                kinematic
+                    .clone()
+                    .filter(|j| !near.contains(&(*j as u32)))
+                    .map(|j| (rank_dist2(points[j], q), j as u32)),
+            );
+            ranked.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            for (slot, &(_, j)) in extra.iter_mut().zip(&ranked) {
+                *slot = j;
+            }
         }
         let nearest = nearest_members(&points_grid, points, &anchors)?;
         let dev = &Device::Cpu;
@@ -68,10 +102,17 @@ impl NaPlan {
             neighbors: t(nbr),
             nearest_anchor: t(nearest),
             r,
-            s,
+            s: row,
             native: false,
         })
     }
+}
+
+/// The ranking distance² of docs/model.md §4.4: f32, `(dx·dx + dy·dy) + dz·dz`, no
+/// fused multiply-add.
+fn rank_dist2(x: [f32; 3], q: [f32; 3]) -> f32 {
+    let (dx, dy, dz) = (x[0] - q[0], x[1] - q[1], x[2] - q[2]);
+    (dx * dx + dy * dy) + dz * dz
 }
 
 /// The graphs of one dynamics step (Interlacer only; `performer-pct` has none).
@@ -137,9 +178,19 @@ impl StepPlan {
             NaPlan::build(pts, d.anchor_divisor, d.neighbors, anchor_seed(seed, set))
         };
         let all = merged_points(x0, x1, kin);
+        // The trunk numbering ends with the kinematic points (§4.5).
+        let kinematic = all.len() - kin.len()..all.len();
+        let trunk = NaPlan::build_with_kinematic(
+            &all,
+            d.anchor_divisor,
+            d.neighbors,
+            anchor_seed(seed, AnchorSet::Trunk),
+            kinematic,
+            d.kinematic_neighbors,
+        )?;
         Ok(StepPlan {
             step: vec![na(x0, AnchorSet::Prev)?, na(x1, AnchorSet::Last)?],
-            trunk: Some(na(&all, AnchorSet::Trunk)?),
+            trunk: Some(trunk),
             gnn: None,
             native_blocks: false,
         })

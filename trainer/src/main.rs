@@ -173,6 +173,7 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                         "loss": v.loss,
                         "per_step": v.per_step,
                         "snippets": v.snippets,
+                        "object_motion": v.object_motion,
                         "seconds": t0.elapsed().as_secs_f64(),
                     })
                 );

@@ -10,6 +10,14 @@ use hdvpd_runtime::{ModelConfig, Weights};
 
 use crate::error::{Result, TrainError};
 
+/// Whether two configs describe the same parameters, differing at most in the
+/// dynamics' graph (`dynamics.kinematic_neighbors`, which adds edges, not weights).
+pub fn same_parameters(a: &ModelConfig, b: &ModelConfig) -> bool {
+    let mut b = b.clone();
+    b.dynamics.kinematic_neighbors = a.dynamics.kinematic_neighbors;
+    *a == b
+}
+
 /// Named tensors as (shape, values), the form `Weights::from_tensors` takes.
 pub type NamedTensors = HashMap<String, (Vec<usize>, Vec<f32>)>;
 
@@ -40,6 +48,20 @@ impl Params {
             vars,
             dtype,
         })
+    }
+
+    /// Takes `config`'s dynamics graph (docs/model.md §4.3 "kinematic neighbours")
+    /// where it describes the same parameters as this one's: training on from a
+    /// checkpoint with another graph over the same weights.
+    pub fn adopt_graph(&mut self, config: &ModelConfig) -> Result<()> {
+        if !same_parameters(&self.config, config) {
+            return Err(TrainError::RunConfig(
+                "the new config's parameters differ from these, not only its graph".into(),
+            ));
+        }
+        config.validate()?;
+        self.config = config.clone();
+        Ok(())
     }
 
     /// Fresh parameters (schema init rules, seeded). `zero_head` as in

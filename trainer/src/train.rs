@@ -43,6 +43,9 @@ pub struct ModelChoice {
     /// model covers"); the preset's [−0.1, −0.1, −0.05] … [1.1, 1.1, 0.6] otherwise.
     pub workspace_min: Option<[f32; 3]>,
     pub workspace_max: Option<[f32; 3]>,
+    /// The trunk NA's kinematic neighbours (docs/model.md §4.3; the preset's 0, the
+    /// paper's graph, otherwise).
+    pub kinematic_neighbors: Option<usize>,
     /// A full config JSON file instead of preset + overrides.
     pub config_json: Option<PathBuf>,
 }
@@ -76,6 +79,9 @@ impl ModelChoice {
         }
         if let Some(hi) = self.workspace_max {
             c.encoder.workspace_max = hi;
+        }
+        if let Some(k) = self.kinematic_neighbors {
+            c.dynamics.kinematic_neighbors = k;
         }
         let (lo, hi) = (c.encoder.workspace_min, c.encoder.workspace_max);
         if (0..3).any(|a| !(lo[a].is_finite() && hi[a].is_finite() && lo[a] < hi[a])) {
@@ -738,6 +744,9 @@ pub struct ValidationLoss {
     /// Mean MSE per timestep (inputs first, then the predicted steps).
     pub per_step: Vec<f64>,
     pub snippets: usize,
+    /// The labelled snippets' object-particle motion (RMS error, true displacement,
+    /// background drift, m; means over the snippets), where the split has labels.
+    pub object_motion: Option<ObjectMotion>,
 }
 
 pub fn validation_loss(
@@ -758,6 +767,7 @@ pub fn validation_loss(
     let native_threads = r.threads_per_snippet();
     let mut slots: Vec<Option<NativeEncoder>> = (0..concurrent).map(|_| None).collect();
     let (mut loss, mut per_step) = (0.0, vec![0.0; 2 + r.predicted]);
+    let (mut motion, mut labelled) = (ObjectMotion::default(), 0usize);
     for group in indices.chunks(concurrent) {
         let mut picked = Vec::with_capacity(group.len());
         for &i in group {
@@ -775,13 +785,25 @@ pub fn validation_loss(
             for (a, v) in per_step.iter_mut().zip(&out.per_step) {
                 *a += v;
             }
+            if let Some(m) = out.object_motion {
+                motion.error += m.error;
+                motion.displacement += m.displacement;
+                motion.background += m.background;
+                labelled += 1;
+            }
         }
     }
     let n = count as f64;
+    let l = labelled.max(1) as f64;
     Ok(ValidationLoss {
         loss: loss / n,
         per_step: per_step.into_iter().map(|v| v / n).collect(),
         snippets: count,
+        object_motion: (labelled > 0).then(|| ObjectMotion {
+            error: motion.error / l,
+            displacement: motion.displacement / l,
+            background: motion.background / l,
+        }),
     })
 }
 
@@ -827,7 +849,7 @@ impl Trainer {
             reason,
         })?;
         let config = run.model.resolve()?;
-        if ck.config != config {
+        if !crate::params::same_parameters(&ck.config, &config) {
             return Err(TrainError::RunConfig(format!(
                 "{}: checkpoint model config differs from the run config's",
                 path.display()
@@ -838,7 +860,17 @@ impl Trainer {
             return Err(TrainError::Data("the data source has no snippets".into()));
         }
         check_training_memory(&config, &run, source.as_ref())?;
-        let (params, opt) = ck.restore(run.weight_decay)?;
+        let (mut params, opt) = ck.restore(run.weight_decay)?;
+        if ck.config != config {
+            // Same weights, another graph: the run's graph from here on.
+            eprintln!(
+                "note: {} has dynamics.kinematic_neighbors {}, the run {}: training on with the run's graph",
+                path.display(),
+                ck.config.dynamics.kinematic_neighbors,
+                config.dynamics.kinematic_neighbors
+            );
+            params.adopt_graph(&config)?;
+        }
         Ok(Trainer {
             run,
             params,

@@ -596,3 +596,56 @@ fn pose_supervision_adds_mu_times_the_particles_squared_distance_to_their_true_m
     let refused = snippet_loss_planned(&p, &unlabelled, predicted, 24, seed, false, &mut plans);
     assert!(refused.is_err_and(|e| e.to_string().contains("labels")));
 }
+
+/// Kinematic neighbours (docs/model.md §4.3): each anchor's row is its s nearest
+/// points (exactly the paper's graph with the same seed) followed by its k nearest
+/// kinematic points that are not among them, ranked by (f32 distance², index);
+/// checked against a brute-force ranking.
+#[test]
+fn kinematic_neighbours_follow_each_anchors_nearest_points() {
+    use hdvpd_trainer::dynamics::NaPlan;
+    let mut rng = SplitMix64::new(5);
+    let mut u = || rng.next_f64() as f32;
+    // 200 scene points on a table, 78 kinematic points above part of it.
+    let mut points: Vec<[f32; 3]> = (0..200).map(|_| [u(), u(), 0.01 * u()]).collect();
+    points.extend((0..78).map(|_| [0.3 * u(), 0.3 * u(), 0.05 + 0.1 * u()]));
+    let kinematic = 200..278;
+    let (s, k, seed) = (6, 4, 11);
+    let plain = NaPlan::build(&points, 4, s, seed).unwrap();
+    let plan = NaPlan::build_with_kinematic(&points, 4, s, seed, kinematic.clone(), k).unwrap();
+    assert_eq!((plan.r, plan.s), (plain.r, s + k));
+    assert_eq!(
+        plan.anchors.to_vec1::<u32>().unwrap(),
+        plain.anchors.to_vec1::<u32>().unwrap()
+    );
+    assert_eq!(
+        plan.nearest_anchor.to_vec1::<u32>().unwrap(),
+        plain.nearest_anchor.to_vec1::<u32>().unwrap()
+    );
+    let (rows, near) = (
+        plan.neighbors.to_vec1::<u32>().unwrap(),
+        plain.neighbors.to_vec1::<u32>().unwrap(),
+    );
+    let mut with_kinematic_among_nearest = 0;
+    for (i, &a) in plan.anchors.to_vec1::<u32>().unwrap().iter().enumerate() {
+        let row = &rows[i * (s + k)..(i + 1) * (s + k)];
+        let nearest = &near[i * s..(i + 1) * s];
+        assert_eq!(&row[..s], nearest);
+        let q = points[a as usize];
+        let key = |j: usize| {
+            let p = points[j];
+            let (dx, dy, dz) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
+            (dx * dx + dy * dy) + dz * dz
+        };
+        let mut want: Vec<u32> = kinematic
+            .clone()
+            .filter(|&j| !nearest.contains(&(j as u32)))
+            .map(|j| j as u32)
+            .collect();
+        want.sort_by(|&x, &y| key(x as usize).total_cmp(&key(y as usize)).then(x.cmp(&y)));
+        assert_eq!(&row[s..], &want[..k], "anchor {a}");
+        with_kinematic_among_nearest += usize::from(nearest.iter().any(|&j| j >= 200));
+    }
+    // The dedup rule is exercised: some anchors have kinematic points among their s.
+    assert!(with_kinematic_among_nearest > 0);
+}

@@ -232,8 +232,16 @@ fn native_neighbor_attender_matches_the_candle_graph() {
 /// outputs and the gradients to both states and all weights.
 #[test]
 fn every_variant_with_all_native_ops_matches_the_graph() {
-    for v in [Variant::Interlacer, Variant::PerformerPct, Variant::Gnn] {
-        let c = tiny(v);
+    // The interlacer twice: the paper's graph and with kinematic neighbours (rows of
+    // s + 3 in the trunk NA, docs/model.md §4.3).
+    for (v, k) in [
+        (Variant::Interlacer, 0),
+        (Variant::Interlacer, 3),
+        (Variant::PerformerPct, 0),
+        (Variant::Gnn, 0),
+    ] {
+        let mut c = tiny(v);
+        c.dynamics.kinematic_neighbors = k;
         let p64 = params(&c, DType::F64);
         let p32 = Params::from_weights(&p64.to_weights().unwrap(), DType::F32).unwrap();
         let (x0, f0) = state(40, c.feature_dim, 31);
@@ -279,7 +287,7 @@ fn every_variant_with_all_native_ops_matches_the_graph() {
         };
         let reference = run(&p64, false);
         for (p, tol) in [(&p64, 1e-9), (&p32, 1e-4)] {
-            eprintln!("{v:?} {:?}", p.dtype());
+            eprintln!("{v:?} kinematic neighbours {k} {:?}", p.dtype());
             compare(&run(p, true), &reference, tol);
         }
     }

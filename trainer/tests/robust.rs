@@ -61,6 +61,7 @@ fn run_config(tag: &str) -> RunConfig {
             max_samples: None,
             workspace_min: None,
             workspace_max: None,
+            kinematic_neighbors: None,
             config_json: Some(cfg),
         },
         data: DataChoice::Synthetic {

@@ -58,6 +58,7 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
             max_samples: None,
             workspace_min: None,
             workspace_max: None,
+            kinematic_neighbors: None,
             config_json: Some(cfg),
         },
         data: DataChoice::Synthetic {

@@ -157,6 +157,14 @@ impl Dynamics {
         let kernels = KernelChoice::active();
         let config = weights.config().clone();
         config.validate()?;
+        if config.dynamics.kinematic_neighbors > 0 {
+            return Err(crate::error::ConfigError::Invalid(format!(
+                "dynamics.kinematic_neighbors {}: the runtime's kernels do not run the trunk NA's \
+                 kinematic neighbours yet (the trainer does: docs/model.md section 4.3)",
+                config.dynamics.kinematic_neighbors
+            ))
+            .into());
+        }
         check_max("runtime capacity (particles)", capacity, MAX_PARTICLES)?;
         check_max("runtime threads", threads, crate::parallel::MAX_THREADS)?;
         check_memory(
