@@ -105,6 +105,10 @@ enum Cmd {
         log: Vec<PathBuf>,
         #[arg(short, long)]
         output: PathBuf,
+        /// Plot the object particles' error over their true displacement per step
+        /// (`object_motion`, logged on labelled episodes; 1 = left in place) instead.
+        #[arg(long)]
+        object_motion: bool,
     },
     /// Times optimizer steps with the run's settings (batch, K, rays, particles) and
     /// prints one JSON line: engine, sizes, step time (median and min over the steps
@@ -267,9 +271,17 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             }
             Ok(())
         }
-        Cmd::Plot { log, output } => {
+        Cmd::Plot {
+            log,
+            output,
+            object_motion,
+        } => {
             let logs: Vec<&std::path::Path> = log.iter().map(|l| l.as_path()).collect();
-            hdvpd_trainer::plot::training_curves(&logs, &output)?;
+            if object_motion {
+                hdvpd_trainer::plot::object_motion_curves(&logs, &output)?;
+            } else {
+                hdvpd_trainer::plot::training_curves(&logs, &output)?;
+            }
             eprintln!("wrote {}", output.display());
             Ok(())
         }

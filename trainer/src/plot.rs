@@ -2,6 +2,8 @@
 //! MSE per optimizer step on a log axis, reconstructions (the two input timesteps) in
 //! blue and predicted timesteps in red, each as a 20-step moving average over the raw
 //! values in light colours. Decade grid lines are labelled with a 3×5 pixel font.
+//! [`object_motion_curves`]: the object particles' error over their true displacement
+//! per step (`object_motion` of labelled logs) on a linear axis, 1 = left in place.
 
 use std::path::Path;
 
@@ -251,9 +253,180 @@ pub fn training_curves(logs: &[&Path], output: &Path) -> Result<()> {
     })
 }
 
+/// Per logged step with `object_motion`: (step, error, displacement).
+fn read_object_motion(path: &Path) -> Result<Vec<(f64, f64, f64)>> {
+    let text = hdvpd_runtime::limits::read_text(path, hdvpd_runtime::limits::MAX_LOG_FILE_BYTES)
+        .map_err(|e| TrainError::File {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+    let mut rows = Vec::new();
+    for (i, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let v: serde_json::Value = serde_json::from_str(line).map_err(|e| TrainError::File {
+            path: path.display().to_string(),
+            reason: format!("line {}: {e}", i + 1),
+        })?;
+        let m = &v["object_motion"];
+        if let (Some(step), Some(e), Some(d)) = (
+            v["step"].as_f64(),
+            m["error"].as_f64(),
+            m["displacement"].as_f64(),
+        ) {
+            rows.push((step, e, d));
+        }
+    }
+    if rows.is_empty() {
+        return Err(TrainError::File {
+            path: path.display().to_string(),
+            reason: "no step with `object_motion` (a run on labelled episodes logs it)".into(),
+        });
+    }
+    Ok(rows)
+}
+
+/// The object particles' RMS error over their RMS true displacement per step, for
+/// several logs on one linear axis from 0 to 2 (1 = left in place, 0 = the true
+/// motion): the raw ratio light, the ratio of 50-step moving sums dark; colours as in
+/// [`training_curves`]' predictions (red, orange, grey).
+pub fn object_motion_curves(logs: &[&Path], output: &Path) -> Result<()> {
+    let runs: Vec<Vec<(f64, f64, f64)>> = logs
+        .iter()
+        .map(|l| read_object_motion(l))
+        .collect::<Result<_>>()?;
+    if runs.is_empty() {
+        return Err(TrainError::File {
+            path: output.display().to_string(),
+            reason: "no log to plot".into(),
+        });
+    }
+    let first = runs.iter().map(|r| r[0].0).fold(f64::INFINITY, f64::min);
+    let last = runs
+        .iter()
+        .map(|r| r[r.len() - 1].0)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let (s0, s1) = (first, last.max(first + 1.0));
+    let top = 2.0;
+    let px = |s: f64| LEFT as f64 + (s - s0) / (s1 - s0) * (W - LEFT - RIGHT) as f64;
+    let py = |v: f64| TOP as f64 + (1.0 - v.clamp(0.0, top) / top) * (H - TOP - BOTTOM) as f64;
+    let mut c = Canvas {
+        data: vec![255; W * H * 3],
+    };
+    let (x_min, x_max) = (LEFT as f64, (W - RIGHT) as f64);
+    for q in 0..=8 {
+        let v = q as f64 * 0.25;
+        let shade = if q == 4 {
+            120
+        } else if q % 2 == 0 {
+            200
+        } else {
+            235
+        };
+        c.line((x_min, py(v)), (x_max, py(v)), [shade; 3]);
+        if q % 2 == 0 {
+            c.text(2, py(v) as i64 - 2, &format!("{v:.1}"));
+        }
+    }
+    c.line((x_min, TOP as f64), (x_min, (H - BOTTOM) as f64), [60; 3]);
+    c.text(
+        LEFT as i64,
+        (H - BOTTOM + 8) as i64,
+        &format!("{}", s0 as u64),
+    );
+    let label = format!("{}", s1 as u64);
+    c.text(
+        (W - RIGHT) as i64 - 8 * label.len() as i64,
+        (H - BOTTOM + 8) as i64,
+        &label,
+    );
+    for (i, rows) in runs.iter().enumerate() {
+        let [_, _, raw, avg] = PALETTE[i.min(PALETTE.len() - 1)];
+        let ratio = |e: f64, d: f64| if d > 0.0 { e / d } else { 1.0 };
+        for w in rows.windows(2) {
+            let (a, b) = (ratio(w[0].1, w[0].2), ratio(w[1].1, w[1].2));
+            c.line((px(w[0].0), py(a)), (px(w[1].0), py(b)), raw);
+        }
+        let errors: Vec<f64> = rows.iter().map(|r| r.1).collect();
+        let displacements: Vec<f64> = rows.iter().map(|r| r.2).collect();
+        let (e, d) = (
+            moving_average(&errors, 50),
+            moving_average(&displacements, 50),
+        );
+        for k in 1..rows.len() {
+            let (a, b) = (ratio(e[k - 1], d[k - 1]), ratio(e[k], d[k]));
+            c.line((px(rows[k - 1].0), py(a)), (px(rows[k].0), py(b)), avg);
+        }
+    }
+    let img = RgbImage {
+        width: W,
+        height: H,
+        data: c.data,
+    };
+    img.write_png(output).map_err(|e| TrainError::File {
+        path: output.display().to_string(),
+        reason: e.to_string(),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn object_motion_curve_from_a_labelled_log() {
+        let dir = std::env::temp_dir().join(format!("hdvpd-plot-om-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let log = dir.join("run.jsonl");
+        // The ratio falls from 1 to 0.5 over 60 steps; one step without labels.
+        let mut lines: Vec<String> = (1..=60)
+            .map(|s| {
+                let e = 0.02 * (1.0 - s as f64 / 120.0);
+                format!(
+                    r#"{{"step":{s},"per_step":[0.1,0.1],"object_motion":{{"error":{e},"displacement":0.02,"background":0.001}}}}"#
+                )
+            })
+            .collect();
+        lines.push(r#"{"step":61,"per_step":[0.1,0.1]}"#.into());
+        std::fs::write(&log, lines.join("\n")).unwrap();
+        assert_eq!(read_object_motion(&log).unwrap().len(), 60);
+        let png = dir.join("motion.png");
+        object_motion_curves(&[&log], &png).unwrap();
+        let img = RgbImage::read_png(&png).unwrap();
+        // The smoothed curve ends at the ratio of the last 50 steps' sums (0.70),
+        // drawn between the 0.5 and 1.0 grid lines.
+        let column = (W - RIGHT - 1) * 3;
+        let rows_with_red: Vec<usize> = (0..H)
+            .filter(|&y| img.data[y * W * 3 + column..][..3] == [200, 40, 30])
+            .collect();
+        let y_of = |v: f64| TOP as f64 + (1.0 - v / 2.0) * (H - TOP - BOTTOM) as f64;
+        assert!(!rows_with_red.is_empty());
+        assert!(rows_with_red
+            .iter()
+            .all(|&y| (y as f64) > y_of(1.0) && (y as f64) < y_of(0.5)));
+        // A second log (the ratio constant at 1.2) in the second colour.
+        let other = dir.join("other.jsonl");
+        let flat: Vec<String> = (1..=60)
+            .map(|s| {
+                format!(
+                    r#"{{"step":{s},"per_step":[0.1,0.1],"object_motion":{{"error":0.024,"displacement":0.02,"background":0.001}}}}"#
+                )
+            })
+            .collect();
+        std::fs::write(&other, flat.join("\n")).unwrap();
+        object_motion_curves(&[&log, &other], &png).unwrap();
+        let img = RgbImage::read_png(&png).unwrap();
+        let has = |rgb: [u8; 3]| img.data.chunks(3).any(|p| p == rgb);
+        assert!(has([200, 40, 30]) && has([230, 130, 0]));
+        std::fs::write(&log, "{\"step\": 1, \"per_step\": [0.1, 0.1]}\n").unwrap();
+        assert!(object_motion_curves(&[&log], &png)
+            .unwrap_err()
+            .to_string()
+            .contains("object_motion"));
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn moving_average_of_a_ramp() {
