@@ -364,6 +364,18 @@ pub struct ObjectMotion {
     pub background: f64,
 }
 
+impl ObjectMotion {
+    /// The field-wise mean over snippets (None for none: no labelled snippet).
+    pub fn mean(all: &[ObjectMotion]) -> Option<ObjectMotion> {
+        let n = all.len() as f64;
+        (!all.is_empty()).then(|| ObjectMotion {
+            error: all.iter().map(|m| m.error).sum::<f64>() / n,
+            displacement: all.iter().map(|m| m.displacement).sum::<f64>() / n,
+            background: all.iter().map(|m| m.background).sum::<f64>() / n,
+        })
+    }
+}
+
 /// The simulator's truth of how the last input's particles move (docs/model.md §7,
 /// "Pose supervision"): particles whose pixel carries an object's id move rigidly with
 /// that object's pose; background particles (id 0) stay; robot particles are not

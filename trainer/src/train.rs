@@ -767,7 +767,7 @@ pub fn validation_loss(
     let native_threads = r.threads_per_snippet();
     let mut slots: Vec<Option<NativeEncoder>> = (0..concurrent).map(|_| None).collect();
     let (mut loss, mut per_step) = (0.0, vec![0.0; 2 + r.predicted]);
-    let (mut motion, mut labelled) = (ObjectMotion::default(), 0usize);
+    let mut motions = Vec::new();
     for group in indices.chunks(concurrent) {
         let mut picked = Vec::with_capacity(group.len());
         for &i in group {
@@ -785,25 +785,15 @@ pub fn validation_loss(
             for (a, v) in per_step.iter_mut().zip(&out.per_step) {
                 *a += v;
             }
-            if let Some(m) = out.object_motion {
-                motion.error += m.error;
-                motion.displacement += m.displacement;
-                motion.background += m.background;
-                labelled += 1;
-            }
+            motions.extend(out.object_motion);
         }
     }
     let n = count as f64;
-    let l = labelled.max(1) as f64;
     Ok(ValidationLoss {
         loss: loss / n,
         per_step: per_step.into_iter().map(|v| v / n).collect(),
         snippets: count,
-        object_motion: (labelled > 0).then(|| ObjectMotion {
-            error: motion.error / l,
-            displacement: motion.displacement / l,
-            background: motion.background / l,
-        }),
+        object_motion: ObjectMotion::mean(&motions),
     })
 }
 
@@ -906,7 +896,7 @@ impl Trainer {
         let mut loss_sum = 0.0;
         let mut per_step = vec![0.0; 2 + r.predicted];
         let mut feature_change = 0.0;
-        let (mut motion, mut labelled) = (ObjectMotion::default(), 0usize);
+        let mut motions = Vec::with_capacity(r.batch);
         let concurrent = r.concurrent_snippets();
         if self.native.len() != concurrent {
             self.native = (0..concurrent).map(|_| None).collect();
@@ -930,12 +920,7 @@ impl Trainer {
                     *a += v / r.batch as f64;
                 }
                 feature_change += out.feature_change / r.batch as f64;
-                if let Some(m) = out.object_motion {
-                    motion.error += m.error;
-                    motion.displacement += m.displacement;
-                    motion.background += m.background;
-                    labelled += 1;
-                }
+                motions.extend(out.object_motion);
                 for (n, gi) in out.grads {
                     let acc = match grads.remove(&n) {
                         Some(a) => (a + gi)?,
@@ -975,11 +960,7 @@ impl Trainer {
             grad_norm,
             per_step,
             feature_change,
-            object_motion: (labelled > 0).then(|| ObjectMotion {
-                error: motion.error / labelled as f64,
-                displacement: motion.displacement / labelled as f64,
-                background: motion.background / labelled as f64,
-            }),
+            object_motion: ObjectMotion::mean(&motions),
             seconds: t0.elapsed().as_secs_f64(),
             phases,
             cpu_seconds: hdvpd_runtime::measure::process_cpu_seconds_total() - cpu0,
