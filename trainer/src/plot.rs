@@ -91,24 +91,34 @@ fn moving_average(v: &[f64], window: usize) -> Vec<f64> {
     out
 }
 
-/// Per logged step: (step, mean MSE of the inputs, mean MSE of the predictions).
-fn read_log(path: &Path) -> Result<Vec<(f64, f64, Option<f64>)>> {
+/// The non-empty lines of a JSONL log, parsed: (1-based line number, value).
+fn read_jsonl(path: &Path) -> Result<Vec<(usize, serde_json::Value)>> {
     let text = hdvpd_runtime::limits::read_text(path, hdvpd_runtime::limits::MAX_LOG_FILE_BYTES)
         .map_err(|e| TrainError::File {
             path: path.display().to_string(),
             reason: e.to_string(),
         })?;
-    let mut rows = Vec::new();
-    for (i, line) in text
-        .lines()
+    text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
-    {
+        .map(|(i, line)| {
+            let v = serde_json::from_str(line).map_err(|e| TrainError::File {
+                path: path.display().to_string(),
+                reason: format!("line {}: {e}", i + 1),
+            })?;
+            Ok((i + 1, v))
+        })
+        .collect()
+}
+
+/// Per logged step: (step, mean MSE of the inputs, mean MSE of the predictions).
+fn read_log(path: &Path) -> Result<Vec<(f64, f64, Option<f64>)>> {
+    let mut rows = Vec::new();
+    for (line, v) in read_jsonl(path)? {
         let bad = |what: &str| TrainError::File {
             path: path.display().to_string(),
-            reason: format!("line {}: {what}", i + 1),
+            reason: format!("line {line}: {what}"),
         };
-        let v: serde_json::Value = serde_json::from_str(line).map_err(|e| bad(&e.to_string()))?;
         let step = v["step"].as_f64().ok_or_else(|| bad("no `step`"))?;
         let per: Vec<f64> = v["per_step"]
             .as_array()
@@ -255,21 +265,8 @@ pub fn training_curves(logs: &[&Path], output: &Path) -> Result<()> {
 
 /// Per logged step with `object_motion`: (step, error, displacement).
 fn read_object_motion(path: &Path) -> Result<Vec<(f64, f64, f64)>> {
-    let text = hdvpd_runtime::limits::read_text(path, hdvpd_runtime::limits::MAX_LOG_FILE_BYTES)
-        .map_err(|e| TrainError::File {
-            path: path.display().to_string(),
-            reason: e.to_string(),
-        })?;
     let mut rows = Vec::new();
-    for (i, line) in text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-    {
-        let v: serde_json::Value = serde_json::from_str(line).map_err(|e| TrainError::File {
-            path: path.display().to_string(),
-            reason: format!("line {}: {e}", i + 1),
-        })?;
+    for (_, v) in read_jsonl(path)? {
         let m = &v["object_motion"];
         if let (Some(step), Some(e), Some(d)) = (
             v["step"].as_f64(),
