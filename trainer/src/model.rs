@@ -289,6 +289,9 @@ pub struct Plans {
     /// background particles to where they were). Needs the snippet's evaluation-only
     /// labels; 0 = none, the paper's pixel loss.
     pub pose_supervision: f64,
+    /// The loss is the pose term alone: no state is rendered and `per_step` stays
+    /// empty (the run objective `poses`).
+    pub poses_only: bool,
 }
 
 /// Rolls the dynamics from two states over the kinematic points of each predicted
@@ -696,16 +699,25 @@ pub fn snippet_loss_from_states(
     let steps = 2 + predicted;
     let kin: Vec<Vec<[f32; 3]>> = (2..steps).map(|t| sn.kinematic_points(t)).collect();
     let states = rollout_planned(p, s0, s1, &kin, sub_seed(seed, "rollout"), plans)?;
-    let mut out = render_loss_planned(
-        p,
-        &states,
-        &sn.frames[..steps],
-        &sn.skeleton[..steps],
-        rays,
-        seed,
-        jitter,
-        plans,
-    )?;
+    let mut out = if plans.poses_only {
+        SnippetLoss {
+            loss: Tensor::zeros((), p.dtype(), &Device::Cpu)?,
+            per_step: Vec::new(),
+            feature_change: 0.0,
+            object_motion: None,
+        }
+    } else {
+        render_loss_planned(
+            p,
+            &states,
+            &sn.frames[..steps],
+            &sn.skeleton[..steps],
+            rays,
+            seed,
+            jitter,
+            plans,
+        )?
+    };
     if predicted > 0 {
         let mut change = Vec::with_capacity(predicted);
         for t in 2..steps {

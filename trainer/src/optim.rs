@@ -42,10 +42,22 @@ impl AdamW {
 
     /// One update with gradients by parameter name (missing = zero gradient).
     pub fn step(&mut self, p: &Params, grads: &HashMap<String, Tensor>, lr: f64) -> Result<()> {
+        self.step_where(p, grads, lr, |_| true)
+    }
+
+    /// [`AdamW::step`] on the parameters `trains` accepts; the others (weights,
+    /// moments) stay as they are, weight decay included.
+    pub fn step_where(
+        &mut self,
+        p: &Params,
+        grads: &HashMap<String, Tensor>,
+        lr: f64,
+        trains: impl Fn(&str) -> bool,
+    ) -> Result<()> {
         self.t += 1;
         let bc1 = 1.0 - self.beta1.powi(self.t as i32);
         let bc2 = 1.0 - self.beta2.powi(self.t as i32);
-        for n in p.names() {
+        for n in p.names().iter().filter(|n| trains(n)) {
             let var = p
                 .var(n)
                 .map_err(|e| candle_core::Error::Msg(e.to_string()))?;

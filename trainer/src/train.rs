@@ -195,6 +195,14 @@ pub struct RunConfig {
     /// the paper's pixel loss.
     #[serde(default)]
     pub pose_supervision: f64,
+    /// What the loss is and which weights it trains (docs/model.md §7, "Dynamics
+    /// pre-training"). `pixels` (the default, the paper): the pixel loss (+ the terms
+    /// above) trains every weight. `poses`: the pose-supervision term alone (μ =
+    /// `pose_supervision` > 0), no rendering, and only the dynamics' weights are
+    /// updated (the encoder and renderer stay as loaded): a simulator-only pre-training
+    /// of the dynamics at a fraction of a pixel step's cost.
+    #[serde(default)]
+    pub objective: Objective,
     /// Weight of every timestep's MSE in the loss, inputs first (`2 + predicted`
     /// numbers, ≥ 0, not all 0): loss = Σ w_t·MSE_t / Σ w_t (docs/model.md §7, "step
     /// weights"). None (the default) = all equal, the paper's mean.
@@ -238,6 +246,27 @@ pub struct RunConfig {
     pub validate_count: usize,
     pub model: ModelChoice,
     pub data: DataChoice,
+}
+
+/// What a run's loss is ([`RunConfig::objective`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Objective {
+    /// The pixel loss of docs/model.md §7 (+ the optional terms); every weight trains.
+    #[default]
+    Pixels,
+    /// The pose-supervision term alone; only the dynamics' weights train.
+    Poses,
+}
+
+impl Objective {
+    /// Whether the optimizer updates the parameter `name` under this objective.
+    pub fn trains(self, name: &str) -> bool {
+        match self {
+            Objective::Pixels => true,
+            Objective::Poses => name.starts_with("dynamics."),
+        }
+    }
 }
 
 /// The training engine.
@@ -349,6 +378,14 @@ impl RunConfig {
             1e6,
         )?;
         float("pose_supervision", self.pose_supervision, 0.0, 1e6)?;
+        if self.objective == Objective::Poses
+            && (self.pose_supervision == 0.0 || self.predicted == 0)
+        {
+            return bad(
+                "objective = \"poses\" needs pose_supervision > 0 and predicted > 0 (its loss is that term alone)"
+                    .into(),
+            );
+        }
         if self.motion_clearance > 0.0 && self.motion_rays == 0.0 {
             return bad("motion_clearance needs motion_rays > 0".into());
         }
@@ -629,6 +666,7 @@ fn snippet_grads(
                 motion_clearance: r.motion_clearance as f32,
                 feature_change_penalty: r.feature_change_penalty,
                 pose_supervision: r.pose_supervision,
+                poses_only: r.objective == Objective::Poses,
                 step_weights: r.step_weights.clone().unwrap_or_default(),
                 ..Plans::default()
             };
@@ -651,6 +689,7 @@ fn snippet_grads(
                 motion_clearance: r.motion_clearance as f32,
                 feature_change_penalty: r.feature_change_penalty,
                 pose_supervision: r.pose_supervision,
+                poses_only: r.objective == Objective::Poses,
                 step_weights: r.step_weights.clone().unwrap_or_default(),
                 ..Plans::default()
             };
@@ -677,6 +716,9 @@ fn snippet_grads(
     let t2 = Instant::now();
     let mut grads = Vec::new();
     let mut encoder_grads = match native.as_mut() {
+        // The pose term reaches the encoder only through the features the dynamics
+        // reads, and the encoder does not train under it: no encoder backward.
+        Some(_) if !r.objective.trains("encoder.") => HashMap::new(),
         Some(enc) => {
             let ug = enc.backward(&g)?;
             enc.grad_tensors(&ug)?
@@ -787,6 +829,9 @@ pub fn validation_loss(
             }
             motions.extend(out.object_motion);
         }
+    }
+    if r.objective == Objective::Poses {
+        per_step.clear(); // nothing is rendered
     }
     let n = count as f64;
     Ok(ValidationLoss {
@@ -941,6 +986,9 @@ impl Trainer {
                 value: loss_sum,
             });
         }
+        if r.objective == Objective::Poses {
+            per_step.clear(); // nothing is rendered
+        }
         let grad_norm = clip_global_norm(&mut grads, r.grad_clip)?;
         if !grad_norm.is_finite() {
             return Err(TrainError::NonFinite {
@@ -950,7 +998,9 @@ impl Trainer {
             });
         }
         let lr = r.schedule.lr(self.step, r.steps);
-        self.opt.step(&self.params, &grads, lr)?;
+        let objective = r.objective;
+        self.opt
+            .step_where(&self.params, &grads, lr, |n| objective.trains(n))?;
         update_seconds += update_start.elapsed().as_secs_f64();
         self.step += 1;
         Ok(StepLog {

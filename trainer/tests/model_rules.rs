@@ -538,6 +538,29 @@ fn pose_supervision_adds_mu_times_the_particles_squared_distance_to_their_true_m
     };
     let (plain, supervised) = (loss(0.0), loss(40.0));
     assert_eq!(plain.per_step, supervised.per_step);
+    // The run objective `poses`: the same term alone, nothing rendered.
+    let alone = {
+        let mut plans = Plans {
+            pose_supervision: 40.0,
+            poses_only: true,
+            ..Plans::default()
+        };
+        snippet_loss_planned(&p, &sn, predicted, 24, seed, false, &mut plans).unwrap()
+    };
+    assert!(alone.per_step.is_empty());
+    let (l_alone, l_plain, l_sup) = (
+        alone.loss.to_scalar::<f64>().unwrap(),
+        plain.loss.to_scalar::<f64>().unwrap(),
+        supervised.loss.to_scalar::<f64>().unwrap(),
+    );
+    assert!(
+        (l_alone - (l_sup - l_plain)).abs() <= 1e-9 * l_alone,
+        "{l_alone} vs {l_sup} - {l_plain}"
+    );
+    assert_eq!(
+        format!("{:?}", alone.object_motion),
+        format!("{:?}", plain.object_motion)
+    );
     let s0 = encode_step(&p, &sn, 0, seed).unwrap();
     let s1 = encode_step(&p, &sn, 1, seed).unwrap();
     let kin: Vec<_> = (2..2 + predicted).map(|t| sn.kinematic_points(t)).collect();

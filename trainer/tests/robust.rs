@@ -15,7 +15,7 @@ use hdvpd_runtime::Variant;
 use hdvpd_trainer::data::synthetic_snippet;
 use hdvpd_trainer::model::snippet_loss;
 use hdvpd_trainer::optim::Schedule;
-use hdvpd_trainer::train::{DataChoice, Engine, ModelChoice, RunConfig, Trainer};
+use hdvpd_trainer::train::{DataChoice, Engine, ModelChoice, Objective, RunConfig, Trainer};
 use hdvpd_trainer::TrainError;
 
 fn dir(tag: &str) -> PathBuf {
@@ -43,6 +43,7 @@ fn run_config(tag: &str) -> RunConfig {
         motion_clearance: 0.0,
         feature_change_penalty: 0.0,
         pose_supervision: 0.0,
+        objective: Objective::default(),
         validate_every: None,
         validate_count: 32,
         step_weights: None,

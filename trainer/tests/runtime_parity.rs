@@ -46,12 +46,15 @@ fn deltas(s: &SceneState, base: &SceneState) -> (Vec<f64>, Vec<f64>) {
 
 #[test]
 fn one_step_matches_reference_and_runtime() {
-    for (variant, seed) in [
-        (Variant::Interlacer, 3u64),
-        (Variant::PerformerPct, 4),
-        (Variant::Gnn, 5),
+    // (variant, seed, kinematic neighbours of the trunk NA: docs/model.md §4.3)
+    for (variant, seed, k) in [
+        (Variant::Interlacer, 3u64, 0),
+        (Variant::PerformerPct, 4, 0),
+        (Variant::Gnn, 5, 0),
+        (Variant::Interlacer, 6, 6),
     ] {
-        let c = ModelConfig::preset(Preset::Small, variant);
+        let mut c = ModelConfig::preset(Preset::Small, variant);
+        c.dynamics.kinematic_neighbors = k;
         let (n, fd) = (300, c.feature_dim);
         let w = Weights::init(&c, seed, false);
         let p = Params::from_weights(&w, DType::F64).unwrap();
@@ -127,7 +130,7 @@ fn one_step_matches_reference_and_runtime() {
             err(&dx, &rt_dx).max(err(&df, &rt_df)),
         );
         eprintln!(
-            "{}: vs reference {e_ref:.2e}, vs runtime {e_rt:.2e}",
+            "{} (k {k}): vs reference {e_ref:.2e}, vs runtime {e_rt:.2e}",
             variant.name()
         );
         assert!(

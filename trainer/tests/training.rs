@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use hdvpd_runtime::Variant;
 use hdvpd_trainer::checkpoint::Checkpoint;
 use hdvpd_trainer::optim::Schedule;
-use hdvpd_trainer::train::{DataChoice, Engine, ModelChoice, RunConfig, Trainer};
+use hdvpd_trainer::train::{DataChoice, Engine, ModelChoice, Objective, RunConfig, Trainer};
 
 fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
     let dir = std::env::temp_dir().join(format!("hdvpd-trainer-test-{tag}-{}", std::process::id()));
@@ -36,6 +36,7 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
         motion_clearance: 0.0,
         feature_change_penalty: 0.0,
         pose_supervision: 0.0,
+        objective: Objective::default(),
         validate_every: None,
         validate_count: 32,
         step_weights: None,
@@ -411,4 +412,63 @@ fn validate_every_logs_the_val_split_during_training() {
     synthetic.validate_every = Some(1);
     let e = Trainer::new(synthetic).err().expect("refused").to_string();
     assert!(e.contains("validate_every"), "{e}");
+}
+
+/// The run objective `poses` (docs/model.md §7, "Dynamics pre-training"): a step
+/// updates the dynamics' weights and leaves every encoder and renderer weight bit for
+/// bit as it was; its log has the object motion and no per-timestep pixel MSE; it is
+/// refused without the pose term.
+#[test]
+fn the_poses_objective_trains_the_dynamics_alone() {
+    let mut run = run_config("poses-objective", 2, 1000, 1e-3);
+    run.data = DataChoice::Episodes {
+        dir: std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/sample"),
+        split: "train".into(),
+        stride: 1,
+    };
+    run.objective = Objective::Poses;
+    let mut refused = run.clone();
+    refused.pose_supervision = 0.0;
+    let e = Trainer::new(refused).err().expect("refused").to_string();
+    assert!(e.contains("pose_supervision"), "{e}");
+    run.pose_supervision = 100.0;
+    let mut t = Trainer::new(run).unwrap();
+    let values = |t: &Trainer| -> Vec<(String, Vec<f32>)> {
+        t.params
+            .names()
+            .iter()
+            .map(|n| {
+                let v = t.params.get(n).unwrap();
+                let v = v
+                    .flatten_all()
+                    .unwrap()
+                    .to_dtype(candle_core::DType::F32)
+                    .unwrap();
+                (n.clone(), v.to_vec1::<f32>().unwrap())
+            })
+            .collect()
+    };
+    let before = values(&t);
+    let mut logs = Vec::new();
+    for _ in 0..2 {
+        logs.push(t.train_step().unwrap());
+    }
+    let after = values(&t);
+    let mut moved = 0;
+    for ((n, a), (_, b)) in before.iter().zip(&after) {
+        if n.starts_with("dynamics.") {
+            moved += usize::from(a != b);
+        } else {
+            assert_eq!(a, b, "{n} changed under the poses objective");
+        }
+    }
+    assert!(moved > 0, "no dynamics weight moved");
+    for log in &logs {
+        assert!(log.per_step.is_empty(), "{:?}", log.per_step);
+        assert!(log.loss.is_finite() && log.loss > 0.0, "{}", log.loss);
+    }
+    assert!(
+        logs.iter().any(|l| l.object_motion.is_some()),
+        "no labelled snippet drawn"
+    );
 }
