@@ -307,6 +307,15 @@ impl ModelConfig {
             0,
             KINEMATIC_PARTICLES,
         )?;
+        if d.neighbors + d.kinematic_neighbors > 64 {
+            return bad(format!(
+                "dynamics.neighbors {} + dynamics.kinematic_neighbors {} = {}: an anchor's row \
+                 holds at most 64 neighbours",
+                d.neighbors,
+                d.kinematic_neighbors,
+                d.neighbors + d.kinematic_neighbors
+            ));
+        }
         if d.kinematic_neighbors > 0 && d.variant != Variant::Interlacer {
             return bad(format!(
                 "dynamics.kinematic_neighbors {} needs the interlacer (the {} has no trunk NA)",

@@ -176,6 +176,9 @@ pub fn attention_block(w: &Weights, prefix: &str, h: &Mat, softmax: bool) -> Mat
 }
 
 /// Neighbor-Attender exactly as docs/model.md §4.3 lists it; `anchors` sorted ascending.
+/// `kinematic` = (the kinematic points' index range, k): each anchor's row continues
+/// with its k nearest of them that are not among its s nearest (step 2, "kinematic
+/// neighbours"); `(0..0, 0)` is the paper's layer.
 pub fn neighbor_attender(
     w: &Weights,
     prefix: &str,
@@ -183,11 +186,19 @@ pub fn neighbor_attender(
     h: &Mat,
     anchors: &[usize],
     s: usize,
+    kinematic: (std::ops::Range<usize>, usize),
 ) -> Mat {
     let din = h.cols;
     let mut fprime = Mat::zeros(anchors.len(), EDGE_GEOMETRY + din);
     for (ai, &i) in anchors.iter().enumerate() {
-        let nb = knn(x, x[i], s);
+        let mut nb = knn(x, x[i], s);
+        let (range, k) = kinematic.clone();
+        let mut extra: Vec<(f32, usize)> = range
+            .filter(|j| !nb.contains(j))
+            .map(|j| (rank_key(x[j], x[i]), j))
+            .collect();
+        extra.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        nb.extend(extra.into_iter().take(k).map(|(_, j)| j));
         let mut edges = Mat::zeros(nb.len(), EDGE_GEOMETRY + din);
         for (e, &j) in nb.iter().enumerate() {
             let (xi, xj) = (x[i], x[j]);
@@ -250,10 +261,6 @@ pub fn dynamics_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
     let f = c.feature_dim;
     let n = inp.x_last.len();
     let s = c.dynamics.neighbors;
-    assert_eq!(
-        c.dynamics.kinematic_neighbors, 0,
-        "the reference has no kinematic neighbours yet"
-    );
     let interlacer = c.dynamics.variant == Variant::Interlacer;
     if c.dynamics.variant == Variant::Gnn {
         return gnn_step(w, inp);
@@ -277,7 +284,7 @@ pub fn dynamics_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
         let p = step_prefix(t);
         let anchors: Vec<usize> = inp.anchors[t].iter().map(|&a| a as usize).collect();
         let h = if interlacer {
-            neighbor_attender(w, &layer(&p, part::NA), x, &tok, &anchors, s)
+            neighbor_attender(w, &layer(&p, part::NA), x, &tok, &anchors, s, (0..0, 0))
         } else {
             linear(w, &layer(&p, part::EMBED), &tok)
         };
@@ -308,7 +315,9 @@ pub fn dynamics_step(w: &Weights, inp: &RefInput<'_>) -> (Vec<[f64; 3]>, Mat) {
     }
     if interlacer {
         let anchors: Vec<usize> = inp.anchors[2].iter().map(|&a| a as usize).collect();
-        h = neighbor_attender(w, TRUNK_NA, &positions, &h, &anchors, s);
+        let kin = 2 * n..2 * n + KINEMATIC_PARTICLES;
+        let k = c.dynamics.kinematic_neighbors;
+        h = neighbor_attender(w, TRUNK_NA, &positions, &h, &anchors, s, (kin, k));
     }
     for i in 0..c.dynamics.trunk_blocks {
         h = attention_block(w, &trunk_block_prefix(i), &h, false);

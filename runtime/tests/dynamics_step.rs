@@ -29,6 +29,19 @@ fn interlacer_paper_width_matches_reference() {
     );
 }
 
+/// The trunk NA's kinematic neighbours (docs/model.md §4.3): rows of s + k, past the
+/// fp16 edge kernels' 16 (k = 6), and a row that fits them (s 8 + k 4) at paper width.
+#[test]
+fn interlacer_with_kinematic_neighbours_matches_reference() {
+    let mut c = ModelConfig::preset(Preset::Small, Variant::Interlacer);
+    c.dynamics.kinematic_neighbors = 6;
+    check_against_reference(c, 600, 15);
+    let mut c = ModelConfig::preset(Preset::Paper, Variant::Interlacer);
+    c.dynamics.neighbors = 8;
+    c.dynamics.kinematic_neighbors = 4;
+    check_against_reference(c, 700, 16);
+}
+
 #[test]
 fn performer_pct_matches_reference() {
     check_against_reference(

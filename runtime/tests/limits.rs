@@ -55,17 +55,17 @@ fn sizes_and_memory_are_checked_before_allocation() {
     set_memory_limit(None);
 }
 
-/// A graph the runtime's kernels do not run yet (the trunk NA's kinematic neighbours,
-/// trainer only: docs/model.md §4.3) is refused with a config error, not run wrong.
+/// An anchor's row holds at most 64 neighbours, kinematic ones included (the edge
+/// stage's logits live on the stack): a config asking more is refused by name.
 #[test]
-fn kinematic_neighbours_are_refused_by_the_runtime() {
+fn rows_longer_than_64_neighbours_are_refused() {
     let mut c = ModelConfig::preset(Preset::Small, Variant::Interlacer);
+    c.dynamics.neighbors = 60;
+    c.dynamics.kinematic_neighbors = 5;
+    let e = c.validate().unwrap_err().to_string();
+    assert!(e.contains("kinematic_neighbors") && e.contains("64"), "{e}");
     c.dynamics.kinematic_neighbors = 4;
     c.validate().unwrap();
     let w = Weights::init(&c, 0, true);
-    match Dynamics::new(&w, 1024, 1) {
-        Err(Error::Config(e)) => assert!(e.to_string().contains("kinematic_neighbors"), "{e}"),
-        Err(e) => panic!("unexpected error {e}"),
-        Ok(_) => panic!("accepted"),
-    }
+    Dynamics::new(&w, 1024, 1).unwrap();
 }

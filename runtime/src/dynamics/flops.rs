@@ -22,7 +22,7 @@ pub fn step_flops(c: &ModelConfig, n: usize) -> [u64; 7] {
     let m = 2 * n64 + KINEMATIC_PARTICLES as u64;
     let s = d.neighbors as u64;
     let token = c.scene_token_dim() as u64;
-    let na = |p: u64, din: u64, dout: u64| -> u64 {
+    let na = |p: u64, din: u64, dout: u64, s: u64| -> u64 {
         let r = anchor_count(p as usize, d.anchor_divisor) as u64;
         let geo = EDGE_GEOMETRY as u64;
         let point = 2 * p * din * w + 6 * p * w;
@@ -39,7 +39,7 @@ pub fn step_flops(c: &ModelConfig, n: usize) -> [u64; 7] {
         pass1 + fold + pass2
     };
     let step_encoder = match d.variant {
-        Variant::Interlacer => 2 * na(n64, token, w),
+        Variant::Interlacer => 2 * na(n64, token, w, s),
         _ => 2 * 2 * n64 * token * w,
     };
     let kin = KINEMATIC_PARTICLES as u64;
@@ -48,7 +48,8 @@ pub fn step_flops(c: &ModelConfig, n: usize) -> [u64; 7] {
         + 2 * kin * kin * (k + v)
         + kin * (2 * v * w + 4 * w * h);
     let trunk_na = if d.variant == Variant::Interlacer {
-        na(m, w, w)
+        // Rows of s + k: the kinematic neighbours (docs/model.md §4.3).
+        na(m, w, w, s + d.kinematic_neighbors as u64)
     } else {
         0
     };

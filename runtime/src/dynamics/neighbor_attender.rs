@@ -12,7 +12,7 @@
 //! term are fused in one task; the update of a point tile in another.
 
 use crate::aligned::AlignedVec;
-use crate::config::EDGE_GEOMETRY;
+use crate::config::{EDGE_GEOMETRY, KINEMATIC_PARTICLES};
 use crate::error::InputError;
 use crate::kernels::amx::Start;
 use crate::kernels::{
@@ -43,6 +43,10 @@ pub struct NeighborAttender {
     pub dout: usize,
     pub width: usize,
     pub neighbors: usize,
+    /// Kinematic neighbours k of each anchor (docs/model.md §4.3): its k nearest
+    /// points of [`NaInput::kinematic`] not among its s nearest, appended to its row
+    /// (0: the paper's rows; only the trunk NA of a config that asks has k > 0).
+    pub kinematic: usize,
     /// `[Din, D]` rows of the edge MLP's first layer acting on h_j (E).
     edge_h: Linear,
     /// x_j coefficient (B − C), `[3, D]`.
@@ -140,6 +144,7 @@ impl NeighborAttender {
             dout,
             width: d,
             neighbors: c.neighbors,
+            kinematic: 0,
             edge_h: as_linear(block(e0, d, ein, g..ein), &zeros_d, din),
             edge_xj,
             edge_xi,
@@ -155,6 +160,18 @@ impl NeighborAttender {
         }
     }
 
+    /// This layer with `k` kinematic neighbours per anchor (the trunk NA of a config
+    /// with `dynamics.kinematic_neighbors` = k).
+    pub fn with_kinematic_neighbors(mut self, k: usize) -> Self {
+        self.kinematic = k;
+        self
+    }
+
+    /// The longest row of an anchor: s + k (the scratch's kNN rows per anchor).
+    pub fn row_len(&self) -> usize {
+        self.neighbors + self.kinematic
+    }
+
     /// The layer's weight matmuls in `p`; false where `p` is not available.
     pub fn set_precision(&mut self, p: MatmulPrecision) -> bool {
         [
@@ -168,15 +185,15 @@ impl NeighborAttender {
     }
 
     /// Whether the edge logits run in fp16: beside bf16 matmuls, on a CPU with
-    /// AVX512-FP16, for D a multiple of 32 up to 128 and up to 16 neighbours (the
-    /// fp16 kernels' shapes; stage 1 then writes only the fp16 rows, so every anchor
-    /// must take the fp16 path).
+    /// AVX512-FP16, for D a multiple of 32 up to 128 and rows of up to 16 neighbours,
+    /// kinematic ones included (the fp16 kernels' shapes; stage 1 then writes only the
+    /// fp16 rows, so every anchor must take the fp16 path).
     fn half_logits(&self) -> bool {
         self.edge_h.precision() == MatmulPrecision::Bf16
             && crate::kernels::half::available()
             && self.width.is_multiple_of(32)
             && self.width <= 128
-            && self.neighbors <= 16
+            && self.row_len() <= 16
             && cfg!(target_arch = "x86_64")
     }
 
@@ -238,6 +255,7 @@ impl NeighborAttender {
             h,
             anchors,
             grid,
+            kinematic,
         } = input;
         let NaFusion { after_tile, ahead } = fusion;
         let (p, d, din) = (x.len(), self.width, self.din);
@@ -303,6 +321,16 @@ impl NeighborAttender {
         // Stage 2: per tile of anchors (in cell order) — kNN, logits, softmax, f'_i,
         // then f'_i·U_f, scattered to the anchors' rows.
         let s_nb = self.neighbors.min(p);
+        let k_nb = if kinematic.is_empty() {
+            0
+        } else {
+            self.kinematic
+        };
+        assert!(
+            kinematic.len() <= KINEMATIC_PARTICLES && kinematic.end <= p,
+            "kinematic points {kinematic:?} of {p}"
+        );
+        let row = s_nb + k_nb;
         let ew = EDGE_GEOMETRY + din;
         {
             let (point_term, slot_pos) = (&bufs.point_term, &ix.slot_pos[..r]);
@@ -332,16 +360,19 @@ impl NeighborAttender {
                 for ((&xi, f), (i, d)) in tile_pos
                     .iter()
                     .zip(&mut found)
-                    .zip(idx.chunks_exact_mut(s_nb).zip(d2.chunks_exact_mut(s_nb)))
+                    .zip(idx.chunks_exact_mut(row).zip(d2.chunks_exact_mut(row)))
                 {
                     *f = grid.knn(xi, s_nb, i, d);
+                    if k_nb > 0 {
+                        *f += kinematic_extras(x, ids, kinematic.clone(), xi, *f, i, d, k_nb);
+                    }
                 }
                 for (a, (&xi, frow)) in tile_pos.iter().zip(fagg.chunks_exact_mut(ew)).enumerate() {
                     if a + 1 < a1 - a0 {
-                        let next = &idx[(a + 1) * s_nb..][..found[a + 1]];
+                        let next = &idx[(a + 1) * row..][..found[a + 1]];
                         edges.prefetch_rows(next);
                     }
-                    let (i, d) = (&idx[a * s_nb..][..found[a]], &d2[a * s_nb..][..found[a]]);
+                    let (i, d) = (&idx[a * row..][..found[a]], &d2[a * row..][..found[a]]);
                     anchor_aggregate(self, &edges, xi, i, d, pre, frow);
                 }
                 // Rows by cell-order slot: the tile's rows are contiguous. Built in
@@ -444,6 +475,46 @@ pub struct NaInput<'a> {
     /// A grid over `x` with these ids if the caller has one (see
     /// [`KnnGrid::renumber_in_cell_order`]); else the layer builds its own.
     pub grid: Option<&'a KnnGrid>,
+    /// The kinematic points (storage indices, at most 78) whose k nearest join every
+    /// anchor's row where the layer has kinematic neighbours (empty: none).
+    pub kinematic: std::ops::Range<usize>,
+}
+
+/// Appends to an anchor's kNN row (`found` of its s nearest in `idx`/`d2`) its `k`
+/// nearest points of `kinematic` that are not among them, ranked by (the f32 squared
+/// distance of docs/model.md §4.4, id) as the trainer's `NaPlan` ranks them; returns
+/// how many it appended (k, or fewer where fewer points are left).
+#[allow(clippy::too_many_arguments)]
+fn kinematic_extras(
+    x: &[[f32; 3]],
+    ids: &[u32],
+    kinematic: std::ops::Range<usize>,
+    q: [f32; 3],
+    found: usize,
+    idx: &mut [u32],
+    d2: &mut [f32],
+    k: usize,
+) -> usize {
+    // (key, id, storage index) of every candidate, on the stack: no allocation.
+    let mut cand = [(0f32, 0u32, 0u32); KINEMATIC_PARTICLES];
+    let mut n = 0;
+    for j in kinematic {
+        if idx[..found].contains(&(j as u32)) {
+            continue;
+        }
+        let p = x[j];
+        let (dx, dy, dz) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
+        cand[n] = ((dx * dx + dy * dy) + dz * dz, ids[j], j as u32);
+        n += 1;
+    }
+    let cand = &mut cand[..n];
+    cand.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let take = k.min(n);
+    for (e, &(key, _, j)) in cand[..take].iter().enumerate() {
+        idx[found + e] = j;
+        d2[found + e] = key;
+    }
+    take
 }
 
 /// The cross-stage work [`NeighborAttender::forward`] does for its caller (none by

@@ -87,7 +87,10 @@ impl AttentionNetwork {
             kinematic_embed: linear(w, schema::KINEMATIC_EMBED, d, KINEMATIC_INPUT),
             kinematic_block: AttentionBlock::load(w, schema::KINEMATIC_BLOCK),
             steps: [step(0), step(1)],
-            trunk_na: interlacer.then(|| NeighborAttender::load(w, schema::TRUNK_NA, d, d)),
+            trunk_na: interlacer.then(|| {
+                NeighborAttender::load(w, schema::TRUNK_NA, d, d)
+                    .with_kinematic_neighbors(c.dynamics.kinematic_neighbors)
+            }),
             trunk: (0..c.dynamics.trunk_blocks)
                 .map(|i| AttentionBlock::load(w, &trunk_block_prefix(i)))
                 .collect(),

@@ -157,14 +157,6 @@ impl Dynamics {
         let kernels = KernelChoice::active();
         let config = weights.config().clone();
         config.validate()?;
-        if config.dynamics.kinematic_neighbors > 0 {
-            return Err(crate::error::ConfigError::Invalid(format!(
-                "dynamics.kinematic_neighbors {}: the runtime's kernels do not run the trunk NA's \
-                 kinematic neighbours yet (the trainer does: docs/model.md section 4.3)",
-                config.dynamics.kinematic_neighbors
-            ))
-            .into());
-        }
         check_max("runtime capacity (particles)", capacity, MAX_PARTICLES)?;
         check_max("runtime threads", threads, crate::parallel::MAX_THREADS)?;
         check_memory(
@@ -203,7 +195,8 @@ impl Dynamics {
         let floats = net_floats
             .max(TILE * (3 + f).max(width))
             .max(KINEMATIC_PARTICLES * (KINEMATIC_PARTICLES + 256));
-        let k = config.dynamics.neighbors;
+        // kNN rows per anchor: s, + k kinematic ones in the trunk NA.
+        let k = config.dynamics.neighbors + config.dynamics.kinematic_neighbors;
         let stages = match &network {
             Network::Attention(net) => Some(Stages::attention(net, true)),
             Network::Gnn(..) => None,
@@ -655,6 +648,7 @@ impl Dynamics {
                     h: &self.token_in[..n * tf],
                     anchors: &self.internal_anchors[t][..self.anchor_counts[t]],
                     grid: Some(&self.sort_grids[t]),
+                    kinematic: 0..0,
                 };
                 let fusion = NaFusion {
                     after_tile: after.as_ref().map(|f| f as &AfterTile<'_>),
@@ -775,6 +769,8 @@ impl Dynamics {
             h: &self.tokens[..m * d],
             anchors: &self.internal_anchors[2][..self.anchor_counts[2]],
             grid: None,
+            // The 78 kinematic tokens follow the two states, unpermuted.
+            kinematic: 2 * n..m,
         };
         let fusion = NaFusion {
             after_tile: after.as_ref().map(|f| f as &AfterTile<'_>),
