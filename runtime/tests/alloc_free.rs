@@ -19,11 +19,18 @@ fn steps_and_rollouts_do_not_allocate_after_warm_up() {
         .into_iter()
         .filter(|p| p.available())
         .collect();
-    let cases = [Variant::Interlacer, Variant::PerformerPct, Variant::Gnn]
-        .into_iter()
-        .flat_map(|v| precisions.iter().map(move |&p| (v, p)));
-    for (variant, precision) in cases {
-        let config = ModelConfig::preset(Preset::Small, variant);
+    // (variant, the trunk NA's kinematic neighbours k: docs/model.md §4.3)
+    let cases = [
+        (Variant::Interlacer, 0),
+        (Variant::Interlacer, 6),
+        (Variant::PerformerPct, 0),
+        (Variant::Gnn, 0),
+    ]
+    .into_iter()
+    .flat_map(|v| precisions.iter().map(move |&p| (v, p)));
+    for ((variant, k), precision) in cases {
+        let mut config = ModelConfig::preset(Preset::Small, variant);
+        config.dynamics.kinematic_neighbors = k;
         let w = Weights::init(&config, 3, false);
         let f = config.feature_dim;
         let n = 1500;
@@ -83,7 +90,7 @@ fn steps_and_rollouts_do_not_allocate_after_warm_up() {
         assert_eq!(
             after - before,
             0,
-            "{variant:?} {precision:?}: allocations in steady state"
+            "{variant:?} k {k} {precision:?}: allocations in steady state"
         );
     }
 }
