@@ -495,26 +495,44 @@ fn kinematic_extras(
     d2: &mut [f32],
     k: usize,
 ) -> usize {
-    // (key, id, storage index) of every candidate, on the stack: no allocation.
-    let mut cand = [(0f32, 0u32, 0u32); KINEMATIC_PARTICLES];
-    let mut n = 0;
+    // The row's points that are kinematic (usually none): only those are skipped.
+    let (lo, hi) = (kinematic.start as u32, kinematic.end as u32);
+    let mut taken = [0u32; 64];
+    let mut n_taken = 0;
+    for &j in &idx[..found] {
+        if (lo..hi).contains(&j) {
+            taken[n_taken] = j;
+            n_taken += 1;
+        }
+    }
+    let taken = &taken[..n_taken];
+    // The k best so far, sorted by (key, id): an insertion into at most k (≤ 64)
+    // slots per candidate, on the stack.
+    let mut best = [(0f32, 0u32, 0u32); 64];
+    let mut len = 0;
     for j in kinematic {
-        if idx[..found].contains(&(j as u32)) {
+        if taken.contains(&(j as u32)) {
             continue;
         }
         let p = x[j];
         let (dx, dy, dz) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
-        cand[n] = ((dx * dx + dy * dy) + dz * dz, ids[j], j as u32);
-        n += 1;
+        let c = ((dx * dx + dy * dy) + dz * dz, ids[j], j as u32);
+        let worse = |a: &(f32, u32, u32)| a.0.total_cmp(&c.0).then(a.1.cmp(&c.1)).is_gt();
+        if len == k && !worse(&best[k - 1]) {
+            continue;
+        }
+        // First slot holding a worse candidate; shift the tail down by one.
+        let at = best[..len].iter().position(worse).unwrap_or(len);
+        let end = len.min(k - 1);
+        best.copy_within(at..end, at + 1);
+        best[at] = c;
+        len = (len + 1).min(k);
     }
-    let cand = &mut cand[..n];
-    cand.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let take = k.min(n);
-    for (e, &(key, _, j)) in cand[..take].iter().enumerate() {
+    for (e, &(key, _, j)) in best[..len].iter().enumerate() {
         idx[found + e] = j;
         d2[found + e] = key;
     }
-    take
+    len
 }
 
 /// The cross-stage work [`NeighborAttender::forward`] does for its caller (none by
@@ -635,6 +653,59 @@ pub(super) fn add_xw(row: &mut [f32], v: &[f32; 3], w: &[f32]) {
 mod tests {
     use super::*;
     use crate::rng::SplitMix64;
+
+    /// The kinematic extras are the k best of a full sort by (distance², id) of the
+    /// kinematic points not in the row, with duplicated positions (equal keys, ties
+    /// broken by id), kinematic points already in the row, and k past the candidates.
+    #[test]
+    fn kinematic_extras_match_a_full_sort() {
+        let mut rng = SplitMix64::new(9);
+        for case in 0..200 {
+            let p = 120;
+            let kin = 40..118;
+            let mut x: Vec<[f32; 3]> = (0..p)
+                .map(|_| {
+                    let mut u = || (rng.next_f64() * 0.1) as f32;
+                    [u(), u(), u()]
+                })
+                .collect();
+            // Every third kinematic point repeats its predecessor: equal keys.
+            for j in (kin.start + 1..kin.end).step_by(3) {
+                x[j] = x[j - 1];
+            }
+            // Ids: a permutation, so ties are not broken by storage order.
+            let ids: Vec<u32> = (0..p as u32).map(|i| (i * 37) % p as u32).collect();
+            let q = x[case % p];
+            let found = 16;
+            let mut idx = [0u32; 64];
+            let mut d2 = [0f32; 64];
+            for (e, slot) in idx[..found].iter_mut().enumerate() {
+                // Some of the row's points are kinematic ones.
+                *slot = ((case * 7 + e * 11) % p) as u32;
+            }
+            let k = [1, 6, 16, 48][case % 4];
+            let got = kinematic_extras(&x, &ids, kin.clone(), q, found, &mut idx, &mut d2, k);
+            let key = |j: usize| {
+                let (dx, dy, dz) = (x[j][0] - q[0], x[j][1] - q[1], x[j][2] - q[2]);
+                (dx * dx + dy * dy) + dz * dz
+            };
+            let mut want: Vec<usize> = kin
+                .clone()
+                .filter(|&j| !idx[..found].contains(&(j as u32)))
+                .collect();
+            want.sort_by(|&a, &b| key(a).total_cmp(&key(b)).then(ids[a].cmp(&ids[b])));
+            want.truncate(k);
+            assert_eq!(got, want.len(), "case {case}");
+            let extra: Vec<usize> = idx[found..found + got]
+                .iter()
+                .map(|&j| j as usize)
+                .collect();
+            assert_eq!(extra, want, "case {case}");
+            for (e, &j) in want.iter().enumerate() {
+                assert_eq!(d2[found + e].to_bits(), key(j).to_bits());
+            }
+        }
+    }
 
     /// The fp16 gather rows give the bits of the f32 passes they replace — the edge
     /// term (`add_xw_rows` then fp16), then h in fp16 with zeros to the padded width —
