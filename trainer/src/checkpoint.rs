@@ -139,6 +139,60 @@ impl Checkpoint {
         Ok(Weights::from_tensors(self.config.clone(), named)?)
     }
 
+    /// The mean of the parameters of `checkpoints` (equal weights, the stochastic-weight
+    /// average of one run's late checkpoints), with the last one's optimizer moments,
+    /// steps and run config, so the average resumes like the last. Refused where the
+    /// model configs or a tensor's shape differ, or with fewer than 2 checkpoints.
+    pub fn average(checkpoints: &[Checkpoint]) -> std::result::Result<Checkpoint, String> {
+        let (last, rest) = match checkpoints.split_last() {
+            Some((last, rest)) if !rest.is_empty() => (last, rest),
+            _ => return Err("averaging needs at least 2 checkpoints".into()),
+        };
+        let mut tensors = last.tensors.clone();
+        for (i, c) in rest.iter().enumerate() {
+            if c.config != last.config {
+                return Err(format!(
+                    "checkpoint {} (step {}) has another model config than the last (step {})",
+                    i + 1,
+                    c.step,
+                    last.step
+                ));
+            }
+        }
+        let n = checkpoints.len() as f64;
+        for (name, (shape, v)) in tensors.iter_mut() {
+            if name.starts_with("adam.") {
+                continue;
+            }
+            // Summed in f64 in the order given: the same bits for the same files.
+            let mut sum: Vec<f64> = v.iter().map(|&x| x as f64).collect();
+            for c in rest {
+                match c.tensors.get(name) {
+                    Some((s, w)) if s == shape => {
+                        sum.iter_mut().zip(w).for_each(|(a, &b)| *a += b as f64);
+                    }
+                    Some((s, _)) => {
+                        return Err(format!(
+                            "tensor `{name}`: shape {s:?} at step {} vs {shape:?} at step {}",
+                            c.step, last.step
+                        ))
+                    }
+                    None => return Err(format!("tensor `{name}` missing at step {}", c.step)),
+                }
+            }
+            v.iter_mut()
+                .zip(&sum)
+                .for_each(|(o, &s)| *o = (s / n) as f32);
+        }
+        Ok(Checkpoint {
+            config: last.config.clone(),
+            step: last.step,
+            adam_t: last.adam_t,
+            run_json: last.run_json.clone(),
+            tensors,
+        })
+    }
+
     /// Parameters and optimizer state to continue training exactly where it stopped.
     pub fn restore(&self, weight_decay: f64) -> Result<(Params, AdamW)> {
         let p = Params::from_weights(&self.weights()?, DType::F32)?;

@@ -96,6 +96,17 @@ enum Cmd {
         #[arg(long, default_value = "val")]
         split: String,
     },
+    /// The mean of several checkpoints' parameters (one run's late checkpoints: a
+    /// stochastic-weight average, steadier than any one of them), written as a
+    /// checkpoint with the last one's optimizer state, step and run config (so it
+    /// validates, exports and resumes like the last). An existing output is replaced
+    /// only once the new file is complete.
+    Average {
+        #[arg(long, required = true, num_args = 2..)]
+        checkpoint: Vec<PathBuf>,
+        #[arg(short, long)]
+        output: PathBuf,
+    },
     /// Training curve of a run's JSONL log as a PNG (MSE per step, log scale):
     /// reconstructions blue, predicted steps red, 20-step moving averages.
     Plot {
@@ -148,6 +159,29 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                 None => Trainer::new(run)?,
             };
             t.run_until(quiet, until.unwrap_or(u64::MAX))
+        }
+        Cmd::Average { checkpoint, output } => {
+            let loaded = checkpoint
+                .iter()
+                .map(|p| Checkpoint::load(p))
+                .collect::<hdvpd_trainer::Result<Vec<_>>>()?;
+            let avg = Checkpoint::average(&loaded).map_err(TrainError::RunConfig)?;
+            let run: RunConfig = serde_json::from_str(&avg.run_json).map_err(|e| {
+                TrainError::RunConfig(format!("the last checkpoint's run config: {e}"))
+            })?;
+            let (p, opt) = avg.restore(run.weight_decay)?;
+            hdvpd_trainer::checkpoint::save(&output, &p, &opt, avg.step, &avg.run_json)?;
+            eprintln!(
+                "wrote {}: the mean of {} checkpoints (steps {})",
+                output.display(),
+                loaded.len(),
+                loaded
+                    .iter()
+                    .map(|c| c.step.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            Ok(())
         }
         Cmd::Validate {
             config,

@@ -472,3 +472,50 @@ fn the_poses_objective_trains_the_dynamics_alone() {
         "no labelled snippet drawn"
     );
 }
+
+/// `Checkpoint::average` (`hdvpd-train average`): every parameter is the mean of the
+/// checkpoints' (f64 sum, one rounding), the optimizer moments, steps and run config
+/// are the last one's, and the average resumes; one checkpoint or another model config
+/// is refused.
+#[test]
+fn averaged_checkpoints_hold_the_mean_parameters_and_the_last_optimizer_state() {
+    let run = run_config("average", 3, 1, 1e-2);
+    let mut t = Trainer::new(run.clone()).unwrap();
+    t.run_until(true, 3).unwrap();
+    let cks: Vec<Checkpoint> = (1..=3)
+        .map(|s| Checkpoint::load(&run.checkpoint_path(s)).unwrap())
+        .collect();
+    let avg = Checkpoint::average(&cks).unwrap();
+    assert_eq!((avg.step, avg.adam_t), (cks[2].step, cks[2].adam_t));
+    assert_eq!(avg.run_json, cks[2].run_json);
+    let mut moved = 0;
+    for (name, (shape, v)) in &avg.tensors {
+        assert_eq!(shape, &cks[2].tensors[name].0);
+        if name.starts_with("adam.") {
+            assert_eq!(v, &cks[2].tensors[name].1, "{name}: the last one's moments");
+            continue;
+        }
+        for (i, &got) in v.iter().enumerate() {
+            let want = cks.iter().map(|c| c.tensors[name].1[i] as f64).sum::<f64>() / 3.0;
+            assert_eq!(got, want as f32, "{name}[{i}]");
+        }
+        moved += usize::from(v != &cks[2].tensors[name].1);
+    }
+    assert!(moved > 0, "the average equals the last checkpoint");
+    // It saves and resumes like a checkpoint.
+    let path = run.out_dir.join("average-mean.safetensors");
+    let (p, opt) = avg.restore(run.weight_decay).unwrap();
+    hdvpd_trainer::checkpoint::save(&path, &p, &opt, avg.step, &avg.run_json).unwrap();
+    let mut more = run.clone();
+    more.steps = 4;
+    Trainer::resume(more, &path).unwrap().train_step().unwrap();
+
+    let e = Checkpoint::average(&cks[..1]).err().expect("refused");
+    assert!(e.contains("at least 2"), "{e}");
+    let mut other = Checkpoint::load(&run.checkpoint_path(1)).unwrap();
+    other.config.dynamics.trunk_blocks += 1;
+    let e = Checkpoint::average(&[other, Checkpoint::load(&run.checkpoint_path(2)).unwrap()])
+        .err()
+        .expect("refused");
+    assert!(e.contains("model config"), "{e}");
+}
