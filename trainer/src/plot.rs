@@ -43,6 +43,37 @@ struct Canvas {
 }
 
 impl Canvas {
+    fn blank() -> Self {
+        Canvas {
+            data: vec![255; W * H * 3],
+        }
+    }
+
+    /// The chart's frame both charts share: the y and x axis lines and the first and
+    /// last step under the x axis.
+    fn frame(&mut self, s0: f64, s1: f64) {
+        let (x_min, x_max) = (LEFT as f64, (W - RIGHT) as f64);
+        let (y_min, y_max) = (TOP as f64, (H - BOTTOM) as f64);
+        self.line((x_min, y_min), (x_min, y_max), [60; 3]);
+        self.line((x_min, y_max), (x_max, y_max), [60; 3]);
+        let y = (H - BOTTOM + 8) as i64;
+        self.text(LEFT as i64, y, &format!("{}", s0 as u64));
+        let last = format!("{}", s1 as u64);
+        self.text((W - RIGHT) as i64 - 8 * last.len() as i64, y, &last);
+    }
+
+    fn write_png(self, output: &Path) -> Result<()> {
+        let img = RgbImage {
+            width: W,
+            height: H,
+            data: self.data,
+        };
+        img.write_png(output).map_err(|e| TrainError::File {
+            path: output.display().to_string(),
+            reason: e.to_string(),
+        })
+    }
+
     fn set(&mut self, x: i64, y: i64, rgb: [u8; 3]) {
         if x >= 0 && y >= 0 && (x as usize) < W && (y as usize) < H {
             let i = (y as usize * W + x as usize) * 3;
@@ -170,6 +201,20 @@ const PALETTE: [[[u8; 3]; 4]; 3] = [
     ],
 ];
 
+/// The step axis of several runs (rows sorted by step, none empty): from the first
+/// step of any to the last of any, at least one step wide.
+fn step_span<T>(runs: &[Vec<T>], step: impl Fn(&T) -> f64) -> (f64, f64) {
+    let first = runs
+        .iter()
+        .map(|r| step(&r[0]))
+        .fold(f64::INFINITY, f64::min);
+    let last = runs
+        .iter()
+        .map(|r| step(&r[r.len() - 1]))
+        .fold(f64::NEG_INFINITY, f64::max);
+    (first, last.max(first + 1.0))
+}
+
 /// Draws the curves of several logs on one set of axes (e.g. two engines on one run).
 pub fn training_curves(logs: &[&Path], output: &Path) -> Result<()> {
     let runs: Vec<Vec<(f64, f64, Option<f64>)>> =
@@ -187,26 +232,18 @@ pub fn training_curves(logs: &[&Path], output: &Path) -> Result<()> {
         .flatten()
         .filter(|v| *v > 0.0);
     let (lo, hi) = all.fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(v), b.max(v)));
-    let first = runs.iter().map(|r| r[0].0).fold(f64::INFINITY, f64::min);
-    let last = runs
-        .iter()
-        .map(|r| r[r.len() - 1].0)
-        .fold(f64::NEG_INFINITY, f64::max);
     let (dlo, dhi) = (
         lo.log10().floor(),
         hi.log10().ceil().max(lo.log10().floor() + 1.0),
     );
-    let (s0, s1) = (first, last.max(first + 1.0));
+    let (s0, s1) = step_span(&runs, |r| r.0);
     let px = |s: f64| LEFT as f64 + (s - s0) / (s1 - s0) * (W - LEFT - RIGHT) as f64;
     let py = |v: f64| {
         let t = (v.max(1e-12).log10() - dlo) / (dhi - dlo);
         TOP as f64 + (1.0 - t) * (H - TOP - BOTTOM) as f64
     };
-    let mut c = Canvas {
-        data: vec![255; W * H * 3],
-    };
+    let mut c = Canvas::blank();
     let (x_min, x_max) = (LEFT as f64, (W - RIGHT) as f64);
-    let (y_min, y_max) = (TOP as f64, (H - BOTTOM) as f64);
     // Decade and in-decade grid lines, decade labels.
     let mut d = dlo;
     while d <= dhi {
@@ -221,20 +258,7 @@ pub fn training_curves(logs: &[&Path], output: &Path) -> Result<()> {
         c.text(2, py(10f64.powf(d)) as i64 - 5, &format!("1e{}", d as i64));
         d += 1.0;
     }
-    c.line((x_min, y_min), (x_min, y_max), [60; 3]);
-    c.line((x_min, y_max), (x_max, y_max), [60; 3]);
-    // Step labels at the ends of the x axis.
-    c.text(
-        LEFT as i64,
-        (H - BOTTOM + 8) as i64,
-        &format!("{}", s0 as u64),
-    );
-    let last = format!("{}", s1 as u64);
-    c.text(
-        (W - RIGHT) as i64 - 8 * last.len() as i64,
-        (H - BOTTOM + 8) as i64,
-        &last,
-    );
+    c.frame(s0, s1);
     let series = |c: &mut Canvas, v: &[(f64, f64)], raw: [u8; 3], avg: [u8; 3]| {
         let vals: Vec<f64> = v.iter().map(|p| p.1).collect();
         let smooth = moving_average(&vals, 20);
@@ -252,15 +276,7 @@ pub fn training_curves(logs: &[&Path], output: &Path) -> Result<()> {
         series(&mut c, &rec_pts, rec_raw, rec_avg);
         series(&mut c, &pred_pts, pred_raw, pred_avg);
     }
-    let img = RgbImage {
-        width: W,
-        height: H,
-        data: c.data,
-    };
-    img.write_png(output).map_err(|e| TrainError::File {
-        path: output.display().to_string(),
-        reason: e.to_string(),
-    })
+    c.write_png(output)
 }
 
 /// Per logged step with `object_motion`: (step, error, displacement).
@@ -300,18 +316,11 @@ pub fn object_motion_curves(logs: &[&Path], output: &Path) -> Result<()> {
             reason: "no log to plot".into(),
         });
     }
-    let first = runs.iter().map(|r| r[0].0).fold(f64::INFINITY, f64::min);
-    let last = runs
-        .iter()
-        .map(|r| r[r.len() - 1].0)
-        .fold(f64::NEG_INFINITY, f64::max);
-    let (s0, s1) = (first, last.max(first + 1.0));
+    let (s0, s1) = step_span(&runs, |r| r.0);
     let top = 2.0;
     let px = |s: f64| LEFT as f64 + (s - s0) / (s1 - s0) * (W - LEFT - RIGHT) as f64;
     let py = |v: f64| TOP as f64 + (1.0 - v.clamp(0.0, top) / top) * (H - TOP - BOTTOM) as f64;
-    let mut c = Canvas {
-        data: vec![255; W * H * 3],
-    };
+    let mut c = Canvas::blank();
     let (x_min, x_max) = (LEFT as f64, (W - RIGHT) as f64);
     for q in 0..=8 {
         let v = q as f64 * 0.25;
@@ -327,18 +336,7 @@ pub fn object_motion_curves(logs: &[&Path], output: &Path) -> Result<()> {
             c.text(2, py(v) as i64 - 2, &format!("{v:.1}"));
         }
     }
-    c.line((x_min, TOP as f64), (x_min, (H - BOTTOM) as f64), [60; 3]);
-    c.text(
-        LEFT as i64,
-        (H - BOTTOM + 8) as i64,
-        &format!("{}", s0 as u64),
-    );
-    let label = format!("{}", s1 as u64);
-    c.text(
-        (W - RIGHT) as i64 - 8 * label.len() as i64,
-        (H - BOTTOM + 8) as i64,
-        &label,
-    );
+    c.frame(s0, s1);
     for (i, rows) in runs.iter().enumerate() {
         let [_, _, raw, avg] = PALETTE[i.min(PALETTE.len() - 1)];
         let ratio = |e: f64, d: f64| if d > 0.0 { e / d } else { 1.0 };
@@ -357,15 +355,7 @@ pub fn object_motion_curves(logs: &[&Path], output: &Path) -> Result<()> {
             c.line((px(rows[k - 1].0), py(a)), (px(rows[k].0), py(b)), avg);
         }
     }
-    let img = RgbImage {
-        width: W,
-        height: H,
-        data: c.data,
-    };
-    img.write_png(output).map_err(|e| TrainError::File {
-        path: output.display().to_string(),
-        reason: e.to_string(),
-    })
+    c.write_png(output)
 }
 
 #[cfg(test)]
