@@ -285,6 +285,15 @@ pub enum Engine {
 }
 
 impl RunConfig {
+    /// Timesteps whose pixel MSE the loss logs: 2 inputs + K, none under the `poses`
+    /// objective (nothing is rendered).
+    pub fn rendered_timesteps(&self) -> usize {
+        match self.objective {
+            Objective::Pixels => 2 + self.predicted,
+            Objective::Poses => 0,
+        }
+    }
+
     /// Rays of each predicted timestep drawn from its moving pixels.
     pub fn motion_ray_count(&self) -> usize {
         (self.motion_rays * self.rays as f64).round() as usize
@@ -647,6 +656,17 @@ fn snippet_grads(
         }),
         Engine::Candle => None,
     };
+    // The loss's options from the run file; the native engine adds its ops below.
+    let loss_plans = || Plans {
+        motion_rays: r.motion_ray_count(),
+        workspace_rays: r.workspace_rays,
+        motion_clearance: r.motion_clearance as f32,
+        feature_change_penalty: r.feature_change_penalty,
+        pose_supervision: r.pose_supervision,
+        poses_only: r.objective == Objective::Poses,
+        step_weights: r.step_weights.clone().unwrap_or_default(),
+        ..Plans::default()
+    };
     let mut phases = Phases::default();
     let t0 = Instant::now();
     let out = match native.as_mut() {
@@ -661,14 +681,7 @@ fn snippet_grads(
                 native: true,
                 native_na: !off.contains("na"),
                 native_blocks: !off.contains("attn"),
-                motion_rays: r.motion_ray_count(),
-                workspace_rays: r.workspace_rays,
-                motion_clearance: r.motion_clearance as f32,
-                feature_change_penalty: r.feature_change_penalty,
-                pose_supervision: r.pose_supervision,
-                poses_only: r.objective == Objective::Poses,
-                step_weights: r.step_weights.clone().unwrap_or_default(),
-                ..Plans::default()
+                ..loss_plans()
             };
             snippet_loss_from_states(
                 params,
@@ -683,16 +696,7 @@ fn snippet_grads(
             )?
         }
         None => {
-            let mut plans = Plans {
-                motion_rays: r.motion_ray_count(),
-                workspace_rays: r.workspace_rays,
-                motion_clearance: r.motion_clearance as f32,
-                feature_change_penalty: r.feature_change_penalty,
-                pose_supervision: r.pose_supervision,
-                poses_only: r.objective == Objective::Poses,
-                step_weights: r.step_weights.clone().unwrap_or_default(),
-                ..Plans::default()
-            };
+            let mut plans = loss_plans();
             snippet_loss_planned(params, sn, r.predicted, r.rays, seed, true, &mut plans)?
         }
     };
@@ -808,7 +812,7 @@ pub fn validation_loss(
     let concurrent = r.concurrent_snippets();
     let native_threads = r.threads_per_snippet();
     let mut slots: Vec<Option<NativeEncoder>> = (0..concurrent).map(|_| None).collect();
-    let (mut loss, mut per_step) = (0.0, vec![0.0; 2 + r.predicted]);
+    let (mut loss, mut per_step) = (0.0, vec![0.0; r.rendered_timesteps()]);
     let mut motions = Vec::new();
     for group in indices.chunks(concurrent) {
         let mut picked = Vec::with_capacity(group.len());
@@ -829,9 +833,6 @@ pub fn validation_loss(
             }
             motions.extend(out.object_motion);
         }
-    }
-    if r.objective == Objective::Poses {
-        per_step.clear(); // nothing is rendered
     }
     let n = count as f64;
     Ok(ValidationLoss {
@@ -939,7 +940,7 @@ impl Trainer {
         let native_threads = r.threads_per_snippet();
         let mut grads: HashMap<String, Tensor> = HashMap::new();
         let mut loss_sum = 0.0;
-        let mut per_step = vec![0.0; 2 + r.predicted];
+        let mut per_step = vec![0.0; r.rendered_timesteps()];
         let mut feature_change = 0.0;
         let mut motions = Vec::with_capacity(r.batch);
         let concurrent = r.concurrent_snippets();
@@ -985,9 +986,6 @@ impl Trainer {
                 what: "the loss",
                 value: loss_sum,
             });
-        }
-        if r.objective == Objective::Poses {
-            per_step.clear(); // nothing is rendered
         }
         let grad_norm = clip_global_norm(&mut grads, r.grad_clip)?;
         if !grad_norm.is_finite() {
