@@ -71,6 +71,15 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
     }
 }
 
+/// The shipped sample episodes (labelled, with a `val` split).
+fn sample_episodes() -> DataChoice {
+    DataChoice::Episodes {
+        dir: std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/sample"),
+        split: "train".into(),
+        stride: 1,
+    }
+}
+
 #[test]
 fn tiny_model_overfits_one_snippet() {
     let mut t = Trainer::new(run_config("overfit", 150, 1000, 3e-3)).unwrap();
@@ -386,11 +395,7 @@ fn workspace_rays_draw_from_the_workspace_pixels() {
 #[test]
 fn validate_every_logs_the_val_split_during_training() {
     let mut run = run_config("validate-every", 2, 1000, 1e-3);
-    run.data = DataChoice::Episodes {
-        dir: std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/sample"),
-        split: "train".into(),
-        stride: 1,
-    };
+    run.data = sample_episodes();
     run.validate_every = Some(1);
     run.validate_count = 2;
     let _ = std::fs::remove_file(run.out_dir.join("validate-every-validation.jsonl"));
@@ -421,11 +426,7 @@ fn validate_every_logs_the_val_split_during_training() {
 #[test]
 fn the_poses_objective_trains_the_dynamics_alone() {
     let mut run = run_config("poses-objective", 2, 1000, 1e-3);
-    run.data = DataChoice::Episodes {
-        dir: std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/sample"),
-        split: "train".into(),
-        stride: 1,
-    };
+    run.data = sample_episodes();
     run.objective = Objective::Poses;
     let mut refused = run.clone();
     refused.pose_supervision = 0.0;
