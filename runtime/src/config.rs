@@ -26,6 +26,9 @@ pub const KINEMATIC_INPUT: usize = SKELETON_POINTS + SKELETON_STEPS + 3;
 /// Width of the geometric part of a Neighbor-Attender edge feature:
 /// x_i ⊕ x_j ⊕ (x_i − x_j) ⊕ ‖x_i − x_j‖.
 pub const EDGE_GEOMETRY: usize = 10;
+/// The most neighbours of one NA anchor's row, kinematic ones included: the edge
+/// stage keeps a row's logits on the stack.
+pub const MAX_NA_ROW: usize = 64;
 
 /// Which dynamics network a weights file holds (docs/model.md §4).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -300,17 +303,17 @@ impl ModelConfig {
             1,
             MAX_PARTICLES,
         )?;
-        int("dynamics.neighbors", d.neighbors, 1, 64)?;
+        int("dynamics.neighbors", d.neighbors, 1, MAX_NA_ROW)?;
         int(
             "dynamics.kinematic_neighbors",
             d.kinematic_neighbors,
             0,
             KINEMATIC_PARTICLES,
         )?;
-        if d.neighbors + d.kinematic_neighbors > 64 {
+        if d.neighbors + d.kinematic_neighbors > MAX_NA_ROW {
             return bad(format!(
                 "dynamics.neighbors {} + dynamics.kinematic_neighbors {} = {}: an anchor's row \
-                 holds at most 64 neighbours",
+                 holds at most {MAX_NA_ROW} neighbours",
                 d.neighbors,
                 d.kinematic_neighbors,
                 d.neighbors + d.kinematic_neighbors

@@ -12,7 +12,7 @@
 //! term are fused in one task; the update of a point tile in another.
 
 use crate::aligned::AlignedVec;
-use crate::config::{EDGE_GEOMETRY, KINEMATIC_PARTICLES};
+use crate::config::{EDGE_GEOMETRY, KINEMATIC_PARTICLES, MAX_NA_ROW};
 use crate::error::InputError;
 use crate::kernels::amx::Start;
 use crate::kernels::{
@@ -497,7 +497,7 @@ fn kinematic_extras(
 ) -> usize {
     // The row's points that are kinematic (usually none): only those are skipped.
     let (lo, hi) = (kinematic.start as u32, kinematic.end as u32);
-    let mut taken = [0u32; 64];
+    let mut taken = [0u32; MAX_NA_ROW];
     let mut n_taken = 0;
     for &j in &idx[..found] {
         if (lo..hi).contains(&j) {
@@ -506,9 +506,9 @@ fn kinematic_extras(
         }
     }
     let taken = &taken[..n_taken];
-    // The k best so far, sorted by (key, id): an insertion into at most k (≤ 64)
-    // slots per candidate, on the stack.
-    let mut best = [(0f32, 0u32, 0u32); 64];
+    // The k best so far, sorted by (key, id): an insertion into at most k
+    // (< MAX_NA_ROW) slots per candidate, on the stack.
+    let mut best = [(0f32, 0u32, 0u32); MAX_NA_ROW];
     let mut len = 0;
     for j in kinematic {
         if taken.contains(&(j as u32)) {
@@ -677,8 +677,8 @@ mod tests {
             let ids: Vec<u32> = (0..p as u32).map(|i| (i * 37) % p as u32).collect();
             let q = x[case % p];
             let found = 16;
-            let mut idx = [0u32; 64];
-            let mut d2 = [0f32; 64];
+            let mut idx = [0u32; MAX_NA_ROW];
+            let mut d2 = [0f32; MAX_NA_ROW];
             for (e, slot) in idx[..found].iter_mut().enumerate() {
                 // Some of the row's points are kinematic ones.
                 *slot = ((case * 7 + e * 11) % p) as u32;

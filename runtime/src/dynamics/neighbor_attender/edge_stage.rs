@@ -5,7 +5,7 @@
 //! aggregation where the CPU has them, and fp16 logits (AVX512-FP16) beside bf16
 //! matmuls.
 
-use crate::config::EDGE_GEOMETRY;
+use crate::config::{EDGE_GEOMETRY, MAX_NA_ROW};
 use crate::kernels::activation::{fast_exp, gelu};
 use crate::kernels::norm::hsum16;
 use crate::kernels::prefetch;
@@ -73,7 +73,7 @@ pub(super) fn anchor_aggregate(
     let (d, din) = (na.width, e.din);
     let m = idx.len();
     anchor_pre(pre, &xi, &na.edge_xi, &na.edge_bias);
-    let mut logits = [0f32; 64];
+    let mut logits = [0f32; MAX_NA_ROW];
     #[cfg(target_arch = "x86_64")]
     if let (Some(rows), true) = (e.half_rows, m <= 16) {
         let logits = &mut logits[..m];
