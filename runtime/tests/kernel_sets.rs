@@ -1,6 +1,7 @@
 //! One harness over the kernel sets: for each set the CPU has (capped with a
 //! [`KernelChoice`], so an AVX-512 machine runs the AVX2 and portable sets too), the
-//! element-wise GELU against the f64 reference, the kNN against brute force, and the
+//! element-wise GELU against the f64 reference, the kNN and the renderer's ray kNN
+//! against brute force, and the
 //! three variants' dynamics step against the naive f64 reference, each with its stated
 //! bound (docs/model.md): GELU 5e-7 (relative to 1 + |y|), kNN exact, the step's
 //! normalized error 1e-5. A set the CPU lacks is reported *ignored* by name (the
@@ -13,7 +14,7 @@ use common::check_against_reference;
 use hdvpd_runtime::config::{ModelConfig, Preset, Variant};
 use hdvpd_runtime::kernels::activation::{bias_activation, Activation};
 use hdvpd_runtime::kernels::{KernelChoice, KernelSet};
-use hdvpd_runtime::neighbors::{brute_force_knn, KnnGrid};
+use hdvpd_runtime::neighbors::{brute_force_knn, KnnGrid, RayKnn, DEFAULT_RAY_CANDIDATES};
 use hdvpd_runtime::rng::SplitMix64;
 
 fn with_set(set: KernelSet, body: impl FnOnce()) {
@@ -67,9 +68,57 @@ fn knn_exact() {
     }
 }
 
+/// The renderer's ray cache (`RayKnn`, whose scan has an AVX-512 and a portable
+/// selection) against the grid's answer and brute force, along rays that cross a
+/// thin slab of points from 3 cm above to 3 cm below (as render samples do).
+fn ray_knn_exact() {
+    let mut rng = SplitMix64::new(37);
+    let pts: Vec<[f32; 3]> = (0..6000)
+        .map(|_| {
+            [
+                0.3 * rng.next_f64() as f32,
+                0.3 * rng.next_f64() as f32,
+                0.004 * rng.next_f64() as f32,
+            ]
+        })
+        .collect();
+    let mut grid = KnnGrid::with_capacity(pts.len());
+    grid.build(&pts).unwrap();
+    let mut ray = RayKnn::with_capacity(DEFAULT_RAY_CANDIDATES);
+    let (mut i1, mut d1) = ([0u32; 16], [0f32; 16]);
+    let (mut i2, mut d2) = ([0u32; 16], [0f32; 16]);
+    for r in 0..60 {
+        let (x, y) = (0.3 * rng.next_f64() as f32, 0.3 * rng.next_f64() as f32);
+        let (dx, dy) = (
+            0.2 * rng.next_f64() as f32 - 0.1,
+            0.2 * rng.next_f64() as f32 - 0.1,
+        );
+        let k = [16, 16, 8, 3][r % 4];
+        for s in 0..24 {
+            let t = s as f32 * 0.0025;
+            let q = [x + dx * t, y + dy * t, 0.03 - t];
+            let ahead = [dx * 0.01, dy * 0.01, -0.01];
+            let m1 = ray.knn(&grid, q, ahead, k, &mut i1, &mut d1);
+            let m2 = grid.knn(q, k, &mut i2, &mut d2);
+            assert_eq!(
+                (&i1[..m1], &d1[..m1]),
+                (&i2[..m2], &d2[..m2]),
+                "k {k}, query {q:?}"
+            );
+            let mut want = brute_force_knn(&pts, q, k);
+            let mut got = i1[..m1].to_vec();
+            got.sort();
+            want.sort();
+            assert_eq!(got, want, "k {k}, query {q:?}: vs brute force");
+        }
+    }
+    assert!(ray.stats.cached * 2 > ray.stats.queries, "{:?}", ray.stats);
+}
+
 fn all_ops() {
     gelu_within_bound();
     knn_exact();
+    ray_knn_exact();
     check_against_reference(
         ModelConfig::preset(Preset::Small, Variant::Interlacer),
         600,

@@ -48,7 +48,8 @@ pub struct RayKnnStats {
     pub rows_scanned: u64,
     /// Points the cached scans measured.
     pub points_scanned: u64,
-    /// Candidates the cached scans buffered.
+    /// Candidates the cached scans buffered (the AVX-512 scan, which selects as it
+    /// measures: the k it kept).
     pub inserted: u64,
 }
 
@@ -263,6 +264,14 @@ impl RayKnn {
             z: &self.row_z[..n],
             x: (cells.lo[0] as isize, cells.hi[0] as isize),
         };
+        #[cfg(target_arch = "x86_64")]
+        let (top, work) = if grid.avx512 {
+            // SAFETY: `grid.avx512` is set only where the CPU has AVX-512 F/BW/VL/DQ.
+            unsafe { select_avx512(grid, &rows, q, k, u) }
+        } else {
+            select_dispatch(grid, &rows, q, k, u, &mut self.scan)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
         let (top, work) = select_dispatch(grid, &rows, q, k, u, &mut self.scan);
         self.stats.rows_scanned += work[0];
         self.stats.points_scanned += work[1];
@@ -370,25 +379,7 @@ fn select_inline(
     let mut c = 0;
     while c < n {
         let ce = c + 16;
-        let lo: [&[f32; 16]; 2] =
-            std::array::from_fn(|a| rows.corner[a][c..ce].try_into().expect("whole blocks"));
-        let mut row_d2 = [0f32; 16];
-        for a in 0..2 {
-            for i in 0..16 {
-                // `if` rather than f32::max: plain vector max (no NaN; an infinite
-                // padding corner gives an infinite distance).
-                let below = lo[a][i] - q[a + 1];
-                let above = q[a + 1] - (lo[a][i] + h);
-                let g = if below > above { below } else { above };
-                let g = g - slack;
-                let g = if g > 0.0 { g } else { 0.0 };
-                row_d2[i] += g * g;
-            }
-        }
-        let mut near = 0u32;
-        for (i, &d) in row_d2.iter().enumerate() {
-            near |= ((d <= limit) as u32) << i;
-        }
+        let mut near = near_rows(rows, c, q, (h, slack), limit);
         while near != 0 {
             let i = near.trailing_zeros() as usize;
             near &= near - 1;
@@ -440,6 +431,92 @@ fn select_inline(
         (best.key[j], best.slot[j]) = buf[j];
     }
     (best, work)
+}
+
+/// [`select_inline`] with the selection in AVX-512 registers (`Top16Avx512`, as the
+/// ring search keeps it): each candidate is inserted in order as it is measured, and
+/// the limit falls to the k-th best as soon as k are found, where the portable scan
+/// buffers every candidate within `u` and selects once. The same rule (distance²,
+/// then tie key) and arithmetic: the same answer.
+///
+/// # Safety
+/// The CPU has AVX-512 F, BW, VL and DQ; 1 ≤ k ≤ 16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,fma")]
+unsafe fn select_avx512(
+    grid: &KnnGrid,
+    rows: &Rows<'_>,
+    q: [f32; 3],
+    k: usize,
+    u: f32,
+) -> (Best, [u64; 3]) {
+    use super::top16_avx512::Top16Avx512;
+    use super::Selection;
+    // SAFETY: this function's contract.
+    let mut top = unsafe { Top16Avx512::new(k, u) };
+    let mut work = [0u64; 3];
+    let n = rows.corner[0].len().min(rows.corner[1].len());
+    let n = n.min(rows.y.len()).min(rows.z.len()) / 16 * 16;
+    let (h, slack) = (grid.cell, 1e-4 * grid.cell);
+    let mut c = 0;
+    while c < n {
+        let ce = c + 16;
+        let mut near = near_rows(rows, c, q, (h, slack), top.worst());
+        while near != 0 {
+            let i = near.trailing_zeros() as usize;
+            near &= near - 1;
+            let (y, z) = (rows.y[c + i] as isize, rows.z[c + i] as isize);
+            let pruned = grid.pruned_row(rows.x.0, rows.x.1, y, z, q, top.worst());
+            let Some((x0, x1)) = pruned else {
+                continue;
+            };
+            let (a, b) = grid.run(x0, x1, y, z);
+            work[0] += 1;
+            work[1] += (b - a) as u64;
+            top.offer(grid, (a, b), q);
+        }
+        c = ce;
+    }
+    let mut best = Best {
+        found: top.found(),
+        key: [u64::MAX; 16],
+        slot: [0; 16],
+    };
+    let (d2, slot) = top.lanes();
+    for j in 0..best.found {
+        let tie = grid.sorted_tie[slot[j] as usize] as u64;
+        best.key[j] = (d2[j].to_bits() as u64) << 32 | tie;
+        best.slot[j] = slot[j];
+    }
+    work[2] = best.found as u64;
+    (best, work)
+}
+
+/// Which of the 16 rows from `c` may hold a point within distance² `limit` of `q`
+/// (their y/z gap, as `KnnGrid::gap`; `(h, slack)`: the cell size and the rounding
+/// slack), as a bit mask.
+#[inline(always)]
+fn near_rows(rows: &Rows<'_>, c: usize, q: [f32; 3], (h, slack): (f32, f32), limit: f32) -> u32 {
+    let lo: [&[f32; 16]; 2] =
+        std::array::from_fn(|a| rows.corner[a][c..c + 16].try_into().expect("whole blocks"));
+    let mut row_d2 = [0f32; 16];
+    for a in 0..2 {
+        for i in 0..16 {
+            // `if` rather than f32::max: plain vector max (no NaN; an infinite
+            // padding corner gives an infinite distance).
+            let below = lo[a][i] - q[a + 1];
+            let above = q[a + 1] - (lo[a][i] + h);
+            let g = if below > above { below } else { above };
+            let g = g - slack;
+            let g = if g > 0.0 { g } else { 0.0 };
+            row_d2[i] += g * g;
+        }
+    }
+    let mut near = 0u32;
+    for (i, &d) in row_d2.iter().enumerate() {
+        near |= ((d <= limit) as u32) << i;
+    }
+    near
 }
 
 /// `block_dist2` of a whole block of 16 (fixed length: the loop vectorizes).
