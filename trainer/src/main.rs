@@ -95,6 +95,11 @@ enum Cmd {
         /// The episodes' split to read (episode sources only).
         #[arg(long, default_value = "val")]
         split: String,
+        /// Also write every snippet's own scores here (JSONL: one line per checkpoint
+        /// and snippet, with the snippet's source index, loss, per-step MSE and object
+        /// motion), written once all checkpoints are scored.
+        #[arg(long)]
+        windows: Option<PathBuf>,
     },
     /// The mean of several checkpoints' parameters (one run's late checkpoints: a
     /// stochastic-weight average, steadier than any one of them), written as a
@@ -138,6 +143,13 @@ enum Cmd {
         #[arg(long)]
         stages: bool,
     },
+}
+
+fn file_error(path: &std::path::Path, e: std::io::Error) -> TrainError {
+    TrainError::File {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    }
 }
 
 fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
@@ -188,10 +200,15 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
             checkpoint,
             count,
             split,
+            windows,
         } => {
             let run = RunConfig::load(&config)?;
             configure_candle_threads(&run);
+            if let Some(w) = &windows {
+                hdvpd_runtime::atomic_file::check_target(w).map_err(|e| file_error(w, e))?;
+            }
             let source = run.split_source(&split)?;
+            let mut window_lines = String::new();
             for ck in checkpoint {
                 let t0 = std::time::Instant::now();
                 let c = Checkpoint::load(&ck)?;
@@ -215,6 +232,15 @@ fn run(cli: Cli) -> hdvpd_trainer::Result<()> {
                         "seconds": t0.elapsed().as_secs_f64(),
                     })
                 );
+                for w in &v.windows {
+                    let line = serde_json::json!({"checkpoint": ck.display().to_string(), "step": c.step, "window": w});
+                    window_lines.push_str(&line.to_string());
+                    window_lines.push('\n');
+                }
+            }
+            if let Some(w) = &windows {
+                hdvpd_runtime::atomic_file::write_bytes(w, window_lines.as_bytes())
+                    .map_err(|e| file_error(w, e))?;
             }
             Ok(())
         }

@@ -793,6 +793,21 @@ pub struct ValidationLoss {
     /// The labelled snippets' object-particle motion (RMS error, true displacement,
     /// background drift, m; means over the snippets), where the split has labels.
     pub object_motion: Option<ObjectMotion>,
+    /// Each snippet's own numbers, in the order scored (the means above hide whether a
+    /// change is confined to a few windows, e.g. the large pushes).
+    pub windows: Vec<WindowScore>,
+}
+
+/// One validation snippet's scores.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct WindowScore {
+    /// The snippet's index in the split's source (`SnippetSource::get`).
+    pub index: usize,
+    pub loss: f64,
+    /// MSE per timestep (inputs first, then the predicted steps).
+    pub per_step: Vec<f64>,
+    /// Where the snippet is labelled.
+    pub object_motion: Option<ObjectMotion>,
 }
 
 pub fn validation_loss(
@@ -814,6 +829,7 @@ pub fn validation_loss(
     let mut slots: Vec<Option<NativeEncoder>> = (0..concurrent).map(|_| None).collect();
     let (mut loss, mut per_step) = (0.0, vec![0.0; r.rendered_timesteps()]);
     let mut motions = Vec::new();
+    let mut windows = Vec::with_capacity(count);
     for group in indices.chunks(concurrent) {
         let mut picked = Vec::with_capacity(group.len());
         for &i in group {
@@ -824,7 +840,7 @@ pub fn validation_loss(
         }
         let outs = concurrent_snippets(params, r, &picked, &mut slots, native_threads, false);
         // Summed in index order whatever the thread count.
-        for out in outs {
+        for (out, &index) in outs.into_iter().zip(group) {
             let out = out?;
             // `snippet_grads` scales the loss by 1/batch (a step's mean).
             loss += out.loss * r.batch as f64;
@@ -832,6 +848,12 @@ pub fn validation_loss(
                 *a += v;
             }
             motions.extend(out.object_motion);
+            windows.push(WindowScore {
+                index,
+                loss: out.loss * r.batch as f64,
+                per_step: out.per_step.clone(),
+                object_motion: out.object_motion,
+            });
         }
     }
     let n = count as f64;
@@ -840,6 +862,7 @@ pub fn validation_loss(
         per_step: per_step.into_iter().map(|v| v / n).collect(),
         snippets: count,
         object_motion: ObjectMotion::mean(&motions),
+        windows,
     })
 }
 

@@ -330,6 +330,20 @@ fn validation_loss_is_deterministic_and_tracks_training() {
     for (a, b) in before.per_step.iter().zip(&paired.per_step) {
         assert_eq!(a.to_bits(), b.to_bits());
     }
+    // The per-window scores: one per snippet, in source order, whose mean is the mean
+    // reported (and the same windows with two concurrent snippets).
+    let index: Vec<usize> = before.windows.iter().map(|w| w.index).collect();
+    assert_eq!(index, [0, 1, 2]);
+    let mean = before.windows.iter().map(|w| w.loss).sum::<f64>() / 3.0;
+    assert!(
+        (mean - before.loss).abs() <= 1e-12 * before.loss,
+        "{mean} vs {}",
+        before.loss
+    );
+    for (w, p) in before.windows.iter().zip(&paired.windows) {
+        assert_eq!((w.index, w.loss.to_bits()), (p.index, p.loss.to_bits()));
+        assert_eq!(w.per_step.len(), 2 + run.predicted);
+    }
     for _ in 0..40 {
         t.train_step().unwrap();
     }
