@@ -31,7 +31,7 @@ def main():
             rows.setdefault(d["checkpoint"], []).append((d["window"]["index"], m))
     if not rows:
         sys.exit(f"{args.file}: no labelled windows")
-    print("| checkpoint | " + " | ".join(f"{n}: windows, mean err / disp, closer than static" for n in names) + " | all: mean ratio, closer |")
+    print("| checkpoint | " + " | ".join(f"{n}: windows, mean err / disp, closer than static" for n in names) + " | all: mean err / disp, closer |")
     print("|---|" + "---|" * (len(names) + 1))
     for ck, ws in rows.items():
         cells = []
@@ -47,11 +47,13 @@ def main():
             disp = sum(m["displacement"] for m in ms) / len(ms)
             closer = sum(m["error"] < m["displacement"] for m in ms)
             cells.append(f"{len(ms)}: {err * 100:.2f} / {disp * 100:.2f} ({err / disp:.3f}), {closer}")
-        moving = [m for _, m in ws if m["displacement"] > 0]
-        ratio = sum(m["error"] / m["displacement"] for m in moving) / max(len(moving), 1)
-        closer = sum(m["error"] < m["displacement"] for m in moving)
+        # Mean error over mean displacement: a per-window ratio would be dominated by
+        # the windows where almost nothing moves.
+        err = sum(m["error"] for _, m in ws) / len(ws)
+        disp = sum(m["displacement"] for _, m in ws) / len(ws)
+        closer = sum(m["error"] < m["displacement"] for _, m in ws)
         name = ck.split("/")[-1]
-        print(f"| {name} | " + " | ".join(cells) + f" | {ratio:.3f}, {closer}/{len(moving)} |")
+        print(f"| {name} | " + " | ".join(cells) + f" | {err * 100:.2f} / {disp * 100:.2f} ({err / disp:.3f}), {closer}/{len(ws)} |")
 
 
 if __name__ == "__main__":
