@@ -101,10 +101,11 @@ def main():
         r = row.get(who)
         return None if r is None else r[reg][key]
 
-    def camera(row, cam, reg, key):
+    def camera(row, cam, reg, key, who="model"):
         for c in row["cameras"]:
             if c["camera"] == cam:
-                return c["model"][reg][key]
+                r = c.get(who)
+                return None if r is None else r[reg][key]
         return None
 
     summary = {"weights": args.weights, "dataset": args.dataset, "starts": starts,
@@ -129,6 +130,12 @@ def main():
             pairs = [(m, s) for m, s in pairs if m is not None and s is not None]
             st[f"{reg}_windows"] = len(pairs)
             st[f"{reg}_model_better"] = sum(m > s for m, s in pairs)
+        # Per camera (where a change in the pooled score comes from).
+        for cam in cams:
+            for who in ("model", "static"):
+                st[f"camera{cam}_workspace_{who}_psnr"] = mean(
+                    [camera(w["rows"][2 + h], cam, "workspace", "psnr", who) for w in windows
+                     if len(w["rows"]) > 2 + h])
         summary["steps"].append(st)
 
     # Object motion (rollout.jsonl "objects": each object's true displacement since the
@@ -178,6 +185,13 @@ def main():
             f"| {fmt(st['moving_model_psnr'])} / {fmt(st['moving_static_psnr'])} "
             f"| {st['moving_model_better']}/{st['moving_windows']} "
             f"| {fmt(st['full_model_psnr'])} / {fmt(st['full_static_psnr'])} |")
+    md += ["", "Per camera, workspace PSNR model / static:", "",
+           "| step | " + " | ".join(f"camera {c}" for c in cams) + " |",
+           "|---|" + "---|" * len(cams)]
+    for st in summary["steps"]:
+        md.append(f"| {st['step']} | " + " | ".join(
+            f"{fmt(st[f'camera{c}_workspace_model_psnr'])} / {fmt(st[f'camera{c}_workspace_static_psnr'])}"
+            for c in cams) + " |")
     if any(st["moved"] or st["still"] for st in summary["objects"]):
         md += ["", f"Object motion since the last input (objects that moved > {100 * MOVED_M:g} cm "
                "by that step; median displacement of the particles picked at the last input "
