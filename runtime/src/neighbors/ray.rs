@@ -26,7 +26,7 @@
 //! `KnnGrid::build_with_ids`): equal distances then order the same way here and in
 //! the ring search.
 
-use super::KnnGrid;
+use super::{KnnGrid, Selection};
 
 /// Default cache capacity: 4096 non-empty rows (64 KiB per thread).
 pub const DEFAULT_RAY_CANDIDATES: usize = 4096;
@@ -357,9 +357,7 @@ fn keep_best(buf: &mut [(u64, u32)], k: usize) {
 }
 
 /// Top-k (by distance², tie key) of the listed rows' points within distance² `u`.
-/// Rows are skipped by their y/z gap (as `KnnGrid::gap`), then pruned to the
-/// reachable x-range (`KnnGrid::pruned_row`); points are measured as `block_dist2`;
-/// candidates within the limit are buffered and the k best selected (one partial
+/// Candidates within the limit are buffered and the k best selected (one partial
 /// sort per buffer, instead of a sorted insertion per candidate).
 #[inline(always)]
 fn select_inline(
@@ -370,57 +368,14 @@ fn select_inline(
     u: f32,
     buf: &mut [(u64, u32); SCAN_BUFFER],
 ) -> (Best, [u64; 3]) {
-    let mut len = 0usize;
-    let mut limit = u;
-    let mut work = [0u64; 3];
-    let n = rows.corner[0].len().min(rows.corner[1].len());
-    let n = n.min(rows.y.len()).min(rows.z.len()) / 16 * 16;
-    let (h, slack) = (grid.cell, 1e-4 * grid.cell);
-    let mut c = 0;
-    while c < n {
-        let ce = c + 16;
-        let mut near = near_rows(rows, c, q, (h, slack), limit);
-        while near != 0 {
-            let i = near.trailing_zeros() as usize;
-            near &= near - 1;
-            let (y, z) = (rows.y[c + i] as isize, rows.z[c + i] as isize);
-            let Some((x0, x1)) = grid.pruned_row(rows.x.0, rows.x.1, y, z, q, limit) else {
-                continue;
-            };
-            let (a, b) = grid.run(x0, x1, y, z);
-            work[0] += 1;
-            work[1] += (b - a) as u64;
-            let mut s = a;
-            while s < b {
-                let e = (s + 16).min(b);
-                let d2 = if e - s == 16 {
-                    full_block_dist2(grid, s, q)
-                } else {
-                    super::block_dist2(grid, s, e, q)
-                };
-                let mut mask = 0u32;
-                for (j, &d) in d2.iter().enumerate() {
-                    mask |= ((d <= limit) as u32) << j;
-                }
-                mask &= (1u32 << (e - s)) - 1;
-                while mask != 0 {
-                    let j = mask.trailing_zeros() as usize;
-                    mask &= mask - 1;
-                    let key = (d2[j].to_bits() as u64) << 32 | grid.sorted_tie[s + j] as u64;
-                    buf[len] = (key, (s + j) as u32);
-                    len += 1;
-                    if len == SCAN_BUFFER {
-                        keep_best(&mut buf[..len], k);
-                        len = k;
-                        limit = f32::from_bits((buf[k - 1].0 >> 32) as u32);
-                    }
-                }
-                s = e;
-            }
-        }
-        c = ce;
-    }
-    work[2] = len as u64;
+    let mut sel = Buffered {
+        buf,
+        len: 0,
+        limit: u,
+        k,
+    };
+    let [rows_scanned, points] = scan_rows(grid, rows, q, &mut sel);
+    let Buffered { buf, len, .. } = sel;
     keep_best(&mut buf[..len], k);
     let mut best = Best {
         found: len.min(k),
@@ -430,7 +385,7 @@ fn select_inline(
     for j in 0..best.found {
         (best.key[j], best.slot[j]) = buf[j];
     }
-    (best, work)
+    (best, [rows_scanned, points, len as u64])
 }
 
 /// [`select_inline`] with the selection in AVX-512 registers (`Top16Avx512`, as the
@@ -450,33 +405,9 @@ unsafe fn select_avx512(
     k: usize,
     u: f32,
 ) -> (Best, [u64; 3]) {
-    use super::top16_avx512::Top16Avx512;
-    use super::Selection;
     // SAFETY: this function's contract.
-    let mut top = unsafe { Top16Avx512::new(k, u) };
-    let mut work = [0u64; 3];
-    let n = rows.corner[0].len().min(rows.corner[1].len());
-    let n = n.min(rows.y.len()).min(rows.z.len()) / 16 * 16;
-    let (h, slack) = (grid.cell, 1e-4 * grid.cell);
-    let mut c = 0;
-    while c < n {
-        let ce = c + 16;
-        let mut near = near_rows(rows, c, q, (h, slack), top.worst());
-        while near != 0 {
-            let i = near.trailing_zeros() as usize;
-            near &= near - 1;
-            let (y, z) = (rows.y[c + i] as isize, rows.z[c + i] as isize);
-            let pruned = grid.pruned_row(rows.x.0, rows.x.1, y, z, q, top.worst());
-            let Some((x0, x1)) = pruned else {
-                continue;
-            };
-            let (a, b) = grid.run(x0, x1, y, z);
-            work[0] += 1;
-            work[1] += (b - a) as u64;
-            top.offer(grid, (a, b), q);
-        }
-        c = ce;
-    }
+    let mut top = unsafe { super::top16_avx512::Top16Avx512::new(k, u) };
+    let [rows_scanned, points] = scan_rows(grid, rows, q, &mut top);
     let mut best = Best {
         found: top.found(),
         key: [u64::MAX; 16],
@@ -488,8 +419,90 @@ unsafe fn select_avx512(
         best.key[j] = (d2[j].to_bits() as u64) << 32 | tie;
         best.slot[j] = slot[j];
     }
-    work[2] = best.found as u64;
-    (best, work)
+    let kept = best.found as u64;
+    (best, [rows_scanned, points, kept])
+}
+
+/// Offers `sel` the points of the listed rows that may lie within its limit
+/// (`Selection::worst`, read again before every row) of `q`: rows are skipped by
+/// their y/z gap (as `KnnGrid::gap`), then pruned to the reachable x-range
+/// (`KnnGrid::pruned_row`). Returns the rows and points scanned.
+#[inline(always)]
+fn scan_rows<S: Selection>(grid: &KnnGrid, rows: &Rows<'_>, q: [f32; 3], sel: &mut S) -> [u64; 2] {
+    let mut work = [0u64; 2];
+    let n = rows.corner[0].len().min(rows.corner[1].len());
+    let n = n.min(rows.y.len()).min(rows.z.len()) / 16 * 16;
+    let cell = (grid.cell, 1e-4 * grid.cell);
+    for c in (0..n).step_by(16) {
+        let mut near = near_rows(rows, c, q, cell, sel.worst());
+        while near != 0 {
+            let i = near.trailing_zeros() as usize;
+            near &= near - 1;
+            let (y, z) = (rows.y[c + i] as isize, rows.z[c + i] as isize);
+            let pruned = grid.pruned_row(rows.x.0, rows.x.1, y, z, q, sel.worst());
+            let Some((x0, x1)) = pruned else {
+                continue;
+            };
+            let (a, b) = grid.run(x0, x1, y, z);
+            work[0] += 1;
+            work[1] += (b - a) as u64;
+            sel.offer(grid, (a, b), q);
+        }
+    }
+    work
+}
+
+/// The portable scan's selection: every point within `limit` is buffered; a full
+/// buffer keeps its k best and lowers the limit to the k-th.
+struct Buffered<'a> {
+    buf: &'a mut [(u64, u32); SCAN_BUFFER],
+    len: usize,
+    limit: f32,
+    k: usize,
+}
+
+impl Selection for Buffered<'_> {
+    #[inline(always)]
+    fn full(&self) -> bool {
+        self.len >= self.k
+    }
+
+    #[inline(always)]
+    fn worst(&self) -> f32 {
+        self.limit
+    }
+
+    /// Points measured as `block_dist2`.
+    #[inline(always)]
+    fn offer(&mut self, grid: &KnnGrid, (a, b): (usize, usize), q: [f32; 3]) {
+        let mut s = a;
+        while s < b {
+            let e = (s + 16).min(b);
+            let d2 = if e - s == 16 {
+                full_block_dist2(grid, s, q)
+            } else {
+                super::block_dist2(grid, s, e, q)
+            };
+            let mut mask = 0u32;
+            for (j, &d) in d2.iter().enumerate() {
+                mask |= ((d <= self.limit) as u32) << j;
+            }
+            mask &= (1u32 << (e - s)) - 1;
+            while mask != 0 {
+                let j = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                let key = (d2[j].to_bits() as u64) << 32 | grid.sorted_tie[s + j] as u64;
+                self.buf[self.len] = (key, (s + j) as u32);
+                self.len += 1;
+                if self.len == SCAN_BUFFER {
+                    keep_best(&mut self.buf[..], self.k);
+                    self.len = self.k;
+                    self.limit = f32::from_bits((self.buf[self.k - 1].0 >> 32) as u32);
+                }
+            }
+            s = e;
+        }
+    }
 }
 
 /// Which of the 16 rows from `c` may hold a point within distance² `limit` of `q`
