@@ -851,7 +851,7 @@ pub fn validation_loss(
             windows.push(WindowScore {
                 index,
                 loss: out.loss * r.batch as f64,
-                per_step: out.per_step.clone(),
+                per_step: out.per_step,
                 object_motion: out.object_motion,
             });
         }
