@@ -168,13 +168,15 @@ pub fn candidate_count(c: &ModelConfig) -> usize {
 
 /// Kept sample depths t of one ray, front to back (docs/model.md §5.2): candidates
 /// `near + (k + u_k)·δ`, u_k = ½ without `jitter`, U(0,1) from it otherwise; the first
-/// S_max whose point lies in an occupied cell.
+/// S_max whose point lies in an occupied cell; written into `kept` (cleared first:
+/// one buffer serves every ray of a plan).
 pub fn place_samples(
     c: &ModelConfig,
     occ: &Occupancy,
     ray: &Ray,
     mut jitter: Option<&mut SplitMix64>,
-) -> Vec<f32> {
+    kept: &mut Vec<f32>,
+) {
     let r = &c.renderer;
     let count = candidate_count(c);
     // Candidates outside the span are never kept; their jitter draws are skipped
@@ -183,7 +185,7 @@ pub fn place_samples(
     if let Some(rng) = jitter.as_deref_mut() {
         rng.skip(k0 as u64);
     }
-    let mut kept = Vec::new();
+    kept.clear();
     for k in k0..k1 {
         let u = match jitter.as_deref_mut() {
             Some(rng) => rng.next_f64() as f32,
@@ -194,14 +196,13 @@ pub fn place_samples(
         if occ.contains(&p) {
             kept.push(t);
             if kept.len() == r.max_samples {
-                return kept;
+                return;
             }
         }
     }
     if let Some(rng) = jitter {
         rng.skip((count - k1) as u64);
     }
-    kept
 }
 
 /// The fixed part of rendering a set of rays against one particle state.
@@ -235,8 +236,20 @@ impl RenderPlan {
         let occ = Occupancy::new(points, r.cell);
         let grid = grid(points)?;
         let k = r.neighbors.min(points.len());
-        let (mut pos, mut dir, mut len, mut nbr, mut slot, mut ray_i, mut ts) =
-            (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+        // Sized for every slot kept: no regrowth while the rays are walked.
+        let most = rays.len() * r.max_samples;
+        let (mut pos, mut dir, mut len) = (
+            Vec::with_capacity(3 * most),
+            Vec::with_capacity(3 * most),
+            Vec::with_capacity(most),
+        );
+        let (mut nbr, mut slot, mut ray_i, mut ts) = (
+            Vec::with_capacity(k * most),
+            Vec::with_capacity(most),
+            Vec::with_capacity(most),
+            Vec::with_capacity(most),
+        );
+        let mut kept = Vec::with_capacity(r.max_samples);
         let mut d2 = vec![0f32; k];
         let mut idx = vec![0u32; k];
         // The samples of a ray front to back: the renderer's ray-coherent exact k-NN
@@ -246,10 +259,8 @@ impl RenderPlan {
             let dn = ray.dir.iter().map(|v| v * v).sum::<f32>().sqrt();
             // A rebuilt candidate box also covers the next 4 candidate steps.
             let ahead = ray.dir.map(|v| v * 4.0 * r.step);
-            for (s, t) in place_samples(c, &occ, ray, jitter.as_deref_mut())
-                .into_iter()
-                .enumerate()
-            {
+            place_samples(c, &occ, ray, jitter.as_deref_mut(), &mut kept);
+            for (s, &t) in kept.iter().enumerate() {
                 let q = [0, 1, 2].map(|a| ray.origin[a] + t * ray.dir[a]);
                 ray_knn.knn(&grid, q, ahead, k, &mut idx, &mut d2);
                 nbr.extend_from_slice(&idx);
@@ -268,7 +279,10 @@ impl RenderPlan {
                 .and_then(|t| t.to_dtype(dtype))
                 .expect("sample tensor")
         };
-        let u = |v: Vec<u32>| Tensor::from_vec(v.clone(), v.len(), dev).expect("u32 tensor");
+        let u = |v: Vec<u32>| {
+            let n = v.len();
+            Tensor::from_vec(v, n, dev).expect("u32 tensor")
+        };
         Ok(RenderPlan {
             rays: rays.len(),
             slots: r.max_samples,
@@ -511,10 +525,11 @@ mod tests {
             dir: [f32::NAN, 0.0, -1.0],
         });
         let mut kept = 0;
+        let mut a = Vec::new();
         for jitter in [false, true] {
             let (mut ra, mut rb) = (SplitMix64::new(77), SplitMix64::new(77));
             for ray in &rays {
-                let a = place_samples(&c, &occ, ray, jitter.then_some(&mut ra));
+                place_samples(&c, &occ, ray, jitter.then_some(&mut ra), &mut a);
                 let b = place_every_candidate(&c, &occ, ray, jitter.then_some(&mut rb));
                 assert_eq!(a, b, "{ray:?}");
                 kept += a.len();

@@ -141,9 +141,10 @@ impl CustomOp3 for LayerNorm {
         let n = w.len();
         let (xh, inv) = self.normalize(&x, n);
         let (mut dx, mut dw, mut db) = (vec![0.0; x.len()], vec![0.0; n], vec![0.0; n]);
+        // One row of g ⊙ w, reused (a fresh one per row was a heap allocation per row).
+        let mut gh = vec![0.0; n];
         for r in 0..x.len() / n {
             let (gr, xr) = (&g[r * n..(r + 1) * n], &xh[r * n..(r + 1) * n]);
-            let mut gh = vec![0.0; n];
             for k in 0..n {
                 gh[k] = gr[k] * w[k];
                 dw[k] += gr[k] * xr[k];
