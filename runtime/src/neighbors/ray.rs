@@ -434,6 +434,14 @@ fn scan_rows<S: Selection>(grid: &KnnGrid, rows: &Rows<'_>, q: [f32; 3], sel: &m
     let n = n.min(rows.y.len()).min(rows.z.len()) / 16 * 16;
     let cell = (grid.cell, 1e-4 * grid.cell);
     for c in (0..n).step_by(16) {
+        #[cfg(target_arch = "x86_64")]
+        let mut near = if grid.avx512 {
+            // SAFETY: `grid.avx512` is set only where the CPU has AVX-512 F/BW/VL/DQ.
+            unsafe { near_rows_avx512(rows, c, q, cell, sel.worst()) }
+        } else {
+            near_rows(rows, c, q, cell, sel.worst())
+        };
+        #[cfg(not(target_arch = "x86_64"))]
         let mut near = near_rows(rows, c, q, cell, sel.worst());
         while near != 0 {
             let i = near.trailing_zeros() as usize;
@@ -530,6 +538,43 @@ fn near_rows(rows: &Rows<'_>, c: usize, q: [f32; 3], (h, slack): (f32, f32), lim
         near |= ((d <= limit) as u32) << i;
     }
     near
+}
+
+/// [`near_rows`] in AVX-512 registers: the same operations in the same order (no
+/// fused multiply-add), so the same mask; the compare writes the mask directly, where
+/// the portable loop assembles it bit by bit (~12 % of the AVX-512 scan's time).
+///
+/// # Safety
+/// The CPU has AVX-512 F; `rows` holds whole 16-row blocks from `c`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn near_rows_avx512(
+    rows: &Rows<'_>,
+    c: usize,
+    q: [f32; 3],
+    (h, slack): (f32, f32),
+    limit: f32,
+) -> u32 {
+    use std::arch::x86_64::*;
+    let mut row_d2 = _mm512_setzero_ps();
+    for a in 0..2 {
+        let lo: &[f32; 16] = rows.corner[a][c..c + 16].try_into().expect("whole blocks");
+        // SAFETY: `lo` holds 16 values; the rest are register operations.
+        unsafe {
+            let lo = _mm512_loadu_ps(lo.as_ptr());
+            let qa = _mm512_set1_ps(q[a + 1]);
+            let below = _mm512_sub_ps(lo, qa);
+            let above = _mm512_sub_ps(qa, _mm512_add_ps(lo, _mm512_set1_ps(h)));
+            // No NaN reaches here (finite queries, infinite padding corners), and
+            // `max` returns `above` on equality as the portable `if` does.
+            let g = _mm512_max_ps(below, above);
+            let g = _mm512_sub_ps(g, _mm512_set1_ps(slack));
+            let g = _mm512_max_ps(g, _mm512_setzero_ps());
+            row_d2 = _mm512_add_ps(row_d2, _mm512_mul_ps(g, g));
+        }
+    }
+    _mm512_cmp_ps_mask::<_CMP_LE_OQ>(row_d2, _mm512_set1_ps(limit)) as u32
 }
 
 /// `block_dist2` of a whole block of 16 (fixed length: the loop vectorizes).
