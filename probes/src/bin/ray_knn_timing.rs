@@ -1,10 +1,11 @@
 //! Times the renderer's per-sample 16-NN on the bench scene (131072 particles from
 //! `render::bench::encoded_scene`, rig camera 0): `KnnGrid::knn` per sample vs
 //! `RayKnn` along each ray, one thread (CPU time: the machine may be shared), same
-//! samples, answers compared.
+//! samples, answers compared. `KSET=avx2|portable` caps the grid's kernel set.
 //! `cargo run --release -p hdvpd-runtime --example ray_knn_timing -- WEIGHTS [H W]`
 
 use hdvpd_runtime::encode::rig_camera;
+use hdvpd_runtime::kernels::KernelSet;
 use hdvpd_runtime::measure::process_cpu_seconds;
 use hdvpd_runtime::neighbors::{KnnGrid, RayKnn};
 use hdvpd_runtime::parallel::ThreadPool;
@@ -34,6 +35,13 @@ fn main() {
             v.parse().expect("OCC")
         });
     let mut grid = KnnGrid::with_occupancy(x.len(), occupancy);
+    // KSET=avx2|portable caps the kernel set (what a CPU without AVX-512 runs).
+    match std::env::var("KSET").as_deref() {
+        Ok("avx2") => grid.set_kernel_set(KernelSet::Avx2Fma),
+        Ok("portable") => grid.set_kernel_set(KernelSet::Portable),
+        Ok(other) => panic!("KSET={other}: expected avx2 or portable"),
+        Err(_) => {}
+    }
     grid.build(&x).expect("grid");
     let cam = rig_camera(0, h, wd);
     // Samples of every ray, with the ray's ahead offset.

@@ -438,6 +438,9 @@ fn scan_rows<S: Selection>(grid: &KnnGrid, rows: &Rows<'_>, q: [f32; 3], sel: &m
         let mut near = if grid.avx512 {
             // SAFETY: `grid.avx512` is set only where the CPU has AVX-512 F/BW/VL/DQ.
             unsafe { near_rows_avx512(rows, c, q, cell, sel.worst()) }
+        } else if grid.avx2 {
+            // SAFETY: `grid.avx2` is set only where the CPU has AVX2 and FMA.
+            unsafe { near_rows_avx2(rows, c, q, cell, sel.worst()) }
         } else {
             near_rows(rows, c, q, cell, sel.worst())
         };
@@ -575,6 +578,48 @@ unsafe fn near_rows_avx512(
         }
     }
     _mm512_cmp_ps_mask::<_CMP_LE_OQ>(row_d2, _mm512_set1_ps(limit)) as u32
+}
+
+/// [`near_rows_avx512`] for AVX2: two 8-row halves, the mask from `movemask`.
+///
+/// # Safety
+/// The CPU has AVX2; `rows` holds whole 16-row blocks from `c`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn near_rows_avx2(
+    rows: &Rows<'_>,
+    c: usize,
+    q: [f32; 3],
+    (h, slack): (f32, f32),
+    limit: f32,
+) -> u32 {
+    use std::arch::x86_64::*;
+    let mut near = 0u32;
+    for half in 0..2 {
+        let mut row_d2 = _mm256_setzero_ps();
+        for a in 0..2 {
+            let lo: &[f32; 8] = rows.corner[a][c + 8 * half..c + 8 * half + 8]
+                .try_into()
+                .expect("whole blocks");
+            // SAFETY: `lo` holds 8 values; the rest are register operations.
+            unsafe {
+                let lo = _mm256_loadu_ps(lo.as_ptr());
+                let qa = _mm256_set1_ps(q[a + 1]);
+                let below = _mm256_sub_ps(lo, qa);
+                let above = _mm256_sub_ps(qa, _mm256_add_ps(lo, _mm256_set1_ps(h)));
+                // As the AVX-512 twin: `max` returns its second operand unless the
+                // first is greater, as the portable `if` does.
+                let g = _mm256_max_ps(below, above);
+                let g = _mm256_sub_ps(g, _mm256_set1_ps(slack));
+                let g = _mm256_max_ps(g, _mm256_setzero_ps());
+                row_d2 = _mm256_add_ps(row_d2, _mm256_mul_ps(g, g));
+            }
+        }
+        let le = _mm256_cmp_ps::<_CMP_LE_OQ>(row_d2, _mm256_set1_ps(limit));
+        near |= (_mm256_movemask_ps(le) as u32) << (8 * half);
+    }
+    near
 }
 
 /// `block_dist2` of a whole block of 16 (fixed length: the loop vectorizes).
