@@ -168,9 +168,21 @@ pub fn candidate_count(c: &ModelConfig) -> usize {
 
 /// Kept sample depths t of one ray, front to back (docs/model.md §5.2): candidates
 /// `near + (k + u_k)·δ`, u_k = ½ without `jitter`, U(0,1) from it otherwise; the first
-/// S_max whose point lies in an occupied cell; written into `kept` (cleared first:
-/// one buffer serves every ray of a plan).
+/// S_max whose point lies in an occupied cell.
 pub fn place_samples(
+    c: &ModelConfig,
+    occ: &Occupancy,
+    ray: &Ray,
+    jitter: Option<&mut SplitMix64>,
+) -> Vec<f32> {
+    let mut kept = Vec::with_capacity(c.renderer.max_samples);
+    place_samples_into(c, occ, ray, jitter, &mut kept);
+    kept
+}
+
+/// [`place_samples`] into `kept` (cleared first): one buffer serves every ray of a
+/// plan.
+pub fn place_samples_into(
     c: &ModelConfig,
     occ: &Occupancy,
     ray: &Ray,
@@ -259,7 +271,7 @@ impl RenderPlan {
             let dn = ray.dir.iter().map(|v| v * v).sum::<f32>().sqrt();
             // A rebuilt candidate box also covers the next 4 candidate steps.
             let ahead = ray.dir.map(|v| v * 4.0 * r.step);
-            place_samples(c, &occ, ray, jitter.as_deref_mut(), &mut kept);
+            place_samples_into(c, &occ, ray, jitter.as_deref_mut(), &mut kept);
             for (s, &t) in kept.iter().enumerate() {
                 let q = [0, 1, 2].map(|a| ray.origin[a] + t * ray.dir[a]);
                 ray_knn.knn(&grid, q, ahead, k, &mut idx, &mut d2);
@@ -529,7 +541,7 @@ mod tests {
         for jitter in [false, true] {
             let (mut ra, mut rb) = (SplitMix64::new(77), SplitMix64::new(77));
             for ray in &rays {
-                place_samples(&c, &occ, ray, jitter.then_some(&mut ra), &mut a);
+                place_samples_into(&c, &occ, ray, jitter.then_some(&mut ra), &mut a);
                 let b = place_every_candidate(&c, &occ, ray, jitter.then_some(&mut rb));
                 assert_eq!(a, b, "{ray:?}");
                 kept += a.len();
