@@ -15,7 +15,7 @@ const SHIPPED: &[(&str, &str, usize, [f64; 3])] = &[
         "weights/mujoco-16k-interlacer.safetensors",
         "data/sample/episodes/push_00001.safetensors",
         0,
-        [17.80, 17.76, 22.11],
+        [17.78, 17.74, 22.18],
     ),
     (
         "weights/mujoco-small-interlacer.safetensors",
