@@ -545,7 +545,10 @@ fn near_rows(rows: &Rows<'_>, c: usize, q: [f32; 3], (h, slack): (f32, f32), lim
 
 /// [`near_rows`] in AVX-512 registers: the same operations in the same order (no
 /// fused multiply-add), so the same mask; the compare writes the mask directly, where
-/// the portable loop assembles it bit by bit (~12 % of the AVX-512 scan's time).
+/// the portable loop assembles it bit by bit (~12 % of the AVX-512 scan's time). The
+/// gap arithmetic is repeated here rather than shared with `near_rows` through an
+/// array: sharing it (portable gaps, per-set compare) measured 1.44–1.63 µs per sample
+/// against 1.23–1.35 for this form (`ray_knn_timing`, 2026-12-25).
 ///
 /// # Safety
 /// The CPU has AVX-512 F; `rows` holds whole 16-row blocks from `c`.
