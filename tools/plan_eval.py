@@ -71,7 +71,8 @@ def main():
         cand = d["rows"]
         true_cost = [c["true_cost"] for c in cand]
         pred_cost = [c["predicted_cost"] for c in cand]
-        chosen = min(cand, key=lambda c: c["rank"])
+        # Unranked candidates (past a deadline) have rank null.
+        chosen = min((c for c in cand if c["rank"] is not None), key=lambda c: c["rank"])
         row = {
             "set": name,
             "family": d["family"],
