@@ -208,6 +208,15 @@ pub struct RunConfig {
     /// weights"). None (the default) = all equal, the paper's mean.
     #[serde(default)]
     pub step_weights: Option<Vec<f64>>,
+    /// Longer windows on some steps: every `every`-th step trains on windows that
+    /// predict `predicted` steps (the episodes' windows of `2 + predicted` frames) instead
+    /// of the run's `predicted` (docs/model.md §7, "Long windows"). A planner rolls out
+    /// further than the run's K from an episode's first steps; a run of short windows
+    /// alone moves objects less there, one of long windows alone (a 10-step episode has one
+    /// 8-step window) less in windows that start mid-episode. None (the default): every
+    /// step the run's K.
+    #[serde(default)]
+    pub long_windows: Option<LongWindows>,
     #[serde(default)]
     pub schedule: Schedule,
     #[serde(default = "default_wd")]
@@ -246,6 +255,16 @@ pub struct RunConfig {
     pub validate_count: usize,
     pub model: ModelChoice,
     pub data: DataChoice,
+}
+
+/// [`RunConfig::long_windows`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LongWindows {
+    /// Predicted steps of the long windows (more than the run's `predicted`).
+    pub predicted: usize,
+    /// Steps n (counted from 1) with n % every == 0 train on long windows.
+    pub every: u64,
 }
 
 /// What a run's loss is ([`RunConfig::objective`]).
@@ -292,6 +311,20 @@ impl RunConfig {
             Objective::Pixels => 2 + self.predicted,
             Objective::Poses => 0,
         }
+    }
+
+    /// Whether step `n` (counted from 1) trains on the long windows.
+    pub fn is_long_step(&self, n: u64) -> bool {
+        self.long_windows.is_some_and(|l| n % l.every == 0)
+    }
+
+    /// This run with every step on the long windows (what a long step computes).
+    pub fn long_run(&self) -> Option<RunConfig> {
+        self.long_windows.map(|l| RunConfig {
+            predicted: l.predicted,
+            long_windows: None,
+            ..self.clone()
+        })
     }
 
     /// Rays of each predicted timestep drawn from its moving pixels.
@@ -397,6 +430,21 @@ impl RunConfig {
         }
         if self.motion_clearance > 0.0 && self.motion_rays == 0.0 {
             return bad("motion_clearance needs motion_rays > 0".into());
+        }
+        if let Some(l) = self.long_windows {
+            int(
+                "long_windows.predicted",
+                l.predicted as u64,
+                self.predicted as u64 + 1,
+                MAX_PREDICTED as u64,
+            )?;
+            int("long_windows.every", l.every, 1, u32::MAX as u64)?;
+            if self.step_weights.is_some() {
+                return bad(
+                    "long_windows and step_weights cannot be combined (step_weights has 2 + predicted numbers)"
+                        .into(),
+                );
+            }
         }
         if let Some(every) = self.validate_every {
             int("validate_every", every, 1, u64::MAX)?;
@@ -867,12 +915,36 @@ pub fn validation_loss(
 }
 
 /// A run in progress: parameters, optimizer, position.
+/// The run's windows and, with [`RunConfig::long_windows`], the long ones; each
+/// non-empty and within the memory limit.
+#[allow(clippy::type_complexity)]
+fn open_sources(
+    config: &ModelConfig,
+    run: &RunConfig,
+) -> Result<(Box<dyn SnippetSource>, Option<Box<dyn SnippetSource>>)> {
+    let open = |r: &RunConfig| -> Result<Box<dyn SnippetSource>> {
+        let source = r.source()?;
+        if source.is_empty() {
+            return Err(TrainError::Data(format!(
+                "the data source has no snippets of {} frames",
+                2 + r.predicted
+            )));
+        }
+        check_training_memory(config, r, source.as_ref())?;
+        Ok(source)
+    };
+    let long = run.long_run().map(|r| open(&r)).transpose()?;
+    Ok((open(run)?, long))
+}
+
 pub struct Trainer {
     pub run: RunConfig,
     pub params: Params,
     pub opt: AdamW,
     pub step: u64,
     source: Box<dyn SnippetSource>,
+    /// The windows of [`RunConfig::long_windows`], where the run has them.
+    long_source: Option<Box<dyn SnippetSource>>,
     /// The native engine's encoder per concurrent snippet, kept across steps (its
     /// pool, tapes and gradient maps are reused; the weights are repacked each step).
     native: Vec<Option<NativeEncoder>>,
@@ -882,11 +954,7 @@ impl Trainer {
     pub fn new(run: RunConfig) -> Result<Self> {
         run.validate()?;
         let config = run.model.resolve()?;
-        let source = run.source()?;
-        if source.is_empty() {
-            return Err(TrainError::Data("the data source has no snippets".into()));
-        }
-        check_training_memory(&config, &run, source.as_ref())?;
+        let (source, long_source) = open_sources(&config, &run)?;
         let params = Params::init_for_training(&config, run.seed, DType::F32)?;
         let opt = AdamW::new(&params, run.weight_decay)?;
         Ok(Trainer {
@@ -895,6 +963,7 @@ impl Trainer {
             opt,
             step: 0,
             source,
+            long_source,
             native: Vec::new(),
         })
     }
@@ -914,11 +983,7 @@ impl Trainer {
                 path.display()
             )));
         }
-        let source = run.source()?;
-        if source.is_empty() {
-            return Err(TrainError::Data("the data source has no snippets".into()));
-        }
-        check_training_memory(&config, &run, source.as_ref())?;
+        let (source, long_source) = open_sources(&config, &run)?;
         let (mut params, opt) = ck.restore(run.weight_decay)?;
         if ck.config != config {
             // Same weights, another graph: the run's graph from here on.
@@ -936,6 +1001,7 @@ impl Trainer {
             opt,
             step: ck.step,
             source,
+            long_source,
             native: Vec::new(),
         })
     }
@@ -946,12 +1012,20 @@ impl Trainer {
         let t0 = Instant::now();
         let cpu0 = hdvpd_runtime::measure::process_cpu_seconds_total();
         let mut phases = Phases::default();
-        let r = &self.run;
+        // A long step computes the run with the long windows' K, on their windows.
+        let long_run;
+        let (r, source) = match (self.run.is_long_step(self.step + 1), &self.long_source) {
+            (true, Some(long)) => {
+                long_run = self.run.long_run().expect("long_windows is set");
+                (&long_run, long)
+            }
+            _ => (&self.run, &self.source),
+        };
         let step_seed = SplitMix64::derived(r.seed, &format!("step{}", self.step)).next_u64();
         let mut pick = SplitMix64::new(step_seed);
         let mut picked = Vec::with_capacity(r.batch);
         for b in 0..r.batch {
-            let sn = self.source.get(pick.below(self.source.len()))?;
+            let sn = source.get(pick.below(source.len()))?;
             sn.check(2 + r.predicted)?;
             let seed = SplitMix64::derived(step_seed, &format!("snippet{b}")).next_u64();
             picked.push((sn, seed));

@@ -47,6 +47,7 @@ fn run_config(tag: &str) -> RunConfig {
         validate_every: None,
         validate_count: 32,
         step_weights: None,
+        long_windows: None,
         schedule: Schedule::default(),
         weight_decay: 1e-3,
         grad_clip: 1.0,

@@ -40,6 +40,7 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
         validate_every: None,
         validate_count: 32,
         step_weights: None,
+        long_windows: None,
         schedule: Schedule {
             rates: [rate; 3],
             breakpoints: [0, 0],
@@ -533,4 +534,50 @@ fn averaged_checkpoints_hold_the_mean_parameters_and_the_last_optimizer_state() 
         .err()
         .expect("refused");
     assert!(e.contains("model config"), "{e}");
+}
+
+/// `long_windows`: every `every`-th step trains on windows of the long K (its per-step
+/// MSE has 2 + that many entries), the others on the run's K; a run that resumes between
+/// them continues with the same steps; a long K not above the run's is refused.
+#[test]
+fn long_windows_train_every_nth_step_on_the_longer_windows() {
+    use hdvpd_trainer::train::LongWindows;
+    let mut run = run_config("longwin", 4, 2, 1e-3);
+    run.data = sample_episodes();
+    run.long_windows = Some(LongWindows {
+        predicted: 3,
+        every: 2,
+    });
+    let mut t = Trainer::new(run.clone()).unwrap();
+    let lens: Vec<usize> = (0..4)
+        .map(|_| t.train_step().unwrap())
+        .map(|l| {
+            assert!(l.loss.is_finite());
+            l.per_step.len()
+        })
+        .collect();
+    assert_eq!(lens, [3, 5, 3, 5]);
+    // Resume at step 2 (a checkpoint written by `every` = 2) and take steps 3, 4 again.
+    let mut a = Trainer::new(run.clone()).unwrap();
+    a.train_step().unwrap();
+    a.train_step().unwrap();
+    let path = run.checkpoint_path(2);
+    a.save(&path).unwrap();
+    let mut b = Trainer::resume(run.clone(), &path).unwrap();
+    for _ in 0..2 {
+        let (la, lb) = (a.train_step().unwrap(), b.train_step().unwrap());
+        assert_eq!(la.loss, lb.loss);
+        assert_eq!(la.per_step.len(), lb.per_step.len());
+    }
+    let mut bad = run.clone();
+    bad.long_windows = Some(LongWindows {
+        predicted: 1,
+        every: 2,
+    });
+    let e = Trainer::new(bad).err().expect("refused").to_string();
+    assert!(e.contains("long_windows.predicted"), "{e}");
+    let mut bad = run;
+    bad.step_weights = Some(vec![1.0; 3]);
+    let e = Trainer::new(bad).err().expect("refused").to_string();
+    assert!(e.contains("step_weights"), "{e}");
 }
