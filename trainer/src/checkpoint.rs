@@ -193,6 +193,75 @@ impl Checkpoint {
         })
     }
 
+    /// This checkpoint under `config`, whose renderer kernels are this one's followed by
+    /// more, everything else equal: the NeRF MLP's first layer (and its Adam moments)
+    /// gets zero columns for the new kernels' inputs, inserted after the old kernels'
+    /// `kernels · (F + 1)` inputs and before the 3 of the ray direction (docs/model.md
+    /// §5.3 input order). With zero weights there the model computes the same function,
+    /// and training starts from where the checkpoint stopped. Refused (the reason says
+    /// why) for any other difference.
+    pub fn with_added_render_kernels(
+        &self,
+        config: &ModelConfig,
+    ) -> std::result::Result<Checkpoint, String> {
+        let (old, new) = (&self.config.renderer.kernels, &config.renderer.kernels);
+        if new.len() <= old.len() || new[..old.len()] != old[..] {
+            return Err(format!(
+                "renderer kernels {old:?} -> {new:?}: only kernels appended to the checkpoint's can be added"
+            ));
+        }
+        let mut same = config.clone();
+        same.renderer.kernels = old.clone();
+        if !crate::params::same_parameters(&self.config, &same) {
+            return Err("more differs than the renderer kernels".into());
+        }
+        let f1 = self.config.feature_dim + 1;
+        let (at, extra) = (old.len() * f1, (new.len() - old.len()) * f1);
+        let name = "renderer.mlp.0.weight";
+        let mut tensors = self.tensors.clone();
+        for key in [
+            name.to_string(),
+            format!("{M_PREFIX}{name}"),
+            format!("{V_PREFIX}{name}"),
+        ] {
+            let (shape, v) = tensors
+                .get_mut(&key)
+                .ok_or_else(|| format!("no tensor `{key}`"))?;
+            let (rows, cols) = match shape[..] {
+                [r, c] if c == at + 3 && v.len() == r * c => (r, c),
+                _ => {
+                    return Err(format!(
+                        "`{key}` has shape {shape:?}, expected [W, {}]",
+                        at + 3
+                    ))
+                }
+            };
+            let mut w = Vec::with_capacity(rows * (cols + extra));
+            for row in v.chunks_exact(cols) {
+                w.extend_from_slice(&row[..at]);
+                w.extend(std::iter::repeat_n(0.0, extra));
+                w.extend_from_slice(&row[at..]);
+            }
+            *shape = vec![rows, cols + extra];
+            *v = w;
+        }
+        Ok(Checkpoint {
+            config: config.clone(),
+            tensors,
+            ..self.clone_meta()
+        })
+    }
+
+    fn clone_meta(&self) -> Checkpoint {
+        Checkpoint {
+            config: self.config.clone(),
+            step: self.step,
+            adam_t: self.adam_t,
+            run_json: self.run_json.clone(),
+            tensors: HashMap::new(),
+        }
+    }
+
     /// Parameters and optimizer state to continue training exactly where it stopped.
     pub fn restore(&self, weight_decay: f64) -> Result<(Params, AdamW)> {
         let p = Params::from_weights(&self.weights()?, DType::F32)?;

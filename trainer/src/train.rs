@@ -46,6 +46,12 @@ pub struct ModelChoice {
     /// The trunk NA's kinematic neighbours (docs/model.md §4.3; the preset's 0, the
     /// paper's graph, otherwise).
     pub kinematic_neighbors: Option<usize>,
+    /// The renderer's annular kernels `[radius, bandwidth]` in metres (docs/model.md
+    /// §5.3; the preset's four, the paper's, otherwise). A run may resume a checkpoint
+    /// whose kernels are a prefix of these: the new kernels' NeRF inputs start with zero
+    /// weights, so the model computes the same function at the resume
+    /// ([`crate::checkpoint::Checkpoint::with_added_render_kernels`]).
+    pub render_kernels: Option<Vec<[f32; 2]>>,
     /// A full config JSON file instead of preset + overrides.
     pub config_json: Option<PathBuf>,
 }
@@ -82,6 +88,9 @@ impl ModelChoice {
         }
         if let Some(k) = self.kinematic_neighbors {
             c.dynamics.kinematic_neighbors = k;
+        }
+        if let Some(k) = &self.render_kernels {
+            c.renderer.kernels = k.clone();
         }
         let (lo, hi) = (c.encoder.workspace_min, c.encoder.workspace_max);
         if (0..3).any(|a| !(lo[a].is_finite() && hi[a].is_finite() && lo[a] < hi[a])) {
@@ -977,12 +986,25 @@ impl Trainer {
             reason,
         })?;
         let config = run.model.resolve()?;
-        if !crate::params::same_parameters(&ck.config, &config) {
-            return Err(TrainError::RunConfig(format!(
-                "{}: checkpoint model config differs from the run config's",
-                path.display()
-            )));
-        }
+        let ck = if crate::params::same_parameters(&ck.config, &config) {
+            ck
+        } else {
+            let added =
+                config.renderer.kernels.len() as i64 - ck.config.renderer.kernels.len() as i64;
+            let widened = ck.with_added_render_kernels(&config).map_err(|why| {
+                TrainError::RunConfig(format!(
+                    "{}: checkpoint model config differs from the run config's ({why})",
+                    path.display()
+                ))
+            })?;
+            eprintln!(
+                "note: {} has {} renderer kernels, the run {}: the {added} new kernels' NeRF inputs start at zero weight",
+                path.display(),
+                ck.config.renderer.kernels.len(),
+                config.renderer.kernels.len()
+            );
+            widened
+        };
         let (source, long_source) = open_sources(&config, &run)?;
         let (mut params, opt) = ck.restore(run.weight_decay)?;
         if ck.config != config {

@@ -64,6 +64,7 @@ fn run_config(tag: &str) -> RunConfig {
             workspace_min: None,
             workspace_max: None,
             kinematic_neighbors: None,
+            render_kernels: None,
             config_json: Some(cfg),
         },
         data: DataChoice::Synthetic {

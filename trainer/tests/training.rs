@@ -61,6 +61,7 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
             workspace_min: None,
             workspace_max: None,
             kinematic_neighbors: None,
+            render_kernels: None,
             config_json: Some(cfg),
         },
         data: DataChoice::Synthetic {
@@ -580,4 +581,39 @@ fn long_windows_train_every_nth_step_on_the_longer_windows() {
     bad.step_weights = Some(vec![1.0; 3]);
     let e = Trainer::new(bad).err().expect("refused").to_string();
     assert!(e.contains("step_weights"), "{e}");
+}
+
+/// A run with one more renderer kernel resumes a checkpoint of the four: the new
+/// kernel's NeRF inputs start at zero weight, so the first resumed step has the loss the
+/// unwidened run has (to f32 rounding), and training goes on (finite losses).
+#[test]
+fn an_added_render_kernel_resumes_with_the_same_function() {
+    let run = run_config("widen", 4, 2, 1e-3);
+    let mut a = Trainer::new(run.clone()).unwrap();
+    a.train_step().unwrap();
+    a.train_step().unwrap();
+    let path = run.checkpoint_path(2);
+    a.save(&path).unwrap();
+    let mut c = a.params.config().clone();
+    c.renderer.kernels.push([0.0, 0.003]);
+    let cfg = run.out_dir.join("model-5-kernels.json");
+    std::fs::write(&cfg, c.to_json()).unwrap();
+    let mut wide = run.clone();
+    wide.model.config_json = Some(cfg);
+    let mut b = Trainer::resume(wide.clone(), &path).unwrap();
+    assert_eq!(b.params.config().renderer.kernels.len(), 5);
+    let (la, lb) = (a.train_step().unwrap().loss, b.train_step().unwrap().loss);
+    assert!((la - lb).abs() <= 1e-5 * la.abs(), "{la} vs {lb}");
+    assert!(b.train_step().unwrap().loss.is_finite());
+    // Any other change of the parameters' shapes is still refused.
+    c.renderer.kernels.truncate(3);
+    let cfg = run.out_dir.join("model-3-kernels.json");
+    std::fs::write(&cfg, c.to_json()).unwrap();
+    let mut narrow = run;
+    narrow.model.config_json = Some(cfg);
+    let e = Trainer::resume(narrow, &path)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(e.contains("only kernels appended"), "{e}");
 }
