@@ -324,7 +324,7 @@ impl RunConfig {
 
     /// Whether step `n` (counted from 1) trains on the long windows.
     pub fn is_long_step(&self, n: u64) -> bool {
-        self.long_windows.is_some_and(|l| n % l.every == 0)
+        self.long_windows.is_some_and(|l| n.is_multiple_of(l.every))
     }
 
     /// This run with every step on the long windows (what a long step computes).
