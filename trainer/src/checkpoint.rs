@@ -193,73 +193,133 @@ impl Checkpoint {
         })
     }
 
-    /// This checkpoint under `config`, whose renderer kernels are this one's followed by
-    /// more, everything else equal: the NeRF MLP's first layer (and its Adam moments)
-    /// gets zero columns for the new kernels' inputs, inserted after the old kernels'
-    /// `kernels · (F + 1)` inputs and before the 3 of the ray direction (docs/model.md
-    /// §5.3 input order). With zero weights there the model computes the same function,
-    /// and training starts from where the checkpoint stopped. Refused (the reason says
-    /// why) for any other difference.
-    pub fn with_added_render_kernels(
+    /// This checkpoint grown to `config`: wider U-Net blocks (`encoder.channels`), a
+    /// wider NeRF MLP (`renderer.mlp_width`) and renderer kernels appended to this one's,
+    /// everything else equal (anything else is refused, with the reason). Every grown
+    /// tensor holds the old values at the old indices; the weights from a new input to
+    /// an old output are 0, and the rest of the new entries take the training init
+    /// (`Params::init_for_training` with `seed`: He for the U-Net, U(±1/√fan_in) for the
+    /// MLP; U-Net biases 0), so the old outputs, and with them the model's function,
+    /// are unchanged at the resume, while the new units compute from the start and their
+    /// outgoing weights (at 0) receive gradient (Net2Net's function-preserving widening
+    /// with zero outgoing weights). Adam moments of new entries start at 0.
+    pub fn grown(
         &self,
         config: &ModelConfig,
+        seed: u64,
     ) -> std::result::Result<Checkpoint, String> {
-        let (old, new) = (&self.config.renderer.kernels, &config.renderer.kernels);
-        if new.len() <= old.len() || new[..old.len()] != old[..] {
+        let (old, new) = (&self.config, config);
+        let (ok, nk) = (&old.renderer.kernels, &new.renderer.kernels);
+        if nk.len() < ok.len() || nk[..ok.len()] != ok[..] {
             return Err(format!(
-                "renderer kernels {old:?} -> {new:?}: only kernels appended to the checkpoint's can be added"
+                "renderer kernels {ok:?} -> {nk:?}: only kernels appended to the checkpoint's can be added"
             ));
         }
-        let mut same = config.clone();
-        same.renderer.kernels = old.clone();
-        if !crate::params::same_parameters(&self.config, &same) {
-            return Err("more differs than the renderer kernels".into());
+        if (0..8).any(|i| new.encoder.channels[i] < old.encoder.channels[i])
+            || new.renderer.mlp_width < old.renderer.mlp_width
+        {
+            return Err("encoder.channels and renderer.mlp_width can only grow".into());
         }
-        let f1 = self.config.feature_dim + 1;
-        let (at, extra) = (old.len() * f1, (new.len() - old.len()) * f1);
-        let name = "renderer.mlp.0.weight";
-        let mut tensors = self.tensors.clone();
-        for key in [
-            name.to_string(),
-            format!("{M_PREFIX}{name}"),
-            format!("{V_PREFIX}{name}"),
-        ] {
-            let (shape, v) = tensors
-                .get_mut(&key)
-                .ok_or_else(|| format!("no tensor `{key}`"))?;
-            let (rows, cols) = match shape[..] {
-                [r, c] if c == at + 3 && v.len() == r * c => (r, c),
-                _ => {
-                    return Err(format!(
-                        "`{key}` has shape {shape:?}, expected [W, {}]",
-                        at + 3
-                    ))
-                }
+        let mut same = new.clone();
+        same.renderer.kernels = ok.clone();
+        same.encoder.channels = old.encoder.channels;
+        same.renderer.mlp_width = old.renderer.mlp_width;
+        if !crate::params::same_parameters(old, &same) {
+            return Err(
+                "more differs than encoder.channels, renderer.mlp_width and the renderer kernels"
+                    .into(),
+            );
+        }
+        let init = Weights::init(new, seed, true);
+        let mut tensors = HashMap::new();
+        for spec in hdvpd_runtime::schema::schema(new) {
+            let name = &spec.name;
+            let (old_shape, old_v) = self
+                .tensors
+                .get(name)
+                .ok_or_else(|| format!("no tensor `{name}`"))?;
+            let put = |t: &mut HashMap<String, (Vec<usize>, Vec<f32>)>, k: String, v: Vec<f32>| {
+                t.insert(k, (spec.shape.clone(), v));
             };
-            let mut w = Vec::with_capacity(rows * (cols + extra));
-            for row in v.chunks_exact(cols) {
-                w.extend_from_slice(&row[..at]);
-                w.extend(std::iter::repeat_n(0.0, extra));
-                w.extend_from_slice(&row[at..]);
+            if *old_shape == spec.shape {
+                for key in [
+                    name.clone(),
+                    format!("{M_PREFIX}{name}"),
+                    format!("{V_PREFIX}{name}"),
+                ] {
+                    let v = self
+                        .tensors
+                        .get(&key)
+                        .ok_or_else(|| format!("no tensor `{key}`"))?;
+                    put(&mut tensors, key, v.1.clone());
+                }
+                continue;
             }
-            *shape = vec![rows, cols + extra];
-            *v = w;
+            let maps = grown_axes(name, old, new).ok_or_else(|| {
+                format!("`{name}` changes shape {old_shape:?} -> {:?}", spec.shape)
+            })?;
+            if maps.len() != old_shape.len()
+                || maps.iter().zip(old_shape).any(|(m, &n)| m.len() != n)
+                || old_v.len() != old_shape.iter().product::<usize>()
+            {
+                return Err(format!(
+                    "`{name}`: shape {old_shape:?} does not match its config"
+                ));
+            }
+            // The new entries' init, as training from scratch would draw them.
+            let encoder = name.starts_with("encoder.");
+            let fresh: Vec<f32> = init
+                .get(name)
+                .iter()
+                .map(|&x| match (encoder, name.ends_with(".bias")) {
+                    (true, true) => 0.0,
+                    (true, false) => x * 6f32.sqrt(),
+                    _ => x,
+                })
+                .collect();
+            let new_len = spec.numel();
+            let strides: Vec<usize> = (0..spec.shape.len())
+                .map(|a| spec.shape[a + 1..].iter().product())
+                .collect();
+            let mut value = fresh;
+            // Weights (≥ 2 axes: [out, in, …]) from a new input into an old output: 0.
+            if spec.shape.len() >= 2 {
+                let old_out = &maps[0];
+                let old_in: std::collections::HashSet<usize> = maps[1].iter().copied().collect();
+                for &o in old_out {
+                    for i in (0..spec.shape[1]).filter(|i| !old_in.contains(i)) {
+                        let base = o * strides[0] + i * strides[1];
+                        value[base..base + strides[1]].fill(0.0);
+                    }
+                }
+            }
+            let mut m = vec![0.0f32; new_len];
+            let mut v = vec![0.0f32; new_len];
+            let om = &self.tensors[&format!("{M_PREFIX}{name}")].1;
+            let ov = &self.tensors[&format!("{V_PREFIX}{name}")].1;
+            let mut idx = vec![0usize; old_shape.len()];
+            for flat in 0..old_v.len() {
+                let mut r = flat;
+                for a in (0..old_shape.len()).rev() {
+                    idx[a] = r % old_shape[a];
+                    r /= old_shape[a];
+                }
+                let at: usize = (0..idx.len()).map(|a| maps[a][idx[a]] * strides[a]).sum();
+                value[at] = old_v[flat];
+                m[at] = om[flat];
+                v[at] = ov[flat];
+            }
+            put(&mut tensors, name.clone(), value);
+            put(&mut tensors, format!("{M_PREFIX}{name}"), m);
+            put(&mut tensors, format!("{V_PREFIX}{name}"), v);
         }
         Ok(Checkpoint {
             config: config.clone(),
-            tensors,
-            ..self.clone_meta()
-        })
-    }
-
-    fn clone_meta(&self) -> Checkpoint {
-        Checkpoint {
-            config: self.config.clone(),
             step: self.step,
             adam_t: self.adam_t,
             run_json: self.run_json.clone(),
-            tensors: HashMap::new(),
-        }
+            tensors,
+        })
     }
 
     /// Parameters and optimizer state to continue training exactly where it stopped.
@@ -282,4 +342,81 @@ impl Checkpoint {
         }
         Ok((p, opt))
     }
+}
+
+/// Where each old index of every axis of tensor `name` sits after growing `old` to
+/// `new` ([`Checkpoint::grown`]), for the tensors growth may reshape; None for others.
+fn grown_axes(name: &str, old: &ModelConfig, new: &ModelConfig) -> Option<Vec<Vec<usize>>> {
+    use hdvpd_runtime::schema::{renderer_mlp, unet_block_channels, unet_conv, ENCODER_OUT};
+    let prefix = |n: usize| (0..n).collect::<Vec<usize>>();
+    // Old channels of concatenated segments, each segment at its new offset.
+    let segments = |parts: &[(usize, usize)]| {
+        let mut map = Vec::new();
+        let mut at = 0;
+        for &(o, n) in parts {
+            map.extend(at..at + o);
+            at += n;
+        }
+        map
+    };
+    let weight = |out: Vec<usize>, inp: Vec<usize>, taps: usize| {
+        let mut v = vec![out, inp];
+        if taps > 0 {
+            v.extend([prefix(taps), prefix(taps)]);
+        }
+        v
+    };
+    let (oc, nc) = (old.encoder.channels, new.encoder.channels);
+    let blocks = unet_block_channels(old);
+    for (i, (block, _, cout)) in blocks.iter().enumerate() {
+        // Input segments of the block's first conv: the previous block, and for
+        // up1..up3 the skip connection after the upsampled path.
+        let input: Vec<(usize, usize)> = match i {
+            0 => vec![(3, 3)],
+            1..=4 => vec![(oc[i - 1], nc[i - 1])],
+            _ => vec![(oc[i - 1], nc[i - 1]), (oc[7 - i], nc[7 - i])],
+        };
+        for conv in 0..2 {
+            let base = unet_conv(block, conv);
+            let inp = if conv == 0 {
+                segments(&input)
+            } else {
+                prefix(*cout)
+            };
+            if name == format!("{base}.weight") {
+                return Some(weight(prefix(*cout), inp, 3));
+            }
+            if name == format!("{base}.bias") {
+                return Some(vec![prefix(*cout)]);
+            }
+        }
+    }
+    let (ow, f1) = (old.renderer.mlp_width, old.feature_dim + 1);
+    let nerf_in = {
+        let (ok, nk) = (old.renderer.kernels.len(), new.renderer.kernels.len());
+        segments(&[(ok * f1, nk * f1), (3, 3)])
+    };
+    let layers = [
+        (
+            format!("{ENCODER_OUT}.weight"),
+            weight(prefix(old.feature_dim), prefix(oc[7]), 1),
+        ),
+        (format!("{ENCODER_OUT}.bias"), vec![prefix(old.feature_dim)]),
+        (
+            format!("{}.weight", renderer_mlp(0)),
+            weight(prefix(ow), nerf_in, 0),
+        ),
+        (format!("{}.bias", renderer_mlp(0)), vec![prefix(ow)]),
+        (
+            format!("{}.weight", renderer_mlp(1)),
+            weight(prefix(ow), prefix(ow), 0),
+        ),
+        (format!("{}.bias", renderer_mlp(1)), vec![prefix(ow)]),
+        (
+            format!("{}.weight", renderer_mlp(2)),
+            weight(prefix(4), prefix(ow), 0),
+        ),
+        (format!("{}.bias", renderer_mlp(2)), vec![prefix(4)]),
+    ];
+    layers.into_iter().find(|(n, _)| n == name).map(|(_, m)| m)
 }

@@ -47,11 +47,16 @@ pub struct ModelChoice {
     /// paper's graph, otherwise).
     pub kinematic_neighbors: Option<usize>,
     /// The renderer's annular kernels `[radius, bandwidth]` in metres (docs/model.md
-    /// §5.3; the preset's four, the paper's, otherwise). A run may resume a checkpoint
-    /// whose kernels are a prefix of these: the new kernels' NeRF inputs start with zero
-    /// weights, so the model computes the same function at the resume
-    /// ([`crate::checkpoint::Checkpoint::with_added_render_kernels`]).
+    /// §5.3; the preset's four, the paper's, otherwise).
     pub render_kernels: Option<Vec<[f32; 2]>>,
+    /// The U-Net's channels (docs/model.md §2.3; the preset's otherwise).
+    pub encoder_channels: Option<[usize; 8]>,
+    /// The NeRF MLP's width W (docs/model.md §5.4; the preset's otherwise).
+    ///
+    /// A run may resume a checkpoint of a narrower U-Net or NeRF MLP, or with fewer
+    /// kernels (a prefix of these): the model grows with the same function at the
+    /// resume ([`crate::checkpoint::Checkpoint::grown`]).
+    pub mlp_width: Option<usize>,
     /// A full config JSON file instead of preset + overrides.
     pub config_json: Option<PathBuf>,
 }
@@ -91,6 +96,12 @@ impl ModelChoice {
         }
         if let Some(k) = &self.render_kernels {
             c.renderer.kernels = k.clone();
+        }
+        if let Some(ch) = self.encoder_channels {
+            c.encoder.channels = ch;
+        }
+        if let Some(w) = self.mlp_width {
+            c.renderer.mlp_width = w;
         }
         let (lo, hi) = (c.encoder.workspace_min, c.encoder.workspace_max);
         if (0..3).any(|a| !(lo[a].is_finite() && hi[a].is_finite() && lo[a] < hi[a])) {
@@ -989,21 +1000,24 @@ impl Trainer {
         let ck = if crate::params::same_parameters(&ck.config, &config) {
             ck
         } else {
-            let added =
-                config.renderer.kernels.len() as i64 - ck.config.renderer.kernels.len() as i64;
-            let widened = ck.with_added_render_kernels(&config).map_err(|why| {
+            let grown = ck.grown(&config, run.seed).map_err(|why| {
                 TrainError::RunConfig(format!(
                     "{}: checkpoint model config differs from the run config's ({why})",
                     path.display()
                 ))
             })?;
+            let (o, n) = (&ck.config, &config);
             eprintln!(
-                "note: {} has {} renderer kernels, the run {}: the {added} new kernels' NeRF inputs start at zero weight",
+                "note: {} grown to the run's model (encoder.channels {:?} -> {:?}, renderer.mlp_width {} -> {}, renderer kernels {} -> {}): the new units start with zero outgoing weights",
                 path.display(),
-                ck.config.renderer.kernels.len(),
-                config.renderer.kernels.len()
+                o.encoder.channels,
+                n.encoder.channels,
+                o.renderer.mlp_width,
+                n.renderer.mlp_width,
+                o.renderer.kernels.len(),
+                n.renderer.kernels.len()
             );
-            widened
+            grown
         };
         let (source, long_source) = open_sources(&config, &run)?;
         let (mut params, opt) = ck.restore(run.weight_decay)?;

@@ -65,6 +65,8 @@ fn run_config(tag: &str) -> RunConfig {
             workspace_max: None,
             kinematic_neighbors: None,
             render_kernels: None,
+            encoder_channels: None,
+            mlp_width: None,
             config_json: Some(cfg),
         },
         data: DataChoice::Synthetic {

@@ -62,6 +62,8 @@ fn run_config(tag: &str, steps: u64, every: u64, rate: f64) -> RunConfig {
             workspace_max: None,
             kinematic_neighbors: None,
             render_kernels: None,
+            encoder_channels: None,
+            mlp_width: None,
             config_json: Some(cfg),
         },
         data: DataChoice::Synthetic {
@@ -583,37 +585,57 @@ fn long_windows_train_every_nth_step_on_the_longer_windows() {
     assert!(e.contains("step_weights"), "{e}");
 }
 
-/// A run with one more renderer kernel resumes a checkpoint of the four: the new
-/// kernel's NeRF inputs start at zero weight, so the first resumed step has the loss the
-/// unwidened run has (to f32 rounding), and training goes on (finite losses).
+/// A run of a wider U-Net, a wider NeRF MLP and one more renderer kernel resumes a
+/// checkpoint of the narrower model: the grown model computes the same function, so the
+/// first resumed step has the loss the ungrown run has (to f32 rounding), and training
+/// goes on (finite losses, the new weights move). Narrowing is refused.
 #[test]
-fn an_added_render_kernel_resumes_with_the_same_function() {
-    let run = run_config("widen", 4, 2, 1e-3);
+fn a_grown_model_resumes_with_the_same_function() {
+    let run = run_config("grow", 4, 2, 1e-3);
     let mut a = Trainer::new(run.clone()).unwrap();
     a.train_step().unwrap();
     a.train_step().unwrap();
     let path = run.checkpoint_path(2);
     a.save(&path).unwrap();
-    let mut c = a.params.config().clone();
+    let old = a.params.config().clone();
+    let mut c = old.clone();
     c.renderer.kernels.push([0.0, 0.003]);
-    let cfg = run.out_dir.join("model-5-kernels.json");
+    c.encoder.channels = [12, 16, 24, 16, 20, 16, 12, 16];
+    c.renderer.mlp_width = 48;
+    let cfg = run.out_dir.join("model-grown.json");
     std::fs::write(&cfg, c.to_json()).unwrap();
     let mut wide = run.clone();
     wide.model.config_json = Some(cfg);
     let mut b = Trainer::resume(wide.clone(), &path).unwrap();
-    assert_eq!(b.params.config().renderer.kernels.len(), 5);
+    assert_eq!(b.params.config(), &c);
     let (la, lb) = (a.train_step().unwrap().loss, b.train_step().unwrap().loss);
     assert!((la - lb).abs() <= 1e-5 * la.abs(), "{la} vs {lb}");
     assert!(b.train_step().unwrap().loss.is_finite());
-    // Any other change of the parameters' shapes is still refused.
-    c.renderer.kernels.truncate(3);
+    // A weight from a new unit into an old one started at 0 and has been trained.
+    let w = b.params.get("renderer.mlp.1.weight").unwrap();
+    let w = w.to_vec2::<f32>().unwrap();
+    assert!(w[0][40] != 0.0, "{}", w[0][40]);
+    // Narrowing is refused.
+    let mut n = old.clone();
+    n.renderer.kernels.truncate(3);
     let cfg = run.out_dir.join("model-3-kernels.json");
-    std::fs::write(&cfg, c.to_json()).unwrap();
-    let mut narrow = run;
+    std::fs::write(&cfg, n.to_json()).unwrap();
+    let mut narrow = run.clone();
     narrow.model.config_json = Some(cfg);
     let e = Trainer::resume(narrow, &path)
         .err()
         .expect("refused")
         .to_string();
     assert!(e.contains("only kernels appended"), "{e}");
+    let mut n = old;
+    n.encoder.channels[0] -= 1;
+    let cfg = run.out_dir.join("model-narrow.json");
+    std::fs::write(&cfg, n.to_json()).unwrap();
+    let mut narrow = run;
+    narrow.model.config_json = Some(cfg);
+    let e = Trainer::resume(narrow, &path)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(e.contains("can only grow"), "{e}");
 }
