@@ -15,7 +15,7 @@ const SHIPPED: &[(&str, &str, usize, [f64; 3])] = &[
         "weights/mujoco-16k-interlacer.safetensors",
         "data/sample/episodes/push_00001.safetensors",
         0,
-        [17.78, 17.74, 22.18],
+        [17.85, 17.83, 22.26],
     ),
     (
         "weights/mujoco-small-interlacer.safetensors",

@@ -11,10 +11,12 @@ use hdvpd_runtime::{ModelConfig, Weights};
 use crate::error::{Result, TrainError};
 
 /// Whether two configs describe the same parameters, differing at most in the
-/// dynamics' graph (`dynamics.kinematic_neighbors`, which adds edges, not weights).
+/// dynamics' graph (`dynamics.kinematic_neighbors`, which adds edges, not weights) and
+/// the particle count (the state's size, not the weights').
 pub fn same_parameters(a: &ModelConfig, b: &ModelConfig) -> bool {
     let mut b = b.clone();
     b.dynamics.kinematic_neighbors = a.dynamics.kinematic_neighbors;
+    b.particles = a.particles;
     *a == b
 }
 
@@ -50,7 +52,7 @@ impl Params {
         })
     }
 
-    /// Takes `config`'s dynamics graph (docs/model.md §4.3 "kinematic neighbours")
+    /// Takes `config`'s dynamics graph (docs/model.md §4.3 "kinematic neighbours") and particle count
     /// where it describes the same parameters as this one's: training on from a
     /// checkpoint with another graph over the same weights.
     pub fn adopt_graph(&mut self, config: &ModelConfig) -> Result<()> {

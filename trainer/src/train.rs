@@ -1024,10 +1024,12 @@ impl Trainer {
         if ck.config != config {
             // Same weights, another graph: the run's graph from here on.
             eprintln!(
-                "note: {} has dynamics.kinematic_neighbors {}, the run {}: training on with the run's graph",
+                "note: {} has dynamics.kinematic_neighbors {} and {} particles, the run {} and {}: training on with the run's",
                 path.display(),
                 ck.config.dynamics.kinematic_neighbors,
-                config.dynamics.kinematic_neighbors
+                ck.config.particles,
+                config.dynamics.kinematic_neighbors,
+                config.particles
             );
             params.adopt_graph(&config)?;
         }

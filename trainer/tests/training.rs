@@ -588,7 +588,8 @@ fn long_windows_train_every_nth_step_on_the_longer_windows() {
 /// A run of a wider U-Net, a wider NeRF MLP and one more renderer kernel resumes a
 /// checkpoint of the narrower model: the grown model computes the same function, so the
 /// first resumed step has the loss the ungrown run has (to f32 rounding), and training
-/// goes on (finite losses, the new weights move). Narrowing is refused.
+/// goes on (finite losses, the new weights move). A denser run resumes the same weights;
+/// narrowing is refused.
 #[test]
 fn a_grown_model_resumes_with_the_same_function() {
     let run = run_config("grow", 4, 2, 1e-3);
@@ -615,6 +616,16 @@ fn a_grown_model_resumes_with_the_same_function() {
     let w = b.params.get("renderer.mlp.1.weight").unwrap();
     let w = w.to_vec2::<f32>().unwrap();
     assert!(w[0][40] != 0.0, "{}", w[0][40]);
+    // Another particle count is the same parameters: the run's count from here on.
+    let mut d = old.clone();
+    d.particles *= 2;
+    let cfg = run.out_dir.join("model-denser.json");
+    std::fs::write(&cfg, d.to_json()).unwrap();
+    let mut dense = run.clone();
+    dense.model.config_json = Some(cfg);
+    let mut t = Trainer::resume(dense, &path).unwrap();
+    assert_eq!(t.params.config().particles, 2 * old.particles);
+    assert!(t.train_step().unwrap().loss.is_finite());
     // Narrowing is refused.
     let mut n = old.clone();
     n.renderer.kernels.truncate(3);
