@@ -39,7 +39,8 @@ def rollout(args, episode, start, out):
         "--start", str(start), "--horizon", str(args.horizon), "--reconstruct",
         "--threads", str(args.threads), "--output", out,
     ] + (["--object-oracle"] if args.object_oracle else []) \
-      + (["--features-carried"] if args.features_carried else [])
+      + (["--features-carried"] if args.features_carried else []) \
+      + (["--particles", str(args.particles)] if args.particles else [])
     r = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     if r.returncode != 0:
         sys.exit(f"{' '.join(cmd)} failed ({r.returncode}):\n{r.stderr}")
@@ -70,6 +71,8 @@ def main():
     ap.add_argument("--starts", default="0,4")
     ap.add_argument("--horizon", type=int, default=4)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--particles", type=int, default=0,
+                    help="particles per state (default: the weights' own count)")
     ap.add_argument("--limit", type=int, default=0, help="first N episodes only")
     ap.add_argument("--hdvpd", default="target/release/hdvpd")
     ap.add_argument("--force", action="store_true", help="rerun existing rollouts")
@@ -170,7 +173,8 @@ def main():
     with open(os.path.join(args.output, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     md = [f"{len(windows)} windows ({len(episodes)} episodes × starts {starts}), "
-          f"horizon {args.horizon}, weights `{args.weights}`", "",
+          f"horizon {args.horizon}, weights `{args.weights}`"
+          + (f", {args.particles} particles" if args.particles else ""), "",
           "Reconstruction (input steps, workspace pixels): " + ", ".join(
               f"camera {c}: {fmt(v['psnr'])} dB / {fmt(v['ssim'], 3)}"
               for c, v in ((k[6:], v) for k, v in summary["reconstruction"].items())), "",
