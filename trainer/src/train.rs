@@ -935,13 +935,12 @@ pub fn validation_loss(
 }
 
 /// A run in progress: parameters, optimizer, position.
+/// A run's windows and, with [`RunConfig::long_windows`], its long ones.
+type Sources = (Box<dyn SnippetSource>, Option<Box<dyn SnippetSource>>);
+
 /// The run's windows and, with [`RunConfig::long_windows`], the long ones; each
 /// non-empty and within the memory limit.
-#[allow(clippy::type_complexity)]
-fn open_sources(
-    config: &ModelConfig,
-    run: &RunConfig,
-) -> Result<(Box<dyn SnippetSource>, Option<Box<dyn SnippetSource>>)> {
+fn open_sources(config: &ModelConfig, run: &RunConfig) -> Result<Sources> {
     let open = |r: &RunConfig| -> Result<Box<dyn SnippetSource>> {
         let source = r.source()?;
         if source.is_empty() {
