@@ -295,8 +295,17 @@ impl Checkpoint {
             }
             let mut m = vec![0.0f32; new_len];
             let mut v = vec![0.0f32; new_len];
-            let om = &self.tensors[&format!("{M_PREFIX}{name}")].1;
-            let ov = &self.tensors[&format!("{V_PREFIX}{name}")].1;
+            let moment = |prefix: &str| {
+                let key = format!("{prefix}{name}");
+                match self.tensors.get(&key) {
+                    Some((shape, v)) if shape == old_shape => Ok(v),
+                    Some((shape, _)) => {
+                        Err(format!("`{key}` has shape {shape:?}, not {old_shape:?}"))
+                    }
+                    None => Err(format!("no tensor `{key}`")),
+                }
+            };
+            let (om, ov) = (moment(M_PREFIX)?, moment(V_PREFIX)?);
             let mut idx = vec![0usize; old_shape.len()];
             for flat in 0..old_v.len() {
                 let mut r = flat;
