@@ -52,9 +52,9 @@ impl Params {
         })
     }
 
-    /// Takes `config`'s dynamics graph (docs/model.md §4.3 "kinematic neighbours") and particle count
-    /// where it describes the same parameters as this one's: training on from a
-    /// checkpoint with another graph over the same weights.
+    /// Takes `config`'s dynamics graph (docs/model.md §4.3 "kinematic neighbours") and
+    /// particle count where it describes the same parameters as this one's: training on
+    /// from a checkpoint with another graph or density over the same weights.
     pub fn adopt_graph(&mut self, config: &ModelConfig) -> Result<()> {
         if !same_parameters(&self.config, config) {
             return Err(TrainError::RunConfig(

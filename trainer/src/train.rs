@@ -934,13 +934,16 @@ pub fn validation_loss(
     })
 }
 
-/// A run in progress: parameters, optimizer, position.
-/// A run's windows and, with [`RunConfig::long_windows`], its long ones.
-type Sources = (Box<dyn SnippetSource>, Option<Box<dyn SnippetSource>>);
+/// The run's long steps ([`RunConfig::long_windows`]): the run as they compute it
+/// ([`RunConfig::long_run`]) and their windows.
+type LongSteps = (RunConfig, Box<dyn SnippetSource>);
 
-/// The run's windows and, with [`RunConfig::long_windows`], the long ones; each
-/// non-empty and within the memory limit.
-fn open_sources(config: &ModelConfig, run: &RunConfig) -> Result<Sources> {
+/// The run's windows and, with [`RunConfig::long_windows`], its long steps; each
+/// source non-empty and within the memory limit.
+fn open_sources(
+    config: &ModelConfig,
+    run: &RunConfig,
+) -> Result<(Box<dyn SnippetSource>, Option<LongSteps>)> {
     let open = |r: &RunConfig| -> Result<Box<dyn SnippetSource>> {
         let source = r.source()?;
         if source.is_empty() {
@@ -952,18 +955,25 @@ fn open_sources(config: &ModelConfig, run: &RunConfig) -> Result<Sources> {
         check_training_memory(config, r, source.as_ref())?;
         Ok(source)
     };
-    let long = run.long_run().map(|r| open(&r)).transpose()?;
+    let long = match run.long_run() {
+        Some(r) => {
+            let source = open(&r)?;
+            Some((r, source))
+        }
+        None => None,
+    };
     Ok((open(run)?, long))
 }
 
+/// A run in progress: parameters, optimizer, position.
 pub struct Trainer {
     pub run: RunConfig,
     pub params: Params,
     pub opt: AdamW,
     pub step: u64,
     source: Box<dyn SnippetSource>,
-    /// The windows of [`RunConfig::long_windows`], where the run has them.
-    long_source: Option<Box<dyn SnippetSource>>,
+    /// The run's long steps, where it has [`RunConfig::long_windows`].
+    long: Option<LongSteps>,
     /// The native engine's encoder per concurrent snippet, kept across steps (its
     /// pool, tapes and gradient maps are reused; the weights are repacked each step).
     native: Vec<Option<NativeEncoder>>,
@@ -973,7 +983,7 @@ impl Trainer {
     pub fn new(run: RunConfig) -> Result<Self> {
         run.validate()?;
         let config = run.model.resolve()?;
-        let (source, long_source) = open_sources(&config, &run)?;
+        let (source, long) = open_sources(&config, &run)?;
         let params = Params::init_for_training(&config, run.seed, DType::F32)?;
         let opt = AdamW::new(&params, run.weight_decay)?;
         Ok(Trainer {
@@ -982,7 +992,7 @@ impl Trainer {
             opt,
             step: 0,
             source,
-            long_source,
+            long,
             native: Vec::new(),
         })
     }
@@ -1018,7 +1028,7 @@ impl Trainer {
             );
             grown
         };
-        let (source, long_source) = open_sources(&config, &run)?;
+        let (source, long) = open_sources(&config, &run)?;
         let (mut params, opt) = ck.restore(run.weight_decay)?;
         if ck.config != config {
             // Same weights, another graph: the run's graph from here on.
@@ -1038,7 +1048,7 @@ impl Trainer {
             opt,
             step: ck.step,
             source,
-            long_source,
+            long,
             native: Vec::new(),
         })
     }
@@ -1050,12 +1060,8 @@ impl Trainer {
         let cpu0 = hdvpd_runtime::measure::process_cpu_seconds_total();
         let mut phases = Phases::default();
         // A long step computes the run with the long windows' K, on their windows.
-        let long_run;
-        let (r, source) = match (self.run.is_long_step(self.step + 1), &self.long_source) {
-            (true, Some(long)) => {
-                long_run = self.run.long_run().expect("long_windows is set");
-                (&long_run, long)
-            }
+        let (r, source) = match &self.long {
+            Some((run, source)) if self.run.is_long_step(self.step + 1) => (run, source),
             _ => (&self.run, &self.source),
         };
         let step_seed = SplitMix64::derived(r.seed, &format!("step{}", self.step)).next_u64();

@@ -84,6 +84,25 @@ fn sample_episodes() -> DataChoice {
     }
 }
 
+/// A trainer of `run` after 2 steps, and its checkpoint at step 2.
+fn trained_two_steps(run: &RunConfig) -> (Trainer, PathBuf) {
+    let mut t = Trainer::new(run.clone()).unwrap();
+    t.train_step().unwrap();
+    t.train_step().unwrap();
+    let path = run.checkpoint_path(2);
+    t.save(&path).unwrap();
+    (t, path)
+}
+
+/// `run` with the model config `c`, written to `OUT/name.json`.
+fn with_model(run: &RunConfig, c: &hdvpd_runtime::ModelConfig, name: &str) -> RunConfig {
+    let cfg = run.out_dir.join(format!("{name}.json"));
+    std::fs::write(&cfg, c.to_json()).unwrap();
+    let mut r = run.clone();
+    r.model.config_json = Some(cfg);
+    r
+}
+
 #[test]
 fn tiny_model_overfits_one_snippet() {
     let mut t = Trainer::new(run_config("overfit", 150, 1000, 3e-3)).unwrap();
@@ -107,11 +126,7 @@ fn tiny_model_overfits_one_snippet() {
 #[test]
 fn resume_continues_with_the_same_next_step_loss() {
     let run = run_config("resume", 3, 2, 3e-3);
-    let mut a = Trainer::new(run.clone()).unwrap();
-    a.train_step().unwrap();
-    a.train_step().unwrap();
-    let path = run.checkpoint_path(2);
-    a.save(&path).unwrap();
+    let (mut a, path) = trained_two_steps(&run);
     let mut b = Trainer::resume(run.clone(), &path).unwrap();
     for n in a.params.names() {
         let va = a
@@ -561,11 +576,7 @@ fn long_windows_train_every_nth_step_on_the_longer_windows() {
         .collect();
     assert_eq!(lens, [3, 5, 3, 5]);
     // Resume at step 2 (a checkpoint written by `every` = 2) and take steps 3, 4 again.
-    let mut a = Trainer::new(run.clone()).unwrap();
-    a.train_step().unwrap();
-    a.train_step().unwrap();
-    let path = run.checkpoint_path(2);
-    a.save(&path).unwrap();
+    let (mut a, path) = trained_two_steps(&run);
     let mut b = Trainer::resume(run.clone(), &path).unwrap();
     for _ in 0..2 {
         let (la, lb) = (a.train_step().unwrap(), b.train_step().unwrap());
@@ -593,21 +604,13 @@ fn long_windows_train_every_nth_step_on_the_longer_windows() {
 #[test]
 fn a_grown_model_resumes_with_the_same_function() {
     let run = run_config("grow", 4, 2, 1e-3);
-    let mut a = Trainer::new(run.clone()).unwrap();
-    a.train_step().unwrap();
-    a.train_step().unwrap();
-    let path = run.checkpoint_path(2);
-    a.save(&path).unwrap();
+    let (mut a, path) = trained_two_steps(&run);
     let old = a.params.config().clone();
     let mut c = old.clone();
     c.renderer.kernels.push([0.0, 0.003]);
     c.encoder.channels = [12, 16, 24, 16, 20, 16, 12, 16];
     c.renderer.mlp_width = 48;
-    let cfg = run.out_dir.join("model-grown.json");
-    std::fs::write(&cfg, c.to_json()).unwrap();
-    let mut wide = run.clone();
-    wide.model.config_json = Some(cfg);
-    let mut b = Trainer::resume(wide.clone(), &path).unwrap();
+    let mut b = Trainer::resume(with_model(&run, &c, "model-grown"), &path).unwrap();
     assert_eq!(b.params.config(), &c);
     let (la, lb) = (a.train_step().unwrap().loss, b.train_step().unwrap().loss);
     assert!((la - lb).abs() <= 1e-5 * la.abs(), "{la} vs {lb}");
@@ -619,34 +622,22 @@ fn a_grown_model_resumes_with_the_same_function() {
     // Another particle count is the same parameters: the run's count from here on.
     let mut d = old.clone();
     d.particles *= 2;
-    let cfg = run.out_dir.join("model-denser.json");
-    std::fs::write(&cfg, d.to_json()).unwrap();
-    let mut dense = run.clone();
-    dense.model.config_json = Some(cfg);
-    let mut t = Trainer::resume(dense, &path).unwrap();
+    let mut t = Trainer::resume(with_model(&run, &d, "model-denser"), &path).unwrap();
     assert_eq!(t.params.config().particles, 2 * old.particles);
     assert!(t.train_step().unwrap().loss.is_finite());
     // Narrowing is refused.
+    let refused = |c: &hdvpd_runtime::ModelConfig, name: &str| {
+        Trainer::resume(with_model(&run, c, name), &path)
+            .err()
+            .expect("refused")
+            .to_string()
+    };
     let mut n = old.clone();
     n.renderer.kernels.truncate(3);
-    let cfg = run.out_dir.join("model-3-kernels.json");
-    std::fs::write(&cfg, n.to_json()).unwrap();
-    let mut narrow = run.clone();
-    narrow.model.config_json = Some(cfg);
-    let e = Trainer::resume(narrow, &path)
-        .err()
-        .expect("refused")
-        .to_string();
+    let e = refused(&n, "model-3-kernels");
     assert!(e.contains("only kernels appended"), "{e}");
     let mut n = old;
     n.encoder.channels[0] -= 1;
-    let cfg = run.out_dir.join("model-narrow.json");
-    std::fs::write(&cfg, n.to_json()).unwrap();
-    let mut narrow = run;
-    narrow.model.config_json = Some(cfg);
-    let e = Trainer::resume(narrow, &path)
-        .err()
-        .expect("refused")
-        .to_string();
+    let e = refused(&n, "model-narrow");
     assert!(e.contains("can only grow"), "{e}");
 }
